@@ -1,0 +1,1 @@
+//! Ground-truth tag rules (in progress).

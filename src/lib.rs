@@ -1,0 +1,12 @@
+//! sdvsearch: find when and where things happen in self-driving logs.
+//!
+//! The crate is organised by pipeline stage (see `ARCHITECTURE.md`):
+//! [`log`] reads and writes MCAP logs, [`sim`] makes realistic logs with Eclipse SUMO,
+//! [`labels`] computes ground-truth tags from actor tracks and the map, and [`cli`]
+//! is the command line.
+
+pub mod cli;
+pub mod geom;
+pub mod labels;
+pub mod log;
+pub mod sim;
