@@ -1,0 +1,11 @@
+#!/usr/bin/env bash
+# Installs what sdvsearch needs besides the Rust toolchain: Eclipse SUMO (pinned) and the
+# Python packages the tests use as an independent MCAP writer/reader.
+set -euo pipefail
+SUMO_VERSION="${SUMO_VERSION:-1.28.0}"
+python3 -m pip install --quiet --disable-pip-version-check \
+  "eclipse-sumo==${SUMO_VERSION}" \
+  "foxglove-sdk==0.30.3" "mcap==1.6.0" "mcap-ros2-support==0.6.0"
+# pyenv installs console scripts as shims; make sure they are visible now.
+command -v pyenv >/dev/null 2>&1 && pyenv rehash || true
+sumo --version | head -1
