@@ -40,3 +40,6 @@ pub const TAGS_JSON_SCHEMA: &str = r#"{
     }
   }
 }"#;
+
+/// Version of the log layout described in `docs/LOG_FORMAT.md`, stored in the metadata.
+pub const LOG_FORMAT_VERSION: u32 = 1;
