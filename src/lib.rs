@@ -7,6 +7,7 @@
 
 pub mod cli;
 pub mod geom;
+pub mod inspect;
 pub mod labels;
 pub mod log;
 pub mod sim;

@@ -1,5 +1,71 @@
-//! The command line (in progress).
+//! The command line: argument parsing and printing. Each subcommand is a thin layer over
+//! the library; errors come back here and are printed as one line with exit code 2.
 
-pub fn main() -> std::process::ExitCode {
-    std::process::ExitCode::SUCCESS
+mod inspect;
+mod sim;
+
+use std::process::ExitCode;
+
+use clap::{Parser, Subcommand};
+
+/// Find when and where things happen in self-driving logs.
+#[derive(Parser, Debug)]
+#[command(name = "sdvsearch", version, about)]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand, Debug)]
+enum Command {
+    /// Simulate a fleet: SUMO traffic, simulated LiDAR, HD map and ground-truth tags.
+    Sim(sim::SimArgs),
+    /// Summarise one log: topics, rates, map, actors and tags.
+    Inspect(inspect::InspectArgs),
+    /// Summarise a directory of logs: per-split counts and per-attribute positive rates.
+    Stats(inspect::StatsArgs),
+}
+
+/// What a command reports back: exit code 0 on success, 1 for "ran, found nothing".
+pub(crate) enum Outcome {
+    Success,
+    /// Some items of a batch failed (each already reported); the rest succeeded.
+    PartialFailure,
+}
+
+pub fn main() -> ExitCode {
+    let cli = match Cli::try_parse() {
+        Ok(cli) => cli,
+        Err(e) => {
+            let code = if e.use_stderr() { 2 } else { 0 };
+            let _ = e.print();
+            return ExitCode::from(code);
+        }
+    };
+    let result = match cli.command {
+        Command::Sim(args) => sim::run(args),
+        Command::Inspect(args) => inspect::run_inspect(args),
+        Command::Stats(args) => inspect::run_stats(args),
+    };
+    match result {
+        Ok(Outcome::Success) => ExitCode::SUCCESS,
+        Ok(Outcome::PartialFailure) => ExitCode::from(2),
+        Err(e) => {
+            eprintln!("error: {}", one_line(&e));
+            ExitCode::from(2)
+        }
+    }
+}
+
+/// An error and its causes on one line, outermost first.
+pub(crate) fn one_line(e: &anyhow::Error) -> String {
+    let mut parts: Vec<String> = Vec::new();
+    for cause in e.chain() {
+        let s = cause.to_string();
+        // Skip causes whose text the outer message already contains.
+        if !parts.iter().any(|p| p.contains(&s)) {
+            parts.push(s);
+        }
+    }
+    parts.join(": ").replace('\n', " ")
 }

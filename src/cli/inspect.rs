@@ -1,0 +1,164 @@
+//! `sdvsearch inspect LOG` and `sdvsearch stats DIR`.
+
+use std::path::PathBuf;
+
+use anyhow::{Context, Result};
+use clap::Args;
+use rayon::prelude::*;
+
+use super::Outcome;
+use crate::inspect::{find_logs, split_stats, summarize, LogSummary};
+use crate::labels::Attribute;
+use crate::log::read::{read_log_detailed, ReadOptions};
+
+#[derive(Args, Debug)]
+pub struct InspectArgs {
+    /// The log (MCAP file).
+    log: PathBuf,
+    /// Point-cloud topic, for logs that do not use `/lidar`.
+    #[arg(long)]
+    lidar_topic: Option<String>,
+    /// Print the summary as JSON.
+    #[arg(long)]
+    json: bool,
+}
+
+#[derive(Args, Debug)]
+pub struct StatsArgs {
+    /// A directory of logs (searched recursively).
+    dir: PathBuf,
+    /// Print the statistics as JSON.
+    #[arg(long)]
+    json: bool,
+}
+
+fn mb(bytes: u64) -> String {
+    format!("{:.1} MB", bytes as f64 / 1e6)
+}
+
+pub fn run_inspect(args: InspectArgs) -> Result<Outcome> {
+    let options = ReadOptions { lidar_topic: args.lidar_topic.clone(), ..ReadOptions::default() };
+    let read = read_log_detailed(&args.log, &options)?;
+    let s = summarize(&args.log, &read);
+    if args.json {
+        println!("{}", serde_json::to_string_pretty(&s)?);
+        return Ok(Outcome::Success);
+    }
+    print_summary(&s);
+    Ok(Outcome::Success)
+}
+
+fn print_summary(s: &LogSummary) {
+    let m = &s.meta;
+    println!("log       {}", if m.log_id.is_empty() { "(no id)" } else { &m.log_id });
+    println!("file      {} ({})", s.path.display(), mb(s.file_size));
+    if !m.simulator.is_empty() {
+        println!("source    {} {}, network {}, seed {}", m.simulator, m.simulator_version, m.network, m.seed);
+    }
+    if !m.split.is_empty() {
+        println!("split     {}", m.split);
+    }
+    println!("duration  {:.1} s from {} ns", m.duration as f64 * 1e-9, m.start_time);
+    println!("topics");
+    for t in &s.topics {
+        let rate = t.rate_hz.map_or("-".to_string(), |r| format!("{r:.1} Hz"));
+        println!("  {:<22} {:<30} {:>6} msgs  {:>9}  {:>10}", t.topic, t.schema, t.messages, rate, mb(t.bytes));
+    }
+    match &s.lidar_topic {
+        Some(topic) => println!(
+            "lidar     {topic}: {} sweeps, {:.0} points per sweep, intensity {}",
+            s.sweeps,
+            s.mean_points_per_sweep,
+            if s.has_intensity { "yes" } else { "no" }
+        ),
+        None => println!("lidar     none"),
+    }
+    println!("poses     {}", s.ego_poses);
+    match &s.map {
+        Some(map) => {
+            let arms: Vec<String> = map.intersections_by_arms.iter().map(|(a, n)| format!("{n} {a}-way")).collect();
+            println!(
+                "map       {} lane segments ({} in intersections), intersections: {} ({} signalised)",
+                map.lane_segments,
+                map.intersection_lanes,
+                if arms.is_empty() { "none".to_string() } else { arms.join(", ") },
+                map.traffic_light_intersections
+            );
+            println!(
+                "          {} crossings, {} sidewalks, {} traffic lights, {} stop lines, {} buildings",
+                map.pedestrian_crossings, map.sidewalks, map.traffic_lights, map.stop_lines, map.buildings
+            );
+        }
+        None => println!("map       none"),
+    }
+    let tracks: Vec<String> = s.tracks.iter().map(|(c, n)| format!("{n} {c}")).collect();
+    println!("tracks    {}", if tracks.is_empty() { "none".to_string() } else { tracks.join(", ") });
+    println!("tags      {} frames", s.tag_frames);
+    if s.tag_frames > 0 {
+        println!("  {:<22} {:>14} {:>14}", "attribute", "frames with +", "actor-frames +");
+        for a in Attribute::ALL {
+            let f = s.positive_frames.get(a.name()).copied().unwrap_or(0);
+            let af = s.positive_actor_frames.get(a.name()).copied().unwrap_or(0);
+            println!("  {:<22} {:>14} {:>14}", a.name(), f, af);
+        }
+    }
+    if !s.unknown_tags.is_empty() {
+        println!("unknown tags: {}", s.unknown_tags.iter().cloned().collect::<Vec<_>>().join(", "));
+    }
+}
+
+pub fn run_stats(args: StatsArgs) -> Result<Outcome> {
+    let logs = find_logs(&args.dir).with_context(|| format!("{}: cannot list", args.dir.display()))?;
+    if logs.is_empty() {
+        anyhow::bail!("{}: no .mcap logs found", args.dir.display());
+    }
+    let results: Vec<_> = logs
+        .par_iter()
+        .map(|p| read_log_detailed(p, &ReadOptions::without_lidar()).map(|r| summarize(p, &r)))
+        .collect();
+    let mut summaries = Vec::new();
+    let mut failed = 0;
+    for r in results {
+        match r {
+            Ok(s) => summaries.push(s),
+            Err(e) => {
+                eprintln!("skipped: {e}");
+                failed += 1;
+            }
+        }
+    }
+    let splits = split_stats(&summaries);
+    if args.json {
+        println!("{}", serde_json::to_string_pretty(&splits)?);
+    } else {
+        println!("{} logs in {} ({} unreadable)", summaries.len(), args.dir.display(), failed);
+        let names: Vec<&String> = splits.keys().collect();
+        print!("{:<22}", "");
+        for n in &names {
+            print!(" {n:>10}");
+        }
+        println!();
+        let row = |label: &str, f: &dyn Fn(&crate::inspect::SplitStats) -> String| {
+            print!("{label:<22}");
+            for n in &names {
+                print!(" {:>10}", f(&splits[*n]));
+            }
+            println!();
+        };
+        row("logs", &|s| s.logs.to_string());
+        row("hours", &|s| format!("{:.2}", s.seconds / 3600.0));
+        row("frames", &|s| s.tag_frames.to_string());
+        row("networks", &|s| s.networks.len().to_string());
+        for (class, label) in [("vehicle", "vehicle tracks"), ("pedestrian", "pedestrian tracks")] {
+            row(label, &|s| s.tracks.get(class).copied().unwrap_or(0).to_string());
+        }
+        println!("positive rate (frames with at least one positive)");
+        for a in Attribute::ALL {
+            row(a.name(), &|s| format!("{:.1}%", 100.0 * s.positive_rate(*a)));
+        }
+        for (split, s) in &splits {
+            println!("{split} networks: {}", s.networks.iter().cloned().collect::<Vec<_>>().join(", "));
+        }
+    }
+    Ok(if failed > 0 { Outcome::PartialFailure } else { Outcome::Success })
+}

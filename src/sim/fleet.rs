@@ -1,0 +1,283 @@
+//! A simulated fleet: many logs over several road networks, split by network.
+//!
+//! For every log: one SUMO run on its network with its own seed ([`super::sumo`]), the FCD
+//! trajectories around the SDV ([`super::fcd`]), LiDAR ray-cast from the SDV's roof at every
+//! 10 Hz step ([`super::lidar`]), ground-truth tags ([`crate::labels`]), all streamed into an
+//! MCAP log ([`crate::log::write`]). Logs run in parallel, each on one thread.
+//!
+//! Networks and splits: a generated kind (`grid`, `spider`, `random`) becomes several
+//! distinct networks (variants `v0`, `v1`, ...); variant `v` is in split
+//! `train` for `v % 5 < 3`, `val` for 3 and `test` for 4, so the test logs come from
+//! networks the model never saw. A given network file or a named real network is one
+//! network, whose split is given by the caller (default `test`: a real map held out).
+
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicUsize, Ordering};
+
+use anyhow::{Context, Result};
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use rayon::prelude::*;
+
+use super::lidar::{Caster, Obstacle, SensorModel, StaticScene};
+use super::sumo::{self, NetworkSpec, PreparedNetwork, SumoTools, TrafficConfig};
+use super::net;
+use crate::geom::Pose3;
+use crate::labels::{label_log, LabelConfig};
+use crate::log::write::{LogWriter, WriteOptions};
+use crate::log::{ActorFrame, EgoPose, HdMap, LogMeta, Nanos};
+
+/// Log time of the first log; later logs start 1000 s apart so times never collide.
+const EPOCH_NS: Nanos = 1_767_225_600_000_000_000; // 2026-01-01T00:00:00Z
+
+#[derive(Clone, Debug)]
+pub struct FleetConfig {
+    /// `grid`, `spider`, `random`, a named real network (`berlin`) or a network file.
+    pub network: String,
+    pub logs: usize,
+    pub out: PathBuf,
+    /// Length of each log in seconds.
+    pub seconds: f64,
+    pub seed: u64,
+    /// Parallel logs (each on one thread; SUMO runs as a child process).
+    pub jobs: usize,
+    pub sensor: SensorModel,
+    /// Split of a single (file or real) network.
+    pub single_network_split: String,
+    /// Number of distinct networks for a generated kind; `None`: one per 4 logs, at least 5.
+    pub networks: Option<usize>,
+    pub write: WriteOptions,
+    /// Seconds of traffic before the log window, so the network is full.
+    pub warmup_s: f64,
+}
+
+impl FleetConfig {
+    pub fn new(network: &str, logs: usize, out: &Path) -> FleetConfig {
+        FleetConfig {
+            network: network.to_string(),
+            logs,
+            out: out.to_path_buf(),
+            seconds: 25.0,
+            seed: 1,
+            jobs: std::thread::available_parallelism().map_or(1, |n| n.get()),
+            sensor: SensorModel::vlp32c(),
+            single_network_split: "test".to_string(),
+            networks: None,
+            write: WriteOptions::default(),
+            warmup_s: 90.0,
+        }
+    }
+}
+
+/// The split of generated network variant `v`.
+pub fn split_of_variant(v: usize) -> &'static str {
+    match v % 5 {
+        0..=2 => "train",
+        3 => "val",
+        _ => "test",
+    }
+}
+
+/// One log's plan, fixed before anything runs so that results do not depend on scheduling.
+#[derive(Clone, Debug)]
+pub struct LogPlan {
+    pub index: usize,
+    pub log_id: String,
+    pub network: usize,
+    pub split: String,
+    pub seed: u64,
+    pub path: PathBuf,
+}
+
+/// What became of one log.
+#[derive(Debug)]
+pub struct LogOutcome {
+    pub plan: LogPlan,
+    pub result: Result<LogFigures>,
+}
+
+#[derive(Clone, Debug, Default)]
+pub struct LogFigures {
+    pub bytes: u64,
+    pub frames: usize,
+    pub points: u64,
+    pub sumo_s: f64,
+    pub total_s: f64,
+}
+
+/// A mixing function (SplitMix64) to derive independent seeds from the fleet seed.
+pub fn derive_seed(seed: u64, index: u64) -> u64 {
+    let mut z = seed ^ index.wrapping_mul(0x9E37_79B9_7F4A_7C15).wrapping_add(0x632B_E59B_D9B3_E5D5);
+    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+    z ^ (z >> 31)
+}
+
+/// Prepared networks and their maps, shared by the logs on them.
+pub struct NetworkSet {
+    pub networks: Vec<(PreparedNetwork, HdMap, String)>,
+}
+
+pub fn plan_networks(cfg: &FleetConfig) -> Result<(NetworkSpec, usize)> {
+    let spec: NetworkSpec = cfg.network.parse()?;
+    let count = if is_generated(&spec) { cfg.networks.unwrap_or((cfg.logs / 4).max(5)) } else { 1 };
+    Ok((spec, count))
+}
+
+fn is_generated(spec: &NetworkSpec) -> bool {
+    matches!(spec, NetworkSpec::Grid | NetworkSpec::Spider | NetworkSpec::Random)
+}
+
+pub fn prepare_networks(tools: &SumoTools, cfg: &FleetConfig, work: &Path) -> Result<NetworkSet> {
+    let (spec, count) = plan_networks(cfg)?;
+    let networks = (0..count)
+        .into_par_iter()
+        .map(|v| {
+            let dir = work.join(format!("network-{v}"));
+            std::fs::create_dir_all(&dir).with_context(|| format!("{}: cannot create", dir.display()))?;
+            let prepared = sumo::prepare_network(tools, &spec, v as u32, derive_seed(cfg.seed, 1000 + v as u64), &dir)?;
+            let (map, _) = net::load_network(&prepared.net_file, prepared.poly_file.as_deref())
+                .with_context(|| format!("network {}", prepared.name))?;
+            let split = if is_generated(&spec) { split_of_variant(v).to_string() } else { cfg.single_network_split.clone() };
+            Ok((prepared, map, split))
+        })
+        .collect::<Result<Vec<_>>>()?;
+    Ok(NetworkSet { networks })
+}
+
+pub fn plan_logs(cfg: &FleetConfig, set: &NetworkSet) -> Vec<LogPlan> {
+    (0..cfg.logs)
+        .map(|i| {
+            let network = i % set.networks.len();
+            let (prepared, _, split) = &set.networks[network];
+            let log_id = format!("{}-s{}-{:04}", prepared.name, cfg.seed, i);
+            let path = cfg.out.join(split).join(format!("{log_id}.mcap"));
+            LogPlan { index: i, log_id, network, split: split.clone(), seed: derive_seed(cfg.seed, i as u64), path }
+        })
+        .collect()
+}
+
+/// Simulates the whole fleet. `on_done` is called after each log (for a progress bar).
+pub fn simulate_fleet(cfg: &FleetConfig, on_done: &(dyn Fn(&LogOutcome) + Sync)) -> Result<Vec<LogOutcome>> {
+    let tools = SumoTools::locate()?;
+    let work = cfg.out.join(".work");
+    std::fs::create_dir_all(&work).with_context(|| format!("{}: cannot create", work.display()))?;
+    let set = prepare_networks(&tools, cfg, &work)?;
+    let plans = plan_logs(cfg, &set);
+    for split in ["train", "val", "test"] {
+        std::fs::create_dir_all(cfg.out.join(split))?;
+    }
+    let pool = rayon::ThreadPoolBuilder::new().num_threads(cfg.jobs.max(1)).build()?;
+    let done = AtomicUsize::new(0);
+    let outcomes = pool.install(|| {
+        plans
+            .par_iter()
+            .map(|plan| {
+                let (prepared, map, _) = &set.networks[plan.network];
+                let dir = work.join(&plan.log_id);
+                let result = simulate_log(&tools, cfg, plan, prepared, map, &dir);
+                let _ = std::fs::remove_dir_all(&dir);
+                let outcome = LogOutcome { plan: plan.clone(), result };
+                done.fetch_add(1, Ordering::Relaxed);
+                on_done(&outcome);
+                outcome
+            })
+            .collect::<Vec<_>>()
+    });
+    Ok(outcomes)
+}
+
+/// Simulates one log into `plan.path`.
+pub fn simulate_log(
+    tools: &SumoTools,
+    cfg: &FleetConfig,
+    plan: &LogPlan,
+    prepared: &PreparedNetwork,
+    map: &HdMap,
+    work: &Path,
+) -> Result<LogFigures> {
+    let started = std::time::Instant::now();
+    std::fs::create_dir_all(work).with_context(|| format!("{}: cannot create", work.display()))?;
+    let traffic = TrafficConfig { seed: plan.seed, warmup_s: cfg.warmup_s, record_s: cfg.seconds, ..TrafficConfig::default() };
+    let run = sumo::run_traffic(tools, prepared, &traffic, work).with_context(|| format!("log {}", plan.log_id))?;
+    let sumo_s = started.elapsed().as_secs_f64();
+    let frames = run.frames()?;
+    // Keep only the frames where the SDV is present (it may leave the network early).
+    let start_ns = EPOCH_NS + plan.index as u64 * 1_000_000_000_000;
+    let actor_frames: Vec<ActorFrame> = frames
+        .iter()
+        .filter(|f| f.actors.iter().any(|a| a.is_sdv))
+        .map(|f| ActorFrame {
+            time: start_ns + ((f.time_s - run.begin_s) * 1e9).round().max(0.0) as u64,
+            actors: f.actors.clone(),
+        })
+        .collect();
+    anyhow::ensure!(
+        actor_frames.len() >= 10,
+        "log {}: the SDV is in only {} frames of the window",
+        plan.log_id,
+        actor_frames.len()
+    );
+    let tags = label_log(&actor_frames, map, &LabelConfig::default());
+
+    let duration = actor_frames.last().map_or(0, |f| f.time - actor_frames[0].time);
+    let meta = LogMeta {
+        log_id: plan.log_id.clone(),
+        simulator: "sumo".to_string(),
+        simulator_version: tools.version_number().to_string(),
+        network: prepared.name.clone(),
+        seed: plan.seed,
+        split: plan.split.clone(),
+        start_time: actor_frames[0].time,
+        duration,
+    };
+    let sdv_height = actor_frames[0].actors.iter().find(|a| a.is_sdv).map_or(1.5, |a| a.size[2]);
+    // Roof mount: 0.3 m forward of the box centre, 0.3 m above the roof.
+    let ego_from_lidar = Pose3::from_xyz_yaw(0.3, 0.0, sdv_height + 0.3, 0.0);
+    let mut writer = LogWriter::create(&plan.path, &meta, Some(map), ego_from_lidar, &cfg.write)?;
+    let scene = StaticScene::new(map);
+    let mut caster = Caster::new(cfg.sensor.clone());
+    let mut rng = ChaCha8Rng::seed_from_u64(plan.seed ^ 0x11DA_5EED);
+    let mut points = 0u64;
+    for (frame, tag) in actor_frames.iter().zip(&tags) {
+        let sdv = frame.actors.iter().find(|a| a.is_sdv).expect("frames were filtered on the SDV");
+        let map_from_ego = Pose3::from_xyz_yaw(sdv.x, sdv.y, sdv.z - sdv.size[2] / 2.0, sdv.yaw);
+        writer.write_pose(&EgoPose { time: frame.time, map_from_ego })?;
+        let obstacles: Vec<Obstacle> = frame
+            .actors
+            .iter()
+            .filter(|a| !a.is_sdv)
+            .map(Obstacle::from_actor)
+            .collect();
+        let map_from_lidar = map_from_ego.compose(&ego_from_lidar);
+        let mut sweep = caster.cast(map_from_lidar, &obstacles, &scene, 0.0, &mut rng).into_sweep(frame.time);
+        quantize_like_a_sensor(&mut sweep);
+        points += sweep.points.len() as u64;
+        writer.write_sweep(&sweep)?;
+        writer.write_actors(frame)?;
+        writer.write_tags(tag)?;
+    }
+    let bytes = writer.finish()?;
+    Ok(LogFigures { bytes, frames: actor_frames.len(), points, sumo_s, total_s: started.elapsed().as_secs_f64() })
+}
+
+/// Coordinate resolution of written points: 2^-9 m (about 2 mm), finer than real sensors'
+/// range resolution (2-4 mm) and far below their noise (2-3 cm).
+pub const POINT_RESOLUTION_M: f32 = 1.0 / 512.0;
+
+/// Rounds coordinates to [`POINT_RESOLUTION_M`] and intensities to 8 bits (k/256), as a real
+/// sensor's fixed-point output would be. Values that are multiples of a power of two leave
+/// the low mantissa bits zero, which roughly halves what zstd has to store per point.
+pub fn quantize_like_a_sensor(sweep: &mut crate::log::Sweep) {
+    let scale = 1.0 / POINT_RESOLUTION_M;
+    for p in &mut sweep.points {
+        for v in p.iter_mut() {
+            *v = (*v * scale).round() / scale;
+        }
+    }
+    if let Some(intensity) = &mut sweep.intensity {
+        for v in intensity.iter_mut() {
+            *v = (*v * 256.0).floor().min(255.0) / 256.0;
+        }
+    }
+}
