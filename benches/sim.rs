@@ -27,7 +27,9 @@ fn bench(c: &mut Criterion) {
         let (prepared, map, _) = &set.networks[0];
         let mut last = None;
         group.bench_function(format!("{network}_25s_log_vlp32c"), |b| {
-            b.iter(|| last = Some(simulate_log(&tools, &cfg, &plan, prepared, map, &work.join("log")).unwrap()))
+            b.iter(|| {
+                last = Some(simulate_log(&tools, &cfg, &plan, prepared, map, &work.join("log")).unwrap())
+            })
         });
         if let Some(f) = last {
             println!(

@@ -22,8 +22,12 @@ impl Point {
     pub fn dist(self, other: Point) -> f64 {
         ((self.x - other.x).powi(2) + (self.y - other.y).powi(2)).sqrt()
     }
+}
 
-    pub fn sub(self, other: Point) -> Point {
+impl std::ops::Sub for Point {
+    type Output = Point;
+
+    fn sub(self, other: Point) -> Point {
         Point::new(self.x - other.x, self.y - other.y)
     }
 }
@@ -195,16 +199,22 @@ pub fn project_on_polyline(p: Point, line: &[Point]) -> Option<Projection> {
     let mut s0 = 0.0;
     for w in line.windows(2) {
         let (a, b) = (w[0], w[1]);
-        let d = b.sub(a);
+        let d = b - a;
         let len2 = d.x * d.x + d.y * d.y;
         let len = len2.sqrt();
-        let t = if len2 > 0.0 { (((p.x - a.x) * d.x + (p.y - a.y) * d.y) / len2).clamp(0.0, 1.0) } else { 0.0 };
+        let t =
+            if len2 > 0.0 { (((p.x - a.x) * d.x + (p.y - a.y) * d.y) / len2).clamp(0.0, 1.0) } else { 0.0 };
         let q = Point::new(a.x + t * d.x, a.y + t * d.y);
         let dist = p.dist(q);
         if best.is_none_or(|b| dist < b.distance) {
             let cross = d.x * (p.y - a.y) - d.y * (p.x - a.x);
             let lateral = if len > 0.0 { cross / len } else { 0.0 };
-            best = Some(Projection { distance: dist, arc_length: s0 + t * len, lateral, heading: d.y.atan2(d.x) });
+            best = Some(Projection {
+                distance: dist,
+                arc_length: s0 + t * len,
+                lateral,
+                heading: d.y.atan2(d.x),
+            });
         }
         s0 += len;
     }
@@ -262,7 +272,8 @@ mod tests {
         assert_eq!(polygon_area(&sq), 4.0);
         assert!(point_in_polygon(Point::new(1.0, 1.0), &sq));
         assert!(!point_in_polygon(Point::new(3.0, 1.0), &sq));
-        let pr = project_on_polyline(Point::new(1.0, 1.0), &[Point::new(0.0, 0.0), Point::new(4.0, 0.0)]).unwrap();
+        let pr =
+            project_on_polyline(Point::new(1.0, 1.0), &[Point::new(0.0, 0.0), Point::new(4.0, 0.0)]).unwrap();
         assert_eq!(pr.arc_length, 1.0);
         assert_eq!(pr.lateral, 1.0);
         assert_eq!(wrap_angle(3.0 * std::f64::consts::PI), std::f64::consts::PI);

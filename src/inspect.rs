@@ -104,7 +104,8 @@ pub fn summarize(path: &Path, read: &ReadLog) -> LogSummary {
             tracks.entry(class.to_string()).or_default().insert(&a.track_id);
         }
     }
-    let mut positive_frames: BTreeMap<String, usize> = Attribute::ALL.iter().map(|a| (a.name().to_string(), 0)).collect();
+    let mut positive_frames: BTreeMap<String, usize> =
+        Attribute::ALL.iter().map(|a| (a.name().to_string(), 0)).collect();
     let mut positive_actor_frames = positive_frames.clone();
     let mut unknown_tags = BTreeSet::new();
     for frame in &log.tags {
@@ -134,7 +135,11 @@ pub fn summarize(path: &Path, read: &ReadLog) -> LogSummary {
         topics: read.topics.iter().map(topic_summary).collect(),
         lidar_topic: read.lidar_topic.clone(),
         sweeps: log.sweeps.len(),
-        mean_points_per_sweep: if log.sweeps.is_empty() { 0.0 } else { points as f64 / log.sweeps.len() as f64 },
+        mean_points_per_sweep: if log.sweeps.is_empty() {
+            0.0
+        } else {
+            points as f64 / log.sweeps.len() as f64
+        },
         has_intensity: log.sweeps.iter().any(|s| s.intensity.is_some()),
         ego_poses: log.ego_poses.len(),
         map: log.map.as_ref().map(summarize_map),

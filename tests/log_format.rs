@@ -15,16 +15,27 @@ const START: u64 = 1_700_000_000_000_000_000;
 
 fn small_map() -> HdMap {
     let mut map = HdMap::new("handmade");
-    let square = |c: f64| {
-        vec![Point::new(c - 5.0, -5.0), Point::new(c + 5.0, -5.0), Point::new(c + 5.0, 5.0)]
-    };
+    let square =
+        |c: f64| vec![Point::new(c - 5.0, -5.0), Point::new(c + 5.0, -5.0), Point::new(c + 5.0, 5.0)];
     map.intersections.insert(
         1,
-        Intersection { id: 1, polygon: square(0.0), arm_count: 4, has_traffic_light: true, lane_segment_ids: vec![] },
+        Intersection {
+            id: 1,
+            polygon: square(0.0),
+            arm_count: 4,
+            has_traffic_light: true,
+            lane_segment_ids: vec![],
+        },
     );
     map.intersections.insert(
         2,
-        Intersection { id: 2, polygon: square(50.0), arm_count: 3, has_traffic_light: false, lane_segment_ids: vec![] },
+        Intersection {
+            id: 2,
+            polygon: square(50.0),
+            arm_count: 3,
+            has_traffic_light: false,
+            lane_segment_ids: vec![],
+        },
     );
     map
 }
@@ -47,10 +58,12 @@ fn sample_log(sweeps: usize) -> Log {
     };
     for i in 0..sweeps {
         let t = START + i as u64 * 100_000_000;
-        let points: Vec<[f32; 3]> = (0..500).map(|k| [k as f32 * 0.1, i as f32, -(k as f32) * 0.01]).collect();
+        let points: Vec<[f32; 3]> =
+            (0..500).map(|k| [k as f32 * 0.1, i as f32, -(k as f32) * 0.01]).collect();
         let intensity = Some((0..500).map(|k| (k % 100) as f32 / 100.0).collect());
         log.sweeps.push(Sweep { time: t, points, intensity });
-        log.ego_poses.push(EgoPose { time: t, map_from_ego: Pose3::from_xyz_yaw(i as f64, 2.0, 0.0, 0.1 * i as f64) });
+        log.ego_poses
+            .push(EgoPose { time: t, map_from_ego: Pose3::from_xyz_yaw(i as f64, 2.0, 0.0, 0.1 * i as f64) });
         log.actors.push(ActorFrame {
             time: t,
             actors: vec![ActorState {
@@ -68,7 +81,8 @@ fn sample_log(sweeps: usize) -> Log {
         let mut tags = BTreeMap::new();
         tags.insert("speed".to_string(), 10.0);
         tags.insert("braking".to_string(), (i % 2) as f32);
-        log.tags.push(TagFrame { timestamp_ns: t, actors: vec![ActorTags { track_id: "veh.7".into(), tags }] });
+        log.tags
+            .push(TagFrame { timestamp_ns: t, actors: vec![ActorTags { track_id: "veh.7".into(), tags }] });
     }
     log
 }
@@ -111,9 +125,15 @@ fn round_trip_every_compression_with_and_without_summary() {
     let log = sample_log(12);
     for compression in [Compression::Zstd, Compression::Lz4, Compression::None] {
         for (summary, chunked) in [(true, true), (false, true), (false, false)] {
-            let options =
-                WriteOptions { compression, summary, chunked, chunk_size: 64 << 10, ..WriteOptions::default() };
-            let path = write(dir.path(), &format!("{compression:?}-{summary}-{chunked}.mcap"), &log, &options);
+            let options = WriteOptions {
+                compression,
+                summary,
+                chunked,
+                chunk_size: 64 << 10,
+                ..WriteOptions::default()
+            };
+            let path =
+                write(dir.path(), &format!("{compression:?}-{summary}-{chunked}.mcap"), &log, &options);
             let back = read_log_detailed(&path, &ReadOptions::default()).unwrap();
             assert_logs_match(&log, &back.log);
             let lidar = back.topics.iter().find(|t| t.topic == "/lidar").unwrap();
@@ -123,7 +143,11 @@ fn round_trip_every_compression_with_and_without_summary() {
         }
     }
     // No partial file is left beside the log.
-    assert!(std::fs::read_dir(dir.path()).unwrap().all(|e| !e.unwrap().file_name().to_string_lossy().ends_with(".partial")));
+    assert!(std::fs::read_dir(dir.path()).unwrap().all(|e| !e
+        .unwrap()
+        .file_name()
+        .to_string_lossy()
+        .ends_with(".partial")));
 }
 
 #[test]
@@ -140,7 +164,12 @@ fn reading_without_lidar_skips_sweeps_only() {
 #[test]
 fn truncated_logs_give_one_line_errors_at_every_cut() {
     let dir = tempfile::tempdir().unwrap();
-    let path = write(dir.path(), "full.mcap", &sample_log(6), &WriteOptions { chunk_size: 16 << 10, ..Default::default() });
+    let path = write(
+        dir.path(),
+        "full.mcap",
+        &sample_log(6),
+        &WriteOptions { chunk_size: 16 << 10, ..Default::default() },
+    );
     let bytes = std::fs::read(&path).unwrap();
     let cut_path = dir.path().join("cut.mcap");
     let step = (bytes.len() / 97).max(1);
@@ -150,14 +179,22 @@ fn truncated_logs_give_one_line_errors_at_every_cut() {
         let msg = err.to_string();
         assert!(msg.starts_with(&cut_path.display().to_string()), "{msg}");
         assert!(!msg.contains('\n'), "{msg}");
-        assert!(msg.contains("truncated") || msg.contains("magic") || msg.contains("corrupt"), "cut {cut}: {msg}");
+        assert!(
+            msg.contains("truncated") || msg.contains("magic") || msg.contains("corrupt"),
+            "cut {cut}: {msg}"
+        );
     }
 }
 
 #[test]
 fn corrupted_bytes_are_reported_not_panicked_on() {
     let dir = tempfile::tempdir().unwrap();
-    let path = write(dir.path(), "full.mcap", &sample_log(6), &WriteOptions { chunk_size: 16 << 10, ..Default::default() });
+    let path = write(
+        dir.path(),
+        "full.mcap",
+        &sample_log(6),
+        &WriteOptions { chunk_size: 16 << 10, ..Default::default() },
+    );
     let bytes = std::fs::read(&path).unwrap();
     let bad_path = dir.path().join("bad.mcap");
     let mut errors = 0;
@@ -228,10 +265,18 @@ fn real_ros2_pointcloud2_sweeps_read_with_their_own_field_layouts() {
         assert_eq!(read.log.sweeps.len(), 1, "{topic}");
         let sweep = &read.log.sweeps[0];
         // Real drivers may mark missing returns with NaN; those are dropped.
-        assert!(sweep.points.len() <= points && sweep.points.len() > points * 9 / 10, "{topic}: {}", sweep.points.len());
+        assert!(
+            sweep.points.len() <= points && sweep.points.len() > points * 9 / 10,
+            "{topic}: {}",
+            sweep.points.len()
+        );
         assert_eq!(sweep.intensity.is_some(), has_intensity, "{topic}");
         // Indoor scenes: every point within 30 m of the sensor, and not all at the origin.
-        let far = sweep.points.iter().map(|p| (p[0] * p[0] + p[1] * p[1] + p[2] * p[2]).sqrt()).fold(0.0f32, f32::max);
+        let far = sweep
+            .points
+            .iter()
+            .map(|p| (p[0] * p[0] + p[1] * p[1] + p[2] * p[2]).sqrt())
+            .fold(0.0f32, f32::max);
         assert!(far > 1.0 && far < 30.0, "{topic}: farthest point {far}");
         if let Some(i) = &sweep.intensity {
             assert!(i.iter().all(|v| (0.0..=1.0).contains(v)));

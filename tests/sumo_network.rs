@@ -27,7 +27,10 @@ fn check_city_map(name: &str, map: &HdMap) {
     assert!(arms.get(&3).copied().unwrap_or(0) > 0, "{name}: no 3-way intersection: {arms:?}");
     assert!(arms.get(&4).copied().unwrap_or(0) > 0, "{name}: no 4-way intersection: {arms:?}");
     assert!(map.intersections.values().any(|i| i.has_traffic_light), "{name}: no signalised intersection");
-    assert!(map.intersections.values().any(|i| !i.has_traffic_light), "{name}: every intersection signalised");
+    assert!(
+        map.intersections.values().any(|i| !i.has_traffic_light),
+        "{name}: every intersection signalised"
+    );
     assert!(!map.traffic_lights.is_empty(), "{name}: no traffic lights");
     assert!(!map.pedestrian_crossings.is_empty(), "{name}: no crossings");
     assert!(!map.sidewalks.is_empty(), "{name}: no sidewalks");
@@ -178,8 +181,12 @@ fn index_maps_sumo_ids() {
         assert!(map.intersections.contains_key(id));
     }
     // Every signal-controlled connection start is a lane with a traffic light at its end.
-    let controlled: std::collections::BTreeSet<String> =
-        raw.connections.iter().filter(|c| c.tl.is_some() && !c.from.starts_with(':')).map(|c| c.from_lane_id()).collect();
+    let controlled: std::collections::BTreeSet<String> = raw
+        .connections
+        .iter()
+        .filter(|c| c.tl.is_some() && !c.from.starts_with(':'))
+        .map(|c| c.from_lane_id())
+        .collect();
     assert_eq!(controlled.len(), map.traffic_lights.len());
 }
 
@@ -199,7 +206,8 @@ fn corrupt_networks_are_errors() {
     let err = load_network(&cut, None).unwrap_err();
     assert!(err.to_string().contains("cut.net.xml"), "{err}");
     // Garbage.
-    let bad = write(dir.path(), "bad.net.xml", b"<net><edge id='a'><lane id='a_0' shape='1,2 x'/></edge></net>");
+    let bad =
+        write(dir.path(), "bad.net.xml", b"<net><edge id='a'><lane id='a_0' shape='1,2 x'/></edge></net>");
     let err = load_network(&bad, None).unwrap_err();
     assert!(matches!(err, NetError::Invalid { .. }), "{err}");
     assert!(err.to_string().contains("bad.net.xml") && err.to_string().contains("shape"), "{err}");

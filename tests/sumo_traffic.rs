@@ -10,7 +10,8 @@ use sdvsearch::log::ActorClass;
 use sdvsearch::sim::fcd::{read_fcd, read_fcd_from, ActorType, FcdError, FcdOptions, PEDESTRIAN_SIZE};
 use sdvsearch::sim::net::load_network;
 use sdvsearch::sim::sumo::{
-    prepare_network, run_traffic, NetworkSpec, SumoError, SumoTools, TrafficConfig, BLOCKER_PREFIX, PARKED_PREFIX,
+    prepare_network, run_traffic, NetworkSpec, SumoError, SumoTools, TrafficConfig, BLOCKER_PREFIX,
+    PARKED_PREFIX,
 };
 
 fn tools() -> SumoTools {
@@ -40,7 +41,8 @@ fn grid_run_records_the_sdv_and_its_surroundings() {
         assert_eq!(f.actors.iter().filter(|a| a.is_sdv).count(), 1, "SDV missing at {}", f.time_s);
     }
     let all: Vec<_> = frames.iter().flat_map(|f| &f.actors).collect();
-    let moving = all.iter().filter(|a| a.class == ActorClass::Vehicle && !a.is_sdv && a.speed() > 1.0).count();
+    let moving =
+        all.iter().filter(|a| a.class == ActorClass::Vehicle && !a.is_sdv && a.speed() > 1.0).count();
     let peds = all.iter().filter(|a| a.class == ActorClass::Pedestrian).count();
     let parked: Vec<_> = all.iter().filter(|a| a.track_id.starts_with(PARKED_PREFIX)).collect();
     assert!(moving > 0, "no other moving vehicles");
@@ -70,13 +72,23 @@ fn grid_run_records_the_sdv_and_its_surroundings() {
             .filter_map(|l| project_on_polyline(p, &l.centerline).map(|pr| (pr, l.width)))
             .min_by(|a, b| a.0.distance.total_cmp(&b.0.distance))
             .unwrap();
-        assert!(best.0.distance < best.1, "SDV {:.1} m off the nearest lane at {}", best.0.distance, f.time_s);
+        assert!(
+            best.0.distance < best.1,
+            "SDV {:.1} m off the nearest lane at {}",
+            best.0.distance,
+            f.time_s
+        );
     }
-    let normal_lane_polys: Vec<Vec<Point>> = lanes.iter().filter(|l| !l.is_intersection).map(|l| l.polygon()).collect();
+    let normal_lane_polys: Vec<Vec<Point>> =
+        lanes.iter().filter(|l| !l.is_intersection).map(|l| l.polygon()).collect();
     for a in parked.iter().take(50) {
         let p = Point::new(a.x, a.y);
         assert!(a.speed() == 0.0);
-        assert!(!normal_lane_polys.iter().any(|poly| point_in_polygon(p, poly)), "{} parked in a lane", a.track_id);
+        assert!(
+            !normal_lane_polys.iter().any(|poly| point_in_polygon(p, poly)),
+            "{} parked in a lane",
+            a.track_id
+        );
         assert!(
             !map.sidewalks.values().any(|s| point_in_polygon(p, &s.polygon)),
             "{} parked on a sidewalk",
@@ -99,7 +111,11 @@ fn grid_run_records_the_sdv_and_its_surroundings() {
         .iter()
         .filter(|a| walkable.iter().any(|poly| point_in_polygon(Point::new(a.x, a.y), poly)))
         .count();
-    assert!(on_walkable * 10 >= ped_states.len() * 9, "{on_walkable} of {} pedestrians on walkable area", ped_states.len());
+    assert!(
+        on_walkable * 10 >= ped_states.len() * 9,
+        "{on_walkable} of {} pedestrians on walkable area",
+        ped_states.len()
+    );
 
     // Headings and velocities agree with the motion of the SDV.
     for w in frames.windows(2) {

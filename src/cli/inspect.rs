@@ -62,7 +62,14 @@ fn print_summary(s: &LogSummary) {
     println!("topics");
     for t in &s.topics {
         let rate = t.rate_hz.map_or("-".to_string(), |r| format!("{r:.1} Hz"));
-        println!("  {:<22} {:<30} {:>6} msgs  {:>9}  {:>10}", t.topic, t.schema, t.messages, rate, mb(t.bytes));
+        println!(
+            "  {:<22} {:<30} {:>6} msgs  {:>9}  {:>10}",
+            t.topic,
+            t.schema,
+            t.messages,
+            rate,
+            mb(t.bytes)
+        );
     }
     match &s.lidar_topic {
         Some(topic) => println!(
@@ -76,7 +83,8 @@ fn print_summary(s: &LogSummary) {
     println!("poses     {}", s.ego_poses);
     match &s.map {
         Some(map) => {
-            let arms: Vec<String> = map.intersections_by_arms.iter().map(|(a, n)| format!("{n} {a}-way")).collect();
+            let arms: Vec<String> =
+                map.intersections_by_arms.iter().map(|(a, n)| format!("{n} {a}-way")).collect();
             println!(
                 "map       {} lane segments ({} in intersections), intersections: {} ({} signalised)",
                 map.lane_segments,

@@ -45,7 +45,7 @@ pub struct SimArgs {
     #[arg(long, default_value = "zstd")]
     compression: String,
     /// Seconds of traffic simulated before each log starts.
-    #[arg(long, default_value_t = 90.0)]
+    #[arg(long, default_value_t = 60.0)]
     warmup: f64,
 }
 
@@ -79,22 +79,26 @@ pub fn run(args: SimArgs) -> Result<Outcome> {
 
     let bar = ProgressBar::new(args.logs as u64);
     bar.set_style(
-        ProgressStyle::with_template("{spinner} simulating [{bar:30}] {pos}/{len} logs  {elapsed_precise} (eta {eta})  {msg}")
-            .expect("valid template")
-            .progress_chars("=> "),
+        ProgressStyle::with_template(
+            "{spinner} simulating [{bar:30}] {pos}/{len} logs  {elapsed_precise} (eta {eta})  {msg}",
+        )
+        .expect("valid template")
+        .progress_chars("=> "),
     );
     bar.enable_steady_tick(std::time::Duration::from_millis(250));
     let started = std::time::Instant::now();
     let outcomes = simulate_fleet(&cfg, &|o| {
         match &o.result {
-            Ok(f) => bar.suspend(|| eprintln!(
-                "{}: {} frames, {:.1} MB, {:.1} s ({:.1} s in SUMO)",
-                o.plan.log_id,
-                f.frames,
-                f.bytes as f64 / 1e6,
-                f.total_s,
-                f.sumo_s
-            )),
+            Ok(f) => bar.suspend(|| {
+                eprintln!(
+                    "{}: {} frames, {:.1} MB, {:.1} s ({:.1} s in SUMO)",
+                    o.plan.log_id,
+                    f.frames,
+                    f.bytes as f64 / 1e6,
+                    f.total_s,
+                    f.sumo_s
+                )
+            }),
             Err(e) => bar.suspend(|| eprintln!("failed: {}: {}", o.plan.path.display(), one_line(e))),
         }
         bar.inc(1);

@@ -76,7 +76,10 @@ pub struct LabelConfig {
     /// A lane change spans from when the centre last sat within this of the old lane's
     /// centerline to when it first sits within this of the new one's...
     pub lane_change_settled_offset_m: f64,
-    /// ...but at most this long before and after the moment it crosses into the new lane.
+    /// ...or, before that, when its lateral motion stops (slower than this, m/s, between
+    /// two samples; a vehicle may settle off-centre)...
+    pub lane_change_min_lateral_speed: f64,
+    /// ...and at most this long before and after the moment it crosses into the new lane.
     pub lane_change_max_half_s: f64,
     /// Lane switches slower than this are ignored (a stopped car's jitter).
     pub lane_change_min_speed: f64,
@@ -128,6 +131,7 @@ impl Default for LabelConfig {
             turn_window_s: 6.0,
             turn_min_heading_change_deg: 45.0,
             lane_change_settled_offset_m: 0.3,
+            lane_change_min_lateral_speed: 0.15,
             lane_change_max_half_s: 3.0,
             lane_change_min_speed: 1.0,
             corridor_half_width_m: 1.5,

@@ -305,7 +305,7 @@ impl<'a> LaneIndex<'a> {
                 let total: f64 = c
                     .windows(3)
                     .map(|w| {
-                        let (a, b) = (w[1].sub(w[0]), w[2].sub(w[1]));
+                        let (a, b) = (w[1] - w[0], w[2] - w[1]);
                         wrap_angle(b.y.atan2(b.x) - a.y.atan2(a.x))
                     })
                     .sum();

@@ -332,8 +332,18 @@ fn label_track(tr: &mut Track, index: &LaneIndex, cfg: &LabelConfig) {
     let lane_ids: Vec<Option<usize>> = tr.lanes.iter().map(|m| m.map(|m| m.lane)).collect();
     let lats: Vec<f64> =
         tr.lanes.iter().map(|m| m.map(|m| m.proj.lateral.abs()).unwrap_or(f64::INFINITY)).collect();
+    let signed_lats: Vec<f64> = tr.lanes.iter().map(|m| m.map(|m| m.proj.lateral).unwrap_or(0.0)).collect();
     let lane_of = |k: usize| lane_ids[k];
     let lat = |k: usize| lats[k];
+    // Lateral speed between samples k and k + 1 (on one lane).
+    let lat_speed = |k: usize| {
+        let dt = t[k + 1] - t[k];
+        if dt > 0.0 {
+            (signed_lats[k + 1] - signed_lats[k]).abs() / dt
+        } else {
+            f64::INFINITY
+        }
+    };
     let mut changes: Vec<(usize, usize, Side)> = Vec::new();
     for i in 1..n {
         let (Some(a), Some(b)) = (lane_of(i - 1), lane_of(i)) else { continue };
@@ -345,6 +355,7 @@ fn label_track(tr: &mut Track, index: &LaneIndex, cfg: &LabelConfig) {
         while lat(s) > cfg.lane_change_settled_offset_m
             && s > 0
             && lane_of(s - 1) == Some(a)
+            && lat_speed(s - 1) >= cfg.lane_change_min_lateral_speed
             && t[i] - t[s - 1] <= cfg.lane_change_max_half_s
         {
             s -= 1;
@@ -353,6 +364,7 @@ fn label_track(tr: &mut Track, index: &LaneIndex, cfg: &LabelConfig) {
         while lat(e) > cfg.lane_change_settled_offset_m
             && e + 1 < n
             && lane_of(e + 1) == Some(b)
+            && lat_speed(e) >= cfg.lane_change_min_lateral_speed
             && t[e + 1] - t[i] <= cfg.lane_change_max_half_s
         {
             e += 1;
@@ -432,11 +444,13 @@ fn corridor(tr: &Track, k: usize, index: &LaneIndex, lookahead: f64) -> Option<V
     Some(out)
 }
 
-/// The nearest vehicle ahead in the follower's path: (path distance between centres,
-/// bumper gap, lead's speed along the path, lead track, lead sample).
+/// The nearest vehicle ahead in a follower's path.
 struct Lead {
+    /// Bumper-to-bumper gap along the path.
     gap: f64,
+    /// The lead's speed along the path direction.
     along_speed: f64,
+    /// The lead's track and sample.
     track: usize,
     sample: usize,
 }
@@ -521,7 +535,7 @@ fn label_interactions(frames: &[ActorFrame], tracks: &mut [Track], index: &LaneI
             members[f].push((ti, k));
         }
     }
-    // (follower track, sample, attribute), (lead track, sample, attribute)
+    // (track, sample, attribute) to set once every follower is done.
     let mut marks: Vec<(usize, usize, Attribute)> = Vec::new();
     for frame_members in &members {
         for &(ft, fk) in frame_members {

@@ -172,7 +172,12 @@ pub enum MapError {
 
 impl HdMap {
     pub fn new(source: impl Into<String>) -> HdMap {
-        HdMap { format: MAP_FORMAT.to_string(), version: MAP_VERSION, source: source.into(), ..HdMap::default() }
+        HdMap {
+            format: MAP_FORMAT.to_string(),
+            version: MAP_VERSION,
+            source: source.into(),
+            ..HdMap::default()
+        }
     }
 
     pub fn to_json(&self) -> Vec<u8> {
@@ -203,17 +208,28 @@ impl HdMap {
                 return Err(MapError::Invalid(format!("lane segment keyed {key} has id {}", lane.id)));
             }
             if lane.centerline.len() < 2 {
-                return Err(MapError::Invalid(format!("lane segment {key} has fewer than 2 centerline points")));
+                return Err(MapError::Invalid(format!(
+                    "lane segment {key} has fewer than 2 centerline points"
+                )));
             }
-            let refs = lane.successors.iter().chain(&lane.predecessors).chain(&lane.left_neighbor_id).chain(&lane.right_neighbor_id);
+            let refs = lane
+                .successors
+                .iter()
+                .chain(&lane.predecessors)
+                .chain(&lane.left_neighbor_id)
+                .chain(&lane.right_neighbor_id);
             for r in refs {
                 if !self.lane_segments.contains_key(r) {
-                    return Err(MapError::Invalid(format!("lane segment {key} refers to missing lane segment {r}")));
+                    return Err(MapError::Invalid(format!(
+                        "lane segment {key} refers to missing lane segment {r}"
+                    )));
                 }
             }
             if let Some(i) = lane.intersection_id {
                 if !self.intersections.contains_key(&i) {
-                    return Err(MapError::Invalid(format!("lane segment {key} refers to missing intersection {i}")));
+                    return Err(MapError::Invalid(format!(
+                        "lane segment {key} refers to missing intersection {i}"
+                    )));
                 }
             }
         }
@@ -241,7 +257,8 @@ impl HdMap {
 
     /// Bounding box of all lane geometry.
     pub fn extent(&self) -> Option<(Point, Point)> {
-        let pts: Vec<Point> = self.lane_segments.values().flat_map(|l| l.centerline.iter().copied()).collect();
+        let pts: Vec<Point> =
+            self.lane_segments.values().flat_map(|l| l.centerline.iter().copied()).collect();
         bounds(&pts)
     }
 }

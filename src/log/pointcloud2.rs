@@ -261,9 +261,12 @@ pub fn decode_pointcloud2(message: &[u8], log_time: u64) -> Result<Sweep, CloudE
 /// Decodes a `foxglove.PointCloud` message (protobuf), reading its field list.
 pub fn decode_foxglove_pointcloud(message: &[u8], log_time: u64) -> Result<Sweep, CloudError> {
     use prost::Message;
-    let cloud = foxglove::messages::PointCloud::decode(message)
-        .map_err(|e| CloudError::Protobuf(e.to_string()))?;
-    let fields = cloud.fields.iter().map(|f| (f.name.as_str(), f.offset, Numeric::from_foxglove(f.r#type), f.r#type as u8));
+    let cloud =
+        foxglove::messages::PointCloud::decode(message).map_err(|e| CloudError::Protobuf(e.to_string()))?;
+    let fields = cloud
+        .fields
+        .iter()
+        .map(|f| (f.name.as_str(), f.offset, Numeric::from_foxglove(f.r#type), f.r#type as u8));
     let layout = PointLayout::from_fields(fields, cloud.point_stride, false)?;
     if cloud.point_stride == 0 {
         return Err(CloudError::FieldOutOfPoint { name: "x".into(), offset: 0, stride: 0 });
@@ -289,7 +292,7 @@ pub fn encode_pointcloud2(sweep: &Sweep, frame_id: &str) -> Vec<u8> {
     struct W(Vec<u8>);
     impl W {
         fn align(&mut self, n: usize) {
-            while (self.0.len() - 4) % n != 0 {
+            while !(self.0.len() - 4).is_multiple_of(n) {
                 self.0.push(0);
             }
         }

@@ -218,7 +218,8 @@ impl State<'_> {
             // The summary section repeats channels; the first record is the one that counts.
             Record::Channel(ch) if self.channels.contains_key(&ch.id) => {}
             Record::Channel(ch) => {
-                let (schema_name, schema_encoding) = self.schemas.get(&ch.schema_id).cloned().unwrap_or_default();
+                let (schema_name, schema_encoding) =
+                    self.schemas.get(&ch.schema_id).cloned().unwrap_or_default();
                 let kind = kind_of(&schema_name, &schema_encoding, &ch.message_encoding);
                 self.channels.insert(
                     ch.id,
@@ -236,7 +237,10 @@ impl State<'_> {
             }
             Record::Message { header, data } => {
                 let Some(info) = self.channels.get_mut(&header.channel_id) else {
-                    return Err(format!("message {} on unknown channel {}", header.sequence, header.channel_id));
+                    return Err(format!(
+                        "message {} on unknown channel {}",
+                        header.sequence, header.channel_id
+                    ));
                 };
                 let s = &mut info.stats;
                 s.messages += 1;
@@ -248,11 +252,10 @@ impl State<'_> {
                 self.message(kind, id, header.log_time, &data)
                     .map_err(|e| format!("message at log time {} on {topic}: {e}", header.log_time))?;
             }
-            Record::Attachment { header, data, .. } => {
-                if header.name == super::map::MAP_ATTACHMENT_NAME {
-                    let map = HdMap::from_json(&data).map_err(|e| format!("map attachment does not parse: {e}"))?;
-                    self.log.map = Some(map);
-                }
+            Record::Attachment { header, data, .. } if header.name == super::map::MAP_ATTACHMENT_NAME => {
+                let map =
+                    HdMap::from_json(&data).map_err(|e| format!("map attachment does not parse: {e}"))?;
+                self.log.map = Some(map);
             }
             Record::Metadata(m) if m.name == META_NAME => {
                 self.log.meta = super::write::parse_meta_record(&m.metadata);
@@ -293,13 +296,15 @@ impl State<'_> {
                 self.log.sweeps.push(sweep.map_err(|e| e.to_string())?);
             }
             Kind::FrameTransforms => {
-                let msg = fg::FrameTransforms::decode(data).map_err(|e| format!("bad FrameTransforms: {e}"))?;
+                let msg =
+                    fg::FrameTransforms::decode(data).map_err(|e| format!("bad FrameTransforms: {e}"))?;
                 for t in msg.transforms {
                     let pose = pose_of(t.translation, t.rotation);
                     match (t.parent_frame_id.as_str(), t.child_frame_id.as_str()) {
-                        (MAP_FRAME, EGO_FRAME) => {
-                            self.log.ego_poses.push(EgoPose { time: nanos(t.timestamp, log_time), map_from_ego: pose })
-                        }
+                        (MAP_FRAME, EGO_FRAME) => self
+                            .log
+                            .ego_poses
+                            .push(EgoPose { time: nanos(t.timestamp, log_time), map_from_ego: pose }),
                         (EGO_FRAME, LIDAR_FRAME) => self.log.ego_from_lidar = pose,
                         _ => {}
                     }
@@ -310,7 +315,8 @@ impl State<'_> {
                 self.log.actors.push(actor_frame(msg, log_time)?);
             }
             Kind::Tags => {
-                let tags: TagFrame = serde_json::from_slice(data).map_err(|e| format!("bad tags JSON: {e}"))?;
+                let tags: TagFrame =
+                    serde_json::from_slice(data).map_err(|e| format!("bad tags JSON: {e}"))?;
                 self.log.tags.push(tags);
             }
             Kind::Other => {}
@@ -322,7 +328,8 @@ impl State<'_> {
         let has_cloud = |c: &ChannelInfo| matches!(c.kind, Kind::FoxglovePointCloud | Kind::Ros2PointCloud2);
         if self.lidar_channel.is_none() {
             // A point-cloud channel that carried no messages still names the LiDAR topic.
-            let ids: Vec<u16> = self.channels.iter().filter(|(_, c)| has_cloud(c)).map(|(id, _)| *id).collect();
+            let ids: Vec<u16> =
+                self.channels.iter().filter(|(_, c)| has_cloud(c)).map(|(id, _)| *id).collect();
             for id in ids {
                 if self.is_lidar_channel(id) {
                     break;
@@ -352,7 +359,9 @@ impl State<'_> {
                         ));
                     }
                     if !self.channels.values().any(has_cloud) {
-                        return Err(format!("missing topic {LIDAR_TOPIC}: the file has no point-cloud channel"));
+                        return Err(format!(
+                            "missing topic {LIDAR_TOPIC}: the file has no point-cloud channel"
+                        ));
                     }
                 }
             }
@@ -378,7 +387,8 @@ impl State<'_> {
 fn actor_frame(msg: fg::SceneUpdate, log_time: Nanos) -> Result<ActorFrame, String> {
     let mut frame = ActorFrame { time: log_time, actors: Vec::with_capacity(msg.entities.len()) };
     for e in msg.entities {
-        let meta: HashMap<&str, &str> = e.metadata.iter().map(|kv| (kv.key.as_str(), kv.value.as_str())).collect();
+        let meta: HashMap<&str, &str> =
+            e.metadata.iter().map(|kv| (kv.key.as_str(), kv.value.as_str())).collect();
         let Some(cube) = e.cubes.first() else { continue };
         let class_name = meta.get("class").copied().unwrap_or("vehicle");
         let class = ActorClass::parse(class_name)

@@ -56,7 +56,13 @@ pub struct WriteOptions {
 
 impl Default for WriteOptions {
     fn default() -> Self {
-        WriteOptions { compression: Compression::Zstd, chunk_size: 4 << 20, zstd_level: 1, summary: true, chunked: true }
+        WriteOptions {
+            compression: Compression::Zstd,
+            chunk_size: 4 << 20,
+            zstd_level: 1,
+            summary: true,
+            chunked: true,
+        }
     }
 }
 
@@ -106,7 +112,8 @@ impl LogWriter {
     ) -> Result<LogWriter> {
         let file_name = path.file_name().context("log path has no file name")?.to_string_lossy();
         let tmp_path = path.with_file_name(format!(".{file_name}.partial"));
-        let file = File::create(&tmp_path).with_context(|| format!("{}: cannot create", tmp_path.display()))?;
+        let file =
+            File::create(&tmp_path).with_context(|| format!("{}: cannot create", tmp_path.display()))?;
         let compression = match options.compression {
             Compression::Zstd => Some(mcap::Compression::Zstd),
             Compression::Lz4 => Some(mcap::Compression::Lz4),
@@ -142,7 +149,10 @@ impl LogWriter {
             tags: writer.add_channel(tags, TAGS_TOPIC, "json", &no_meta)?,
         };
 
-        writer.write_metadata(&mcap::records::Metadata { name: META_NAME.to_string(), metadata: meta_record(meta) })?;
+        writer.write_metadata(&mcap::records::Metadata {
+            name: META_NAME.to_string(),
+            metadata: meta_record(meta),
+        })?;
         if let Some(map) = map {
             writer.attach(&mcap::Attachment {
                 log_time: meta.start_time,
@@ -164,8 +174,12 @@ impl LogWriter {
     }
 
     fn put(&mut self, channel: u16, time: Nanos) -> Result<()> {
-        let header =
-            mcap::records::MessageHeader { channel_id: channel, sequence: self.sequence, log_time: time, publish_time: time };
+        let header = mcap::records::MessageHeader {
+            channel_id: channel,
+            sequence: self.sequence,
+            log_time: time,
+            publish_time: time,
+        };
         self.sequence += 1;
         self.writer.write_to_known_channel(&header, &self.buf)?;
         Ok(())

@@ -79,7 +79,11 @@ pub fn read_fcd(path: &Path, opts: &FcdOptions) -> Result<Vec<FcdFrame>, FcdErro
 }
 
 /// Reads FCD XML from any buffered reader; `path` only names the input in errors.
-pub fn read_fcd_from<R: BufRead>(input: R, path: &Path, opts: &FcdOptions) -> Result<Vec<FcdFrame>, FcdError> {
+pub fn read_fcd_from<R: BufRead>(
+    input: R,
+    path: &Path,
+    opts: &FcdOptions,
+) -> Result<Vec<FcdFrame>, FcdError> {
     const EPS: f64 = 1e-6;
     let mut reader = Reader::from_reader(input);
     let mut buf = Vec::new();
@@ -89,7 +93,8 @@ pub fn read_fcd_from<R: BufRead>(input: R, path: &Path, opts: &FcdOptions) -> Re
     let mut keep = false;
     let mut stack: Vec<String> = Vec::new();
     let mut saw_root = false;
-    let invalid = |position: u64, message: String| FcdError::Invalid { path: path.to_path_buf(), position, message };
+    let invalid =
+        |position: u64, message: String| FcdError::Invalid { path: path.to_path_buf(), position, message };
     loop {
         buf.clear();
         let pos = reader.buffer_position();
@@ -141,7 +146,10 @@ pub fn read_fcd_from<R: BufRead>(input: R, path: &Path, opts: &FcdOptions) -> Re
             }
             b"vehicle" | b"person" if keep => {
                 let Some(frame) = current.as_mut() else {
-                    return Err(invalid(pos, format!("<{}> outside a <timestep>", String::from_utf8_lossy(name))));
+                    return Err(invalid(
+                        pos,
+                        format!("<{}> outside a <timestep>", String::from_utf8_lossy(name)),
+                    ));
                 };
                 let a = Attrs::parse(e).map_err(|m| invalid(pos, m))?;
                 let actor = convert(&a, name == b"person", opts).map_err(|m| invalid(pos, m))?;
@@ -158,7 +166,10 @@ pub fn read_fcd_from<R: BufRead>(input: R, path: &Path, opts: &FcdOptions) -> Re
         });
     }
     if !saw_root {
-        return Err(invalid(reader.buffer_position(), "no <fcd-export> element: not an FCD file".to_string()));
+        return Err(invalid(
+            reader.buffer_position(),
+            "no <fcd-export> element: not an FCD file".to_string(),
+        ));
     }
     Ok(frames)
 }

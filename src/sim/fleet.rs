@@ -20,8 +20,8 @@ use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
 
 use super::lidar::{Caster, Obstacle, SensorModel, StaticScene};
-use super::sumo::{self, NetworkSpec, PreparedNetwork, SumoTools, TrafficConfig};
 use super::net;
+use super::sumo::{self, NetworkSpec, PreparedNetwork, SumoTools, TrafficConfig};
 use crate::geom::Pose3;
 use crate::labels::{label_log, LabelConfig};
 use crate::log::write::{LogWriter, WriteOptions};
@@ -64,7 +64,7 @@ impl FleetConfig {
             single_network_split: "test".to_string(),
             networks: None,
             write: WriteOptions::default(),
-            warmup_s: 90.0,
+            warmup_s: 60.0,
         }
     }
 }
@@ -135,10 +135,15 @@ pub fn prepare_networks(tools: &SumoTools, cfg: &FleetConfig, work: &Path) -> Re
         .map(|v| {
             let dir = work.join(format!("network-{v}"));
             std::fs::create_dir_all(&dir).with_context(|| format!("{}: cannot create", dir.display()))?;
-            let prepared = sumo::prepare_network(tools, &spec, v as u32, derive_seed(cfg.seed, 1000 + v as u64), &dir)?;
+            let prepared =
+                sumo::prepare_network(tools, &spec, v as u32, derive_seed(cfg.seed, 1000 + v as u64), &dir)?;
             let (map, _) = net::load_network(&prepared.net_file, prepared.poly_file.as_deref())
                 .with_context(|| format!("network {}", prepared.name))?;
-            let split = if is_generated(&spec) { split_of_variant(v).to_string() } else { cfg.single_network_split.clone() };
+            let split = if is_generated(&spec) {
+                split_of_variant(v).to_string()
+            } else {
+                cfg.single_network_split.clone()
+            };
             Ok((prepared, map, split))
         })
         .collect::<Result<Vec<_>>>()?;
@@ -152,7 +157,14 @@ pub fn plan_logs(cfg: &FleetConfig, set: &NetworkSet) -> Vec<LogPlan> {
             let (prepared, _, split) = &set.networks[network];
             let log_id = format!("{}-s{}-{:04}", prepared.name, cfg.seed, i);
             let path = cfg.out.join(split).join(format!("{log_id}.mcap"));
-            LogPlan { index: i, log_id, network, split: split.clone(), seed: derive_seed(cfg.seed, i as u64), path }
+            LogPlan {
+                index: i,
+                log_id,
+                network,
+                split: split.clone(),
+                seed: derive_seed(cfg.seed, i as u64),
+                path,
+            }
         })
         .collect()
 }
@@ -198,8 +210,14 @@ pub fn simulate_log(
 ) -> Result<LogFigures> {
     let started = std::time::Instant::now();
     std::fs::create_dir_all(work).with_context(|| format!("{}: cannot create", work.display()))?;
-    let traffic = TrafficConfig { seed: plan.seed, warmup_s: cfg.warmup_s, record_s: cfg.seconds, ..TrafficConfig::default() };
-    let run = sumo::run_traffic(tools, prepared, &traffic, work).with_context(|| format!("log {}", plan.log_id))?;
+    let traffic = TrafficConfig {
+        seed: plan.seed,
+        warmup_s: cfg.warmup_s,
+        record_s: cfg.seconds,
+        ..TrafficConfig::default()
+    };
+    let run =
+        sumo::run_traffic(tools, prepared, &traffic, work).with_context(|| format!("log {}", plan.log_id))?;
     let sumo_s = started.elapsed().as_secs_f64();
     let frames = run.frames()?;
     // Keep only the frames where the SDV is present (it may leave the network early).
@@ -243,12 +261,8 @@ pub fn simulate_log(
         let sdv = frame.actors.iter().find(|a| a.is_sdv).expect("frames were filtered on the SDV");
         let map_from_ego = Pose3::from_xyz_yaw(sdv.x, sdv.y, sdv.z - sdv.size[2] / 2.0, sdv.yaw);
         writer.write_pose(&EgoPose { time: frame.time, map_from_ego })?;
-        let obstacles: Vec<Obstacle> = frame
-            .actors
-            .iter()
-            .filter(|a| !a.is_sdv)
-            .map(Obstacle::from_actor)
-            .collect();
+        let obstacles: Vec<Obstacle> =
+            frame.actors.iter().filter(|a| !a.is_sdv).map(Obstacle::from_actor).collect();
         let map_from_lidar = map_from_ego.compose(&ego_from_lidar);
         let mut sweep = caster.cast(map_from_lidar, &obstacles, &scene, 0.0, &mut rng).into_sweep(frame.time);
         quantize_like_a_sensor(&mut sweep);
@@ -258,7 +272,13 @@ pub fn simulate_log(
         writer.write_tags(tag)?;
     }
     let bytes = writer.finish()?;
-    Ok(LogFigures { bytes, frames: actor_frames.len(), points, sumo_s, total_s: started.elapsed().as_secs_f64() })
+    Ok(LogFigures {
+        bytes,
+        frames: actor_frames.len(),
+        points,
+        sumo_s,
+        total_s: started.elapsed().as_secs_f64(),
+    })
 }
 
 /// Coordinate resolution of written points: 2^-9 m (about 2 mm), finer than real sensors'

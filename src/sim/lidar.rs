@@ -278,6 +278,18 @@ enum BoxMaterial {
     Pedestrian,
 }
 
+impl BoxMaterial {
+    /// Diffuse reflectivity of paint (cars, trucks) or clothing and frames.
+    fn body_reflectivity(self) -> f32 {
+        match self {
+            BoxMaterial::Car => 0.4,
+            BoxMaterial::Truck => 0.45,
+            BoxMaterial::Cyclist => 0.3,
+            BoxMaterial::Pedestrian => 0.25,
+        }
+    }
+}
+
 /// What a returned point lies on.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
 pub enum Surface {
@@ -545,6 +557,8 @@ struct Span {
     dz1: f32,
     /// |cos| of the horizontal angle between the ray and the entered face's normal.
     cos_h: f32,
+    /// Diffuse reflectivity of the surface (for boxes, of the body).
+    refl: f32,
     tag: u32,
 }
 
@@ -569,6 +583,7 @@ struct Hit {
     /// Entered through a horizontal face (a box top or a roof).
     top: bool,
     cos_h: f32,
+    refl: f32,
 }
 
 #[derive(Clone, Copy, Debug)]
@@ -605,15 +620,25 @@ struct Scratch {
     bin_items: Vec<u32>,
     /// Fill cursor while binning.
     span_start: Vec<u32>,
-    /// Per bin: its range in `spans` (level path).
-    bin_spans: Vec<(u32, u32)>,
+    /// Per bin (level path): its range in `spans` and its directions.
+    bins: Vec<BinInfo>,
     spans: Vec<Span>,
-    /// Map-frame direction of each bin's centre.
+    /// Map-frame direction of each bin's centre (tilted path).
     bin_dirs: Vec<[f64; 2]>,
     /// Per beam (level path): the distance to search to and what is hit there.
     limits: Vec<(f32, u32)>,
     seen: Vec<u32>,
     epoch: u32,
+}
+
+/// What the level path needs per azimuth bin.
+#[derive(Clone, Copy, Debug)]
+struct BinInfo {
+    spans: (u32, u32),
+    /// Map-frame horizontal direction.
+    u: [f64; 2],
+    /// Sensor-frame horizontal direction.
+    dir: [f32; 2],
 }
 
 /// Per-sweep constants for turning hits into returns.
@@ -638,7 +663,6 @@ struct EmitParams {
 struct Emitter<'a> {
     p: EmitParams,
     boxes: &'a [SweepBox],
-    walls: &'a [SweepWall],
 }
 
 /// Per-ray geometry the emitter needs besides the hit.
@@ -962,12 +986,10 @@ impl Caster {
         let n_boxes = sc.boxes.len();
         let (sy, cy) = yaw.sin_cos();
         sc.spans.clear();
-        sc.bin_spans.clear();
-        sc.bin_dirs.clear();
+        sc.bins.clear();
         for k in 0..n {
             let [c, si] = self.column_dirs[k];
             let u = [cy * c - sy * si, sy * c + cy * si];
-            sc.bin_dirs.push(u);
             let start = sc.spans.len();
             for &id in &sc.bin_items[sc.bin_start[k] as usize..sc.bin_start[k + 1] as usize] {
                 let id = id as usize;
@@ -986,7 +1008,11 @@ impl Caster {
             if bin.len() > 1 {
                 bin.sort_unstable_by(|a, b| a.t_in.total_cmp(&b.t_in));
             }
-            sc.bin_spans.push((start as u32, sc.spans.len() as u32));
+            sc.bins.push(BinInfo {
+                spans: (start as u32, sc.spans.len() as u32),
+                u,
+                dir: self.column_dirs32[k],
+            });
         }
     }
 
@@ -995,10 +1021,9 @@ impl Caster {
         let out = &mut Staged::new(out);
         let n = self.sensor.azimuth_steps;
         let sc = &self.scratch;
-        let emit = Emitter { p: params, boxes: &sc.boxes, walls: &sc.walls };
+        let emit = Emitter { p: params, boxes: &sc.boxes };
         let spans = &sc.spans;
-        let span_start = &sc.bin_spans;
-        let bin_dirs = &sc.bin_dirs;
+        let bins = &sc.bins;
         let sxy = [s[0], s[1]];
         let mut ray = 0u64;
         for c in 0..n {
@@ -1008,17 +1033,18 @@ impl Caster {
                 if k >= n {
                     k -= n;
                 }
-                let mut hit = Hit { t: t_lim, tag, top: false, cos_h: 0.0 };
-                let (b0, b1) = span_start[k];
+                let mut hit = Hit { t: t_lim, tag, top: false, cos_h: 0.0, refl: GROUND_REFLECTIVITY };
+                let info = &bins[k];
+                let (b0, b1) = info.spans;
                 let bin = &spans[b0 as usize..b1 as usize];
-                let u = bin_dirs[k];
+                let u = info.u;
                 resolve(bin, beam.slope, beam.inv_slope, &mut hit, |wi, t| {
                     roof_contains(scene, sc.walls[wi as usize].building, sxy, u, t)
                 });
                 if hit.tag == TAG_NONE {
                     continue;
                 }
-                let [dc, ds] = self.column_dirs32[k];
+                let [dc, ds] = info.dir;
                 let geom = RayGeom {
                     dir: [beam.cos_e * dc, beam.cos_e * ds, beam.sin_e],
                     cos_e: beam.cos_e,
@@ -1065,7 +1091,7 @@ impl Caster {
         let s = pose.translation;
         let sxy = [s[0], s[1]];
         let h = ground_z - s[2];
-        let emit = Emitter { p: params, boxes, walls };
+        let emit = Emitter { p: params, boxes };
         let out = &mut Staged::new(out);
         let mut ray = 0u64;
         for c in 0..n {
@@ -1087,7 +1113,9 @@ impl Caster {
                 if hz < 1e-6 {
                     // Straight up or down: only the ground can be hit.
                     if d[2] < 0.0 && h < 0.0 && h / d[2] <= max_range {
-                        let hit = Hit { t: (h / d[2]) as f32, tag: TAG_GROUND, top: true, cos_h: 0.0 };
+                        let t = (h / d[2]) as f32;
+                        let hit =
+                            Hit { t, tag: TAG_GROUND, top: true, cos_h: 0.0, refl: GROUND_REFLECTIVITY };
                         let geom = RayGeom { dir, cos_e: 0.0, sin_e_abs: 1.0, slope: -1e9, u: [1.0, 0.0] };
                         emit.emit(hit, hit.t, &geom, ray, out);
                     }
@@ -1099,9 +1127,15 @@ impl Caster {
                 let t_max = max_range * hz;
                 let t_ground = if slope < 0.0 && h < 0.0 { h / slope } else { f64::INFINITY };
                 let mut hit = if t_ground <= t_max {
-                    Hit { t: t_ground as f32, tag: TAG_GROUND, top: false, cos_h: 0.0 }
+                    Hit {
+                        t: t_ground as f32,
+                        tag: TAG_GROUND,
+                        top: false,
+                        cos_h: 0.0,
+                        refl: GROUND_REFLECTIVITY,
+                    }
                 } else {
-                    Hit { t: t_max as f32, tag: TAG_NONE, top: false, cos_h: 0.0 }
+                    Hit { t: t_max as f32, tag: TAG_NONE, top: false, cos_h: 0.0, refl: 0.0 }
                 };
                 // The ray's bin: the level bin, moved by the angle the tilt turns the ray.
                 let b = bin_dirs[k];
@@ -1169,13 +1203,13 @@ fn resolve(
         let hi = if sp.t_out < zhi { sp.t_out } else { zhi };
         if lo <= hi {
             if lo < hit.t {
-                *hit = Hit { t: lo, tag: sp.tag, top: zlo > sp.t_in, cos_h: sp.cos_h };
+                *hit = Hit { t: lo, tag: sp.tag, top: zlo > sp.t_in, cos_h: sp.cos_h, refl: sp.refl };
             }
         } else if sp.tag >> KIND_SHIFT == KIND_ROOF_WALL && slope < 0.0 && slope * sp.t_in > sp.dz1 {
             // Over the wall of a building lower than the sensor, coming down: the roof?
             let t_roof = sp.dz1 * inv_slope;
             if t_roof < hit.t && roof_contains(sp.tag & INDEX_MASK, t_roof) {
-                *hit = Hit { t: t_roof, tag: sp.tag, top: true, cos_h: sp.cos_h };
+                *hit = Hit { t: t_roof, tag: sp.tag, top: true, cos_h: sp.cos_h, refl: sp.refl };
             }
         }
     }
@@ -1212,6 +1246,7 @@ fn box_span(bx: &SweepBox, id: usize, u: [f64; 2]) -> Option<Span> {
         dz0: bx.dz[0],
         dz1: bx.dz[1],
         cos_h: cos_h as f32,
+        refl: bx.material.body_reflectivity(),
         tag: (kind << KIND_SHIFT) | id as u32,
     })
 }
@@ -1238,6 +1273,7 @@ fn wall_span(w: &SweepWall, id: usize, u: [f64; 2]) -> Option<Span> {
         dz0: w.dz[0],
         dz1: w.dz[1],
         cos_h: (denom.abs() * w.inv_len) as f32,
+        refl: w.reflectivity,
         tag: (kind << KIND_SHIFT) | id as u32,
     })
 }
@@ -1254,66 +1290,55 @@ struct Material {
 }
 
 impl Emitter<'_> {
+    #[inline(always)]
     fn material(&self, hit: Hit, g: &RayGeom) -> Material {
         let kind = hit.tag >> KIND_SHIFT;
-        let idx = (hit.tag & INDEX_MASK) as usize;
-        let cos_incidence = if hit.top || kind == KIND_GROUND { g.sin_e_abs } else { g.cos_e * hit.cos_h };
+        let flat = hit.top | (kind == KIND_GROUND);
         let mut m = Material {
-            reflectivity: GROUND_REFLECTIVITY,
-            cos_incidence,
+            reflectivity: hit.refl,
+            cos_incidence: if flat { g.sin_e_abs } else { g.cos_e * hit.cos_h },
             retro: false,
             glass: false,
-            surface: Surface::Ground,
+            surface: if kind == KIND_GROUND { Surface::Ground } else { Surface::Building },
         };
-        match kind {
-            KIND_GROUND => {}
-            KIND_WALL | KIND_ROOF_WALL => {
-                m.reflectivity = self.walls[idx].reflectivity;
-                m.surface = Surface::Building;
-            }
-            _ => {
-                let bx = &self.boxes[idx];
-                m.surface = Surface::Obstacle(bx.index);
-                // Height of the hit above the box's bottom.
-                let z = g.slope * hit.t - bx.dz[0];
-                let height = bx.dz[1] - bx.dz[0];
-                m.reflectivity = match bx.material {
-                    BoxMaterial::Pedestrian => 0.25,
-                    BoxMaterial::Cyclist => 0.3,
-                    BoxMaterial::Car | BoxMaterial::Truck => {
-                        let body = if bx.material == BoxMaterial::Car { 0.4 } else { 0.45 };
-                        if hit.top {
-                            body
-                        } else {
-                            let mut r = body;
-                            if kind == KIND_BOX_X {
-                                // Front or back: licence plate in the middle, lamps at the corners.
-                                let uy = -bx.sin * g.u[0] + bx.cos * g.u[1];
-                                let y = (bx.origin[1] + uy * hit.t as f64).abs() as f32;
-                                let half_w = bx.half[1] as f32;
-                                if y <= 0.26 && (0.3..=0.55).contains(&z) {
-                                    m.retro = true;
-                                    r = 0.9;
-                                } else if y >= half_w - 0.3 && (0.6..=0.95).contains(&z) {
-                                    m.retro = true;
-                                    r = 0.7;
-                                }
-                            }
-                            if !m.retro
-                                && bx.material == BoxMaterial::Car
-                                && z >= 0.55 * height
-                                && z <= 0.9 * height
-                            {
-                                m.glass = true;
-                                r = 0.05;
-                            }
-                            r
-                        }
-                    }
-                };
-            }
+        if kind <= KIND_BOX_Y {
+            self.box_details(hit, g, &mut m);
         }
         m
+    }
+
+    /// Vehicles are not uniformly painted: licence plates and lamp reflectors are
+    /// retro-reflective, windows are dark and lose returns.
+    #[inline(never)]
+    fn box_details(&self, hit: Hit, g: &RayGeom, m: &mut Material) {
+        let kind = hit.tag >> KIND_SHIFT;
+        let bx = &self.boxes[(hit.tag & INDEX_MASK) as usize];
+        m.surface = Surface::Obstacle(bx.index);
+        if hit.top || !matches!(bx.material, BoxMaterial::Car | BoxMaterial::Truck) {
+            return;
+        }
+        // Height of the hit above the box's bottom.
+        let z = g.slope * hit.t - bx.dz[0];
+        let height = bx.dz[1] - bx.dz[0];
+        if kind == KIND_BOX_X {
+            // Front or back: licence plate in the middle, lamps at the corners.
+            let uy = -bx.sin * g.u[0] + bx.cos * g.u[1];
+            let y = (bx.origin[1] + uy * hit.t as f64).abs() as f32;
+            let half_w = bx.half[1] as f32;
+            if y <= 0.26 && (0.3..=0.55).contains(&z) {
+                m.retro = true;
+                m.reflectivity = 0.9;
+                return;
+            } else if y >= half_w - 0.3 && (0.6..=0.95).contains(&z) {
+                m.retro = true;
+                m.reflectivity = 0.7;
+                return;
+            }
+        }
+        if bx.material == BoxMaterial::Car && z >= 0.55 * height && z <= 0.9 * height {
+            m.glass = true;
+            m.reflectivity = 0.05;
+        }
     }
 
     /// Turns a hit at true range `range` into a return (or none: dropout, blind zone).
@@ -1394,7 +1419,8 @@ impl<'a> Staged<'a> {
 
     #[inline(always)]
     fn push(&mut self, p: [f32; 3], intensity: f32, surface: Surface) {
-        let i = self.n;
+        // (The mask proves the index in bounds: n < STAGE always holds here.)
+        let i = self.n & (STAGE - 1);
         self.points[i] = p;
         self.intensity[i] = intensity;
         self.surface[i] = surface;

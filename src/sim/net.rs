@@ -419,8 +419,8 @@ pub fn read_net(path: &Path) -> Result<SumoNet, NetError> {
             b"location" => {
                 let a = attrs()?;
                 if let Some(off) = a.get("netOffset") {
-                    net.net_offset =
-                        parse_pair(off).ok_or_else(|| invalid(path, pos, format!("bad netOffset {off:?}")))?;
+                    net.net_offset = parse_pair(off)
+                        .ok_or_else(|| invalid(path, pos, format!("bad netOffset {off:?}")))?;
                 }
                 if let Some(b) = a.get("convBoundary") {
                     let v: Option<Vec<f64>> = b.split(',').map(parse_f64).collect();
@@ -461,10 +461,10 @@ pub fn read_net(path: &Path) -> Result<SumoNet, NetError> {
             }
             b"lane" => {
                 let a = attrs()?;
-                let edge = current_edge
-                    .as_mut()
-                    .ok_or_else(|| invalid(path, pos, "<lane> outside of an <edge>"))?;
-                let lane = parse_lane(&a).map_err(|m| invalid(path, pos, format!("edge {:?}: {m}", edge.id)))?;
+                let edge =
+                    current_edge.as_mut().ok_or_else(|| invalid(path, pos, "<lane> outside of an <edge>"))?;
+                let lane =
+                    parse_lane(&a).map_err(|m| invalid(path, pos, format!("edge {:?}: {m}", edge.id)))?;
                 edge.lanes.push(lane);
             }
             b"junction" => {
@@ -484,7 +484,11 @@ pub fn read_net(path: &Path) -> Result<SumoNet, NetError> {
         return Err(invalid(path, reader.buffer_position(), "no <net> element: not a SUMO network file"));
     }
     if !closed_net || depth != 0 {
-        return Err(invalid(path, reader.buffer_position(), "file ends before </net>: truncated network file"));
+        return Err(invalid(
+            path,
+            reader.buffer_position(),
+            "file ends before </net>: truncated network file",
+        ));
     }
     Ok(net)
 }
@@ -498,7 +502,9 @@ fn parse_lane(a: &Attrs) -> Result<SumoLane, String> {
     let id = a.req("id", "lane")?.to_string();
     let index = match a.get("index") {
         Some(i) => i.trim().parse().map_err(|_| format!("lane {id:?} has bad index {i:?}"))?,
-        None => id.rsplit('_').next().and_then(|i| i.parse().ok()).ok_or(format!("lane {id:?} lacks index"))?,
+        None => {
+            id.rsplit('_').next().and_then(|i| i.parse().ok()).ok_or(format!("lane {id:?} lacks index"))?
+        }
     };
     let shape_s = a.req("shape", "lane").map_err(|m| format!("lane {id:?}: {m}"))?;
     let shape = parse_shape(shape_s).ok_or_else(|| format!("lane {id:?} has a malformed shape"))?;
@@ -615,7 +621,8 @@ pub fn read_poly_buildings(path: &Path, net_offset: [f64; 2]) -> Result<Vec<Poly
             b"additional" | b"shapes" => saw_root = true,
             b"location" => {
                 if let Some(off) = attrs()?.get("netOffset") {
-                    offset = parse_pair(off).ok_or_else(|| invalid(path, pos, format!("bad netOffset {off:?}")))?;
+                    offset = parse_pair(off)
+                        .ok_or_else(|| invalid(path, pos, format!("bad netOffset {off:?}")))?;
                 }
             }
             b"poly" => {
@@ -864,8 +871,10 @@ pub struct NetIndex {
     pub crossings: BTreeMap<String, Id>,
     /// SUMO sidewalk lane id or walking-area edge id -> sidewalk id.
     pub sidewalks: BTreeMap<String, Id>,
-    /// SUMO normal edge id or junction id -> drivable area id.
-    pub drivable_areas: BTreeMap<String, Id>,
+    /// SUMO normal edge id -> drivable area id of the edge's roadway.
+    pub edge_areas: BTreeMap<String, Id>,
+    /// SUMO junction id -> drivable area id of the junction.
+    pub junction_areas: BTreeMap<String, Id>,
     /// The network's `netOffset` (network = projected + offset).
     pub net_offset: [f64; 2],
     /// Whether the buildings were generated rather than read from a polygon file.
@@ -1190,7 +1199,9 @@ pub fn build_map(net: &SumoNet, buildings: &[PolyBuilding], source: String) -> (
         let drivable: Vec<&SumoLane> = e
             .lanes
             .iter()
-            .filter(|l| matches!(l.kind(), LaneKind::Vehicle | LaneKind::Bus | LaneKind::Bike | LaneKind::Strip))
+            .filter(|l| {
+                matches!(l.kind(), LaneKind::Vehicle | LaneKind::Bus | LaneKind::Bike | LaneKind::Strip)
+            })
             .collect();
         if !drivable.iter().any(|l| matches!(l.kind(), LaneKind::Vehicle | LaneKind::Bus | LaneKind::Bike)) {
             continue;
@@ -1203,7 +1214,7 @@ pub fn build_map(net: &SumoNet, buildings: &[PolyBuilding], source: String) -> (
         let mut poly = offset_polyline(&hi_c, hi.width / 2.0);
         poly.extend(offset_polyline(&lo_c, -lo.width / 2.0).into_iter().rev());
         let id = new_id();
-        index.drivable_areas.insert(e.id.clone(), id);
+        index.edge_areas.insert(e.id.clone(), id);
         map.drivable_areas.insert(id, DrivableArea { id, area_boundary: poly });
     }
     for j in &net.junctions {
@@ -1216,7 +1227,7 @@ pub fn build_map(net: &SumoNet, buildings: &[PolyBuilding], source: String) -> (
             continue;
         }
         let id = new_id();
-        index.drivable_areas.insert(j.id.clone(), id);
+        index.junction_areas.insert(j.id.clone(), id);
         map.drivable_areas.insert(id, DrivableArea { id, area_boundary: poly });
     }
 
@@ -1265,7 +1276,8 @@ fn generate_buildings(net: &SumoNet) -> Vec<(Vec<Point>, f64)> {
             obstacles.insert(poly);
         }
     }
-    let pairs: BTreeSet<(&str, &str)> = net.normal_edges().map(|e| (e.from.as_str(), e.to.as_str())).collect();
+    let pairs: BTreeSet<(&str, &str)> =
+        net.normal_edges().map(|e| (e.from.as_str(), e.to.as_str())).collect();
     let mut placed = PolygonGrid::new(40.0);
     let mut out = Vec::new();
     for e in net.normal_edges() {
@@ -1299,7 +1311,8 @@ fn generate_buildings(net: &SumoNet) -> Vec<(Vec<Point>, f64)> {
                 let frontage: f64 = rng.gen_range(8.0..22.0_f64).min(len - 3.0 - s);
                 let depth = rng.gen_range(9.0..18.0);
                 let gap = rng.gen_range(2.0..6.0);
-                let height = if rng.gen_bool(0.15) { rng.gen_range(18.0..40.0) } else { rng.gen_range(5.0..16.0) };
+                let height =
+                    if rng.gen_bool(0.15) { rng.gen_range(18.0..40.0) } else { rng.gen_range(5.0..16.0) };
                 if frontage >= 6.0 {
                     let a = point_at(&line, s);
                     let b = point_at(&line, s + frontage);

@@ -14,10 +14,16 @@
 //! | `vtypes.add.xml` | vehicle/person types: car, compact, SUV, van, truck, bus, bicycle, pedestrian, SDV |
 //! | `parking.add.xml` | one road-side `parkingArea` per parked vehicle |
 //! | `sdv.rou.xml` | the SDV (`id="sdv"`) and its route |
-//! | `vehicles.rou.xml` | background traffic from `randomTrips.py`, some with in-lane stops |
-//! | `bicycles.rou.xml`, `persons.rou.xml` | cyclists and pedestrians from `randomTrips.py` |
+//! | `vehicles.rou.xml` | background traffic from `randomTrips.py` (duarouter), some with in-lane stops |
+//! | `bicycles.rou.xml` | cyclists from `randomTrips.py` |
+//! | `persons.all.rou.xml`, `persons.rou.xml` | pedestrians from `randomTrips.py`; those that can reach the SDV |
 //! | `parked.rou.xml`, `blockers.rou.xml` | kerb-parked vehicles; vans stopping in the SDV's way |
 //! | `fcd.xml` | the FCD output: every 0.1 s, all objects within the radius of the SDV |
+//! | `sumo-warnings.log`, `attempts.txt`, `timings.txt` | SUMO's warnings, retried SDV routes, step timings |
+//!
+//! Vehicles and pedestrians that cannot come near the part of the SDV route it can reach
+//! during the run are left out of the simulation: on city-sized networks they are most of
+//! them and would only cost time. A work directory holds one run at a time.
 
 use std::collections::{BTreeMap, BTreeSet, HashMap};
 use std::fmt::Write as _;
@@ -33,7 +39,9 @@ use rand_chacha::ChaCha8Rng;
 
 use crate::geom::Point;
 use crate::log::ActorClass;
-use crate::sim::fcd::{read_fcd, ActorType, FcdError, FcdFrame, FcdOptions, DEFAULT_BICYCLE_SIZE, PEDESTRIAN_SIZE};
+use crate::sim::fcd::{
+    read_fcd, ActorType, FcdError, FcdFrame, FcdOptions, DEFAULT_BICYCLE_SIZE, PEDESTRIAN_SIZE,
+};
 use crate::sim::net::{fnv1a, read_net, Attrs, LaneKind, NetError, SumoNet};
 
 /// The SUMO release the project is tested with (see `scripts/install-deps.sh`).
@@ -151,15 +159,16 @@ impl SumoTools {
                 candidates.push(home.to_path_buf());
             }
         }
-        let sumo_home = candidates.into_iter().find(|c| valid_home(c)).ok_or_else(|| SumoError::NotFound {
-            what: "a SUMO installation (SUMO_HOME with tools/randomTrips.py)".into(),
+        let sumo_home = candidates.into_iter().find(|c| valid_home(c)).ok_or_else(|| {
+            SumoError::NotFound { what: "a SUMO installation (SUMO_HOME with tools/randomTrips.py)".into() }
         })?;
         let binary = |name: &str| -> std::result::Result<PathBuf, SumoError> {
             let in_home = sumo_home.join("bin").join(name);
             if is_executable(&in_home) {
                 return Ok(in_home);
             }
-            find_on_path(name).ok_or_else(|| SumoError::NotFound { what: format!("the SUMO program `{name}`") })
+            find_on_path(name)
+                .ok_or_else(|| SumoError::NotFound { what: format!("the SUMO program `{name}`") })
         };
         let sumo = binary("sumo")?;
         let netgenerate = binary("netgenerate")?;
@@ -196,7 +205,7 @@ impl SumoTools {
     }
 
     fn random_trips(&self, workdir: &Path) -> Command {
-        let mut c = self.command(&self.python.clone(), workdir);
+        let mut c = self.command(&self.python, workdir);
         c.arg(&self.random_trips);
         c
     }
@@ -214,7 +223,12 @@ fn run(mut cmd: Command, program: &str) -> Result<String> {
     if !out.status.success() {
         let lines: Vec<&str> = stderr.lines().collect();
         let tail = lines[lines.len().saturating_sub(30)..].join("\n");
-        return Err(SumoError::Failed { program: program.to_string(), status: out.status.to_string(), command, stderr: tail });
+        return Err(SumoError::Failed {
+            program: program.to_string(),
+            status: out.status.to_string(),
+            command,
+            stderr: tail,
+        });
     }
     Ok(stderr)
 }
@@ -369,7 +383,9 @@ pub fn prepare_network(
     let name = spec.name(variant);
     match spec {
         NetworkSpec::Grid | NetworkSpec::Spider | NetworkSpec::Random => {
-            let net_file = generate_network(tools, spec, variant, &name, workdir)?;
+            let scratch = Scratch::new(workdir, &name)?;
+            generate_network(tools, spec, &name, &scratch.dir)?;
+            let net_file = scratch.publish(&format!("{name}.net.xml"), workdir)?;
             Ok(PreparedNetwork { name, net_file, poly_file: None })
         }
         NetworkSpec::Named(n) => {
@@ -379,17 +395,47 @@ pub fn prepare_network(
             }
             let poly_file = n.poly_path().map(|p| tools.sumo_home.join(p)).filter(|p| p.is_file());
             let net_file = if n.needs_pedestrian_infrastructure() {
-                let out = workdir.join(format!("{name}.net.xml"));
-                let mut c = tools.command(&tools.netconvert, workdir);
-                c.arg("-s").arg(&src).args(PEDESTRIAN_GUESS).arg("--no-warnings").arg("-o").arg(&out);
+                let scratch = Scratch::new(workdir, &name)?;
+                let file = format!("{name}.net.xml");
+                let mut c = tools.command(&tools.netconvert, &scratch.dir);
+                c.arg("-s").arg(&src).args(PEDESTRIAN_GUESS).arg("--no-warnings").arg("-o").arg(&file);
                 run(c, "netconvert")?;
-                out
+                scratch.publish(&file, workdir)?
             } else {
                 src
             };
             Ok(PreparedNetwork { name, net_file, poly_file })
         }
         NetworkSpec::File(p) => prepare_file(tools, p, &name, workdir),
+    }
+}
+
+/// A private directory inside the work directory for one preparation, so that
+/// concurrent preparations of the same network never see each other's half-written
+/// files: results are moved into the work directory with an atomic rename.
+struct Scratch {
+    dir: PathBuf,
+}
+
+impl Scratch {
+    fn new(workdir: &Path, name: &str) -> Result<Scratch> {
+        static COUNTER: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
+        let n = COUNTER.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+        let dir = workdir.join(format!(".prepare-{name}-{}-{n}", std::process::id()));
+        std::fs::create_dir_all(&dir).map_err(io_err(&dir))?;
+        Ok(Scratch { dir })
+    }
+
+    fn publish(&self, file: &str, workdir: &Path) -> Result<PathBuf> {
+        let (from, to) = (self.dir.join(file), workdir.join(file));
+        std::fs::rename(&from, &to).map_err(io_err(&to))?;
+        Ok(to)
+    }
+}
+
+impl Drop for Scratch {
+    fn drop(&mut self) {
+        let _ = std::fs::remove_dir_all(&self.dir);
     }
 }
 
@@ -401,13 +447,12 @@ fn prepare_file(tools: &SumoTools, p: &Path, name: &str, workdir: &Path) -> Resu
     if !p.is_file() {
         return Err(SumoError::Spec { spec: p.display().to_string(), message: "no such file".into() });
     }
-    let lower = p.to_string_lossy().to_ascii_lowercase();
-    if lower.ends_with(".net.xml") || lower.ends_with(".net.xml.gz") {
-        let stem = lower.trim_end_matches(".gz").trim_end_matches(".net.xml").to_string();
-        let _ = stem;
+    let full = p.to_string_lossy();
+    let lower = full.to_ascii_lowercase();
+    let net_suffix = [".net.xml.gz", ".net.xml"].into_iter().find(|s| lower.ends_with(s));
+    if let Some(suffix) = net_suffix {
         // A polygon file beside the network: `X.net.xml` -> `X.poly.xml`.
-        let base = p.to_string_lossy();
-        let base = base.trim_end_matches(".gz").trim_end_matches(".net.xml").to_string();
+        let base = &full[..full.len() - suffix.len()];
         let poly = [format!("{base}.poly.xml"), format!("{base}.poly.xml.gz")]
             .into_iter()
             .map(PathBuf::from)
@@ -415,12 +460,15 @@ fn prepare_file(tools: &SumoTools, p: &Path, name: &str, workdir: &Path) -> Resu
         return Ok(PreparedNetwork { name: name.to_string(), net_file: p.to_path_buf(), poly_file: poly });
     }
     // OpenStreetMap: netconvert with SUMO's typemaps (pedestrian infrastructure included).
-    let net_file = workdir.join(format!("{name}.net.xml"));
+    let scratch = Scratch::new(workdir, name)?;
+    let net_name = format!("{name}.net.xml");
+    let net_file = scratch.dir.join(&net_name);
     let typemaps = tools.sumo_home.join("data").join("typemap");
     let types = ["osmNetconvert.typ.xml", "osmNetconvertUrbanDe.typ.xml", "osmNetconvertPedestrians.typ.xml"]
         .map(|t| typemaps.join(t).to_string_lossy().into_owned())
         .join(",");
-    let mut c = tools.command(&tools.netconvert, workdir);
+    let p = &std::fs::canonicalize(p).map_err(io_err(p))?;
+    let mut c = tools.command(&tools.netconvert, &scratch.dir);
     c.arg("--osm-files").arg(p).arg("--type-files").arg(types).args([
         "--geometry.remove",
         "--ramps.guess",
@@ -438,8 +486,9 @@ fn prepare_file(tools: &SumoTools, p: &Path, name: &str, workdir: &Path) -> Resu
     run(c, "netconvert")?;
     let mut poly_file = None;
     if let Some(pc) = &tools.polyconvert {
-        let out = workdir.join(format!("{name}.poly.xml"));
-        let mut c = tools.command(pc, workdir);
+        let poly_name = format!("{name}.poly.xml");
+        let out = scratch.dir.join(&poly_name);
+        let mut c = tools.command(pc, &scratch.dir);
         c.arg("--net-file")
             .arg(&net_file)
             .arg("--osm-files")
@@ -452,9 +501,10 @@ fn prepare_file(tools: &SumoTools, p: &Path, name: &str, workdir: &Path) -> Resu
             .arg(&out);
         // Buildings are optional: without them the map gets generated footprints.
         if run(c, "polyconvert").is_ok() && out.is_file() {
-            poly_file = Some(out);
+            poly_file = Some(scratch.publish(&poly_name, workdir)?);
         }
     }
+    let net_file = scratch.publish(&net_name, workdir)?;
     Ok(PreparedNetwork { name: name.to_string(), net_file, poly_file })
 }
 
@@ -579,7 +629,9 @@ fn connected(nodes: &BTreeSet<String>, roads: &BTreeSet<RoadKey>) -> bool {
     nodes.iter().filter(|n| adj.contains_key(n.as_str())).all(|n| seen.contains(n.as_str()))
 }
 
-fn generate_network(tools: &SumoTools, spec: &NetworkSpec, variant: u32, name: &str, workdir: &Path) -> Result<PathBuf> {
+/// Builds `{name}.net.xml` in `workdir`: netgenerate for the topology (plain XML), then
+/// this project's cross-sections, removed roads and signals, then netconvert.
+fn generate_network(tools: &SumoTools, spec: &NetworkSpec, name: &str, workdir: &Path) -> Result<PathBuf> {
     let mut rng = ChaCha8Rng::seed_from_u64(fnv1a(name.as_bytes()));
     let raw_prefix = workdir.join(format!("{name}.raw"));
     let mut c = tools.command(&tools.netgenerate, workdir);
@@ -600,8 +652,14 @@ fn generate_network(tools: &SumoTools, spec: &NetworkSpec, variant: u32, name: &
             let circles = rng.gen_range(2..=3);
             let radius = 10.0 * rng.gen_range(8..=13) as f64;
             c.args(["--spider", "--spider.arm-number", &arms.to_string()]);
-            c.args(["--spider.circle-number", &circles.to_string(), "--spider.space-radius", &radius.to_string()]);
-            if rng.gen_bool(0.3) {
+            c.args([
+                "--spider.circle-number",
+                &circles.to_string(),
+                "--spider.space-radius",
+                &radius.to_string(),
+            ]);
+            // Without the centre, only a third ring has crossroads (ring, ring, in, out).
+            if circles == 3 && rng.gen_bool(0.4) {
                 c.arg("--spider.omit-center");
             }
         }
@@ -610,8 +668,22 @@ fn generate_network(tools: &SumoTools, spec: &NetworkSpec, variant: u32, name: &
             let iterations = rng.gen_range(60..=120);
             c.args(["--rand", "--rand.iterations", &iterations.to_string()]);
             c.args(["--rand.min-distance", "90", "--rand.max-distance", "220", "--rand.min-angle", "50"]);
-            c.args(["--rand.neighbor-dist1", "0", "--rand.neighbor-dist2", "0", "--rand.neighbor-dist3", "10"]);
-            c.args(["--rand.neighbor-dist4", "12", "--rand.neighbor-dist5", "1", "--rand.neighbor-dist6", "0"]);
+            c.args([
+                "--rand.neighbor-dist1",
+                "0",
+                "--rand.neighbor-dist2",
+                "0",
+                "--rand.neighbor-dist3",
+                "10",
+            ]);
+            c.args([
+                "--rand.neighbor-dist4",
+                "12",
+                "--rand.neighbor-dist5",
+                "1",
+                "--rand.neighbor-dist6",
+                "0",
+            ]);
             if rng.gen_bool(0.3) {
                 c.arg("--rand.grid");
             }
@@ -628,8 +700,10 @@ fn generate_network(tools: &SumoTools, spec: &NetworkSpec, variant: u32, name: &
     let pos: HashMap<&str, (f64, f64)> = nodes.iter().map(|n| (n.id.as_str(), (n.x, n.y))).collect();
 
     let node_ids: BTreeSet<String> = nodes.iter().map(|n| n.id.clone()).collect();
-    let mut roads: BTreeSet<RoadKey> =
-        edges.iter().filter(|e| e.from != e.to).map(|e| road_key(&e.from, &e.to)).collect();
+    let known = |e: &&PlainEdge| {
+        e.from != e.to && pos.contains_key(e.from.as_str()) && pos.contains_key(e.to.as_str())
+    };
+    let mut roads: BTreeSet<RoadKey> = edges.iter().filter(known).map(|e| road_key(&e.from, &e.to)).collect();
     let degree = |roads: &BTreeSet<RoadKey>, n: &str| roads.iter().filter(|(a, b)| a == n || b == n).count();
 
     // Road classes: arterial rows/columns on grids, radial arms on spiders, a random share
@@ -654,7 +728,8 @@ fn generate_network(tools: &SumoTools, spec: &NetworkSpec, variant: u32, name: &
             "grid" => {
                 let vertical = (a.0 - b.0).abs() < 0.5;
                 let horizontal = (a.1 - b.1).abs() < 0.5;
-                (vertical && Some(a.0.round() as i64) == art_x) || (horizontal && Some(a.1.round() as i64) == art_y)
+                (vertical && Some(a.0.round() as i64) == art_x)
+                    || (horizontal && Some(a.1.round() as i64) == art_y)
             }
             "spider" => {
                 let ra = (a.0 - cx).hypot(a.1 - cy);
@@ -675,7 +750,8 @@ fn generate_network(tools: &SumoTools, spec: &NetworkSpec, variant: u32, name: &
             .cloned()
             .collect();
         candidates.shuffle(&mut rng);
-        let crossroads = |roads: &BTreeSet<RoadKey>| node_ids.iter().filter(|n| degree(roads, n) >= 4).count();
+        let crossroads =
+            |roads: &BTreeSet<RoadKey>| node_ids.iter().filter(|n| degree(roads, n) >= 4).count();
         // Keep at least half of the crossroads (and two).
         let keep = (crossroads(&roads) / 2).max(2);
         let want = rng.gen_range(1..=3);
@@ -687,7 +763,7 @@ fn generate_network(tools: &SumoTools, spec: &NetworkSpec, variant: u32, name: &
             if degree(&roads, &k.0) < 4 || degree(&roads, &k.1) < 4 {
                 continue;
             }
-            let after = crossroads(&roads) - 2;
+            let after = crossroads(&roads).saturating_sub(2);
             if after < keep {
                 break;
             }
@@ -700,31 +776,43 @@ fn generate_network(tools: &SumoTools, spec: &NetworkSpec, variant: u32, name: &
         }
     }
 
-    // Traffic lights: most crossroads, some T junctions on arterials.
-    let mut nod_xml = String::from("<nodes>\n");
-    for n in &nodes {
-        let deg = degree(&roads, &n.id);
+    // Traffic lights: most crossroads, some T junctions on arterials; at least one
+    // signalised and one unsignalised intersection.
+    let degrees: Vec<usize> = nodes.iter().map(|n| degree(&roads, &n.id)).collect();
+    let mut signalised: Vec<bool> = Vec::with_capacity(nodes.len());
+    for (n, &deg) in nodes.iter().zip(&degrees) {
         let on_arterial =
             roads.iter().any(|k| (k.0 == n.id || k.1 == n.id) && profiles.get(k).is_some_and(|p| p.arterial));
-        let p_tls = match deg {
-            0..=2 => 0.0,
-            3 => {
-                if on_arterial {
-                    0.35
-                } else {
-                    0.1
-                }
-            }
-            _ => {
-                if on_arterial {
-                    0.9
-                } else {
-                    0.6
-                }
-            }
+        let p_tls = match (deg, on_arterial) {
+            (0..=2, _) => 0.0,
+            (3, true) => 0.35,
+            (3, false) => 0.1,
+            (_, true) => 0.9,
+            (_, false) => 0.6,
         };
-        let ty = if rng.gen_bool(p_tls) { "traffic_light" } else { "priority" };
-        let _ = writeln!(nod_xml, r#"  <node id="{}" x="{:.2}" y="{:.2}" type="{ty}"/>"#, xml_escape(&n.id), n.x, n.y);
+        signalised.push(rng.gen_bool(p_tls));
+    }
+    let junctions: Vec<usize> = (0..nodes.len()).filter(|&i| degrees[i] >= 3).collect();
+    if !junctions.iter().any(|&i| signalised[i]) {
+        if let Some(&busiest) = junctions.iter().max_by_key(|&&i| (degrees[i], std::cmp::Reverse(i))) {
+            signalised[busiest] = true;
+        }
+    }
+    if junctions.len() > 1 && junctions.iter().all(|&i| signalised[i]) {
+        if let Some(&quietest) = junctions.iter().min_by_key(|&&i| (degrees[i], i)) {
+            signalised[quietest] = false;
+        }
+    }
+    let mut nod_xml = String::from("<nodes>\n");
+    for (n, tls) in nodes.iter().zip(&signalised) {
+        let ty = if *tls { "traffic_light" } else { "priority" };
+        let _ = writeln!(
+            nod_xml,
+            r#"  <node id="{}" x="{:.2}" y="{:.2}" type="{ty}"/>"#,
+            xml_escape(&n.id),
+            n.x,
+            n.y
+        );
     }
     nod_xml.push_str("</nodes>\n");
 
@@ -750,7 +838,8 @@ fn generate_network(tools: &SumoTools, spec: &NetworkSpec, variant: u32, name: &
             let _ = write!(edg_xml, r#" shape="{}""#, xml_escape(s));
         }
         edg_xml.push_str(">\n");
-        let _ = writeln!(edg_xml, r#"    <lane index="0" allow="pedestrian" width="{:.2}"/>"#, p.sidewalk_width);
+        let _ =
+            writeln!(edg_xml, r#"    <lane index="0" allow="pedestrian" width="{:.2}"/>"#, p.sidewalk_width);
         if let Some(w) = p.parking_strip {
             let _ = writeln!(edg_xml, r#"    <lane index="1" disallow="all" width="{w:.2}"/>"#);
         }
@@ -793,7 +882,6 @@ fn generate_network(tools: &SumoTools, spec: &NetworkSpec, variant: u32, name: &
     }
     c.arg("-o").arg(&net_file);
     run(c, "netconvert")?;
-    let _ = variant;
     Ok(net_file)
 }
 
@@ -830,10 +918,11 @@ pub struct TrafficConfig {
     pub record_s: f64,
     /// Simulation and FCD step (SUMO `--step-length`); 0.1 s is the LiDAR frame rate.
     pub step_s: f64,
-    /// Target moving vehicles per km of vehicle lane when recording starts. 16/km is
-    /// busy city traffic well below jam density (~140/km): vehicles follow each other
-    /// closely enough to brake for leaders, queue at red lights and change lanes to
-    /// overtake, while intersections still clear (at 22/km small grids start to lock up).
+    /// Target moving vehicles per km of vehicle lane when recording starts. 12/km is
+    /// busy city traffic well below jam density (~140/km): 10-40 vehicles within 120 m
+    /// of the SDV that brake for leaders, queue at red lights and change lanes to
+    /// overtake, while junctions still clear (at 16-22/km grids and Berlin's priority
+    /// junctions start to lock up and the SDV spends most of the recording standing).
     pub vehicle_density_per_km: f64,
     /// Overrides the density with a fixed departure period (seconds between vehicles).
     pub vehicle_period_s: Option<f64>,
@@ -874,7 +963,7 @@ impl Default for TrafficConfig {
             warmup_s: 60.0,
             record_s: 25.0,
             step_s: 0.1,
-            vehicle_density_per_km: 16.0,
+            vehicle_density_per_km: 12.0,
             vehicle_period_s: None,
             bicycle_density_per_km: 1.0,
             pedestrian_density_per_km: 30.0,
@@ -923,12 +1012,16 @@ impl TrafficConfig {
         pos(self.fcd_radius_m, "fcd_radius_m")?;
         pos(self.sdv_max_speed, "sdv_max_speed")?;
         pos(self.time_to_teleport_s, "time_to_teleport_s")?;
-        for (v, name) in [(self.parked_fraction, "parked_fraction"), (self.double_parking_rate, "double_parking_rate")] {
+        for (v, name) in
+            [(self.parked_fraction, "parked_fraction"), (self.double_parking_rate, "double_parking_rate")]
+        {
             if !(0.0..=1.0).contains(&v) {
                 return Err(SumoError::Config(format!("{name} must be within [0, 1], got {v}")));
             }
         }
-        for (v, name) in [(self.vehicle_period_s, "vehicle_period_s"), (self.pedestrian_period_s, "pedestrian_period_s")] {
+        for (v, name) in
+            [(self.vehicle_period_s, "vehicle_period_s"), (self.pedestrian_period_s, "pedestrian_period_s")]
+        {
             if let Some(v) = v {
                 pos(v, name)?;
             }
@@ -972,7 +1065,12 @@ impl TrafficRun {
     pub fn frames(&self) -> std::result::Result<Vec<FcdFrame>, FcdError> {
         read_fcd(
             &self.fcd_file,
-            &FcdOptions { begin_s: self.begin_s, end_s: self.end_s, sdv_id: &self.sdv_id, types: &self.vehicle_types },
+            &FcdOptions {
+                begin_s: self.begin_s,
+                end_s: self.end_s,
+                sdv_id: &self.sdv_id,
+                types: &self.vehicle_types,
+            },
         )
     }
 }
@@ -995,14 +1093,70 @@ const CAR_BEHAVIOUR: &str = r#"accel="2.6" decel="4.5" sigma="0.5" tau="1.0" min
 
 fn vtype_defs() -> Vec<VTypeDef> {
     vec![
-        VTypeDef { id: "compact", vclass: "passenger", size: [4.1, 1.75, 1.45], probability: 0.25, class: ActorClass::Vehicle, behaviour: CAR_BEHAVIOUR },
-        VTypeDef { id: "car", vclass: "passenger", size: [4.7, 1.82, 1.47], probability: 0.30, class: ActorClass::Vehicle, behaviour: CAR_BEHAVIOUR },
-        VTypeDef { id: "suv", vclass: "passenger", size: [4.85, 1.95, 1.75], probability: 0.22, class: ActorClass::Vehicle, behaviour: CAR_BEHAVIOUR },
-        VTypeDef { id: "van", vclass: "delivery", size: [5.9, 2.02, 2.6], probability: 0.10, class: ActorClass::Vehicle, behaviour: r#"accel="2.0" decel="4.0" sigma="0.5" minGap="2.5" maxSpeed="33" speedFactor="normc(0.95,0.1,0.7,1.2)" lcSpeedGain="1.0" lcKeepRight="1.0""# },
-        VTypeDef { id: "truck", vclass: "truck", size: [9.5, 2.5, 3.4], probability: 0.07, class: ActorClass::Vehicle, behaviour: r#"accel="1.3" decel="4.0" sigma="0.5" minGap="3.0" maxSpeed="25" speedFactor="normc(0.9,0.05,0.7,1.1)" lcSpeedGain="0.5" lcKeepRight="1.5""# },
-        VTypeDef { id: "bus", vclass: "bus", size: [12.0, 2.55, 3.2], probability: 0.06, class: ActorClass::Vehicle, behaviour: r#"accel="1.2" decel="4.0" sigma="0.4" minGap="3.0" maxSpeed="22" speedFactor="normc(0.9,0.05,0.7,1.1)" lcSpeedGain="0.3" lcKeepRight="1.5""# },
-        VTypeDef { id: "bike", vclass: "bicycle", size: [1.8, 0.65, 1.7], probability: 0.0, class: ActorClass::Cyclist, behaviour: r#"accel="1.2" decel="3.0" sigma="0.5" minGap="1.0" maxSpeed="7" speedFactor="normc(0.8,0.15,0.5,1.2)""# },
-        VTypeDef { id: "ped", vclass: "pedestrian", size: PEDESTRIAN_SIZE, probability: 0.0, class: ActorClass::Pedestrian, behaviour: r#"speedFactor="normc(1.0,0.15,0.6,1.4)""# },
+        VTypeDef {
+            id: "compact",
+            vclass: "passenger",
+            size: [4.1, 1.75, 1.45],
+            probability: 0.25,
+            class: ActorClass::Vehicle,
+            behaviour: CAR_BEHAVIOUR,
+        },
+        VTypeDef {
+            id: "car",
+            vclass: "passenger",
+            size: [4.7, 1.82, 1.47],
+            probability: 0.30,
+            class: ActorClass::Vehicle,
+            behaviour: CAR_BEHAVIOUR,
+        },
+        VTypeDef {
+            id: "suv",
+            vclass: "passenger",
+            size: [4.85, 1.95, 1.75],
+            probability: 0.22,
+            class: ActorClass::Vehicle,
+            behaviour: CAR_BEHAVIOUR,
+        },
+        VTypeDef {
+            id: "van",
+            vclass: "delivery",
+            size: [5.9, 2.02, 2.6],
+            probability: 0.10,
+            class: ActorClass::Vehicle,
+            behaviour: r#"accel="2.0" decel="4.0" sigma="0.5" minGap="2.5" maxSpeed="33" speedFactor="normc(0.95,0.1,0.7,1.2)" lcSpeedGain="1.0" lcKeepRight="1.0""#,
+        },
+        VTypeDef {
+            id: "truck",
+            vclass: "truck",
+            size: [9.5, 2.5, 3.4],
+            probability: 0.07,
+            class: ActorClass::Vehicle,
+            behaviour: r#"accel="1.3" decel="4.0" sigma="0.5" minGap="3.0" maxSpeed="25" speedFactor="normc(0.9,0.05,0.7,1.1)" lcSpeedGain="0.5" lcKeepRight="1.5""#,
+        },
+        VTypeDef {
+            id: "bus",
+            vclass: "bus",
+            size: [12.0, 2.55, 3.2],
+            probability: 0.06,
+            class: ActorClass::Vehicle,
+            behaviour: r#"accel="1.2" decel="4.0" sigma="0.4" minGap="3.0" maxSpeed="22" speedFactor="normc(0.9,0.05,0.7,1.1)" lcSpeedGain="0.3" lcKeepRight="1.5""#,
+        },
+        VTypeDef {
+            id: "bike",
+            vclass: "bicycle",
+            size: [1.8, 0.65, 1.7],
+            probability: 0.0,
+            class: ActorClass::Cyclist,
+            behaviour: r#"accel="1.2" decel="3.0" sigma="0.5" minGap="1.0" maxSpeed="7" speedFactor="normc(0.8,0.15,0.5,1.2)""#,
+        },
+        VTypeDef {
+            id: "ped",
+            vclass: "pedestrian",
+            size: PEDESTRIAN_SIZE,
+            probability: 0.0,
+            class: ActorClass::Pedestrian,
+            behaviour: r#"speedFactor="normc(1.0,0.15,0.6,1.4)""#,
+        },
     ]
 }
 
@@ -1011,10 +1165,15 @@ const SDV_TYPE: &str = "sdv_car";
 const SDV_SIZE: [f64; 3] = [4.7, 1.9, 1.6];
 
 fn vehicle_types() -> BTreeMap<String, ActorType> {
-    let mut m: BTreeMap<String, ActorType> =
-        vtype_defs().into_iter().map(|d| (d.id.to_string(), ActorType { size: d.size, class: d.class })).collect();
+    let mut m: BTreeMap<String, ActorType> = vtype_defs()
+        .into_iter()
+        .map(|d| (d.id.to_string(), ActorType { size: d.size, class: d.class }))
+        .collect();
     m.insert(SDV_TYPE.to_string(), ActorType { size: SDV_SIZE, class: ActorClass::Vehicle });
-    m.insert("DEFAULT_VEHTYPE".into(), ActorType { size: crate::sim::fcd::DEFAULT_VEHICLE_SIZE, class: ActorClass::Vehicle });
+    m.insert(
+        "DEFAULT_VEHTYPE".into(),
+        ActorType { size: crate::sim::fcd::DEFAULT_VEHICLE_SIZE, class: ActorClass::Vehicle },
+    );
     m.insert("DEFAULT_PEDTYPE".into(), ActorType { size: PEDESTRIAN_SIZE, class: ActorClass::Pedestrian });
     m.insert("DEFAULT_BIKETYPE".into(), ActorType { size: DEFAULT_BICYCLE_SIZE, class: ActorClass::Cyclist });
     m
@@ -1053,6 +1212,8 @@ struct EdgeInfo {
     from: String,
     to: String,
     length: f64,
+    /// The highest lane speed limit.
+    speed: f64,
     /// Index (into `lanes`) of the rightmost general-traffic lane.
     kerb_lane: Option<usize>,
     /// Kerb parking beside the kerb lane: (lateral width of the space).
@@ -1115,11 +1276,18 @@ fn net_stats(net: &SumoNet) -> NetStats {
             from: e.from.clone(),
             to: e.to.clone(),
             length: kerb_lane.map_or(first.length, |k| e.lanes[k].length),
+            speed,
             kerb_lane,
             parking_width,
             urban,
             lane_ids: e.lanes.iter().map(|l| l.id.clone()).collect(),
-            vehicle_lanes: e.lanes.iter().zip(&kinds).filter(|(_, k)| **k == LaneKind::Vehicle).map(|(l, _)| l.id.clone()).collect(),
+            vehicle_lanes: e
+                .lanes
+                .iter()
+                .zip(&kinds)
+                .filter(|(_, k)| **k == LaneKind::Vehicle)
+                .map(|(l, _)| l.id.clone())
+                .collect(),
             lane_lengths: e.lanes.iter().map(|l| l.length).collect(),
             shape,
         });
@@ -1178,7 +1346,8 @@ fn read_routes(path: &Path) -> Result<Vec<Routed>> {
                 b"route" => {
                     if let Some(r) = current.as_mut() {
                         let a = Attrs::parse(e).map_err(bad)?;
-                        r.edges = a.get("edges").unwrap_or("").split_whitespace().map(str::to_string).collect();
+                        r.edges =
+                            a.get("edges").unwrap_or("").split_whitespace().map(str::to_string).collect();
                     }
                 }
                 _ => {}
@@ -1315,7 +1484,16 @@ fn sdv_candidates(
             "--remove-loops".into(),
         ];
         let seed = cfg.sub_seed(&format!("sdv{attempt}"));
-        random_trips(tools, workdir, net, seed, "sdvc", &format!("sdv_candidates{attempt}.trips.xml"), Some(&file), &extra)?;
+        random_trips(
+            tools,
+            workdir,
+            net,
+            seed,
+            "sdvc",
+            &format!("sdv_candidates{attempt}.trips.xml"),
+            Some(&file),
+            &extra,
+        )?;
         let routes = read_routes(&workdir.join(&file))?;
         let mut scored: Vec<(bool, bool, usize, usize, Vec<String>)> = routes
             .into_iter()
@@ -1330,10 +1508,17 @@ fn sdv_candidates(
                     .map(|&k| stats.edges[k].length)
                     .sum();
                 let urban = len > 0.0 && urban_len / len >= 0.7;
-                (len < needed, !urban, count_uturns(stats, &r.edges), i, r.edges)
+                // The SDV is inserted on its first edge while traffic is dense: short edges
+                // and slow single-lane side streets are often full (queues to the next
+                // junction), main roads rarely.
+                let roomy = r.edges.first().and_then(|e| stats.by_id.get(e)).is_some_and(|&k| {
+                    let e = &stats.edges[k];
+                    e.length >= 40.0 && (e.vehicle_lanes.len() >= 2 || e.speed >= 13.8)
+                });
+                (len < needed, !(urban && roomy), count_uturns(stats, &r.edges), i, r.edges)
             })
             .collect();
-        scored.sort_by(|a, b| (a.0, a.1, a.2, a.3).cmp(&(b.0, b.1, b.2, b.3)));
+        scored.sort_by_key(|a| (a.0, a.1, a.2, a.3));
         let good: Vec<Vec<String>> = scored.into_iter().filter(|s| !s.0).map(|s| s.4).collect();
         if good.len() >= 3 || (attempt == 3 && !good.is_empty()) {
             return Ok(good);
@@ -1536,7 +1721,11 @@ fn double_parking(
         let len = info.lane_lengths[lane];
         out.insert(
             v.id().to_string(),
-            InLaneStop { lane: info.lane_ids[lane].clone(), end_pos: 20.0 + r * (len - 35.0).max(1.0), duration: d },
+            InLaneStop {
+                lane: info.lane_ids[lane].clone(),
+                end_pos: 20.0 + r * (len - 35.0).max(1.0),
+                duration: d,
+            },
         );
     }
     out
@@ -1546,13 +1735,14 @@ fn join_worker<T>(h: std::thread::ScopedJoinHandle<'_, Result<T>>) -> Result<T> 
     h.join().unwrap_or_else(|_| Err(SumoError::Config("a randomTrips worker thread panicked".into())))
 }
 
-/// Copies the `<person>`s of a randomTrips person file whose first stage starts on an
-/// edge for which `keep` holds.
-fn filter_persons(src: &Path, dst: &Path, keep: impl Fn(&str) -> bool) -> Result<()> {
+/// Copies the `<person>`s of a randomTrips person file for which `keep(first edge,
+/// departure time)` holds.
+fn filter_persons(src: &Path, dst: &Path, keep: impl Fn(&str, f64) -> bool) -> Result<()> {
     let text = std::fs::read_to_string(src).map_err(io_err(src))?;
     let mut reader = Reader::from_str(&text);
     let mut out = String::from("<routes>\n");
-    let mut start: Option<(usize, bool, Option<bool>)> = None;
+    // (start byte, departure time, decision)
+    let mut start: Option<(usize, f64, Option<bool>)> = None;
     loop {
         let pos = reader.buffer_position() as usize;
         let ev = reader.read_event().map_err(|e| SumoError::Output {
@@ -1561,15 +1751,19 @@ fn filter_persons(src: &Path, dst: &Path, keep: impl Fn(&str) -> bool) -> Result
         })?;
         let bad = |m: String| SumoError::Output { path: src.to_path_buf(), message: m };
         match &ev {
-            Event::Start(e) if e.name().as_ref() == b"person" => start = Some((pos, true, None)),
+            Event::Start(e) if e.name().as_ref() == b"person" => {
+                let a = Attrs::parse(e).map_err(bad)?;
+                let t = a.get("depart").and_then(|d| d.parse::<f64>().ok()).unwrap_or(0.0);
+                start = Some((pos, t, None));
+            }
             Event::Start(e) | Event::Empty(e) => {
-                if let Some((_, _, decided @ None)) = start.as_mut() {
+                if let Some((_, t, decided @ None)) = start.as_mut() {
                     let a = Attrs::parse(e).map_err(bad)?;
                     let from = a.get("from").map(str::to_string).or_else(|| {
                         a.get("edges").and_then(|s| s.split_whitespace().next()).map(str::to_string)
                     });
                     if let Some(f) = from {
-                        *decided = Some(keep(&f));
+                        *decided = Some(keep(&f, *t));
                     }
                 }
             }
@@ -1607,12 +1801,23 @@ fn departure_period(density_per_km: f64, lane_km: f64, fill_s: f64) -> Option<f6
 /// every recorded step (late insertion, early arrival, teleport), the run is repeated with
 /// the next candidate route, up to three times (`attempts.txt` in the work directory says
 /// why). The randomTrips jobs (SDV, vehicles, bicycles, persons) run in parallel.
-pub fn run_traffic(tools: &SumoTools, net: &PreparedNetwork, cfg: &TrafficConfig, workdir: &Path) -> Result<TrafficRun> {
+pub fn run_traffic(
+    tools: &SumoTools,
+    net: &PreparedNetwork,
+    cfg: &TrafficConfig,
+    workdir: &Path,
+) -> Result<TrafficRun> {
     cfg.validate()?;
+    let clock = std::time::Instant::now();
+    let mut timings = String::new();
+    let mut lap = |what: &str| {
+        let _ = writeln!(timings, "{:8.2} s  {what}", clock.elapsed().as_secs_f64());
+    };
     std::fs::create_dir_all(workdir).map_err(io_err(workdir))?;
     let workdir = &std::fs::canonicalize(workdir).map_err(io_err(workdir))?;
     let net_file = std::fs::canonicalize(&net.net_file).map_err(io_err(&net.net_file))?;
     let sumo_net = read_net(&net_file)?;
+    lap("read network");
     let stats = net_stats(&sumo_net);
     if stats.vehicle_lane_km <= 0.0 {
         return Err(SumoError::Output { path: net_file, message: "the network has no vehicle lanes".into() });
@@ -1636,25 +1841,40 @@ pub fn run_traffic(tools: &SumoTools, net: &PreparedNetwork, cfg: &TrafficConfig
         let mut v: Vec<String> = ["-b", "0", "-e"].map(String::from).to_vec();
         v.push(fmt_s(sim_end));
         v.extend(["-p".to_string(), format!("{period:.4}")]);
-        v.extend(["--random-departpos", "--random-arrivalpos", "--threads", "1", "--min-distance"].map(String::from));
+        v.extend(
+            ["--random-departpos", "--random-arrivalpos", "--threads", "1", "--min-distance"]
+                .map(String::from),
+        );
         v.push(fmt_s((0.25 * stats.diagonal).min(300.0)));
         v
     };
     let vehicle_period = cfg
         .vehicle_period_s
         .or_else(|| departure_period(cfg.vehicle_density_per_km, stats.vehicle_lane_km, fill_s));
-    let bike_period = departure_period(cfg.bicycle_density_per_km, stats.vehicle_lane_km, cfg.warmup_s.max(20.0));
-    let ped_period = cfg
-        .pedestrian_period_s
-        .or_else(|| departure_period(cfg.pedestrian_density_per_km, stats.sidewalk_km, cfg.warmup_s.max(20.0)));
+    let bike_period =
+        departure_period(cfg.bicycle_density_per_km, stats.vehicle_lane_km, cfg.warmup_s.max(20.0));
+    let ped_period = cfg.pedestrian_period_s.or_else(|| {
+        departure_period(cfg.pedestrian_density_per_km, stats.sidewalk_km, cfg.warmup_s.max(20.0))
+    });
 
     let vehicles_job = || -> Result<Vec<Routed>> {
         let Some(p) = vehicle_period else { return Ok(Vec::new()) };
         let mut extra = common(p);
-        extra.extend(["--vclass", "passenger", "-l", "-L", "--fringe-factor", "3", "--remove-loops"].map(String::from));
+        extra.extend(
+            ["--vclass", "passenger", "-l", "-L", "--fringe-factor", "3", "--remove-loops"].map(String::from),
+        );
         extra.extend(["-t".to_string(), r#"type="traffic" departLane="best" departSpeed="max""#.to_string()]);
         let out = "vehicles.duarouter.rou.xml";
-        random_trips(tools, workdir, &net_file, cfg.sub_seed("vehicles"), VEHICLE_PREFIX, "vehicles.trips.xml", Some(out), &extra)?;
+        random_trips(
+            tools,
+            workdir,
+            &net_file,
+            cfg.sub_seed("vehicles"),
+            VEHICLE_PREFIX,
+            "vehicles.trips.xml",
+            Some(out),
+            &extra,
+        )?;
         read_routes(&workdir.join(out))
     };
     let bikes_job = || -> Result<Vec<Routed>> {
@@ -1662,14 +1882,34 @@ pub fn run_traffic(tools: &SumoTools, net: &PreparedNetwork, cfg: &TrafficConfig
         let mut extra = common(p);
         extra.extend(["--vclass", "bicycle", "-t", r#"type="bike" departLane="best""#].map(String::from));
         let out = "bicycles.duarouter.rou.xml";
-        random_trips(tools, workdir, &net_file, cfg.sub_seed("bicycles"), BICYCLE_PREFIX, "bicycles.trips.xml", Some(out), &extra)?;
+        random_trips(
+            tools,
+            workdir,
+            &net_file,
+            cfg.sub_seed("bicycles"),
+            BICYCLE_PREFIX,
+            "bicycles.trips.xml",
+            Some(out),
+            &extra,
+        )?;
         read_routes(&workdir.join(out))
     };
     let persons_job = || -> Result<bool> {
         let Some(p) = ped_period else { return Ok(false) };
         let mut extra = common(p);
-        extra.extend(["--pedestrians", "-t", r#"type="ped""#].map(String::from));
-        random_trips(tools, workdir, &net_file, cfg.sub_seed("persons"), PERSON_PREFIX, "persons.all.rou.xml", None, &extra)?;
+        // No validation: routing thousands of walks through duarouter takes longer than
+        // the simulation; SUMO drops the few unroutable ones (--ignore-route-errors).
+        extra.extend(["--pedestrians", "--no-validate", "-t", r#"type="ped""#].map(String::from));
+        random_trips(
+            tools,
+            workdir,
+            &net_file,
+            cfg.sub_seed("persons"),
+            PERSON_PREFIX,
+            "persons.all.rou.xml",
+            None,
+            &extra,
+        )?;
         Ok(true)
     };
     let sdv_job = || sdv_candidates(tools, workdir, &net_file, &stats, cfg, depart);
@@ -1681,12 +1921,12 @@ pub fn run_traffic(tools: &SumoTools, net: &PreparedNetwork, cfg: &TrafficConfig
         let (v, b, p) = (join_worker(v), join_worker(b), join_worker(p));
         Ok::<_, SumoError>((c?, v?, b?, p?))
     })?;
+    lap("randomTrips (SDV, vehicles, bicycles, persons)");
 
     let avoid: BTreeSet<String> = candidates.iter().take(3).flat_map(|r| r.iter().take(2).cloned()).collect();
     let stops = double_parking(&stats, &vehicles, cfg, &avoid);
-    write_routes(&workdir.join("vehicles.rou.xml"), &vehicles, &stops)?;
-    write_routes(&workdir.join("bicycles.rou.xml"), &bikes, &HashMap::new())?;
-    let mut route_files = vec!["sdv.rou.xml", "vehicles.rou.xml", "bicycles.rou.xml", "parked.rou.xml", "blockers.rou.xml"];
+    let mut route_files =
+        vec!["sdv.rou.xml", "vehicles.rou.xml", "bicycles.rou.xml", "parked.rou.xml", "blockers.rou.xml"];
     if have_persons {
         route_files.push("persons.rou.xml");
     }
@@ -1697,7 +1937,7 @@ pub fn run_traffic(tools: &SumoTools, net: &PreparedNetwork, cfg: &TrafficConfig
     let mut report = String::new();
     for (attempt, route) in candidates.iter().take(3).enumerate() {
         let sdv = format!(
-            "<routes>\n  <vehicle id=\"{SDV_ID}\" type=\"{SDV_TYPE}\" depart=\"{depart:.2}\" departLane=\"best\" departSpeed=\"max\">\n    <route edges=\"{}\"/>\n  </vehicle>\n</routes>\n",
+            "<routes>\n  <vehicle id=\"{SDV_ID}\" type=\"{SDV_TYPE}\" depart=\"{depart:.2}\" departLane=\"best\" departPos=\"free\" departSpeed=\"max\">\n    <route edges=\"{}\"/>\n  </vehicle>\n</routes>\n",
             xml_escape(&route.join(" "))
         );
         write_file(&workdir.join("sdv.rou.xml"), &sdv)?;
@@ -1707,17 +1947,38 @@ pub fn run_traffic(tools: &SumoTools, net: &PreparedNetwork, cfg: &TrafficConfig
         write_file(&workdir.join("parked.rou.xml"), &parked_rou)?;
         let (blocker_rou, n_blockers) = blockers(&stats, route, cfg, depart);
         write_file(&workdir.join("blockers.rou.xml"), &blocker_rou)?;
+        // Vehicles whose routes never come near the part of the route the SDV can reach
+        // cannot be recorded and only cost simulation time (on large networks most of them).
+        let near = RouteProximity::new(&stats, reachable, 100.0);
+        let edge_near: Vec<bool> = stats
+            .edges
+            .iter()
+            .map(|e| {
+                let mid = crate::sim::net::point_at(&e.shape, e.length / 2.0);
+                near.within(mid, cfg.fcd_radius_m + 150.0 + e.length / 2.0)
+            })
+            .collect();
+        let passes_near =
+            |v: &&Routed| v.edges.iter().any(|e| stats.by_id.get(e).is_none_or(|&k| edge_near[k]));
+        let kept: Vec<Routed> = vehicles.iter().filter(passes_near).cloned().collect();
+        write_routes(&workdir.join("vehicles.rou.xml"), &kept, &stops)?;
+        let kept: Vec<Routed> = bikes.iter().filter(passes_near).cloned().collect();
+        write_routes(&workdir.join("bicycles.rou.xml"), &kept, &HashMap::new())?;
         if have_persons {
-            // People who cannot walk into the recording radius in time only cost time.
-            let reach = cfg.fcd_radius_m + 1.5 * (end_s + 10.0) + 30.0;
-            let near = RouteProximity::new(&stats, reachable, 100.0);
-            filter_persons(&workdir.join("persons.all.rou.xml"), &workdir.join("persons.rou.xml"), |edge| {
-                stats.by_id.get(edge).is_none_or(|&k| {
-                    let e = &stats.edges[k];
-                    let mid = crate::sim::net::point_at(&e.shape, e.length / 2.0);
-                    near.within(mid, reach + e.length / 2.0)
-                })
-            })?;
+            // People who cannot walk (at 2 m/s at most) into the recording radius before
+            // the recording ends only cost simulation time.
+            filter_persons(
+                &workdir.join("persons.all.rou.xml"),
+                &workdir.join("persons.rou.xml"),
+                |edge, t| {
+                    let reach = cfg.fcd_radius_m + 2.0 * (end_s - t).max(0.0) + 20.0;
+                    stats.by_id.get(edge).is_none_or(|&k| {
+                        let e = &stats.edges[k];
+                        let mid = crate::sim::net::point_at(&e.shape, e.length / 2.0);
+                        near.within(mid, reach + e.length / 2.0)
+                    })
+                },
+            )?;
         }
 
         let mut c = tools.command(&tools.sumo, workdir);
@@ -1726,20 +1987,35 @@ pub fn run_traffic(tools: &SumoTools, net: &PreparedNetwork, cfg: &TrafficConfig
         c.args(["--seed", &cfg.sub_seed("sumo").to_string()]);
         c.args(["--step-length", &format!("{}", cfg.step_s), "-b", "0", "-e", &format!("{sim_end:.3}")]);
         c.args(["--fcd-output", "fcd.xml", "--device.fcd.explicit", SDV_ID]);
-        c.args(["--device.fcd.radius", &fmt_s(cfg.fcd_radius_m), "--device.fcd.begin", &format!("{begin_s:.3}")]);
+        c.args([
+            "--device.fcd.radius",
+            &fmt_s(cfg.fcd_radius_m),
+            "--device.fcd.begin",
+            &format!("{begin_s:.3}"),
+        ]);
         // Persons get no FCD device of their own, so only those near the SDV are written.
         c.args(["--person-device.fcd.probability", "0"]);
         c.args(["--lanechange.duration", &fmt_s(cfg.lanechange_duration_s)]);
         c.args(["--time-to-teleport", &fmt_s(cfg.time_to_teleport_s), "--max-depart-delay", "120"]);
-        c.args(["--ignore-route-errors", "--no-step-log", "--duration-log.disable", "--xml-validation", "never"]);
+        c.args([
+            "--ignore-route-errors",
+            "--no-step-log",
+            "--duration-log.disable",
+            "--xml-validation",
+            "never",
+        ]);
         c.args(["--error-log", "sumo-warnings.log"]);
+        lap("route files");
         run(c, "sumo")?;
+        lap("sumo");
 
         let frames = read_fcd(&fcd_file, &FcdOptions { begin_s, end_s, sdv_id: SDV_ID, types: &types })?;
         let with_sdv: Vec<f64> =
             frames.iter().filter(|f| f.actors.iter().any(|a| a.is_sdv)).map(|f| f.time_s).collect();
+        lap("check FCD");
         if frames.len() == expected_frames && with_sdv.len() == expected_frames {
             let _ = std::fs::write(workdir.join("attempts.txt"), &report);
+            let _ = std::fs::write(workdir.join("timings.txt"), &timings);
             return Ok(TrafficRun {
                 fcd_file,
                 sdv_id: SDV_ID.to_string(),
@@ -1764,7 +2040,10 @@ pub fn run_traffic(tools: &SumoTools, net: &PreparedNetwork, cfg: &TrafficConfig
             with_sdv.last(),
             route.join(" ")
         );
-        let _ = std::fs::rename(workdir.join("sumo-warnings.log"), workdir.join(format!("sumo-warnings.attempt{attempt}.log")));
+        let _ = std::fs::rename(
+            workdir.join("sumo-warnings.log"),
+            workdir.join(format!("sumo-warnings.attempt{attempt}.log")),
+        );
     }
     let _ = std::fs::write(workdir.join("attempts.txt"), &report);
     Err(SumoError::NoSdvRoute {

@@ -1,0 +1,227 @@
+//! The real binary on real files: a small simulated fleet (real SUMO runs), `inspect` and
+//! `stats` on it, and bad input of every kind.
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+use std::sync::OnceLock;
+
+use sdvsearch::labels::Attribute;
+use sdvsearch::log::read::{read_log, ReadOptions};
+
+fn bin() -> Command {
+    Command::new(env!("CARGO_BIN_EXE_sdvsearch"))
+}
+
+fn run(args: &[&str]) -> Output {
+    bin().args(args).output().expect("the binary runs")
+}
+
+fn text(o: &Output) -> (String, String) {
+    (String::from_utf8_lossy(&o.stdout).into_owned(), String::from_utf8_lossy(&o.stderr).into_owned())
+}
+
+/// One small fleet shared by the tests of this file: 5 logs of 6 s on 5 grid networks
+/// (3 train, 1 val, 1 test), with the quick test sensor.
+fn fleet() -> &'static Path {
+    static FLEET: OnceLock<PathBuf> = OnceLock::new();
+    FLEET.get_or_init(|| {
+        let dir = tempfile::tempdir().unwrap().keep();
+        let out = dir.join("fleet");
+        let o = run(&[
+            "sim",
+            "--network",
+            "grid",
+            "--logs",
+            "5",
+            "--networks",
+            "5",
+            "--seconds",
+            "6",
+            "--warmup",
+            "60",
+            "--sensor",
+            "test",
+            "--seed",
+            "3",
+            "--out",
+            out.to_str().unwrap(),
+        ]);
+        let (stdout, stderr) = text(&o);
+        assert!(o.status.success(), "sim failed:\n{stdout}\n{stderr}");
+        assert!(stdout.contains("5 logs written"), "{stdout}");
+        out
+    })
+}
+
+fn logs_in(dir: &Path) -> Vec<PathBuf> {
+    sdvsearch::inspect::find_logs(dir).unwrap()
+}
+
+#[test]
+fn sim_writes_logs_split_by_network() {
+    let out = fleet();
+    let mut networks = std::collections::BTreeMap::<String, std::collections::BTreeSet<String>>::new();
+    for split in ["train", "val", "test"] {
+        let logs = logs_in(&out.join(split));
+        assert!(!logs.is_empty(), "no {split} logs");
+        for path in logs {
+            let log = read_log(&path, &ReadOptions::default()).unwrap();
+            assert_eq!(log.meta.split, split);
+            assert_eq!(log.meta.simulator, "sumo");
+            assert!(log.meta.duration >= 5_000_000_000, "{}", log.meta.duration);
+            assert!(log.sweeps.len() >= 50 && log.sweeps.len() == log.ego_poses.len());
+            assert_eq!(log.actors.len(), log.tags.len());
+            assert!(log.map.as_ref().is_some_and(|m| !m.intersections.is_empty()));
+            assert!(log.actors.iter().all(|f| f.actors.iter().filter(|a| a.is_sdv).count() == 1));
+            assert!(log.sweeps.iter().all(|s| !s.points.is_empty()));
+            networks.entry(split.to_string()).or_default().insert(log.meta.network.clone());
+        }
+    }
+    assert!(networks["test"].is_disjoint(&networks["train"]), "{networks:?}");
+    assert!(networks["val"].is_disjoint(&networks["train"]), "{networks:?}");
+    assert!(networks["test"].is_disjoint(&networks["val"]), "{networks:?}");
+    // Nothing in progress is left behind: no partial logs, no per-log work directories.
+    for split in ["train", "val", "test"] {
+        for e in std::fs::read_dir(out.join(split)).unwrap() {
+            let name = e.unwrap().file_name().to_string_lossy().into_owned();
+            assert!(name.ends_with(".mcap") && !name.starts_with('.'), "{name}");
+        }
+    }
+    for e in std::fs::read_dir(out.join(".work")).unwrap() {
+        let name = e.unwrap().file_name().to_string_lossy().into_owned();
+        assert!(name.starts_with("network-"), "left behind: {name}");
+    }
+}
+
+#[test]
+fn sim_is_deterministic_for_a_seed() {
+    let out = fleet();
+    let first = logs_in(&out.join("test")).remove(0);
+    let dir = tempfile::tempdir().unwrap();
+    let again = dir.path().join("again");
+    let o = run(&[
+        "sim",
+        "--network",
+        "grid",
+        "--logs",
+        "5",
+        "--networks",
+        "5",
+        "--seconds",
+        "6",
+        "--warmup",
+        "60",
+        "--sensor",
+        "test",
+        "--seed",
+        "3",
+        "--jobs",
+        "1",
+        "--out",
+        again.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{:?}", text(&o));
+    let second = again.join("test").join(first.file_name().unwrap());
+    let (a, b) = (
+        read_log(&first, &ReadOptions::default()).unwrap(),
+        read_log(&second, &ReadOptions::default()).unwrap(),
+    );
+    assert_eq!(a.meta, b.meta);
+    assert_eq!(a.sweeps, b.sweeps);
+    assert_eq!(a.tags, b.tags);
+    assert_eq!(a.map, b.map);
+}
+
+#[test]
+fn inspect_summarises_a_log() {
+    let log = logs_in(&fleet().join("train")).remove(0);
+    let o = run(&["inspect", log.to_str().unwrap()]);
+    let (stdout, stderr) = text(&o);
+    assert!(o.status.success(), "{stderr}");
+    for needle in ["/lidar", "foxglove.PointCloud", "10.0 Hz", "intersections:", "3-way", "crossings", "tags"]
+    {
+        assert!(stdout.contains(needle), "missing {needle:?} in\n{stdout}");
+    }
+    for a in Attribute::ALL {
+        assert!(stdout.contains(a.name()), "missing {} in\n{stdout}", a.name());
+    }
+    let o = run(&["inspect", log.to_str().unwrap(), "--json"]);
+    let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert_eq!(v["sweeps"].as_u64(), v["ego_poses"].as_u64());
+}
+
+#[test]
+fn stats_reports_positive_rates_per_split_and_skips_bad_logs() {
+    let dir = tempfile::tempdir().unwrap();
+    // A copy of the fleet plus one truncated log.
+    let copy = dir.path().join("fleet");
+    for log in logs_in(fleet()) {
+        let rel = log.strip_prefix(fleet()).unwrap();
+        std::fs::create_dir_all(copy.join(rel).parent().unwrap()).unwrap();
+        std::fs::copy(&log, copy.join(rel)).unwrap();
+    }
+    let victim = logs_in(&copy.join("train")).remove(0);
+    let bytes = std::fs::read(&victim).unwrap();
+    std::fs::write(&victim, &bytes[..bytes.len() / 2]).unwrap();
+
+    let o = run(&["stats", copy.to_str().unwrap()]);
+    let (stdout, stderr) = text(&o);
+    assert_eq!(o.status.code(), Some(2), "a bad log makes the batch exit 2");
+    assert!(stderr.contains(victim.to_str().unwrap()) && stderr.contains("truncated"), "{stderr}");
+    assert!(stdout.contains("4 logs"), "{stdout}");
+    for a in Attribute::ALL {
+        assert!(stdout.contains(a.name()), "{stdout}");
+    }
+
+    let o = run(&["stats", fleet().to_str().unwrap(), "--json"]);
+    assert!(o.status.success());
+    let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    let train = &v["train"];
+    assert_eq!(train["logs"], 3);
+    // The common attributes occur even in a small fleet.
+    for name in ["vehicle_density", "pedestrian_density", "speed", "stopped", "keeping_lane"] {
+        assert!(train["positive_frames"][name].as_u64().unwrap() > 0, "{name}: {train}");
+    }
+}
+
+#[test]
+fn bad_input_gets_one_line_errors_and_exit_code_2() {
+    let dir = tempfile::tempdir().unwrap();
+    let cases: Vec<(Vec<String>, &str)> = vec![
+        (vec!["inspect".into(), dir.path().join("missing.mcap").display().to_string()], "cannot open"),
+        (
+            vec![
+                "sim".into(),
+                "--network".into(),
+                "atlantis".into(),
+                "--out".into(),
+                dir.path().display().to_string(),
+            ],
+            "atlantis",
+        ),
+        (vec!["sim".into(), "--sensor".into(), "lidar9000".into()], "unknown sensor"),
+        (vec!["sim".into(), "--seconds=-3".into()], "--seconds"),
+        (vec!["stats".into(), dir.path().display().to_string()], "no .mcap logs"),
+    ];
+    for (args, needle) in cases {
+        let o = bin().args(&args).output().unwrap();
+        let (_, stderr) = text(&o);
+        assert_eq!(o.status.code(), Some(2), "{args:?}: {stderr}");
+        assert!(stderr.contains(needle), "{args:?}: {stderr}");
+        assert_eq!(stderr.trim_end().lines().count(), 1, "{args:?}: {stderr}");
+        assert!(!stderr.contains("panicked"), "{args:?}: {stderr}");
+    }
+    // A corrupt log: the message names the file and the byte.
+    let bad = dir.path().join("bad.mcap");
+    let log = logs_in(&fleet().join("val")).remove(0);
+    let mut bytes = std::fs::read(log).unwrap();
+    let mid = bytes.len() / 2;
+    for b in &mut bytes[mid..mid + 64] {
+        *b = !*b;
+    }
+    std::fs::write(&bad, &bytes).unwrap();
+    let o = run(&["inspect", bad.to_str().unwrap()]);
+    let (_, stderr) = text(&o);
+    assert_eq!(o.status.code(), Some(2), "{stderr}");
+    assert!(stderr.contains("bad.mcap: at byte"), "{stderr}");
+}
