@@ -19,7 +19,8 @@
 //! | `persons.all.rou.xml`, `persons.rou.xml` | pedestrians from `randomTrips.py`; those that can reach the SDV |
 //! | `parked.rou.xml`, `blockers.rou.xml` | kerb-parked vehicles; vans stopping in the SDV's way |
 //! | `fcd.xml` | the FCD output: every 0.1 s, all objects within the radius of the SDV |
-//! | `sumo-warnings.log`, `attempts.txt`, `timings.txt` | SUMO's warnings, retried SDV routes, step timings |
+//! | `sumo.cmd`, `sumo-warnings.log` | the SUMO command line (run it in the work directory to replay), its warnings |
+//! | `attempts.txt`, `timings.txt` | retried SDV routes, step timings |
 //!
 //! Vehicles and pedestrians that cannot come near the part of the SDV route it can reach
 //! during the run are left out of the simulation: on city-sized networks they are most of
@@ -211,13 +212,17 @@ impl SumoTools {
     }
 }
 
-/// Runs a command, turning a failure into an error carrying the end of its stderr.
-fn run(mut cmd: Command, program: &str) -> Result<String> {
-    let command = format!(
+fn command_line(cmd: &Command) -> String {
+    format!(
         "{} {}",
         cmd.get_program().to_string_lossy(),
         cmd.get_args().map(|a| a.to_string_lossy().into_owned()).collect::<Vec<_>>().join(" ")
-    );
+    )
+}
+
+/// Runs a command, turning a failure into an error carrying the end of its stderr.
+fn run(mut cmd: Command, program: &str) -> Result<String> {
+    let command = command_line(&cmd);
     let out = cmd.output().map_err(|source| SumoError::Spawn { program: program.to_string(), source })?;
     let stderr = String::from_utf8_lossy(&out.stderr).into_owned();
     if !out.status.success() {
@@ -1997,6 +2002,10 @@ pub fn run_traffic(
         c.args(["--person-device.fcd.probability", "0"]);
         c.args(["--lanechange.duration", &fmt_s(cfg.lanechange_duration_s)]);
         c.args(["--time-to-teleport", &fmt_s(cfg.time_to_teleport_s), "--max-depart-delay", "120"]);
+        // Drivers waiting at a give-way line grow impatient within 30 s (SUMO's default is
+        // 300 s) and force their way into busy main roads, as people do, instead of
+        // standing through the whole recording.
+        c.args(["--time-to-impatience", "30"]);
         c.args([
             "--ignore-route-errors",
             "--no-step-log",
@@ -2006,6 +2015,7 @@ pub fn run_traffic(
         ]);
         c.args(["--error-log", "sumo-warnings.log"]);
         lap("route files");
+        let _ = std::fs::write(workdir.join("sumo.cmd"), command_line(&c));
         run(c, "sumo")?;
         lap("sumo");
 
