@@ -44,6 +44,9 @@ pub struct SimArgs {
     /// Chunk compression: zstd (default), lz4 or none.
     #[arg(long, default_value = "zstd")]
     compression: String,
+    /// Logs recorded from one SUMO run, each from its own SDV in the same traffic.
+    #[arg(long, default_value_t = 4)]
+    sdvs_per_run: usize,
     /// Seconds of traffic simulated before each log starts.
     #[arg(long, default_value_t = 60.0)]
     warmup: f64,
@@ -73,6 +76,10 @@ pub fn run(args: SimArgs) -> Result<Outcome> {
     cfg.single_network_split = args.split;
     cfg.write.compression = compression;
     cfg.warmup_s = args.warmup;
+    if !(1..=16).contains(&args.sdvs_per_run) {
+        bail!("--sdvs-per-run must be within [1, 16], got {}", args.sdvs_per_run);
+    }
+    cfg.sdvs_per_run = args.sdvs_per_run;
     if let Some(jobs) = args.jobs {
         cfg.jobs = jobs.max(1);
     }

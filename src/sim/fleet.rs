@@ -21,7 +21,7 @@ use rayon::prelude::*;
 
 use super::lidar::{Caster, Obstacle, SensorModel, StaticScene};
 use super::net;
-use super::sumo::{self, NetworkSpec, PreparedNetwork, SumoTools, TrafficConfig};
+use super::sumo::{self, NetworkSpec, PreparedNetwork, SumoTools, TrafficConfig, TrafficRun};
 use crate::geom::Pose3;
 use crate::labels::{label_log, LabelConfig};
 use crate::log::write::{LogWriter, WriteOptions};
@@ -49,6 +49,8 @@ pub struct FleetConfig {
     pub write: WriteOptions,
     /// Seconds of traffic before the log window, so the network is full.
     pub warmup_s: f64,
+    /// Logs recorded from one SUMO run (one SDV each).
+    pub sdvs_per_run: usize,
 }
 
 impl FleetConfig {
@@ -65,6 +67,7 @@ impl FleetConfig {
             networks: None,
             write: WriteOptions::default(),
             warmup_s: 60.0,
+            sdvs_per_run: 4,
         }
     }
 }
@@ -169,6 +172,21 @@ pub fn plan_logs(cfg: &FleetConfig, set: &NetworkSet) -> Vec<LogPlan> {
         .collect()
 }
 
+/// Groups the logs into SUMO runs: logs on the same network, in plan order, at most
+/// `sdvs_per_run` to a run. Fixed by the plan alone, so results do not depend on scheduling.
+pub fn plan_batches(cfg: &FleetConfig, plans: &[LogPlan]) -> Vec<Vec<LogPlan>> {
+    let mut by_network: std::collections::BTreeMap<usize, Vec<LogPlan>> = Default::default();
+    for p in plans {
+        by_network.entry(p.network).or_default().push(p.clone());
+    }
+    let mut batches: Vec<Vec<LogPlan>> = by_network
+        .into_values()
+        .flat_map(|v| v.chunks(cfg.sdvs_per_run.max(1)).map(<[_]>::to_vec).collect::<Vec<_>>())
+        .collect();
+    batches.sort_by_key(|b| b[0].index);
+    batches
+}
+
 /// Simulates the whole fleet. `on_done` is called after each log (for a progress bar).
 pub fn simulate_fleet(cfg: &FleetConfig, on_done: &(dyn Fn(&LogOutcome) + Sync)) -> Result<Vec<LogOutcome>> {
     let tools = SumoTools::locate()?;
@@ -179,27 +197,37 @@ pub fn simulate_fleet(cfg: &FleetConfig, on_done: &(dyn Fn(&LogOutcome) + Sync))
     for split in ["train", "val", "test"] {
         std::fs::create_dir_all(cfg.out.join(split))?;
     }
+    let batches = plan_batches(cfg, &plans);
     let pool = rayon::ThreadPoolBuilder::new().num_threads(cfg.jobs.max(1)).build()?;
     let done = AtomicUsize::new(0);
-    let outcomes = pool.install(|| {
-        plans
+    let mut outcomes: Vec<LogOutcome> = pool.install(|| {
+        batches
             .par_iter()
-            .map(|plan| {
-                let (prepared, map, _) = &set.networks[plan.network];
-                let dir = work.join(&plan.log_id);
-                let result = simulate_log(&tools, cfg, plan, prepared, map, &dir);
+            .flat_map_iter(|batch| {
+                let (prepared, map, _) = &set.networks[batch[0].network];
+                let dir = work.join(format!("run-{}", batch[0].log_id));
+                let results = simulate_batch(&tools, cfg, batch, prepared, map, &dir, &|plan, result| {
+                    done.fetch_add(1, Ordering::Relaxed);
+                    on_done(&LogOutcome {
+                        plan: plan.clone(),
+                        result: result.map(Clone::clone).map_err(|e| anyhow::anyhow!("{e:#}")),
+                    });
+                });
                 let _ = std::fs::remove_dir_all(&dir);
-                let outcome = LogOutcome { plan: plan.clone(), result };
-                done.fetch_add(1, Ordering::Relaxed);
-                on_done(&outcome);
-                outcome
+                batch
+                    .iter()
+                    .cloned()
+                    .zip(results)
+                    .map(|(plan, result)| LogOutcome { plan, result })
+                    .collect::<Vec<_>>()
             })
-            .collect::<Vec<_>>()
+            .collect()
     });
+    outcomes.sort_by_key(|o| o.plan.index);
     Ok(outcomes)
 }
 
-/// Simulates one log into `plan.path`.
+/// Simulates one log into `plan.path` (a batch of one).
 pub fn simulate_log(
     tools: &SumoTools,
     cfg: &FleetConfig,
@@ -208,26 +236,116 @@ pub fn simulate_log(
     map: &HdMap,
     work: &Path,
 ) -> Result<LogFigures> {
-    let started = std::time::Instant::now();
-    std::fs::create_dir_all(work).with_context(|| format!("{}: cannot create", work.display()))?;
-    let traffic = TrafficConfig {
-        seed: plan.seed,
-        warmup_s: cfg.warmup_s,
-        record_s: cfg.seconds,
-        ..TrafficConfig::default()
-    };
-    let run =
-        sumo::run_traffic(tools, prepared, &traffic, work).with_context(|| format!("log {}", plan.log_id))?;
-    let sumo_s = started.elapsed().as_secs_f64();
-    let frames = run.frames()?;
-    // Keep only the frames where the SDV is present (it may leave the network early).
+    let mut results = simulate_batch(tools, cfg, std::slice::from_ref(plan), prepared, map, work, &|_, _| {});
+    results.remove(0)
+}
+
+/// Simulates the logs of one batch from a single SUMO run with one SDV per log. `on_done`
+/// sees each log as soon as it is written.
+pub fn simulate_batch(
+    tools: &SumoTools,
+    cfg: &FleetConfig,
+    batch: &[LogPlan],
+    prepared: &PreparedNetwork,
+    map: &HdMap,
+    work: &Path,
+    on_done: &(dyn Fn(&LogPlan, Result<&LogFigures, &anyhow::Error>) + Sync),
+) -> Vec<Result<LogFigures>> {
+    let mut results: Vec<Option<Result<LogFigures>>> = (0..batch.len()).map(|_| None).collect();
+    // Logs whose SDV did not stay in the simulation get another run (new seed), twice at most.
+    for attempt in 0..3u64 {
+        let pending: Vec<usize> =
+            (0..batch.len()).filter(|&i| results[i].as_ref().is_none_or(|r| r.is_err())).collect();
+        if pending.is_empty() {
+            break;
+        }
+        let started = std::time::Instant::now();
+        let run = (|| -> Result<TrafficRun> {
+            std::fs::create_dir_all(work).with_context(|| format!("{}: cannot create", work.display()))?;
+            // Spare SDVs: one that leaves the network early does not cost its log.
+            let wanted = pending.len() + pending.len().div_ceil(2);
+            let traffic = TrafficConfig {
+                seed: if attempt == 0 { batch[0].seed } else { derive_seed(batch[0].seed, 7919 * attempt) },
+                warmup_s: cfg.warmup_s,
+                record_s: cfg.seconds,
+                sdv_count: wanted.min(32),
+                ..TrafficConfig::default()
+            };
+            Ok(sumo::run_traffic(tools, prepared, &traffic, work)?)
+        })();
+        let sumo_s = started.elapsed().as_secs_f64() / pending.len() as f64;
+        let run = match run {
+            Ok(run) => run,
+            Err(e) => {
+                let msg = format!("{e:#}");
+                for &i in &pending {
+                    results[i] = Some(Err(anyhow::anyhow!("log {}: {msg}", batch[i].log_id)));
+                }
+                continue;
+            }
+        };
+        let written: Vec<(usize, Result<LogFigures>)> = pending
+            .par_iter()
+            .enumerate()
+            .filter_map(|(k, &i)| {
+                let (sdv_id, _) = run.sdvs.get(k)?;
+                let plan = &batch[i];
+                let t = std::time::Instant::now();
+                let result = write_sdv_log(tools, cfg, plan, prepared, map, &run, sdv_id, k).map(|mut f| {
+                    f.sumo_s = sumo_s;
+                    f.total_s = sumo_s + t.elapsed().as_secs_f64();
+                    f
+                });
+                Some((i, result))
+            })
+            .collect();
+        for &i in &pending {
+            results[i] = Some(Err(anyhow::anyhow!(
+                "log {}: no SDV stayed in the simulation for the whole log in 3 SUMO runs",
+                batch[i].log_id
+            )));
+        }
+        for (i, r) in written {
+            results[i] = Some(r);
+        }
+    }
+    batch
+        .iter()
+        .zip(results)
+        .map(|(plan, r)| {
+            let r = r.unwrap_or_else(|| Err(anyhow::anyhow!("log {}: not simulated", plan.log_id)));
+            on_done(plan, r.as_ref());
+            r
+        })
+        .collect()
+}
+
+/// Writes the log of one SDV of a run.
+#[allow(clippy::too_many_arguments)]
+fn write_sdv_log(
+    tools: &SumoTools,
+    cfg: &FleetConfig,
+    plan: &LogPlan,
+    prepared: &PreparedNetwork,
+    map: &HdMap,
+    run: &TrafficRun,
+    sdv_id: &str,
+    sdv_index: usize,
+) -> Result<LogFigures> {
+    let frames = run.frames_of(sdv_id)?;
+    // The log starts at its own time so logs never overlap; a frame holds what is within
+    // the recording radius of this SDV (the run records around all of its SDVs).
     let start_ns = EPOCH_NS + plan.index as u64 * 1_000_000_000_000;
+    let radius = TrafficConfig::default().fcd_radius_m;
     let actor_frames: Vec<ActorFrame> = frames
         .iter()
-        .filter(|f| f.actors.iter().any(|a| a.is_sdv))
-        .map(|f| ActorFrame {
-            time: start_ns + ((f.time_s - run.begin_s) * 1e9).round().max(0.0) as u64,
-            actors: f.actors.clone(),
+        .filter_map(|f| {
+            let sdv = f.actors.iter().find(|a| a.is_sdv)?;
+            let (sx, sy) = (sdv.x, sdv.y);
+            Some(ActorFrame {
+                time: start_ns + ((f.time_s - run.begin_s) * 1e9).round().max(0.0) as u64,
+                actors: f.actors.iter().filter(|a| (a.x - sx).hypot(a.y - sy) <= radius).cloned().collect(),
+            })
         })
         .collect();
     anyhow::ensure!(
@@ -255,7 +373,7 @@ pub fn simulate_log(
     let mut writer = LogWriter::create(&plan.path, &meta, Some(map), ego_from_lidar, &cfg.write)?;
     let scene = StaticScene::new(map);
     let mut caster = Caster::new(cfg.sensor.clone());
-    let mut rng = ChaCha8Rng::seed_from_u64(plan.seed ^ 0x11DA_5EED);
+    let mut rng = ChaCha8Rng::seed_from_u64(derive_seed(plan.seed ^ 0x11DA_5EED, sdv_index as u64));
     let mut points = 0u64;
     for (frame, tag) in actor_frames.iter().zip(&tags) {
         let sdv = frame.actors.iter().find(|a| a.is_sdv).expect("frames were filtered on the SDV");
@@ -272,13 +390,7 @@ pub fn simulate_log(
         writer.write_tags(tag)?;
     }
     let bytes = writer.finish()?;
-    Ok(LogFigures {
-        bytes,
-        frames: actor_frames.len(),
-        points,
-        sumo_s,
-        total_s: started.elapsed().as_secs_f64(),
-    })
+    Ok(LogFigures { bytes, frames: actor_frames.len(), points, sumo_s: 0.0, total_s: 0.0 })
 }
 
 /// Coordinate resolution of written points: 2^-9 m (about 2 mm), finer than real sensors'

@@ -959,6 +959,10 @@ pub struct TrafficConfig {
     pub sdv_max_speed: f64,
     /// SUMO `--time-to-teleport`: how long a vehicle may be stuck before SUMO moves it.
     pub time_to_teleport_s: f64,
+    /// SDVs driving in one run (ids `sdv`, `sdv1`, `sdv2`, ...), each recorded as its own
+    /// log. One run serves several logs, so SUMO's start-up, demand generation and warm-up
+    /// are paid once per batch instead of once per log.
+    pub sdv_count: usize,
 }
 
 impl Default for TrafficConfig {
@@ -982,6 +986,7 @@ impl Default for TrafficConfig {
             sdv_depart_lead_s: 15.0,
             sdv_max_speed: 15.3,
             time_to_teleport_s: 300.0,
+            sdv_count: 1,
         }
     }
 }
@@ -1017,6 +1022,12 @@ impl TrafficConfig {
         pos(self.fcd_radius_m, "fcd_radius_m")?;
         pos(self.sdv_max_speed, "sdv_max_speed")?;
         pos(self.time_to_teleport_s, "time_to_teleport_s")?;
+        if self.sdv_count == 0 || self.sdv_count > 32 {
+            return Err(SumoError::Config(format!(
+                "sdv_count must be within [1, 32], got {}",
+                self.sdv_count
+            )));
+        }
         for (v, name) in
             [(self.parked_fraction, "parked_fraction"), (self.double_parking_rate, "double_parking_rate")]
         {
@@ -1057,6 +1068,9 @@ pub struct TrafficRun {
     pub network: String,
     /// The SDV's route (SUMO edge ids).
     pub sdv_route: Vec<String>,
+    /// Every SDV that is in every recorded step (the first is `sdv_id`), with its route.
+    /// SDVs that left the network or were inserted late are not listed.
+    pub sdvs: Vec<(String, Vec<String>)>,
     /// Vehicles parked at the kerb (ids `parked<N>`) and vans stopping ahead of the SDV
     /// (ids `blocker<N>`).
     pub parked_vehicles: usize,
@@ -1068,14 +1082,15 @@ pub struct TrafficRun {
 impl TrafficRun {
     /// Reads the recorded frames.
     pub fn frames(&self) -> std::result::Result<Vec<FcdFrame>, FcdError> {
+        self.frames_of(&self.sdv_id)
+    }
+
+    /// Reads the recorded frames with `sdv_id` as the SDV. With several SDVs in a run the
+    /// frames hold everything near any of them; the caller keeps what is near its own.
+    pub fn frames_of(&self, sdv_id: &str) -> std::result::Result<Vec<FcdFrame>, FcdError> {
         read_fcd(
             &self.fcd_file,
-            &FcdOptions {
-                begin_s: self.begin_s,
-                end_s: self.end_s,
-                sdv_id: &self.sdv_id,
-                types: &self.vehicle_types,
-            },
+            &FcdOptions { begin_s: self.begin_s, end_s: self.end_s, sdv_id, types: &self.vehicle_types },
         )
     }
 }
@@ -1525,7 +1540,7 @@ fn sdv_candidates(
             .collect();
         scored.sort_by_key(|a| (a.0, a.1, a.2, a.3));
         let good: Vec<Vec<String>> = scored.into_iter().filter(|s| !s.0).map(|s| s.4).collect();
-        if good.len() >= 3 || (attempt == 3 && !good.is_empty()) {
+        if good.len() >= 3 * cfg.sdv_count.min(3) || (attempt == 3 && !good.is_empty()) {
             return Ok(good);
         }
         vias = (vias + 1) * 2;
@@ -1534,6 +1549,34 @@ fn sdv_candidates(
         network: net.display().to_string(),
         message: format!("randomTrips found no passenger route of {needed:.0} m or more"),
     })
+}
+
+/// The id of the `i`-th SDV of a run: `sdv`, `sdv1`, `sdv2`, ...
+pub fn sdv_id_of(i: usize) -> String {
+    if i == 0 {
+        SDV_ID.to_string()
+    } else {
+        format!("{SDV_ID}{i}")
+    }
+}
+
+/// Up to `attempts` groups of up to `k` SDV routes, best routes first, each group's routes
+/// starting on distinct edges so that the SDVs are not inserted on top of each other.
+fn sdv_groups(candidates: &[Vec<String>], k: usize, attempts: usize) -> Vec<Vec<&Vec<String>>> {
+    let mut groups: Vec<Vec<&Vec<String>>> = Vec::new();
+    let mut rest: Vec<&Vec<String>> = candidates.iter().filter(|r| !r.is_empty()).collect();
+    while groups.len() < attempts && !rest.is_empty() {
+        let mut group: Vec<&Vec<String>> = Vec::new();
+        rest.retain(|r| {
+            let taken = group.len() >= k || group.iter().any(|g| g[0] == r[0]);
+            if !taken {
+                group.push(r);
+            }
+            taken
+        });
+        groups.push(group);
+    }
+    groups
 }
 
 /// Distance from `p` to the nearest sample of the SDV route.
@@ -1639,9 +1682,16 @@ fn parked_vehicles(stats: &NetStats, route: &[String], cfg: &TrafficConfig) -> (
 /// recording (so that the SDV and others change lanes around it), inserted standing a
 /// few seconds before the SDV is expected there, and leaves after 20-40 s. Routes without
 /// such an edge get no blocker.
-fn blockers(stats: &NetStats, route: &[String], cfg: &TrafficConfig, depart: f64) -> (String, usize) {
-    let mut rng = ChaCha8Rng::seed_from_u64(cfg.sub_seed("blockers"));
-    let mut rou = String::from("<routes>\n");
+fn blockers(
+    stats: &NetStats,
+    route: &[String],
+    cfg: &TrafficConfig,
+    depart: f64,
+    first_id: usize,
+) -> (String, usize) {
+    let salt = if first_id == 0 { "blockers".to_string() } else { format!("blockers{first_id}") };
+    let mut rng = ChaCha8Rng::seed_from_u64(cfg.sub_seed(&salt));
+    let mut rou = String::new();
     // Where the SDV roughly is at the start and end of the recording (urban average speed).
     let v = 0.5 * cfg.sdv_max_speed.min(stats.mean_speed.max(8.0));
     let d0 = (cfg.warmup_s - depart) * v + 30.0;
@@ -1678,7 +1728,8 @@ fn blockers(stats: &NetStats, route: &[String], cfg: &TrafficConfig, depart: f64
         let edges: Vec<&str> = route[i..(i + 3).min(route.len())].iter().map(String::as_str).collect();
         let _ = writeln!(
             rou,
-            r#"  <vehicle id="{BLOCKER_PREFIX}{n}" type="van" depart="{dep:.2}" departLane="{lane}" departPos="stop" departSpeed="0">"#
+            r#"  <vehicle id="{BLOCKER_PREFIX}{}" type="van" depart="{dep:.2}" departLane="{lane}" departPos="stop" departSpeed="0">"#,
+            first_id + n
         );
         let _ = writeln!(rou, r#"    <route edges="{}"/>"#, xml_escape(&edges.join(" ")));
         let _ = writeln!(
@@ -1689,7 +1740,6 @@ fn blockers(stats: &NetStats, route: &[String], cfg: &TrafficConfig, depart: f64
         rou.push_str("  </vehicle>\n");
         n += 1;
     }
-    rou.push_str("</routes>\n");
     (rou, n)
 }
 
@@ -1928,7 +1978,8 @@ pub fn run_traffic(
     })?;
     lap("randomTrips (SDV, vehicles, bicycles, persons)");
 
-    let avoid: BTreeSet<String> = candidates.iter().take(3).flat_map(|r| r.iter().take(2).cloned()).collect();
+    let groups = sdv_groups(&candidates, cfg.sdv_count, 3);
+    let avoid: BTreeSet<String> = groups.iter().flatten().flat_map(|r| r.iter().take(2).cloned()).collect();
     let stops = double_parking(&stats, &vehicles, cfg, &avoid);
     let mut route_files =
         vec!["sdv.rou.xml", "vehicles.rou.xml", "bicycles.rou.xml", "parked.rou.xml", "blockers.rou.xml"];
@@ -1940,17 +1991,32 @@ pub fn run_traffic(
     let fcd_file = workdir.join("fcd.xml");
     let expected_frames = (cfg.record_s / cfg.step_s).round() as usize + 1;
     let mut report = String::new();
-    for (attempt, route) in candidates.iter().take(3).enumerate() {
-        let sdv = format!(
-            "<routes>\n  <vehicle id=\"{SDV_ID}\" type=\"{SDV_TYPE}\" depart=\"{depart:.2}\" departLane=\"best\" departPos=\"free\" departSpeed=\"max\">\n    <route edges=\"{}\"/>\n  </vehicle>\n</routes>\n",
-            xml_escape(&route.join(" "))
-        );
+    for (attempt, group) in groups.iter().enumerate() {
+        let ids: Vec<String> = (0..group.len()).map(sdv_id_of).collect();
+        let mut sdv = String::from("<routes>\n");
+        for (id, route) in ids.iter().zip(group) {
+            let _ = writeln!(
+                sdv,
+                "  <vehicle id=\"{id}\" type=\"{SDV_TYPE}\" depart=\"{depart:.2}\" departLane=\"best\" departPos=\"free\" departSpeed=\"max\">\n    <route edges=\"{}\"/>\n  </vehicle>",
+                xml_escape(&route.join(" "))
+            );
+        }
+        sdv.push_str("</routes>\n");
         write_file(&workdir.join("sdv.rou.xml"), &sdv)?;
-        let reachable = route_prefix(&stats, route, sdv_reach);
+        let reachable: Vec<String> =
+            group.iter().flat_map(|r| route_prefix(&stats, r, sdv_reach).iter().cloned()).collect();
+        let reachable = &reachable[..];
         let (parking_add, parked_rou, parked) = parked_vehicles(&stats, reachable, cfg);
         write_file(&workdir.join("parking.add.xml"), &parking_add)?;
         write_file(&workdir.join("parked.rou.xml"), &parked_rou)?;
-        let (blocker_rou, n_blockers) = blockers(&stats, route, cfg, depart);
+        let mut blocker_rou = String::from("<routes>\n");
+        let mut n_blockers = 0;
+        for route in group {
+            let (rou, n) = blockers(&stats, route, cfg, depart, n_blockers);
+            blocker_rou.push_str(&rou);
+            n_blockers += n;
+        }
+        blocker_rou.push_str("</routes>\n");
         write_file(&workdir.join("blockers.rou.xml"), &blocker_rou)?;
         // Vehicles whose routes never come near the part of the route the SDV can reach
         // cannot be recorded and only cost simulation time (on large networks most of them).
@@ -1991,7 +2057,7 @@ pub fn run_traffic(
         c.args(["-a", "vtypes.add.xml,parking.add.xml", "-r", &route_files.join(",")]);
         c.args(["--seed", &cfg.sub_seed("sumo").to_string()]);
         c.args(["--step-length", &format!("{}", cfg.step_s), "-b", "0", "-e", &format!("{sim_end:.3}")]);
-        c.args(["--fcd-output", "fcd.xml", "--device.fcd.explicit", SDV_ID]);
+        c.args(["--fcd-output", "fcd.xml", "--device.fcd.explicit", &ids.join(",")]);
         c.args([
             "--device.fcd.radius",
             &fmt_s(cfg.fcd_radius_m),
@@ -2019,16 +2085,24 @@ pub fn run_traffic(
         run(c, "sumo")?;
         lap("sumo");
 
-        let frames = read_fcd(&fcd_file, &FcdOptions { begin_s, end_s, sdv_id: SDV_ID, types: &types })?;
+        let frames = read_fcd(&fcd_file, &FcdOptions { begin_s, end_s, sdv_id: &ids[0], types: &types })?;
+        let present = |id: &str| frames.iter().filter(|f| f.actors.iter().any(|a| a.track_id == id)).count();
+        let complete: Vec<(String, Vec<String>)> = ids
+            .iter()
+            .zip(group)
+            .filter(|(id, _)| frames.len() == expected_frames && present(id) == expected_frames)
+            .map(|(id, r)| (id.clone(), (*r).clone()))
+            .collect();
         let with_sdv: Vec<f64> =
             frames.iter().filter(|f| f.actors.iter().any(|a| a.is_sdv)).map(|f| f.time_s).collect();
         lap("check FCD");
-        if frames.len() == expected_frames && with_sdv.len() == expected_frames {
+        if let Some((first_id, route)) = complete.first().cloned() {
             let _ = std::fs::write(workdir.join("attempts.txt"), &report);
             let _ = std::fs::write(workdir.join("timings.txt"), &timings);
             return Ok(TrafficRun {
                 fcd_file,
-                sdv_id: SDV_ID.to_string(),
+                sdv_id: first_id,
+                sdvs: complete,
                 vehicle_types: types,
                 sumo_version: tools.version.clone(),
                 begin_s,
@@ -2043,12 +2117,13 @@ pub fn run_traffic(
         }
         let _ = writeln!(
             report,
-            "attempt {attempt}: {} of {expected_frames} steps recorded, SDV in {} (from {:?} to {:?}); route {}",
+            "attempt {attempt}: {} of {expected_frames} steps recorded, first SDV in {} (from {:?} to {:?}); no SDV of {} in every step; first route {}",
             frames.len(),
             with_sdv.len(),
             with_sdv.first(),
             with_sdv.last(),
-            route.join(" ")
+            ids.len(),
+            group[0].join(" ")
         );
         let _ = std::fs::rename(
             workdir.join("sumo-warnings.log"),
