@@ -43,11 +43,14 @@ fn main() {
             let figures: Vec<_> = results.into_iter().map(|r| r.unwrap()).collect();
             let log_s: f64 = figures.iter().map(|f| f.frames as f64 * 0.1).sum();
             let sumo: f64 = figures.iter().map(|f| f.sumo_s).sum();
+            let cast: f64 = figures.iter().map(|f| f.cast_s).sum();
+            let write: f64 = figures.iter().map(|f| f.write_s).sum();
+            let label: f64 = figures.iter().map(|f| f.label_s).sum();
             let mb: f64 = figures.iter().map(|f| f.bytes as f64 / 1e6).sum::<f64>() / figures.len() as f64;
             let points: f64 =
                 figures.iter().map(|f| f.points as f64 / f.frames as f64).sum::<f64>() / figures.len() as f64;
             println!(
-                "{network} seed {seed}: {log_s:.0} log-s in {wall:.2} s ({sumo:.2} s SUMO) = {:.1} log-s per wall-s per core; {points:.0} points/sweep, {mb:.1} MB per log",
+                "{network} seed {seed}: {log_s:.0} log-s in {wall:.2} s (SUMO {sumo:.2} s, ray casting {cast:.2} s, writing {write:.2} s, tags {label:.2} s) = {:.1} log-s per wall-s per core; {points:.0} points/sweep, {mb:.1} MB per log",
                 log_s / wall
             );
             runs.push(log_s / wall);

@@ -105,6 +105,11 @@ pub struct LogFigures {
     pub frames: usize,
     pub points: u64,
     pub sumo_s: f64,
+    /// Seconds spent ray casting, and encoding + compressing + writing the log.
+    pub cast_s: f64,
+    pub write_s: f64,
+    /// Seconds spent computing ground-truth tags.
+    pub label_s: f64,
     pub total_s: f64,
 }
 
@@ -210,7 +215,7 @@ pub fn simulate_fleet(cfg: &FleetConfig, on_done: &(dyn Fn(&LogOutcome) + Sync))
                     done.fetch_add(1, Ordering::Relaxed);
                     on_done(&LogOutcome {
                         plan: plan.clone(),
-                        result: result.map(Clone::clone).map_err(|e| anyhow::anyhow!("{e:#}")),
+                        result: result.cloned().map_err(|e| anyhow::anyhow!("{e:#}")),
                     });
                 });
                 let _ = std::fs::remove_dir_all(&dir);
@@ -354,7 +359,9 @@ fn write_sdv_log(
         plan.log_id,
         actor_frames.len()
     );
+    let t_label = std::time::Instant::now();
     let tags = label_log(&actor_frames, map, &LabelConfig::default());
+    let label_s = t_label.elapsed().as_secs_f64();
 
     let duration = actor_frames.last().map_or(0, |f| f.time - actor_frames[0].time);
     let meta = LogMeta {
@@ -375,6 +382,7 @@ fn write_sdv_log(
     let mut caster = Caster::new(cfg.sensor.clone());
     let mut rng = ChaCha8Rng::seed_from_u64(derive_seed(plan.seed ^ 0x11DA_5EED, sdv_index as u64));
     let mut points = 0u64;
+    let (mut cast_s, mut write_s) = (0.0, 0.0);
     for (frame, tag) in actor_frames.iter().zip(&tags) {
         let sdv = frame.actors.iter().find(|a| a.is_sdv).expect("frames were filtered on the SDV");
         let map_from_ego = Pose3::from_xyz_yaw(sdv.x, sdv.y, sdv.z - sdv.size[2] / 2.0, sdv.yaw);
@@ -382,15 +390,30 @@ fn write_sdv_log(
         let obstacles: Vec<Obstacle> =
             frame.actors.iter().filter(|a| !a.is_sdv).map(Obstacle::from_actor).collect();
         let map_from_lidar = map_from_ego.compose(&ego_from_lidar);
+        let t = std::time::Instant::now();
         let mut sweep = caster.cast(map_from_lidar, &obstacles, &scene, 0.0, &mut rng).into_sweep(frame.time);
         quantize_like_a_sensor(&mut sweep);
+        cast_s += t.elapsed().as_secs_f64();
         points += sweep.points.len() as u64;
+        let t = std::time::Instant::now();
         writer.write_sweep(&sweep)?;
         writer.write_actors(frame)?;
         writer.write_tags(tag)?;
+        write_s += t.elapsed().as_secs_f64();
     }
+    let t = std::time::Instant::now();
     let bytes = writer.finish()?;
-    Ok(LogFigures { bytes, frames: actor_frames.len(), points, sumo_s: 0.0, total_s: 0.0 })
+    write_s += t.elapsed().as_secs_f64();
+    Ok(LogFigures {
+        bytes,
+        frames: actor_frames.len(),
+        points,
+        sumo_s: 0.0,
+        cast_s,
+        write_s,
+        label_s,
+        total_s: 0.0,
+    })
 }
 
 /// Coordinate resolution of written points: 2^-9 m (about 2 mm), finer than real sensors'
