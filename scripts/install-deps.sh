@@ -5,7 +5,7 @@ set -euo pipefail
 SUMO_VERSION="${SUMO_VERSION:-1.28.0}"
 python3 -m pip install --quiet --disable-pip-version-check \
   "eclipse-sumo==${SUMO_VERSION}" \
-  "foxglove-sdk==0.30.3" "mcap==1.6.0" "mcap-ros2-support==0.6.0"
+  "foxglove-sdk==0.30.3" "mcap==1.6.0" "mcap-ros2-support==0.6.0" "mcap-protobuf-support==0.5.3"
 # pyenv installs console scripts as shims; make sure they are visible now.
 command -v pyenv >/dev/null 2>&1 && pyenv rehash || true
 sumo --version | head -1

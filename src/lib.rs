@@ -10,4 +10,5 @@ pub mod geom;
 pub mod inspect;
 pub mod labels;
 pub mod log;
+pub mod query;
 pub mod sim;

@@ -328,3 +328,49 @@ fn log_written_by_the_foxglove_python_sdk_reads_correctly() {
         assert_eq!(log.tags[0].actors[0].tags["speed"], 3.5);
     }
 }
+
+/// Our logs read with the Python `mcap` package and Google's protobuf runtime, decoding each
+/// message from the schema stored in the file: what Foxglove itself relies on.
+#[test]
+fn our_logs_read_correctly_with_an_independent_reader() {
+    let dir = tempfile::tempdir().unwrap();
+    let log = sample_log(7);
+    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/scripts/check_with_python_mcap.py");
+    for compression in [Compression::Zstd, Compression::Lz4, Compression::None] {
+        let path = write(
+            dir.path(),
+            &format!("{compression:?}.mcap"),
+            &log,
+            &WriteOptions { compression, ..Default::default() },
+        );
+        let out = Command::new("python3").arg(&script).arg(&path).output().expect("python3 runs");
+        assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+        let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+        for (topic, schema) in [
+            ("/lidar", "foxglove.PointCloud"),
+            ("/tf", "foxglove.FrameTransforms"),
+            ("/ground_truth/actors", "foxglove.SceneUpdate"),
+            ("/ground_truth/tags", "sdvsearch.GroundTruthTags"),
+        ] {
+            assert_eq!(v["topics"][topic]["schema"], schema, "{v}");
+            assert_eq!(v["topics"][topic]["count"], 7, "{v}");
+        }
+        let cloud = &v["cloud"];
+        assert_eq!(cloud["frame_id"], "lidar");
+        assert_eq!(cloud["points"], 500);
+        assert_eq!(cloud["stamp_ns"], cloud["log_time"]);
+        assert_eq!(
+            cloud["fields"],
+            serde_json::json!([["x", 0, 7], ["y", 4, 7], ["z", 8, 7], ["intensity", 12, 7]])
+        );
+        assert_eq!(v["tf"][0], serde_json::json!(["map", "ego", 0.0, 2.0]));
+        assert_eq!(v["tf"][1], serde_json::json!(["ego", "lidar", 1.0, 0.0]));
+        assert_eq!(v["actors"]["id"], "veh.7");
+        assert_eq!(v["actors"]["size"], serde_json::json!([4.5, 1.8, 1.5]));
+        assert_eq!(v["actors"]["metadata"]["class"], "vehicle");
+        assert_eq!(v["tags"]["actors"][0]["tags"]["speed"], 10.0);
+        assert_eq!(v["attachments"][0]["name"], "hd_map.json");
+        assert_eq!(v["metadata"]["sdvsearch.log"]["log_id"], "test-log");
+        assert_eq!(v["metadata"]["sdvsearch.log"]["seed"], "42");
+    }
+}
