@@ -347,12 +347,13 @@ impl Attribute {
     }
 }
 
-fn normalize(s: &str) -> String {
+/// Lower case, with `-` and white space as `_`: the form names are compared in.
+pub(crate) fn normalize(s: &str) -> String {
     s.trim().to_lowercase().chars().map(|c| if c == '-' || c.is_whitespace() { '_' } else { c }).collect()
 }
 
 /// Levenshtein distance over chars.
-fn edit_distance(a: &str, b: &str) -> usize {
+pub(crate) fn edit_distance(a: &str, b: &str) -> usize {
     let b: Vec<char> = b.chars().collect();
     let mut prev: Vec<usize> = (0..=b.len()).collect();
     let mut cur = vec![0; b.len() + 1];

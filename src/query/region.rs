@@ -1,5 +1,6 @@
 //! The named regions of the SDV's surroundings that a query can scope to (`IN front`).
 
+pub(crate) use crate::labels::attribute::{edit_distance, normalize};
 use std::fmt;
 
 /// A region of the bird's-eye-view grid around the SDV.
@@ -95,24 +96,4 @@ impl fmt::Display for Region {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
         f.write_str(self.name())
     }
-}
-
-pub(crate) fn normalize(s: &str) -> String {
-    s.trim().to_lowercase().chars().map(|c| if c == '-' || c.is_whitespace() { '_' } else { c }).collect()
-}
-
-/// Levenshtein distance over chars.
-pub(crate) fn edit_distance(a: &str, b: &str) -> usize {
-    let b: Vec<char> = b.chars().collect();
-    let mut prev: Vec<usize> = (0..=b.len()).collect();
-    let mut cur = vec![0; b.len() + 1];
-    for (i, ca) in a.chars().enumerate() {
-        cur[0] = i + 1;
-        for (j, &cb) in b.iter().enumerate() {
-            let sub = prev[j] + usize::from(ca != cb);
-            cur[j + 1] = sub.min(prev[j + 1] + 1).min(cur[j] + 1);
-        }
-        std::mem::swap(&mut prev, &mut cur);
-    }
-    prev[b.len()]
 }
