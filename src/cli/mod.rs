@@ -26,7 +26,8 @@ enum Command {
     Stats(inspect::StatsArgs),
 }
 
-/// What a command reports back: exit code 0 on success, 1 for "ran, found nothing".
+/// How a command that returned without an error ended: exit code 0, or 2 when some items
+/// of a batch failed (each already reported on stderr).
 pub(crate) enum Outcome {
     Success,
     /// Some items of a batch failed (each already reported); the rest succeeded.
