@@ -2,8 +2,9 @@
 //!
 //! The crate is organised by pipeline stage (see `ARCHITECTURE.md`):
 //! [`log`] reads and writes MCAP logs, [`sim`] makes realistic logs with Eclipse SUMO,
-//! [`labels`] computes ground-truth tags from actor tracks and the map, and [`cli`]
-//! is the command line.
+//! [`labels`] computes ground-truth tags from actor tracks and the map, [`regions`] holds
+//! the standard regions as BEV masks, [`query`] parses the query language, and [`cli`] is
+//! the command line.
 
 pub mod cli;
 pub mod geom;
@@ -11,4 +12,5 @@ pub mod inspect;
 pub mod labels;
 pub mod log;
 pub mod query;
+pub mod regions;
 pub mod sim;

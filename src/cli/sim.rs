@@ -62,6 +62,9 @@ pub fn run(args: SimArgs) -> Result<Outcome> {
     let Some(compression) = Compression::parse(&args.compression) else {
         bail!("unknown compression `{}` (expected zstd, lz4 or none)", args.compression);
     };
+    if args.logs == 0 {
+        bail!("--logs must be at least 1");
+    }
     if !(args.seconds > 0.0 && args.seconds <= 3600.0) {
         bail!("--seconds must be in (0, 3600], got {}", args.seconds);
     }
