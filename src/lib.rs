@@ -11,6 +11,8 @@ pub mod geom;
 pub mod inspect;
 pub mod labels;
 pub mod log;
+pub mod pool;
 pub mod query;
 pub mod regions;
 pub mod sim;
+pub mod tagger;

@@ -1,0 +1,41 @@
+//! Taggers: whatever turns a log into per-timestep, per-attribute value grids V on the BEV
+//! grid. The indexer runs any [`Tagger`] and does not care which.
+//!
+//! [`TrackTagger`] computes V from a log's actor tracks and map with the ground-truth rules
+//! of [`crate::labels`]: on ground-truth tracks it is the upper bound of what a tagger can
+//! do; on a perception system's tracks it is the heuristic baseline. Pure: no IO.
+
+mod track;
+
+pub use track::TrackTagger;
+
+use crate::geom::Pose2;
+use crate::labels::{Attribute, AttributeGrids, BevGrid};
+use crate::log::{Log, Nanos};
+
+/// V at one timestep: a grid per attribute, in the SDV's frame at `sdv`.
+#[derive(Clone, Debug)]
+pub struct TaggedFrame {
+    pub time: Nanos,
+    /// The SDV's pose in the map frame.
+    pub sdv: Pose2,
+    pub grids: AttributeGrids,
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum TagError {
+    #[error("log {log_id}: {what}")]
+    Unusable { log_id: String, what: String },
+}
+
+/// Produces V for every timestep of a log, for every attribute it knows.
+pub trait Tagger: Send + Sync {
+    /// A short name (`track`, `learned`), stored in the index beside the scores.
+    fn name(&self) -> &str;
+    /// The attributes this tagger produces, in its output order.
+    fn attributes(&self) -> &[Attribute];
+    /// The grid V is produced on.
+    fn grid(&self) -> BevGrid;
+    /// One frame per timestep of the log, in time order.
+    fn tag(&self, log: &Log) -> Result<Vec<TaggedFrame>, TagError>;
+}

@@ -1,0 +1,70 @@
+//! The track tagger: V from actor tracks and the map, by the ground-truth rules.
+
+use super::{TagError, TaggedFrame, Tagger};
+use crate::labels::{label_log, rasterize_frame, sdv_pose, Attribute, BevGrid, LabelConfig};
+use crate::log::Log;
+
+/// Tags from `/ground_truth/actors` (or any tracks in that form). The log's own
+/// `/ground_truth/tags` are used when they cover every actor frame; otherwise the tags are
+/// computed from the tracks with [`label_log`].
+pub struct TrackTagger {
+    pub grid: BevGrid,
+    pub labels: LabelConfig,
+}
+
+impl Default for TrackTagger {
+    fn default() -> TrackTagger {
+        TrackTagger { grid: BevGrid::paper_output(), labels: LabelConfig::default() }
+    }
+}
+
+impl Tagger for TrackTagger {
+    fn name(&self) -> &str {
+        "track"
+    }
+
+    fn attributes(&self) -> &[Attribute] {
+        Attribute::ALL
+    }
+
+    fn grid(&self) -> BevGrid {
+        self.grid
+    }
+
+    fn tag(&self, log: &Log) -> Result<Vec<TaggedFrame>, TagError> {
+        if log.actors.is_empty() {
+            return Err(TagError::Unusable {
+                log_id: log.meta.log_id.clone(),
+                what: "the track tagger needs /ground_truth/actors and the log has none".to_string(),
+            });
+        }
+        let own_tags = log.tags.len() == log.actors.len()
+            && log.tags.iter().zip(&log.actors).all(|(t, f)| t.timestamp_ns == f.time);
+        let computed;
+        let tags = if own_tags {
+            &log.tags
+        } else {
+            computed = label_log(
+                &log.actors,
+                log.map.as_ref().unwrap_or(&crate::log::HdMap::new("none")),
+                &self.labels,
+            );
+            &computed
+        };
+        let mut out = Vec::with_capacity(log.actors.len());
+        for (frame, tag) in log.actors.iter().zip(tags) {
+            // The SDV's pose: its own track if it is listed, else the log's ego pose.
+            let sdv = sdv_pose(frame).or_else(|| log.ego_pose_at(frame.time).map(|p| p.to_pose2()));
+            let Some(sdv) = sdv else {
+                return Err(TagError::Unusable {
+                    log_id: log.meta.log_id.clone(),
+                    what: format!("no SDV pose at {} ns (no is_sdv actor and no /tf)", frame.time),
+                });
+            };
+            let grids =
+                rasterize_frame(&self.grid, sdv, &frame.actors, tag, log.map.as_ref(), Attribute::ALL);
+            out.push(TaggedFrame { time: frame.time, sdv, grids });
+        }
+        Ok(out)
+    }
+}
