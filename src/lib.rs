@@ -14,5 +14,6 @@ pub mod log;
 pub mod pool;
 pub mod query;
 pub mod regions;
+pub mod saved_queries;
 pub mod sim;
 pub mod tagger;

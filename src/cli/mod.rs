@@ -2,6 +2,7 @@
 //! the library; errors come back here and are printed as one line with exit code 2.
 
 mod inspect;
+mod queries;
 mod sim;
 
 use std::process::ExitCode;
@@ -24,6 +25,8 @@ enum Command {
     Inspect(inspect::InspectArgs),
     /// Summarise a directory of logs: per-split counts and per-attribute positive rates.
     Stats(inspect::StatsArgs),
+    /// List the saved scenario queries (and check that each parses).
+    Queries(queries::QueriesArgs),
 }
 
 /// How a command that returned without an error ended: exit code 0, or 2 when some items
@@ -47,6 +50,7 @@ pub fn main() -> ExitCode {
         Command::Sim(args) => sim::run(args),
         Command::Inspect(args) => inspect::run_inspect(args),
         Command::Stats(args) => inspect::run_stats(args),
+        Command::Queries(args) => queries::run(args),
     };
     match result {
         Ok(Outcome::Success) => ExitCode::SUCCESS,
