@@ -20,6 +20,32 @@ fn text(o: &Output) -> (String, String) {
     (String::from_utf8_lossy(&o.stdout).into_owned(), String::from_utf8_lossy(&o.stderr).into_owned())
 }
 
+/// `sdvsearch sim` for the test fleet: 5 logs of 6 s on 5 grid networks, test sensor.
+fn run_sim(out: &Path, extra: &[&str]) -> Output {
+    let mut args = vec![
+        "sim",
+        "--network",
+        "grid",
+        "--logs",
+        "5",
+        "--networks",
+        "5",
+        "--seconds",
+        "6",
+        "--warmup",
+        "60",
+        "--sensor",
+        "test",
+        "--seed",
+        "3",
+        "--out",
+    ];
+    let out = out.to_str().unwrap();
+    args.push(out);
+    args.extend_from_slice(extra);
+    run(&args)
+}
+
 /// One small fleet shared by the tests of this file: 5 logs of 6 s on 5 grid networks
 /// (3 train, 1 val, 1 test), with the quick test sensor.
 fn fleet() -> &'static Path {
@@ -27,25 +53,7 @@ fn fleet() -> &'static Path {
     FLEET.get_or_init(|| {
         let dir = tempfile::tempdir().unwrap().keep();
         let out = dir.join("fleet");
-        let o = run(&[
-            "sim",
-            "--network",
-            "grid",
-            "--logs",
-            "5",
-            "--networks",
-            "5",
-            "--seconds",
-            "6",
-            "--warmup",
-            "60",
-            "--sensor",
-            "test",
-            "--seed",
-            "3",
-            "--out",
-            out.to_str().unwrap(),
-        ]);
+        let o = run_sim(&out, &[]);
         let (stdout, stderr) = text(&o);
         assert!(o.status.success(), "sim failed:\n{stdout}\n{stderr}");
         assert!(stdout.contains("5 logs written"), "{stdout}");
@@ -99,27 +107,7 @@ fn sim_is_deterministic_for_a_seed() {
     let first = logs_in(&out.join("test")).remove(0);
     let dir = tempfile::tempdir().unwrap();
     let again = dir.path().join("again");
-    let o = run(&[
-        "sim",
-        "--network",
-        "grid",
-        "--logs",
-        "5",
-        "--networks",
-        "5",
-        "--seconds",
-        "6",
-        "--warmup",
-        "60",
-        "--sensor",
-        "test",
-        "--seed",
-        "3",
-        "--jobs",
-        "1",
-        "--out",
-        again.to_str().unwrap(),
-    ]);
+    let o = run_sim(&again, &["--jobs", "1"]);
     assert!(o.status.success(), "{:?}", text(&o));
     let second = again.join("test").join(first.file_name().unwrap());
     let (a, b) = (
