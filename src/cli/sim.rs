@@ -45,7 +45,7 @@ pub struct SimArgs {
     #[arg(long, default_value = "zstd")]
     compression: String,
     /// Logs recorded from one SUMO run, each from its own SDV in the same traffic.
-    #[arg(long, default_value_t = 4)]
+    #[arg(long, default_value_t = 8)]
     sdvs_per_run: usize,
     /// Seconds of traffic simulated before each log starts.
     #[arg(long, default_value_t = 60.0)]

@@ -67,7 +67,7 @@ impl FleetConfig {
             networks: None,
             write: WriteOptions::default(),
             warmup_s: 60.0,
-            sdvs_per_run: 4,
+            sdvs_per_run: 8,
         }
     }
 }
