@@ -152,7 +152,7 @@ pub fn read_log_detailed(path: &Path, options: &ReadOptions) -> Result<ReadLog, 
     };
     let mut fed: u64 = 0;
     while let Some(event) = reader.next_event() {
-        let event = event.map_err(|e| err(Some(fed), describe_mcap_error(&e, fed, file_size)))?;
+        let event = event.map_err(|e| err(Some(fed), describe_mcap_error(&e, file_size)))?;
         match event {
             LinearReadEvent::ReadRequest(n) => {
                 let buf = reader.insert(n);
@@ -175,16 +175,13 @@ pub fn read_log_detailed(path: &Path, options: &ReadOptions) -> Result<ReadLog, 
     })
 }
 
-fn describe_mcap_error(e: &mcap::McapError, fed: u64, file_size: u64) -> String {
+fn describe_mcap_error(e: &mcap::McapError, file_size: u64) -> String {
     match e {
         mcap::McapError::UnexpectedEof => {
             format!("file is truncated: it ends ({file_size} bytes) in the middle of a record")
         }
         mcap::McapError::BadMagic => "not an MCAP file (bad magic bytes)".to_string(),
-        other => {
-            let _ = fed;
-            format!("corrupt MCAP: {other}")
-        }
+        other => format!("corrupt MCAP: {other}"),
     }
 }
 
@@ -248,9 +245,9 @@ impl State<'_> {
                 s.first_time = Some(s.first_time.map_or(header.log_time, |t| t.min(header.log_time)));
                 s.last_time = Some(s.last_time.map_or(header.log_time, |t| t.max(header.log_time)));
                 let (kind, id) = (info.kind, header.channel_id);
-                let topic = info.topic.clone();
-                self.message(kind, id, header.log_time, &data)
-                    .map_err(|e| format!("message at log time {} on {topic}: {e}", header.log_time))?;
+                self.message(kind, id, header.log_time, &data).map_err(|e| {
+                    format!("message at log time {} on {}: {e}", header.log_time, self.channels[&id].topic)
+                })?;
             }
             Record::Attachment { header, data, .. } if header.name == super::map::MAP_ATTACHMENT_NAME => {
                 let map =
