@@ -8,12 +8,14 @@
 
 pub mod cli;
 pub mod geom;
+pub mod index;
 pub mod inspect;
 pub mod labels;
 pub mod log;
 pub mod pool;
 pub mod query;
 pub mod regions;
+pub mod retrieval;
 pub mod saved_queries;
 pub mod sim;
 pub mod tagger;

@@ -89,3 +89,99 @@ pub fn pool_frame(grid: &BevGrid, grids: &AttributeGrids, masks: &[(Region, Mask
         scores,
     }
 }
+
+/// The map regions whose presence is recorded per frame (see [`Column::Presence`]).
+pub const MAP_REGIONS: [Region; 2] = [Region::Intersection, Region::Crosswalk];
+
+/// One per-timestep value the index stores and queries read.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, PartialOrd, Ord)]
+pub enum Column {
+    /// The attribute pooled over the region ([`rule`]).
+    Score(Attribute, Region),
+    /// 1 when some cell of the map region (`intersection` or `crosswalk`) lies inside the
+    /// scope region, else 0: "an intersection is in view in front".
+    Presence(Region, Region),
+}
+
+impl Column {
+    /// Number of columns: every attribute x region, then every map region x region.
+    pub const COUNT: usize = Attribute::COUNT * 6 + MAP_REGIONS.len() * 6;
+
+    /// Position in [`FrameScores::values`].
+    pub fn slot(self) -> usize {
+        let r = |region: Region| Region::ALL.iter().position(|&x| x == region).expect("region in ALL");
+        match self {
+            Column::Score(a, region) => a.index() * Region::ALL.len() + r(region),
+            Column::Presence(m, scope) => {
+                let m = MAP_REGIONS.iter().position(|&x| x == m).expect("Presence takes a map region");
+                Attribute::COUNT * Region::ALL.len() + m * Region::ALL.len() + r(scope)
+            }
+        }
+    }
+
+    /// Every column, in slot order.
+    pub fn all() -> Vec<Column> {
+        let mut out = Vec::with_capacity(Column::COUNT);
+        for &a in Attribute::ALL {
+            for &r in Region::ALL {
+                out.push(Column::Score(a, r));
+            }
+        }
+        for m in MAP_REGIONS {
+            for &r in Region::ALL {
+                out.push(Column::Presence(m, r));
+            }
+        }
+        debug_assert!(out.iter().enumerate().all(|(i, c)| c.slot() == i));
+        out
+    }
+}
+
+/// Every column's value at one timestep.
+#[derive(Clone, Debug, PartialEq)]
+pub struct FrameScores {
+    pub time: crate::log::Nanos,
+    /// Indexed by [`Column::slot`]; attributes the tagger does not produce are 0.
+    pub values: Vec<f32>,
+}
+
+impl FrameScores {
+    pub fn get(&self, column: Column) -> f32 {
+        self.values[column.slot()]
+    }
+}
+
+/// Whether two masks of the same grid share a cell.
+fn overlaps(a: &Mask, b: &Mask) -> bool {
+    a.data.iter().zip(&b.data).any(|(x, y)| *x && *y)
+}
+
+/// Pools every tagged frame of a log over the standard regions: the per-timestep columns
+/// the index stores.
+pub fn pool_log(
+    grid: &BevGrid,
+    frames: &[crate::tagger::TaggedFrame],
+    map: Option<&crate::log::HdMap>,
+) -> Vec<FrameScores> {
+    frames
+        .iter()
+        .map(|frame| {
+            let masks = crate::regions::all_region_masks(grid, frame.sdv, map);
+            let pooled = pool_frame(grid, &frame.grids, &masks);
+            let mut values = vec![0.0; Column::COUNT];
+            for (a, &attribute) in pooled.attributes.iter().enumerate() {
+                for (r, &region) in pooled.regions.iter().enumerate() {
+                    values[Column::Score(attribute, region).slot()] = pooled.scores[a][r];
+                }
+            }
+            for m in MAP_REGIONS {
+                let map_mask = &masks.iter().find(|(r, _)| *r == m).expect("all regions").1;
+                for (scope, mask) in &masks {
+                    values[Column::Presence(m, *scope).slot()] =
+                        f32::from(u8::from(overlaps(map_mask, mask)));
+                }
+            }
+            FrameScores { time: frame.time, values }
+        })
+        .collect()
+}

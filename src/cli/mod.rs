@@ -1,8 +1,11 @@
 //! The command line: argument parsing and printing. Each subcommand is a thin layer over
 //! the library; errors come back here and are printed as one line with exit code 2.
 
+mod eval_queries;
+mod index;
 mod inspect;
 mod queries;
+mod search;
 mod sim;
 
 use std::process::ExitCode;
@@ -10,11 +13,16 @@ use std::process::ExitCode;
 use clap::{Parser, Subcommand};
 
 /// Find when and where things happen in self-driving logs.
+///
+/// `sdvsearch "QUERY"` searches the index (see GRAMMAR.md for the language); exit code 0
+/// when there are hits, 1 when there are none, 2 on an error.
 #[derive(Parser, Debug)]
-#[command(name = "sdvsearch", version, about)]
+#[command(name = "sdvsearch", version, about, args_conflicts_with_subcommands = true)]
 struct Cli {
     #[command(subcommand)]
-    command: Command,
+    command: Option<Command>,
+    #[command(flatten)]
+    search: search::SearchArgs,
 }
 
 #[derive(Subcommand, Debug)]
@@ -27,6 +35,10 @@ enum Command {
     Stats(inspect::StatsArgs),
     /// List the saved scenario queries (and check that each parses).
     Queries(queries::QueriesArgs),
+    /// Build, rebuild or describe the search index.
+    Index(index::IndexArgs),
+    /// Retrieval quality of the saved queries on a labelled split (balanced accuracy).
+    EvalQueries(eval_queries::EvalQueriesArgs),
 }
 
 /// How a command that returned without an error ended: exit code 0, or 2 when some items
@@ -35,6 +47,10 @@ pub(crate) enum Outcome {
     Success,
     /// Some items of a batch failed (each already reported); the rest succeeded.
     PartialFailure,
+    /// A search found nothing (exit code 1).
+    NoHits,
+    /// The command failed and has already printed why (exit code 2).
+    Failed,
 }
 
 pub fn main() -> ExitCode {
@@ -47,14 +63,18 @@ pub fn main() -> ExitCode {
         }
     };
     let result = match cli.command {
-        Command::Sim(args) => sim::run(args),
-        Command::Inspect(args) => inspect::run_inspect(args),
-        Command::Stats(args) => inspect::run_stats(args),
-        Command::Queries(args) => queries::run(args),
+        Some(Command::Sim(args)) => sim::run(args),
+        Some(Command::Inspect(args)) => inspect::run_inspect(args),
+        Some(Command::Stats(args)) => inspect::run_stats(args),
+        Some(Command::Queries(args)) => queries::run(args),
+        Some(Command::Index(args)) => index::run(args),
+        Some(Command::EvalQueries(args)) => eval_queries::run(args),
+        None => search::run(cli.search),
     };
     match result {
         Ok(Outcome::Success) => ExitCode::SUCCESS,
-        Ok(Outcome::PartialFailure) => ExitCode::from(2),
+        Ok(Outcome::NoHits) => ExitCode::from(1),
+        Ok(Outcome::PartialFailure | Outcome::Failed) => ExitCode::from(2),
         Err(e) => {
             eprintln!("error: {}", one_line(&e));
             ExitCode::from(2)

@@ -9,8 +9,10 @@
 mod ast;
 mod check;
 mod error;
+pub mod eval;
 mod lexer;
 mod parser;
+pub mod plan;
 mod region;
 
 use std::fmt;
@@ -18,6 +20,7 @@ use std::fmt;
 pub use ast::{CmpOp, Comparison, Duration, Expr, ExprKind, RegionRef, SeqOp, Span};
 pub use error::{column, ErrorKind, QueryError};
 pub use parser::parse_syntax;
+pub use plan::{Plan, Support};
 pub use region::Region;
 
 /// Longest accepted query, in bytes.

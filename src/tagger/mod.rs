@@ -36,6 +36,10 @@ pub trait Tagger: Send + Sync {
     fn attributes(&self) -> &[Attribute];
     /// The grid V is produced on.
     fn grid(&self) -> BevGrid;
+    /// Whether [`Tagger::tag`] reads LiDAR sweeps (the indexer skips decoding them if not).
+    fn needs_lidar(&self) -> bool {
+        true
+    }
     /// One frame per timestep of the log, in time order.
     fn tag(&self, log: &Log) -> Result<Vec<TaggedFrame>, TagError>;
 }

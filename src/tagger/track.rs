@@ -27,6 +27,10 @@ impl Tagger for TrackTagger {
         Attribute::ALL
     }
 
+    fn needs_lidar(&self) -> bool {
+        false
+    }
+
     fn grid(&self) -> BevGrid {
         self.grid
     }

@@ -1,0 +1,86 @@
+//! `sdvsearch eval-queries`: retrieval quality of the saved queries on a labelled split.
+
+use std::path::PathBuf;
+
+use anyhow::{bail, Result};
+use clap::Args;
+
+use super::search::{parse_millis, print_table};
+use super::Outcome;
+use crate::index::Searcher;
+use crate::query::eval::{SpanOptions, DEFAULT_MIN_SCORE};
+use crate::query::Plan;
+use crate::retrieval::eval_queries;
+use crate::saved_queries::load_dir;
+
+#[derive(Args, Debug)]
+pub struct EvalQueriesArgs {
+    /// The labelled logs (e.g. a fleet's `test` directory); they must be in the index.
+    #[arg(long, value_name = "DIR")]
+    logs: PathBuf,
+    /// The index directory.
+    #[arg(long, env = "SDVSEARCH_INDEX", default_value = crate::index::DEFAULT_DIR)]
+    index: PathBuf,
+    /// Directory of saved queries.
+    #[arg(long, env = "SDVSEARCH_QUERIES", default_value = "queries")]
+    queries: PathBuf,
+    /// Only these saved queries (by name).
+    #[arg(long = "only", value_name = "NAME")]
+    only: Vec<String>,
+    #[arg(long, default_value_t = DEFAULT_MIN_SCORE)]
+    min_score: f32,
+    #[arg(long, default_value = "500ms", value_parser = parse_millis, value_name = "DURATION")]
+    gap: u64,
+    /// Print JSON.
+    #[arg(long)]
+    json: bool,
+}
+
+pub fn run(args: EvalQueriesArgs) -> Result<Outcome> {
+    let (saved, bad) = load_dir(&args.queries)?;
+    for e in &bad {
+        eprintln!("skipped: {e}");
+    }
+    let queries: Vec<(String, Plan)> = saved
+        .iter()
+        .filter(|q| args.only.is_empty() || args.only.contains(&q.name))
+        .map(|q| (q.name.clone(), Plan::compile(&q.query)))
+        .collect();
+    if queries.is_empty() {
+        bail!("no saved queries to evaluate in {}", args.queries.display());
+    }
+    let searcher = Searcher::open(&args.index)?;
+    let opts = SpanOptions { min_score: args.min_score, max_gap_ms: args.gap };
+    let report = eval_queries(&searcher, &args.logs, &queries, opts)?;
+    for (path, why) in &report.skipped {
+        eprintln!("skipped: {}: {}", path.display(), why.replace('\n', " "));
+    }
+    if args.json {
+        println!("{}", serde_json::to_string_pretty(&report)?);
+    } else {
+        println!(
+            "{} logs, {} timestamps under {}; index {} (tagger {})",
+            report.logs,
+            report.timestamps,
+            report.logs_dir.display(),
+            args.index.display(),
+            searcher.manifest().tagger
+        );
+        let fmt = |v: Option<f64>| v.map_or("n/a".to_string(), |v| format!("{v:.3}"));
+        let rows: Vec<[String; 5]> = report
+            .queries
+            .iter()
+            .map(|q| {
+                [
+                    q.name.clone(),
+                    fmt(q.log_balanced_accuracy),
+                    fmt(q.timestamp_balanced_accuracy),
+                    format!("{}/{}", q.logs.tp + q.logs.fn_, report.logs),
+                    format!("{}/{}", q.timestamps.tp + q.timestamps.fn_, report.timestamps),
+                ]
+            })
+            .collect();
+        print_table(&["query", "log BA", "timestamp BA", "positive logs", "positive timestamps"], &rows);
+    }
+    Ok(if report.skipped.is_empty() && bad.is_empty() { Outcome::Success } else { Outcome::PartialFailure })
+}

@@ -1,0 +1,186 @@
+//! `sdvsearch index build|rebuild|stats|doc-mapping`.
+
+use std::path::{Path, PathBuf};
+
+use anyhow::{bail, Result};
+use clap::{Args, Subcommand, ValueEnum};
+use indicatif::{ProgressBar, ProgressStyle};
+
+use super::Outcome;
+use crate::index::{self, BuildOptions, BuildProgress, BuildReport};
+use crate::tagger::{Tagger, TrackTagger};
+
+#[derive(Args, Debug)]
+pub struct IndexArgs {
+    #[command(subcommand)]
+    command: IndexCommand,
+}
+
+#[derive(Subcommand, Debug)]
+enum IndexCommand {
+    /// Index new and changed logs (unchanged ones are skipped, vanished ones removed).
+    Build(BuildArgs),
+    /// Re-index everything into a new index, swapped in only when complete.
+    Rebuild(BuildArgs),
+    /// What the index holds and its size per timestep.
+    Stats(StatsArgs),
+    /// Print the Quickwit index config of the index's documents (JSON).
+    DocMapping,
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
+enum TaggerKind {
+    /// From the log's actor tracks and map, by the ground-truth rules.
+    Track,
+}
+
+#[derive(Args, Debug)]
+struct BuildArgs {
+    /// Log directories (searched recursively for *.mcap) or log files. `rebuild`
+    /// defaults to the directories the index was built from.
+    #[arg(long, num_args = 1.., value_name = "DIR")]
+    logs: Vec<PathBuf>,
+    /// The index directory.
+    #[arg(long, env = "SDVSEARCH_INDEX", default_value = crate::index::DEFAULT_DIR)]
+    index: PathBuf,
+    /// The tagger that computes the scores.
+    #[arg(long, value_enum, default_value_t = TaggerKind::Track)]
+    tagger: TaggerKind,
+    /// Logs tagged in parallel (default: one per core).
+    #[arg(long, short = 'j')]
+    jobs: Option<usize>,
+    /// Commit after this many logs (a killed build loses at most these).
+    #[arg(long, default_value_t = 16)]
+    commit_every: usize,
+}
+
+#[derive(Args, Debug)]
+struct StatsArgs {
+    /// The index directory.
+    #[arg(long, env = "SDVSEARCH_INDEX", default_value = crate::index::DEFAULT_DIR)]
+    index: PathBuf,
+    /// Print JSON.
+    #[arg(long)]
+    json: bool,
+}
+
+pub fn run(args: IndexArgs) -> Result<Outcome> {
+    match args.command {
+        IndexCommand::Build(a) => run_build(a, false),
+        IndexCommand::Rebuild(a) => run_build(a, true),
+        IndexCommand::Stats(a) => run_stats(a),
+        IndexCommand::DocMapping => {
+            println!("{}", serde_json::to_string_pretty(&index::schema::quickwit_index_config())?);
+            Ok(Outcome::Success)
+        }
+    }
+}
+
+struct Bar(ProgressBar);
+
+impl BuildProgress for Bar {
+    fn start(&self, to_tag: usize) {
+        self.0.set_length(to_tag as u64);
+    }
+
+    fn done(&self, path: &Path, ok: bool) {
+        if !ok {
+            self.0.suspend(|| eprintln!("failed: {}", path.display()));
+        }
+        self.0.inc(1);
+    }
+}
+
+fn tagger(kind: TaggerKind) -> Box<dyn Tagger> {
+    match kind {
+        TaggerKind::Track => Box::new(TrackTagger::default()),
+    }
+}
+
+fn run_build(args: BuildArgs, rebuild: bool) -> Result<Outcome> {
+    if !rebuild && args.logs.is_empty() {
+        bail!("no logs given: `sdvsearch index build --logs DIR`");
+    }
+    let mut opts = BuildOptions {
+        logs: args.logs.clone(),
+        commit_every: args.commit_every.max(1),
+        ..Default::default()
+    };
+    if let Some(j) = args.jobs {
+        opts.jobs = j.max(1);
+    }
+    let tagger = tagger(args.tagger);
+    let bar = ProgressBar::new(0);
+    bar.set_style(
+        ProgressStyle::with_template(
+            "{spinner} indexing [{bar:30}] {pos}/{len} logs  {elapsed_precise} (eta {eta})",
+        )
+        .expect("valid template")
+        .progress_chars("=> "),
+    );
+    bar.enable_steady_tick(std::time::Duration::from_millis(250));
+    let progress = Bar(bar);
+    let report = if rebuild {
+        index::rebuild(&args.index, tagger.as_ref(), &opts, &progress)
+    } else {
+        index::build(&args.index, tagger.as_ref(), &opts, &progress)
+    };
+    progress.0.finish_and_clear();
+    let report = report?;
+    print_report(&args.index, &report);
+    Ok(if report.failed.is_empty() { Outcome::Success } else { Outcome::PartialFailure })
+}
+
+fn print_report(dir: &Path, r: &BuildReport) {
+    for (path, why) in &r.failed {
+        eprintln!("skipped: {}: {}", path.display(), why.replace('\n', " "));
+    }
+    println!(
+        "{}: {} logs scanned: {} added, {} replaced, {} unchanged, {} removed, {} failed; {} timesteps \
+         written in {:.1} s ({} commits)",
+        dir.display(),
+        r.scanned,
+        r.added,
+        r.replaced,
+        r.unchanged,
+        r.removed,
+        r.failed.len(),
+        r.steps,
+        r.elapsed_s,
+        r.commits
+    );
+}
+
+fn run_stats(args: StatsArgs) -> Result<Outcome> {
+    let s = index::index_stats(&args.index)?;
+    if args.json {
+        println!("{}", serde_json::to_string_pretty(&s)?);
+        return Ok(Outcome::Success);
+    }
+    let splits: Vec<String> =
+        s.splits.iter().map(|(k, v)| format!("{}: {v}", if k.is_empty() { "-" } else { k })).collect();
+    println!(
+        "index       {} ({}, schema v{}, tagger {})",
+        args.index.display(),
+        s.generation,
+        s.schema_version,
+        s.tagger
+    );
+    println!("built from  {}", s.roots.join(", "));
+    println!("logs        {} ({}) over {} networks, {:.2} h", s.logs, splits.join(", "), s.networks, s.hours);
+    println!("timesteps   {} in {} segments", s.timesteps, s.segments);
+    println!(
+        "size        {:.1} MB on disk, {:.1} B per timestep",
+        s.disk_bytes as f64 / 1e6,
+        s.disk_bytes_per_timestep
+    );
+    println!(
+        "            scores {:.1} B per timestep ({:.1} MB), other fast fields {:.1} MB, terms {:.1} MB, stored {:.1} MB",
+        s.score_bytes_per_timestep,
+        s.score_bytes as f64 / 1e6,
+        s.other_fast_bytes as f64 / 1e6,
+        s.terms_bytes as f64 / 1e6,
+        s.store_bytes as f64 / 1e6
+    );
+    Ok(Outcome::Success)
+}

@@ -1,0 +1,273 @@
+//! `sdvsearch "QUERY"` and `sdvsearch --saved NAME`: search the index and print hits.
+
+use std::path::PathBuf;
+use std::time::Instant;
+
+use anyhow::{bail, Context, Result};
+use clap::Args;
+use serde_json::json;
+
+use super::Outcome;
+use crate::index::search::LogRef;
+use crate::index::{SearchOptions, Searcher};
+use crate::query::eval::{SpanOptions, DEFAULT_MAX_GAP_MS, DEFAULT_MIN_SCORE};
+use crate::query::{parse, Plan};
+use crate::saved_queries::{find, load_dir};
+
+#[derive(Args, Debug)]
+pub struct SearchArgs {
+    /// The query, e.g. "braking_for AND intersection" (the language is in GRAMMAR.md).
+    pub query: Option<String>,
+    /// Run a saved query (from --queries) by name or unique name prefix.
+    #[arg(long, short = 's', conflicts_with = "query", value_name = "NAME")]
+    pub saved: Option<String>,
+    /// The index directory.
+    #[arg(long, env = "SDVSEARCH_INDEX", default_value = crate::index::DEFAULT_DIR)]
+    pub index: PathBuf,
+    /// Directory of saved queries.
+    #[arg(long, env = "SDVSEARCH_QUERIES", default_value = "queries")]
+    pub queries: PathBuf,
+    /// Print at most this many hits.
+    #[arg(long, short = 'n', default_value_t = 20)]
+    pub limit: usize,
+    /// One JSON object per hit, one per line.
+    #[arg(long)]
+    pub json: bool,
+    /// Print the plan, the candidate logs and every operand's score at the best hit.
+    #[arg(long)]
+    pub explain: bool,
+    /// A frame is a hit when the query's score is at least this.
+    #[arg(long, default_value_t = DEFAULT_MIN_SCORE, value_parser = parse_score)]
+    pub min_score: f32,
+    /// Merge hit spans separated by at most this long (e.g. 500ms, 1s).
+    #[arg(long, default_value = "500ms", value_parser = parse_millis, value_name = "DURATION")]
+    pub gap: u64,
+}
+
+fn parse_score(s: &str) -> Result<f32, String> {
+    match s.parse::<f32>() {
+        Ok(v) if (0.0..=1.0).contains(&v) && v > 0.0 => Ok(v),
+        _ => Err(format!("`{s}` is not a score in (0, 1]")),
+    }
+}
+
+/// `500ms`, `1.5s`, `2` (seconds) -> milliseconds.
+pub(crate) fn parse_millis(s: &str) -> Result<u64, String> {
+    let t = s.trim();
+    let (num, scale) = if let Some(x) = t.strip_suffix("ms") {
+        (x, 1.0)
+    } else if let Some(x) = t.strip_suffix('s') {
+        (x, 1000.0)
+    } else {
+        (t, 1000.0)
+    };
+    match num.trim().parse::<f64>() {
+        Ok(v) if v.is_finite() && v >= 0.0 && v * scale <= 86_400_000.0 => Ok((v * scale).round() as u64),
+        _ => Err(format!("`{s}` is not a duration (e.g. 500ms, 1.5s)")),
+    }
+}
+
+const _: () = assert!(DEFAULT_MAX_GAP_MS == 500, "keep the --gap default in step");
+
+/// The query text and, for saved queries, its name.
+fn query_text(args: &SearchArgs) -> Result<(String, Option<String>)> {
+    if let Some(name) = &args.saved {
+        let (queries, bad) = load_dir(&args.queries)?;
+        for e in &bad {
+            eprintln!("warning: skipped saved query: {e}");
+        }
+        let Some(q) = find(&queries, name) else {
+            let names: Vec<&str> = queries.iter().map(|q| q.name.as_str()).collect();
+            bail!(
+                "no saved query `{name}` in {} (or the prefix matches several); saved queries: {}",
+                args.queries.display(),
+                names.join(", ")
+            );
+        };
+        return Ok((q.text.clone(), Some(q.name.clone())));
+    }
+    match &args.query {
+        Some(q) => Ok((q.clone(), None)),
+        None => bail!(
+            "no query given: `sdvsearch \"QUERY\"` or `sdvsearch --saved NAME` (see `sdvsearch --help`)"
+        ),
+    }
+}
+
+pub fn run(args: SearchArgs) -> Result<Outcome> {
+    let (text, saved) = query_text(&args)?;
+    let query = match parse(&text) {
+        Ok(q) => q,
+        Err(e) => {
+            // The rendered error underlines the query; print it whole.
+            eprintln!("{}", e.render(&text));
+            return Ok(Outcome::Failed);
+        }
+    };
+    let plan = Plan::compile(&query);
+    let searcher = Searcher::open(&args.index)?;
+    let opts = SearchOptions { spans: SpanOptions { min_score: args.min_score, max_gap_ms: args.gap } };
+    let t0 = Instant::now();
+    let result = searcher.search(&plan, &opts)?;
+    let elapsed = t0.elapsed();
+
+    let shown: Vec<_> = result.hits.iter().take(args.limit).collect();
+    let mut logs_with_hits: Vec<LogRef> = result.hits.iter().map(|h| h.log).collect();
+    logs_with_hits.sort();
+    logs_with_hits.dedup();
+
+    if args.explain {
+        println!("query:    {text}");
+        if let Some(name) = &saved {
+            println!("saved:    {name}");
+        }
+        println!("canonical: {}", plan.query);
+        for note in &query.notes {
+            println!("{}", note.render(&text));
+        }
+        println!("plan:");
+        print_plan(&plan.root, 1);
+        println!("candidates: {} (logs whose frames can score above 0)", result.support);
+        println!(
+            "evaluated {} of {} logs, {} frames, in {:.2} ms",
+            result.logs_evaluated,
+            result.logs_in_index,
+            result.frames_evaluated,
+            elapsed.as_secs_f64() * 1e3
+        );
+        if let Some(best) = result.hits.first() {
+            let log = searcher.log(best.log)?;
+            let frame = best.span.best;
+            println!(
+                "best hit: {} at {:.1} s (frame {frame}), span {:.1}-{:.1} s, score {:.3}",
+                log.log_id,
+                searcher.series(best.log, &plan)?.times_ms[frame] as f64 / 1e3,
+                best.span.start_ms as f64 / 1e3,
+                best.span.end_ms as f64 / 1e3,
+                best.span.score
+            );
+            for (label, depth, values) in searcher.trace(best.log, &plan, args.min_score)? {
+                println!("  {:indent$}{:.3}  {label}", "", values[frame], indent = depth * 2);
+            }
+        }
+        println!();
+    }
+
+    if args.json {
+        for (rank, hit) in shown.iter().enumerate() {
+            let log = searcher.log(hit.log)?;
+            let why = why(&searcher, hit.log, hit.span.best, &plan, args.min_score)?;
+            let obj = json!({
+                "rank": rank + 1,
+                "log_id": log.log_id,
+                "path": log.path,
+                "network": log.network,
+                "split": log.split,
+                "start_s": hit.span.start_ms as f64 / 1e3,
+                "end_s": hit.span.end_ms as f64 / 1e3,
+                "best_s": searcher.series(hit.log, &plan)?.times_ms[hit.span.best] as f64 / 1e3,
+                "score": hit.span.score,
+                "log_score": hit.log_score,
+                "log_spans": hit.log_spans,
+                "query": plan.query,
+                "why": why.iter().map(|(l, v)| json!({"operand": l, "score": v})).collect::<Vec<_>>(),
+            });
+            println!("{obj}");
+        }
+    } else {
+        println!(
+            "{} hit{} in {} log{} ({} logs indexed, {} evaluated) in {:.1} ms: {}",
+            result.hits.len(),
+            if result.hits.len() == 1 { "" } else { "s" },
+            logs_with_hits.len(),
+            if logs_with_hits.len() == 1 { "" } else { "s" },
+            result.logs_in_index,
+            result.logs_evaluated,
+            elapsed.as_secs_f64() * 1e3,
+            plan.query
+        );
+        if !shown.is_empty() {
+            let rows: Vec<[String; 6]> = shown
+                .iter()
+                .enumerate()
+                .map(|(rank, hit)| {
+                    let log = searcher.log(hit.log)?;
+                    let why = why(&searcher, hit.log, hit.span.best, &plan, args.min_score)?;
+                    let why: Vec<String> = why.iter().map(|(l, v)| format!("{l}: {v:.2}")).collect();
+                    Ok([
+                        format!("{}", rank + 1),
+                        log.log_id,
+                        log.split,
+                        format!("{:.1}-{:.1}", hit.span.start_ms as f64 / 1e3, hit.span.end_ms as f64 / 1e3),
+                        format!("{:.2}", hit.span.score),
+                        why.join(", "),
+                    ])
+                })
+                .collect::<Result<_>>()?;
+            print_table(&["#", "log", "split", "span (s)", "score", "why (at the best frame)"], &rows);
+            if result.hits.len() > shown.len() {
+                println!("... {} more (--limit)", result.hits.len() - shown.len());
+            }
+        }
+    }
+    Ok(if result.hits.is_empty() { Outcome::NoHits } else { Outcome::Success })
+}
+
+/// The leaves' scores at one frame: the short "why" of a hit.
+fn why(
+    searcher: &Searcher,
+    log: LogRef,
+    frame: usize,
+    plan: &Plan,
+    min_score: f32,
+) -> Result<Vec<(String, f32)>> {
+    let leaves = leaf_labels(&plan.root);
+    let trace = searcher.trace(log, plan, min_score)?;
+    let mut out = Vec::new();
+    for (label, _, values) in trace {
+        if leaves.contains(&label) && !out.iter().any(|(l, _): &(String, f32)| *l == label) {
+            out.push((label, *values.get(frame).context("frame out of range")?));
+        }
+    }
+    Ok(out)
+}
+
+fn leaf_labels(node: &crate::query::plan::Node) -> Vec<String> {
+    let children = node.children();
+    if children.is_empty() {
+        return vec![node.describe()];
+    }
+    children.into_iter().flat_map(leaf_labels).collect()
+}
+
+fn print_plan(node: &crate::query::plan::Node, depth: usize) {
+    println!("{:indent$}{}", "", node.describe(), indent = depth * 2);
+    for c in node.children() {
+        print_plan(c, depth + 1);
+    }
+}
+
+/// Prints rows under a header, columns padded to their widest cell.
+pub(crate) fn print_table<const N: usize>(header: &[&str; N], rows: &[[String; N]]) {
+    let mut width = header.map(|h| h.chars().count());
+    for row in rows {
+        for (w, cell) in width.iter_mut().zip(row) {
+            *w = (*w).max(cell.chars().count());
+        }
+    }
+    let line = |cells: Vec<&str>| {
+        let mut s = String::new();
+        for (i, (cell, w)) in cells.iter().zip(&width).enumerate() {
+            if i + 1 == N {
+                s.push_str(cell);
+            } else {
+                s.push_str(&format!("{cell:<w$}  "));
+            }
+        }
+        println!("{}", s.trim_end());
+    };
+    line(header.to_vec());
+    for row in rows {
+        line(row.iter().map(String::as_str).collect());
+    }
+}

@@ -1,0 +1,451 @@
+//! Building the index: scan log directories, tag and pool each new or changed log in
+//! parallel, and write its documents in one batch.
+//!
+//! - Incremental: a log whose size and modification time match its log document is
+//!   skipped; a changed one is deleted and re-added in the same batch (never duplicated);
+//!   one that disappeared from a scanned directory is deleted.
+//! - Crash-safe: commits every few logs; a log's documents go in one batch, so a commit
+//!   has all of a log or none of it. Killed at any point, the index opens at its last
+//!   commit and the next `index build` does the rest.
+//! - A log that cannot be read or tagged is reported and skipped.
+
+use std::collections::{BTreeMap, BTreeSet};
+use std::fs;
+use std::path::{Path, PathBuf};
+use std::sync::mpsc;
+use std::time::{Duration, Instant, UNIX_EPOCH};
+
+use anyhow::{bail, Context, Result};
+use rayon::prelude::*;
+use tantivy::indexer::UserOperation;
+use tantivy::schema::Value;
+use tantivy::{IndexWriter, TantivyDocument, Term};
+
+use super::schema::{self, Fields};
+use super::search::IndexedLog;
+use super::{generation_name, generation_number, remove_stale_generations, DirLock, Manifest, FORMAT};
+use crate::log::read::{read_log, ReadOptions};
+use crate::pool::{pool_log, Column, FrameScores};
+use crate::tagger::Tagger;
+
+#[derive(Clone, Debug)]
+pub struct BuildOptions {
+    /// Directories (searched recursively for `*.mcap`) or single log files.
+    pub logs: Vec<PathBuf>,
+    /// Logs tagged in parallel.
+    pub jobs: usize,
+    /// Commit after this many logs ...
+    pub commit_every: usize,
+    /// ... or this much time, whichever comes first.
+    pub commit_interval: Duration,
+    /// Memory of tantivy's indexing thread, in bytes.
+    pub writer_memory: usize,
+}
+
+impl Default for BuildOptions {
+    fn default() -> Self {
+        BuildOptions {
+            logs: Vec::new(),
+            jobs: std::thread::available_parallelism().map_or(1, |n| n.get()),
+            commit_every: 16,
+            commit_interval: Duration::from_secs(10),
+            writer_memory: 64 << 20,
+        }
+    }
+}
+
+/// Told about each log as the build goes (the CLI shows a progress bar).
+pub trait BuildProgress: Sync {
+    /// The number of logs to tag (after skipping unchanged ones).
+    fn start(&self, _to_tag: usize) {}
+    /// One log is done (indexed or failed).
+    fn done(&self, _path: &Path, _ok: bool) {}
+}
+
+/// No progress reporting.
+pub struct Quiet;
+impl BuildProgress for Quiet {}
+
+/// What a build did.
+#[derive(Clone, Debug, Default)]
+pub struct BuildReport {
+    pub scanned: usize,
+    pub unchanged: usize,
+    pub added: usize,
+    pub replaced: usize,
+    pub removed: usize,
+    /// Logs that could not be indexed, with the reason (one line each).
+    pub failed: Vec<(PathBuf, String)>,
+    /// Step documents written.
+    pub steps: u64,
+    pub commits: usize,
+    /// Seconds spent reading and tagging (summed over workers) and writing (main thread).
+    pub tag_s: f64,
+    pub write_s: f64,
+    pub elapsed_s: f64,
+}
+
+/// Adds new and changed logs under `opts.logs` to the index at `dir` (created if missing).
+pub fn build(
+    dir: &Path,
+    tagger: &dyn Tagger,
+    opts: &BuildOptions,
+    progress: &dyn BuildProgress,
+) -> Result<BuildReport> {
+    let _lock = DirLock::acquire(dir)?;
+    let manifest = match Manifest::read(dir)? {
+        Some(m) => {
+            if m.tagger != tagger.name() {
+                bail!(
+                    "{}: the index holds scores of the `{}` tagger; to switch to `{}`, run `sdvsearch index \
+                     rebuild --index {} --tagger {}`",
+                    dir.display(),
+                    m.tagger,
+                    tagger.name(),
+                    dir.display(),
+                    tagger.name()
+                );
+            }
+            m
+        }
+        None => {
+            remove_stale_generations(dir, None);
+            let m = new_manifest(tagger, 1);
+            create_generation(dir, &m)?;
+            m
+        }
+    };
+    remove_stale_generations(dir, Some(&manifest.generation));
+    let roots = canonical_roots(&opts.logs)?;
+    let report = build_into(dir, &manifest, tagger, &roots, opts, progress)?;
+    let mut manifest = manifest;
+    for r in roots {
+        if !manifest.roots.contains(&r) {
+            manifest.roots.push(r);
+        }
+    }
+    manifest.write(dir)?;
+    Ok(report)
+}
+
+/// Builds a new generation from scratch from `opts.logs` (or, when empty, the
+/// directories the index was built from) and swaps it in only when it is complete.
+pub fn rebuild(
+    dir: &Path,
+    tagger: &dyn Tagger,
+    opts: &BuildOptions,
+    progress: &dyn BuildProgress,
+) -> Result<BuildReport> {
+    let _lock = DirLock::acquire(dir)?;
+    let old = Manifest::read(dir).ok().flatten();
+    let roots = if opts.logs.is_empty() {
+        match &old {
+            Some(m) if !m.roots.is_empty() => m.roots.clone(),
+            _ => bail!("{}: no log directories recorded; give them with --logs", dir.display()),
+        }
+    } else {
+        canonical_roots(&opts.logs)?
+    };
+    let next = old.as_ref().and_then(|m| generation_number(&m.generation)).unwrap_or(0) + 1;
+    remove_stale_generations(dir, old.as_ref().map(|m| m.generation.as_str()));
+    let mut manifest = new_manifest(tagger, next);
+    create_generation(dir, &manifest)?;
+    let report = build_into(dir, &manifest, tagger, &roots, opts, progress)?;
+    manifest.roots = roots;
+    manifest.write(dir)?;
+    if let Some(old) = old {
+        let _ = fs::remove_dir_all(dir.join(old.generation));
+    }
+    Ok(report)
+}
+
+/// Creates the empty tantivy index of a manifest's generation.
+fn create_generation(dir: &Path, manifest: &Manifest) -> Result<()> {
+    let gen = dir.join(&manifest.generation);
+    fs::create_dir_all(&gen).with_context(|| format!("{}: cannot create", gen.display()))?;
+    tantivy::Index::create_in_dir(&gen, schema::build().0)
+        .with_context(|| format!("{}: cannot create the index", gen.display()))?;
+    Ok(())
+}
+
+fn new_manifest(tagger: &dyn Tagger, generation: u64) -> Manifest {
+    Manifest {
+        format: FORMAT.to_string(),
+        schema_version: schema::SCHEMA_VERSION,
+        generation: generation_name(generation),
+        tagger: tagger.name().to_string(),
+        attributes: tagger.attributes().iter().map(|a| a.name().to_string()).collect(),
+        roots: Vec::new(),
+    }
+}
+
+fn canonical_roots(logs: &[PathBuf]) -> Result<Vec<PathBuf>> {
+    if logs.is_empty() {
+        bail!("no log directory given (--logs DIR)");
+    }
+    logs.iter()
+        .map(|p| {
+            fs::canonicalize(p).with_context(|| format!("{}: no such log file or directory", p.display()))
+        })
+        .collect()
+}
+
+/// Every `*.mcap` under `root` (or `root` itself), skipping hidden files and directories
+/// (the simulator's `.partial` files, its `.work` directory), sorted.
+pub fn find_logs(root: &Path) -> Result<Vec<PathBuf>> {
+    if root.is_file() {
+        return Ok(vec![root.to_path_buf()]);
+    }
+    let mut out = Vec::new();
+    let mut stack = vec![root.to_path_buf()];
+    while let Some(d) = stack.pop() {
+        let entries = fs::read_dir(&d).with_context(|| format!("{}: cannot list", d.display()))?;
+        for e in entries {
+            let e = e.with_context(|| format!("{}: cannot list", d.display()))?;
+            let name = e.file_name();
+            if name.to_string_lossy().starts_with('.') {
+                continue;
+            }
+            let path = e.path();
+            let ft = e.file_type()?;
+            if ft.is_dir() {
+                stack.push(path);
+            } else if path.extension().is_some_and(|x| x == "mcap") {
+                out.push(path);
+            }
+        }
+    }
+    out.sort();
+    Ok(out)
+}
+
+/// Size and modification time (ns since the epoch) of a file.
+fn fingerprint(path: &Path) -> Result<(u64, u64)> {
+    let m = fs::metadata(path).with_context(|| format!("{}: cannot stat", path.display()))?;
+    let mtime =
+        m.modified().ok().and_then(|t| t.duration_since(UNIX_EPOCH).ok()).map_or(0, |d| d.as_nanos() as u64);
+    Ok((m.len(), mtime))
+}
+
+/// The logs an index holds: key -> its log document.
+pub(crate) fn indexed_logs(
+    searcher: &tantivy::Searcher,
+    fields: &Fields,
+) -> Result<BTreeMap<String, IndexedLog>> {
+    let query = tantivy::query::TermQuery::new(
+        Term::from_field_text(fields.kind, schema::KIND_LOG),
+        tantivy::schema::IndexRecordOption::Basic,
+    );
+    let addresses = searcher.search(&query, &tantivy::collector::DocSetCollector)?;
+    let mut out = BTreeMap::new();
+    for addr in addresses {
+        let doc: TantivyDocument = searcher.doc(addr)?;
+        let meta =
+            doc.get_first(fields.meta).and_then(|v| v.as_str()).context("a log document without metadata")?;
+        let log: IndexedLog =
+            serde_json::from_str(meta).context("a log document with unreadable metadata")?;
+        out.insert(log.key.clone(), log);
+    }
+    Ok(out)
+}
+
+enum Job {
+    Tag { path: PathBuf, key: String, size: u64, mtime_ns: u64, replaces: bool },
+}
+
+/// What a worker hands the writer for one log.
+type Tagged = (PathBuf, Result<(Vec<UserOperation>, u64, bool)>, f64);
+
+fn build_into(
+    dir: &Path,
+    manifest: &Manifest,
+    tagger: &dyn Tagger,
+    roots: &[PathBuf],
+    opts: &BuildOptions,
+    progress: &dyn BuildProgress,
+) -> Result<BuildReport> {
+    let started = Instant::now();
+    let (index, fields) = super::open_generation(dir, manifest)?;
+    let mut writer: IndexWriter = index
+        .writer_with_num_threads(1, opts.writer_memory.max(15 << 20))
+        .with_context(|| format!("{}: cannot open the index for writing", dir.display()))?;
+    let reader = index.reader()?;
+    let existing = indexed_logs(&reader.searcher(), &fields)?;
+
+    let mut report = BuildReport::default();
+    let mut jobs = Vec::new();
+    let mut seen = BTreeSet::new();
+    for root in roots {
+        for path in find_logs(root)? {
+            report.scanned += 1;
+            let key = path.to_string_lossy().into_owned();
+            seen.insert(key.clone());
+            let (size, mtime_ns) = match fingerprint(&path) {
+                Ok(f) => f,
+                Err(e) => {
+                    report.failed.push((path, format!("{e:#}")));
+                    continue;
+                }
+            };
+            match existing.get(&key) {
+                Some(old) if old.file_size == size && old.mtime_ns == mtime_ns => report.unchanged += 1,
+                old => jobs.push(Job::Tag { path, key, size, mtime_ns, replaces: old.is_some() }),
+            }
+        }
+    }
+    // Logs that were under a scanned directory and are gone.
+    for key in existing.keys() {
+        let path = Path::new(key);
+        if !seen.contains(key) && roots.iter().any(|r| path.starts_with(r)) && !path.exists() {
+            writer.delete_term(Term::from_field_text(fields.log_key, key));
+            report.removed += 1;
+        }
+    }
+
+    progress.start(jobs.len());
+    let (tx, rx) = mpsc::sync_channel::<Tagged>(opts.jobs.max(1) * 2);
+    let pool = rayon::ThreadPoolBuilder::new()
+        .num_threads(opts.jobs.max(1))
+        .build()
+        .context("cannot start the tagging threads")?;
+    let tagger_name = tagger.name().to_string();
+    let mut last_commit = Instant::now();
+    let mut since_commit = 0usize;
+    let write_result: Result<()> = std::thread::scope(|scope| {
+        scope.spawn(|| {
+            pool.install(|| {
+                jobs.into_par_iter().for_each_with(tx, |tx, job| {
+                    let Job::Tag { path, key, size, mtime_ns, replaces } = job;
+                    let t0 = Instant::now();
+                    let out = tag_log(&path, key, size, mtime_ns, tagger, &tagger_name, &fields)
+                        .map(|(ops, steps)| (ops, steps, replaces));
+                    let _ = tx.send((path, out, t0.elapsed().as_secs_f64()));
+                });
+            });
+        });
+        for (path, out, tag_s) in rx {
+            report.tag_s += tag_s;
+            match out {
+                Ok((ops, steps, replaces)) => {
+                    let t0 = Instant::now();
+                    writer
+                        .run(ops)
+                        .with_context(|| format!("{}: cannot write to the index", dir.display()))?;
+                    report.write_s += t0.elapsed().as_secs_f64();
+                    report.steps += steps;
+                    if replaces {
+                        report.replaced += 1;
+                    } else {
+                        report.added += 1;
+                    }
+                    since_commit += 1;
+                    progress.done(&path, true);
+                }
+                Err(e) => {
+                    report.failed.push((path.clone(), format!("{e:#}")));
+                    progress.done(&path, false);
+                }
+            }
+            if since_commit >= opts.commit_every
+                || (since_commit > 0 && last_commit.elapsed() >= opts.commit_interval)
+            {
+                let t0 = Instant::now();
+                writer.commit().with_context(|| format!("{}: commit failed", dir.display()))?;
+                report.write_s += t0.elapsed().as_secs_f64();
+                report.commits += 1;
+                since_commit = 0;
+                last_commit = Instant::now();
+            }
+        }
+        Ok(())
+    });
+    write_result?;
+    let t0 = Instant::now();
+    writer.commit().with_context(|| format!("{}: commit failed", dir.display()))?;
+    report.commits += 1;
+    writer.wait_merging_threads().with_context(|| format!("{}: merging segments failed", dir.display()))?;
+    report.write_s += t0.elapsed().as_secs_f64();
+    report.elapsed_s = started.elapsed().as_secs_f64();
+    Ok(report)
+}
+
+/// Reads, tags and pools one log, and turns it into the batch that replaces it.
+fn tag_log(
+    path: &Path,
+    key: String,
+    size: u64,
+    mtime_ns: u64,
+    tagger: &dyn Tagger,
+    tagger_name: &str,
+    fields: &Fields,
+) -> Result<(Vec<UserOperation>, u64)> {
+    let read = if tagger.needs_lidar() { ReadOptions::default() } else { ReadOptions::without_lidar() };
+    let log = read_log(path, &read)?;
+    let frames = tagger.tag(&log)?;
+    if frames.is_empty() {
+        bail!("{}: no timesteps to index (no tagged frames)", path.display());
+    }
+    let scores = pool_log(&tagger.grid(), &frames, log.map.as_ref());
+    let start = scores[0].time;
+    let times_ms: Vec<u64> = scores.iter().map(|f| f.time.saturating_sub(start) / 1_000_000).collect();
+    let frame_ms = {
+        let mut gaps: Vec<u64> = times_ms.windows(2).map(|w| w[1] - w[0]).collect();
+        gaps.sort_unstable();
+        gaps.get(gaps.len() / 2).copied().unwrap_or(100)
+    };
+    let meta = IndexedLog {
+        key: key.clone(),
+        path: path.to_path_buf(),
+        log_id: log.meta.log_id.clone(),
+        network: log.meta.network.clone(),
+        split: log.meta.split.clone(),
+        file_size: size,
+        mtime_ns,
+        start_ns: start,
+        n_steps: scores.len() as u64,
+        frame_ms,
+        duration_ms: times_ms.last().copied().unwrap_or(0) + frame_ms,
+        tagger: tagger_name.to_string(),
+    };
+    Ok((log_operations(fields, &meta, &times_ms, &scores)?, scores.len() as u64))
+}
+
+/// The batch for one log: delete whatever the index has under its key, then its log
+/// document, then one step document per timestep.
+pub(crate) fn log_operations(
+    fields: &Fields,
+    meta: &IndexedLog,
+    times_ms: &[u64],
+    scores: &[FrameScores],
+) -> Result<Vec<UserOperation>> {
+    let columns = Column::all();
+    let mut ops = Vec::with_capacity(scores.len() + 2);
+    ops.push(UserOperation::Delete(Term::from_field_text(fields.log_key, &meta.key)));
+    let mut head = TantivyDocument::default();
+    head.add_text(fields.log_key, &meta.key);
+    head.add_text(fields.kind, schema::KIND_LOG);
+    head.add_u64(fields.row, 0);
+    head.add_u64(fields.t_ms, 0);
+    head.add_u64(fields.n_steps, scores.len() as u64);
+    head.add_text(fields.meta, serde_json::to_string(meta)?);
+    for &f in &fields.columns {
+        head.add_u64(f, 0);
+    }
+    ops.push(UserOperation::Add(head));
+    for (k, (frame, &t)) in scores.iter().zip(times_ms).enumerate() {
+        let mut doc = TantivyDocument::default();
+        doc.add_text(fields.log_key, &meta.key);
+        doc.add_u64(fields.row, k as u64 + 1);
+        doc.add_u64(fields.t_ms, t);
+        doc.add_u64(fields.n_steps, 0);
+        for (c, &f) in columns.iter().zip(&fields.columns) {
+            let q = schema::quantize(*c, frame.get(*c));
+            doc.add_u64(f, q);
+            if q > 0 {
+                doc.add_text(fields.present, schema::present_term(*c));
+            }
+        }
+        ops.push(UserOperation::Add(doc));
+    }
+    Ok(ops)
+}

@@ -1,0 +1,343 @@
+//! Running a [`Plan`] against the index.
+//!
+//! 1. The plan's [`Support`] becomes a tantivy query over the `present` terms (frame
+//!    level) or set operations on logs (log level); its matches are walked one log at a
+//!    time (after the first match in a log, the scorer seeks past the log's last step), so
+//!    this costs about one posting-list seek per candidate log.
+//! 2. For each candidate log, the plan's columns are read from the fast fields over the
+//!    log's contiguous step documents and the plan is evaluated by [`crate::query::eval`].
+//! 3. Spans from every log are ranked by score, then duration.
+
+use std::collections::BTreeSet;
+use std::path::{Path, PathBuf};
+
+use anyhow::{bail, Context, Result};
+use serde::{Deserialize, Serialize};
+use tantivy::columnar::Column as FastColumn;
+use tantivy::query::{BooleanQuery, EnableScoring, Occur, Query, TermQuery};
+use tantivy::schema::{IndexRecordOption, Value};
+use tantivy::{DocAddress, DocId, DocSet, SegmentReader, TantivyDocument, Term, TERMINATED};
+
+use super::schema::{self, Fields};
+use super::{open_generation, Manifest};
+use crate::query::eval::{score_frames, spans, trace_frames, HitSpan, LogSeries, SpanOptions};
+use crate::query::{Plan, Support};
+
+/// What the index knows about one log (its log document).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct IndexedLog {
+    /// The canonical path when it was indexed: the identity of the log in the index.
+    pub key: String,
+    pub path: PathBuf,
+    pub log_id: String,
+    pub network: String,
+    pub split: String,
+    pub file_size: u64,
+    pub mtime_ns: u64,
+    /// Time of the first timestep, ns since the epoch.
+    pub start_ns: u64,
+    pub n_steps: u64,
+    pub frame_ms: u64,
+    pub duration_ms: u64,
+    pub tagger: String,
+}
+
+/// A log in an opened index: its segment and its log document.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, PartialOrd, Ord, Hash)]
+pub struct LogRef {
+    pub segment: u32,
+    pub doc: DocId,
+}
+
+#[derive(Clone, Debug, Default)]
+pub struct SearchOptions {
+    pub spans: SpanOptions,
+}
+
+/// One hit: a span of one log.
+#[derive(Clone, Debug)]
+pub struct Hit {
+    pub log: LogRef,
+    pub span: HitSpan,
+    /// The log's score: its best span's score.
+    pub log_score: f32,
+    /// How many spans the log has.
+    pub log_spans: usize,
+}
+
+#[derive(Clone, Debug)]
+pub struct SearchResult {
+    /// Ranked: by score, then duration, then log and start.
+    pub hits: Vec<Hit>,
+    pub logs_in_index: u64,
+    /// Logs the support admitted and that were evaluated.
+    pub logs_evaluated: u64,
+    pub frames_evaluated: u64,
+    pub support: Support,
+}
+
+/// An opened index, at its last commit.
+pub struct Searcher {
+    dir: PathBuf,
+    manifest: Manifest,
+    fields: Fields,
+    searcher: tantivy::Searcher,
+}
+
+impl Searcher {
+    /// Opens the index at `dir` as of its last commit (a build running meanwhile is not
+    /// seen).
+    pub fn open(dir: &Path) -> Result<Searcher> {
+        // A rebuild may swap generations between reading the manifest and opening it:
+        // retry once with the new manifest.
+        let mut last_err = None;
+        for _ in 0..2 {
+            let Some(manifest) = Manifest::read(dir)? else {
+                bail!(
+                    "no index at {}: build one with `sdvsearch index build --logs DIR --index {}`",
+                    dir.display(),
+                    dir.display()
+                );
+            };
+            match open_generation(dir, &manifest) {
+                Ok((index, fields)) => {
+                    let reader = index
+                        .reader_builder()
+                        .reload_policy(tantivy::ReloadPolicy::Manual)
+                        .try_into()
+                        .with_context(|| format!("{}: cannot read the index", dir.display()))?;
+                    return Ok(Searcher {
+                        dir: dir.to_path_buf(),
+                        manifest,
+                        fields,
+                        searcher: reader.searcher(),
+                    });
+                }
+                Err(e) => last_err = Some(e),
+            }
+        }
+        Err(last_err.expect("tried"))
+    }
+
+    pub fn dir(&self) -> &Path {
+        &self.dir
+    }
+
+    pub fn manifest(&self) -> &Manifest {
+        &self.manifest
+    }
+
+    pub(crate) fn tantivy(&self) -> &tantivy::Searcher {
+        &self.searcher
+    }
+
+    pub(crate) fn fields(&self) -> &Fields {
+        &self.fields
+    }
+
+    /// Fails when the plan reads an attribute the index's tagger does not produce.
+    pub fn check(&self, plan: &Plan) -> Result<()> {
+        for a in plan.attributes() {
+            if !self.manifest.attributes.iter().any(|x| x == a.name()) {
+                bail!(
+                    "the index at {} holds scores of the `{}` tagger, which does not produce `{a}`",
+                    self.dir.display(),
+                    self.manifest.tagger
+                );
+            }
+        }
+        Ok(())
+    }
+
+    /// The log document of a log.
+    pub fn log(&self, log: LogRef) -> Result<IndexedLog> {
+        let doc: TantivyDocument = self.searcher.doc(DocAddress::new(log.segment, log.doc))?;
+        let meta = doc
+            .get_first(self.fields.meta)
+            .and_then(|v| v.as_str())
+            .context("a log document without metadata")?;
+        serde_json::from_str(meta).context("a log document with unreadable metadata")
+    }
+
+    /// Every log in the index, in (segment, document) order.
+    pub fn log_refs(&self) -> Result<Vec<LogRef>> {
+        Ok(self.logs_matching(&Support::All)?.into_iter().collect())
+    }
+
+    /// Runs a plan over the whole index.
+    pub fn search(&self, plan: &Plan, opts: &SearchOptions) -> Result<SearchResult> {
+        self.check(plan)?;
+        let support = plan.support();
+        let candidates = self.logs_matching(&support)?;
+        let mut hits = Vec::new();
+        let mut frames_evaluated = 0u64;
+        let mut reader = ColumnReader::default();
+        for &log in &candidates {
+            let series = reader.read(self, log, plan)?;
+            frames_evaluated += series.len() as u64;
+            let scores = score_frames(plan, &series, opts.spans.min_score);
+            let found = spans(&scores, &series, opts.spans);
+            let log_score = found.iter().map(|s| s.score).fold(0.0, f32::max);
+            let n = found.len();
+            hits.extend(found.into_iter().map(|span| Hit { log, span, log_score, log_spans: n }));
+        }
+        hits.sort_by(|a, b| {
+            b.span
+                .score
+                .total_cmp(&a.span.score)
+                .then((b.span.end_ms - b.span.start_ms).cmp(&(a.span.end_ms - a.span.start_ms)))
+                .then(a.log.cmp(&b.log))
+                .then(a.span.start_ms.cmp(&b.span.start_ms))
+        });
+        Ok(SearchResult {
+            hits,
+            logs_in_index: self.num_logs()?,
+            logs_evaluated: candidates.len() as u64,
+            frames_evaluated,
+            support,
+        })
+    }
+
+    /// The plan's columns over one log.
+    pub fn series(&self, log: LogRef, plan: &Plan) -> Result<LogSeries> {
+        ColumnReader::default().read(self, log, plan)
+    }
+
+    /// Every node's scores over one log, for `--explain`.
+    pub fn trace(&self, log: LogRef, plan: &Plan, min_score: f32) -> Result<Vec<(String, usize, Vec<f32>)>> {
+        Ok(trace_frames(plan, &self.series(log, plan)?, min_score))
+    }
+
+    pub fn num_logs(&self) -> Result<u64> {
+        let q = self.kind_log_query();
+        Ok(q.count(&self.searcher)? as u64)
+    }
+
+    /// Step documents (timesteps) in the index.
+    pub fn num_steps(&self) -> u64 {
+        self.searcher.num_docs().saturating_sub(self.num_logs().unwrap_or(0))
+    }
+
+    fn kind_log_query(&self) -> TermQuery {
+        TermQuery::new(Term::from_field_text(self.fields.kind, schema::KIND_LOG), IndexRecordOption::Basic)
+    }
+
+    /// The frame-level part of a support as a tantivy query.
+    fn frame_query(&self, s: &Support) -> Box<dyn Query> {
+        match s {
+            Support::All => Box::new(self.kind_log_query()),
+            Support::Term(c) => Box::new(TermQuery::new(
+                Term::from_field_text(self.fields.present, &schema::present_term(*c)),
+                IndexRecordOption::Basic,
+            )),
+            Support::And(parts) => Box::new(BooleanQuery::new(
+                parts.iter().map(|p| (Occur::Must, self.frame_query(p))).collect(),
+            )),
+            Support::Or(parts) => Box::new(BooleanQuery::new(
+                parts.iter().map(|p| (Occur::Should, self.frame_query(p))).collect(),
+            )),
+            Support::LogsAnd(_) | Support::LogsOr(_) => {
+                unreachable!("frame_query takes frame-level supports")
+            }
+        }
+    }
+
+    /// The logs with a frame in the support.
+    fn logs_matching(&self, s: &Support) -> Result<BTreeSet<LogRef>> {
+        match s {
+            Support::LogsAnd(parts) => {
+                let mut sets = parts.iter().map(|p| self.logs_matching(p));
+                let mut acc = sets.next().expect("LogsAnd has parts")?;
+                for set in sets {
+                    let set = set?;
+                    acc.retain(|l| set.contains(l));
+                }
+                Ok(acc)
+            }
+            Support::LogsOr(parts) => {
+                let mut acc = BTreeSet::new();
+                for p in parts {
+                    acc.extend(self.logs_matching(p)?);
+                }
+                Ok(acc)
+            }
+            frame => self.scan(&*self.frame_query(frame)),
+        }
+    }
+
+    /// Walks a query's matches, one log at a time.
+    fn scan(&self, query: &dyn Query) -> Result<BTreeSet<LogRef>> {
+        let weight = query.weight(EnableScoring::disabled_from_searcher(&self.searcher))?;
+        let mut out = BTreeSet::new();
+        for (ord, seg) in self.searcher.segment_readers().iter().enumerate() {
+            let row = seg.fast_fields().u64(schema::ROW)?;
+            let n_steps = seg.fast_fields().u64(schema::N_STEPS)?;
+            let alive = seg.alive_bitset();
+            let max_doc = seg.max_doc();
+            let mut scorer = weight.scorer(seg, 1.0)?;
+            let mut doc = scorer.doc();
+            while doc != TERMINATED {
+                let r = row.values.get_val(doc) as DocId;
+                let head =
+                    doc.checked_sub(r).context("index corrupt: a step document before its log document")?;
+                if alive.is_none_or(|a| a.is_alive(head)) {
+                    out.insert(LogRef { segment: ord as u32, doc: head });
+                }
+                let next =
+                    head.saturating_add(n_steps.values.get_val(head) as DocId).saturating_add(1).max(doc + 1);
+                if next >= max_doc {
+                    break;
+                }
+                doc = scorer.seek(next);
+            }
+        }
+        Ok(out)
+    }
+}
+
+/// Fast-field columns of the segment last read from, kept across logs of one search.
+#[derive(Default)]
+struct ColumnReader {
+    segment: Option<u32>,
+    t_ms: Option<FastColumn<u64>>,
+    n_steps: Option<FastColumn<u64>>,
+    columns: Vec<FastColumn<u64>>,
+    buf: Vec<u64>,
+}
+
+impl ColumnReader {
+    fn open(&mut self, seg: &SegmentReader, ord: u32, plan: &Plan) -> Result<()> {
+        if self.segment == Some(ord) {
+            return Ok(());
+        }
+        let ff = seg.fast_fields();
+        self.t_ms = Some(ff.u64(schema::T_MS)?);
+        self.n_steps = Some(ff.u64(schema::N_STEPS)?);
+        self.columns =
+            plan.columns.iter().map(|&c| ff.u64(&schema::field_name(c))).collect::<tantivy::Result<_>>()?;
+        self.segment = Some(ord);
+        Ok(())
+    }
+
+    fn read(&mut self, s: &Searcher, log: LogRef, plan: &Plan) -> Result<LogSeries> {
+        let seg = s.searcher.segment_reader(log.segment);
+        self.open(seg, log.segment, plan)?;
+        let n = self.n_steps.as_ref().expect("opened").values.get_val(log.doc) as usize;
+        let start = u64::from(log.doc) + 1;
+        if start as usize + n > seg.max_doc() as usize {
+            bail!(
+                "index corrupt: log document {} of segment {} claims {n} steps past the segment's end",
+                log.doc,
+                log.segment
+            );
+        }
+        self.buf.resize(n, 0);
+        let mut series = LogSeries { times_ms: vec![0; n], values: Vec::with_capacity(plan.columns.len()) };
+        self.t_ms.as_ref().expect("opened").values.get_range(start, &mut series.times_ms);
+        for (col, &c) in self.columns.iter().zip(&plan.columns) {
+            col.values.get_range(start, &mut self.buf);
+            series.values.push(self.buf.iter().map(|&q| schema::dequantize(c, q)).collect());
+        }
+        Ok(series)
+    }
+}

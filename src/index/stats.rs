@@ -1,0 +1,93 @@
+//! `sdvsearch index stats`: what an index holds and what it costs on disk.
+
+use std::collections::BTreeMap;
+use std::fs;
+use std::path::Path;
+
+use anyhow::Result;
+use serde::Serialize;
+
+use super::build::indexed_logs;
+use super::schema;
+use super::search::Searcher;
+
+#[derive(Clone, Debug, Default, Serialize)]
+pub struct IndexStats {
+    pub generation: String,
+    pub schema_version: u32,
+    pub tagger: String,
+    pub roots: Vec<String>,
+    pub logs: u64,
+    pub timesteps: u64,
+    pub hours: f64,
+    pub segments: usize,
+    /// Logs per split (`train`, `val`, `test`, or empty).
+    pub splits: BTreeMap<String, u64>,
+    pub networks: usize,
+    /// Bytes of the generation directory on disk.
+    pub disk_bytes: u64,
+    /// Fast-field bytes of the attribute x region score columns (and presence columns).
+    pub score_bytes: u64,
+    /// Other fast fields (row, t_ms, n_steps).
+    pub other_fast_bytes: u64,
+    /// Term dictionaries and postings (log keys, `present` terms).
+    pub terms_bytes: u64,
+    /// Stored log documents.
+    pub store_bytes: u64,
+    pub score_bytes_per_timestep: f64,
+    pub disk_bytes_per_timestep: f64,
+}
+
+fn dir_size(p: &Path) -> u64 {
+    let Ok(entries) = fs::read_dir(p) else { return 0 };
+    entries
+        .flatten()
+        .map(|e| match e.metadata() {
+            Ok(m) if m.is_dir() => dir_size(&e.path()),
+            Ok(m) => m.len(),
+            Err(_) => 0,
+        })
+        .sum()
+}
+
+pub fn index_stats(dir: &Path) -> Result<IndexStats> {
+    let s = Searcher::open(dir)?;
+    let m = s.manifest().clone();
+    let searcher = s.tantivy();
+    let logs = indexed_logs(searcher, s.fields())?;
+    let mut st = IndexStats {
+        generation: m.generation.clone(),
+        schema_version: m.schema_version,
+        tagger: m.tagger.clone(),
+        roots: m.roots.iter().map(|r| r.display().to_string()).collect(),
+        logs: logs.len() as u64,
+        timesteps: logs.values().map(|l| l.n_steps).sum(),
+        hours: logs.values().map(|l| l.duration_ms as f64).sum::<f64>() / 3.6e6,
+        segments: searcher.segment_readers().len(),
+        networks: logs.values().map(|l| &l.network).collect::<std::collections::BTreeSet<_>>().len(),
+        disk_bytes: dir_size(&dir.join(&m.generation)),
+        ..Default::default()
+    };
+    for l in logs.values() {
+        *st.splits.entry(l.split.clone()).or_default() += 1;
+    }
+    let usage = searcher.space_usage()?;
+    for seg in usage.segments() {
+        for f in seg.fast_fields().fields() {
+            let bytes = f.total().get_bytes();
+            let name = f.field_name();
+            if name.starts_with("s_") || name.starts_with("p_") {
+                st.score_bytes += bytes;
+            } else {
+                st.other_fast_bytes += bytes;
+            }
+        }
+        st.terms_bytes += seg.termdict().total().get_bytes() + seg.postings().total().get_bytes();
+        st.store_bytes += seg.store().total().get_bytes();
+    }
+    let steps = st.timesteps.max(1) as f64;
+    st.score_bytes_per_timestep = st.score_bytes as f64 / steps;
+    st.disk_bytes_per_timestep = st.disk_bytes as f64 / steps;
+    let _ = schema::SCHEMA_VERSION;
+    Ok(st)
+}

@@ -1,0 +1,200 @@
+//! Retrieval quality (`sdvsearch eval-queries`): runs queries against the index and
+//! against the ground truth of a labelled split, and scores the index's hits with the
+//! Argoverse 2 scenario-mining metrics: log-level and timestamp-level balanced accuracy.
+//!
+//! The ground truth of a log is its own `/ground_truth/tags` (or tags computed from its
+//! tracks), rasterized and pooled by the same code as the index, unquantized, and turned
+//! into spans by the same span rule. With the track tagger on ground-truth tracks, the
+//! index must reproduce it: any difference is a bug in quantization, pooling, storage or
+//! composition. IO: reads logs.
+
+use std::collections::{BTreeMap, BTreeSet};
+use std::path::{Path, PathBuf};
+
+use anyhow::{Context, Result};
+use rayon::prelude::*;
+use serde::Serialize;
+
+use crate::index::build::find_logs;
+use crate::index::{SearchOptions, Searcher};
+use crate::log::read::{read_log, ReadOptions};
+use crate::pool::{pool_log, FrameScores};
+use crate::query::eval::{score_frames, spans, LogSeries, SpanOptions};
+use crate::query::Plan;
+use crate::tagger::{Tagger, TrackTagger};
+
+/// Confusion counts and balanced accuracy at one level (logs or timestamps).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize)]
+pub struct Confusion {
+    pub tp: u64,
+    pub fp: u64,
+    pub tn: u64,
+    pub fn_: u64,
+}
+
+impl Confusion {
+    fn add(&mut self, truth: bool, predicted: bool) {
+        match (truth, predicted) {
+            (true, true) => self.tp += 1,
+            (false, true) => self.fp += 1,
+            (false, false) => self.tn += 1,
+            (true, false) => self.fn_ += 1,
+        }
+    }
+
+    /// (TPR + TNR) / 2; with only one class present, the rate of that class.
+    pub fn balanced_accuracy(&self) -> Option<f64> {
+        let pos = self.tp + self.fn_;
+        let neg = self.tn + self.fp;
+        let tpr = (pos > 0).then(|| self.tp as f64 / pos as f64);
+        let tnr = (neg > 0).then(|| self.tn as f64 / neg as f64);
+        match (tpr, tnr) {
+            (Some(a), Some(b)) => Some((a + b) / 2.0),
+            (a, b) => a.or(b),
+        }
+    }
+}
+
+#[derive(Clone, Debug, Serialize)]
+pub struct QueryEval {
+    pub name: String,
+    pub query: String,
+    pub logs: Confusion,
+    pub timestamps: Confusion,
+    pub log_balanced_accuracy: Option<f64>,
+    pub timestamp_balanced_accuracy: Option<f64>,
+}
+
+#[derive(Clone, Debug, Serialize)]
+pub struct EvalReport {
+    pub logs_dir: PathBuf,
+    pub logs: usize,
+    pub timestamps: u64,
+    pub queries: Vec<QueryEval>,
+    /// Logs that could not be read, or are not in the index (skipped).
+    pub skipped: Vec<(PathBuf, String)>,
+}
+
+/// One ground-truth log: its key in the index and its pooled frames.
+struct TruthLog {
+    key: String,
+    times_ms: Vec<u64>,
+    frames: Vec<FrameScores>,
+}
+
+fn truth_log(path: &Path) -> Result<TruthLog> {
+    let log = read_log(path, &ReadOptions::without_lidar())?;
+    let tagger = TrackTagger::default();
+    let frames = tagger.tag(&log)?;
+    let frames = pool_log(&tagger.grid(), &frames, log.map.as_ref());
+    let start = frames.first().map_or(0, |f| f.time);
+    let key = std::fs::canonicalize(path)
+        .with_context(|| format!("{}: cannot resolve", path.display()))?
+        .to_string_lossy()
+        .into_owned();
+    Ok(TruthLog { key, times_ms: frames.iter().map(|f| (f.time - start) / 1_000_000).collect(), frames })
+}
+
+fn truth_series(t: &TruthLog, plan: &Plan) -> LogSeries {
+    LogSeries {
+        times_ms: t.times_ms.clone(),
+        values: plan.columns.iter().map(|&c| t.frames.iter().map(|f| f.get(c)).collect()).collect(),
+    }
+}
+
+/// Evaluates `queries` (name, plan) over the logs under `logs_dir` against the index.
+pub fn eval_queries(
+    searcher: &Searcher,
+    logs_dir: &Path,
+    queries: &[(String, Plan)],
+    opts: SpanOptions,
+) -> Result<EvalReport> {
+    let paths = find_logs(logs_dir)?;
+    let loaded: Vec<(PathBuf, Result<TruthLog>)> =
+        paths.into_par_iter().map(|p| (p.clone(), truth_log(&p))).collect();
+    let mut skipped = Vec::new();
+    let mut truths = Vec::new();
+    for (path, t) in loaded {
+        match t {
+            Ok(t) => truths.push(t),
+            Err(e) => skipped.push((path, format!("{e:#}"))),
+        }
+    }
+    // Map index logs to their keys once.
+    let mut by_key = BTreeMap::new();
+    for r in searcher.log_refs()? {
+        by_key.insert(searcher.log(r)?.key, r);
+    }
+    let key_of: BTreeMap<_, _> = by_key.iter().map(|(k, r)| (*r, k.clone())).collect();
+    truths.retain(|t| {
+        let known = by_key.contains_key(&t.key);
+        if !known {
+            skipped
+                .push((PathBuf::from(&t.key), "not in the index (run `sdvsearch index build`)".to_string()));
+        }
+        known
+    });
+    let wanted: BTreeSet<&str> = truths.iter().map(|t| t.key.as_str()).collect();
+
+    let mut out = Vec::new();
+    for (name, plan) in queries {
+        let result = searcher.search(plan, &SearchOptions { spans: opts })?;
+        // Predicted frames per log.
+        let mut predicted: BTreeMap<&str, Vec<(usize, usize)>> = BTreeMap::new();
+        for hit in &result.hits {
+            let key = key_of.get(&hit.log).context("a hit in a log without a log document")?;
+            if wanted.contains(key.as_str()) {
+                predicted.entry(key.as_str()).or_default().push((hit.span.first, hit.span.end));
+            }
+        }
+        let mut logs = Confusion::default();
+        let mut stamps = Confusion::default();
+        for t in &truths {
+            let series = truth_series(t, plan);
+            let truth_spans = spans(&score_frames(plan, &series, opts.min_score), &series, opts);
+            let n = series.len();
+            let mut truth = vec![false; n];
+            for s in &truth_spans {
+                truth[s.first..s.end].fill(true);
+            }
+            let mut pred = vec![false; n];
+            let pred_spans = predicted.get(t.key.as_str());
+            for &(a, b) in pred_spans.into_iter().flatten() {
+                pred[a.min(n)..b.min(n)].fill(true);
+            }
+            logs.add(!truth_spans.is_empty(), pred_spans.is_some_and(|v| !v.is_empty()));
+            for (x, y) in truth.iter().zip(&pred) {
+                stamps.add(*x, *y);
+            }
+        }
+        out.push(QueryEval {
+            name: name.clone(),
+            query: plan.query.clone(),
+            log_balanced_accuracy: logs.balanced_accuracy(),
+            timestamp_balanced_accuracy: stamps.balanced_accuracy(),
+            logs,
+            timestamps: stamps,
+        });
+    }
+    Ok(EvalReport {
+        logs_dir: logs_dir.to_path_buf(),
+        logs: truths.len(),
+        timestamps: truths.iter().map(|t| t.times_ms.len() as u64).sum(),
+        queries: out,
+        skipped,
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn balanced_accuracy_averages_the_two_rates() {
+        let c = Confusion { tp: 3, fn_: 1, tn: 8, fp: 2 };
+        assert!((c.balanced_accuracy().unwrap() - (0.75 + 0.8) / 2.0).abs() < 1e-12);
+        let only_neg = Confusion { tn: 5, fp: 0, ..Default::default() };
+        assert_eq!(only_neg.balanced_accuracy(), Some(1.0));
+        assert_eq!(Confusion::default().balanced_accuracy(), None);
+    }
+}
