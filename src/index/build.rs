@@ -190,33 +190,14 @@ fn canonical_roots(logs: &[PathBuf]) -> Result<Vec<PathBuf>> {
         .collect()
 }
 
-/// Every `*.mcap` under `root` (or `root` itself), skipping hidden files and directories
-/// (the simulator's `.partial` files, its `.work` directory), sorted.
+/// Every `*.mcap` under `root` (or `root` itself when it is a file), as
+/// [`crate::inspect::find_logs`] finds them: hidden files and directories (the
+/// simulator's `.partial` files and `.work` directory) are skipped.
 pub fn find_logs(root: &Path) -> Result<Vec<PathBuf>> {
     if root.is_file() {
         return Ok(vec![root.to_path_buf()]);
     }
-    let mut out = Vec::new();
-    let mut stack = vec![root.to_path_buf()];
-    while let Some(d) = stack.pop() {
-        let entries = fs::read_dir(&d).with_context(|| format!("{}: cannot list", d.display()))?;
-        for e in entries {
-            let e = e.with_context(|| format!("{}: cannot list", d.display()))?;
-            let name = e.file_name();
-            if name.to_string_lossy().starts_with('.') {
-                continue;
-            }
-            let path = e.path();
-            let ft = e.file_type()?;
-            if ft.is_dir() {
-                stack.push(path);
-            } else if path.extension().is_some_and(|x| x == "mcap") {
-                out.push(path);
-            }
-        }
-    }
-    out.sort();
-    Ok(out)
+    crate::inspect::find_logs(root).with_context(|| format!("{}: cannot list", root.display()))
 }
 
 /// Size and modification time (ns since the epoch) of a file.
@@ -448,4 +429,52 @@ pub(crate) fn log_operations(
         ops.push(UserOperation::Add(doc));
     }
     Ok(ops)
+}
+
+/// A log whose scores were computed elsewhere.
+#[derive(Clone, Debug)]
+pub struct ScoredLog {
+    pub meta: IndexedLog,
+    pub frames: Vec<FrameScores>,
+}
+
+/// Writes already-pooled logs into a new index at `dir` (which must not hold one), with
+/// no tagging: the storage layer alone, for benchmarks and tests. Returns the number of
+/// step documents written.
+pub fn write_scored(
+    dir: &Path,
+    tagger: &str,
+    attributes: &[crate::labels::Attribute],
+    logs: impl IntoIterator<Item = ScoredLog>,
+    commit_every: usize,
+) -> Result<u64> {
+    let _lock = DirLock::acquire(dir)?;
+    if Manifest::read(dir)?.is_some() {
+        bail!("{}: already holds an index", dir.display());
+    }
+    let manifest = Manifest {
+        format: FORMAT.to_string(),
+        schema_version: schema::SCHEMA_VERSION,
+        generation: generation_name(1),
+        tagger: tagger.to_string(),
+        attributes: attributes.iter().map(|a| a.name().to_string()).collect(),
+        roots: Vec::new(),
+    };
+    create_generation(dir, &manifest)?;
+    let (index, fields) = super::open_generation(dir, &manifest)?;
+    let mut writer: IndexWriter = index.writer_with_num_threads(1, 128 << 20)?;
+    let mut steps = 0u64;
+    for (i, log) in logs.into_iter().enumerate() {
+        let start = log.frames.first().map_or(0, |f| f.time);
+        let times: Vec<u64> = log.frames.iter().map(|f| f.time.saturating_sub(start) / 1_000_000).collect();
+        writer.run(log_operations(&fields, &log.meta, &times, &log.frames)?)?;
+        steps += log.frames.len() as u64;
+        if (i + 1) % commit_every.max(1) == 0 {
+            writer.commit()?;
+        }
+    }
+    writer.commit()?;
+    writer.wait_merging_threads()?;
+    manifest.write(dir)?;
+    Ok(steps)
 }

@@ -23,7 +23,7 @@ use std::path::{Path, PathBuf};
 use anyhow::{bail, Context, Result};
 use serde::{Deserialize, Serialize};
 
-pub use build::{build, rebuild, BuildOptions, BuildProgress, BuildReport};
+pub use build::{build, rebuild, write_scored, BuildOptions, BuildProgress, BuildReport, ScoredLog};
 pub use search::{Hit, IndexedLog, SearchOptions, SearchResult, Searcher};
 pub use stats::{index_stats, IndexStats};
 

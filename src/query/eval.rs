@@ -71,7 +71,8 @@ pub struct HitSpan {
     /// Start and end in ms from the log's start (the end is where the last frame ends).
     pub start_ms: u64,
     pub end_ms: u64,
-    /// Mean score over the span's frames (merged gaps included).
+    /// Mean score over the span's hit frames (those at or above the minimum score; the
+    /// frames of merged gaps do not count), so never below the minimum score.
     pub score: f32,
     /// The frame with the highest score.
     pub best: usize,
@@ -285,7 +286,8 @@ pub fn spans(scores: &[f32], series: &LogSeries, opts: SpanOptions) -> Vec<HitSp
     }
     for span in &mut out {
         let frames = &scores[span.first..span.end];
-        span.score = frames.iter().sum::<f32>() / frames.len() as f32;
+        let hits: Vec<f32> = frames.iter().copied().filter(|&v| v >= opts.min_score).collect();
+        span.score = hits.iter().sum::<f32>() / hits.len() as f32;
         span.best = span.first
             + frames.iter().enumerate().fold(0, |best, (i, &v)| if v > frames[best] { i } else { best });
     }
@@ -374,7 +376,7 @@ mod tests {
     }
 
     #[test]
-    fn spans_merge_small_gaps_and_score_by_mean() {
+    fn spans_merge_small_gaps_and_score_by_the_mean_of_hit_frames() {
         let plan = Plan::compile(&parse("braking").unwrap());
         let s = series(&plan, &[("braking@", &[1.0, 1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.8, 0.6])]);
         let scores = score_frames(&plan, &s, 0.5);
@@ -386,6 +388,6 @@ mod tests {
         let merged = spans(&scores, &s, SpanOptions { min_score: 0.5, max_gap_ms: 600 });
         assert_eq!(merged.len(), 1);
         assert_eq!((merged[0].first, merged[0].end), (0, 10));
-        assert!((merged[0].score - 0.34).abs() < 1e-6);
+        assert!((merged[0].score - 0.85).abs() < 1e-6);
     }
 }

@@ -1,0 +1,355 @@
+//! The search path end to end with the real binary: a simulated fleet (real SUMO runs),
+//! `index build` (incremental, bad logs, killed builds), searches, saved queries and
+//! `eval-queries` against the fleet's ground truth.
+
+use std::fs;
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output, Stdio};
+use std::sync::OnceLock;
+use std::time::Duration;
+
+fn bin() -> Command {
+    let mut c = Command::new(env!("CARGO_BIN_EXE_sdvsearch"));
+    c.env_remove("SDVSEARCH_INDEX").env("SDVSEARCH_QUERIES", Path::new(env!("CARGO_MANIFEST_DIR")).join("queries"));
+    c
+}
+
+fn run(args: &[&str]) -> Output {
+    bin().args(args).output().expect("the binary runs")
+}
+
+fn text(o: &Output) -> (String, String) {
+    (String::from_utf8_lossy(&o.stdout).into_owned(), String::from_utf8_lossy(&o.stderr).into_owned())
+}
+
+fn s(p: &Path) -> &str {
+    p.to_str().unwrap()
+}
+
+/// Six logs of 12 s on three grid networks (two SDVs per network), the quick test sensor.
+fn fleet() -> &'static Path {
+    static FLEET: OnceLock<PathBuf> = OnceLock::new();
+    FLEET.get_or_init(|| {
+        let out = tempfile::tempdir().unwrap().keep().join("fleet");
+        let o = run(&[
+            "sim",
+            "--network",
+            "grid",
+            "--logs",
+            "6",
+            "--networks",
+            "3",
+            "--seconds",
+            "12",
+            "--sensor",
+            "test",
+            "--seed",
+            "11",
+            "--out",
+            s(&out),
+        ]);
+        let (stdout, stderr) = text(&o);
+        assert!(o.status.success(), "sim failed:\n{stdout}\n{stderr}");
+        out
+    })
+}
+
+fn logs_of(dir: &Path) -> Vec<PathBuf> {
+    sdvsearch::inspect::find_logs(dir).unwrap()
+}
+
+/// A copy of the fleet's logs (optionally `copies` times each) in a fresh directory.
+fn copy_fleet(copies: usize) -> PathBuf {
+    let dir = tempfile::tempdir().unwrap().keep().join("logs");
+    fs::create_dir_all(&dir).unwrap();
+    for (i, log) in logs_of(fleet()).iter().enumerate() {
+        for c in 0..copies {
+            fs::copy(log, dir.join(format!("log{i}-copy{c}.mcap"))).unwrap();
+        }
+    }
+    dir
+}
+
+fn build(logs: &Path, index: &Path, extra: &[&str]) -> Output {
+    let mut args = vec!["index", "build", "--logs", s(logs), "--index", s(index)];
+    args.extend_from_slice(extra);
+    run(&args)
+}
+
+fn stats(index: &Path) -> serde_json::Value {
+    let o = run(&["index", "stats", "--index", s(index), "--json"]);
+    let (stdout, stderr) = text(&o);
+    assert!(o.status.success(), "stats failed: {stderr}");
+    serde_json::from_str(&stdout).unwrap()
+}
+
+/// Timesteps of the logs in `dir`, as the index counts them (one per actor frame).
+fn expected_timesteps(dir: &Path) -> u64 {
+    logs_of(dir)
+        .iter()
+        .map(|p| {
+            let log = sdvsearch::log::read::read_log(p, &sdvsearch::log::read::ReadOptions::without_lidar()).unwrap();
+            log.actors.len() as u64
+        })
+        .sum()
+}
+
+/// One index over the fleet, shared by the read-only tests.
+fn fleet_index() -> &'static Path {
+    static INDEX: OnceLock<PathBuf> = OnceLock::new();
+    INDEX.get_or_init(|| {
+        let index = tempfile::tempdir().unwrap().keep().join("index");
+        let o = build(fleet(), &index, &[]);
+        let (stdout, stderr) = text(&o);
+        assert!(o.status.success(), "build failed:\n{stdout}\n{stderr}");
+        assert!(stdout.contains("6 added"), "{stdout}");
+        index
+    })
+}
+
+#[test]
+fn eval_queries_with_the_track_tagger_is_perfect() {
+    let index = fleet_index();
+    let o = run(&["eval-queries", "--logs", s(fleet()), "--index", s(index), "--json"]);
+    let (stdout, stderr) = text(&o);
+    assert!(o.status.success(), "{stdout}\n{stderr}");
+    let report: serde_json::Value = serde_json::from_str(&stdout).unwrap();
+    assert_eq!(report["logs"], 6);
+    let queries = report["queries"].as_array().unwrap();
+    assert!(queries.len() >= 10, "{queries:?}");
+    let mut with_positives = 0;
+    for q in queries {
+        for level in ["log_balanced_accuracy", "timestamp_balanced_accuracy"] {
+            let ba = q[level].as_f64().unwrap();
+            assert!(ba > 0.999_999, "{}: {level} = {ba}", q["name"]);
+        }
+        if q["timestamps"]["tp"].as_u64().unwrap() > 0 {
+            with_positives += 1;
+        }
+    }
+    // The check means something only if the queries find things in the fleet.
+    assert!(with_positives >= 5, "only {with_positives} saved queries have positives: {stdout}");
+}
+
+#[test]
+fn search_prints_ranked_spans_and_exit_codes_follow_the_outcome() {
+    let index = fleet_index();
+    // Pedestrians on crosswalks are everywhere in these networks.
+    let o = run(&["pedestrian_density IN crosswalk", "--index", s(index), "--json", "--limit", "1000"]);
+    let (stdout, stderr) = text(&o);
+    assert_eq!(o.status.code(), Some(0), "{stdout}\n{stderr}");
+    let hits: Vec<serde_json::Value> = stdout.lines().map(|l| serde_json::from_str(l).unwrap()).collect();
+    assert!(!hits.is_empty());
+    let mut last = f64::INFINITY;
+    for (i, h) in hits.iter().enumerate() {
+        assert_eq!(h["rank"], i as u64 + 1);
+        let (a, b, best) = (h["start_s"].as_f64().unwrap(), h["end_s"].as_f64().unwrap(), h["best_s"].as_f64().unwrap());
+        assert!(a < b && a <= best && best < b, "{h}");
+        assert!(b <= 12.5, "{h}");
+        let score = h["score"].as_f64().unwrap();
+        assert!(score <= last + 1e-9, "not ranked by score: {h}");
+        last = score;
+        assert!(score >= 0.5);
+        assert!(Path::new(h["path"].as_str().unwrap()).exists());
+        assert_eq!(h["why"][0]["operand"], "pedestrian_density >= 1 IN crosswalk");
+    }
+    // Spans of one log do not overlap and are separated by more than the gap.
+    let mut by_log = std::collections::BTreeMap::<String, Vec<(f64, f64)>>::new();
+    for h in &hits {
+        by_log.entry(h["log_id"].to_string()).or_default().push((h["start_s"].as_f64().unwrap(), h["end_s"].as_f64().unwrap()));
+    }
+    for spans in by_log.values_mut() {
+        spans.sort_by(|a, b| a.0.total_cmp(&b.0));
+        for w in spans.windows(2) {
+            assert!(w[1].0 - w[0].1 > 0.5 - 1e-9, "{spans:?}");
+        }
+    }
+
+    // The table.
+    let o = run(&["pedestrian_density IN crosswalk", "--index", s(index), "--limit", "2"]);
+    let (stdout, _) = text(&o);
+    assert!(stdout.contains("span (s)") && stdout.contains("pedestrian_density >= 1 IN crosswalk: 1.00"), "{stdout}");
+
+    // No hits: exit 1.
+    let o = run(&["vehicle_density >= 5000", "--index", s(index)]);
+    assert_eq!(o.status.code(), Some(1), "{:?}", text(&o));
+    assert!(text(&o).0.starts_with("0 hits"));
+
+    // Errors: exit 2, with the query underlined and a suggestion.
+    let o = run(&["braking AND fourway IN front", "--index", s(index)]);
+    assert_eq!(o.status.code(), Some(2));
+    let (_, stderr) = text(&o);
+    assert!(stderr.contains("unknown attribute `fourway`") && stderr.contains("^^^^^^^") && stderr.contains("four_way"), "{stderr}");
+    let o = run(&["braking AND (stopped", "--index", s(index)]);
+    assert_eq!(o.status.code(), Some(2));
+    assert!(text(&o).1.contains("unclosed"), "{:?}", text(&o));
+    let o = run(&["braking", "--index", "/nonexistent/index"]);
+    assert_eq!(o.status.code(), Some(2));
+    assert!(text(&o).1.contains("no index at /nonexistent/index"), "{:?}", text(&o));
+    let long = "braking AND ".repeat(500) + "stopped";
+    let o = run(&[&long, "--index", s(index)]);
+    assert_eq!(o.status.code(), Some(2));
+}
+
+#[test]
+fn saved_queries_explain_and_the_environment_variable() {
+    let index = fleet_index();
+    let o = bin().args(["--saved", "pedestrian-cross", "--explain"]).env("SDVSEARCH_INDEX", index).output().unwrap();
+    let (stdout, stderr) = text(&o);
+    assert!(o.status.code() == Some(0) || o.status.code() == Some(1), "{stdout}\n{stderr}");
+    assert!(stdout.contains("saved:    pedestrian-crosswalk-front"), "{stdout}");
+    assert!(stdout.contains("plan:") && stdout.contains("candidates:"), "{stdout}");
+    if o.status.code() == Some(0) {
+        assert!(stdout.contains("best hit:"), "{stdout}");
+    }
+    let o = run(&["--saved", "no-such-query", "--index", s(index)]);
+    assert_eq!(o.status.code(), Some(2));
+    assert!(text(&o).1.contains("no saved query `no-such-query`"), "{:?}", text(&o));
+}
+
+#[test]
+fn incremental_builds_skip_replace_and_remove() {
+    let logs = copy_fleet(1);
+    let index = logs.parent().unwrap().join("index");
+    let total = expected_timesteps(&logs);
+    let (stdout, _) = text(&build(&logs, &index, &[]));
+    assert!(stdout.contains("6 added, 0 replaced, 0 unchanged"), "{stdout}");
+    let (stdout, _) = text(&build(&logs, &index, &[]));
+    assert!(stdout.contains("0 added, 0 replaced, 6 unchanged"), "{stdout}");
+    assert_eq!(stats(&index)["timesteps"], total);
+
+    // Replace one log's content with another's: it is re-indexed, not duplicated.
+    let all = logs_of(&logs);
+    let (a, b) = (&all[0], &all[1]);
+    let steps = |p: &Path| {
+        sdvsearch::log::read::read_log(p, &sdvsearch::log::read::ReadOptions::without_lidar()).unwrap().actors.len() as u64
+    };
+    let new_total = total - steps(a) + steps(b);
+    std::thread::sleep(Duration::from_millis(20));
+    fs::copy(b, a).unwrap();
+    let (stdout, _) = text(&build(&logs, &index, &[]));
+    assert!(stdout.contains("0 added, 1 replaced, 5 unchanged"), "{stdout}");
+    let st = stats(&index);
+    assert_eq!((st["logs"].as_u64(), st["timesteps"].as_u64()), (Some(6), Some(new_total)));
+
+    // A vanished log leaves the index.
+    fs::remove_file(&all[2]).unwrap();
+    let (stdout, _) = text(&build(&logs, &index, &[]));
+    assert!(stdout.contains("1 removed"), "{stdout}");
+    assert_eq!(stats(&index)["logs"], 5);
+
+    // Rebuild from the recorded directory: same content, a new generation.
+    let before = stats(&index);
+    let o = run(&["index", "rebuild", "--index", s(&index)]);
+    assert!(o.status.success(), "{:?}", text(&o));
+    let after = stats(&index);
+    assert_eq!((after["logs"].clone(), after["timesteps"].clone()), (before["logs"].clone(), before["timesteps"].clone()));
+    assert_ne!(after["generation"], before["generation"]);
+    assert_eq!(fs::read_dir(&index).unwrap().filter(|e| e.as_ref().unwrap().file_name().to_string_lossy().starts_with("gen-")).count(), 1);
+}
+
+#[test]
+fn bad_logs_are_reported_and_skipped() {
+    let logs = copy_fleet(1);
+    let index = logs.parent().unwrap().join("index");
+    let good = logs_of(&logs);
+    let bytes = fs::read(&good[0]).unwrap();
+    fs::write(logs.join("truncated.mcap"), &bytes[..bytes.len() / 2]).unwrap();
+    fs::write(logs.join("garbage.mcap"), b"this is not an mcap file at all").unwrap();
+    let o = build(&logs, &index, &[]);
+    let (stdout, stderr) = text(&o);
+    assert_eq!(o.status.code(), Some(2), "{stdout}\n{stderr}");
+    assert!(stdout.contains("6 added") && stdout.contains("2 failed"), "{stdout}");
+    assert!(stderr.contains("truncated.mcap") && stderr.contains("garbage.mcap"), "{stderr}");
+    assert!(!stderr.contains("panicked"), "{stderr}");
+    assert_eq!(stats(&index)["logs"], 6);
+    // Searching the index still works.
+    let o = run(&["pedestrian_density IN crosswalk", "--index", s(&index)]);
+    assert_eq!(o.status.code(), Some(0), "{:?}", text(&o));
+}
+
+/// Kill the indexer at random moments, over and over; the index must always open at its
+/// last commit, and the final build must leave every log exactly once.
+#[test]
+fn killed_builds_leave_a_consistent_index() {
+    let logs = copy_fleet(4); // 24 logs
+    let index = logs.parent().unwrap().join("index");
+    let total = expected_timesteps(&logs);
+    let mut rng_state = 0x2545_f491_u64;
+    let mut next = || {
+        rng_state ^= rng_state << 13;
+        rng_state ^= rng_state >> 7;
+        rng_state ^= rng_state << 17;
+        rng_state
+    };
+    let mut last_logs = 0;
+    let mut kills = 0;
+    for round in 0..12 {
+        let mut child = bin()
+            .args(["index", "build", "--logs", s(&logs), "--index", s(&index), "--jobs", "1", "--commit-every", "1"])
+            .stdout(Stdio::null())
+            .stderr(Stdio::null())
+            .spawn()
+            .unwrap();
+        let delay = 30 + next() % 400;
+        std::thread::sleep(Duration::from_millis(delay));
+        if child.try_wait().unwrap().is_none() {
+            child.kill().unwrap();
+            kills += 1;
+        }
+        child.wait().unwrap();
+        // Whatever was committed is readable and whole.
+        if index.join("sdvsearch-index.json").exists() {
+            let st = stats(&index);
+            let n = st["logs"].as_u64().unwrap();
+            assert!(n >= last_logs && n <= 24, "round {round}: {n} logs after {last_logs}");
+            last_logs = n;
+            // While a build runs, searches answer from the last commit.
+            let o = run(&["pedestrian_density IN crosswalk", "--index", s(&index)]);
+            assert!(matches!(o.status.code(), Some(0) | Some(1)), "round {round}: {:?}", text(&o));
+        }
+    }
+    assert!(kills >= 3, "only {kills} builds were killed: make the delays shorter");
+    let o = build(&logs, &index, &[]);
+    assert!(o.status.success(), "{:?}", text(&o));
+    let st = stats(&index);
+    assert_eq!(st["logs"], 24);
+    assert_eq!(st["timesteps"], total);
+    // Nothing duplicated: a query that holds on every frame returns every timestep once.
+    let o = run(&["vehicle_density >= 0", "--index", s(&index), "--json", "--limit", "100000", "--gap", "0ms"]);
+    let hits: Vec<serde_json::Value> = text(&o).0.lines().map(|l| serde_json::from_str(l).unwrap()).collect();
+    let mut per_log = std::collections::BTreeMap::<String, usize>::new();
+    for h in &hits {
+        *per_log.entry(h["path"].as_str().unwrap().to_string()).or_default() += 1;
+    }
+    assert_eq!(per_log.len(), 24);
+    assert!(per_log.values().all(|&n| n == 1), "{per_log:?}");
+}
+
+#[test]
+fn a_search_during_a_build_reads_the_last_commit() {
+    let logs = copy_fleet(3);
+    let index = logs.parent().unwrap().join("index");
+    // A first, complete build of a subset.
+    let first = logs.parent().unwrap().join("first");
+    fs::create_dir_all(&first).unwrap();
+    for p in logs_of(&logs).iter().take(3) {
+        fs::copy(p, first.join(p.file_name().unwrap())).unwrap();
+    }
+    assert!(build(&first, &index, &[]).status.success());
+    let mut child = bin()
+        .args(["index", "build", "--logs", s(&logs), "--index", s(&index), "--jobs", "1", "--commit-every", "1"])
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
+    let mut searched = 0;
+    while child.try_wait().unwrap().is_none() && searched < 20 {
+        let o = run(&["pedestrian_density IN crosswalk", "--index", s(&index), "--json", "--limit", "1"]);
+        assert!(matches!(o.status.code(), Some(0) | Some(1)), "{:?}", text(&o));
+        searched += 1;
+    }
+    assert!(child.wait().unwrap().success());
+    assert!(searched > 0);
+    assert_eq!(stats(&index)["logs"], 3 + 18);
+}
