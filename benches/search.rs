@@ -372,13 +372,15 @@ fn keep(log: &ScoredLog, columns: &[Column]) -> Vec<Vec<f32>> {
 fn series_for(plan: &Plan, union: &[Column], kept: &[Vec<Vec<f32>>]) -> Vec<LogSeries> {
     let times_ms: Vec<u64> = (0..STEPS as u64).map(|t| t * FRAME_NS / 1_000_000).collect();
     kept.iter()
-        .map(|cols| LogSeries {
-            times_ms: times_ms.clone(),
-            values: plan
-                .columns
-                .iter()
-                .map(|c| cols[union.iter().position(|u| u == c).expect("in the union")].clone())
-                .collect(),
+        .map(|cols| {
+            LogSeries::whole(
+                times_ms.clone(),
+                FRAME_NS / 1_000_000,
+                plan.columns
+                    .iter()
+                    .map(|c| cols[union.iter().position(|u| u == c).expect("in the union")].clone())
+                    .collect(),
+            )
         })
         .collect()
 }

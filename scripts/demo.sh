@@ -1,15 +1,28 @@
 #!/usr/bin/env bash
 # The main job end to end on the embedded default: install SUMO, simulate a small fleet on
-# generated networks, and inspect it.
+# generated networks, index it, and run a few saved scenario queries, printing their hits.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 scripts/install-deps.sh >/dev/null
 export PATH="$(python3 -c 'import sysconfig; print(sysconfig.get_path("scripts"))'):$PATH"
 OUT="${OUT:-out/demo}"
+INDEX="${INDEX:-$OUT/index}"
 cargo build --release --locked --quiet
 BIN="${CARGO_TARGET_DIR:-target}/release/sdvsearch"
 rm -rf "$OUT"
-"$BIN" sim --network grid --logs 10 --networks 5 --seconds 10 --out "$OUT"
-"$BIN" stats "$OUT"
-first="$(find "$OUT/test" -name '*.mcap' | sort | head -1)"
-"$BIN" inspect "$first"
+"$BIN" sim --network grid --logs 10 --networks 5 --seconds 15 --out "$OUT/logs"
+"$BIN" stats "$OUT/logs"
+"$BIN" index build --logs "$OUT/logs" --index "$INDEX"
+"$BIN" index stats --index "$INDEX"
+# A few saved scenario queries (queries/*.toml) and one written by hand. Exit code 1 only
+# means "no hits", so keep going.
+for q in pedestrian-crosswalk-front gridlock-4way-front braking-for-lead lane-change-front; do
+    echo
+    echo "== sdvsearch --saved $q"
+    "$BIN" --saved "$q" --index "$INDEX" --limit 5 || [ $? -eq 1 ]
+done
+echo
+echo '== sdvsearch "braking_for AND intersection"'
+"$BIN" "braking_for AND intersection" --index "$INDEX" --limit 5 || [ $? -eq 1 ]
+echo
+"$BIN" eval-queries --logs "$OUT/logs/test" --index "$INDEX"

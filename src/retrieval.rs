@@ -19,7 +19,7 @@ use crate::index::build::find_logs;
 use crate::index::{SearchOptions, Searcher};
 use crate::log::read::{read_log, ReadOptions};
 use crate::pool::{pool_log, FrameScores};
-use crate::query::eval::{score_frames, spans, LogSeries, SpanOptions};
+use crate::query::eval::{median_frame_ms, score_frames, spans, LogSeries, SpanOptions};
 use crate::query::Plan;
 use crate::tagger::{Tagger, TrackTagger};
 
@@ -96,10 +96,11 @@ fn truth_log(path: &Path) -> Result<TruthLog> {
 }
 
 fn truth_series(t: &TruthLog, plan: &Plan) -> LogSeries {
-    LogSeries {
-        times_ms: t.times_ms.clone(),
-        values: plan.columns.iter().map(|&c| t.frames.iter().map(|f| f.get(c)).collect()).collect(),
-    }
+    LogSeries::whole(
+        t.times_ms.clone(),
+        median_frame_ms(&t.times_ms),
+        plan.columns.iter().map(|&c| t.frames.iter().map(|f| f.get(c)).collect()).collect(),
+    )
 }
 
 /// Evaluates `queries` (name, plan) over the logs under `logs_dir` against the index.

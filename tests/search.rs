@@ -10,7 +10,8 @@ use std::time::Duration;
 
 fn bin() -> Command {
     let mut c = Command::new(env!("CARGO_BIN_EXE_sdvsearch"));
-    c.env_remove("SDVSEARCH_INDEX").env("SDVSEARCH_QUERIES", Path::new(env!("CARGO_MANIFEST_DIR")).join("queries"));
+    c.env_remove("SDVSEARCH_INDEX")
+        .env("SDVSEARCH_QUERIES", Path::new(env!("CARGO_MANIFEST_DIR")).join("queries"));
     c
 }
 
@@ -88,7 +89,8 @@ fn expected_timesteps(dir: &Path) -> u64 {
     logs_of(dir)
         .iter()
         .map(|p| {
-            let log = sdvsearch::log::read::read_log(p, &sdvsearch::log::read::ReadOptions::without_lidar()).unwrap();
+            let log = sdvsearch::log::read::read_log(p, &sdvsearch::log::read::ReadOptions::without_lidar())
+                .unwrap();
             log.actors.len() as u64
         })
         .sum()
@@ -143,7 +145,8 @@ fn search_prints_ranked_spans_and_exit_codes_follow_the_outcome() {
     let mut last = f64::INFINITY;
     for (i, h) in hits.iter().enumerate() {
         assert_eq!(h["rank"], i as u64 + 1);
-        let (a, b, best) = (h["start_s"].as_f64().unwrap(), h["end_s"].as_f64().unwrap(), h["best_s"].as_f64().unwrap());
+        let (a, b, best) =
+            (h["start_s"].as_f64().unwrap(), h["end_s"].as_f64().unwrap(), h["best_s"].as_f64().unwrap());
         assert!(a < b && a <= best && best < b, "{h}");
         assert!(b <= 12.5, "{h}");
         let score = h["score"].as_f64().unwrap();
@@ -156,7 +159,10 @@ fn search_prints_ranked_spans_and_exit_codes_follow_the_outcome() {
     // Spans of one log do not overlap and are separated by more than the gap.
     let mut by_log = std::collections::BTreeMap::<String, Vec<(f64, f64)>>::new();
     for h in &hits {
-        by_log.entry(h["log_id"].to_string()).or_default().push((h["start_s"].as_f64().unwrap(), h["end_s"].as_f64().unwrap()));
+        by_log
+            .entry(h["log_id"].to_string())
+            .or_default()
+            .push((h["start_s"].as_f64().unwrap(), h["end_s"].as_f64().unwrap()));
     }
     for spans in by_log.values_mut() {
         spans.sort_by(|a, b| a.0.total_cmp(&b.0));
@@ -168,7 +174,10 @@ fn search_prints_ranked_spans_and_exit_codes_follow_the_outcome() {
     // The table.
     let o = run(&["pedestrian_density IN crosswalk", "--index", s(index), "--limit", "2"]);
     let (stdout, _) = text(&o);
-    assert!(stdout.contains("span (s)") && stdout.contains("pedestrian_density >= 1 IN crosswalk: 1.00"), "{stdout}");
+    assert!(
+        stdout.contains("span (s)") && stdout.contains("pedestrian_density >= 1 IN crosswalk: 1.00"),
+        "{stdout}"
+    );
 
     // No hits: exit 1.
     let o = run(&["vehicle_density >= 5000", "--index", s(index)]);
@@ -179,7 +188,12 @@ fn search_prints_ranked_spans_and_exit_codes_follow_the_outcome() {
     let o = run(&["braking AND fourway IN front", "--index", s(index)]);
     assert_eq!(o.status.code(), Some(2));
     let (_, stderr) = text(&o);
-    assert!(stderr.contains("unknown attribute `fourway`") && stderr.contains("^^^^^^^") && stderr.contains("four_way"), "{stderr}");
+    assert!(
+        stderr.contains("unknown attribute `fourway`")
+            && stderr.contains("^^^^^^^")
+            && stderr.contains("four_way"),
+        "{stderr}"
+    );
     let o = run(&["braking AND (stopped", "--index", s(index)]);
     assert_eq!(o.status.code(), Some(2));
     assert!(text(&o).1.contains("unclosed"), "{:?}", text(&o));
@@ -194,7 +208,11 @@ fn search_prints_ranked_spans_and_exit_codes_follow_the_outcome() {
 #[test]
 fn saved_queries_explain_and_the_environment_variable() {
     let index = fleet_index();
-    let o = bin().args(["--saved", "pedestrian-cross", "--explain"]).env("SDVSEARCH_INDEX", index).output().unwrap();
+    let o = bin()
+        .args(["--saved", "pedestrian-cross", "--explain"])
+        .env("SDVSEARCH_INDEX", index)
+        .output()
+        .unwrap();
     let (stdout, stderr) = text(&o);
     assert!(o.status.code() == Some(0) || o.status.code() == Some(1), "{stdout}\n{stderr}");
     assert!(stdout.contains("saved:    pedestrian-crosswalk-front"), "{stdout}");
@@ -222,7 +240,10 @@ fn incremental_builds_skip_replace_and_remove() {
     let all = logs_of(&logs);
     let (a, b) = (&all[0], &all[1]);
     let steps = |p: &Path| {
-        sdvsearch::log::read::read_log(p, &sdvsearch::log::read::ReadOptions::without_lidar()).unwrap().actors.len() as u64
+        sdvsearch::log::read::read_log(p, &sdvsearch::log::read::ReadOptions::without_lidar())
+            .unwrap()
+            .actors
+            .len() as u64
     };
     let new_total = total - steps(a) + steps(b);
     std::thread::sleep(Duration::from_millis(20));
@@ -243,9 +264,18 @@ fn incremental_builds_skip_replace_and_remove() {
     let o = run(&["index", "rebuild", "--index", s(&index)]);
     assert!(o.status.success(), "{:?}", text(&o));
     let after = stats(&index);
-    assert_eq!((after["logs"].clone(), after["timesteps"].clone()), (before["logs"].clone(), before["timesteps"].clone()));
+    assert_eq!(
+        (after["logs"].clone(), after["timesteps"].clone()),
+        (before["logs"].clone(), before["timesteps"].clone())
+    );
     assert_ne!(after["generation"], before["generation"]);
-    assert_eq!(fs::read_dir(&index).unwrap().filter(|e| e.as_ref().unwrap().file_name().to_string_lossy().starts_with("gen-")).count(), 1);
+    assert_eq!(
+        fs::read_dir(&index)
+            .unwrap()
+            .filter(|e| e.as_ref().unwrap().file_name().to_string_lossy().starts_with("gen-"))
+            .count(),
+        1
+    );
 }
 
 #[test]
@@ -286,7 +316,18 @@ fn killed_builds_leave_a_consistent_index() {
     let mut kills = 0;
     for round in 0..12 {
         let mut child = bin()
-            .args(["index", "build", "--logs", s(&logs), "--index", s(&index), "--jobs", "1", "--commit-every", "1"])
+            .args([
+                "index",
+                "build",
+                "--logs",
+                s(&logs),
+                "--index",
+                s(&index),
+                "--jobs",
+                "1",
+                "--commit-every",
+                "1",
+            ])
             .stdout(Stdio::null())
             .stderr(Stdio::null())
             .spawn()
@@ -316,7 +357,8 @@ fn killed_builds_leave_a_consistent_index() {
     assert_eq!(st["logs"], 24);
     assert_eq!(st["timesteps"], total);
     // Nothing duplicated: a query that holds on every frame returns every timestep once.
-    let o = run(&["vehicle_density >= 0", "--index", s(&index), "--json", "--limit", "100000", "--gap", "0ms"]);
+    let o =
+        run(&["vehicle_density >= 0", "--index", s(&index), "--json", "--limit", "100000", "--gap", "0ms"]);
     let hits: Vec<serde_json::Value> = text(&o).0.lines().map(|l| serde_json::from_str(l).unwrap()).collect();
     let mut per_log = std::collections::BTreeMap::<String, usize>::new();
     for h in &hits {
@@ -338,7 +380,18 @@ fn a_search_during_a_build_reads_the_last_commit() {
     }
     assert!(build(&first, &index, &[]).status.success());
     let mut child = bin()
-        .args(["index", "build", "--logs", s(&logs), "--index", s(&index), "--jobs", "1", "--commit-every", "1"])
+        .args([
+            "index",
+            "build",
+            "--logs",
+            s(&logs),
+            "--index",
+            s(&index),
+            "--jobs",
+            "1",
+            "--commit-every",
+            "1",
+        ])
         .stdout(Stdio::null())
         .stderr(Stdio::null())
         .spawn()

@@ -369,11 +369,7 @@ fn tag_log(
     let scores = pool_log(&tagger.grid(), &frames, log.map.as_ref());
     let start = scores[0].time;
     let times_ms: Vec<u64> = scores.iter().map(|f| f.time.saturating_sub(start) / 1_000_000).collect();
-    let frame_ms = {
-        let mut gaps: Vec<u64> = times_ms.windows(2).map(|w| w[1] - w[0]).collect();
-        gaps.sort_unstable();
-        gaps.get(gaps.len() / 2).copied().unwrap_or(100)
-    };
+    let frame_ms = crate::query::eval::median_frame_ms(&times_ms);
     let meta = IndexedLog {
         key: key.clone(),
         path: path.to_path_buf(),
@@ -406,7 +402,8 @@ pub(crate) fn log_operations(
     head.add_text(fields.log_key, &meta.key);
     head.add_text(fields.kind, schema::KIND_LOG);
     head.add_u64(fields.row, 0);
-    head.add_u64(fields.t_ms, 0);
+    // On the log document, `t_ms` is the frame period (what the last frame lasts).
+    head.add_u64(fields.t_ms, meta.frame_ms);
     head.add_u64(fields.n_steps, scores.len() as u64);
     head.add_text(fields.meta, serde_json::to_string(meta)?);
     for &f in &fields.columns {

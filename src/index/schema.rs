@@ -163,7 +163,7 @@ pub fn quickwit_index_config() -> serde_json::Value {
         raw(LOG_KEY, "the log's key (its canonical path); on every document of the log"),
         raw(KIND, "`log` on the one log document of a log"),
         fast(ROW.into(), "0 on the log document, 1 + timestep on step documents".into()),
-        fast(T_MS.into(), "milliseconds from the log's start".into()),
+        fast(T_MS.into(), "milliseconds from the log's start; on the log document, the frame period".into()),
         fast(N_STEPS.into(), "number of timesteps, on the log document".into()),
         json!({"name": META, "type": "json", "stored": true, "indexed": false,
                "description": "the log document's metadata (path, log id, network, split, fingerprint)"}),
@@ -222,9 +222,8 @@ mod tests {
     fn the_quickwit_config_matches_the_schema() {
         let checked_in: serde_json::Value =
             serde_json::from_str(include_str!("quickwit-index-config.json")).expect("valid JSON");
-        assert_eq!(
-            checked_in,
-            quickwit_index_config(),
+        assert!(
+            checked_in == quickwit_index_config(),
             "src/index/quickwit-index-config.json is stale: regenerate it with \
              `sdvsearch index doc-mapping > src/index/quickwit-index-config.json`"
         );

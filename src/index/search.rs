@@ -20,7 +20,9 @@ use tantivy::{DocAddress, DocId, DocSet, SegmentReader, TantivyDocument, Term, T
 
 use super::schema::{self, Fields};
 use super::{open_generation, Manifest};
-use crate::query::eval::{score_frames, spans, trace_frames, HitSpan, LogSeries, SpanOptions};
+use crate::query::eval::{
+    runs_on_support_frames, score_frames, spans, trace_frames, HitSpan, LogSeries, SpanOptions,
+};
 use crate::query::{Plan, Support};
 
 /// What the index knows about one log (its log document).
@@ -165,21 +167,36 @@ impl Searcher {
     }
 
     /// Runs a plan over the whole index.
+    ///
+    /// A plan whose support is a frame-level term query and that has no `THEN` is
+    /// evaluated on the support's frames only (see
+    /// [`crate::query::eval::runs_on_support_frames`]); any other plan on every frame of
+    /// each candidate log.
     pub fn search(&self, plan: &Plan, opts: &SearchOptions) -> Result<SearchResult> {
         self.check(plan)?;
         let support = plan.support();
-        let candidates = self.logs_matching(&support)?;
         let mut hits = Vec::new();
         let mut frames_evaluated = 0u64;
-        let mut reader = ColumnReader::default();
-        for &log in &candidates {
-            let series = reader.read(self, log, plan)?;
-            frames_evaluated += series.len() as u64;
-            let scores = score_frames(plan, &series, opts.spans.min_score);
-            let found = spans(&scores, &series, opts.spans);
+        let mut add = |log: LogRef, series: &LogSeries, hits: &mut Vec<Hit>| {
+            let scores = score_frames(plan, series, opts.spans.min_score);
+            let found = spans(&scores, series, opts.spans);
             let log_score = found.iter().map(|s| s.score).fold(0.0, f32::max);
             let n = found.len();
             hits.extend(found.into_iter().map(|span| Hit { log, span, log_score, log_spans: n }));
+            frames_evaluated += series.len() as u64;
+        };
+        let logs_evaluated;
+        if runs_on_support_frames(plan) && support.is_frame_level() && support != Support::All {
+            logs_evaluated = self
+                .scan_frames(&*self.frame_query(&support), plan, |log, series| add(log, series, &mut hits))?;
+        } else {
+            let candidates = self.logs_matching(&support)?;
+            let mut reader = ColumnReader::default();
+            for &log in &candidates {
+                let series = reader.read(self, log, plan)?;
+                add(log, &series, &mut hits);
+            }
+            logs_evaluated = candidates.len() as u64;
         }
         hits.sort_by(|a, b| {
             b.span
@@ -189,13 +206,58 @@ impl Searcher {
                 .then(a.log.cmp(&b.log))
                 .then(a.span.start_ms.cmp(&b.span.start_ms))
         });
-        Ok(SearchResult {
-            hits,
-            logs_in_index: self.num_logs()?,
-            logs_evaluated: candidates.len() as u64,
-            frames_evaluated,
-            support,
-        })
+        Ok(SearchResult { hits, logs_in_index: self.num_logs()?, logs_evaluated, frames_evaluated, support })
+    }
+
+    /// Walks every frame matching `query`, and hands each log's matching frames (as a
+    /// series of those frames only) to `each`. Returns the number of logs.
+    fn scan_frames(
+        &self,
+        query: &dyn Query,
+        plan: &Plan,
+        mut each: impl FnMut(LogRef, &LogSeries),
+    ) -> Result<u64> {
+        let weight = query.weight(EnableScoring::disabled_from_searcher(&self.searcher))?;
+        let mut logs = 0u64;
+        let mut reader = ColumnReader::default();
+        let mut docs: Vec<DocId> = Vec::new();
+        for (ord, seg) in self.searcher.segment_readers().iter().enumerate() {
+            let ord = ord as u32;
+            reader.open(seg, ord, plan)?;
+            let row = seg.fast_fields().u64(schema::ROW)?;
+            let alive = seg.alive_bitset();
+            let mut scorer = weight.scorer(seg, 1.0)?;
+            let mut doc = scorer.doc();
+            let mut head: Option<DocId> = None;
+            loop {
+                let this_head = if doc == TERMINATED {
+                    None
+                } else {
+                    let r = row.values.get_val(doc) as DocId;
+                    Some(
+                        doc.checked_sub(r)
+                            .context("index corrupt: a step document before its log document")?,
+                    )
+                };
+                if this_head != head {
+                    if let Some(h) = head {
+                        if alive.is_none_or(|a| a.is_alive(h)) {
+                            let series = reader.read_frames(h, &docs, &row, plan);
+                            each(LogRef { segment: ord, doc: h }, &series);
+                            logs += 1;
+                        }
+                    }
+                    docs.clear();
+                    head = this_head;
+                }
+                if doc == TERMINATED {
+                    break;
+                }
+                docs.push(doc);
+                doc = scorer.advance();
+            }
+        }
+        Ok(logs)
     }
 
     /// The plan's columns over one log.
@@ -332,12 +394,41 @@ impl ColumnReader {
             );
         }
         self.buf.resize(n, 0);
-        let mut series = LogSeries { times_ms: vec![0; n], values: Vec::with_capacity(plan.columns.len()) };
-        self.t_ms.as_ref().expect("opened").values.get_range(start, &mut series.times_ms);
+        let t_ms = self.t_ms.as_ref().expect("opened");
+        let mut times = vec![0; n];
+        t_ms.values.get_range(start, &mut times);
+        let frame_ms = t_ms.values.get_val(log.doc);
+        let mut values = Vec::with_capacity(plan.columns.len());
         for (col, &c) in self.columns.iter().zip(&plan.columns) {
             col.values.get_range(start, &mut self.buf);
+            values.push(self.buf.iter().map(|&q| schema::dequantize(c, q)).collect());
+        }
+        Ok(LogSeries::whole(times, frame_ms, values))
+    }
+
+    /// Some step documents of the log whose log document is `head` (in document order).
+    fn read_frames(&mut self, head: DocId, docs: &[DocId], row: &FastColumn<u64>, plan: &Plan) -> LogSeries {
+        let t_ms = self.t_ms.as_ref().expect("opened");
+        let n = self.n_steps.as_ref().expect("opened").values.get_val(head);
+        let frame_ms = t_ms.values.get_val(head);
+        let mut series = LogSeries {
+            times_ms: Vec::with_capacity(docs.len()),
+            ends_ms: Vec::with_capacity(docs.len()),
+            frames: Vec::with_capacity(docs.len()),
+            values: Vec::with_capacity(plan.columns.len()),
+        };
+        for &d in docs {
+            let r = row.values.get_val(d);
+            let t = t_ms.values.get_val(d);
+            series.times_ms.push(t);
+            series.ends_ms.push(if r < n { t_ms.values.get_val(d + 1) } else { t + frame_ms });
+            series.frames.push(r as u32 - 1);
+        }
+        self.buf.resize(docs.len(), 0);
+        for (col, &c) in self.columns.iter().zip(&plan.columns) {
+            col.values.get_vals(docs, &mut self.buf);
             series.values.push(self.buf.iter().map(|&q| schema::dequantize(c, q)).collect());
         }
-        Ok(series)
+        series
     }
 }

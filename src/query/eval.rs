@@ -6,16 +6,30 @@
 use super::plan::{test_score, Node, Plan};
 use super::SeqOp;
 
-/// One log's frames as the plan needs them.
+/// One log's frames as the plan needs them: every frame of the log, or (for plans that
+/// look at each frame alone) only the frames the index says can match.
 #[derive(Clone, Debug, Default, PartialEq)]
 pub struct LogSeries {
     /// Frame times in milliseconds from the log's start, increasing.
     pub times_ms: Vec<u64>,
-    /// One vector per [`Plan::columns`] entry, each `times_ms.len()` long.
+    /// Where each frame ends: the next frame's time in the log, or one frame period after
+    /// the log's last frame.
+    pub ends_ms: Vec<u64>,
+    /// Each frame's position in the log (`0..n` for a whole log).
+    pub frames: Vec<u32>,
+    /// One vector per [`Plan::columns`] entry, as long as `times_ms`.
     pub values: Vec<Vec<f32>>,
 }
 
 impl LogSeries {
+    /// A whole log: frame `i` at `times_ms[i]`, the last one lasting `frame_ms`.
+    pub fn whole(times_ms: Vec<u64>, frame_ms: u64, values: Vec<Vec<f32>>) -> LogSeries {
+        let n = times_ms.len();
+        let ends_ms =
+            (0..n).map(|i| times_ms.get(i + 1).copied().unwrap_or(times_ms[i] + frame_ms)).collect();
+        LogSeries { times_ms, ends_ms, frames: (0..n as u32).collect(), values }
+    }
+
     pub fn len(&self) -> usize {
         self.times_ms.len()
     }
@@ -23,21 +37,16 @@ impl LogSeries {
     pub fn is_empty(&self) -> bool {
         self.times_ms.is_empty()
     }
+}
 
-    /// The frame period: the median gap between frames (100 ms for a single frame).
-    pub fn frame_ms(&self) -> u64 {
-        let mut gaps: Vec<u64> = self.times_ms.windows(2).map(|w| w[1].saturating_sub(w[0])).collect();
-        if gaps.is_empty() {
-            return 100;
-        }
-        let mid = gaps.len() / 2;
-        *gaps.select_nth_unstable(mid).1
+/// The median gap between frames (100 ms, the logs' rate, for fewer than two frames).
+pub fn median_frame_ms(times_ms: &[u64]) -> u64 {
+    let mut gaps: Vec<u64> = times_ms.windows(2).map(|w| w[1].saturating_sub(w[0])).collect();
+    if gaps.is_empty() {
+        return 100;
     }
-
-    /// Where frame `i` ends: the next frame's time, or one frame period after the last.
-    fn end_ms(&self, i: usize, frame_ms: u64) -> u64 {
-        self.times_ms.get(i + 1).copied().unwrap_or(self.times_ms[i] + frame_ms)
-    }
+    let mid = gaps.len() / 2;
+    *gaps.select_nth_unstable(mid).1
 }
 
 /// How scores become hits.
@@ -65,7 +74,7 @@ impl Default for SpanOptions {
 /// A maximal time span of one log where the query holds.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct HitSpan {
-    /// First and one-past-last frame.
+    /// First and one-past-last frame of the log (positions in the log, not the series).
     pub first: usize,
     pub end: usize,
     /// Start and end in ms from the log's start (the end is where the last frame ends).
@@ -74,7 +83,7 @@ pub struct HitSpan {
     /// Mean score over the span's hit frames (those at or above the minimum score; the
     /// frames of merged gaps do not count), so never below the minimum score.
     pub score: f32,
-    /// The frame with the highest score.
+    /// The log's frame with the highest score.
     pub best: usize,
 }
 
@@ -147,7 +156,7 @@ fn eval_at(
         }
         Node::During(a, b) => {
             let (x, y) = (sub(a, trace, order), sub(b, trace, order));
-            during_op(&x, &y, theta)
+            during_op(&x, &y, s, theta)
         }
     };
     if let Some(t) = trace {
@@ -156,14 +165,17 @@ fn eval_at(
     out
 }
 
-/// Maximal runs `[first, end)` of frames where `x >= theta`.
-fn episodes(x: &[f32], theta: f32) -> Vec<(usize, usize)> {
+/// Maximal runs `[first, end)` of consecutive frames of the log where `x >= theta` (in a
+/// series of some of a log's frames, a run also ends where the next frame of the log is
+/// missing).
+fn episodes(x: &[f32], s: &LogSeries, theta: f32) -> Vec<(usize, usize)> {
     let mut out = Vec::new();
     let mut i = 0;
     while i < x.len() {
         if x[i] >= theta {
             let start = i;
-            while i < x.len() && x[i] >= theta {
+            i += 1;
+            while i < x.len() && x[i] >= theta && s.times_ms[i] == s.ends_ms[i - 1] {
                 i += 1;
             }
             out.push((start, i));
@@ -179,10 +191,9 @@ fn peak(x: &[f32], (a, b): (usize, usize)) -> f32 {
 }
 
 fn for_op(x: &[f32], s: &LogSeries, theta: f32, ms: u64) -> Vec<f32> {
-    let frame = s.frame_ms();
     let mut out = vec![0.0; x.len()];
-    for (a, b) in episodes(x, theta) {
-        if s.end_ms(b - 1, frame) - s.times_ms[a] >= ms {
+    for (a, b) in episodes(x, s, theta) {
+        if s.ends_ms[b - 1] - s.times_ms[a] >= ms {
             out[a..b].copy_from_slice(&x[a..b]);
         }
     }
@@ -192,11 +203,10 @@ fn for_op(x: &[f32], s: &LogSeries, theta: f32, ms: u64) -> Vec<f32> {
 /// `a THEN b`: from the start of an `a` episode to the end of the first `b` episode that
 /// starts after it ends (no more than `within` later), scored peak(a) * peak(b).
 fn then_op(x: &[f32], y: &[f32], s: &LogSeries, theta: f32, within: Option<u64>) -> Vec<f32> {
-    let frame = s.frame_ms();
     let mut out = vec![0.0f32; x.len()];
-    let b_eps = episodes(y, theta);
-    for a in episodes(x, theta) {
-        let a_end = s.end_ms(a.1 - 1, frame);
+    let b_eps = episodes(y, s, theta);
+    for a in episodes(x, s, theta) {
+        let a_end = s.ends_ms[a.1 - 1];
         let Some(&b) = b_eps.iter().find(|b| b.0 >= a.1) else { continue };
         if within.is_some_and(|w| s.times_ms[b.0] - a_end > w) {
             continue;
@@ -253,10 +263,10 @@ fn window_op(x: &[f32], y: &[f32], s: &LogSeries, theta: f32, within: Option<u64
 }
 
 /// `a DURING b`: `a` episodes lying entirely inside a `b` episode, scored a(t) * peak(b).
-fn during_op(x: &[f32], y: &[f32], theta: f32) -> Vec<f32> {
+fn during_op(x: &[f32], y: &[f32], s: &LogSeries, theta: f32) -> Vec<f32> {
     let mut out = vec![0.0; x.len()];
-    let b_eps = episodes(y, theta);
-    for a in episodes(x, theta) {
+    let b_eps = episodes(y, s, theta);
+    for a in episodes(x, s, theta) {
         if let Some(&b) = b_eps.iter().find(|b| b.0 <= a.0 && a.1 <= b.1) {
             let p = peak(y, b);
             for i in a.0..a.1 {
@@ -267,31 +277,66 @@ fn during_op(x: &[f32], y: &[f32], theta: f32) -> Vec<f32> {
     out
 }
 
-/// The hit spans of one log from its frame scores: runs at or above `min_score`, merged
-/// across gaps of at most `max_gap_ms`.
+/// The hit spans of one log from its frame scores: frames at or above `min_score`, a new
+/// span starting when more than `max_gap_ms` passed since the last hit frame ended.
 pub fn spans(scores: &[f32], series: &LogSeries, opts: SpanOptions) -> Vec<HitSpan> {
-    let frame = series.frame_ms();
     let mut out: Vec<HitSpan> = Vec::new();
-    for (a, b) in episodes(scores, opts.min_score) {
-        let start_ms = series.times_ms[a];
-        let end_ms = series.end_ms(b - 1, frame);
-        if let Some(last) = out.last_mut() {
-            if start_ms.saturating_sub(last.end_ms) <= opts.max_gap_ms {
-                last.end = b;
-                last.end_ms = end_ms;
-                continue;
+    // Per open span: sum and count of its hit frames' scores, and its best score.
+    let mut acc: Option<(f32, u32, f32)> = None;
+    let close = |span: &mut HitSpan, (sum, n, _): (f32, u32, f32)| span.score = sum / n as f32;
+    for (i, &v) in scores.iter().enumerate() {
+        if v < opts.min_score {
+            continue;
+        }
+        let (t, end, frame) = (series.times_ms[i], series.ends_ms[i], series.frames[i] as usize);
+        match (out.last_mut(), acc.as_mut()) {
+            (Some(span), Some(a)) if t.saturating_sub(span.end_ms) <= opts.max_gap_ms => {
+                span.end = frame + 1;
+                span.end_ms = end;
+                a.0 += v;
+                a.1 += 1;
+                if v > a.2 {
+                    a.2 = v;
+                    span.best = frame;
+                }
+            }
+            (last, a) => {
+                if let (Some(span), Some(a)) = (last, a) {
+                    close(span, *a);
+                }
+                out.push(HitSpan {
+                    first: frame,
+                    end: frame + 1,
+                    start_ms: t,
+                    end_ms: end,
+                    score: v,
+                    best: frame,
+                });
+                acc = Some((v, 1, v));
             }
         }
-        out.push(HitSpan { first: a, end: b, start_ms, end_ms, score: 0.0, best: a });
     }
-    for span in &mut out {
-        let frames = &scores[span.first..span.end];
-        let hits: Vec<f32> = frames.iter().copied().filter(|&v| v >= opts.min_score).collect();
-        span.score = hits.iter().sum::<f32>() / hits.len() as f32;
-        span.best = span.first
-            + frames.iter().enumerate().fold(0, |best, (i, &v)| if v > frames[best] { i } else { best });
+    if let (Some(span), Some(a)) = (out.last_mut(), acc) {
+        close(span, a);
     }
     out
+}
+
+/// Whether a plan gives the same scores and spans on the frames of its support alone as
+/// on the whole log. True when no node looks at other frames (no temporal operator), and
+/// when the root is `x FOR d` with such an `x`: frames outside the support score 0, so the
+/// episodes of `x` are the same (episodes end where the series skips frames). Not in
+/// general: in `(NOT a) FOR 2s AND b` the support is `b`'s frames, and the episodes of
+/// `NOT a` run through frames outside it.
+pub fn runs_on_support_frames(plan: &Plan) -> bool {
+    fn pointwise(n: &Node) -> bool {
+        !matches!(n, Node::For(..) | Node::Seq { .. } | Node::During(..))
+            && n.children().into_iter().all(pointwise)
+    }
+    match &plan.root {
+        Node::For(x, _) => pointwise(x),
+        root => pointwise(root),
+    }
 }
 
 #[cfg(test)]
@@ -311,7 +356,7 @@ mod tests {
                 .unwrap_or_else(|| panic!("no column {name}"));
             values[i] = v.to_vec();
         }
-        LogSeries { times_ms: (0..n as u64).map(|i| i * 100).collect(), values }
+        LogSeries::whole((0..n as u64).map(|i| i * 100).collect(), 100, values)
     }
 
     fn run(q: &str, data: &[(&str, &[f32])]) -> Vec<f32> {
@@ -389,5 +434,19 @@ mod tests {
         assert_eq!(merged.len(), 1);
         assert_eq!((merged[0].first, merged[0].end), (0, 10));
         assert!((merged[0].score - 0.85).abs() < 1e-6);
+
+        // The same frames as a subset of the log (the hit frames only) give the same spans.
+        let keep = [0usize, 1, 8, 9];
+        let subset = LogSeries {
+            times_ms: keep.iter().map(|&i| s.times_ms[i]).collect(),
+            ends_ms: keep.iter().map(|&i| s.ends_ms[i]).collect(),
+            frames: keep.iter().map(|&i| i as u32).collect(),
+            values: s.values.iter().map(|v| keep.iter().map(|&i| v[i]).collect()).collect(),
+        };
+        let sub_scores = score_frames(&plan, &subset, 0.5);
+        for gap in [500, 600] {
+            let opts = SpanOptions { min_score: 0.5, max_gap_ms: gap };
+            assert_eq!(spans(&sub_scores, &subset, opts), spans(&scores, &s, opts));
+        }
     }
 }
