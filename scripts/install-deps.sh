@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
-# Installs what sdvsearch needs besides the Rust toolchain: Eclipse SUMO (pinned) and the
-# Python packages the tests use as an independent MCAP writer/reader.
+# Installs what sdvsearch needs besides the Rust toolchain: Eclipse SUMO (pinned), the
+# Python packages the tests use as an independent MCAP writer/reader, and Debian's
+# Chromium, the headless browser the report tests open pages in.
 set -euo pipefail
 SUMO_VERSION="${SUMO_VERSION:-1.28.0}"
 python3 -m pip install --quiet --disable-pip-version-check \
@@ -9,3 +10,11 @@ python3 -m pip install --quiet --disable-pip-version-check \
 # pyenv installs console scripts as shims; make sure they are visible now.
 command -v pyenv >/dev/null 2>&1 && pyenv rehash || true
 sumo --version | head -1
+if ! command -v chromium >/dev/null 2>&1; then
+  SUDO=""
+  [ "$(id -u)" -ne 0 ] && SUDO="sudo"
+  export DEBIAN_FRONTEND=noninteractive
+  $SUDO apt-get install -y --no-install-recommends chromium >/dev/null 2>&1 \
+    || { $SUDO apt-get update >/dev/null && $SUDO apt-get install -y --no-install-recommends chromium >/dev/null; }
+fi
+chromium --version

@@ -7,6 +7,7 @@
 //! the command line.
 
 pub mod cli;
+pub mod export;
 pub mod geom;
 pub mod index;
 pub mod inspect;
@@ -15,6 +16,8 @@ pub mod log;
 pub mod pool;
 pub mod query;
 pub mod regions;
+pub mod render;
+pub mod report;
 pub mod retrieval;
 pub mod saved_queries;
 pub mod sim;

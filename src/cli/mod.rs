@@ -5,6 +5,7 @@ mod eval_queries;
 mod index;
 mod inspect;
 mod queries;
+mod render;
 mod search;
 mod sim;
 
@@ -39,6 +40,10 @@ enum Command {
     Index(index::IndexArgs),
     /// Retrieval quality of the saved queries on a labelled split (balanced accuracy).
     EvalQueries(eval_queries::EvalQueriesArgs),
+    /// A bird's-eye-view picture of one moment of a log, with tag heat maps (PNG).
+    Render(render::RenderArgs),
+    /// A span of a log as MCAP for Foxglove, with the tags as foxglove.Grid topics.
+    Export(render::ExportArgs),
 }
 
 /// How a command that returned without an error ended: exit code 0, or 2 when some items
@@ -69,6 +74,8 @@ pub fn main() -> ExitCode {
         Some(Command::Queries(args)) => queries::run(args),
         Some(Command::Index(args)) => index::run(args),
         Some(Command::EvalQueries(args)) => eval_queries::run(args),
+        Some(Command::Render(args)) => render::run_render(args),
+        Some(Command::Export(args)) => render::run_export(args),
         None => search::run(cli.search),
     };
     match result {

@@ -42,6 +42,13 @@ pub struct SearchArgs {
     /// Merge hit spans separated by at most this long (e.g. 500ms, 1s).
     #[arg(long, default_value = "500ms", value_parser = parse_millis, value_name = "DURATION")]
     pub gap: u64,
+    /// Also write an HTML report of the first --limit hits (thumbnails, timelines,
+    /// commands) into this directory.
+    #[arg(long, value_name = "DIR")]
+    pub report: Option<PathBuf>,
+    /// Thumbnail size in pixels, for --report.
+    #[arg(long, default_value_t = 720, value_name = "PX")]
+    pub thumb_size: u32,
 }
 
 fn parse_score(s: &str) -> Result<f32, String> {
@@ -210,7 +217,66 @@ pub fn run(args: SearchArgs) -> Result<Outcome> {
             }
         }
     }
+    if let Some(dir) = &args.report {
+        let failed = write_report(&searcher, &plan, &text, dir, &shown, result.hits.len(), &args)?;
+        if failed {
+            return Ok(Outcome::PartialFailure);
+        }
+    }
     Ok(if result.hits.is_empty() { Outcome::NoHits } else { Outcome::Success })
+}
+
+/// `--report DIR`: thumbnails for the shown hits and the page. Returns whether some
+/// thumbnail failed (each is reported).
+fn write_report(
+    searcher: &Searcher,
+    plan: &Plan,
+    text: &str,
+    dir: &std::path::Path,
+    shown: &[&crate::index::Hit],
+    total: usize,
+    args: &SearchArgs,
+) -> Result<bool> {
+    use crate::query::eval::score_frames;
+    use crate::report::{ReportHit, ReportInput};
+    let mut hits = Vec::with_capacity(shown.len());
+    for (rank, hit) in shown.iter().enumerate() {
+        let series = searcher.series(hit.log, plan)?;
+        let scores = score_frames(plan, &series, args.min_score);
+        hits.push(ReportHit {
+            rank: rank + 1,
+            log: searcher.log(hit.log)?,
+            span: hit.span,
+            best_s: series.times_ms[hit.span.best] as f64 / 1e3,
+            timeline: series.times_ms.iter().zip(&scores).map(|(&t, &v)| (t as f64 / 1e3, v)).collect(),
+            why: why(searcher, hit.log, hit.span.best, plan, args.min_score)?,
+        });
+    }
+    let input = ReportInput {
+        query: text.to_string(),
+        canonical: plan.query.clone(),
+        index: args.index.clone(),
+        total_hits: total,
+        hits,
+        heat: plan.attributes().into_iter().take(6).collect(),
+        thumb_size: args.thumb_size,
+    };
+    let bar = indicatif::ProgressBar::new(shown.len() as u64);
+    bar.set_style(
+        indicatif::ProgressStyle::with_template(
+            "{spinner} rendering [{bar:30}] {pos}/{len} thumbnails  {elapsed_precise}",
+        )
+        .expect("valid template")
+        .progress_chars("=> "),
+    );
+    let out = crate::report::write_report(dir, &input, &|| bar.inc(1));
+    bar.finish_and_clear();
+    let out = out?;
+    for (rank, why) in &out.failed {
+        eprintln!("no thumbnail for hit {rank}: {}", why.replace('\n', " "));
+    }
+    eprintln!("report: {} ({} thumbnails)", out.page.display(), out.thumbnails);
+    Ok(!out.failed.is_empty())
 }
 
 /// The leaves' scores at one frame: the short "why" of a hit.

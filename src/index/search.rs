@@ -185,10 +185,11 @@ impl Searcher {
             hits.extend(found.into_iter().map(|span| Hit { log, span, log_score, log_spans: n }));
             frames_evaluated += series.len() as u64;
         };
-        let logs_evaluated;
-        if runs_on_support_frames(plan) && support.is_frame_level() && support != Support::All {
-            logs_evaluated = self
-                .scan_frames(&*self.frame_query(&support), plan, |log, series| add(log, series, &mut hits))?;
+        let logs_evaluated = if runs_on_support_frames(plan)
+            && support.is_frame_level()
+            && support != Support::All
+        {
+            self.scan_frames(&*self.frame_query(&support), plan, |log, series| add(log, series, &mut hits))?
         } else {
             let candidates = self.logs_matching(&support)?;
             let mut reader = ColumnReader::default();
@@ -196,8 +197,8 @@ impl Searcher {
                 let series = reader.read(self, log, plan)?;
                 add(log, &series, &mut hits);
             }
-            logs_evaluated = candidates.len() as u64;
-        }
+            candidates.len() as u64
+        };
         hits.sort_by(|a, b| {
             b.span
                 .score

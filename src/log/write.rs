@@ -71,6 +71,23 @@ struct Channels {
     tf: u16,
     actors: u16,
     tags: u16,
+    /// Channels added on first use (`write_grid`, `write_note`), by topic.
+    extra: BTreeMap<String, u16>,
+    grid_schema: Option<u16>,
+    log_schema: Option<u16>,
+}
+
+/// One float per cell of a grid, for [`LogWriter::write_grid`]: `values` is row-major with
+/// row 0 at the origin corner's side and rows running along +y, columns along +x.
+#[derive(Clone, Copy, Debug)]
+pub struct GridLayer<'a> {
+    /// The corner of cell (0, 0), in the SDV (`ego`) frame.
+    pub origin: [f64; 2],
+    pub cell_m: f64,
+    pub columns: u32,
+    /// The name of the value field.
+    pub field: &'a str,
+    pub values: &'a [f32],
 }
 
 /// Writes one log, timestep by timestep.
@@ -147,6 +164,9 @@ impl LogWriter {
             tf: writer.add_channel(tf, TF_TOPIC, "protobuf", &no_meta)?,
             actors: writer.add_channel(scene, ACTORS_TOPIC, "protobuf", &no_meta)?,
             tags: writer.add_channel(tags, TAGS_TOPIC, "json", &no_meta)?,
+            extra: BTreeMap::new(),
+            grid_schema: None,
+            log_schema: None,
         };
 
         writer.write_metadata(&mcap::records::Metadata {
@@ -287,6 +307,75 @@ impl LogWriter {
         self.buf.clear();
         serde_json::to_writer(&mut self.buf, tags)?;
         self.put(self.channels.tags, tags.timestamp_ns)
+    }
+
+    /// The channel of an extra topic, added (with its schema) on first use.
+    fn extra_channel(&mut self, topic: &str, grid: bool) -> Result<u16> {
+        if let Some(&c) = self.channels.extra.get(topic) {
+            return Ok(c);
+        }
+        let schema = match (grid, self.channels.grid_schema, self.channels.log_schema) {
+            (true, Some(s), _) | (false, _, Some(s)) => s,
+            (true, None, _) => {
+                let s = add_foxglove_schema::<fg::Grid>(&mut self.writer)?;
+                self.channels.grid_schema = Some(s);
+                s
+            }
+            (false, _, None) => {
+                let s = add_foxglove_schema::<fg::Log>(&mut self.writer)?;
+                self.channels.log_schema = Some(s);
+                s
+            }
+        };
+        let c = self.writer.add_channel(schema, topic, "protobuf", &BTreeMap::new())?;
+        self.channels.extra.insert(topic.to_string(), c);
+        Ok(c)
+    }
+
+    /// A `foxglove.Grid` of one float field per cell, in the SDV frame (`ego`), on `topic`.
+    pub fn write_grid(&mut self, topic: &str, time: Nanos, layer: &GridLayer) -> Result<()> {
+        let channel = self.extra_channel(topic, true)?;
+        let mut data = Vec::with_capacity(layer.values.len() * 4);
+        for v in layer.values {
+            data.extend_from_slice(&v.to_le_bytes());
+        }
+        let msg = fg::Grid {
+            timestamp: Some(timestamp(time)),
+            frame_id: EGO_FRAME.to_string(),
+            pose: Some(fg::Pose {
+                position: Some(vector3([layer.origin[0], layer.origin[1], 0.05])),
+                orientation: Some(quaternion([0.0, 0.0, 0.0, 1.0])),
+            }),
+            column_count: layer.columns,
+            cell_size: Some(fg::Vector2 { x: layer.cell_m, y: layer.cell_m }),
+            row_stride: layer.columns * 4,
+            cell_stride: 4,
+            fields: vec![fg::PackedElementField {
+                name: layer.field.to_string(),
+                offset: 0,
+                r#type: fg::packed_element_field::NumericType::Float32 as i32,
+            }],
+            data: data.into(),
+        };
+        self.buf.clear();
+        msg.encode(&mut self.buf)?;
+        self.put(channel, time)
+    }
+
+    /// A `foxglove.Log` message (an annotation shown in Foxglove's Log panel) on `topic`.
+    pub fn write_note(&mut self, topic: &str, time: Nanos, text: &str) -> Result<()> {
+        let channel = self.extra_channel(topic, false)?;
+        let msg = fg::Log {
+            timestamp: Some(timestamp(time)),
+            level: fg::log::Level::Info as i32,
+            message: text.to_string(),
+            name: "sdvsearch".to_string(),
+            file: String::new(),
+            line: 0,
+        };
+        self.buf.clear();
+        msg.encode(&mut self.buf)?;
+        self.put(channel, time)
     }
 
     /// Writes the summary and moves the file into place. Returns the file size in bytes.

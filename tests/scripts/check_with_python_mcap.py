@@ -44,6 +44,20 @@ with open(path, "rb") as f:
                              "metadata": {kv.key: kv.value for kv in e.metadata}}
         if channel.topic == "/ground_truth/tags" and "tags" not in out:
             out["tags"] = decoded
+        if schema.name == "foxglove.Grid":
+            g = out.setdefault("grids", {}).setdefault(channel.topic, {
+                "frame_id": decoded.frame_id, "column_count": decoded.column_count,
+                "cell_size": [decoded.cell_size.x, decoded.cell_size.y],
+                "origin": [decoded.pose.position.x, decoded.pose.position.y],
+                "row_stride": decoded.row_stride, "cell_stride": decoded.cell_stride,
+                "fields": [(fld.name, fld.offset, fld.type) for fld in decoded.fields],
+                "bytes": len(decoded.data), "log_times": [], "max": 0.0})
+            g["log_times"].append(message.log_time)
+            import struct
+            values = struct.unpack("<%df" % (len(decoded.data) // 4), decoded.data)
+            g["max"] = max(g["max"], max(values) if values else 0.0)
+        if schema.name == "foxglove.Log":
+            out.setdefault("notes", []).append({"topic": channel.topic, "log_time": message.log_time, "message": decoded.message})
     for a in reader.iter_attachments():
         out["attachments"].append({"name": a.name, "media_type": a.media_type, "bytes": len(a.data)})
     for m in reader.iter_metadata():

@@ -1,0 +1,142 @@
+//! `sdvsearch export`: a span of a log as an MCAP file that opens in Foxglove with no
+//! plug-in: the log's own topics for the span, every tag's values V as a `foxglove.Grid`
+//! per timestep (`/tags/<attribute>`, in the SDV frame `ego`), and the hit span as
+//! `foxglove.Log` annotations on `/sdvsearch/hits`. Writes through [`crate::log::write`],
+//! the only MCAP writer.
+
+use std::path::Path;
+
+use anyhow::{bail, Result};
+
+use crate::labels::{Attribute, BevGrid};
+use crate::log::write::{GridLayer, LogWriter, WriteOptions};
+use crate::log::{Log, Nanos};
+use crate::tagger::TaggedFrame;
+
+/// The topic of an attribute's grid.
+pub fn tag_topic(attr: Attribute) -> String {
+    format!("/tags/{}", attr.name())
+}
+
+/// The topic of the hit annotations.
+pub const HITS_TOPIC: &str = "/sdvsearch/hits";
+
+#[derive(Clone, Debug, Default)]
+pub struct ExportOptions {
+    /// Seconds from the log's start, inclusive; `None` exports the whole log.
+    pub span: Option<(f64, f64)>,
+    /// Attributes to export as grids (default: all the tagger produced).
+    pub tags: Vec<Attribute>,
+    /// A line to annotate the span with (the query and its score).
+    pub note: Option<String>,
+}
+
+/// What an export wrote.
+#[derive(Clone, Debug, Default)]
+pub struct ExportReport {
+    pub start_ns: Nanos,
+    pub end_ns: Nanos,
+    pub sweeps: usize,
+    pub frames: usize,
+    pub grids: usize,
+    pub bytes: u64,
+}
+
+/// Writes the span of `log` (tagged as `tagged` on `grid`) to `out`.
+pub fn export(
+    log: &Log,
+    tagged: &[TaggedFrame],
+    grid: &BevGrid,
+    out: &Path,
+    opts: &ExportOptions,
+) -> Result<ExportReport> {
+    let Some(first) = log.actors.first().map(|f| f.time).or(log.sweeps.first().map(|s| s.time)) else {
+        bail!("the log has no frames to export");
+    };
+    let last = log
+        .actors
+        .last()
+        .map(|f| f.time)
+        .into_iter()
+        .chain(log.sweeps.last().map(|s| s.time))
+        .max()
+        .unwrap_or(first);
+    let duration_s = (last - first) as f64 / 1e9;
+    let (a, b) = match opts.span {
+        None => (first, last),
+        Some((s, e)) => {
+            if !(s.is_finite() && e.is_finite()) || s < 0.0 || e < s || s > duration_s + 1e-9 {
+                bail!("span {s}-{e} s is outside the log (0-{duration_s:.1} s)");
+            }
+            (first + (s * 1e9).round() as u64, first + (e.min(duration_s) * 1e9).round() as u64)
+        }
+    };
+    let inside = |t: Nanos| t >= a && t <= b;
+    let mut meta = log.meta.clone();
+    meta.start_time = a;
+    meta.duration = b - a;
+    let mut w =
+        LogWriter::create(out, &meta, log.map.as_ref(), log.ego_from_lidar, &WriteOptions::default())?;
+    let mut report = ExportReport { start_ns: a, end_ns: b, ..Default::default() };
+    // Messages in time order: poses, sweeps, actors, tags, then the grids of each time.
+    let mut events: Vec<(Nanos, u8, usize)> = Vec::new();
+    events.extend(
+        log.ego_poses.iter().enumerate().filter(|(_, p)| inside(p.time)).map(|(i, p)| (p.time, 0, i)),
+    );
+    events.extend(log.sweeps.iter().enumerate().filter(|(_, s)| inside(s.time)).map(|(i, s)| (s.time, 1, i)));
+    events.extend(log.actors.iter().enumerate().filter(|(_, f)| inside(f.time)).map(|(i, f)| (f.time, 2, i)));
+    events.extend(
+        log.tags
+            .iter()
+            .enumerate()
+            .filter(|(_, f)| inside(f.timestamp_ns))
+            .map(|(i, f)| (f.timestamp_ns, 3, i)),
+    );
+    events.extend(tagged.iter().enumerate().filter(|(_, f)| inside(f.time)).map(|(i, f)| (f.time, 4, i)));
+    events.sort_unstable();
+    if let Some(note) = &opts.note {
+        w.write_note(HITS_TOPIC, a, &format!("hit starts: {note}"))?;
+    }
+    for (_, kind, i) in events {
+        match kind {
+            0 => w.write_pose(&log.ego_poses[i])?,
+            1 => {
+                w.write_sweep(&log.sweeps[i])?;
+                report.sweeps += 1;
+            }
+            2 => {
+                w.write_actors(&log.actors[i])?;
+                report.frames += 1;
+            }
+            3 => w.write_tags(&log.tags[i])?,
+            _ => {
+                let frame = &tagged[i];
+                for (attr, values) in frame.grids.attributes.iter().zip(&frame.grids.grids) {
+                    if !opts.tags.is_empty() && !opts.tags.contains(attr) {
+                        continue;
+                    }
+                    // Foxglove's rows run along +y from the corner; ours start at the left
+                    // (+y) edge, so flip them.
+                    let mut data = Vec::with_capacity(values.data.len());
+                    for r in (0..grid.rows).rev() {
+                        data.extend_from_slice(&values.data[r * grid.cols..(r + 1) * grid.cols]);
+                    }
+                    let layer = GridLayer {
+                        origin: [-grid.behind_m, grid.left_m - grid.rows as f64 * grid.resolution_m],
+                        cell_m: grid.resolution_m,
+                        columns: grid.cols as u32,
+                        field: attr.name(),
+                        values: &data,
+                    };
+                    w.write_grid(&tag_topic(*attr), frame.time, &layer)?;
+                    report.grids += 1;
+                }
+            }
+        }
+    }
+    if let Some(note) = &opts.note {
+        w.write_note(HITS_TOPIC, b, &format!("hit ends: {note}"))?;
+    }
+    report.bytes = w.finish()?;
+    Ok(report)
+}
