@@ -26,3 +26,6 @@ echo '== sdvsearch "braking_for AND intersection"'
 "$BIN" "braking_for AND intersection" --index "$INDEX" --limit 5 || [ $? -eq 1 ]
 echo
 "$BIN" eval-queries --logs "$OUT/logs/test" --index "$INDEX"
+echo
+# The hits of one query as an HTML page with pictures (open $OUT/report/index.html).
+"$BIN" --saved pedestrian-crosswalk-front --index "$INDEX" --limit 10 --report "$OUT/report" >/dev/null || [ $? -eq 1 ]

@@ -54,7 +54,8 @@ pub struct Moment<'a> {
 }
 
 /// The moment of `log` nearest `at` (ns since the epoch): the tagged frame, the actor frame
-/// and the LiDAR sweep (turned into the SDV frame) closest to it.
+/// and the LiDAR sweep (turned into the SDV frame) closest to it. A log without tagged
+/// frames (no tracks) gives the moment of its nearest sweep, posed by `/tf`, with no heat.
 pub fn moment_at<'a>(
     log: &'a Log,
     tagged: &'a [TaggedFrame],
@@ -64,15 +65,20 @@ pub fn moment_at<'a>(
     let nearest = |times: &mut dyn Iterator<Item = Nanos>| -> Option<usize> {
         times.enumerate().min_by_key(|(_, t)| t.abs_diff(at)).map(|(i, _)| i)
     };
-    let f = nearest(&mut tagged.iter().map(|f| f.time))?;
-    let frame = &tagged[f];
+    let sweep = nearest(&mut log.sweeps.iter().map(|s| s.time));
+    let (time, sdv, frame) = match nearest(&mut tagged.iter().map(|f| f.time)) {
+        Some(f) => (tagged[f].time, tagged[f].sdv, Some(&tagged[f])),
+        None => {
+            let t = log.sweeps[sweep?].time;
+            (t, log.ego_pose_at(t).map(|p| p.to_pose2()).unwrap_or_default(), None)
+        }
+    };
     let actors =
         nearest(&mut log.actors.iter().map(|a| a.time)).map_or(&[][..], |i| &log.actors[i].actors[..]);
-    let points = match nearest(&mut log.sweeps.iter().map(|s| s.time)) {
+    let points = match sweep {
         Some(i) => {
-            let sweep = &log.sweeps[i];
             let m = log.ego_from_lidar;
-            sweep
+            log.sweeps[i]
                 .points
                 .iter()
                 .map(|p| {
@@ -83,16 +89,22 @@ pub fn moment_at<'a>(
         }
         None => Vec::new(),
     };
-    let start = log.actors.first().map_or(log.meta.start_time, |a| a.time);
+    let start = log
+        .actors
+        .first()
+        .map(|a| a.time)
+        .or(log.sweeps.first().map(|s| s.time))
+        .unwrap_or(log.meta.start_time);
     Some(Moment {
         log_id: &log.meta.log_id,
-        time_s: frame.time.saturating_sub(start) as f64 / 1e9,
-        sdv: frame.sdv,
+        time_s: time.saturating_sub(start) as f64 / 1e9,
+        sdv,
         map: log.map.as_ref(),
         points,
         actors,
         grid: crate::labels::BevGrid::paper_output(),
-        heat: heat.iter().filter_map(|&a| frame.grids.get(a).map(|g| (a, g))).collect(),
+        heat: frame
+            .map_or(Vec::new(), |f| heat.iter().filter_map(|&a| f.grids.get(a).map(|g| (a, g))).collect()),
         caption: None,
     })
 }
@@ -537,7 +549,7 @@ mod tests {
         };
         let pm = render(&m, 700).unwrap();
         let view = View { scale: 700.0 / 140.0, view_w: 400.0, height: 700.0, grid };
-        let (x, y) = view.px(Point::new(10.0, 0.0));
+        let (x, y) = view.px(grid.cell_center(r, c));
         let px = pm.pixel(x as u32, y as u32).unwrap();
         assert!(px.red() > 200 && px.green() < 100, "heat map cell not red: {px:?}");
         // The legend panel has dark text pixels.

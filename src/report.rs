@@ -13,11 +13,14 @@ use anyhow::{Context, Result};
 use rayon::prelude::*;
 
 use crate::index::search::IndexedLog;
+use crate::index::{Hit, Searcher};
 use crate::labels::Attribute;
 use crate::log::read::{read_log, ReadOptions};
+use crate::query::eval::score_frames;
 use crate::query::eval::HitSpan;
+use crate::query::Plan;
 use crate::render::{moment_at, render_png, HEAT_COLOURS};
-use crate::tagger::{Tagger, TrackTagger};
+use crate::tagger::TrackTagger;
 
 /// One hit as the report shows it.
 #[derive(Clone, Debug)]
@@ -43,6 +46,8 @@ pub struct ReportInput {
     /// Attributes shown as heat maps (the query's, at most six).
     pub heat: Vec<Attribute>,
     pub thumb_size: u32,
+    /// The search's minimum score (drawn on the timelines).
+    pub min_score: f32,
 }
 
 /// What was written.
@@ -52,6 +57,30 @@ pub struct ReportOutput {
     pub thumbnails: usize,
     /// Hits whose thumbnail could not be made, with the reason.
     pub failed: Vec<(usize, String)>,
+}
+
+/// The report's view of search hits: each hit's log, its best moment, the log's score
+/// timeline and the "why" at the best frame.
+pub fn report_hits(
+    searcher: &Searcher,
+    plan: &Plan,
+    hits: &[&Hit],
+    min_score: f32,
+) -> Result<Vec<ReportHit>> {
+    let mut out = Vec::with_capacity(hits.len());
+    for (rank, hit) in hits.iter().enumerate() {
+        let series = searcher.series(hit.log, plan)?;
+        let scores = score_frames(plan, &series, min_score);
+        out.push(ReportHit {
+            rank: rank + 1,
+            log: searcher.log(hit.log)?,
+            span: hit.span,
+            best_s: series.times_ms[hit.span.best] as f64 / 1e3,
+            timeline: series.times_ms.iter().zip(&scores).map(|(&t, &v)| (t as f64 / 1e3, v)).collect(),
+            why: searcher.why(hit.log, hit.span.best, plan, min_score)?,
+        });
+    }
+    Ok(out)
 }
 
 /// Renders thumbnails and writes the page. `on_thumb` is called after each thumbnail.
@@ -67,8 +96,19 @@ pub fn write_report(dir: &Path, input: &ReportInput, on_thumb: &(dyn Fn() + Sync
         .into_par_iter()
         .map(|(path, hits)| {
             let made = (|| -> Result<(crate::log::Log, Vec<crate::tagger::TaggedFrame>)> {
-                let log = read_log(path, &ReadOptions::default())?;
-                let tagged = TrackTagger::default().tag(&log)?;
+                // Decode only the sweeps near the moments to draw.
+                let windows = hits
+                    .iter()
+                    .map(|h| {
+                        let at = h.log.start_ns + (h.best_s * 1e9).round() as u64;
+                        (at.saturating_sub(200_000_000), at + 200_000_000)
+                    })
+                    .collect();
+                let log =
+                    read_log(path, &ReadOptions { lidar_windows: Some(windows), ..ReadOptions::default() })?;
+                let times: Vec<u64> =
+                    hits.iter().map(|h| h.log.start_ns + (h.best_s * 1e9).round() as u64).collect();
+                let tagged = TrackTagger::default().tag_at(&log, &times)?;
                 Ok((log, tagged))
             })();
             match made {
@@ -231,7 +271,7 @@ window.addEventListener('load', function () {{
         );
     }
     s.push_str("</p>\n");
-    let min_score = 0.5;
+    let min_score = input.min_score;
     for h in &input.hits {
         let path = h.log.path.display().to_string();
         let tags: String = input.heat.iter().map(|a| format!(" --tag {}", a.name())).collect();

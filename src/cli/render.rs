@@ -37,6 +37,9 @@ pub struct RenderArgs {
     /// The point-cloud topic, when not `/lidar` or the only one.
     #[arg(long)]
     lidar_topic: Option<String>,
+    /// Render a log that has no HD map (without one, the picture has no roads).
+    #[arg(long)]
+    allow_no_map: bool,
 }
 
 #[derive(Args, Debug)]
@@ -77,9 +80,16 @@ fn parse_span(s: &str) -> Result<(f64, f64), String> {
     Ok((a, b))
 }
 
-/// The log and its tag values (from the track tagger, when the log has tracks).
-fn load(path: &Path, lidar_topic: Option<String>, need_tags: bool) -> Result<(Log, Vec<TaggedFrame>)> {
-    let log = read_log(path, &ReadOptions { lidar_topic, ..ReadOptions::default() })?;
+/// The log, and the track tagger's tag values at the frames nearest `times` (all frames
+/// when `times` is `None`). Without tracks there are no tag values, which is an error only
+/// when tags were asked for.
+fn load(
+    path: &Path,
+    read: ReadOptions,
+    need_tags: bool,
+    times: Option<&dyn Fn(&Log) -> Vec<u64>>,
+) -> Result<(Log, Vec<TaggedFrame>)> {
+    let log = read_log(path, &read)?;
     let tagger = TrackTagger::default();
     let tagged = if log.actors.is_empty() {
         if need_tags {
@@ -90,7 +100,11 @@ fn load(path: &Path, lidar_topic: Option<String>, need_tags: bool) -> Result<(Lo
         }
         Vec::new()
     } else {
-        tagger.tag(&log).with_context(|| format!("{}: cannot tag", path.display()))?
+        match times {
+            Some(f) => tagger.tag_at(&log, &f(&log)),
+            None => tagger.tag(&log),
+        }
+        .with_context(|| format!("{}: cannot tag", path.display()))?
     };
     Ok((log, tagged))
 }
@@ -114,7 +128,16 @@ fn log_seconds(log: &Log) -> (u64, f64) {
 }
 
 pub fn run_render(args: RenderArgs) -> Result<Outcome> {
-    let (log, tagged) = load(&args.log, args.lidar_topic.clone(), true)?;
+    let read = ReadOptions { lidar_topic: args.lidar_topic.clone(), ..ReadOptions::default() };
+    let at = args.at;
+    let when = move |log: &Log| vec![log_seconds(log).0 + at * 1_000_000];
+    let (log, tagged) = load(&args.log, read, !args.tags.is_empty(), Some(&when))?;
+    if log.map.is_none() && !args.allow_no_map {
+        bail!(
+            "{}: the log has no HD map (no `hd_map.json` attachment); pass --allow-no-map to render it without one",
+            args.log.display()
+        );
+    }
     let (start, duration) = log_seconds(&log);
     let at_s = args.at as f64 / 1e3;
     if at_s > duration + 0.05 {
@@ -124,6 +147,10 @@ pub fn run_render(args: RenderArgs) -> Result<Outcome> {
         bail!("{}: no tagged frame to render", args.log.display());
     };
     moment.caption = args.caption.clone();
+    let stem = args.log.file_stem().map_or(String::new(), |s| s.to_string_lossy().into_owned());
+    if moment.log_id.is_empty() {
+        moment.log_id = &stem;
+    }
     let png = render_png(&moment, args.size)?;
     let out = args.out.clone().unwrap_or_else(|| {
         let stem = args.log.file_stem().map_or("log".into(), |s| s.to_string_lossy().into_owned());
@@ -135,7 +162,8 @@ pub fn run_render(args: RenderArgs) -> Result<Outcome> {
 }
 
 pub fn run_export(args: ExportArgs) -> Result<Outcome> {
-    let (log, tagged) = load(&args.log, args.lidar_topic.clone(), !args.tags.is_empty())?;
+    let read = ReadOptions { lidar_topic: args.lidar_topic.clone(), ..ReadOptions::default() };
+    let (log, tagged) = load(&args.log, read, !args.tags.is_empty(), None)?;
     let opts = ExportOptions { span: args.span, tags: args.tags.clone(), note: args.note.clone() };
     let report = export(&log, &tagged, &TrackTagger::default().grid(), &args.out, &opts)
         .with_context(|| format!("{}: cannot export", args.log.display()))?;

@@ -3,7 +3,7 @@
 use std::path::PathBuf;
 use std::time::Instant;
 
-use anyhow::{bail, Context, Result};
+use anyhow::{bail, Result};
 use clap::Args;
 use serde_json::json;
 
@@ -163,7 +163,7 @@ pub fn run(args: SearchArgs) -> Result<Outcome> {
     if args.json {
         for (rank, hit) in shown.iter().enumerate() {
             let log = searcher.log(hit.log)?;
-            let why = why(&searcher, hit.log, hit.span.best, &plan, args.min_score)?;
+            let why = searcher.why(hit.log, hit.span.best, &plan, args.min_score)?;
             let obj = json!({
                 "rank": rank + 1,
                 "log_id": log.log_id,
@@ -199,7 +199,7 @@ pub fn run(args: SearchArgs) -> Result<Outcome> {
                 .enumerate()
                 .map(|(rank, hit)| {
                     let log = searcher.log(hit.log)?;
-                    let why = why(&searcher, hit.log, hit.span.best, &plan, args.min_score)?;
+                    let why = searcher.why(hit.log, hit.span.best, &plan, args.min_score)?;
                     let why: Vec<String> = why.iter().map(|(l, v)| format!("{l}: {v:.2}")).collect();
                     Ok([
                         format!("{}", rank + 1),
@@ -237,21 +237,8 @@ fn write_report(
     total: usize,
     args: &SearchArgs,
 ) -> Result<bool> {
-    use crate::query::eval::score_frames;
-    use crate::report::{ReportHit, ReportInput};
-    let mut hits = Vec::with_capacity(shown.len());
-    for (rank, hit) in shown.iter().enumerate() {
-        let series = searcher.series(hit.log, plan)?;
-        let scores = score_frames(plan, &series, args.min_score);
-        hits.push(ReportHit {
-            rank: rank + 1,
-            log: searcher.log(hit.log)?,
-            span: hit.span,
-            best_s: series.times_ms[hit.span.best] as f64 / 1e3,
-            timeline: series.times_ms.iter().zip(&scores).map(|(&t, &v)| (t as f64 / 1e3, v)).collect(),
-            why: why(searcher, hit.log, hit.span.best, plan, args.min_score)?,
-        });
-    }
+    use crate::report::{report_hits, ReportInput};
+    let hits = report_hits(searcher, plan, shown, args.min_score)?;
     let input = ReportInput {
         query: text.to_string(),
         canonical: plan.query.clone(),
@@ -260,6 +247,7 @@ fn write_report(
         hits,
         heat: plan.attributes().into_iter().take(6).collect(),
         thumb_size: args.thumb_size,
+        min_score: args.min_score,
     };
     let bar = indicatif::ProgressBar::new(shown.len() as u64);
     bar.set_style(
@@ -277,33 +265,6 @@ fn write_report(
     }
     eprintln!("report: {} ({} thumbnails)", out.page.display(), out.thumbnails);
     Ok(!out.failed.is_empty())
-}
-
-/// The leaves' scores at one frame: the short "why" of a hit.
-fn why(
-    searcher: &Searcher,
-    log: LogRef,
-    frame: usize,
-    plan: &Plan,
-    min_score: f32,
-) -> Result<Vec<(String, f32)>> {
-    let leaves = leaf_labels(&plan.root);
-    let trace = searcher.trace(log, plan, min_score)?;
-    let mut out = Vec::new();
-    for (label, _, values) in trace {
-        if leaves.contains(&label) && !out.iter().any(|(l, _): &(String, f32)| *l == label) {
-            out.push((label, *values.get(frame).context("frame out of range")?));
-        }
-    }
-    Ok(out)
-}
-
-fn leaf_labels(node: &crate::query::plan::Node) -> Vec<String> {
-    let children = node.children();
-    if children.is_empty() {
-        return vec![node.describe()];
-    }
-    children.into_iter().flat_map(leaf_labels).collect()
 }
 
 fn print_plan(node: &crate::query::plan::Node, depth: usize) {

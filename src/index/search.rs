@@ -271,6 +271,29 @@ impl Searcher {
         Ok(trace_frames(plan, &self.series(log, plan)?, min_score))
     }
 
+    /// The plan's leaves (attribute tests, regions) and their scores at one frame of a log:
+    /// the short "why" of a hit.
+    pub fn why(&self, log: LogRef, frame: usize, plan: &Plan, min_score: f32) -> Result<Vec<(String, f32)>> {
+        fn leaves(node: &crate::query::plan::Node, out: &mut Vec<String>) {
+            let children = node.children();
+            if children.is_empty() {
+                out.push(node.describe());
+            }
+            for c in children {
+                leaves(c, out);
+            }
+        }
+        let mut labels = Vec::new();
+        leaves(&plan.root, &mut labels);
+        let mut out: Vec<(String, f32)> = Vec::new();
+        for (label, _, values) in self.trace(log, plan, min_score)? {
+            if labels.contains(&label) && !out.iter().any(|(l, _)| *l == label) {
+                out.push((label, *values.get(frame).context("frame out of range")?));
+            }
+        }
+        Ok(out)
+    }
+
     pub fn num_logs(&self) -> Result<u64> {
         let q = self.kind_log_query();
         Ok(q.count(&self.searcher)? as u64)

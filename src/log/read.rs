@@ -37,11 +37,19 @@ pub struct ReadOptions {
     /// channel in the file.
     pub lidar_topic: Option<String>,
     pub record_length_limit: usize,
+    /// Decode only the sweeps whose log time lies in one of these inclusive windows (ns);
+    /// `None` decodes every sweep. For jobs that look at a few moments of a log.
+    pub lidar_windows: Option<Vec<(Nanos, Nanos)>>,
 }
 
 impl Default for ReadOptions {
     fn default() -> Self {
-        ReadOptions { lidar: true, lidar_topic: None, record_length_limit: DEFAULT_RECORD_LENGTH_LIMIT }
+        ReadOptions {
+            lidar: true,
+            lidar_topic: None,
+            record_length_limit: DEFAULT_RECORD_LENGTH_LIMIT,
+            lidar_windows: None,
+        }
     }
 }
 
@@ -282,7 +290,11 @@ impl State<'_> {
     fn message(&mut self, kind: Kind, id: u16, log_time: Nanos, data: &[u8]) -> Result<(), String> {
         match kind {
             Kind::FoxglovePointCloud | Kind::Ros2PointCloud2 => {
-                if !self.options.lidar || !self.is_lidar_channel(id) {
+                let wanted = |w: &Vec<(Nanos, Nanos)>| w.iter().any(|&(a, b)| log_time >= a && log_time <= b);
+                if !self.options.lidar
+                    || !self.is_lidar_channel(id)
+                    || self.options.lidar_windows.as_ref().is_some_and(|w| !wanted(w))
+                {
                     return Ok(());
                 }
                 let sweep = if kind == Kind::Ros2PointCloud2 {

@@ -36,6 +36,24 @@ impl Tagger for TrackTagger {
     }
 
     fn tag(&self, log: &Log) -> Result<Vec<TaggedFrame>, TagError> {
+        self.tag_where(log, |_| true)
+    }
+}
+
+impl TrackTagger {
+    /// Tags only the actor frames nearest each of `times` (ns), for jobs that look at a few
+    /// moments (pictures, reports). The tags are the same as [`Tagger::tag`]'s.
+    pub fn tag_at(&self, log: &Log, times: &[crate::log::Nanos]) -> Result<Vec<TaggedFrame>, TagError> {
+        let mut keep = vec![false; log.actors.len()];
+        for &t in times {
+            if let Some((i, _)) = log.actors.iter().enumerate().min_by_key(|(_, f)| f.time.abs_diff(t)) {
+                keep[i] = true;
+            }
+        }
+        self.tag_where(log, |i| keep[i])
+    }
+
+    fn tag_where(&self, log: &Log, keep: impl Fn(usize) -> bool) -> Result<Vec<TaggedFrame>, TagError> {
         if log.actors.is_empty() {
             return Err(TagError::Unusable {
                 log_id: log.meta.log_id.clone(),
@@ -56,7 +74,10 @@ impl Tagger for TrackTagger {
             &computed
         };
         let mut out = Vec::with_capacity(log.actors.len());
-        for (frame, tag) in log.actors.iter().zip(tags) {
+        for (i, (frame, tag)) in log.actors.iter().zip(tags).enumerate() {
+            if !keep(i) {
+                continue;
+            }
             // The SDV's pose: its own track if it is listed, else the log's ego pose.
             let sdv = sdv_pose(frame).or_else(|| log.ego_pose_at(frame.time).map(|p| p.to_pose2()));
             let Some(sdv) = sdv else {
