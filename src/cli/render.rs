@@ -80,6 +80,9 @@ fn parse_span(s: &str) -> Result<(f64, f64), String> {
     Ok((a, b))
 }
 
+/// Which moments of a log to tag (ns since the epoch).
+type TimesOf = dyn Fn(&Log) -> Vec<u64>;
+
 /// The log, and the track tagger's tag values at the frames nearest `times` (all frames
 /// when `times` is `None`). Without tracks there are no tag values, which is an error only
 /// when tags were asked for.
@@ -87,7 +90,7 @@ fn load(
     path: &Path,
     read: ReadOptions,
     need_tags: bool,
-    times: Option<&dyn Fn(&Log) -> Vec<u64>>,
+    times: Option<&TimesOf>,
 ) -> Result<(Log, Vec<TaggedFrame>)> {
     let log = read_log(path, &read)?;
     let tagger = TrackTagger::default();
