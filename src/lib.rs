@@ -15,6 +15,7 @@ pub mod labels;
 pub mod log;
 pub mod pool;
 pub mod query;
+pub mod raster;
 pub mod regions;
 pub mod render;
 pub mod report;

@@ -87,9 +87,20 @@ pub fn all_region_masks(bev: &BevGrid, sdv: Pose2, map: Option<&HdMap>) -> Vec<(
     Region::ALL.iter().map(|&r| (r, region_mask(r, bev, sdv, map))).collect()
 }
 
-/// Marks the cells whose centres lie inside `polygon` (map frame); only the cells under
-/// the polygon's bounding box are tested.
+/// Marks the cells whose centres lie inside `polygon` (map frame).
 fn paint_polygon(mask: &mut Mask, bev: &BevGrid, sdv: Pose2, polygon: &[Point]) {
+    let cols = bev.cols;
+    for_cells_in_polygon(bev, sdv, polygon, |r, c| mask.data[r * cols + c] = true);
+}
+
+/// Calls `f(row, col)` for every cell whose centre lies inside `polygon` (map frame); only
+/// the cells under the polygon's bounding box are tested.
+pub(crate) fn for_cells_in_polygon(
+    bev: &BevGrid,
+    sdv: Pose2,
+    polygon: &[Point],
+    mut f: impl FnMut(usize, usize),
+) {
     if polygon.len() < 3 {
         return;
     }
@@ -112,7 +123,7 @@ fn paint_polygon(mask: &mut Mask, bev: &BevGrid, sdv: Pose2, polygon: &[Point]) 
     for r in r0..r1 {
         for c in c0..c1 {
             if point_in_polygon(bev.cell_center(r, c), &local) {
-                mask.data[r * bev.cols + c] = true;
+                f(r, c);
             }
         }
     }

@@ -183,7 +183,7 @@ pub fn render(m: &Moment, size: u32) -> Result<Pixmap, RenderError> {
                 }
                 let centre = g.cell_center(r, c);
                 let (x0, y0) = view.px(Point::new(centre.x + half, centre.y + half));
-                let a = (40.0 + 200.0 * (v / vmax).clamp(0.0, 1.0)) as u8;
+                let a = heat_alpha(v / vmax);
                 fill_rect(
                     &mut pm,
                     x0,
@@ -312,6 +312,12 @@ pub fn render_png(m: &Moment, size: u32) -> Result<Vec<u8>, RenderError> {
     render(m, size)?.encode_png().map_err(|e| RenderError::Png(e.to_string()))
 }
 
+/// Opacity of a heat-map cell at `f` of the layer's maximum: at most 70 %, so that
+/// overlapping layers (a tag on the vehicles of a 4-way intersection) both stay visible.
+fn heat_alpha(f: f32) -> u8 {
+    (30.0 + 150.0 * f.clamp(0.0, 1.0)) as u8
+}
+
 fn heat_max(attr: Attribute, g: &Grid) -> f32 {
     match attr.kind() {
         AttributeKind::Discrete => 1.0,
@@ -354,7 +360,7 @@ fn legend(pm: &mut Pixmap, font: &FontRef, m: &Moment, x: f32, size: f32) {
             let bar_w = (size - x - 20.0).min(s * 14.0);
             let steps = 24;
             for i in 0..steps {
-                let a = (40.0 + 200.0 * i as f32 / (steps - 1) as f32) as u8;
+                let a = heat_alpha(i as f32 / (steps - 1) as f32);
                 fill_rect(
                     pm,
                     x + bar_w * i as f32 / steps as f32,
@@ -551,7 +557,7 @@ mod tests {
         let view = View { scale: 700.0 / 140.0, view_w: 400.0, height: 700.0, grid };
         let (x, y) = view.px(grid.cell_center(r, c));
         let px = pm.pixel(x as u32, y as u32).unwrap();
-        assert!(px.red() > 200 && px.green() < 100, "heat map cell not red: {px:?}");
+        assert!(px.red() > 200 && px.green() < 120, "heat map cell not red: {px:?}");
         // The legend panel has dark text pixels.
         let dark = (420..700)
             .flat_map(|x| (0..80).map(move |y| (x, y)))

@@ -83,7 +83,7 @@ pub struct HitSpan {
     /// Mean score over the span's hit frames (those at or above the minimum score; the
     /// frames of merged gaps do not count), so never below the minimum score.
     pub score: f32,
-    /// The log's frame with the highest score.
+    /// The log's frame with the highest score (the middle one when several tie).
     pub best: usize,
 }
 
@@ -281,29 +281,31 @@ fn during_op(x: &[f32], y: &[f32], s: &LogSeries, theta: f32) -> Vec<f32> {
 /// span starting when more than `max_gap_ms` passed since the last hit frame ended.
 pub fn spans(scores: &[f32], series: &LogSeries, opts: SpanOptions) -> Vec<HitSpan> {
     let mut out: Vec<HitSpan> = Vec::new();
-    // Per open span: sum and count of its hit frames' scores, and its best score.
-    let mut acc: Option<(f32, u32, f32)> = None;
-    let close = |span: &mut HitSpan, (sum, n, _): (f32, u32, f32)| span.score = sum / n as f32;
+    // The open span's hit frames: (frame in the log, score).
+    let mut hits: Vec<(usize, f32)> = Vec::new();
+    // Score: the mean of the hit frames; best frame: the middle one of those with the top
+    // score (a plateau of 1.0 shows its middle, not its first frame).
+    let close = |span: &mut HitSpan, hits: &[(usize, f32)]| {
+        span.score = hits.iter().map(|h| h.1).sum::<f32>() / hits.len() as f32;
+        let top = hits.iter().map(|h| h.1).fold(f32::MIN, f32::max);
+        let at_top: Vec<usize> = hits.iter().filter(|h| h.1 >= top).map(|h| h.0).collect();
+        span.best = at_top[at_top.len() / 2];
+    };
     for (i, &v) in scores.iter().enumerate() {
         if v < opts.min_score {
             continue;
         }
         let (t, end, frame) = (series.times_ms[i], series.ends_ms[i], series.frames[i] as usize);
-        match (out.last_mut(), acc.as_mut()) {
-            (Some(span), Some(a)) if t.saturating_sub(span.end_ms) <= opts.max_gap_ms => {
+        match out.last_mut() {
+            Some(span) if t.saturating_sub(span.end_ms) <= opts.max_gap_ms => {
                 span.end = frame + 1;
                 span.end_ms = end;
-                a.0 += v;
-                a.1 += 1;
-                if v > a.2 {
-                    a.2 = v;
-                    span.best = frame;
-                }
             }
-            (last, a) => {
-                if let (Some(span), Some(a)) = (last, a) {
-                    close(span, *a);
+            last => {
+                if let Some(span) = last {
+                    close(span, &hits);
                 }
+                hits.clear();
                 out.push(HitSpan {
                     first: frame,
                     end: frame + 1,
@@ -312,12 +314,12 @@ pub fn spans(scores: &[f32], series: &LogSeries, opts: SpanOptions) -> Vec<HitSp
                     score: v,
                     best: frame,
                 });
-                acc = Some((v, 1, v));
             }
         }
+        hits.push((frame, v));
     }
-    if let (Some(span), Some(a)) = (out.last_mut(), acc) {
-        close(span, a);
+    if let Some(span) = out.last_mut() {
+        close(span, &hits);
     }
     out
 }

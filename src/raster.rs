@@ -1,0 +1,378 @@
+//! The learned tagger's inputs and targets (issue 4, section 1): bird's-eye-view tensors
+//! of the last N LiDAR sweeps and of the HD map, in the SDV's frame at one timestep, and
+//! the per-attribute targets with their supervision masks on the output grid.
+//!
+//! - **LiDAR**: the last `sweeps` sweeps, `sweep_stride` apart (the paper: 10 sweeps at
+//!   5 Hz, i.e. every other sweep of a 10 Hz log), each moved into the SDV frame at time
+//!   `t` with the ego poses (ego-motion compensation), voxelized into occupancy with
+//!   `z_bins` height bins; channel `k * z_bins + z` is sweep `k` (0 = newest), height bin
+//!   `z`.
+//! - **Map**: one channel per [`MapChannel`] (15), drawn in the SDV frame.
+//! - **Targets**: V's ground truth per attribute on the output grid (from the track
+//!   tagger's rasterization) and where each is supervised: actions, interactions, speed and
+//!   the causal set where a vehicle is, map tags where an intersection is, densities
+//!   everywhere.
+//!
+//! Tensors are `ndarray::Array3<f32>` in CHW order. Pure.
+
+use ndarray::Array3;
+
+use crate::geom::{Point, Pose2};
+use crate::labels::{Attribute, AttributeGroup, AttributeKind, BevGrid};
+use crate::log::map::TurnDirection;
+use crate::log::{HdMap, Log, Nanos};
+use crate::regions::for_cells_in_polygon;
+use crate::tagger::TaggedFrame;
+
+/// The map layers, in channel order.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum MapChannel {
+    /// Drivable area polygons.
+    DrivableArea,
+    /// Lane polygons (between the lane's boundaries).
+    Lanes,
+    /// Lane centrelines.
+    Centerlines,
+    /// Lane boundaries.
+    LaneBoundaries,
+    /// Lane direction relative to the SDV's heading, cosine, on lane polygons.
+    LaneDirectionCos,
+    /// Lane direction relative to the SDV's heading, sine, on lane polygons.
+    LaneDirectionSin,
+    /// Lanes inside intersections.
+    IntersectionLanes,
+    /// Left-turn lanes.
+    LeftTurnLanes,
+    /// Right-turn lanes.
+    RightTurnLanes,
+    /// Speed limit on lane polygons, in units of 30 m/s.
+    SpeedLimit,
+    /// Intersection polygons (not their arm counts: those are what `three_way`/`four_way`
+    /// tag).
+    Intersections,
+    /// Pedestrian crossings.
+    Crossings,
+    /// Sidewalks.
+    Sidewalks,
+    /// Traffic lights (a 1.5 m disc at each).
+    TrafficLights,
+    /// Stop lines.
+    StopLines,
+}
+
+impl MapChannel {
+    pub const ALL: [MapChannel; 15] = [
+        MapChannel::DrivableArea,
+        MapChannel::Lanes,
+        MapChannel::Centerlines,
+        MapChannel::LaneBoundaries,
+        MapChannel::LaneDirectionCos,
+        MapChannel::LaneDirectionSin,
+        MapChannel::IntersectionLanes,
+        MapChannel::LeftTurnLanes,
+        MapChannel::RightTurnLanes,
+        MapChannel::SpeedLimit,
+        MapChannel::Intersections,
+        MapChannel::Crossings,
+        MapChannel::Sidewalks,
+        MapChannel::TrafficLights,
+        MapChannel::StopLines,
+    ];
+
+    pub fn index(self) -> usize {
+        MapChannel::ALL.iter().position(|&c| c == self).expect("in ALL")
+    }
+}
+
+/// Rasterization settings.
+#[derive(Clone, Debug, PartialEq)]
+pub struct RasterConfig {
+    /// The input grid (paper: 0.5 m, 160 x 280).
+    pub input: BevGrid,
+    /// The output (embedding) grid (paper: the input downsampled by 2).
+    pub output: BevGrid,
+    /// Sweeps per frame (paper: 10).
+    pub sweeps: usize,
+    /// Take every `sweep_stride`-th sweep (2 on a 10 Hz log gives the paper's 5 Hz).
+    pub sweep_stride: usize,
+    /// Height bins (paper: 3 of 1 m).
+    pub z_bins: usize,
+    /// Lowest height, metres in the SDV frame (the ground is near 0).
+    pub z_min: f64,
+    pub z_step: f64,
+}
+
+impl RasterConfig {
+    /// The paper's: 10 sweeps at 5 Hz, 160 x 280 at 0.5 m, 3 height bins of 1 m, output
+    /// 80 x 140 at 1 m.
+    pub fn paper() -> RasterConfig {
+        RasterConfig {
+            input: BevGrid::paper(),
+            output: BevGrid::paper_output(),
+            sweeps: 10,
+            sweep_stride: 2,
+            z_bins: 3,
+            z_min: -0.5,
+            z_step: 1.0,
+        }
+    }
+
+    /// A small one for tests: 2 sweeps, 40 m x 24 m at 1 m, output at 2 m.
+    pub fn small() -> RasterConfig {
+        RasterConfig {
+            input: BevGrid::new(1.0, 24.0, 16.0, 12.0, 12.0),
+            output: BevGrid::new(2.0, 24.0, 16.0, 12.0, 12.0),
+            sweeps: 2,
+            sweep_stride: 2,
+            z_bins: 3,
+            z_min: -0.5,
+            z_step: 1.0,
+        }
+    }
+
+    pub fn lidar_channels(&self) -> usize {
+        self.sweeps * self.z_bins
+    }
+}
+
+/// Occupancy of the last sweeps at or before `t`, in the SDV frame at `t`
+/// (`lidar_channels()` x rows x cols). Sweeps with no pose to compensate them are skipped;
+/// a log with fewer sweeps leaves the older channels empty.
+pub fn rasterize_lidar(log: &Log, t: Nanos, cfg: &RasterConfig) -> Array3<f32> {
+    let g = cfg.input;
+    let mut out = Array3::<f32>::zeros((cfg.lidar_channels(), g.rows, g.cols));
+    let Some(now) = log.ego_pose_at(t) else { return out };
+    let ego_now_inv = now.inverse();
+    // The newest sweep at or before t, then every stride-th older one.
+    let newest = log.sweeps.partition_point(|s| s.time <= t);
+    for k in 0..cfg.sweeps {
+        let Some(i) = newest.checked_sub(1 + k * cfg.sweep_stride.max(1)) else { break };
+        let sweep = &log.sweeps[i];
+        let Some(then) = log.ego_pose_at(sweep.time) else { continue };
+        // sensor -> ego(then) -> map -> ego(now)
+        let m = ego_now_inv.compose(&then.compose(&log.ego_from_lidar));
+        for p in &sweep.points {
+            let q = m.apply([f64::from(p[0]), f64::from(p[1]), f64::from(p[2])]);
+            let z = ((q[2] - cfg.z_min) / cfg.z_step).floor();
+            if z < 0.0 || z >= cfg.z_bins as f64 {
+                continue;
+            }
+            if let Some((r, c)) = g.cell_at(Point::new(q[0], q[1])) {
+                out[[k * cfg.z_bins + z as usize, r, c]] = 1.0;
+            }
+        }
+    }
+    out
+}
+
+/// Marks the cells a polyline passes through (sampled every quarter cell).
+fn for_cells_on_line(g: &BevGrid, sdv: Pose2, line: &[Point], mut f: impl FnMut(usize, usize)) {
+    let step = g.resolution_m / 4.0;
+    for w in line.windows(2) {
+        let (a, b) = (sdv.inverse_apply(w[0]), sdv.inverse_apply(w[1]));
+        let n = ((a.dist(b) / step).ceil() as usize).max(1);
+        for i in 0..=n {
+            let f_ = i as f64 / n as f64;
+            let p = Point::new(a.x + (b.x - a.x) * f_, a.y + (b.y - a.y) * f_);
+            if let Some((r, c)) = g.cell_at(p) {
+                f(r, c);
+            }
+        }
+    }
+}
+
+/// The map's channels (15 x rows x cols) in the frame of an SDV at `sdv` (map frame).
+pub fn rasterize_map(map: &HdMap, sdv: Pose2, g: &BevGrid) -> Array3<f32> {
+    let mut out = Array3::<f32>::zeros((MapChannel::ALL.len(), g.rows, g.cols));
+    let ch = |c: MapChannel| c.index();
+    for d in map.drivable_areas.values() {
+        for_cells_in_polygon(g, sdv, &d.area_boundary, |r, c| {
+            out[[ch(MapChannel::DrivableArea), r, c]] = 1.0
+        });
+    }
+    for lane in map.lane_segments.values() {
+        let poly = lane.polygon();
+        // Direction of the lane from its centreline's ends, relative to the SDV's heading.
+        let heading = match (lane.centerline.first(), lane.centerline.last()) {
+            (Some(a), Some(b)) if a.dist(*b) > 1e-6 => Some((b.y - a.y).atan2(b.x - a.x) - sdv.yaw),
+            _ => None,
+        };
+        let speed = (lane.speed_limit / 30.0).clamp(0.0, 2.0) as f32;
+        for_cells_in_polygon(g, sdv, &poly, |r, c| {
+            out[[ch(MapChannel::Lanes), r, c]] = 1.0;
+            if let Some(h) = heading {
+                out[[ch(MapChannel::LaneDirectionCos), r, c]] = h.cos() as f32;
+                out[[ch(MapChannel::LaneDirectionSin), r, c]] = h.sin() as f32;
+            }
+            if lane.is_intersection {
+                out[[ch(MapChannel::IntersectionLanes), r, c]] = 1.0;
+            }
+            match lane.turn_direction {
+                TurnDirection::Left | TurnDirection::Uturn => {
+                    out[[ch(MapChannel::LeftTurnLanes), r, c]] = 1.0
+                }
+                TurnDirection::Right => out[[ch(MapChannel::RightTurnLanes), r, c]] = 1.0,
+                TurnDirection::Straight => {}
+            }
+            out[[ch(MapChannel::SpeedLimit), r, c]] = speed;
+        });
+        for_cells_on_line(g, sdv, &lane.centerline, |r, c| out[[ch(MapChannel::Centerlines), r, c]] = 1.0);
+        for line in [&lane.left_lane_boundary, &lane.right_lane_boundary] {
+            for_cells_on_line(g, sdv, line, |r, c| out[[ch(MapChannel::LaneBoundaries), r, c]] = 1.0);
+        }
+    }
+    for i in map.intersections.values() {
+        for_cells_in_polygon(g, sdv, &i.polygon, |r, c| out[[ch(MapChannel::Intersections), r, c]] = 1.0);
+    }
+    for x in map.pedestrian_crossings.values() {
+        for_cells_in_polygon(g, sdv, &x.polygon, |r, c| out[[ch(MapChannel::Crossings), r, c]] = 1.0);
+    }
+    for s in map.sidewalks.values() {
+        for_cells_in_polygon(g, sdv, &s.polygon, |r, c| out[[ch(MapChannel::Sidewalks), r, c]] = 1.0);
+    }
+    for l in map.traffic_lights.values() {
+        let disc: Vec<Point> = (0..12)
+            .map(|k| {
+                let a = k as f64 * std::f64::consts::TAU / 12.0;
+                Point::new(l.position.x + 1.5 * a.cos(), l.position.y + 1.5 * a.sin())
+            })
+            .collect();
+        for_cells_in_polygon(g, sdv, &disc, |r, c| out[[ch(MapChannel::TrafficLights), r, c]] = 1.0);
+    }
+    for s in map.stop_lines.values() {
+        for_cells_on_line(g, sdv, &s.line, |r, c| out[[ch(MapChannel::StopLines), r, c]] = 1.0);
+    }
+    out
+}
+
+/// Where an attribute is supervised.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Supervision {
+    /// Every cell (densities).
+    Everywhere,
+    /// Cells a vehicle covers (actions, interactions, speed, the causal set).
+    Vehicles,
+    /// Cells inside an intersection (map tags).
+    Intersections,
+}
+
+pub fn supervision(a: Attribute) -> Supervision {
+    match (a.kind(), a.group()) {
+        (AttributeKind::Density, _) => Supervision::Everywhere,
+        (_, AttributeGroup::Map) => Supervision::Intersections,
+        _ => Supervision::Vehicles,
+    }
+}
+
+/// Targets and masks of one tagged frame on the output grid: `(targets, mask)`, both
+/// attributes x rows x cols in [`Attribute::ALL`] order. `frame` must be tagged on
+/// `cfg.output` (e.g. by a `TrackTagger` with that grid).
+pub fn targets(frame: &TaggedFrame, map: Option<&HdMap>, cfg: &RasterConfig) -> (Array3<f32>, Array3<f32>) {
+    let g = cfg.output;
+    let n = Attribute::ALL.len();
+    let mut t = Array3::<f32>::zeros((n, g.rows, g.cols));
+    let mut m = Array3::<f32>::zeros((n, g.rows, g.cols));
+    let vehicles = frame.grids.get(Attribute::VehicleDensity);
+    let tau = crate::pool::vehicle_cell_threshold(&g);
+    let mut intersection = vec![false; g.rows * g.cols];
+    if let Some(map) = map {
+        for i in map.intersections.values() {
+            for_cells_in_polygon(&g, frame.sdv, &i.polygon, |r, c| intersection[r * g.cols + c] = true);
+        }
+    }
+    for (k, &a) in Attribute::ALL.iter().enumerate() {
+        let Some(values) = frame.grids.get(a) else { continue };
+        if values.rows != g.rows || values.cols != g.cols {
+            continue;
+        }
+        let rule = supervision(a);
+        for r in 0..g.rows {
+            for c in 0..g.cols {
+                t[[k, r, c]] = values.get(r, c);
+                let on = match rule {
+                    Supervision::Everywhere => true,
+                    Supervision::Vehicles => vehicles.is_some_and(|v| v.get(r, c) >= tau),
+                    Supervision::Intersections => intersection[r * g.cols + c],
+                };
+                m[[k, r, c]] = f32::from(u8::from(on));
+            }
+        }
+    }
+    (t, m)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::geom::Pose3;
+    use crate::log::map::{LaneSegment, LaneType, MarkType};
+    use crate::log::{EgoPose, Sweep};
+
+    fn log_with_sweeps() -> Log {
+        // The SDV drives along +x at 10 m/s; a post stands still at map (20, 0), 1 m tall.
+        let mut log = Log::default();
+        for i in 0..5u64 {
+            let t = i * 100_000_000;
+            let x = i as f64;
+            log.ego_poses.push(EgoPose { time: t, map_from_ego: Pose3::from_xyz_yaw(x, 0.0, 0.0, 0.0) });
+            // In the sensor (= ego) frame the post is at 20 - x ahead.
+            log.sweeps.push(Sweep { time: t, points: vec![[(20.0 - x) as f32, 0.0, 1.0]], intensity: None });
+        }
+        log.ego_from_lidar = Pose3::from_xyz_yaw(0.0, 0.0, 0.0, 0.0);
+        log
+    }
+
+    #[test]
+    fn sweeps_are_ego_motion_compensated_into_the_current_frame() {
+        let log = log_with_sweeps();
+        let cfg = RasterConfig::small();
+        let t = 400_000_000; // the SDV is at x = 4
+        let x = rasterize_lidar(&log, t, &cfg);
+        assert_eq!(x.shape(), &[cfg.lidar_channels(), cfg.input.rows, cfg.input.cols]);
+        // Both sweeps (t = 0.4 s and t = 0.2 s) put the post at 16 m ahead, height bin 1.
+        let (r, c) = cfg.input.cell_at(Point::new(16.0, 0.0)).unwrap();
+        for k in 0..cfg.sweeps {
+            assert_eq!(x[[k * cfg.z_bins + 1, r, c]], 1.0, "sweep {k}");
+        }
+        assert_eq!(x.sum(), cfg.sweeps as f32, "one cell per sweep");
+    }
+
+    #[test]
+    fn map_channels_mark_lanes_and_directions() {
+        let mut map = HdMap::new("test");
+        let line = |y: f64| vec![Point::new(-20.0, y), Point::new(20.0, y)];
+        map.lane_segments.insert(
+            1,
+            LaneSegment {
+                id: 1,
+                is_intersection: false,
+                lane_type: LaneType::Vehicle,
+                centerline: line(0.0),
+                left_lane_boundary: line(1.75),
+                right_lane_boundary: line(-1.75),
+                left_lane_mark_type: MarkType::SolidWhite,
+                right_lane_mark_type: MarkType::SolidWhite,
+                successors: vec![],
+                predecessors: vec![],
+                left_neighbor_id: None,
+                right_neighbor_id: None,
+                width: 3.5,
+                turn_direction: TurnDirection::Straight,
+                speed_limit: 15.0,
+                intersection_id: None,
+            },
+        );
+        assert_eq!(map.lane_segments.len(), 1, "test map parsed");
+        let g = RasterConfig::small().input;
+        // The SDV faces +y: the lane runs across it, direction -90 degrees.
+        let sdv = Pose2 { x: 0.0, y: 0.0, yaw: std::f64::consts::FRAC_PI_2 };
+        let m = rasterize_map(&map, sdv, &g);
+        assert_eq!(m.shape(), &[15, g.rows, g.cols]);
+        let (r, c) = g.cell_at(Point::new(0.5, 5.5)).unwrap(); // 5.5 m to the SDV's left = map x -5.5
+        assert_eq!(m[[MapChannel::Lanes.index(), r, c]], 1.0);
+        assert!((m[[MapChannel::LaneDirectionSin.index(), r, c]] + 1.0).abs() < 1e-5);
+        assert!((m[[MapChannel::SpeedLimit.index(), r, c]] - 0.5).abs() < 1e-6);
+        let (r2, c2) = g.cell_at(Point::new(10.0, 0.0)).unwrap(); // 10 m ahead = map y 10: off the lane
+        assert_eq!(m[[MapChannel::Lanes.index(), r2, c2]], 0.0);
+    }
+}

@@ -1,0 +1,100 @@
+//! The learned tagger's inputs and targets on a real simulated log (a real SUMO run): the
+//! LiDAR tensor sees the actors, the map tensor the roads, the targets line up with masks.
+
+use std::path::Path;
+use std::process::Command;
+
+use sdvsearch::geom::Point;
+use sdvsearch::labels::Attribute;
+use sdvsearch::log::read::{read_log, ReadOptions};
+use sdvsearch::raster::{rasterize_lidar, rasterize_map, targets, MapChannel, RasterConfig};
+use sdvsearch::tagger::{Tagger, TrackTagger};
+
+#[test]
+fn a_simulated_log_rasterizes_at_the_paper_preset() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("fleet");
+    let o = Command::new(env!("CARGO_BIN_EXE_sdvsearch"))
+        .args([
+            "sim",
+            "--network",
+            "grid",
+            "--logs",
+            "1",
+            "--networks",
+            "1",
+            "--seconds",
+            "4",
+            "--sensor",
+            "test",
+        ])
+        .args(["--seed", "2", "--out", out.to_str().unwrap()])
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let path = sdvsearch::inspect::find_logs(Path::new(&out)).unwrap().remove(0);
+    let log = read_log(&path, &ReadOptions::default()).unwrap();
+    let cfg = RasterConfig::paper();
+    let frame = log.actors.len() - 1;
+    let t = log.actors[frame].time;
+
+    let lidar = rasterize_lidar(&log, t, &cfg);
+    assert_eq!(lidar.shape(), &[30, 160, 280]);
+    // Ten sweeps (every other one of the 10 Hz log, 2 s back) are all there.
+    for k in 0..cfg.sweeps {
+        let occupied: f32 =
+            (0..cfg.z_bins).map(|z| lidar.index_axis(ndarray::Axis(0), k * cfg.z_bins + z).sum()).sum();
+        assert!(occupied > 100.0, "sweep {k}: {occupied} occupied cells");
+    }
+    // The newest sweep hits the vehicles: at least half of those within 30 m (the rest
+    // hidden behind others) have an occupied cell above the ground bin on their footprint.
+    let sdv = sdvsearch::labels::sdv_pose(&log.actors[frame]).unwrap();
+    let near: Vec<Point> = log.actors[frame]
+        .actors
+        .iter()
+        .filter(|a| !a.is_sdv && a.class == sdvsearch::log::ActorClass::Vehicle)
+        .map(|a| sdv.inverse_apply(Point::new(a.x, a.y)))
+        .filter(|p| p.x.hypot(p.y) < 30.0)
+        .collect();
+    let seen = near
+        .iter()
+        .filter(|p| {
+            (-5..=5).any(|dx| {
+                (-2..=2).any(|dy| {
+                    let q = Point::new(p.x + 0.5 * f64::from(dx), p.y + 0.5 * f64::from(dy));
+                    cfg.input
+                        .cell_at(q)
+                        .is_some_and(|(r, c)| lidar[[1, r, c]] > 0.0 || lidar[[2, r, c]] > 0.0)
+                })
+            })
+        })
+        .count();
+    assert!(near.is_empty() || seen * 2 >= near.len(), "{seen} of {} nearby vehicles seen", near.len());
+
+    let map = rasterize_map(log.map.as_ref().unwrap(), sdv, &cfg.input);
+    assert_eq!(map.shape(), &[15, 160, 280]);
+    let area = |c: MapChannel| map.index_axis(ndarray::Axis(0), c.index()).sum() / (160.0 * 280.0);
+    assert!(area(MapChannel::DrivableArea) > 0.05 && area(MapChannel::Lanes) > 0.05);
+    assert!(area(MapChannel::Lanes) <= area(MapChannel::DrivableArea) + 0.05);
+    // The SDV stands on a lane.
+    let (r, c) = cfg.input.cell_at(Point::new(0.0, 0.0)).unwrap();
+    assert_eq!(map[[MapChannel::Lanes.index(), r, c]], 1.0);
+
+    let tagger = TrackTagger { grid: cfg.output, ..Default::default() };
+    let tagged = tagger.tag(&log).unwrap();
+    let (y, mask) = targets(&tagged[frame], log.map.as_ref(), &cfg);
+    assert_eq!(y.shape(), &[19, 80, 140]);
+    let k = |a: Attribute| Attribute::ALL.iter().position(|&x| x == a).unwrap();
+    // Densities are supervised everywhere and sum to the number of vehicles in view.
+    assert_eq!(mask.index_axis(ndarray::Axis(0), k(Attribute::VehicleDensity)).sum(), 80.0 * 140.0);
+    // Vehicle tags are supervised only where vehicles are, and positive only there.
+    let stopped = k(Attribute::Stopped);
+    for ((_, r, c), v) in
+        y.index_axis(ndarray::Axis(0), stopped).indexed_iter().map(|((r, c), v)| ((stopped, r, c), v))
+    {
+        if *v > 0.0 {
+            assert_eq!(mask[[stopped, r, c]], 1.0, "a positive outside the mask at {r},{c}");
+        }
+    }
+    assert!(mask.index_axis(ndarray::Axis(0), stopped).sum() < 80.0 * 140.0 / 4.0);
+}
