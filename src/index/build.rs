@@ -230,8 +230,14 @@ pub(crate) fn indexed_logs(
     Ok(out)
 }
 
-enum Job {
-    Tag { path: PathBuf, key: String, size: u64, mtime_ns: u64, replaces: bool },
+/// A log to read, tag and (re)write.
+struct Job {
+    path: PathBuf,
+    key: String,
+    size: u64,
+    mtime_ns: u64,
+    /// The index holds an older version of it.
+    replaces: bool,
 }
 
 /// What a worker hands the writer for one log.
@@ -270,7 +276,7 @@ fn build_into(
             };
             match existing.get(&key) {
                 Some(old) if old.file_size == size && old.mtime_ns == mtime_ns => report.unchanged += 1,
-                old => jobs.push(Job::Tag { path, key, size, mtime_ns, replaces: old.is_some() }),
+                old => jobs.push(Job { path, key, size, mtime_ns, replaces: old.is_some() }),
             }
         }
     }
@@ -296,7 +302,7 @@ fn build_into(
         scope.spawn(|| {
             pool.install(|| {
                 jobs.into_par_iter().for_each_with(tx, |tx, job| {
-                    let Job::Tag { path, key, size, mtime_ns, replaces } = job;
+                    let Job { path, key, size, mtime_ns, replaces } = job;
                     let t0 = Instant::now();
                     let out = tag_log(&path, key, size, mtime_ns, tagger, &tagger_name, &fields)
                         .map(|(ops, steps)| (ops, steps, replaces));

@@ -8,7 +8,6 @@ use anyhow::Result;
 use serde::Serialize;
 
 use super::build::indexed_logs;
-use super::schema;
 use super::search::Searcher;
 
 #[derive(Clone, Debug, Default, Serialize)]
@@ -88,6 +87,5 @@ pub fn index_stats(dir: &Path) -> Result<IndexStats> {
     let steps = st.timesteps.max(1) as f64;
     st.score_bytes_per_timestep = st.score_bytes as f64 / steps;
     st.disk_bytes_per_timestep = st.disk_bytes as f64 / steps;
-    let _ = schema::SCHEMA_VERSION;
     Ok(st)
 }
