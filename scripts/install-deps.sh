@@ -9,7 +9,10 @@ python3 -m pip install --quiet --disable-pip-version-check \
   "foxglove-sdk==0.30.3" "mcap==1.6.0" "mcap-ros2-support==0.6.0" "mcap-protobuf-support==0.5.3"
 # pyenv installs console scripts as shims; make sure they are visible now.
 command -v pyenv >/dev/null 2>&1 && pyenv rehash || true
-sumo --version | head -1
+# Print the first line of the version without a pipe that could close early (with
+# pipefail, `sumo --version | head -1` fails when head exits before sumo finishes writing).
+sumo_version="$(sumo --version)"
+echo "${sumo_version%%$'\n'*}"
 if ! command -v chromium >/dev/null 2>&1; then
   SUDO=""
   [ "$(id -u)" -ne 0 ] && SUDO="sudo"
