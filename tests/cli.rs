@@ -213,3 +213,18 @@ fn bad_input_gets_one_line_errors_and_exit_code_2() {
     assert_eq!(o.status.code(), Some(2), "{stderr}");
     assert!(stderr.contains("bad.mcap: at byte"), "{stderr}");
 }
+
+#[test]
+fn sim_takes_a_relative_output_directory() {
+    // SUMO's tools run in scratch directories; a relative --out must still work.
+    let dir = tempfile::tempdir().unwrap();
+    let o = bin()
+        .current_dir(dir.path())
+        .args(["sim", "--network", "grid", "--logs", "1", "--networks", "1", "--seconds", "2"])
+        .args(["--sensor", "test", "--out", "out/nested/logs"])
+        .output()
+        .unwrap();
+    let (stdout, stderr) = text(&o);
+    assert!(o.status.success(), "{stdout}\n{stderr}");
+    assert_eq!(logs_in(&dir.path().join("out/nested/logs")).len(), 1);
+}

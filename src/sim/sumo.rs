@@ -385,6 +385,9 @@ pub fn prepare_network(
 ) -> Result<PreparedNetwork> {
     let _ = seed;
     std::fs::create_dir_all(workdir).map_err(io_err(workdir))?;
+    // SUMO's tools run inside scratch directories, so every path handed to them must be
+    // absolute (a relative `--out` would otherwise resolve against the wrong directory).
+    let workdir = &std::fs::canonicalize(workdir).map_err(io_err(workdir))?;
     let name = spec.name(variant);
     match spec {
         NetworkSpec::Grid | NetworkSpec::Spider | NetworkSpec::Random => {
