@@ -194,7 +194,8 @@ fn compile(expr: &Expr, scope: &[Region], columns: &mut Vec<Column>) -> Node {
             let cols = regions.iter().map(|&r| intern(columns, Column::Score(*attr, r))).collect();
             let mut label = format!("{attr} {} {}", cmp.op.symbol(), cmp.value);
             if !scope.is_empty() {
-                let names: Vec<&str> = scope.iter().map(|r| r.name()).collect();
+                // Innermost scope first, as the query reads: `x IN crosswalk IN front`.
+                let names: Vec<&str> = scope.iter().rev().map(|r| r.name()).collect();
                 label = format!("{label} IN {}", names.join(" IN "));
             }
             Node::Test { label, attr: *attr, op: cmp.op, threshold: cmp.value, columns: cols }
