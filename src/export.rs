@@ -50,17 +50,9 @@ pub fn export(
     out: &Path,
     opts: &ExportOptions,
 ) -> Result<ExportReport> {
-    let Some(first) = log.actors.first().map(|f| f.time).or(log.sweeps.first().map(|s| s.time)) else {
+    let Some((first, last)) = log.time_range() else {
         bail!("the log has no frames to export");
     };
-    let last = log
-        .actors
-        .last()
-        .map(|f| f.time)
-        .into_iter()
-        .chain(log.sweeps.last().map(|s| s.time))
-        .max()
-        .unwrap_or(first);
     let duration_s = (last - first) as f64 / 1e9;
     let (a, b) = match opts.span {
         None => (first, last),

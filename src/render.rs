@@ -89,12 +89,7 @@ pub fn moment_at<'a>(
         }
         None => Vec::new(),
     };
-    let start = log
-        .actors
-        .first()
-        .map(|a| a.time)
-        .or(log.sweeps.first().map(|s| s.time))
-        .unwrap_or(log.meta.start_time);
+    let start = log.time_range().map_or(log.meta.start_time, |r| r.0);
     Some(Moment {
         log_id: &log.meta.log_id,
         time_s: time.saturating_sub(start) as f64 / 1e9,

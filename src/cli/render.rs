@@ -112,21 +112,9 @@ fn load(
     Ok((log, tagged))
 }
 
+/// The log's first frame time and its duration in seconds.
 fn log_seconds(log: &Log) -> (u64, f64) {
-    let start = log
-        .actors
-        .first()
-        .map(|f| f.time)
-        .or(log.sweeps.first().map(|s| s.time))
-        .unwrap_or(log.meta.start_time);
-    let end = log
-        .actors
-        .last()
-        .map(|f| f.time)
-        .into_iter()
-        .chain(log.sweeps.last().map(|s| s.time))
-        .max()
-        .unwrap_or(start);
+    let (start, end) = log.time_range().unwrap_or((log.meta.start_time, log.meta.start_time));
     (start, (end - start) as f64 / 1e9)
 }
 

@@ -138,6 +138,16 @@ pub struct Log {
 }
 
 impl Log {
+    /// Where the log starts and ends: the first actor frame (the first timestep the index
+    /// counts from) or, without actors, the first sweep; the last actor frame or sweep.
+    /// `None` for a log with neither.
+    pub fn time_range(&self) -> Option<(Nanos, Nanos)> {
+        let first = self.actors.first().map(|f| f.time).or(self.sweeps.first().map(|s| s.time))?;
+        let last =
+            self.actors.last().map(|f| f.time).into_iter().chain(self.sweeps.last().map(|s| s.time)).max()?;
+        Some((first, last.max(first)))
+    }
+
     /// The SDV pose at `time`, interpolated between the two nearest poses.
     pub fn ego_pose_at(&self, time: Nanos) -> Option<Pose3> {
         let i = self.ego_poses.partition_point(|p| p.time < time);
