@@ -450,7 +450,8 @@ fn fill_rect(pm: &mut Pixmap, x: f32, y: f32, w: f32, h: f32, c: [u8; 4]) {
     }
 }
 
-fn fill_poly(pm: &mut Pixmap, points: impl Iterator<Item = (f32, f32)>, c: [u8; 4]) {
+/// A path through `points`, closed if asked.
+fn polyline(points: impl Iterator<Item = (f32, f32)>, close: bool) -> Option<tiny_skia::Path> {
     let mut pb = PathBuilder::new();
     for (i, (x, y)) in points.enumerate() {
         if i == 0 {
@@ -459,8 +460,14 @@ fn fill_poly(pm: &mut Pixmap, points: impl Iterator<Item = (f32, f32)>, c: [u8; 
             pb.line_to(x, y);
         }
     }
-    pb.close();
-    if let Some(path) = pb.finish() {
+    if close {
+        pb.close();
+    }
+    pb.finish()
+}
+
+fn fill_poly(pm: &mut Pixmap, points: impl Iterator<Item = (f32, f32)>, c: [u8; 4]) {
+    if let Some(path) = polyline(points, true) {
         pm.fill_path(&path, &paint(c), FillRule::EvenOdd, Transform::identity(), None);
     }
 }
@@ -472,15 +479,7 @@ fn stroke_line(
     width: f32,
     dash: Option<Vec<f32>>,
 ) {
-    let mut pb = PathBuilder::new();
-    for (i, (x, y)) in points.enumerate() {
-        if i == 0 {
-            pb.move_to(x, y);
-        } else {
-            pb.line_to(x, y);
-        }
-    }
-    if let Some(path) = pb.finish() {
+    if let Some(path) = polyline(points, false) {
         let stroke = Stroke { width, dash: dash.and_then(|d| StrokeDash::new(d, 0.0)), ..Stroke::default() };
         pm.stroke_path(&path, &paint(c), &stroke, Transform::identity(), None);
     }

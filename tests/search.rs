@@ -298,6 +298,28 @@ fn bad_logs_are_reported_and_skipped() {
     assert_eq!(o.status.code(), Some(0), "{:?}", text(&o));
 }
 
+/// `index build` in the background, one log at a time and a commit after each (slow, so
+/// that kills and searches land in the middle of it).
+fn slow_build(logs: &Path, index: &Path) -> std::process::Child {
+    bin()
+        .args([
+            "index",
+            "build",
+            "--logs",
+            s(logs),
+            "--index",
+            s(index),
+            "--jobs",
+            "1",
+            "--commit-every",
+            "1",
+        ])
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap()
+}
+
 /// Kill the indexer at random moments, over and over; the index must always open at its
 /// last commit, and the final build must leave every log exactly once.
 #[test]
@@ -315,23 +337,7 @@ fn killed_builds_leave_a_consistent_index() {
     let mut last_logs = 0;
     let mut kills = 0;
     for round in 0..12 {
-        let mut child = bin()
-            .args([
-                "index",
-                "build",
-                "--logs",
-                s(&logs),
-                "--index",
-                s(&index),
-                "--jobs",
-                "1",
-                "--commit-every",
-                "1",
-            ])
-            .stdout(Stdio::null())
-            .stderr(Stdio::null())
-            .spawn()
-            .unwrap();
+        let mut child = slow_build(&logs, &index);
         let delay = 30 + next() % 400;
         std::thread::sleep(Duration::from_millis(delay));
         if child.try_wait().unwrap().is_none() {
@@ -379,23 +385,7 @@ fn a_search_during_a_build_reads_the_last_commit() {
         fs::copy(p, first.join(p.file_name().unwrap())).unwrap();
     }
     assert!(build(&first, &index, &[]).status.success());
-    let mut child = bin()
-        .args([
-            "index",
-            "build",
-            "--logs",
-            s(&logs),
-            "--index",
-            s(&index),
-            "--jobs",
-            "1",
-            "--commit-every",
-            "1",
-        ])
-        .stdout(Stdio::null())
-        .stderr(Stdio::null())
-        .spawn()
-        .unwrap();
+    let mut child = slow_build(&logs, &index);
     let mut searched = 0;
     while child.try_wait().unwrap().is_none() && searched < 20 {
         let o = run(&["pedestrian_density IN crosswalk", "--index", s(&index), "--json", "--limit", "1"]);
