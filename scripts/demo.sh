@@ -1,6 +1,8 @@
 #!/usr/bin/env bash
 # The main job end to end on the embedded default: install SUMO, simulate a small fleet on
-# generated networks, index it, and run a few saved scenario queries, printing their hits.
+# generated networks, index it with the built-in learned tagger, run a few saved scenario
+# queries (printing their hits), and measure tagging and retrieval on the held-out split
+# (retrieval also with the track tagger on ground truth, the upper bound).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 scripts/install-deps.sh >/dev/null
@@ -25,7 +27,15 @@ echo
 echo '== sdvsearch "braking_for AND intersection"'
 "$BIN" "braking_for AND intersection" --index "$INDEX" --limit 5 || [ $? -eq 1 ]
 echo
+echo "== retrieval with the learned tagger (the index above)"
 "$BIN" eval-queries --logs "$OUT/logs/test" --index "$INDEX"
+echo
+echo "== retrieval with the track tagger on ground-truth tracks (upper bound)"
+"$BIN" index build --logs "$OUT/logs" --index "$OUT/index-track" --tagger track >/dev/null
+"$BIN" eval-queries --logs "$OUT/logs/test" --index "$OUT/index-track"
+echo
+echo "== scene tagging of the learned tagger on the held-out split"
+"$BIN" eval --logs "$OUT/logs/test" --train-logs "$OUT/logs/train" --frame-stride 5
 echo
 # The hits of one query as an HTML page with pictures (open $OUT/report/index.html).
 "$BIN" --saved pedestrian-crosswalk-front --index "$INDEX" --limit 10 --report "$OUT/report" >/dev/null || [ $? -eq 1 ]

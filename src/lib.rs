@@ -7,12 +7,14 @@
 //! the command line.
 
 pub mod cli;
+pub mod eval;
 pub mod export;
 pub mod geom;
 pub mod index;
 pub mod inspect;
 pub mod labels;
 pub mod log;
+pub mod model;
 pub mod pool;
 pub mod query;
 pub mod raster;
@@ -23,3 +25,4 @@ pub mod retrieval;
 pub mod saved_queries;
 pub mod sim;
 pub mod tagger;
+pub mod train;

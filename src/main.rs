@@ -5,3 +5,8 @@ use std::process::ExitCode;
 fn main() -> ExitCode {
     sdvsearch::cli::main()
 }
+
+// Large tensors are allocated and freed every network step; mimalloc reuses them instead
+// of returning each to the OS and faulting it back in.
+#[global_allocator]
+static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;

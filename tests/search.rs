@@ -72,7 +72,7 @@ fn copy_fleet(copies: usize) -> PathBuf {
 }
 
 fn build(logs: &Path, index: &Path, extra: &[&str]) -> Output {
-    let mut args = vec!["index", "build", "--logs", s(logs), "--index", s(index)];
+    let mut args = vec!["index", "build", "--tagger", "track", "--logs", s(logs), "--index", s(index)];
     args.extend_from_slice(extra);
     run(&args)
 }
@@ -261,7 +261,7 @@ fn incremental_builds_skip_replace_and_remove() {
 
     // Rebuild from the recorded directory: same content, a new generation.
     let before = stats(&index);
-    let o = run(&["index", "rebuild", "--index", s(&index)]);
+    let o = run(&["index", "rebuild", "--tagger", "track", "--index", s(&index)]);
     assert!(o.status.success(), "{:?}", text(&o));
     let after = stats(&index);
     assert_eq!(
@@ -305,6 +305,8 @@ fn slow_build(logs: &Path, index: &Path) -> std::process::Child {
         .args([
             "index",
             "build",
+            "--tagger",
+            "track",
             "--logs",
             s(logs),
             "--index",

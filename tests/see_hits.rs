@@ -51,7 +51,7 @@ fn fleet() -> &'static (PathBuf, PathBuf) {
         ]);
         assert!(o.status.success(), "sim failed: {:?}", text(&o));
         let index = dir.join("index");
-        let o = run(&["index", "build", "--logs", s(&logs), "--index", s(&index)]);
+        let o = run(&["index", "build", "--tagger", "track", "--logs", s(&logs), "--index", s(&index)]);
         assert!(o.status.success(), "index build failed: {:?}", text(&o));
         (logs, index)
     })

@@ -1,4 +1,4 @@
-//! `sdvsearch index build|rebuild|stats|doc-mapping`.
+//! `sdvsearch index build|rebuild|retag|stats|doc-mapping`.
 
 use std::path::{Path, PathBuf};
 
@@ -8,7 +8,9 @@ use indicatif::{ProgressBar, ProgressStyle};
 
 use super::Outcome;
 use crate::index::{self, BuildOptions, BuildProgress, BuildReport};
-use crate::tagger::{Tagger, TrackTagger};
+use crate::labels::Attribute;
+use crate::model::Checkpoint;
+use crate::tagger::{LearnedTagger, Tagger, TrackTagger};
 
 #[derive(Args, Debug)]
 pub struct IndexArgs {
@@ -22,6 +24,8 @@ enum IndexCommand {
     Build(BuildArgs),
     /// Re-index everything into a new index, swapped in only when complete.
     Rebuild(BuildArgs),
+    /// Score new or retrained attributes from stored embeddings (no network run).
+    Retag(RetagArgs),
     /// What the index holds and its size per timestep.
     Stats(StatsArgs),
     /// Print the Quickwit index config of the index's documents (JSON).
@@ -30,6 +34,9 @@ enum IndexCommand {
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
 enum TaggerKind {
+    /// The universal embedding network on raw LiDAR and the map (the default checkpoint
+    /// is built in; --checkpoint picks another).
+    Learned,
     /// From the log's actor tracks and map, by the ground-truth rules.
     Track,
 }
@@ -44,8 +51,14 @@ struct BuildArgs {
     #[arg(long, env = "SDVSEARCH_INDEX", default_value = crate::index::DEFAULT_DIR)]
     index: PathBuf,
     /// The tagger that computes the scores.
-    #[arg(long, value_enum, default_value_t = TaggerKind::Track)]
+    #[arg(long, value_enum, default_value_t = TaggerKind::Learned)]
     tagger: TaggerKind,
+    /// The learned tagger's checkpoint directory (default: the built-in one).
+    #[arg(long, value_name = "CKPT")]
+    checkpoint: Option<PathBuf>,
+    /// Keep each log's embeddings under INDEX/embeddings/ for `index retag`.
+    #[arg(long)]
+    keep_embeddings: bool,
     /// Logs tagged in parallel (default: one per core).
     #[arg(long, short = 'j')]
     jobs: Option<usize>,
@@ -68,6 +81,7 @@ pub fn run(args: IndexArgs) -> Result<Outcome> {
     match args.command {
         IndexCommand::Build(a) => run_build(a, false),
         IndexCommand::Rebuild(a) => run_build(a, true),
+        IndexCommand::Retag(a) => run_retag(a),
         IndexCommand::Stats(a) => run_stats(a),
         IndexCommand::DocMapping => {
             println!("{}", serde_json::to_string_pretty(&index::schema::quickwit_index_config())?);
@@ -91,10 +105,62 @@ impl BuildProgress for Bar {
     }
 }
 
-fn tagger(kind: TaggerKind) -> Box<dyn Tagger> {
-    match kind {
-        TaggerKind::Track => Box::new(TrackTagger::default()),
+fn tagger(kind: TaggerKind, checkpoint: Option<&Path>) -> Result<Box<dyn Tagger>> {
+    Ok(match kind {
+        TaggerKind::Learned => Box::new(LearnedTagger::new(Checkpoint::load_or_default(checkpoint)?)),
+        TaggerKind::Track => {
+            if checkpoint.is_some() {
+                bail!("--checkpoint is for the learned tagger");
+            }
+            Box::new(TrackTagger::default())
+        }
+    })
+}
+
+#[derive(Args, Debug)]
+struct RetagArgs {
+    /// The attributes to score, comma-separated (their embeddings come from --checkpoint).
+    #[arg(long = "attr", value_delimiter = ',', required = true, value_parser = super::render::parse_attribute)]
+    attributes: Vec<Attribute>,
+    /// The checkpoint with the attributes' embeddings; its backbone must be the index's.
+    #[arg(long, value_name = "CKPT")]
+    checkpoint: Option<PathBuf>,
+    /// The index directory.
+    #[arg(long, env = "SDVSEARCH_INDEX", default_value = crate::index::DEFAULT_DIR)]
+    index: PathBuf,
+    /// Commit after this many logs.
+    #[arg(long, default_value_t = 64)]
+    commit_every: usize,
+}
+
+fn run_retag(args: RetagArgs) -> Result<Outcome> {
+    let ckpt = Checkpoint::load_or_default(args.checkpoint.as_deref())?;
+    let mut rows = Vec::new();
+    for &a in &args.attributes {
+        let row: Vec<f32> = ckpt
+            .net
+            .attribute_matrix(&[a])
+            .and_then(|m| m.flatten_all()?.to_vec1())
+            .map_err(|_| anyhow::anyhow!("{}: has no embedding for `{a}`", ckpt.source))?;
+        rows.push((a, row));
     }
+    let report = index::retag::retag(&args.index, &ckpt.meta.backbone_id, &rows, args.commit_every)?;
+    for (path, why) in &report.failed {
+        eprintln!("skipped: {}: {why}", path.display());
+    }
+    println!(
+        "{}: retagged {} in {} logs ({} timesteps) in {:.2} s (reading {:.2} s, scoring {:.2} s, writing {:.2} s), {} failed",
+        args.index.display(),
+        args.attributes.iter().map(|a| a.name()).collect::<Vec<_>>().join(", "),
+        report.logs,
+        report.steps,
+        report.elapsed_s,
+        report.read_s,
+        report.score_s,
+        report.write_s,
+        report.failed.len()
+    );
+    Ok(if report.failed.is_empty() { Outcome::Success } else { Outcome::PartialFailure })
 }
 
 fn run_build(args: BuildArgs, rebuild: bool) -> Result<Outcome> {
@@ -109,7 +175,8 @@ fn run_build(args: BuildArgs, rebuild: bool) -> Result<Outcome> {
     if let Some(j) = args.jobs {
         opts.jobs = j.max(1);
     }
-    let tagger = tagger(args.tagger);
+    opts.keep_embeddings = args.keep_embeddings;
+    let tagger = tagger(args.tagger, args.checkpoint.as_deref())?;
     let bar = ProgressBar::new(0);
     bar.set_style(
         ProgressStyle::with_template(

@@ -1,6 +1,7 @@
 //! The command line: argument parsing and printing. Each subcommand is a thin layer over
 //! the library; errors come back here and are printed as one line with exit code 2.
 
+mod eval;
 mod eval_queries;
 mod index;
 mod inspect;
@@ -8,6 +9,7 @@ mod queries;
 mod render;
 mod search;
 mod sim;
+mod train;
 
 use std::process::ExitCode;
 
@@ -44,6 +46,10 @@ enum Command {
     Render(render::RenderArgs),
     /// A span of a log as MCAP for Foxglove, with the tags as foxglove.Grid topics.
     Export(render::ExportArgs),
+    /// Train the universal embedding network (or add attributes to a trained one).
+    Train(train::TrainArgs),
+    /// The learned tagger's scene-tagging quality on held-out logs (markdown).
+    Eval(eval::EvalArgs),
 }
 
 /// How a command that returned without an error ended: exit code 0, or 2 when some items
@@ -76,6 +82,8 @@ pub fn main() -> ExitCode {
         Some(Command::EvalQueries(args)) => eval_queries::run(args),
         Some(Command::Render(args)) => render::run_render(args),
         Some(Command::Export(args)) => render::run_export(args),
+        Some(Command::Train(args)) => train::run(args),
+        Some(Command::Eval(args)) => eval::run(args),
         None => search::run(cli.search),
     };
     match result {

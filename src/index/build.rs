@@ -23,7 +23,9 @@ use tantivy::{IndexWriter, TantivyDocument, Term};
 
 use super::schema::{self, Fields};
 use super::search::IndexedLog;
-use super::{generation_name, generation_number, remove_stale_generations, DirLock, Manifest, FORMAT};
+use super::{
+    generation_name, generation_number, remove_stale_generations, DirLock, Manifest, EMBEDDINGS_DIR, FORMAT,
+};
 use crate::log::read::{read_log, ReadOptions};
 use crate::pool::{pool_log, Column, FrameScores};
 use crate::tagger::Tagger;
@@ -40,6 +42,9 @@ pub struct BuildOptions {
     pub commit_interval: Duration,
     /// Memory of tantivy's indexing thread, in bytes.
     pub writer_memory: usize,
+    /// Keep each log's stored embeddings (`embeddings/` in the index directory) for
+    /// `index retag`; only taggers with embeddings have any.
+    pub keep_embeddings: bool,
 }
 
 impl Default for BuildOptions {
@@ -50,6 +55,7 @@ impl Default for BuildOptions {
             commit_every: 16,
             commit_interval: Duration::from_secs(10),
             writer_memory: 64 << 20,
+            keep_embeddings: false,
         }
     }
 }
@@ -95,13 +101,15 @@ pub fn build(
     let _lock = DirLock::acquire(dir)?;
     let manifest = match Manifest::read(dir)? {
         Some(m) => {
-            if m.tagger != tagger.name() {
+            if m.tagger != tagger.name() || m.model != tagger.model_id() {
                 bail!(
-                    "{}: the index holds scores of the `{}` tagger; to switch to `{}`, run `sdvsearch index \
+                    "{}: the index holds scores of the `{}` tagger{}; to switch to `{}`{}, run `sdvsearch index \
                      rebuild --index {} --tagger {}`",
                     dir.display(),
                     m.tagger,
+                    m.model.as_ref().map(|id| format!(" (model {id})")).unwrap_or_default(),
                     tagger.name(),
+                    tagger.model_id().map(|id| format!(" (model {id})")).unwrap_or_default(),
                     dir.display(),
                     tagger.name()
                 );
@@ -175,6 +183,7 @@ fn new_manifest(tagger: &dyn Tagger, generation: u64) -> Manifest {
         generation: generation_name(generation),
         tagger: tagger.name().to_string(),
         attributes: tagger.attributes().iter().map(|a| a.name().to_string()).collect(),
+        model: tagger.model_id(),
         roots: Vec::new(),
     }
 }
@@ -285,6 +294,7 @@ fn build_into(
         let path = Path::new(key);
         if !seen.contains(key) && roots.iter().any(|r| path.starts_with(r)) && !path.exists() {
             writer.delete_term(Term::from_field_text(fields.log_key, key));
+            let _ = fs::remove_file(embeddings_path(dir, key));
             report.removed += 1;
         }
     }
@@ -304,7 +314,8 @@ fn build_into(
                 jobs.into_par_iter().for_each_with(tx, |tx, job| {
                     let Job { path, key, size, mtime_ns, replaces } = job;
                     let t0 = Instant::now();
-                    let out = tag_log(&path, key, size, mtime_ns, tagger, &tagger_name, &fields)
+                    let keep = opts.keep_embeddings.then_some(dir);
+                    let out = tag_log(&path, key, size, mtime_ns, tagger, &tagger_name, &fields, keep)
                         .map(|(ops, steps)| (ops, steps, replaces));
                     let _ = tx.send((path, out, t0.elapsed().as_secs_f64()));
                 });
@@ -356,7 +367,20 @@ fn build_into(
     Ok(report)
 }
 
-/// Reads, tags and pools one log, and turns it into the batch that replaces it.
+/// Where a log's stored embeddings live under `<index>/embeddings/`.
+pub fn embeddings_path(dir: &Path, key: &str) -> PathBuf {
+    let mut h: u64 = 0xcbf2_9ce4_8422_2325;
+    for b in key.bytes() {
+        h ^= u64::from(b);
+        h = h.wrapping_mul(0x0000_0100_0000_01b3);
+    }
+    dir.join(EMBEDDINGS_DIR).join(format!("{h:016x}.sdve"))
+}
+
+/// Reads, tags and pools one log, and turns it into the batch that replaces it. With
+/// `keep` (the index directory), writes the log's stored embeddings there first
+/// (through a temporary file, so a killed build leaves the old file or none).
+#[allow(clippy::too_many_arguments)]
 fn tag_log(
     path: &Path,
     key: String,
@@ -365,10 +389,26 @@ fn tag_log(
     tagger: &dyn Tagger,
     tagger_name: &str,
     fields: &Fields,
+    keep: Option<&Path>,
 ) -> Result<(Vec<UserOperation>, u64)> {
     let read = if tagger.needs_lidar() { ReadOptions::default() } else { ReadOptions::without_lidar() };
     let log = read_log(path, &read)?;
-    let frames = tagger.tag(&log)?;
+    let frames = match keep {
+        Some(index_dir) => {
+            let (frames, bytes) = tagger.tag_keeping_embeddings(&log)?;
+            if let Some(bytes) = bytes {
+                let emb_dir = index_dir.join(EMBEDDINGS_DIR);
+                fs::create_dir_all(&emb_dir)
+                    .with_context(|| format!("{}: cannot create", emb_dir.display()))?;
+                let target = embeddings_path(index_dir, &key);
+                let tmp = target.with_extension("partial");
+                fs::write(&tmp, &bytes).with_context(|| format!("{}: cannot write", tmp.display()))?;
+                fs::rename(&tmp, &target).with_context(|| format!("{}: cannot write", target.display()))?;
+            }
+            frames
+        }
+        None => tagger.tag(&log)?,
+    };
     if frames.is_empty() {
         bail!("{}: no timesteps to index (no tagged frames)", path.display());
     }
@@ -461,6 +501,7 @@ pub fn write_scored(
         generation: generation_name(1),
         tagger: tagger.to_string(),
         attributes: attributes.iter().map(|a| a.name().to_string()).collect(),
+        model: None,
         roots: Vec::new(),
     };
     create_generation(dir, &manifest)?;

@@ -12,6 +12,7 @@
 //! dies), so two jobs never write one index.
 
 pub mod build;
+pub mod retag;
 pub mod schema;
 pub mod search;
 pub mod stats;
@@ -35,6 +36,8 @@ pub const ENV: &str = "SDVSEARCH_INDEX";
 const MANIFEST: &str = "sdvsearch-index.json";
 const FORMAT: &str = "sdvsearch-index";
 const LOCK: &str = ".lock";
+/// Stored embeddings, one `.sdve` file per log (`index build --keep-embeddings`).
+pub const EMBEDDINGS_DIR: &str = "embeddings";
 
 /// The index directory's manifest.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -47,6 +50,10 @@ pub struct Manifest {
     pub tagger: String,
     /// The attributes that tagger produces.
     pub attributes: Vec<String>,
+    /// The model behind the scores beyond the tagger's name (the learned tagger's backbone
+    /// hash): `index retag` checks stored embeddings and checkpoints against it.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub model: Option<String>,
     /// The log directories the index was built from (what `index rebuild` rescans).
     pub roots: Vec<PathBuf>,
 }

@@ -20,6 +20,7 @@ use tantivy::{DocAddress, DocId, DocSet, SegmentReader, TantivyDocument, Term, T
 
 use super::schema::{self, Fields};
 use super::{open_generation, Manifest};
+use crate::pool::Column;
 use crate::query::eval::{
     runs_on_support_frames, score_frames, spans, trace_frames, HitSpan, LogSeries, SpanOptions,
 };
@@ -194,7 +195,7 @@ impl Searcher {
             let candidates = self.logs_matching(&support)?;
             let mut reader = ColumnReader::default();
             for &log in &candidates {
-                let series = reader.read(self, log, plan)?;
+                let series = reader.read(self, log, &plan.columns)?;
                 add(log, &series, &mut hits);
             }
             candidates.len() as u64
@@ -224,7 +225,7 @@ impl Searcher {
         let mut docs: Vec<DocId> = Vec::new();
         for (ord, seg) in self.searcher.segment_readers().iter().enumerate() {
             let ord = ord as u32;
-            reader.open(seg, ord, plan)?;
+            reader.open(seg, ord, &plan.columns)?;
             let row = seg.fast_fields().u64(schema::ROW)?;
             let alive = seg.alive_bitset();
             let mut scorer = weight.scorer(seg, 1.0)?;
@@ -263,7 +264,7 @@ impl Searcher {
 
     /// The plan's columns over one log.
     pub fn series(&self, log: LogRef, plan: &Plan) -> Result<LogSeries> {
-        ColumnReader::default().read(self, log, plan)
+        ColumnReader::default().read(self, log, &plan.columns)
     }
 
     /// Every node's scores over one log, for `--explain`.
@@ -292,6 +293,12 @@ impl Searcher {
             }
         }
         Ok(out)
+    }
+
+    /// Every column of one log (in [`Column::all`] order), dequantized, with the
+    /// timesteps' times: what `index retag` rewrites.
+    pub fn all_columns(&self, log: LogRef) -> Result<LogSeries> {
+        ColumnReader::default().read(self, log, &Column::all())
     }
 
     pub fn num_logs(&self) -> Result<u64> {
@@ -392,7 +399,7 @@ struct ColumnReader {
 }
 
 impl ColumnReader {
-    fn open(&mut self, seg: &SegmentReader, ord: u32, plan: &Plan) -> Result<()> {
+    fn open(&mut self, seg: &SegmentReader, ord: u32, columns: &[Column]) -> Result<()> {
         if self.segment == Some(ord) {
             return Ok(());
         }
@@ -400,14 +407,14 @@ impl ColumnReader {
         self.t_ms = Some(ff.u64(schema::T_MS)?);
         self.n_steps = Some(ff.u64(schema::N_STEPS)?);
         self.columns =
-            plan.columns.iter().map(|&c| ff.u64(&schema::field_name(c))).collect::<tantivy::Result<_>>()?;
+            columns.iter().map(|&c| ff.u64(&schema::field_name(c))).collect::<tantivy::Result<_>>()?;
         self.segment = Some(ord);
         Ok(())
     }
 
-    fn read(&mut self, s: &Searcher, log: LogRef, plan: &Plan) -> Result<LogSeries> {
+    fn read(&mut self, s: &Searcher, log: LogRef, columns: &[Column]) -> Result<LogSeries> {
         let seg = s.searcher.segment_reader(log.segment);
-        self.open(seg, log.segment, plan)?;
+        self.open(seg, log.segment, columns)?;
         let n = self.n_steps.as_ref().expect("opened").values.get_val(log.doc) as usize;
         let start = u64::from(log.doc) + 1;
         if start as usize + n > seg.max_doc() as usize {
@@ -422,8 +429,8 @@ impl ColumnReader {
         let mut times = vec![0; n];
         t_ms.values.get_range(start, &mut times);
         let frame_ms = t_ms.values.get_val(log.doc);
-        let mut values = Vec::with_capacity(plan.columns.len());
-        for (col, &c) in self.columns.iter().zip(&plan.columns) {
+        let mut values = Vec::with_capacity(columns.len());
+        for (col, &c) in self.columns.iter().zip(columns) {
             col.values.get_range(start, &mut self.buf);
             values.push(self.buf.iter().map(|&q| schema::dequantize(c, q)).collect());
         }

@@ -5,8 +5,11 @@
 //! of [`crate::labels`]: on ground-truth tracks it is the upper bound of what a tagger can
 //! do; on a perception system's tracks it is the heuristic baseline. Pure: no IO.
 
+mod learned;
+pub mod stored;
 mod track;
 
+pub use learned::LearnedTagger;
 pub use track::TrackTagger;
 
 use crate::geom::Pose2;
@@ -40,6 +43,16 @@ pub trait Tagger: Send + Sync {
     fn needs_lidar(&self) -> bool {
         true
     }
+    /// What identifies the model behind the scores beyond the name (the learned tagger's
+    /// backbone hash), recorded in the index manifest.
+    fn model_id(&self) -> Option<String> {
+        None
+    }
     /// One frame per timestep of the log, in time order.
     fn tag(&self, log: &Log) -> Result<Vec<TaggedFrame>, TagError>;
+    /// [`Tagger::tag`], also returning the stored-embedding file of the log
+    /// ([`stored::LogEmbeddings`]) for taggers that have embeddings.
+    fn tag_keeping_embeddings(&self, log: &Log) -> Result<(Vec<TaggedFrame>, Option<Vec<u8>>), TagError> {
+        Ok((self.tag(log)?, None))
+    }
 }

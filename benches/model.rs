@@ -1,0 +1,120 @@
+//! The network's speed at the `paper` preset, beside the machine's own matmul rate.
+//!
+//! `cargo bench --bench model [-- --quick]`. Times, median of N runs each:
+//! - candle's f32 matmul on a 1024 x 1024 x 1024 product (GFLOP/s): the reference rate;
+//! - each kernel of one forward pass on a batch of 8 frames (im2col, matmul, ...);
+//! - inference: `embed` + `values` for a batch of 8 frames (frames/s, GFLOP/s, and the
+//!   ratio to the matmul rate; target >= 50 %);
+//! - a training step: forward, loss, backward, Adam for a batch of 8 frames (ratio to an
+//!   inference step of the same batch; target <= 3x).
+//! Inputs are random occupancy at the density of a real sweep (~8 % of cells in the first
+//! height bin); speed does not depend on the values.
+
+use std::time::Instant;
+
+use candle_core::{DType, Device, Tensor};
+use sdvsearch::labels::Attribute;
+use sdvsearch::model::{EmbeddingNet, ModelConfig};
+
+#[global_allocator]
+static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
+
+fn median(mut v: Vec<f64>) -> f64 {
+    v.sort_by(f64::total_cmp);
+    v[v.len() / 2]
+}
+
+fn time<T>(runs: usize, mut f: impl FnMut() -> T) -> f64 {
+    f(); // warm-up
+    median(
+        (0..runs)
+            .map(|_| {
+                let t = Instant::now();
+                std::hint::black_box(f());
+                t.elapsed().as_secs_f64()
+            })
+            .collect(),
+    )
+}
+
+fn main() {
+    let quick = std::env::args().any(|a| a == "--quick");
+    let runs = if quick { 3 } else { 7 };
+    let dev = Device::Cpu;
+    let a = Tensor::randn(0f32, 1.0, (1024, 1024), &dev).unwrap();
+    let b = Tensor::randn(0f32, 1.0, (1024, 1024), &dev).unwrap();
+    let t = time(runs, || a.matmul(&b).unwrap());
+    let matmul_gflops = 2.0 * 1024f64.powi(3) / t / 1e9;
+    println!("matmul 1024^3 f32: median {:.2} ms, {matmul_gflops:.1} GFLOP/s", t * 1e3);
+
+    let net = EmbeddingNet::new(ModelConfig::paper(), Attribute::ALL, 1).unwrap();
+    let r = net.raster.clone();
+    let batch = 8;
+    let occupancy = |c: usize| {
+        Tensor::rand(0f32, 1.0, (c, batch, r.input.rows, r.input.cols), &dev)
+            .unwrap()
+            .ge(0.92)
+            .unwrap()
+            .to_dtype(DType::F32)
+            .unwrap()
+    };
+    let lidar = occupancy(r.lidar_channels());
+    let map = occupancy(15);
+    let flop = 2.0 * net.macs_per_frame() as f64;
+    println!(
+        "network (paper preset): {} parameters, {:.3} GFLOP per frame, batch {batch}",
+        net.num_params(),
+        flop / 1e9
+    );
+
+    // The first layer alone: our banded conv against candle's conv2d (on (B, C, H, W)).
+    let w1 = Tensor::randn(0f32, 0.1, (32, r.lidar_channels() * 9), &dev).unwrap();
+    let b1 = Tensor::zeros(32, DType::F32, &dev).unwrap();
+    let t_ours = time(runs, || sdvsearch::model::ops::conv2d(&lidar, &w1, &b1, 3, 2, true).unwrap());
+    let lidar_bchw = lidar.permute((1, 0, 2, 3)).unwrap().contiguous().unwrap();
+    let w1_4 = w1.reshape((32, r.lidar_channels(), 3, 3)).unwrap();
+    let t_candle = time(runs, || lidar_bchw.conv2d(&w1_4, 1, 2, 1, 1).unwrap());
+    let layer_flop =
+        2.0 * 32.0 * (r.lidar_channels() * 9) as f64 * (batch * r.output.rows * r.output.cols) as f64;
+    println!(
+        "first layer (3x3 stride 2, {} -> 32): ours {:.1} ms ({:.1} GFLOP/s), candle conv2d {:.1} ms ({:.1} GFLOP/s)",
+        r.lidar_channels(),
+        t_ours * 1e3,
+        layer_flop / t_ours / 1e9,
+        t_candle * 1e3,
+        layer_flop / t_candle / 1e9
+    );
+
+    let t_inf = time(runs, || {
+        let e = net.embed(Some(&lidar), Some(&map)).unwrap();
+        net.values(&e, Attribute::ALL).unwrap()
+    });
+    let fps = batch as f64 / t_inf;
+    let gflops = flop * batch as f64 / t_inf / 1e9;
+    println!(
+        "inference: median {:.1} ms per batch of {batch}, {fps:.1} frames/s, {gflops:.1} GFLOP/s = {:.0} % of matmul",
+        t_inf * 1e3,
+        100.0 * gflops / matmul_gflops
+    );
+
+    let attrs = &Attribute::ALL[..15];
+    let pixels = r.output.rows * r.output.cols;
+    let n = attrs.len() * batch * pixels;
+    let targets: Vec<f32> = (0..n).map(|i| if i % 97 == 0 { 1.0 } else { 0.0 }).collect();
+    let masks = vec![1f32; n];
+    let vars = net.backbone_vars();
+    let t_train = time(runs, || {
+        let e = net.embed(Some(&lidar), Some(&map)).unwrap();
+        let v = net.values(&e, attrs).unwrap();
+        let (loss, _) =
+            sdvsearch::train::loss::loss(&v, targets.clone(), masks.clone(), attrs, &Default::default())
+                .unwrap();
+        let grads = loss.backward().unwrap();
+        vars.iter().filter(|v| grads.get(v.as_tensor()).is_some()).count()
+    });
+    println!(
+        "training step (forward, loss, backward): median {:.1} ms per batch of {batch}, {:.2}x inference",
+        t_train * 1e3,
+        t_train / t_inf
+    );
+}

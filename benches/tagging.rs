@@ -1,0 +1,121 @@
+//! Tagging a log end to end with the learned tagger at the `paper` preset, and retagging
+//! it from stored embeddings.
+//!
+//! `cargo bench --bench tagging`. Simulates 3 logs of 25 s (VLP-32C, ~51,000 points per
+//! sweep, 10 Hz) on a generated grid network with SUMO, then times, median of 3 each, on
+//! the machine's default thread count:
+//! - `index build` of one log with the built-in checkpoint and `--keep-embeddings`
+//!   (read the MCAP, rasterize 250 frames, run the network, pool, write the index):
+//!   target under 5 s per log;
+//! - the same stages separately (read; rasterize + network + pool) for where time goes;
+//! - `index retag` of one attribute of that log from its stored embeddings (read the
+//!   embeddings file, score, rewrite the log's documents): target at least 100x faster
+//!   than full tagging. Also prints the stored embeddings' bytes per log.
+
+use std::time::Instant;
+
+use sdvsearch::index::{build::Quiet, BuildOptions};
+use sdvsearch::labels::Attribute;
+use sdvsearch::log::read::{read_log, ReadOptions};
+use sdvsearch::model::Checkpoint;
+use sdvsearch::sim::fleet::{simulate_fleet, FleetConfig};
+use sdvsearch::tagger::{LearnedTagger, Tagger};
+
+#[global_allocator]
+static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
+
+fn median(mut v: Vec<f64>) -> f64 {
+    v.sort_by(f64::total_cmp);
+    v[v.len() / 2]
+}
+
+fn main() {
+    let dir = tempfile::tempdir().unwrap();
+    let logs = dir.path().join("logs");
+    let mut cfg = FleetConfig::new("grid", 3, &logs);
+    cfg.networks = Some(1);
+    cfg.seconds = 25.0;
+    let outcomes = simulate_fleet(&cfg, &|_| {}).expect("SUMO is needed: run scripts/install-deps.sh");
+    assert!(outcomes.iter().all(|o| o.result.is_ok()), "simulation failed");
+    let paths = sdvsearch::inspect::find_logs(&logs).unwrap();
+    let one = &paths[0];
+
+    let ckpt = Checkpoint::default_model().expect("the built-in checkpoint");
+    let tagger = LearnedTagger::new(ckpt);
+    let net = &tagger.checkpoint.net;
+    println!(
+        "model: {} ({:.2} GFLOP per frame); log {} ({:.1} MB)",
+        tagger.checkpoint.describe(),
+        2.0 * net.macs_per_frame() as f64 / 1e9,
+        one.display(),
+        std::fs::metadata(one).unwrap().len() as f64 / 1e6
+    );
+
+    // Stages.
+    let mut read_s = Vec::new();
+    let mut tag_s = Vec::new();
+    let mut frames = 0;
+    for _ in 0..3 {
+        let t = Instant::now();
+        let log = read_log(one, &ReadOptions::default()).unwrap();
+        read_s.push(t.elapsed().as_secs_f64());
+        let t = Instant::now();
+        let tagged = tagger.tag(&log).unwrap();
+        let _ = sdvsearch::pool::pool_log(&tagger.grid(), &tagged, log.map.as_ref());
+        tag_s.push(t.elapsed().as_secs_f64());
+        frames = tagged.len();
+    }
+    println!(
+        "stages: read {:.2} s, rasterize + network + pool {:.2} s for {frames} frames ({:.1} frames/s)",
+        median(read_s.clone()),
+        median(tag_s.clone()),
+        frames as f64 / median(tag_s)
+    );
+
+    // End to end: index build of the one log, fresh index each time.
+    let single = dir.path().join("single");
+    std::fs::create_dir_all(&single).unwrap();
+    std::fs::copy(one, single.join("log.mcap")).unwrap();
+    let mut build_s = Vec::new();
+    let mut index = dir.path().join("index-0");
+    for i in 0..3 {
+        index = dir.path().join(format!("index-{i}"));
+        let opts = BuildOptions { logs: vec![single.clone()], keep_embeddings: true, ..Default::default() };
+        let t = Instant::now();
+        let report = sdvsearch::index::build(&index, &tagger, &opts, &Quiet).unwrap();
+        build_s.push(t.elapsed().as_secs_f64());
+        assert_eq!(report.added, 1);
+    }
+    let full = median(build_s);
+    let emb = std::fs::read_dir(index.join(sdvsearch::index::EMBEDDINGS_DIR))
+        .unwrap()
+        .next()
+        .unwrap()
+        .unwrap()
+        .path();
+    let emb_bytes = std::fs::metadata(&emb).unwrap().len();
+    println!(
+        "index build, one 25 s log, end to end: median {full:.2} s (target < 5 s); stored embeddings {:.2} MB per log ({:.0} B per timestep)",
+        emb_bytes as f64 / 1e6,
+        emb_bytes as f64 / frames as f64
+    );
+
+    // Retag one attribute from the stored embeddings.
+    let row: Vec<f32> =
+        net.attribute_matrix(&[Attribute::Stopped]).unwrap().flatten_all().unwrap().to_vec1().unwrap();
+    let id = tagger.checkpoint.meta.backbone_id.clone();
+    let mut retag_s = Vec::new();
+    for _ in 0..5 {
+        let t = Instant::now();
+        let r =
+            sdvsearch::index::retag::retag(&index, &id, &[(Attribute::Stopped, row.clone())], 64).unwrap();
+        retag_s.push(t.elapsed().as_secs_f64());
+        assert_eq!(r.logs, 1);
+    }
+    let retag = median(retag_s);
+    println!(
+        "index retag of one attribute, same log: median {:.1} ms, {:.0}x faster than full tagging (target >= 100x)",
+        retag * 1e3,
+        full / retag
+    );
+}

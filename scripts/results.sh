@@ -1,0 +1,67 @@
+#!/usr/bin/env bash
+# Regenerates docs/RESULTS.md: the learned tagger's scene tagging (`sdvsearch eval`) and the
+# saved queries' retrieval with the learned and the track tagger (`sdvsearch eval-queries`)
+# on the held-out split of a simulated fleet.
+#
+#   scripts/results.sh [DATA] [CKPTS]
+#
+# DATA (default out/results) holds the fleet: DATA/{grid,random,spider}/{train,val,test},
+# simulated here if missing with the seeds the shipped checkpoint was trained on. CKPTS
+# (default assets/models) holds the comparison checkpoints (map-only, lidar-only,
+# full-at-500, full, separate); the main model is the built-in one (assets/model).
+set -euo pipefail
+cd "$(dirname "$0")/.."
+DATA="${1:-out/results}"
+CKPTS="${2:-assets/models}"
+cargo build --release --locked --quiet
+BIN="${CARGO_TARGET_DIR:-target}/release/sdvsearch"
+export PATH="$(python3 -c 'import sysconfig; print(sysconfig.get_path("scripts"))'):$PATH"
+
+seed=11
+for net in grid random spider; do
+    n=32
+    [ "$net" = spider ] && n=24
+    [ -d "$DATA/$net" ] || "$BIN" sim --network "$net" --logs "$n" --out "$DATA/$net" --seed "$seed"
+    seed=$((seed + 1))
+done
+TEST=("$DATA/grid/test" "$DATA/random/test" "$DATA/spider/test")
+TRAIN=("$DATA/grid/train" "$DATA/random/train" "$DATA/spider/train")
+
+part=$(mktemp)
+"$BIN" eval --logs "${TEST[@]}" --train-logs "${TRAIN[@]}" \
+    --ablation "map=$CKPTS/map-only" --ablation "lidar=$CKPTS/lidar-only" \
+    --ablation "lidar+map, same 500 steps=$CKPTS/full-at-500" \
+    --base "$CKPTS/full" --separate "$CKPTS/separate" --out "$part"
+
+learned="$DATA/index-learned"
+track="$DATA/index-track"
+rm -rf "$learned" "$track"
+"$BIN" index build --logs "${TEST[@]}" --index "$learned" >/dev/null
+"$BIN" index build --logs "${TEST[@]}" --index "$track" --tagger track >/dev/null
+{
+    cat "$part"
+    echo "## Retrieval: the saved queries on the held-out split"
+    echo
+    echo "Balanced accuracy of each saved query's hits (log level and timestamp level) against the same"
+    echo "query evaluated on ground truth, with the learned tagger and with the track tagger on the"
+    echo "ground-truth tracks (the upper bound). Produced by \`scripts/results.sh\`:"
+    echo
+    echo '```'
+    echo "sdvsearch index build --logs ${TEST[*]} --index $learned"
+    echo "sdvsearch eval-queries --logs ${TEST[*]} --index $learned"
+    echo '```'
+    echo
+    echo "Learned tagger:"
+    echo
+    echo '```'
+    for t in "${TEST[@]}"; do "$BIN" eval-queries --logs "$t" --index "$learned"; echo; done
+    echo '```'
+    echo
+    echo "Track tagger (upper bound):"
+    echo
+    echo '```'
+    for t in "${TEST[@]}"; do "$BIN" eval-queries --logs "$t" --index "$track"; echo; done
+    echo '```'
+} > docs/RESULTS.md
+rm -f "$part"
+echo "wrote docs/RESULTS.md"

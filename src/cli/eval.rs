@@ -1,0 +1,247 @@
+//! `sdvsearch eval`: the learned tagger's scene-tagging quality on a held-out split, as
+//! markdown (what `docs/RESULTS.md` is made of).
+
+use std::fmt::Write as _;
+use std::path::PathBuf;
+
+use anyhow::{bail, Result};
+use clap::Args;
+use indicatif::{ProgressBar, ProgressStyle};
+
+use super::Outcome;
+use crate::eval::{evaluate, misses, region_table, rows_table, training_medians, Table, TABLE_ATTRIBUTES};
+use crate::index::build::find_logs;
+use crate::labels::{Attribute, AttributeGroup};
+use crate::model::Checkpoint;
+use crate::query::Region;
+use crate::tagger::LearnedTagger;
+
+#[derive(Args, Debug)]
+pub struct EvalArgs {
+    /// The held-out logs (directories or files).
+    #[arg(long, num_args = 1.., value_name = "DIR", required = true)]
+    logs: Vec<PathBuf>,
+    /// The model to evaluate (default: the built-in checkpoint).
+    #[arg(long, value_name = "CKPT")]
+    checkpoint: Option<PathBuf>,
+    /// Training logs, for the dataset-statistics baseline (their median); without them the
+    /// baseline row is left out.
+    #[arg(long, num_args = 1.., value_name = "DIR")]
+    train_logs: Vec<PathBuf>,
+    /// More models for the input ablation, as LABEL=CKPT (e.g. `map=ckpt/map-only`).
+    #[arg(long, value_name = "LABEL=CKPT")]
+    ablation: Vec<String>,
+    /// The checkpoint the default one continued from (continual learning: the old
+    /// attributes must not change).
+    #[arg(long, value_name = "CKPT")]
+    base: Option<PathBuf>,
+    /// A model trained from scratch on the continual-learning attributes alone.
+    #[arg(long, value_name = "CKPT")]
+    separate: Option<PathBuf>,
+    /// Evaluate every N-th frame (with a full sweep history).
+    #[arg(long, default_value_t = 5)]
+    frame_stride: usize,
+    /// Write the markdown report here (default: print it).
+    #[arg(long)]
+    out: Option<PathBuf>,
+}
+
+pub fn run(args: EvalArgs) -> Result<Outcome> {
+    let command = std::env::args().collect::<Vec<_>>().join(" ");
+    let main = LearnedTagger::new(Checkpoint::load_or_default(args.checkpoint.as_deref())?);
+    let mut models: Vec<(String, LearnedTagger)> = vec![("model".into(), main)];
+    for spec in &args.ablation {
+        let Some((label, path)) = spec.split_once('=') else {
+            bail!("--ablation {spec}: expected LABEL=CKPT")
+        };
+        models.push((label.to_string(), LearnedTagger::new(Checkpoint::load(path.as_ref())?)));
+    }
+    if let Some(p) = &args.base {
+        models.push(("base".into(), LearnedTagger::new(Checkpoint::load(p)?)));
+    }
+    if let Some(p) = &args.separate {
+        models.push(("separate".into(), LearnedTagger::new(Checkpoint::load(p)?)));
+    }
+    let raster = models[0].1.checkpoint.net.raster.clone();
+    for (label, m) in &models {
+        if m.checkpoint.net.raster != raster {
+            bail!("model {label} rasterizes differently from the main model");
+        }
+    }
+    let mut logs = Vec::new();
+    for d in &args.logs {
+        logs.extend(find_logs(d)?);
+    }
+    let mut train = Vec::new();
+    for d in &args.train_logs {
+        train.extend(find_logs(d)?);
+    }
+    let medians = if train.is_empty() {
+        Default::default()
+    } else {
+        training_medians(&train, &raster, args.frame_stride)?
+    };
+    let bar = ProgressBar::new(logs.len() as u64);
+    bar.set_style(
+        ProgressStyle::with_template(
+            "{spinner} evaluating [{bar:30}] {pos}/{len} logs  {elapsed_precise} (eta {eta})",
+        )?
+        .progress_chars("=> "),
+    );
+    let refs: Vec<(String, &LearnedTagger)> = models.iter().map(|(l, m)| (l.clone(), m)).collect();
+    let t0 = std::time::Instant::now();
+    let ev = evaluate(&logs, &refs, &medians, args.frame_stride, &|_| bar.inc(1))?;
+    bar.finish_and_clear();
+    for (p, why) in &ev.skipped {
+        eprintln!("skipped: {}: {why}", p.display());
+    }
+    if ev.logs == 0 {
+        bail!("no log could be evaluated");
+    }
+    let main_ckpt = &models[0].1.checkpoint;
+    let table = |label: &str| -> &Table { &ev.models[label] };
+    let mut md = String::new();
+    writeln!(md, "# Tagging quality of the learned tagger\n")?;
+    writeln!(
+        md,
+        "Produced by:\n\n```\n{}\n```\n",
+        command.replace(std::env::args().next().unwrap_or_default().as_str(), "sdvsearch")
+    )?;
+    writeln!(
+        md,
+        "{} held-out logs ({} networks: {}), {} timesteps (every {} frame{} with a full {}-sweep history), in {:.0} s.\n",
+        ev.logs,
+        ev.networks.len(),
+        ev.networks.join(", "),
+        ev.frames,
+        args.frame_stride,
+        if args.frame_stride == 1 { "" } else { "s" },
+        raster.sweeps,
+        t0.elapsed().as_secs_f64()
+    )?;
+    writeln!(
+        md,
+        "Model: `{}`, trained by:\n\n```\n{}\n```\n\n({} steps, {} frames of {} logs, {:.0} s; seed {}).\n",
+        main_ckpt.describe(),
+        main_ckpt
+            .meta
+            .training
+            .command
+            .replace(std::env::args().next().unwrap_or_default().as_str(), "sdvsearch"),
+        main_ckpt.meta.training.steps,
+        main_ckpt.meta.training.frames,
+        main_ckpt.meta.training.logs,
+        main_ckpt.meta.training.seconds,
+        main_ckpt.meta.training.seed
+    )?;
+    writeln!(
+        md,
+        "F1 (percent) for discrete tags: a timestep is positive in a region when the pooled score is at least 0.5 \
+         (max-pooled; vehicle tags only where the tagger's own vehicle density puts a vehicle). L1 for densities \
+         (sum-pooled count of actors) and speed (m/s, the max-pooled speed, over timesteps where the ground truth \
+         has at least half a vehicle in the region). Ground truth: the track tagger on the logs' ground-truth tracks.\n"
+    )?;
+    writeln!(md, "## Scene tagging, by region\n")?;
+    writeln!(md, "{}", region_table(table("model"), &TABLE_ATTRIBUTES))?;
+    writeln!(md, "## Against the paper and the dataset statistics (region `full`)\n")?;
+    let mut rows: Vec<(&str, &Table)> = Vec::new();
+    if !train.is_empty() {
+        rows.push(("dataset statistics", &ev.statistics));
+    }
+    rows.push(("model", table("model")));
+    writeln!(md, "{}", rows_table(&rows, &TABLE_ATTRIBUTES, Region::Full, true))?;
+    let missed = misses(table("model"));
+    if missed.is_empty() {
+        writeln!(md, "Every attribute meets the paper's Full row.\n")?;
+    } else {
+        writeln!(md, "Missed targets (region `full`):\n")?;
+        for (a, ours, target) in missed {
+            writeln!(md, "- `{}`: {ours:.2} against {target:.2}", a.name())?;
+        }
+        writeln!(md)?;
+    }
+    if !args.ablation.is_empty() {
+        writeln!(md, "## Input ablation (region `full`)\n")?;
+        let mut rows: Vec<(&str, &Table)> = Vec::new();
+        if !train.is_empty() {
+            rows.push(("no input (dataset statistics)", &ev.statistics));
+        }
+        for spec in &args.ablation {
+            let label = spec.split_once('=').map_or(spec.as_str(), |(l, _)| l);
+            rows.push((label, table(label)));
+        }
+        rows.push(("lidar+map (the model)", table("model")));
+        writeln!(md, "{}", rows_table(&rows, &TABLE_ATTRIBUTES, Region::Full, false))?;
+        for spec in &args.ablation {
+            let label = spec.split_once('=').map_or(spec.as_str(), |(l, _)| l);
+            let m = &models.iter().find(|(l, _)| l == label).expect("loaded").1.checkpoint;
+            writeln!(
+                md,
+                "- `{label}`: `{}`, {} steps, {:.0} s",
+                m.describe(),
+                m.meta.training.steps,
+                m.meta.training.seconds
+            )?;
+        }
+        writeln!(md)?;
+    }
+    let new: Vec<Attribute> =
+        Attribute::ALL.iter().copied().filter(|a| a.group() == AttributeGroup::Causal).collect();
+    if main_ckpt.net.attributes().iter().any(|a| new.contains(a)) {
+        writeln!(md, "## Continual learning (region `full` and mean over regions)\n")?;
+        let mut rows: Vec<(&str, &Table)> =
+            vec![("continual (frozen backbone, new rows of A)", table("model"))];
+        if args.separate.is_some() {
+            rows.push(("separate model on the new attributes alone", table("separate")));
+        }
+        writeln!(md, "{}", rows_table(&rows, &new, Region::Full, false))?;
+        if args.separate.is_some() {
+            writeln!(
+                md,
+                "| mean F1 over the 6 regions | continual | separate | gain |\n|---|---:|---:|---:|"
+            )?;
+            for &a in &new {
+                let mean = |t: &Table| {
+                    let v: Vec<f64> =
+                        Region::ALL.iter().filter_map(|&r| t.get(&(a, r))?.value(a.kind())).collect();
+                    (!v.is_empty()).then(|| v.iter().sum::<f64>() / v.len() as f64)
+                };
+                let (c, s) = (mean(table("model")), mean(table("separate")));
+                let f = |x: Option<f64>| x.map_or("-".into(), |x| format!("{x:.1}"));
+                let gain = match (c, s) {
+                    (Some(c), Some(s)) if s > 0.0 => format!("{:+.0} %", 100.0 * (c - s) / s),
+                    _ => "-".into(),
+                };
+                writeln!(md, "| {} | {} | {} | {gain} |", a.name(), f(c), f(s))?;
+            }
+            writeln!(md)?;
+        }
+        if args.base.is_some() {
+            let (b, m) = (table("base"), table("model"));
+            let mut worst: f64 = 0.0;
+            for &a in &TABLE_ATTRIBUTES {
+                for &r in Region::ALL {
+                    if let (Some(x), Some(y)) = (
+                        b.get(&(a, r)).and_then(|s| s.value(a.kind())),
+                        m.get(&(a, r)).and_then(|s| s.value(a.kind())),
+                    ) {
+                        worst = worst.max((x - y).abs());
+                    }
+                }
+            }
+            writeln!(
+                md,
+                "Old attributes after adding the new ones: the largest change of any table-1 score in any region is \
+                 {worst:.3} (the backbone and the old rows of A are frozen, so E and their V are unchanged).\n"
+            )?;
+        }
+    }
+    match &args.out {
+        Some(p) => {
+            std::fs::write(p, &md)?;
+            eprintln!("wrote {}", p.display());
+        }
+        None => print!("{md}"),
+    }
+    Ok(Outcome::Success)
+}

@@ -1,0 +1,224 @@
+//! `sdvsearch train`: train the universal embedding network, or add attributes to a
+//! trained one (continual learning).
+
+use std::path::PathBuf;
+
+use anyhow::{bail, Context, Result};
+use clap::Args;
+use indicatif::{ProgressBar, ProgressStyle};
+
+use super::Outcome;
+use crate::index::build::find_logs;
+use crate::labels::Attribute;
+use crate::model::{Checkpoint, EmbeddingNet, ModelConfig, TrainingRecord};
+use crate::train::{train, Dataset, LossConfig, TrainConfig};
+
+#[derive(Args, Debug)]
+pub struct TrainArgs {
+    /// Training logs: directories (searched recursively for *.mcap) or files.
+    #[arg(long, num_args = 1.., value_name = "DIR", required = true)]
+    logs: Vec<PathBuf>,
+    /// The checkpoint directory to write (model.safetensors + model.json, and the
+    /// optimizer state for --resume).
+    #[arg(long)]
+    out: PathBuf,
+    /// Network and rasterization preset: `paper` or `small`.
+    #[arg(long, default_value = "paper")]
+    preset: String,
+    /// Inputs: `lidar+map`, `lidar` or `map` (the input ablation).
+    #[arg(long, default_value = "lidar+map")]
+    inputs: String,
+    /// Embedding size De (default: the preset's).
+    #[arg(long)]
+    embedding_dim: Option<usize>,
+    /// Attributes to train, comma-separated (default: the paper's 15 of table 1).
+    #[arg(long, value_delimiter = ',', value_parser = super::render::parse_attribute)]
+    attributes: Vec<Attribute>,
+    /// Continue from this checkpoint: its backbone is frozen and only the rows of A for
+    /// --add are trained.
+    #[arg(long, value_name = "CKPT", requires = "add")]
+    from: Option<PathBuf>,
+    /// Attributes to add to --from's checkpoint, comma-separated.
+    #[arg(long, value_delimiter = ',', value_parser = super::render::parse_attribute, requires = "from")]
+    add: Vec<Attribute>,
+    #[arg(long, default_value_t = 1)]
+    seed: u64,
+    #[arg(long, default_value_t = 8)]
+    batch: usize,
+    #[arg(long, default_value_t = 2e-3)]
+    lr: f64,
+    #[arg(long, default_value_t = 100)]
+    warmup_steps: usize,
+    /// Stage 1 (densities only) steps.
+    #[arg(long, default_value_t = 300)]
+    stage1_steps: usize,
+    /// Stage 2 (every attribute) steps.
+    #[arg(long, default_value_t = 3000)]
+    stage2_steps: usize,
+    /// Use every N-th frame of each log (consecutive frames are nearly the same).
+    #[arg(long, default_value_t = 5)]
+    frame_stride: usize,
+    /// Save a checkpoint every N steps.
+    #[arg(long, default_value_t = 100)]
+    save_every: usize,
+    /// Continue the run in --out from its last saved step.
+    #[arg(long)]
+    resume: bool,
+    /// Weight of the discrete tags' cross-entropy.
+    #[arg(long, default_value_t = LossConfig::default().discrete_weight)]
+    discrete_weight: f64,
+    /// Weight of speed's smooth L1.
+    #[arg(long, default_value_t = LossConfig::default().speed_weight)]
+    speed_weight: f64,
+    /// Weight of the densities' per-pixel smooth L1.
+    #[arg(long, default_value_t = LossConfig::default().density_pixel_weight)]
+    density_pixel_weight: f64,
+    /// Weight of the densities' smooth L1 after sum-pooling over the scene.
+    #[arg(long, default_value_t = LossConfig::default().density_sum_weight)]
+    density_sum_weight: f64,
+    /// Stop (and save) after this many steps of this run; continue later with --resume.
+    #[arg(long, value_name = "STEPS")]
+    stop_after: Option<usize>,
+}
+
+pub fn run(args: TrainArgs) -> Result<Outcome> {
+    let command = std::env::args().collect::<Vec<_>>().join(" ");
+    // The network: a continued checkpoint or a fresh one.
+    let (mut net, attributes, freeze, from) = match &args.from {
+        Some(from) => {
+            let ckpt = Checkpoint::load(from)?;
+            let mut net = ckpt.net;
+            let added = net.add_attributes(&args.add, args.seed)?;
+            if added.is_empty() {
+                bail!("{}: already has embeddings for every attribute given to --add", from.display());
+            }
+            (net, added, true, Some(from.display().to_string()))
+        }
+        None => {
+            let mut cfg = ModelConfig::preset(&args.preset)?;
+            match args.inputs.as_str() {
+                "lidar+map" | "both" => {}
+                "lidar" => cfg.use_map = false,
+                "map" => cfg.use_lidar = false,
+                other => bail!("--inputs {other}: expected lidar+map, lidar or map"),
+            }
+            if let Some(d) = args.embedding_dim {
+                cfg.embedding_dim = d;
+            }
+            let attributes = if args.attributes.is_empty() {
+                Attribute::ALL[..15].to_vec()
+            } else {
+                args.attributes.clone()
+            };
+            (EmbeddingNet::new(cfg, &attributes, args.seed)?, attributes, false, None)
+        }
+    };
+    let raster = net.raster.clone();
+    let mut paths = Vec::new();
+    for root in &args.logs {
+        paths.extend(find_logs(root)?);
+    }
+    if paths.is_empty() {
+        bail!(
+            "no logs (*.mcap) under {}",
+            args.logs.iter().map(|p| p.display().to_string()).collect::<Vec<_>>().join(", ")
+        );
+    }
+    eprintln!(
+        "network: {} inputs, De {}, {} parameters, {:.2} GFLOP per frame; {} logs",
+        net.config.inputs_name(),
+        net.config.embedding_dim,
+        net.num_params(),
+        2.0 * net.macs_per_frame() as f64 / 1e9,
+        paths.len()
+    );
+    let bar = ProgressBar::new(paths.len() as u64);
+    bar.set_style(
+        ProgressStyle::with_template(
+            "{spinner} rasterizing [{bar:30}] {pos}/{len} logs  {elapsed_precise} (eta {eta})",
+        )?
+        .progress_chars("=> "),
+    );
+    let data = Dataset::build(&paths, &raster, args.frame_stride, &|_| bar.inc(1));
+    bar.finish_and_clear();
+    for (p, why) in &data.skipped {
+        eprintln!("skipped: {}: {why}", p.display());
+    }
+    if data.samples.is_empty() {
+        bail!("no usable training frames");
+    }
+    eprintln!(
+        "training set: {} frames from {} logs ({:.0} MB in memory)",
+        data.samples.len(),
+        paths.len() - data.skipped.len(),
+        data.memory_bytes() as f64 / 1e6
+    );
+    let cfg = TrainConfig {
+        seed: args.seed,
+        batch: args.batch.max(1),
+        lr: args.lr,
+        warmup_steps: args.warmup_steps,
+        final_lr_fraction: 0.05,
+        stage1_steps: if freeze { 0 } else { args.stage1_steps },
+        stage2_steps: args.stage2_steps,
+        attributes,
+        freeze_backbone: freeze,
+        loss: LossConfig {
+            discrete_weight: args.discrete_weight,
+            speed_weight: args.speed_weight,
+            density_pixel_weight: args.density_pixel_weight,
+            density_sum_weight: args.density_sum_weight,
+            ..LossConfig::default()
+        },
+        save_every: args.save_every,
+    };
+    let record = TrainingRecord {
+        command,
+        seed: args.seed,
+        frames: data.samples.len(),
+        logs: paths.len() - data.skipped.len(),
+        from,
+        ..Default::default()
+    };
+    let bar = ProgressBar::new(cfg.total_steps() as u64);
+    bar.set_style(
+        ProgressStyle::with_template(
+            "{spinner} training [{bar:30}] {pos}/{len} steps  {msg}  {elapsed_precise} (eta {eta})",
+        )?
+        .progress_chars("=> "),
+    );
+    let mut last_print = std::time::Instant::now();
+    let verbose = std::env::var_os("SDVSEARCH_TRAIN_LOG").is_some();
+    let summary = train(&mut net, &data, &cfg, &args.out, args.resume, args.stop_after, record, &mut |r| {
+        bar.set_position(r.step as u64);
+        bar.set_message(format!(
+            "stage {} lr {:.1e} loss {:.4} (tags {:.4} speed {:.4} densities {:.4})",
+            r.stage, r.lr, r.loss.total, r.loss.discrete, r.loss.speed, r.loss.density
+        ));
+        if verbose && (last_print.elapsed().as_secs() >= 30 || r.step == r.total) {
+            last_print = std::time::Instant::now();
+            bar.suspend(|| {
+                eprintln!(
+                    "step {}/{} stage {} lr {:.2e} loss {:.4} tags {:.4} speed {:.4} densities {:.4} ({:.0} s)",
+                    r.step, r.total, r.stage, r.lr, r.loss.total, r.loss.discrete, r.loss.speed, r.loss.density, r.seconds
+                )
+            });
+        }
+    })
+    .with_context(|| format!("training into {}", args.out.display()))?;
+    bar.finish_and_clear();
+    eprintln!(
+        "trained {} steps{} in {:.0} s ({:.2} s/step); loss over the last 50 steps {:.4}; checkpoint {}",
+        summary.steps - summary.resumed_from,
+        if summary.resumed_from > 0 {
+            format!(" (resumed at {})", summary.resumed_from)
+        } else {
+            String::new()
+        },
+        summary.seconds,
+        summary.seconds / (summary.steps.max(1)) as f64,
+        summary.final_loss,
+        args.out.display()
+    );
+    Ok(Outcome::Success)
+}

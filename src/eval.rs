@@ -1,0 +1,345 @@
+//! Scene-tagging quality in the paper's form (Segal et al., section 4, table 1): per
+//! attribute and region, the F1 of discrete tags (pooled presence: a pooled score of at
+//! least 0.5 on both sides) and the L1 error of densities (the sum-pooled count) and
+//! speed (the max-pooled speed, over timesteps where the region has a vehicle).
+//!
+//! Ground truth is the track tagger on the log's ground-truth tracks, pooled the same way
+//! ([`crate::pool::pool_log`]); the dataset-statistics row predicts the training split's
+//! median for L1 and "always positive" for F1. Reads logs (IO); the markdown is built by
+//! [`markdown`].
+
+use std::collections::BTreeMap;
+use std::path::PathBuf;
+
+use anyhow::{Context, Result};
+use serde::Serialize;
+
+use crate::labels::{Attribute, AttributeKind};
+use crate::log::read::{read_log, ReadOptions};
+use crate::log::Log;
+use crate::pool::{pool_log, Column, FrameScores};
+use crate::query::Region;
+use crate::raster::RasterConfig;
+use crate::tagger::{LearnedTagger, TrackTagger};
+use crate::train::dataset::training_times;
+
+/// A vehicle counts as in a region when the ground truth's pooled vehicle density there
+/// is at least this (half a vehicle's box): where speed is scored.
+pub const SPEED_PRESENCE: f32 = 0.5;
+
+/// One model's (or baseline's) score on one attribute in one region.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize)]
+pub struct Score {
+    pub tp: u64,
+    pub fp: u64,
+    pub fn_: u64,
+    pub l1_sum: f64,
+    pub n: u64,
+}
+
+impl Score {
+    /// F1 in percent (discrete) or mean L1 (densities, speed); `None` with no data.
+    pub fn value(&self, kind: AttributeKind) -> Option<f64> {
+        match kind {
+            AttributeKind::Discrete => {
+                let d = 2 * self.tp + self.fp + self.fn_;
+                (d > 0).then(|| 100.0 * 2.0 * self.tp as f64 / d as f64)
+            }
+            _ => (self.n > 0).then(|| self.l1_sum / self.n as f64),
+        }
+    }
+
+    fn add(&mut self, kind: AttributeKind, pred: f32, truth: f32) {
+        match kind {
+            AttributeKind::Discrete => match (pred >= 0.5, truth >= 0.5) {
+                (true, true) => self.tp += 1,
+                (true, false) => self.fp += 1,
+                (false, true) => self.fn_ += 1,
+                (false, false) => {}
+            },
+            _ => {
+                self.l1_sum += f64::from((pred - truth).abs());
+                self.n += 1;
+            }
+        }
+    }
+}
+
+/// Scores by attribute and region.
+pub type Table = BTreeMap<(Attribute, Region), Score>;
+
+fn accumulate(table: &mut Table, attributes: &[Attribute], pred: &[FrameScores], truth: &[FrameScores]) {
+    for (p, t) in pred.iter().zip(truth) {
+        for &a in attributes {
+            for &r in Region::ALL {
+                let (pv, tv) = (p.get(Column::Score(a, r)), t.get(Column::Score(a, r)));
+                if a == Attribute::Speed
+                    && t.get(Column::Score(Attribute::VehicleDensity, r)) < SPEED_PRESENCE
+                {
+                    continue;
+                }
+                table.entry((a, r)).or_default().add(a.kind(), pv, tv);
+            }
+        }
+    }
+}
+
+/// The ground truth of a log at `times`, pooled.
+fn truth(log: &Log, raster: &RasterConfig, times: &[u64]) -> Result<Vec<FrameScores>> {
+    let tagger = TrackTagger { grid: raster.output, ..TrackTagger::default() };
+    let frames = tagger.tag_at(log, times)?;
+    Ok(pool_log(&raster.output, &frames, log.map.as_ref()))
+}
+
+/// The evaluation of several models on one set of logs.
+#[derive(Debug, Default, Serialize)]
+pub struct Evaluation {
+    pub logs: usize,
+    pub frames: usize,
+    pub networks: Vec<String>,
+    pub skipped: Vec<(PathBuf, String)>,
+    /// By model label.
+    #[serde(skip)]
+    pub models: BTreeMap<String, Table>,
+    /// Always-positive (F1) and training-median (L1) baseline.
+    #[serde(skip)]
+    pub statistics: Table,
+}
+
+/// Evaluates every model on `logs` at every `stride`-th frame with a full sweep history.
+/// `medians` are the dataset-statistics predictions ([`training_medians`]).
+pub fn evaluate(
+    logs: &[PathBuf],
+    models: &[(String, &LearnedTagger)],
+    medians: &BTreeMap<(Attribute, Region), f32>,
+    stride: usize,
+    on_log: &dyn Fn(&std::path::Path),
+) -> Result<Evaluation> {
+    let raster = models.first().context("no model to evaluate")?.1.checkpoint.net.raster.clone();
+    let mut ev = Evaluation::default();
+    let mut networks = std::collections::BTreeSet::new();
+    for path in logs {
+        on_log(path);
+        let log = match read_log(path, &ReadOptions::default()) {
+            Ok(l) => l,
+            Err(e) => {
+                ev.skipped.push((path.clone(), e.to_string()));
+                continue;
+            }
+        };
+        let times = training_times(&log, &raster, stride);
+        let gt = match truth(&log, &raster, &times) {
+            Ok(t) if !t.is_empty() => t,
+            Ok(_) => {
+                ev.skipped.push((path.clone(), "no frame with a full sweep history".into()));
+                continue;
+            }
+            Err(e) => {
+                ev.skipped.push((path.clone(), format!("{e:#}")));
+                continue;
+            }
+        };
+        for (label, tagger) in models {
+            let frames =
+                tagger.tag_at(&log, &times).with_context(|| format!("{}: model {label}", path.display()))?;
+            let pred = pool_log(&raster.output, &frames, log.map.as_ref());
+            accumulate(
+                ev.models.entry(label.clone()).or_default(),
+                tagger.checkpoint.net.attributes(),
+                &pred,
+                &gt,
+            );
+        }
+        // Dataset statistics: the training median everywhere, always positive.
+        let stats: Vec<FrameScores> = gt
+            .iter()
+            .map(|f| {
+                let mut values = f.values.clone();
+                for &a in Attribute::ALL {
+                    for &r in Region::ALL {
+                        values[Column::Score(a, r).slot()] = match a.kind() {
+                            AttributeKind::Discrete => 1.0,
+                            _ => medians.get(&(a, r)).copied().unwrap_or(0.0),
+                        };
+                    }
+                }
+                FrameScores { time: f.time, values }
+            })
+            .collect();
+        accumulate(&mut ev.statistics, Attribute::ALL, &stats, &gt);
+        ev.logs += 1;
+        ev.frames += gt.len();
+        networks.insert(log.meta.network.clone());
+    }
+    ev.networks = networks.into_iter().collect();
+    Ok(ev)
+}
+
+/// The training split's median pooled value per attribute and region (densities and
+/// speed; speed over timesteps with a vehicle in the region), from ground truth only.
+pub fn training_medians(
+    logs: &[PathBuf],
+    raster: &RasterConfig,
+    stride: usize,
+) -> Result<BTreeMap<(Attribute, Region), f32>> {
+    let mut values: BTreeMap<(Attribute, Region), Vec<f32>> = BTreeMap::new();
+    for path in logs {
+        let log = read_log(path, &ReadOptions::without_lidar())?;
+        // Without sweeps, `training_times` has no history to check: take the actor frames.
+        let times: Vec<u64> = log.actors.iter().map(|f| f.time).step_by(stride.max(1)).collect();
+        for f in truth(&log, raster, &times)? {
+            for &a in Attribute::ALL {
+                if a.kind() == AttributeKind::Discrete {
+                    continue;
+                }
+                for &r in Region::ALL {
+                    if a == Attribute::Speed
+                        && f.get(Column::Score(Attribute::VehicleDensity, r)) < SPEED_PRESENCE
+                    {
+                        continue;
+                    }
+                    values.entry((a, r)).or_default().push(f.get(Column::Score(a, r)));
+                }
+            }
+        }
+    }
+    Ok(values
+        .into_iter()
+        .map(|(k, mut v)| {
+            v.sort_by(f32::total_cmp);
+            (k, v[v.len() / 2])
+        })
+        .collect())
+}
+
+/// The paper's "Full" row (table 1): F1 in percent, L1 for densities and speed.
+pub fn paper_full(a: Attribute) -> Option<f64> {
+    use Attribute::*;
+    Some(match a {
+        Parked => 93.0,
+        Stopped => 95.0,
+        Braking => 83.0,
+        KeepingLane => 98.0,
+        RightTurn => 76.0,
+        LeftTurn => 76.0,
+        RightLaneChange => 44.0,
+        LeftLaneChange => 53.0,
+        BlockedBy => 66.0,
+        BrakingFor => 67.0,
+        ThreeWay => 99.0,
+        FourWay => 99.0,
+        VehicleDensity => 0.93,
+        PedestrianDensity => 1.40,
+        Speed => 0.62,
+        _ => return None,
+    })
+}
+
+/// The table-1 attributes in the paper's column order.
+pub const TABLE_ATTRIBUTES: [Attribute; 15] = [
+    Attribute::Parked,
+    Attribute::Stopped,
+    Attribute::Braking,
+    Attribute::KeepingLane,
+    Attribute::RightTurn,
+    Attribute::LeftTurn,
+    Attribute::RightLaneChange,
+    Attribute::LeftLaneChange,
+    Attribute::BlockedBy,
+    Attribute::BrakingFor,
+    Attribute::ThreeWay,
+    Attribute::FourWay,
+    Attribute::VehicleDensity,
+    Attribute::PedestrianDensity,
+    Attribute::Speed,
+];
+
+fn cell(t: &Table, a: Attribute, r: Region) -> String {
+    match t.get(&(a, r)).and_then(|s| s.value(a.kind())) {
+        Some(v) if a.kind() == AttributeKind::Discrete => format!("{v:.0}"),
+        Some(v) => format!("{v:.2}"),
+        None => "-".into(),
+    }
+}
+
+fn header(attrs: &[Attribute], first: &str) -> String {
+    let mut s = format!("| {first} |");
+    for a in attrs {
+        s += &format!(" {} |", a.name());
+    }
+    s += "\n|---|";
+    for _ in attrs {
+        s += "---:|";
+    }
+    s + "\n"
+}
+
+/// The scene-tagging table of one model: a row per region.
+pub fn region_table(t: &Table, attrs: &[Attribute]) -> String {
+    let mut s = header(attrs, "region");
+    for &r in Region::ALL {
+        s += &format!("| {} |", r.name());
+        for &a in attrs {
+            s += &format!(" {} |", cell(t, a, r));
+        }
+        s += "\n";
+    }
+    s
+}
+
+/// Rows of several tables (models or baselines) in one region.
+pub fn rows_table(rows: &[(&str, &Table)], attrs: &[Attribute], region: Region, paper: bool) -> String {
+    let mut s = header(attrs, "model");
+    for (label, t) in rows {
+        s += &format!("| {label} |");
+        for &a in attrs {
+            s += &format!(" {} |", cell(t, a, region));
+        }
+        s += "\n";
+    }
+    if paper {
+        s += "| paper (Full) |";
+        for &a in attrs {
+            s += &match paper_full(a) {
+                Some(v) if a.kind() == AttributeKind::Discrete => format!(" {v:.0} |"),
+                Some(v) => format!(" {v:.2} |"),
+                None => " - |".into(),
+            };
+        }
+        s += "\n";
+    }
+    s
+}
+
+/// Where the model misses the paper's "Full" row in region `full`, by how much.
+pub fn misses(t: &Table) -> Vec<(Attribute, f64, f64)> {
+    TABLE_ATTRIBUTES
+        .iter()
+        .filter_map(|&a| {
+            let ours = t.get(&(a, Region::Full))?.value(a.kind())?;
+            let target = paper_full(a)?;
+            let missed = if a.kind() == AttributeKind::Discrete { ours < target } else { ours > target };
+            missed.then_some((a, ours, target))
+        })
+        .collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn scores_are_f1_for_tags_and_mean_l1_otherwise() {
+        let mut s = Score::default();
+        for (p, t) in [(0.9, 1.0), (0.9, 0.0), (0.1, 1.0), (0.8, 1.0), (0.1, 0.0)] {
+            s.add(AttributeKind::Discrete, p, t);
+        }
+        // tp 2, fp 1, fn 1: F1 = 4 / 6.
+        assert!((s.value(AttributeKind::Discrete).unwrap() - 66.666).abs() < 0.01);
+        let mut l = Score::default();
+        l.add(AttributeKind::Density, 3.0, 1.0);
+        l.add(AttributeKind::Density, 1.0, 1.5);
+        assert!((l.value(AttributeKind::Density).unwrap() - 1.25).abs() < 1e-9);
+        assert_eq!(Score::default().value(AttributeKind::Discrete), None);
+    }
+}

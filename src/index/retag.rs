@@ -1,0 +1,149 @@
+//! `index retag`: scores new or retrained attributes from the stored embeddings of an
+//! index built with `--keep-embeddings`, without reading a log or running the network.
+//!
+//! For each indexed log: its stored embeddings ([`crate::tagger::stored`]) give the
+//! attribute's pooled scores per timestep and region; the log's other columns are read
+//! back from the index; the log's documents are replaced in one batch (as `index build`
+//! does), so a killed retag leaves every log either retagged or as it was. The checkpoint's
+//! backbone must be the one the index (and each file) was built with.
+
+use std::fs;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use anyhow::{bail, Context, Result};
+use tantivy::IndexWriter;
+
+use super::build::{embeddings_path, log_operations};
+use super::{DirLock, Manifest, Searcher};
+use crate::labels::Attribute;
+use crate::pool::{Column, FrameScores};
+use crate::query::Region;
+use crate::tagger::stored::LogEmbeddings;
+
+#[derive(Clone, Debug, Default)]
+pub struct RetagReport {
+    pub logs: u64,
+    pub steps: u64,
+    /// Logs left as they were, with why.
+    pub failed: Vec<(PathBuf, String)>,
+    /// Seconds reading and decoding stored embeddings, scoring, and writing the index.
+    pub read_s: f64,
+    pub score_s: f64,
+    pub write_s: f64,
+    pub elapsed_s: f64,
+}
+
+/// Rescores `attributes` (each with its embedding row a) in every log of the index at
+/// `dir`, whose scores must come from the backbone `backbone_id`.
+pub fn retag(
+    dir: &Path,
+    backbone_id: &str,
+    attributes: &[(Attribute, Vec<f32>)],
+    commit_every: usize,
+) -> Result<RetagReport> {
+    let started = Instant::now();
+    let _lock = DirLock::acquire(dir)?;
+    let mut manifest = Manifest::read(dir)?
+        .with_context(|| format!("{}: no index here (run `sdvsearch index build`)", dir.display()))?;
+    if manifest.model.as_deref() != Some(backbone_id) {
+        bail!(
+            "{}: the index was built by the `{}` tagger{}; the checkpoint's backbone is {backbone_id}. Retagging \
+             needs the embeddings of the same backbone: rebuild with `sdvsearch index rebuild --index {} \
+             --checkpoint CKPT --keep-embeddings`",
+            dir.display(),
+            manifest.tagger,
+            manifest.model.as_ref().map(|m| format!(" with backbone {m}")).unwrap_or_default(),
+            dir.display()
+        );
+    }
+    let searcher = Searcher::open(dir)?;
+    let (index, fields) = super::open_generation(dir, &manifest)?;
+    let mut writer: IndexWriter = index
+        .writer_with_num_threads(1, 64 << 20)
+        .with_context(|| format!("{}: cannot open for writing", dir.display()))?;
+    let mut report = RetagReport::default();
+    let mut since_commit = 0;
+    for log in searcher.log_refs()? {
+        let meta = searcher.log(log)?;
+        let t0 = Instant::now();
+        let path = embeddings_path(dir, &meta.key);
+        let stored = fs::read(&path)
+            .map_err(|e| {
+                anyhow::anyhow!("{}: {e} (was the index built with --keep-embeddings?)", path.display())
+            })
+            .and_then(|b| {
+                LogEmbeddings::from_bytes(&b).map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))
+            });
+        let stored = match stored {
+            Ok(s) if s.backbone_id != backbone_id => {
+                report.failed.push((
+                    meta.path.clone(),
+                    format!("{}: from backbone {}", path.display(), s.backbone_id),
+                ));
+                continue;
+            }
+            Ok(s) if s.frames.len() as u64 != meta.n_steps => {
+                report.failed.push((
+                    meta.path.clone(),
+                    format!(
+                        "{}: {} frames, the index has {} timesteps",
+                        path.display(),
+                        s.frames.len(),
+                        meta.n_steps
+                    ),
+                ));
+                continue;
+            }
+            Ok(s) => s,
+            Err(e) => {
+                report.failed.push((meta.path.clone(), format!("{e:#}")));
+                continue;
+            }
+        };
+        let mut series = searcher.all_columns(log)?;
+        report.read_s += t0.elapsed().as_secs_f64();
+        let t0 = Instant::now();
+        for (attribute, row) in attributes {
+            let pooled = stored
+                .pool_attribute(*attribute, row)
+                .map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
+            for (r, &region) in Region::ALL.iter().enumerate() {
+                let column = &mut series.values[Column::Score(*attribute, region).slot()];
+                for (k, frame) in pooled.iter().enumerate() {
+                    column[k] = frame[r];
+                }
+            }
+        }
+        let n = series.times_ms.len();
+        let scores: Vec<FrameScores> = (0..n)
+            .map(|k| FrameScores {
+                time: meta.start_ns + series.times_ms[k] * 1_000_000,
+                values: series.values.iter().map(|col| col[k]).collect(),
+            })
+            .collect();
+        report.score_s += t0.elapsed().as_secs_f64();
+        let t0 = Instant::now();
+        writer.run(log_operations(&fields, &meta, &series.times_ms, &scores)?)?;
+        since_commit += 1;
+        if since_commit >= commit_every.max(1) {
+            writer.commit().with_context(|| format!("{}: commit failed", dir.display()))?;
+            since_commit = 0;
+        }
+        report.write_s += t0.elapsed().as_secs_f64();
+        report.logs += 1;
+        report.steps += n as u64;
+    }
+    let t0 = Instant::now();
+    writer.commit().with_context(|| format!("{}: commit failed", dir.display()))?;
+    writer.wait_merging_threads()?;
+    report.write_s += t0.elapsed().as_secs_f64();
+    for (a, _) in attributes {
+        if !manifest.attributes.iter().any(|x| x == a.name()) {
+            manifest.attributes.push(a.name().to_string());
+        }
+    }
+    manifest.write(dir)?;
+    report.elapsed_s = started.elapsed().as_secs_f64();
+    Ok(report)
+}

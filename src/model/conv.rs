@@ -1,0 +1,469 @@
+//! The convolution kernel: im2col + GEMM in cache-sized bands, bias and ReLU fused, with
+//! its backward pass.
+//!
+//! candle's CPU `conv2d` reaches 20-40 GFLOP/s on this network's layers and its backward
+//! 4-9, where its matmul reaches 150-300; a plain im2col + candle matmul still streams a
+//! ~100 MB column matrix through memory per layer. Here the output is cut into **bands**
+//! of whole output rows of one image, each about 1 MB of columns: a band's columns are
+//! built in a per-thread buffer and multiplied at once (the `gemm` crate, one thread per
+//! band), so they never leave the cache.
+//!
+//! Backward, per band: the weight gradient `g @ cols^T` into a per-band partial (summed in
+//! band order), and the input gradient `W^T @ g` scattered back onto the input (col2im).
+//! Bands two apart never touch the same input rows, so the scatter runs in two phases
+//! (even bands, then odd) with no two threads writing one pixel. Every sum is taken in a
+//! fixed order, so results do not depend on the thread count.
+//!
+//! Layout: input `(C, B, H, W)`, weight `(C_out, C k k)` with tap order
+//! `c k k + ky k + kx`, bias `(C_out)`, output `(C_out, B, H', W')`; padding `k / 2`.
+
+use candle_core::{CpuStorage, CustomOp3, Layout, Result, Shape, Storage, Tensor};
+use gemm::{gemm, Parallelism};
+use rayon::prelude::*;
+
+/// Target bytes of one band's column buffer.
+const BAND_BYTES: usize = 1 << 20;
+
+/// `relu(conv(x, w) + b)` (or without the ReLU).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Conv {
+    pub kernel: usize,
+    pub stride: usize,
+    pub relu: bool,
+}
+
+#[derive(Clone, Copy, Debug)]
+struct Geo {
+    c: usize,
+    b: usize,
+    h: usize,
+    w: usize,
+    k: usize,
+    s: usize,
+    p: usize,
+    ho: usize,
+    wo: usize,
+    c_out: usize,
+    /// Output rows per band.
+    rows: usize,
+}
+
+impl Geo {
+    fn new(dims: &[usize], c_out: usize, kernel: usize, stride: usize) -> Result<Geo> {
+        let [c, b, h, w] = dims else { candle_core::bail!("conv: input must be (C, B, H, W), got {dims:?}") };
+        let p = kernel / 2;
+        if kernel == 0 || stride == 0 || h + 2 * p < kernel || w + 2 * p < kernel {
+            candle_core::bail!("conv: kernel {kernel} stride {stride} does not fit {h} x {w}");
+        }
+        let (ho, wo) = ((h + 2 * p - kernel) / stride + 1, (w + 2 * p - kernel) / stride + 1);
+        let kk = c * kernel * kernel;
+        // At least 2 rows, so that bands two apart read disjoint input rows.
+        let rows = (BAND_BYTES / (4 * kk.max(1) * wo)).clamp(2, ho.max(2));
+        Ok(Geo { c: *c, b: *b, h: *h, w: *w, k: kernel, s: stride, p, ho, wo, c_out, rows })
+    }
+
+    fn kk(&self) -> usize {
+        self.c * self.k * self.k
+    }
+
+    /// Output pixels of the batch (columns of the output matrix).
+    fn n(&self) -> usize {
+        self.b * self.ho * self.wo
+    }
+
+    fn direct(&self) -> bool {
+        self.k == 1 && self.s == 1
+    }
+
+    /// Every band: (image, first output row, end row).
+    fn bands(&self) -> Vec<(usize, usize, usize)> {
+        let mut out = Vec::new();
+        for b in 0..self.b {
+            let mut y = 0;
+            while y < self.ho {
+                out.push((b, y, (y + self.rows).min(self.ho)));
+                y += self.rows;
+            }
+        }
+        out
+    }
+
+    /// The valid output columns of tap `kx`: those reading inside the input row.
+    fn valid_cols(&self, kx: usize) -> (usize, usize) {
+        let lo = if kx < self.p { (self.p - kx).div_ceil(self.s) } else { 0 };
+        let hi =
+            if self.w + self.p > kx { ((self.w - 1 + self.p - kx) / self.s + 1).min(self.wo) } else { 0 };
+        (lo, hi.max(lo))
+    }
+
+    /// The input row tap `ky` reads for output row `oy`, if inside.
+    fn input_row(&self, oy: usize, ky: usize) -> Option<usize> {
+        (oy * self.s + ky).checked_sub(self.p).filter(|&iy| iy < self.h)
+    }
+
+    /// Fills a band's column matrix (`kk x T`, row-major). For stride `s > 1` each input
+    /// row is first split into its `s` phases (every s-th pixel), so that every tap is a
+    /// contiguous copy.
+    fn fill(&self, x: &[f32], band: (usize, usize, usize), cols: &mut [f32]) {
+        let (b, y0, y1) = band;
+        let t = (y1 - y0) * self.wo;
+        let plane = self.h * self.w;
+        let phase_len = self.w.div_ceil(self.s);
+        let mut phases = vec![0f32; self.s * phase_len];
+        for c in 0..self.c {
+            let src = &x[(c * self.b + b) * plane..][..plane];
+            for ky in 0..self.k {
+                let rows = (c * self.k + ky) * self.k;
+                for (i, oy) in (y0..y1).enumerate() {
+                    let Some(iy) = self.input_row(oy, ky) else {
+                        for kx in 0..self.k {
+                            cols[(rows + kx) * t + i * self.wo..][..self.wo].fill(0.0);
+                        }
+                        continue;
+                    };
+                    let line = &src[iy * self.w..][..self.w];
+                    if self.s == 2 {
+                        let (even, odd) = phases.split_at_mut(phase_len);
+                        for (j, pair) in line.chunks(2).enumerate() {
+                            even[j] = pair[0];
+                            if let Some(&v) = pair.get(1) {
+                                odd[j] = v;
+                            }
+                        }
+                    } else if self.s > 2 {
+                        for (ix, &v) in line.iter().enumerate() {
+                            phases[(ix % self.s) * phase_len + ix / self.s] = v;
+                        }
+                    }
+                    for kx in 0..self.k {
+                        let d = &mut cols[(rows + kx) * t + i * self.wo..][..self.wo];
+                        let (lo, hi) = self.valid_cols(kx);
+                        d[..lo].fill(0.0);
+                        d[hi..].fill(0.0);
+                        if lo == hi {
+                            continue;
+                        }
+                        // Output column ox reads input column s ox + kx - p.
+                        let first = lo * self.s + kx - self.p;
+                        if self.s == 1 {
+                            d[lo..hi].copy_from_slice(&line[first..first + (hi - lo)]);
+                        } else {
+                            let (q, at) = (first % self.s, first / self.s);
+                            d[lo..hi].copy_from_slice(&phases[q * phase_len + at..][..hi - lo]);
+                        }
+                    }
+                }
+            }
+        }
+    }
+
+    /// Adds a band's column-matrix gradient (`kk x T`) onto the input gradient.
+    fn scatter(&self, gcols: &[f32], band: (usize, usize, usize), gx: SyncPtr) {
+        let (b, y0, y1) = band;
+        let t = (y1 - y0) * self.wo;
+        let plane = self.h * self.w;
+        for c in 0..self.c {
+            // SAFETY: bands scattered concurrently touch disjoint input rows (see `backward`).
+            let dst = unsafe { std::slice::from_raw_parts_mut(gx.0.add((c * self.b + b) * plane), plane) };
+            for ky in 0..self.k {
+                for kx in 0..self.k {
+                    let row = (c * self.k + ky) * self.k + kx;
+                    let src = &gcols[row * t..][..t];
+                    let (lo, hi) = self.valid_cols(kx);
+                    for (i, oy) in (y0..y1).enumerate() {
+                        let Some(iy) = self.input_row(oy, ky) else { continue };
+                        let line = &mut dst[iy * self.w..][..self.w];
+                        let from = &src[i * self.wo..][..self.wo];
+                        for ox in lo..hi {
+                            line[ox * self.s + kx - self.p] += from[ox];
+                        }
+                    }
+                }
+            }
+        }
+    }
+}
+
+#[derive(Clone, Copy)]
+struct SyncPtr(*mut f32);
+// SAFETY: used only to write disjoint parts of one buffer from several threads.
+unsafe impl Send for SyncPtr {}
+unsafe impl Sync for SyncPtr {}
+
+/// `dst (m x n) = [dst +] lhs (m x k) @ rhs (k x n)`, strides in elements (row, column).
+#[allow(clippy::too_many_arguments)]
+unsafe fn matmul(
+    m: usize,
+    n: usize,
+    k: usize,
+    dst: *mut f32,
+    dst_rs: usize,
+    dst_cs: usize,
+    accumulate: bool,
+    lhs: *const f32,
+    lhs_rs: usize,
+    lhs_cs: usize,
+    rhs: *const f32,
+    rhs_rs: usize,
+    rhs_cs: usize,
+) {
+    gemm(
+        m,
+        n,
+        k,
+        dst,
+        dst_cs as isize,
+        dst_rs as isize,
+        accumulate,
+        lhs,
+        lhs_cs as isize,
+        lhs_rs as isize,
+        rhs,
+        rhs_cs as isize,
+        rhs_rs as isize,
+        if accumulate { 1.0 } else { 0.0 },
+        1.0,
+        false,
+        false,
+        false,
+        Parallelism::None,
+    )
+}
+
+fn slice<'a>(storage: &'a CpuStorage, layout: &Layout, what: &str) -> Result<&'a [f32]> {
+    let CpuStorage::F32(data) = storage else { candle_core::bail!("conv: {what} must be f32") };
+    match layout.contiguous_offsets() {
+        Some((a, b)) => Ok(&data[a..b]),
+        None => candle_core::bail!("conv: {what} must be contiguous"),
+    }
+}
+
+/// The forward pass on raw slices.
+fn forward(g: &Geo, x: &[f32], w: &[f32], bias: &[f32], relu: bool) -> Vec<f32> {
+    let (n, kk) = (g.n(), g.kk());
+    let mut y = vec![0f32; g.c_out * n];
+    let yp = SyncPtr(y.as_mut_ptr());
+    g.bands().into_par_iter().for_each_init(Vec::new, |cols: &mut Vec<f32>, band| {
+        let yp = yp;
+        let (b, y0, y1) = band;
+        let t = (y1 - y0) * g.wo;
+        let off = (b * g.ho + y0) * g.wo;
+        // SAFETY: each band writes its own columns [off, off + t) of every output row.
+        unsafe {
+            for co in 0..g.c_out {
+                std::slice::from_raw_parts_mut(yp.0.add(co * n + off), t).fill(bias[co]);
+            }
+            let (rhs, rhs_rs) = if g.direct() {
+                (x.as_ptr().add(b * g.h * g.w + y0 * g.w), g.b * g.h * g.w)
+            } else {
+                cols.resize(kk * t, 0.0);
+                g.fill(x, band, cols);
+                (cols.as_ptr(), t)
+            };
+            matmul(g.c_out, t, kk, yp.0.add(off), n, 1, true, w.as_ptr(), kk, 1, rhs, rhs_rs, 1);
+            if relu {
+                for co in 0..g.c_out {
+                    for v in std::slice::from_raw_parts_mut(yp.0.add(co * n + off), t) {
+                        *v = v.max(0.0);
+                    }
+                }
+            }
+        }
+    });
+    y
+}
+
+/// The backward pass: gradients of the input, the weights and the bias.
+fn backward(
+    g: &Geo,
+    x: &[f32],
+    w: &[f32],
+    y: &[f32],
+    gy: &[f32],
+    relu: bool,
+) -> (Vec<f32>, Vec<f32>, Vec<f32>) {
+    let (n, kk) = (g.n(), g.kk());
+    // Through the ReLU: the output is zero exactly where it was clipped.
+    let gz: Vec<f32> = if relu {
+        gy.par_iter().zip(y.par_iter()).map(|(&d, &v)| if v > 0.0 { d } else { 0.0 }).collect()
+    } else {
+        gy.to_vec()
+    };
+    let gb: Vec<f32> = (0..g.c_out).into_par_iter().map(|co| gz[co * n..][..n].iter().sum()).collect();
+
+    let bands = g.bands();
+    // Weight gradient: one partial per band, summed in band order.
+    let partials: Vec<Vec<f32>> = bands
+        .par_iter()
+        .map_init(Vec::new, |cols: &mut Vec<f32>, &band| {
+            let (b, y0, y1) = band;
+            let t = (y1 - y0) * g.wo;
+            let off = (b * g.ho + y0) * g.wo;
+            let mut part = vec![0f32; g.c_out * kk];
+            // SAFETY: all pointers address live slices of the stated sizes.
+            unsafe {
+                let (rhs, rhs_cs) = if g.direct() {
+                    (x.as_ptr().add(b * g.h * g.w + y0 * g.w), g.b * g.h * g.w)
+                } else {
+                    cols.resize(kk * t, 0.0);
+                    g.fill(x, band, cols);
+                    (cols.as_ptr(), t)
+                };
+                // part (c_out x kk) = gz_band (c_out x t) @ cols^T (t x kk)
+                matmul(
+                    g.c_out,
+                    kk,
+                    t,
+                    part.as_mut_ptr(),
+                    kk,
+                    1,
+                    false,
+                    gz.as_ptr().add(off),
+                    n,
+                    1,
+                    rhs,
+                    1,
+                    rhs_cs,
+                );
+            }
+            part
+        })
+        .collect();
+    let mut gw = vec![0f32; g.c_out * kk];
+    gw.par_chunks_mut(kk).enumerate().for_each(|(co, row)| {
+        for p in &partials {
+            for (d, s) in row.iter_mut().zip(&p[co * kk..][..kk]) {
+                *d += s;
+            }
+        }
+    });
+
+    // Input gradient.
+    let mut gx = vec![0f32; g.c * g.b * g.h * g.w];
+    let gxp = SyncPtr(gx.as_mut_ptr());
+    if g.direct() {
+        bands.par_iter().for_each(|&(b, y0, y1)| {
+            let gxp = gxp;
+            let t = (y1 - y0) * g.wo;
+            let off = (b * g.ho + y0) * g.wo;
+            // SAFETY: each band writes its own pixels of every channel.
+            unsafe {
+                matmul(
+                    g.c,
+                    t,
+                    g.c_out,
+                    gxp.0.add(b * g.h * g.w + y0 * g.w),
+                    g.b * g.h * g.w,
+                    1,
+                    false,
+                    w.as_ptr(),
+                    1,
+                    kk,
+                    gz.as_ptr().add(off),
+                    n,
+                    1,
+                );
+            }
+        });
+    } else {
+        // Bands of an image alternate between two phases; bands in one phase are two rows
+        // of bands apart, which `Geo::rows >= 2` keeps from reading the same input rows.
+        let per_image = g.ho.div_ceil(g.rows);
+        for phase in 0..2 {
+            bands.par_iter().enumerate().filter(|(i, _)| (i % per_image) % 2 == phase).for_each_init(
+                Vec::new,
+                |gcols: &mut Vec<f32>, (_, &band)| {
+                    let (b, y0, y1) = band;
+                    let t = (y1 - y0) * g.wo;
+                    let off = (b * g.ho + y0) * g.wo;
+                    gcols.resize(kk * t, 0.0);
+                    // SAFETY: live slices of the stated sizes.
+                    unsafe {
+                        // gcols (kk x t) = W^T (kk x c_out) @ gz_band (c_out x t)
+                        matmul(
+                            kk,
+                            t,
+                            g.c_out,
+                            gcols.as_mut_ptr(),
+                            t,
+                            1,
+                            false,
+                            w.as_ptr(),
+                            1,
+                            kk,
+                            gz.as_ptr().add(off),
+                            n,
+                            1,
+                        );
+                    }
+                    g.scatter(gcols, band, gxp);
+                },
+            );
+        }
+    }
+    (gx, gw, gb)
+}
+
+fn with_slice<T>(t: &Tensor, what: &str, f: impl FnOnce(&[f32]) -> T) -> Result<T> {
+    let (storage, layout) = t.storage_and_layout();
+    let Storage::Cpu(cpu) = &*storage else { candle_core::bail!("conv: CPU tensors only") };
+    Ok(f(slice(cpu, layout, what)?))
+}
+
+impl CustomOp3 for Conv {
+    fn name(&self) -> &'static str {
+        "sdvsearch-conv"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let (c_out, kk) = match l2.dims() {
+            [a, b] => (*a, *b),
+            d => candle_core::bail!("conv: weight must be (C_out, C k k), got {d:?}"),
+        };
+        let g = Geo::new(l1.dims(), c_out, self.kernel, self.stride)?;
+        if kk != g.kk() || l3.dims() != [c_out] {
+            candle_core::bail!(
+                "conv: weight {:?} / bias {:?} do not fit input {:?}",
+                l2.dims(),
+                l3.dims(),
+                l1.dims()
+            );
+        }
+        let y =
+            forward(&g, slice(s1, l1, "input")?, slice(s2, l2, "weight")?, slice(s3, l3, "bias")?, self.relu);
+        Ok((CpuStorage::F32(y), Shape::from((c_out, g.b, g.ho, g.wo))))
+    }
+
+    fn bwd(
+        &self,
+        x: &Tensor,
+        w: &Tensor,
+        bias: &Tensor,
+        res: &Tensor,
+        grad_res: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        let g = Geo::new(x.dims(), w.dim(0)?, self.kernel, self.stride)?;
+        let grad_res = grad_res.contiguous()?;
+        let (gx, gw, gb) = with_slice(x, "input", |xs| {
+            with_slice(w, "weight", |ws| {
+                with_slice(res, "output", |ys| {
+                    with_slice(&grad_res, "gradient", |gys| backward(&g, xs, ws, ys, gys, self.relu))
+                })
+            })
+        })????;
+        let dev = x.device();
+        Ok((
+            Some(Tensor::from_vec(gx, x.dims(), dev)?),
+            Some(Tensor::from_vec(gw, w.dims(), dev)?),
+            Some(Tensor::from_vec(gb, bias.dims(), dev)?),
+        ))
+    }
+}

@@ -1,0 +1,468 @@
+//! The universal embedding network (Segal et al., section 3.2), in candle.
+//!
+//! - Two independent backbones, one over the LiDAR occupancy and one over the map
+//!   channels of [`crate::raster`]. Each has three stages (stride 2, then two 3x3
+//!   convolutions per stage), giving features at 1/2, 1/4 and 1/8 of the input resolution.
+//! - Every stage's features (both backbones) are upsampled (nearest) to the output grid
+//!   (1/2 of the input: the paper's r = 2) and concatenated; a header of two 1x1
+//!   convolutions (ReLU between) produces the embedding E with `embedding_dim` channels
+//!   per output pixel. Fully convolutional: every output pixel sees all the frame's sweeps.
+//!   The header's first 1x1 convolution over the concatenation is computed as the sum of
+//!   one 1x1 convolution per stage, each at its stage's own resolution, upsampled and
+//!   added ([`ops::merge`]): the same function (nearest upsampling commutes with a 1x1
+//!   convolution) without materialising the concatenation or multiplying the coarse
+//!   stages at full resolution.
+//! - Each attribute has a learned embedding a (a row of A, `1 x embedding_dim`); its values
+//!   are V = E . a per pixel, with nothing else learned per attribute (logits for discrete
+//!   tags, values for speed, `relu(E . a)` for densities, which cannot be negative:
+//!   [`EmbeddingNet::outputs`]).
+//!
+//! Tensors are `(C, B, H, W)` (see [`ops`]). Pure: loading and saving weights is in
+//! [`checkpoint`].
+
+pub mod checkpoint;
+pub mod conv;
+pub mod ops;
+
+use std::collections::BTreeMap;
+
+use candle_core::{DType, Device, Result, Tensor, Var};
+use rand::SeedableRng;
+use rand_distr::{Distribution, Normal};
+use serde::{Deserialize, Serialize};
+
+use crate::labels::Attribute;
+use crate::raster::RasterConfig;
+
+pub use checkpoint::{Checkpoint, CheckpointError, TrainingRecord};
+
+/// The network's shape. Stored beside the weights.
+#[derive(Clone, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub struct ModelConfig {
+    /// Rasterization preset: `paper` or `small` ([`RasterConfig`]).
+    pub raster: String,
+    /// De, channels of E (paper: 64).
+    pub embedding_dim: usize,
+    /// Channels of the LiDAR backbone's three stages.
+    pub lidar_widths: [usize; 3],
+    /// Channels of the map backbone's three stages.
+    pub map_widths: [usize; 3],
+    /// Channels of the header's hidden layer.
+    pub header_width: usize,
+    /// Which inputs the network reads (the input ablation turns one off).
+    pub use_lidar: bool,
+    pub use_map: bool,
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum ConfigError {
+    #[error("unknown preset `{0}` (expected `paper` or `small`)")]
+    UnknownPreset(String),
+    #[error("the network needs at least one input (LiDAR or map)")]
+    NoInput,
+    #[error(
+        "output grid {rows} x {cols} must be a multiple of 4 (the backbones downsample to 1/8 of the input)"
+    )]
+    GridNotDivisible { rows: usize, cols: usize },
+}
+
+impl ModelConfig {
+    /// The paper's sizes: De = 64 on the `paper` raster preset.
+    pub fn paper() -> ModelConfig {
+        ModelConfig {
+            raster: "paper".into(),
+            embedding_dim: 64,
+            lidar_widths: [32, 64, 128],
+            map_widths: [16, 32, 64],
+            header_width: 64,
+            use_lidar: true,
+            use_map: true,
+        }
+    }
+
+    /// A tiny network on the `small` raster preset, for tests.
+    pub fn small() -> ModelConfig {
+        ModelConfig {
+            raster: "small".into(),
+            embedding_dim: 16,
+            lidar_widths: [8, 16, 16],
+            map_widths: [4, 8, 8],
+            header_width: 16,
+            use_lidar: true,
+            use_map: true,
+        }
+    }
+
+    pub fn preset(name: &str) -> std::result::Result<ModelConfig, ConfigError> {
+        match name {
+            "paper" => Ok(ModelConfig::paper()),
+            "small" => Ok(ModelConfig::small()),
+            other => Err(ConfigError::UnknownPreset(other.to_string())),
+        }
+    }
+
+    pub fn raster_config(&self) -> std::result::Result<RasterConfig, ConfigError> {
+        let cfg = match self.raster.as_str() {
+            "paper" => RasterConfig::paper(),
+            "small" => RasterConfig::small(),
+            other => return Err(ConfigError::UnknownPreset(other.to_string())),
+        };
+        Ok(cfg)
+    }
+
+    pub fn validate(&self) -> std::result::Result<RasterConfig, ConfigError> {
+        if !self.use_lidar && !self.use_map {
+            return Err(ConfigError::NoInput);
+        }
+        let r = self.raster_config()?;
+        if r.output.rows % 4 != 0 || r.output.cols % 4 != 0 {
+            return Err(ConfigError::GridNotDivisible { rows: r.output.rows, cols: r.output.cols });
+        }
+        Ok(r)
+    }
+
+    /// Which inputs, in words (`lidar+map`, `lidar`, `map`).
+    pub fn inputs_name(&self) -> &'static str {
+        match (self.use_lidar, self.use_map) {
+            (true, true) => "lidar+map",
+            (true, false) => "lidar",
+            (false, true) => "map",
+            (false, false) => "none",
+        }
+    }
+}
+
+/// One convolution of the network: its parameter names, shape and stride.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct Layer {
+    pub name: String,
+    pub c_in: usize,
+    pub c_out: usize,
+    pub kernel: usize,
+    pub stride: usize,
+}
+
+/// Every convolution of a backbone named `prefix`, in forward order: six 3x3 (stages)
+/// then its three parts of the header's first 1x1 convolution (`{prefix}.header{s}`).
+fn backbone_layers(prefix: &str, c_in: usize, widths: [usize; 3], header: usize) -> Vec<Layer> {
+    let mut out = Vec::new();
+    let mut c = c_in;
+    for (s, &w) in widths.iter().enumerate() {
+        out.push(Layer { name: format!("{prefix}.stage{s}.down"), c_in: c, c_out: w, kernel: 3, stride: 2 });
+        out.push(Layer { name: format!("{prefix}.stage{s}.conv"), c_in: w, c_out: w, kernel: 3, stride: 1 });
+        c = w;
+    }
+    for (s, &w) in widths.iter().enumerate() {
+        out.push(Layer { name: format!("{prefix}.header{s}"), c_in: w, c_out: header, kernel: 1, stride: 1 });
+    }
+    out
+}
+
+/// The network's layers for a config (LiDAR backbone, map backbone, header).
+pub fn layers(cfg: &ModelConfig, raster: &RasterConfig) -> Vec<Layer> {
+    let mut out = Vec::new();
+    if cfg.use_lidar {
+        out.extend(backbone_layers("lidar", raster.lidar_channels(), cfg.lidar_widths, cfg.header_width));
+    }
+    if cfg.use_map {
+        out.extend(backbone_layers(
+            "map",
+            crate::raster::MapChannel::ALL.len(),
+            cfg.map_widths,
+            cfg.header_width,
+        ));
+    }
+    out.push(Layer {
+        name: "header.embedding".into(),
+        c_in: cfg.header_width,
+        c_out: cfg.embedding_dim,
+        kernel: 1,
+        stride: 1,
+    });
+    out
+}
+
+/// The parameter name of an attribute's embedding (its row of A).
+pub fn attribute_param(a: Attribute) -> String {
+    format!("attribute.{}", a.name())
+}
+
+/// The network and its attribute embeddings. Parameters are candle [`Var`]s so that
+/// training can differentiate through them; inference uses them as plain tensors.
+pub struct EmbeddingNet {
+    pub config: ModelConfig,
+    pub raster: RasterConfig,
+    layers: Vec<Layer>,
+    /// Weights (`C_out x C_in k k`) and biases (`C_out`) by layer name.
+    params: BTreeMap<String, Var>,
+    /// The attributes with an embedding, in the order of A's rows.
+    attributes: Vec<Attribute>,
+}
+
+impl EmbeddingNet {
+    /// A freshly initialised network (He-normal weights, zero biases, attribute embeddings
+    /// normal with std 1/sqrt(De)), the same for the same seed.
+    pub fn new(config: ModelConfig, attributes: &[Attribute], seed: u64) -> anyhow::Result<EmbeddingNet> {
+        let raster = config.validate()?;
+        let layers = layers(&config, &raster);
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+        let mut params = BTreeMap::new();
+        for l in &layers {
+            let fan_in = l.c_in * l.kernel * l.kernel;
+            let std = (2.0 / fan_in as f64).sqrt();
+            params.insert(format!("{}.weight", l.name), normal_var(&mut rng, &[l.c_out, fan_in], std)?);
+            params.insert(format!("{}.bias", l.name), Var::zeros(l.c_out, DType::F32, &Device::Cpu)?);
+        }
+        let mut net = EmbeddingNet { config, raster, layers, params, attributes: Vec::new() };
+        net.add_attributes(attributes, seed ^ 0x5eed)?;
+        Ok(net)
+    }
+
+    /// Adds an embedding row for each attribute not yet in A (continual learning), the new
+    /// rows initialised from `seed`. Returns the attributes added.
+    pub fn add_attributes(&mut self, attributes: &[Attribute], seed: u64) -> Result<Vec<Attribute>> {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+        let std = 1.0 / (self.config.embedding_dim as f64).sqrt();
+        let mut added = Vec::new();
+        for &a in attributes {
+            if self.attributes.contains(&a) {
+                continue;
+            }
+            self.params
+                .insert(attribute_param(a), normal_var(&mut rng, &[1, self.config.embedding_dim], std)?);
+            self.attributes.push(a);
+            added.push(a);
+        }
+        Ok(added)
+    }
+
+    /// Rebuilds a network from named tensors (a checkpoint).
+    pub fn from_tensors(
+        config: ModelConfig,
+        attributes: Vec<Attribute>,
+        tensors: &BTreeMap<String, Tensor>,
+    ) -> anyhow::Result<EmbeddingNet> {
+        let raster = config.validate()?;
+        let layers = layers(&config, &raster);
+        let mut params = BTreeMap::new();
+        let mut take = |name: String, shape: &[usize]| -> anyhow::Result<()> {
+            let t = tensors.get(&name).ok_or_else(|| anyhow::anyhow!("missing tensor `{name}`"))?;
+            if t.dims() != shape {
+                anyhow::bail!("tensor `{name}` has shape {:?}, the config wants {shape:?}", t.dims());
+            }
+            params.insert(name, Var::from_tensor(&t.to_dtype(DType::F32)?)?);
+            Ok(())
+        };
+        for l in &layers {
+            take(format!("{}.weight", l.name), &[l.c_out, l.c_in * l.kernel * l.kernel])?;
+            take(format!("{}.bias", l.name), &[l.c_out])?;
+        }
+        for &a in &attributes {
+            take(attribute_param(a), &[1, config.embedding_dim])?;
+        }
+        Ok(EmbeddingNet { config, raster, layers, params, attributes })
+    }
+
+    pub fn attributes(&self) -> &[Attribute] {
+        &self.attributes
+    }
+
+    pub fn layers(&self) -> &[Layer] {
+        &self.layers
+    }
+
+    /// Every parameter by name.
+    pub fn params(&self) -> &BTreeMap<String, Var> {
+        &self.params
+    }
+
+    /// The embedding network's parameters (everything but A).
+    pub fn backbone_vars(&self) -> Vec<Var> {
+        self.params.iter().filter(|(n, _)| !n.starts_with("attribute.")).map(|(_, v)| v.clone()).collect()
+    }
+
+    /// The rows of A for these attributes.
+    pub fn attribute_vars(&self, attributes: &[Attribute]) -> Vec<Var> {
+        attributes.iter().filter_map(|&a| self.params.get(&attribute_param(a)).cloned()).collect()
+    }
+
+    fn conv(&self, name: &str, x: &Tensor, relu: bool) -> Result<Tensor> {
+        let l = self.layers.iter().find(|l| l.name == name).expect("layer exists for this config");
+        let w = self.params[&format!("{name}.weight")].as_tensor();
+        let b = self.params[&format!("{name}.bias")].as_tensor();
+        ops::conv2d(x, w, b, l.kernel, l.stride, relu)
+    }
+
+    /// One backbone: its three stages' parts of the header's first layer, each at the
+    /// stage's resolution (1/1, 1/2, 1/4 of the output grid).
+    fn backbone(&self, prefix: &str, x: &Tensor) -> Result<Vec<Tensor>> {
+        let mut h = x.clone();
+        let mut out = Vec::with_capacity(3);
+        for s in 0..3 {
+            h = self.conv(&format!("{prefix}.stage{s}.down"), &h, true)?;
+            h = self.conv(&format!("{prefix}.stage{s}.conv"), &h, true)?;
+            out.push(self.conv(&format!("{prefix}.header{s}"), &h, false)?);
+        }
+        Ok(out)
+    }
+
+    /// E for a batch: `lidar` is `(sweeps z_bins, B, H_in, W_in)`, `map` `(15, B, H_in, W_in)`
+    /// (either may be `None` when the config does not read it); the result is
+    /// `(De, B, H_out, W_out)`.
+    pub fn embed(&self, lidar: Option<&Tensor>, map: Option<&Tensor>) -> Result<Tensor> {
+        let mut scales: Option<Vec<Tensor>> = None;
+        let mut add = |parts: Vec<Tensor>| -> Result<()> {
+            scales = Some(match scales.take() {
+                None => parts,
+                Some(acc) => acc.iter().zip(&parts).map(|(a, b)| a + b).collect::<Result<_>>()?,
+            });
+            Ok(())
+        };
+        if self.config.use_lidar {
+            let x = lidar.ok_or_else(|| candle_core::Error::Msg("this network reads LiDAR".into()))?;
+            add(self.backbone("lidar", x)?)?;
+        }
+        if self.config.use_map {
+            let x = map.ok_or_else(|| candle_core::Error::Msg("this network reads the map".into()))?;
+            add(self.backbone("map", x)?)?;
+        }
+        let s = scales.expect("validated: at least one input");
+        let hidden = ops::merge(&s[0], &s[1], &s[2])?;
+        self.conv("header.embedding", &hidden, false)
+    }
+
+    /// A for these attributes: `(attributes, De)`.
+    pub fn attribute_matrix(&self, attributes: &[Attribute]) -> Result<Tensor> {
+        let rows: Vec<Tensor> = attributes
+            .iter()
+            .map(|&a| {
+                self.params
+                    .get(&attribute_param(a))
+                    .map(|v| v.as_tensor().clone())
+                    .ok_or_else(|| candle_core::Error::Msg(format!("no embedding for `{a}`")))
+            })
+            .collect::<Result<_>>()?;
+        Tensor::cat(&rows, 0)
+    }
+
+    /// V = E . a for each attribute: `(attributes, B, H, W)` from E `(De, B, H, W)`.
+    pub fn values(&self, e: &Tensor, attributes: &[Attribute]) -> Result<Tensor> {
+        let (de, b, h, w) = e.dims4()?;
+        let a = self.attribute_matrix(attributes)?;
+        a.matmul(&e.reshape((de, b * h * w))?)?.reshape((attributes.len(), b, h, w))
+    }
+
+    /// What the network reports per attribute: V = E . a, except densities, which are
+    /// counts per cell and so `relu(E . a)` (a background of exact zeros instead of noise
+    /// that sums to phantom actors over a region). `(attributes, B, H, W)`.
+    pub fn outputs(&self, e: &Tensor, attributes: &[Attribute]) -> Result<Tensor> {
+        let v = self.values(e, attributes)?;
+        if !attributes.iter().any(|a| a.kind() == crate::labels::AttributeKind::Density) {
+            return Ok(v);
+        }
+        let mask: Vec<f32> = attributes
+            .iter()
+            .map(|a| f32::from(u8::from(a.kind() == crate::labels::AttributeKind::Density)))
+            .collect();
+        let m = Tensor::from_vec(mask, (attributes.len(), 1, 1, 1), v.device())?;
+        let keep = (m.ones_like()? - &m)?;
+        v.relu()?.broadcast_mul(&m)? + v.broadcast_mul(&keep)?
+    }
+
+    /// Multiply-adds per frame of the embedding network (A excluded). Stage `s` and its
+    /// its header part work at `1 / 2^s` of the output grid; the header on the output grid.
+    pub fn macs_per_frame(&self) -> u64 {
+        let (rows, cols) = (self.raster.output.rows, self.raster.output.cols);
+        self.layers
+            .iter()
+            .map(|l| {
+                let s = l.name.chars().filter(|c| c.is_ascii_digit()).last().and_then(|c| c.to_digit(10));
+                let s = if l.name.starts_with("header") { 0 } else { s.unwrap_or(0) as usize };
+                let pixels = (rows >> s) * (cols >> s);
+                (l.c_out * l.c_in * l.kernel * l.kernel * pixels) as u64
+            })
+            .sum()
+    }
+
+    /// Number of learned values.
+    pub fn num_params(&self) -> usize {
+        self.params.values().map(|v| v.elem_count()).sum()
+    }
+}
+
+fn normal_var(rng: &mut rand_chacha::ChaCha8Rng, shape: &[usize], std: f64) -> Result<Var> {
+    let normal = Normal::new(0.0, std).expect("positive std");
+    let n: usize = shape.iter().product();
+    let v: Vec<f32> = (0..n).map(|_| normal.sample(rng) as f32).collect();
+    Var::from_vec(v, shape, &Device::Cpu)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn small_network_produces_one_embedding_per_output_pixel() {
+        let net = EmbeddingNet::new(ModelConfig::small(), Attribute::ALL, 1).unwrap();
+        let r = net.raster.clone();
+        let lidar =
+            Tensor::zeros((r.lidar_channels(), 2, r.input.rows, r.input.cols), DType::F32, &Device::Cpu)
+                .unwrap();
+        let map = Tensor::ones((15, 2, r.input.rows, r.input.cols), DType::F32, &Device::Cpu).unwrap();
+        let e = net.embed(Some(&lidar), Some(&map)).unwrap();
+        assert_eq!(e.dims(), &[16, 2, r.output.rows, r.output.cols]);
+        let v = net.values(&e, &[Attribute::Parked, Attribute::Speed]).unwrap();
+        assert_eq!(v.dims(), &[2, 2, r.output.rows, r.output.cols]);
+        // V is E . a, nothing else: check one pixel by hand.
+        let a: Vec<f32> =
+            net.attribute_matrix(&[Attribute::Speed]).unwrap().flatten_all().unwrap().to_vec1().unwrap();
+        let e0: Vec<f32> = e
+            .narrow(1, 1, 1)
+            .unwrap()
+            .narrow(2, 3, 1)
+            .unwrap()
+            .narrow(3, 5, 1)
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1()
+            .unwrap();
+        let expected: f32 = a.iter().zip(&e0).map(|(x, y)| x * y).sum();
+        let got: f32 = v
+            .narrow(0, 1, 1)
+            .unwrap()
+            .narrow(1, 1, 1)
+            .unwrap()
+            .narrow(2, 3, 1)
+            .unwrap()
+            .narrow(3, 5, 1)
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1::<f32>()
+            .unwrap()[0];
+        assert!((got - expected).abs() < 1e-5);
+    }
+
+    #[test]
+    fn initialisation_is_deterministic_and_continual_rows_leave_the_rest_alone() {
+        let a = EmbeddingNet::new(ModelConfig::small(), &Attribute::ALL[..15], 3).unwrap();
+        let mut b = EmbeddingNet::new(ModelConfig::small(), &Attribute::ALL[..15], 3).unwrap();
+        let before: Vec<f32> =
+            b.params()["lidar.stage0.down.weight"].flatten_all().unwrap().to_vec1().unwrap();
+        let added = b.add_attributes(Attribute::ALL, 9).unwrap();
+        assert_eq!(added, Attribute::ALL[15..].to_vec());
+        for (name, v) in a.params() {
+            let x: Vec<f32> = v.flatten_all().unwrap().to_vec1().unwrap();
+            let y: Vec<f32> = b.params()[name].flatten_all().unwrap().to_vec1().unwrap();
+            assert_eq!(x, y, "{name}");
+        }
+        assert_eq!(before.len(), 8 * 6 * 9);
+        assert!(EmbeddingNet::new(
+            ModelConfig { use_lidar: false, use_map: false, ..ModelConfig::small() },
+            &[],
+            1
+        )
+        .is_err());
+    }
+}

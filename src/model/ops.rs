@@ -1,0 +1,228 @@
+//! The network's CPU ops as candle custom ops with their backward passes: the
+//! convolution ([`conv2d`], implemented in [`super::conv`]) and the header's multi-scale
+//! sum ([`merge`]: nearest upsampling fused with the sum and the ReLU; candle's own
+//! upsampling differentiates through a grouped conv2d, [`BlockSum`] sums the blocks
+//! directly).
+//!
+//! Activations are laid out `(C, B, H, W)` ("channels, batch, rows, cols"), so that a
+//! convolution is a `(C_out x C k k) @ (C k k x B H W)` product whose output is already in
+//! that layout. The unit tests compare every op with candle's own result, forward and
+//! backward.
+
+use candle_core::{CpuStorage, CustomOp1, CustomOp3, Layout, Result, Shape, Tensor};
+use rayon::prelude::*;
+
+fn contiguous_f32<'a>(storage: &'a CpuStorage, layout: &Layout, op: &str) -> Result<&'a [f32]> {
+    let CpuStorage::F32(data) = storage else {
+        candle_core::bail!("{op}: f32 only");
+    };
+    match layout.contiguous_offsets() {
+        Some((start, end)) => Ok(&data[start..end]),
+        None => candle_core::bail!("{op}: input must be contiguous"),
+    }
+}
+
+/// Sums `factor x factor` blocks of the last two dimensions (the adjoint of nearest
+/// upsampling).
+#[derive(Clone, Copy, Debug)]
+pub struct BlockSum {
+    pub factor: usize,
+}
+
+impl CustomOp1 for BlockSum {
+    fn name(&self) -> &'static str {
+        "sdvsearch-block-sum"
+    }
+
+    fn cpu_fwd(&self, storage: &CpuStorage, layout: &Layout) -> Result<(CpuStorage, Shape)> {
+        let x = contiguous_f32(storage, layout, self.name())?;
+        let dims = layout.dims();
+        let [lead @ .., h, w] = dims else { candle_core::bail!("block sum: needs at least 2 dims") };
+        let f = self.factor;
+        if h % f != 0 || w % f != 0 {
+            candle_core::bail!("block sum: {h} x {w} is not a multiple of {f}");
+        }
+        let (ho, wo) = (h / f, w / f);
+        let mut out = vec![0f32; x.len() / (f * f)];
+        out.par_chunks_mut(ho * wo).zip(x.par_chunks(h * w)).for_each(|(dst, src)| {
+            for y in 0..*h {
+                for (xi, v) in src[y * w..][..*w].iter().enumerate() {
+                    dst[(y / f) * wo + xi / f] += v;
+                }
+            }
+        });
+        let mut shape: Vec<usize> = lead.to_vec();
+        shape.extend([ho, wo]);
+        Ok((CpuStorage::F32(out), Shape::from(shape)))
+    }
+}
+
+/// A convolution of a `(C, B, H, W)` input with weights `(C_out, C k k)` (tap order
+/// `c k k + ky k + kx`) and a bias `(C_out)`, zero padding `kernel / 2`, optionally
+/// followed by a ReLU: `(C_out, B, H', W')`. See [`super::conv::Conv`].
+pub fn conv2d(
+    x: &Tensor,
+    weight: &Tensor,
+    bias: &Tensor,
+    kernel: usize,
+    stride: usize,
+    relu: bool,
+) -> Result<Tensor> {
+    x.contiguous()?.apply_op3(
+        &weight.contiguous()?,
+        &bias.contiguous()?,
+        super::conv::Conv { kernel, stride, relu },
+    )
+}
+
+/// `relu(a + up2(b) + up4(c))` for `(C, B, H, W)`, `(C, B, H/2, W/2)` and
+/// `(C, B, H/4, W/4)` tensors: the header's first layer summed over the three scales, in
+/// one pass. Backward: the gradient through the ReLU, and its 2x2 and 4x4 block sums.
+#[derive(Clone, Copy, Debug)]
+pub struct Merge;
+
+impl CustomOp3 for Merge {
+    fn name(&self) -> &'static str {
+        "sdvsearch-merge"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let (a, b, c) = (
+            contiguous_f32(s1, l1, self.name())?,
+            contiguous_f32(s2, l2, self.name())?,
+            contiguous_f32(s3, l3, self.name())?,
+        );
+        let [ch, n, h, w] = l1.dims() else { candle_core::bail!("merge: (C, B, H, W) inputs") };
+        let (h, w) = (*h, *w);
+        if l2.dims() != [*ch, *n, h / 2, w / 2]
+            || l3.dims() != [*ch, *n, h / 4, w / 4]
+            || h % 4 != 0
+            || w % 4 != 0
+        {
+            candle_core::bail!(
+                "merge: shapes {:?} {:?} {:?} are not 1, 1/2, 1/4",
+                l1.dims(),
+                l2.dims(),
+                l3.dims()
+            );
+        }
+        let mut out = vec![0f32; a.len()];
+        let (p2, p4) = ((h / 2) * (w / 2), (h / 4) * (w / 4));
+        out.par_chunks_mut(h * w).enumerate().for_each(|(i, dst)| {
+            let (a, b, c) = (&a[i * h * w..][..h * w], &b[i * p2..][..p2], &c[i * p4..][..p4]);
+            for y in 0..h {
+                let (bl, cl) = (&b[(y / 2) * (w / 2)..][..w / 2], &c[(y / 4) * (w / 4)..][..w / 4]);
+                for x in 0..w {
+                    dst[y * w + x] = (a[y * w + x] + bl[x / 2] + cl[x / 4]).max(0.0);
+                }
+            }
+        });
+        Ok((CpuStorage::F32(out), l1.shape().clone()))
+    }
+
+    fn bwd(
+        &self,
+        _a: &Tensor,
+        _b: &Tensor,
+        _c: &Tensor,
+        res: &Tensor,
+        grad_res: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        let g = (grad_res * res.gt(0f32)?.to_dtype(grad_res.dtype())?)?.contiguous()?;
+        let g2 = g.apply_op1_no_bwd(&BlockSum { factor: 2 })?;
+        let g4 = g.apply_op1_no_bwd(&BlockSum { factor: 4 })?;
+        Ok((Some(g), Some(g2), Some(g4)))
+    }
+}
+
+/// [`Merge`] as a function.
+pub fn merge(a: &Tensor, b: &Tensor, c: &Tensor) -> Result<Tensor> {
+    a.contiguous()?.apply_op3(&b.contiguous()?, &c.contiguous()?, Merge)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_core::{Device, Var};
+
+    fn random(shape: &[usize], seed: u64) -> Tensor {
+        use rand::{Rng, SeedableRng};
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+        let n: usize = shape.iter().product();
+        let v: Vec<f32> = (0..n).map(|_| rng.gen_range(-1.0..1.0)).collect();
+        Tensor::from_vec(v, shape, &Device::Cpu).unwrap()
+    }
+
+    fn max_diff(a: &Tensor, b: &Tensor) -> f32 {
+        (a - b).unwrap().abs().unwrap().flatten_all().unwrap().max(0).unwrap().to_scalar().unwrap()
+    }
+
+    /// Our conv on (C, B, H, W) against candle's conv2d on (B, C, H, W), forward and both
+    /// gradients, for 3x3 stride 1 and 2 (odd and even sizes) and 1x1.
+    #[test]
+    fn conv_matches_candle_forward_and_backward() {
+        for (i, &(c, b, h, w, c_out, k, s)) in
+            [(3, 2, 7, 9, 4, 3, 1), (5, 1, 8, 10, 3, 3, 2), (4, 2, 7, 5, 6, 3, 2), (6, 3, 4, 4, 2, 1, 1)]
+                .iter()
+                .enumerate()
+        {
+            let x_cbhw = Var::from_tensor(&random(&[c, b, h, w], i as u64)).unwrap();
+            let w4 = random(&[c_out, c, k, k], 100 + i as u64);
+            let w2 = Var::from_tensor(&w4.reshape((c_out, c * k * k)).unwrap()).unwrap();
+            let bias = Var::from_tensor(&random(&[c_out], 200 + i as u64)).unwrap();
+            let ours = conv2d(x_cbhw.as_tensor(), w2.as_tensor(), bias.as_tensor(), k, s, false).unwrap();
+
+            let x_bchw = Var::from_tensor(&x_cbhw.as_tensor().permute((1, 0, 2, 3)).unwrap()).unwrap();
+            let w4v = Var::from_tensor(&w4).unwrap();
+            let theirs = x_bchw
+                .as_tensor()
+                .conv2d(w4v.as_tensor(), k / 2, s, 1, 1)
+                .unwrap()
+                .broadcast_add(&bias.as_tensor().reshape((1, c_out, 1, 1)).unwrap())
+                .unwrap();
+            let theirs_cbhw = theirs.permute((1, 0, 2, 3)).unwrap();
+            assert_eq!(ours.dims(), theirs_cbhw.dims(), "case {i}");
+            assert!(max_diff(&ours, &theirs_cbhw) < 1e-4, "forward, case {i}");
+
+            // A loss that weights every output differently.
+            let weights = random(ours.dims(), 300 + i as u64);
+            let g_ours = (&ours * &weights).unwrap().sum_all().unwrap().backward().unwrap();
+            let g_theirs = (&theirs_cbhw * &weights).unwrap().sum_all().unwrap().backward().unwrap();
+            let gx_ours = g_ours.get(x_cbhw.as_tensor()).unwrap();
+            let gx_theirs = g_theirs.get(x_bchw.as_tensor()).unwrap().permute((1, 0, 2, 3)).unwrap();
+            assert!(max_diff(gx_ours, &gx_theirs) < 1e-4, "input gradient, case {i}");
+            let gw_ours = g_ours.get(w2.as_tensor()).unwrap();
+            let gw_theirs = g_theirs.get(w4v.as_tensor()).unwrap().reshape((c_out, c * k * k)).unwrap();
+            assert!(max_diff(gw_ours, &gw_theirs) < 1e-3, "weight gradient, case {i}");
+        }
+    }
+
+    #[test]
+    fn merge_is_relu_of_the_upsampled_sum_forward_and_backward() {
+        let a = Var::from_tensor(&random(&[2, 1, 8, 12], 1)).unwrap();
+        let b = Var::from_tensor(&random(&[2, 1, 4, 6], 2)).unwrap();
+        let c = Var::from_tensor(&random(&[2, 1, 2, 3], 3)).unwrap();
+        let ours = merge(a.as_tensor(), b.as_tensor(), c.as_tensor()).unwrap();
+        let theirs = (a.as_tensor()
+            + b.as_tensor().upsample_nearest2d(8, 12).unwrap()
+            + c.as_tensor().upsample_nearest2d(8, 12).unwrap())
+        .unwrap()
+        .relu()
+        .unwrap();
+        assert!(max_diff(&ours, &theirs) < 1e-6);
+        let weights = random(ours.dims(), 4);
+        let g1 = (&ours * &weights).unwrap().sum_all().unwrap().backward().unwrap();
+        let g2 = (&theirs * &weights).unwrap().sum_all().unwrap().backward().unwrap();
+        for v in [&a, &b, &c] {
+            assert!(max_diff(g1.get(v.as_tensor()).unwrap(), g2.get(v.as_tensor()).unwrap()) < 1e-5);
+        }
+    }
+}

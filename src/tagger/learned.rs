@@ -1,0 +1,219 @@
+//! The learned tagger: V from raw LiDAR and the HD map through the universal embedding
+//! network ([`crate::model`]), the default tagger of `index build`.
+//!
+//! For each timestep (the log's actor frames, or its sweeps when it has no tracks): the
+//! rasterized inputs at the SDV's pose ([`crate::raster`]), E from the network (rounded to
+//! f16, the precision stored embeddings keep, so that retagging from them gives the same
+//! values), and V = E . a per attribute. Discrete tags become probabilities (sigmoid); map
+//! tags are kept inside the map's intersections (the only place they are learned).
+//! Pure: the checkpoint is loaded by the caller.
+
+use candle_core::{DType, Device, Tensor};
+use rayon::prelude::*;
+
+use super::stored::{FrameEmbeddings, LogEmbeddings};
+use super::{TagError, TaggedFrame, Tagger};
+use crate::labels::{Attribute, AttributeGrids, AttributeGroup, AttributeKind, BevGrid, Grid};
+use crate::log::{Log, Nanos};
+use crate::model::Checkpoint;
+use crate::query::Region;
+use crate::raster::{rasterize_lidar, rasterize_map, MapChannel};
+use crate::regions::{all_region_masks, Mask};
+
+/// Frames per network call.
+pub const DEFAULT_BATCH: usize = 8;
+
+pub struct LearnedTagger {
+    pub checkpoint: Checkpoint,
+    pub batch: usize,
+}
+
+impl LearnedTagger {
+    pub fn new(checkpoint: Checkpoint) -> LearnedTagger {
+        LearnedTagger { checkpoint, batch: DEFAULT_BATCH }
+    }
+
+    /// The timesteps tagged: actor frames, else sweeps.
+    pub fn times(log: &Log) -> Vec<Nanos> {
+        if log.actors.is_empty() {
+            log.sweeps.iter().map(|s| s.time).collect()
+        } else {
+            log.actors.iter().map(|f| f.time).collect()
+        }
+    }
+
+    /// Tags the log and returns, beside the frames, the embeddings that pooling reads
+    /// ([`LogEmbeddings`]) when `keep` is set.
+    pub fn tag_all(
+        &self,
+        log: &Log,
+        keep: bool,
+    ) -> Result<(Vec<TaggedFrame>, Option<LogEmbeddings>), TagError> {
+        self.run(log, &LearnedTagger::times(log), keep)
+    }
+
+    /// Tags only these timesteps (ns; each needs an ego pose), for jobs that look at some
+    /// moments (evaluation, pictures).
+    pub fn tag_at(&self, log: &Log, times: &[Nanos]) -> Result<Vec<TaggedFrame>, TagError> {
+        Ok(self.run(log, times, false)?.0)
+    }
+
+    fn run(
+        &self,
+        log: &Log,
+        times: &[Nanos],
+        keep: bool,
+    ) -> Result<(Vec<TaggedFrame>, Option<LogEmbeddings>), TagError> {
+        let unusable = |what: String| TagError::Unusable { log_id: log.meta.log_id.clone(), what };
+        if log.ego_poses.is_empty() {
+            return Err(unusable("the learned tagger needs ego poses (/tf) to compensate the sweeps".into()));
+        }
+        if self.checkpoint.net.config.use_lidar && log.sweeps.is_empty() {
+            return Err(unusable("the learned tagger needs LiDAR sweeps and the log has none".into()));
+        }
+        if self.checkpoint.net.config.use_map && log.map.is_none() {
+            return Err(unusable("the learned tagger needs the HD map and the log has none".into()));
+        }
+        let mut frames = Vec::with_capacity(times.len());
+        let mut stored = keep.then(|| LogEmbeddings::new(&self.checkpoint, self.grid()));
+        for chunk in times.chunks(self.batch.max(1)) {
+            let (mut f, e) =
+                self.tag_times(log, chunk, keep).map_err(|e| unusable(format!("network: {e}")))?;
+            frames.append(&mut f);
+            if let (Some(s), Some(e)) = (stored.as_mut(), e) {
+                s.frames.extend(e);
+            }
+        }
+        Ok((frames, stored))
+    }
+
+    fn tag_times(
+        &self,
+        log: &Log,
+        times: &[Nanos],
+        keep: bool,
+    ) -> candle_core::Result<(Vec<TaggedFrame>, Option<Vec<FrameEmbeddings>>)> {
+        let net = &self.checkpoint.net;
+        let r = &net.raster;
+        let map = log.map.as_ref();
+        let poses: Vec<crate::geom::Pose2> =
+            times.iter().map(|&t| log.ego_pose_at(t).map(|p| p.to_pose2()).unwrap_or_default()).collect();
+        let b = times.len();
+        let plane = r.input.rows * r.input.cols;
+        // Rasterize the frames in parallel.
+        let inputs: Vec<(Vec<f32>, Vec<f32>)> = times
+            .par_iter()
+            .zip(&poses)
+            .map(|(&t, &sdv)| {
+                let lidar = if net.config.use_lidar {
+                    rasterize_lidar(log, t, r).into_raw_vec_and_offset().0
+                } else {
+                    Vec::new()
+                };
+                let m = match (net.config.use_map, map) {
+                    (true, Some(map)) => rasterize_map(map, sdv, &r.input)
+                        .into_raw_vec_and_offset()
+                        .0
+                        .into_iter()
+                        .map(crate::train::dataset::quantized_map_value)
+                        .collect(),
+                    _ => Vec::new(),
+                };
+                (lidar, m)
+            })
+            .collect();
+        let stack = |channels: usize,
+                     pick: &dyn Fn(&(Vec<f32>, Vec<f32>)) -> &Vec<f32>|
+         -> candle_core::Result<Tensor> {
+            let mut out = vec![0f32; channels * b * plane];
+            for (j, x) in inputs.iter().enumerate() {
+                let x = pick(x);
+                for c in 0..channels {
+                    out[(c * b + j) * plane..][..plane].copy_from_slice(&x[c * plane..][..plane]);
+                }
+            }
+            Tensor::from_vec(out, (channels, b, r.input.rows, r.input.cols), &Device::Cpu)
+        };
+        let lidar = if net.config.use_lidar { Some(stack(r.lidar_channels(), &|x| &x.0)?) } else { None };
+        let map_t = if net.config.use_map { Some(stack(MapChannel::ALL.len(), &|x| &x.1)?) } else { None };
+        let e = net.embed(lidar.as_ref(), map_t.as_ref())?;
+        // The precision stored embeddings keep.
+        let e = e.to_dtype(DType::F16)?.to_dtype(DType::F32)?;
+        let attrs = net.attributes();
+        let v: Vec<f32> = net.outputs(&e, attrs)?.flatten_all()?.to_vec1()?;
+        let g = r.output;
+        let pixels = g.rows * g.cols;
+        let e_flat: Option<Vec<f32>> = if keep { Some(e.flatten_all()?.to_vec1()?) } else { None };
+        let mut frames = Vec::with_capacity(b);
+        let mut kept = keep.then(Vec::new);
+        for j in 0..b {
+            let sdv = poses[j];
+            let intersections = crate::regions::region_mask(Region::Intersection, &g, sdv, map);
+            let grids: Vec<Grid> = attrs
+                .iter()
+                .enumerate()
+                .map(|(k, &a)| {
+                    let raw = &v[(k * b + j) * pixels..][..pixels];
+                    Grid { rows: g.rows, cols: g.cols, data: post_process(a, raw, &intersections) }
+                })
+                .collect();
+            let grids = AttributeGrids { attributes: attrs.to_vec(), grids };
+            if let (Some(kept), Some(e)) = (kept.as_mut(), e_flat.as_ref()) {
+                let masks = all_region_masks(&g, sdv, map);
+                kept.push(FrameEmbeddings::from_frame(times[j], e, j, b, &g, &grids, &intersections, &masks));
+            }
+            frames.push(TaggedFrame { time: times[j], sdv, grids });
+        }
+        Ok((frames, kept))
+    }
+}
+
+/// The network's outputs ([`crate::model::EmbeddingNet::outputs`]) to what the tagger
+/// reports: probabilities for discrete tags, map tags only inside intersections,
+/// densities and speed as they are.
+pub fn post_process(a: Attribute, raw: &[f32], intersections: &Mask) -> Vec<f32> {
+    match (a.kind(), a.group()) {
+        (AttributeKind::Discrete, AttributeGroup::Map) => raw
+            .iter()
+            .zip(&intersections.data)
+            .map(|(&x, &inside)| if inside { sigmoid(x) } else { 0.0 })
+            .collect(),
+        (AttributeKind::Discrete, _) => raw.iter().map(|&x| sigmoid(x)).collect(),
+        _ => raw.to_vec(),
+    }
+}
+
+pub fn sigmoid(x: f32) -> f32 {
+    1.0 / (1.0 + (-x).exp())
+}
+
+impl Tagger for LearnedTagger {
+    fn name(&self) -> &str {
+        "learned"
+    }
+
+    fn attributes(&self) -> &[Attribute] {
+        self.checkpoint.net.attributes()
+    }
+
+    fn grid(&self) -> BevGrid {
+        self.checkpoint.net.raster.output
+    }
+
+    fn needs_lidar(&self) -> bool {
+        self.checkpoint.net.config.use_lidar
+    }
+
+    fn model_id(&self) -> Option<String> {
+        Some(self.checkpoint.meta.backbone_id.clone())
+    }
+
+    fn tag(&self, log: &Log) -> Result<Vec<TaggedFrame>, TagError> {
+        Ok(self.tag_all(log, false)?.0)
+    }
+
+    fn tag_keeping_embeddings(&self, log: &Log) -> Result<(Vec<TaggedFrame>, Option<Vec<u8>>), TagError> {
+        let (frames, stored) = self.tag_all(log, true)?;
+        Ok((frames, stored.map(|s| s.to_bytes())))
+    }
+}

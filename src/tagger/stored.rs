@@ -1,0 +1,302 @@
+//! Stored embeddings: what `index build --keep-embeddings` keeps of E so that
+//! `index retag` can score a new or retrained attribute without running the network
+//! (the paper: embeddings "precomputed and stored for fast on-demand tagging").
+//!
+//! Pooling reads the values of vehicle tags only where a vehicle is (by the tagger's own
+//! vehicle density) and of map tags only inside intersections ([`crate::pool::rule`]). So
+//! a frame keeps E (f16, the precision the tagger itself uses) at those pixels, with a byte
+//! of flags per pixel: which regions contain it, and whether it is a vehicle or an
+//! intersection pixel. That is everything pooling reads for the vehicle and map tags,
+//! which is what continual learning adds. Densities are sum-pooled over every pixel of a
+//! region through a ReLU, so they would need all of E; retagging them is refused.
+//!
+//! File format (`.sdve`, zstd-compressed): magic `SDVE`, a u32 version, a u32 header
+//! length and a JSON header ([`Header`]), then per frame: time (u64), pixel count n (u32),
+//! pixel indices (n u16), flags (n u8), values (n x De f16), all little-endian. Pure
+//! (bytes in, bytes out).
+
+use half::f16;
+use serde::{Deserialize, Serialize};
+
+use super::learned::sigmoid;
+use crate::labels::{Attribute, AttributeGrids, AttributeGroup, AttributeKind, BevGrid};
+use crate::log::Nanos;
+use crate::model::Checkpoint;
+use crate::pool::{rule, vehicle_cell_threshold, Rule};
+use crate::query::Region;
+use crate::regions::Mask;
+
+const MAGIC: &[u8; 4] = b"SDVE";
+const VERSION: u32 = 2;
+const VEHICLE: u8 = 1 << 6;
+const INTERSECTION: u8 = 1 << 7;
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Header {
+    /// The backbone that produced E ([`crate::model::checkpoint::backbone_id`]).
+    pub backbone_id: String,
+    pub embedding_dim: usize,
+    pub rows: usize,
+    pub cols: usize,
+    /// Region order of flag bits 0-5.
+    pub regions: Vec<String>,
+    pub frames: usize,
+}
+
+#[derive(Clone, Debug, PartialEq)]
+pub struct FrameEmbeddings {
+    pub time: Nanos,
+    pub pixels: Vec<u16>,
+    pub flags: Vec<u8>,
+    /// `pixels x De`.
+    pub values: Vec<f16>,
+}
+
+#[derive(Clone, Debug, PartialEq)]
+pub struct LogEmbeddings {
+    pub backbone_id: String,
+    pub embedding_dim: usize,
+    pub rows: usize,
+    pub cols: usize,
+    pub frames: Vec<FrameEmbeddings>,
+}
+
+#[derive(Debug, thiserror::Error)]
+#[error("stored embeddings: {0}")]
+pub struct StoredError(pub String);
+
+impl FrameEmbeddings {
+    /// Picks what pooling reads out of frame `j` of a batch's E (`De x B x pixels`,
+    /// flattened) and the frame's reported grids.
+    #[allow(clippy::too_many_arguments)]
+    pub fn from_frame(
+        time: Nanos,
+        e: &[f32],
+        j: usize,
+        batch: usize,
+        grid: &BevGrid,
+        grids: &AttributeGrids,
+        intersections: &Mask,
+        masks: &[(Region, Mask)],
+    ) -> FrameEmbeddings {
+        let pixels = grid.rows * grid.cols;
+        let de = e.len() / (batch * pixels);
+        let at = |d: usize, p: usize| e[(d * batch + j) * pixels + p];
+        let tau = vehicle_cell_threshold(grid);
+        let vehicles = grids.get(Attribute::VehicleDensity);
+        let (mut px, mut flags, mut values) = (Vec::new(), Vec::new(), Vec::new());
+        for p in 0..pixels {
+            let mut f = 0u8;
+            if vehicles.is_some_and(|v| v.data[p] >= tau) {
+                f |= VEHICLE;
+            }
+            if intersections.data[p] {
+                f |= INTERSECTION;
+            }
+            if f == 0 {
+                continue;
+            }
+            for (r, (_, mask)) in masks.iter().enumerate() {
+                if mask.data[p] {
+                    f |= 1 << r;
+                }
+            }
+            px.push(p as u16);
+            flags.push(f);
+            values.extend((0..de).map(|d| f16::from_f32(at(d, p))));
+        }
+        FrameEmbeddings { time, pixels: px, flags, values }
+    }
+}
+
+impl LogEmbeddings {
+    pub fn new(checkpoint: &Checkpoint, grid: BevGrid) -> LogEmbeddings {
+        LogEmbeddings {
+            backbone_id: checkpoint.meta.backbone_id.clone(),
+            embedding_dim: checkpoint.meta.config.embedding_dim,
+            rows: grid.rows,
+            cols: grid.cols,
+            frames: Vec::new(),
+        }
+    }
+
+    pub fn to_bytes(&self) -> Vec<u8> {
+        let header = Header {
+            backbone_id: self.backbone_id.clone(),
+            embedding_dim: self.embedding_dim,
+            rows: self.rows,
+            cols: self.cols,
+            regions: region_names(),
+            frames: self.frames.len(),
+        };
+        let h = serde_json::to_vec(&header).expect("header serializes");
+        let mut out = Vec::new();
+        out.extend(MAGIC);
+        out.extend(VERSION.to_le_bytes());
+        out.extend((h.len() as u32).to_le_bytes());
+        out.extend(&h);
+        for f in &self.frames {
+            out.extend(f.time.to_le_bytes());
+            out.extend((f.pixels.len() as u32).to_le_bytes());
+            f.pixels.iter().for_each(|v| out.extend(v.to_le_bytes()));
+            out.extend(&f.flags);
+            f.values.iter().for_each(|v| out.extend(v.to_le_bytes()));
+        }
+        zstd::encode_all(&out[..], 3).expect("in-memory compression")
+    }
+
+    pub fn from_bytes(compressed: &[u8]) -> Result<LogEmbeddings, StoredError> {
+        let err = |s: String| StoredError(s);
+        let data = zstd::decode_all(compressed).map_err(|e| err(format!("not zstd data: {e}")))?;
+        let mut r = Reader { data: &data, at: 0 };
+        if r.take(4)? != MAGIC {
+            return Err(err("not an .sdve file (bad magic)".into()));
+        }
+        let version = r.u32()?;
+        if version != VERSION {
+            return Err(err(format!("version {version}, this build reads {VERSION}")));
+        }
+        let hl = r.u32()? as usize;
+        let header: Header = serde_json::from_slice(r.take(hl)?).map_err(|e| err(format!("header: {e}")))?;
+        if header.regions != region_names() {
+            return Err(err("written with another region order".into()));
+        }
+        let de = header.embedding_dim;
+        let mut frames = Vec::with_capacity(header.frames);
+        for _ in 0..header.frames {
+            let time = u64::from_le_bytes(r.take(8)?.try_into().expect("8 bytes"));
+            let n = r.u32()? as usize;
+            let pixels =
+                r.take(2 * n)?.chunks(2).map(|c| u16::from_le_bytes(c.try_into().expect("2"))).collect();
+            let flags = r.take(n)?.to_vec();
+            let values =
+                r.take(2 * n * de)?.chunks(2).map(|c| f16::from_le_bytes(c.try_into().expect("2"))).collect();
+            frames.push(FrameEmbeddings { time, pixels, flags, values });
+        }
+        if r.at != data.len() {
+            return Err(err(format!("{} trailing bytes", data.len() - r.at)));
+        }
+        Ok(LogEmbeddings {
+            backbone_id: header.backbone_id,
+            embedding_dim: de,
+            rows: header.rows,
+            cols: header.cols,
+            frames,
+        })
+    }
+
+    /// An attribute's pooled scores per frame and region (`Region::ALL` order) from its
+    /// embedding `a` (De values), as pooling the tagger's grids would give them (up to
+    /// float summation order). Vehicle and map tags only.
+    pub fn pool_attribute(&self, attribute: Attribute, a: &[f32]) -> Result<Vec<[f32; 6]>, StoredError> {
+        let de = self.embedding_dim;
+        if a.len() != de {
+            return Err(StoredError(format!("the attribute embedding has {} values, E has {de}", a.len())));
+        }
+        let flag = match (rule(attribute), attribute.group()) {
+            (Rule::Sum, _) => {
+                return Err(StoredError(format!(
+                    "`{attribute}` is sum-pooled over every pixel; stored embeddings keep E only where \
+                     vehicle and map tags are pooled, so retag it with `index rebuild`"
+                )))
+            }
+            (_, AttributeGroup::Map) => INTERSECTION,
+            _ => VEHICLE,
+        };
+        let discrete = attribute.kind() == AttributeKind::Discrete;
+        Ok(self
+            .frames
+            .iter()
+            .map(|f| {
+                let mut out = [0f32; 6];
+                for (i, &fl) in f.flags.iter().enumerate() {
+                    if fl & flag == 0 {
+                        continue;
+                    }
+                    let raw: f32 = f.values[i * de..][..de].iter().zip(a).map(|(e, w)| e.to_f32() * w).sum();
+                    let v = if discrete { sigmoid(raw) } else { raw };
+                    for (r, o) in out.iter_mut().enumerate() {
+                        if fl & (1 << r) != 0 {
+                            *o = o.max(v);
+                        }
+                    }
+                }
+                out
+            })
+            .collect())
+    }
+}
+
+fn region_names() -> Vec<String> {
+    Region::ALL.iter().map(|r| r.name().to_string()).collect()
+}
+
+struct Reader<'a> {
+    data: &'a [u8],
+    at: usize,
+}
+
+impl<'a> Reader<'a> {
+    fn take(&mut self, n: usize) -> Result<&'a [u8], StoredError> {
+        let end = self.at.checked_add(n).filter(|&e| e <= self.data.len()).ok_or_else(|| {
+            StoredError(format!("truncated at byte {} (wanted {n} more of {})", self.at, self.data.len()))
+        })?;
+        let s = &self.data[self.at..end];
+        self.at = end;
+        Ok(s)
+    }
+
+    fn u32(&mut self) -> Result<u32, StoredError> {
+        Ok(u32::from_le_bytes(self.take(4)?.try_into().expect("4 bytes")))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn sample() -> LogEmbeddings {
+        let frame = |t: u64| FrameEmbeddings {
+            time: t,
+            pixels: vec![3, 7],
+            flags: vec![VEHICLE | 0b11, INTERSECTION | 0b1],
+            values: [1.0f32, -2.0, 0.5, 4.0].iter().map(|&v| f16::from_f32(v)).collect(),
+        };
+        LogEmbeddings {
+            backbone_id: "abc".into(),
+            embedding_dim: 2,
+            rows: 4,
+            cols: 4,
+            frames: vec![frame(1), frame(2)],
+        }
+    }
+
+    #[test]
+    fn round_trips_and_refuses_truncated_files() {
+        let e = sample();
+        let bytes = e.to_bytes();
+        assert_eq!(LogEmbeddings::from_bytes(&bytes).unwrap(), e);
+        let raw = zstd::decode_all(&bytes[..]).unwrap();
+        let cut = zstd::encode_all(&raw[..raw.len() - 3], 3).unwrap();
+        let err = LogEmbeddings::from_bytes(&cut).unwrap_err().to_string();
+        assert!(err.contains("truncated"), "{err}");
+        assert!(LogEmbeddings::from_bytes(b"garbage").unwrap_err().to_string().contains("zstd"));
+    }
+
+    #[test]
+    fn pools_like_the_tagger_takes_maxima_where_pooling_looks() {
+        let e = sample();
+        // Densities are refused, with why.
+        let err = e.pool_attribute(Attribute::VehicleDensity, &[1.0, 2.0]).unwrap_err().to_string();
+        assert!(err.contains("sum-pooled"), "{err}");
+        // A vehicle tag: only the vehicle pixel (regions 0 and 1), sigmoid of E . a.
+        let v = e.pool_attribute(Attribute::Stopped, &[1.0, 1.0]).unwrap();
+        assert!((v[0][0] - sigmoid(-1.0)).abs() < 1e-6 && (v[0][1] - sigmoid(-1.0)).abs() < 1e-6);
+        assert_eq!(v[0][2], 0.0);
+        // A map tag: only the intersection pixel (region 0).
+        let m = e.pool_attribute(Attribute::FourWay, &[1.0, 1.0]).unwrap();
+        assert!((m[0][0] - sigmoid(4.5)).abs() < 1e-6);
+        assert_eq!(m[0][1], 0.0);
+        assert!(e.pool_attribute(Attribute::Stopped, &[1.0]).is_err());
+    }
+}

@@ -1,0 +1,254 @@
+//! The training set: rasterized frames of labelled logs, held compactly in memory
+//! (LiDAR occupancy as bits, map channels as bytes, targets sparse, masks as bits) and
+//! expanded into `(C, B, H, W)` tensors a batch at a time.
+
+use std::path::{Path, PathBuf};
+
+use candle_core::{Device, Result as CandleResult, Tensor};
+use rayon::prelude::*;
+
+use crate::labels::{Attribute, AttributeKind};
+use crate::log::read::{read_log, ReadOptions};
+use crate::log::{Log, Nanos};
+use crate::raster::{rasterize_lidar, rasterize_map, targets, RasterConfig};
+use crate::tagger::TrackTagger;
+
+/// One rasterized training frame.
+pub struct Sample {
+    /// Which log (index into [`Dataset::logs`]) and when.
+    pub log: usize,
+    pub time: Nanos,
+    /// LiDAR occupancy, `channels x rows x cols` bits.
+    lidar: Vec<u64>,
+    /// Map channels, quantized to bytes ([`quantize_map`]).
+    map: Vec<u8>,
+    /// Non-zero targets: `(attribute slot * pixels + pixel, value)`.
+    targets: Vec<(u32, f32)>,
+    /// Supervision masks, `attributes x pixels` bits.
+    mask: Vec<u64>,
+    /// Bit `i`: the frame has a positive for `Attribute::ALL[i]` (what task balancing
+    /// samples from).
+    pub positives: u32,
+}
+
+/// Map values are in [-1, 2] (direction cosines and sines, speed limits up to 60 m/s).
+fn quantize_map(v: f32) -> u8 {
+    (((v + 1.0) / 3.0 * 255.0).round()).clamp(0.0, 255.0) as u8
+}
+
+fn dequantize_map(q: u8) -> f32 {
+    f32::from(q) / 255.0 * 3.0 - 1.0
+}
+
+/// The map tensor as the network sees it at training time: every value passed through the
+/// byte quantization, so inference can do the same and match.
+pub fn quantized_map_value(v: f32) -> f32 {
+    dequantize_map(quantize_map(v))
+}
+
+fn set_bit(bits: &mut [u64], i: usize) {
+    bits[i / 64] |= 1 << (i % 64);
+}
+
+fn get_bit(bits: &[u64], i: usize) -> bool {
+    bits[i / 64] >> (i % 64) & 1 == 1
+}
+
+/// Whether a frame has a positive for an attribute: a supervised cell above 0.5 for
+/// discrete tags, a supervised cell at all for speed, half an actor for densities.
+fn has_positive(
+    kind: AttributeKind,
+    values: ndarray::ArrayView2<f32>,
+    mask: ndarray::ArrayView2<f32>,
+) -> bool {
+    match kind {
+        AttributeKind::Discrete => values.iter().zip(mask.iter()).any(|(v, m)| *m > 0.0 && *v > 0.5),
+        AttributeKind::Continuous => mask.iter().any(|m| *m > 0.0),
+        AttributeKind::Density => values.sum() >= 0.5,
+    }
+}
+
+/// The times of a log worth training on: actor frames with a full sweep history behind
+/// them, every `stride`-th.
+pub fn training_times(log: &Log, raster: &RasterConfig, stride: usize) -> Vec<Nanos> {
+    let Some(first_sweep) = log.sweeps.first().map(|s| s.time) else { return Vec::new() };
+    let history = (raster.sweeps.saturating_sub(1) * raster.sweep_stride) as u64 * 100_000_000;
+    log.actors.iter().map(|f| f.time).filter(|&t| t >= first_sweep + history).step_by(stride.max(1)).collect()
+}
+
+/// Rasterizes the frames of one log at `times`.
+pub fn log_samples(
+    log: &Log,
+    log_index: usize,
+    raster: &RasterConfig,
+    times: &[Nanos],
+) -> anyhow::Result<Vec<Sample>> {
+    let map = log.map.as_ref().ok_or_else(|| anyhow::anyhow!("log {} has no HD map", log.meta.log_id))?;
+    let tagger = TrackTagger { grid: raster.output, ..TrackTagger::default() };
+    let frames = tagger.tag_at(log, times)?;
+    let out_pixels = raster.output.rows * raster.output.cols;
+    let mut out = Vec::with_capacity(frames.len());
+    for frame in &frames {
+        let lidar = rasterize_lidar(log, frame.time, raster);
+        let mut lidar_bits = vec![0u64; lidar.len().div_ceil(64)];
+        for (i, v) in lidar.iter().enumerate() {
+            if *v > 0.0 {
+                set_bit(&mut lidar_bits, i);
+            }
+        }
+        let map_t = rasterize_map(map, frame.sdv, &raster.input);
+        let (t, m) = targets(frame, Some(map), raster);
+        let mut sparse = Vec::new();
+        for (i, v) in t.iter().enumerate() {
+            if *v != 0.0 {
+                sparse.push((i as u32, *v));
+            }
+        }
+        let mut mask_bits = vec![0u64; m.len().div_ceil(64)];
+        for (i, v) in m.iter().enumerate() {
+            if *v > 0.0 {
+                set_bit(&mut mask_bits, i);
+            }
+        }
+        let mut positives = 0u32;
+        for (k, a) in Attribute::ALL.iter().enumerate() {
+            let values = t.index_axis(ndarray::Axis(0), k);
+            let mask = m.index_axis(ndarray::Axis(0), k);
+            if has_positive(a.kind(), values, mask) {
+                positives |= 1 << k;
+            }
+        }
+        debug_assert_eq!(t.len(), Attribute::ALL.len() * out_pixels);
+        out.push(Sample {
+            log: log_index,
+            time: frame.time,
+            lidar: lidar_bits,
+            map: map_t.iter().map(|&v| quantize_map(v)).collect(),
+            targets: sparse,
+            mask: mask_bits,
+            positives,
+        });
+    }
+    Ok(out)
+}
+
+/// Rasterized frames of many logs.
+pub struct Dataset {
+    pub raster: RasterConfig,
+    pub logs: Vec<PathBuf>,
+    pub samples: Vec<Sample>,
+    /// Logs that could not be used, with why.
+    pub skipped: Vec<(PathBuf, String)>,
+}
+
+impl Dataset {
+    /// Reads and rasterizes every log (in parallel, one log per worker), keeping every
+    /// `stride`-th usable frame. Unreadable or unlabelled logs are skipped and reported.
+    pub fn build(
+        paths: &[PathBuf],
+        raster: &RasterConfig,
+        stride: usize,
+        on_log_done: &(dyn Fn(&Path) + Sync),
+    ) -> Dataset {
+        let results: Vec<(PathBuf, anyhow::Result<Vec<Sample>>)> = paths
+            .par_iter()
+            .enumerate()
+            .map(|(i, p)| {
+                let r = (|| {
+                    let log = read_log(p, &ReadOptions::default())?;
+                    let times = training_times(&log, raster, stride);
+                    if times.is_empty() {
+                        anyhow::bail!("no frame with {} sweeps of history and ground truth", raster.sweeps);
+                    }
+                    log_samples(&log, i, raster, &times)
+                })();
+                on_log_done(p);
+                (p.clone(), r)
+            })
+            .collect();
+        let mut samples = Vec::new();
+        let mut skipped = Vec::new();
+        for (p, r) in results {
+            match r {
+                Ok(s) => samples.extend(s),
+                Err(e) => skipped.push((p, format!("{e:#}"))),
+            }
+        }
+        Dataset { raster: raster.clone(), logs: paths.to_vec(), samples, skipped }
+    }
+
+    /// Frames with a positive for the attribute.
+    pub fn frames_with(&self, a: Attribute) -> Vec<usize> {
+        let bit = 1 << a.index();
+        (0..self.samples.len()).filter(|&i| self.samples[i].positives & bit != 0).collect()
+    }
+
+    /// The inputs of a batch: LiDAR `(channels, B, H, W)` and map `(15, B, H, W)`.
+    pub fn inputs(&self, batch: &[usize]) -> CandleResult<(Tensor, Tensor)> {
+        let r = &self.raster;
+        let plane = r.input.rows * r.input.cols;
+        let lc = r.lidar_channels();
+        let mc = crate::raster::MapChannel::ALL.len();
+        let b = batch.len();
+        let mut lidar = vec![0f32; lc * b * plane];
+        let mut map = vec![0f32; mc * b * plane];
+        for (j, &i) in batch.iter().enumerate() {
+            let s = &self.samples[i];
+            for c in 0..lc {
+                let dst = &mut lidar[(c * b + j) * plane..][..plane];
+                for (p, d) in dst.iter_mut().enumerate() {
+                    if get_bit(&s.lidar, c * plane + p) {
+                        *d = 1.0;
+                    }
+                }
+            }
+            for c in 0..mc {
+                let dst = &mut map[(c * b + j) * plane..][..plane];
+                for (d, q) in dst.iter_mut().zip(&s.map[c * plane..][..plane]) {
+                    *d = dequantize_map(*q);
+                }
+            }
+        }
+        let dims = (r.input.rows, r.input.cols);
+        Ok((
+            Tensor::from_vec(lidar, (lc, b, dims.0, dims.1), &Device::Cpu)?,
+            Tensor::from_vec(map, (mc, b, dims.0, dims.1), &Device::Cpu)?,
+        ))
+    }
+
+    /// Targets and masks of a batch for these attributes: two `(attributes, B, H, W)`
+    /// arrays, flattened.
+    pub fn targets(&self, batch: &[usize], attributes: &[Attribute]) -> (Vec<f32>, Vec<f32>) {
+        let pixels = self.raster.output.rows * self.raster.output.cols;
+        let b = batch.len();
+        let mut t = vec![0f32; attributes.len() * b * pixels];
+        let mut m = vec![0f32; attributes.len() * b * pixels];
+        for (j, &i) in batch.iter().enumerate() {
+            let s = &self.samples[i];
+            for &(idx, v) in &s.targets {
+                let (slot, p) = (idx as usize / pixels, idx as usize % pixels);
+                if let Some(k) = attributes.iter().position(|a| a.index() == slot) {
+                    t[(k * b + j) * pixels + p] = v;
+                }
+            }
+            for (k, a) in attributes.iter().enumerate() {
+                let base = a.index() * pixels;
+                let dst = &mut m[(k * b + j) * pixels..][..pixels];
+                for (p, d) in dst.iter_mut().enumerate() {
+                    if get_bit(&s.mask, base + p) {
+                        *d = 1.0;
+                    }
+                }
+            }
+        }
+        (t, m)
+    }
+
+    /// Bytes held in memory.
+    pub fn memory_bytes(&self) -> usize {
+        self.samples
+            .iter()
+            .map(|s| s.lidar.len() * 8 + s.map.len() + s.targets.len() * 8 + s.mask.len() * 8)
+            .sum()
+    }
+}

@@ -1,0 +1,326 @@
+//! Training the universal embedding network (`sdvsearch train`; Segal et al., section 3.3).
+//!
+//! - **Task balancing**: each batch slot samples an attribute uniformly, then a frame with a
+//!   positive for it ([`dataset::Sample::positives`]); the loss covers every attribute of
+//!   the stage on the sampled frames.
+//! - **Two stages**: densities first (the backbone and the density rows of A), then every
+//!   attribute. Each stage has a linear warm-up then a cosine decay of the learning rate.
+//! - **Adam**, implemented here so that its moments are saved with the checkpoint.
+//! - **Resume**: the output directory holds the checkpoint, the optimizer's moments and
+//!   the step; training continues from there and takes exactly the steps an uninterrupted
+//!   run would (the batch of step `s` depends only on the seed and `s`).
+//! - **Continual learning**: with a frozen backbone, only the new rows of A are trained.
+//!
+//! IO: reads the training logs (through [`dataset`]) and writes the output directory.
+
+pub mod dataset;
+pub mod loss;
+
+use std::collections::BTreeMap;
+use std::path::Path;
+use std::time::Instant;
+
+use candle_core::{Tensor, Var};
+use rand::seq::SliceRandom;
+use rand::SeedableRng;
+use serde::{Deserialize, Serialize};
+
+pub use dataset::Dataset;
+pub use loss::{LossConfig, LossParts};
+
+use crate::labels::{Attribute, AttributeKind};
+use crate::model::{checkpoint, EmbeddingNet, TrainingRecord};
+
+pub const OPTIMIZER_FILE: &str = "optimizer.safetensors";
+pub const TRAINER_FILE: &str = "trainer.json";
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct TrainConfig {
+    pub seed: u64,
+    pub batch: usize,
+    pub lr: f64,
+    pub warmup_steps: usize,
+    /// Final learning rate as a fraction of `lr`.
+    pub final_lr_fraction: f64,
+    /// Steps of stage 1 (densities only); 0 skips it.
+    pub stage1_steps: usize,
+    /// Steps of stage 2 (every attribute in `attributes`).
+    pub stage2_steps: usize,
+    /// The attributes trained (stage 2; stage 1 takes the densities among them).
+    pub attributes: Vec<Attribute>,
+    /// Train only the rows of A for `attributes` (continual learning).
+    pub freeze_backbone: bool,
+    pub loss: LossConfig,
+    pub save_every: usize,
+}
+
+impl TrainConfig {
+    pub fn total_steps(&self) -> usize {
+        self.stage1_steps + self.stage2_steps
+    }
+
+    /// The stage of a step: (1 or 2, step within the stage, the stage's length).
+    fn stage_of(&self, step: usize) -> (u8, usize, usize) {
+        if step < self.stage1_steps {
+            (1, step, self.stage1_steps)
+        } else {
+            (2, step - self.stage1_steps, self.stage2_steps)
+        }
+    }
+
+    /// The learning rate at a step within a stage: linear warm-up, then cosine decay to
+    /// `final_lr_fraction * lr`.
+    pub fn learning_rate(&self, step_in_stage: usize, stage_len: usize) -> f64 {
+        let warm = self.warmup_steps.min(stage_len / 4).max(1);
+        if step_in_stage < warm {
+            return self.lr * (step_in_stage + 1) as f64 / warm as f64;
+        }
+        let p = (step_in_stage - warm) as f64 / (stage_len - warm).max(1) as f64;
+        let lo = self.lr * self.final_lr_fraction;
+        lo + (self.lr - lo) * 0.5 * (1.0 + (std::f64::consts::PI * p.min(1.0)).cos())
+    }
+
+    fn stage_attributes(&self, stage: u8) -> Vec<Attribute> {
+        match stage {
+            1 => self.attributes.iter().copied().filter(|a| a.kind() == AttributeKind::Density).collect(),
+            _ => self.attributes.clone(),
+        }
+    }
+}
+
+/// Adam with bias correction; moments by parameter name.
+#[derive(Default)]
+pub struct Adam {
+    pub beta1: f64,
+    pub beta2: f64,
+    pub eps: f64,
+    moments: BTreeMap<String, (Tensor, Tensor, u64)>,
+}
+
+impl Adam {
+    pub fn new() -> Adam {
+        Adam { beta1: 0.9, beta2: 0.999, eps: 1e-8, moments: BTreeMap::new() }
+    }
+
+    pub fn step(
+        &mut self,
+        vars: &[(String, Var)],
+        grads: &candle_core::backprop::GradStore,
+        lr: f64,
+    ) -> candle_core::Result<()> {
+        for (name, var) in vars {
+            let Some(g) = grads.get(var.as_tensor()) else { continue };
+            let (m, v, t) = match self.moments.remove(name) {
+                Some(x) => x,
+                None => (g.zeros_like()?, g.zeros_like()?, 0),
+            };
+            let t = t + 1;
+            let m = ((m * self.beta1)? + (g * (1.0 - self.beta1))?)?;
+            let v = ((v * self.beta2)? + (g.sqr()? * (1.0 - self.beta2))?)?;
+            let mhat = (&m / (1.0 - self.beta1.powi(t as i32)))?;
+            let vhat = (&v / (1.0 - self.beta2.powi(t as i32)))?;
+            let update = (mhat / (vhat.sqrt()? + self.eps)?)?;
+            var.set(&(var.as_tensor() - (update * lr)?)?)?;
+            self.moments.insert(name.clone(), (m, v, t));
+        }
+        Ok(())
+    }
+
+    fn save(&self, path: &Path) -> candle_core::Result<()> {
+        let mut tensors = std::collections::HashMap::new();
+        for (name, (m, v, t)) in &self.moments {
+            tensors.insert(format!("m.{name}"), m.clone());
+            tensors.insert(format!("v.{name}"), v.clone());
+            tensors.insert(format!("t.{name}"), Tensor::new(&[*t as f32], m.device())?);
+        }
+        let tmp = path.with_extension("tmp");
+        candle_core::safetensors::save(&tensors, &tmp)?;
+        std::fs::rename(&tmp, path)?;
+        Ok(())
+    }
+
+    fn load(path: &Path) -> candle_core::Result<Adam> {
+        let tensors = candle_core::safetensors::load(path, &candle_core::Device::Cpu)?;
+        let mut adam = Adam::new();
+        for (key, m) in &tensors {
+            let Some(name) = key.strip_prefix("m.") else { continue };
+            let v = tensors.get(&format!("v.{name}"));
+            let t = tensors.get(&format!("t.{name}"));
+            if let (Some(v), Some(t)) = (v, t) {
+                let t = t.to_vec1::<f32>()?[0] as u64;
+                adam.moments.insert(name.to_string(), (m.clone(), v.clone(), t));
+            }
+        }
+        Ok(adam)
+    }
+}
+
+/// What the trainer saves beside the checkpoint to resume.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+struct TrainerState {
+    /// Steps done.
+    step: usize,
+    config: TrainConfig,
+    seconds: f64,
+    recent_losses: Vec<f64>,
+}
+
+/// One step's report, for the progress bar.
+#[derive(Clone, Copy, Debug)]
+pub struct StepReport {
+    pub step: usize,
+    pub total: usize,
+    pub stage: u8,
+    pub lr: f64,
+    pub loss: LossParts,
+    pub seconds: f64,
+}
+
+/// What a training run did.
+#[derive(Clone, Debug)]
+pub struct TrainSummary {
+    pub steps: usize,
+    pub resumed_from: usize,
+    pub seconds: f64,
+    pub final_loss: f64,
+}
+
+/// The batch of a step: for each slot an attribute (uniformly among those with positive
+/// frames), then one of its positive frames.
+pub fn sample_batch(
+    seed: u64,
+    step: usize,
+    batch: usize,
+    frames_by_attribute: &[(Attribute, Vec<usize>)],
+) -> Vec<usize> {
+    let mut rng =
+        rand_chacha::ChaCha8Rng::seed_from_u64(seed ^ (step as u64 + 1).wrapping_mul(0x9e37_79b9_7f4a_7c15));
+    (0..batch)
+        .filter_map(|_| {
+            let (_, frames) = frames_by_attribute.choose(&mut rng)?;
+            frames.choose(&mut rng).copied()
+        })
+        .collect()
+}
+
+/// Trains `net` on `data` into the checkpoint directory `out`. With `resume` and a
+/// trainer state in `out`, continues from it (the state's config must match `cfg`).
+/// `stop_after` ends this run after that many steps (saved; resume later).
+#[allow(clippy::too_many_arguments)]
+pub fn train(
+    net: &mut EmbeddingNet,
+    data: &Dataset,
+    cfg: &TrainConfig,
+    out: &Path,
+    resume: bool,
+    stop_after: Option<usize>,
+    record: TrainingRecord,
+    on_step: &mut dyn FnMut(&StepReport),
+) -> anyhow::Result<TrainSummary> {
+    std::fs::create_dir_all(out)?;
+    let state_path = out.join(TRAINER_FILE);
+    let mut adam = Adam::new();
+    let mut start = 0;
+    let mut seconds_before = 0.0;
+    let mut recent: Vec<f64> = Vec::new();
+    if resume && state_path.exists() {
+        let state: TrainerState = serde_json::from_str(&std::fs::read_to_string(&state_path)?)
+            .map_err(|e| anyhow::anyhow!("{}: {e}", state_path.display()))?;
+        if state.config != *cfg {
+            anyhow::bail!(
+                "{}: the run there was started with other settings; train into a new --out or drop --resume",
+                state_path.display()
+            );
+        }
+        let ckpt = crate::model::Checkpoint::load(out)?;
+        *net = ckpt.net;
+        adam = Adam::load(&out.join(OPTIMIZER_FILE))?;
+        start = state.step;
+        seconds_before = state.seconds;
+        recent = state.recent_losses;
+    }
+    for &a in &cfg.attributes {
+        if !net.attributes().contains(&a) {
+            anyhow::bail!("the network has no embedding for `{a}` (add it with --add)");
+        }
+    }
+    let frames_for = |stage: u8| -> Vec<(Attribute, Vec<usize>)> {
+        cfg.stage_attributes(stage)
+            .into_iter()
+            .map(|a| (a, data.frames_with(a)))
+            .filter(|(_, f)| !f.is_empty())
+            .collect()
+    };
+    let stage_frames = [frames_for(1), frames_for(2)];
+    if stage_frames[1].is_empty() {
+        anyhow::bail!("no training frame has a positive for any of the attributes trained");
+    }
+    let t0 = Instant::now();
+    let total = cfg.total_steps();
+    let save =
+        |net: &EmbeddingNet, adam: &Adam, step: usize, recent: &[f64], seconds: f64| -> anyhow::Result<()> {
+            let mut rec = record.clone();
+            rec.steps = step as u64;
+            rec.seconds = seconds;
+            rec.final_loss = mean(recent);
+            checkpoint::save(net, out, rec)?;
+            adam.save(&out.join(OPTIMIZER_FILE))?;
+            let state = TrainerState { step, config: cfg.clone(), seconds, recent_losses: recent.to_vec() };
+            let tmp = state_path.with_extension("tmp");
+            std::fs::write(&tmp, serde_json::to_string_pretty(&state)?)?;
+            std::fs::rename(&tmp, &state_path)?;
+            Ok(())
+        };
+    let end = stop_after.map_or(total, |n| (start + n).min(total));
+    for step in start..end {
+        let (stage, in_stage, stage_len) = cfg.stage_of(step);
+        let attrs: Vec<Attribute> = stage_frames[usize::from(stage - 1)].iter().map(|(a, _)| *a).collect();
+        if attrs.is_empty() {
+            continue; // stage 1 without densities
+        }
+        let lr = cfg.learning_rate(in_stage, stage_len);
+        let batch = sample_batch(cfg.seed, step, cfg.batch, &stage_frames[usize::from(stage - 1)]);
+        let (lidar, map) = data.inputs(&batch)?;
+        let mut e = net.embed(Some(&lidar), Some(&map))?;
+        if cfg.freeze_backbone {
+            e = e.detach();
+        }
+        let v = net.values(&e, &attrs)?;
+        let (targets, masks) = data.targets(&batch, &attrs);
+        let (loss, parts) = loss::loss(&v, targets, masks, &attrs, &cfg.loss)?;
+        let grads = loss.backward()?;
+        let mut trainable: Vec<(String, Var)> = Vec::new();
+        for (name, var) in net.params() {
+            let is_row = name.starts_with("attribute.");
+            let row_trained = attrs.iter().any(|&a| crate::model::attribute_param(a) == *name);
+            if (is_row && row_trained) || (!is_row && !cfg.freeze_backbone) {
+                trainable.push((name.clone(), var.clone()));
+            }
+        }
+        adam.step(&trainable, &grads, lr)?;
+        recent.push(parts.total);
+        if recent.len() > 50 {
+            recent.remove(0);
+        }
+        let seconds = seconds_before + t0.elapsed().as_secs_f64();
+        on_step(&StepReport { step: step + 1, total, stage, lr, loss: parts, seconds });
+        let done = step + 1 == end;
+        if done || (cfg.save_every > 0 && (step + 1) % cfg.save_every == 0) {
+            save(net, &adam, step + 1, &recent, seconds)?;
+        }
+    }
+    Ok(TrainSummary {
+        steps: end,
+        resumed_from: start,
+        seconds: seconds_before + t0.elapsed().as_secs_f64(),
+        final_loss: mean(&recent),
+    })
+}
+
+fn mean(x: &[f64]) -> f64 {
+    if x.is_empty() {
+        0.0
+    } else {
+        x.iter().sum::<f64>() / x.len() as f64
+    }
+}

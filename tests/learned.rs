@@ -1,0 +1,262 @@
+//! The learned tagger end to end with the real binary on real SUMO logs, at the `small`
+//! preset so that it runs in seconds: training is deterministic and resumes exactly,
+//! continual learning leaves the old model alone, the learned tagger indexes logs and keeps
+//! their embeddings, `index retag` from stored embeddings gives the scores full tagging
+//! gives, and bad inputs get clear errors.
+
+use std::fs;
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+use std::sync::OnceLock;
+
+use sdvsearch::index::Searcher;
+use sdvsearch::labels::Attribute;
+use sdvsearch::model::Checkpoint;
+use sdvsearch::pool::Column;
+use sdvsearch::query::Region;
+
+fn run(args: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_sdvsearch"))
+        .env_remove("SDVSEARCH_INDEX")
+        .args(args)
+        .output()
+        .expect("the binary runs")
+}
+
+fn ok(args: &[&str]) -> String {
+    let o = run(args);
+    let (out, err) = (String::from_utf8_lossy(&o.stdout), String::from_utf8_lossy(&o.stderr));
+    assert!(o.status.success(), "sdvsearch {}:\n{out}\n{err}", args.join(" "));
+    format!("{out}{err}")
+}
+
+fn s(p: &Path) -> &str {
+    p.to_str().unwrap()
+}
+
+/// Six logs of 6 s on five grid networks (train 4, val 1, test 1), the quick sensor.
+fn fleet() -> &'static Path {
+    static FLEET: OnceLock<PathBuf> = OnceLock::new();
+    FLEET.get_or_init(|| {
+        let out = tempfile::tempdir().unwrap().keep().join("fleet");
+        ok(&["sim", "--network", "grid", "--logs", "6", "--networks", "5", "--seconds", "6"]
+            .into_iter()
+            .chain(["--sensor", "test", "--seed", "5", "--out", s(&out)])
+            .collect::<Vec<_>>());
+        out
+    })
+}
+
+fn train_small(out: &Path, steps: &str, extra: &[&str]) -> String {
+    let train = fleet().join("train");
+    let mut args = vec!["train", "--preset", "small", "--logs", s(&train), "--out", s(out)];
+    args.extend(["--batch", "2", "--stage1-steps", "2", "--stage2-steps", steps, "--warmup-steps", "1"]);
+    args.extend(["--frame-stride", "3", "--save-every", "2"]);
+    if !extra.contains(&"--seed") {
+        args.extend(["--seed", "7"]);
+    }
+    args.extend_from_slice(extra);
+    ok(&args)
+}
+
+fn weights(dir: &Path) -> Vec<(String, Vec<f32>)> {
+    let c = Checkpoint::load(dir).unwrap();
+    c.net.params().iter().map(|(k, v)| (k.clone(), v.flatten_all().unwrap().to_vec1().unwrap())).collect()
+}
+
+#[test]
+fn training_is_deterministic_resumes_exactly_and_continual_learning_keeps_the_old_model() {
+    let dir = tempfile::tempdir().unwrap();
+    let (a, b, c) = (dir.path().join("a"), dir.path().join("b"), dir.path().join("c"));
+    let log = train_small(&a, "4", &[]);
+    assert!(log.contains("trained 6 steps"), "{log}");
+    train_small(&b, "4", &[]);
+    assert_eq!(weights(&a), weights(&b), "same seed, same weights");
+    // Stopped after 3 steps (as a cut-off session would be), then resumed: the same
+    // weights as the uninterrupted run.
+    let log = train_small(&c, "4", &["--stop-after", "3"]);
+    assert!(log.contains("trained 3 steps"), "{log}");
+    let state: serde_json::Value =
+        serde_json::from_str(&fs::read_to_string(c.join("trainer.json")).unwrap()).unwrap();
+    assert_eq!(state["step"], 3);
+    let log = train_small(&c, "4", &["--resume"]);
+    assert!(log.contains("trained 3 steps (resumed at 3)"), "{log}");
+    assert_eq!(weights(&a), weights(&c), "resumed = uninterrupted");
+    // Resuming with other settings is refused.
+    let o =
+        run(&["train", "--preset", "small", "--logs", s(&fleet().join("train")), "--out", s(&c), "--resume"]);
+    assert_eq!(o.status.code(), Some(2));
+    assert!(
+        String::from_utf8_lossy(&o.stderr).contains("other settings"),
+        "{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+
+    // Continual learning: four new rows; everything else bit for bit the same.
+    let f = dir.path().join("f");
+    let log = ok(&["train", "--logs", s(&fleet().join("train")), "--out", s(&f), "--from", s(&a)]
+        .into_iter()
+        .chain(["--add", "causes_blocked,causes_braking,causes_sdv_blocked,causes_sdv_braking"])
+        .chain(["--batch", "2", "--stage2-steps", "3", "--warmup-steps", "1", "--frame-stride", "3"])
+        .collect::<Vec<_>>());
+    assert!(log.contains("trained 3 steps"), "{log}");
+    let (old, new) = (weights(&a), weights(&f));
+    for (name, w) in &old {
+        let (_, w2) = new.iter().find(|(n, _)| n == name).unwrap();
+        assert_eq!(w, w2, "{name} changed during continual learning");
+    }
+    assert_eq!(new.len(), old.len() + 4);
+    let (ca, cf) = (Checkpoint::load(&a).unwrap(), Checkpoint::load(&f).unwrap());
+    assert_eq!(ca.meta.backbone_id, cf.meta.backbone_id);
+    assert_eq!(cf.net.attributes().len(), 19);
+
+    // Bad inputs.
+    let o = run(&[
+        "train",
+        "--logs",
+        s(&fleet().join("train")),
+        "--out",
+        s(&dir.path().join("g")),
+        "--from",
+        s(&a),
+        "--add",
+        "parked",
+    ]);
+    assert_eq!(o.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&o.stderr).contains("already has embeddings"));
+    let o = run(&[
+        "train",
+        "--logs",
+        s(&fleet().join("train")),
+        "--out",
+        s(&dir.path().join("g")),
+        "--attributes",
+        "parkd",
+    ]);
+    assert_eq!(o.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&o.stderr).contains("parked"), "suggests the name");
+}
+
+#[test]
+fn learned_index_keeps_embeddings_and_retag_matches_full_tagging() {
+    let dir = tempfile::tempdir().unwrap();
+    let (base, full) = (dir.path().join("base"), dir.path().join("full"));
+    train_small(&base, "3", &[]);
+    ok(&["train", "--logs", s(&fleet().join("train")), "--out", s(&full), "--from", s(&base)]
+        .into_iter()
+        .chain(["--add", "causes_blocked,causes_braking,causes_sdv_blocked,causes_sdv_braking"])
+        .chain(["--batch", "2", "--stage2-steps", "2", "--warmup-steps", "1", "--frame-stride", "3"])
+        .collect::<Vec<_>>());
+
+    // Index with the base model, keeping embeddings; then retag the new attributes from
+    // the continued checkpoint.
+    let (retagged, reference) = (dir.path().join("retagged"), dir.path().join("reference"));
+    let logs = fleet();
+    let out = ok(&[
+        "index",
+        "build",
+        "--logs",
+        s(logs),
+        "--index",
+        s(&retagged),
+        "--checkpoint",
+        s(&base),
+        "--keep-embeddings",
+    ]);
+    assert!(out.contains("0 failed"), "{out}");
+    let n_files = fs::read_dir(retagged.join("embeddings")).unwrap().count();
+    assert_eq!(n_files, 6, "one embeddings file per log");
+    let new = "causes_blocked,causes_braking,causes_sdv_blocked,causes_sdv_braking";
+    let out = ok(&["index", "retag", "--index", s(&retagged), "--attr", new, "--checkpoint", s(&full)]);
+    assert!(out.contains("in 6 logs") && out.contains("0 failed"), "{out}");
+    // The same logs tagged in full by the continued checkpoint.
+    ok(&["index", "build", "--logs", s(logs), "--index", s(&reference), "--checkpoint", s(&full)]);
+
+    let (a, b) = (Searcher::open(&retagged).unwrap(), Searcher::open(&reference).unwrap());
+    let key = |s: &Searcher| {
+        let mut v: Vec<_> = s.log_refs().unwrap().into_iter().map(|r| (s.log(r).unwrap().key, r)).collect();
+        v.sort();
+        v
+    };
+    let (ka, kb) = (key(&a), key(&b));
+    assert_eq!(ka.len(), 6);
+    let mut compared = 0;
+    let mut max_step_diff = 0u32;
+    for ((k1, r1), (k2, r2)) in ka.iter().zip(&kb) {
+        assert_eq!(k1, k2);
+        let (x, y) = (a.all_columns(*r1).unwrap(), b.all_columns(*r2).unwrap());
+        assert_eq!(x.times_ms, y.times_ms);
+        for &attr in Attribute::ALL {
+            for &region in Region::ALL {
+                let slot = Column::Score(attr, region).slot();
+                for (p, q) in x.values[slot].iter().zip(&y.values[slot]) {
+                    // Stored quantized: at most one quantization step apart (summation
+                    // order), and nearly always equal.
+                    let step =
+                        if attr.kind() == sdvsearch::labels::AttributeKind::Discrete { 0.01 } else { 0.25 };
+                    assert!((p - q).abs() <= step + 1e-6, "{k1} {attr} {region}: {p} vs {q}");
+                    if p != q {
+                        max_step_diff += 1;
+                    }
+                    compared += 1;
+                }
+            }
+        }
+    }
+    assert!(compared > 1000);
+    assert!(max_step_diff * 100 < compared, "{max_step_diff} of {compared} values differ");
+    let manifest: serde_json::Value =
+        serde_json::from_str(&fs::read_to_string(retagged.join("sdvsearch-index.json")).unwrap()).unwrap();
+    assert!(manifest["attributes"].as_array().unwrap().iter().any(|a| a == "causes_sdv_braking"));
+
+    // A corrupt embeddings file: that log is skipped and reported, the rest retagged.
+    let victim = fs::read_dir(retagged.join("embeddings")).unwrap().next().unwrap().unwrap().path();
+    let bytes = fs::read(&victim).unwrap();
+    fs::write(&victim, &bytes[..bytes.len() / 2]).unwrap();
+    let o = run(&[
+        "index",
+        "retag",
+        "--index",
+        s(&retagged),
+        "--attr",
+        "causes_blocked",
+        "--checkpoint",
+        s(&full),
+    ]);
+    assert_eq!(o.status.code(), Some(2));
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(err.contains(victim.file_name().unwrap().to_str().unwrap()), "{err}");
+    assert!(String::from_utf8_lossy(&o.stdout).contains("in 5 logs"));
+    // A checkpoint with another backbone is refused, naming both.
+    let other = dir.path().join("other");
+    train_small(&other, "2", &["--seed", "99"]);
+    let o = run(&["index", "retag", "--index", s(&retagged), "--attr", "parked", "--checkpoint", s(&other)]);
+    assert_eq!(o.status.code(), Some(2));
+    assert!(
+        String::from_utf8_lossy(&o.stderr).contains("backbone"),
+        "{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    // An index of another tagger cannot be searched as if it were this one's.
+    let o = run(&["index", "build", "--logs", s(logs), "--index", s(&retagged), "--tagger", "track"]);
+    assert_eq!(o.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&o.stderr).contains("rebuild"));
+
+    // eval writes the paper's tables for the held-out split.
+    let md = dir.path().join("RESULTS.md");
+    ok(&["eval", "--logs", s(&fleet().join("test")), "--checkpoint", s(&full), "--base", s(&base)]
+        .into_iter()
+        .chain(["--train-logs", s(&fleet().join("train")), "--frame-stride", "3", "--out", s(&md)])
+        .collect::<Vec<_>>());
+    let text = fs::read_to_string(&md).unwrap();
+    for needle in [
+        "## Scene tagging, by region",
+        "| crosswalk |",
+        "dataset statistics",
+        "paper (Full)",
+        "Continual learning",
+        "largest change of any table-1 score in any region is 0.000",
+    ] {
+        assert!(text.contains(needle), "{needle} missing from:\n{text}");
+    }
+}
