@@ -2,13 +2,15 @@
 //!
 //! `cargo bench --bench model [-- --quick]`. Times, median of N runs each:
 //! - candle's f32 matmul on a 1024 x 1024 x 1024 product (GFLOP/s): the reference rate;
-//! - each kernel of one forward pass on a batch of 8 frames (im2col, matmul, ...);
+//! - the first layer (3x3 stride 2 over the 30 LiDAR channels) with this project's
+//!   convolution kernel and with candle's `conv2d`;
 //! - inference: `embed` + `values` for a batch of 8 frames (frames/s, GFLOP/s, and the
 //!   ratio to the matmul rate; target >= 50 %);
-//! - a training step: forward, loss, backward, Adam for a batch of 8 frames (ratio to an
+//! - a training step: forward, loss and backward for a batch of 8 frames (ratio to an
 //!   inference step of the same batch; target <= 3x).
-//! Inputs are random occupancy at the density of a real sweep (~8 % of cells in the first
-//! height bin); speed does not depend on the values.
+//!
+//! Inputs are random occupancy at about the density of a real sweep (8 % of cells); speed
+//! does not depend on the values.
 
 use std::time::Instant;
 

@@ -164,7 +164,8 @@ impl Geo {
         let plane = self.h * self.w;
         for c in 0..self.c {
             // SAFETY: bands scattered concurrently touch disjoint input rows (see `backward`).
-            let dst = unsafe { std::slice::from_raw_parts_mut(gx.0.add((c * self.b + b) * plane), plane) };
+            let dst =
+                unsafe { std::slice::from_raw_parts_mut(gx.get().add((c * self.b + b) * plane), plane) };
             for ky in 0..self.k {
                 for kx in 0..self.k {
                     let row = (c * self.k + ky) * self.k + kx;
@@ -189,6 +190,13 @@ struct SyncPtr(*mut f32);
 // SAFETY: used only to write disjoint parts of one buffer from several threads.
 unsafe impl Send for SyncPtr {}
 unsafe impl Sync for SyncPtr {}
+
+impl SyncPtr {
+    /// The pointer (a method, so that closures capture the `Send` wrapper, not the field).
+    fn get(self) -> *mut f32 {
+        self.0
+    }
+}
 
 /// `dst (m x n) = [dst +] lhs (m x k) @ rhs (k x n)`, strides in elements (row, column).
 #[allow(clippy::too_many_arguments)]
@@ -244,14 +252,13 @@ fn forward(g: &Geo, x: &[f32], w: &[f32], bias: &[f32], relu: bool) -> Vec<f32> 
     let mut y = vec![0f32; g.c_out * n];
     let yp = SyncPtr(y.as_mut_ptr());
     g.bands().into_par_iter().for_each_init(Vec::new, |cols: &mut Vec<f32>, band| {
-        let yp = yp;
         let (b, y0, y1) = band;
         let t = (y1 - y0) * g.wo;
         let off = (b * g.ho + y0) * g.wo;
         // SAFETY: each band writes its own columns [off, off + t) of every output row.
         unsafe {
-            for co in 0..g.c_out {
-                std::slice::from_raw_parts_mut(yp.0.add(co * n + off), t).fill(bias[co]);
+            for (co, &b) in bias.iter().enumerate().take(g.c_out) {
+                std::slice::from_raw_parts_mut(yp.get().add(co * n + off), t).fill(b);
             }
             let (rhs, rhs_rs) = if g.direct() {
                 (x.as_ptr().add(b * g.h * g.w + y0 * g.w), g.b * g.h * g.w)
@@ -260,10 +267,10 @@ fn forward(g: &Geo, x: &[f32], w: &[f32], bias: &[f32], relu: bool) -> Vec<f32> 
                 g.fill(x, band, cols);
                 (cols.as_ptr(), t)
             };
-            matmul(g.c_out, t, kk, yp.0.add(off), n, 1, true, w.as_ptr(), kk, 1, rhs, rhs_rs, 1);
+            matmul(g.c_out, t, kk, yp.get().add(off), n, 1, true, w.as_ptr(), kk, 1, rhs, rhs_rs, 1);
             if relu {
                 for co in 0..g.c_out {
-                    for v in std::slice::from_raw_parts_mut(yp.0.add(co * n + off), t) {
+                    for v in std::slice::from_raw_parts_mut(yp.get().add(co * n + off), t) {
                         *v = v.max(0.0);
                     }
                 }
@@ -343,7 +350,6 @@ fn backward(
     let gxp = SyncPtr(gx.as_mut_ptr());
     if g.direct() {
         bands.par_iter().for_each(|&(b, y0, y1)| {
-            let gxp = gxp;
             let t = (y1 - y0) * g.wo;
             let off = (b * g.ho + y0) * g.wo;
             // SAFETY: each band writes its own pixels of every channel.
@@ -352,7 +358,7 @@ fn backward(
                     g.c,
                     t,
                     g.c_out,
-                    gxp.0.add(b * g.h * g.w + y0 * g.w),
+                    gxp.get().add(b * g.h * g.w + y0 * g.w),
                     g.b * g.h * g.w,
                     1,
                     false,

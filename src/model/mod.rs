@@ -376,7 +376,7 @@ impl EmbeddingNet {
         self.layers
             .iter()
             .map(|l| {
-                let s = l.name.chars().filter(|c| c.is_ascii_digit()).last().and_then(|c| c.to_digit(10));
+                let s = l.name.chars().rev().find(|c| c.is_ascii_digit()).and_then(|c| c.to_digit(10));
                 let s = if l.name.starts_with("header") { 0 } else { s.unwrap_or(0) as usize };
                 let pixels = (rows >> s) * (cols >> s);
                 (l.c_out * l.c_in * l.kernel * l.kernel * pixels) as u64

@@ -20,6 +20,9 @@ use crate::query::Region;
 use crate::raster::{rasterize_lidar, rasterize_map, MapChannel};
 use crate::regions::{all_region_masks, Mask};
 
+/// One frame's rasterized LiDAR and map channels, flattened (empty when not read).
+type FrameInputs = (Vec<f32>, Vec<f32>);
+
 /// Frames per network call.
 pub const DEFAULT_BATCH: usize = 8;
 
@@ -101,7 +104,7 @@ impl LearnedTagger {
         let b = times.len();
         let plane = r.input.rows * r.input.cols;
         // Rasterize the frames in parallel.
-        let inputs: Vec<(Vec<f32>, Vec<f32>)> = times
+        let inputs: Vec<FrameInputs> = times
             .par_iter()
             .zip(&poses)
             .map(|(&t, &sdv)| {
@@ -122,18 +125,17 @@ impl LearnedTagger {
                 (lidar, m)
             })
             .collect();
-        let stack = |channels: usize,
-                     pick: &dyn Fn(&(Vec<f32>, Vec<f32>)) -> &Vec<f32>|
-         -> candle_core::Result<Tensor> {
-            let mut out = vec![0f32; channels * b * plane];
-            for (j, x) in inputs.iter().enumerate() {
-                let x = pick(x);
-                for c in 0..channels {
-                    out[(c * b + j) * plane..][..plane].copy_from_slice(&x[c * plane..][..plane]);
+        let stack =
+            |channels: usize, pick: &dyn Fn(&FrameInputs) -> &Vec<f32>| -> candle_core::Result<Tensor> {
+                let mut out = vec![0f32; channels * b * plane];
+                for (j, x) in inputs.iter().enumerate() {
+                    let x = pick(x);
+                    for c in 0..channels {
+                        out[(c * b + j) * plane..][..plane].copy_from_slice(&x[c * plane..][..plane]);
+                    }
                 }
-            }
-            Tensor::from_vec(out, (channels, b, r.input.rows, r.input.cols), &Device::Cpu)
-        };
+                Tensor::from_vec(out, (channels, b, r.input.rows, r.input.cols), &Device::Cpu)
+            };
         let lidar = if net.config.use_lidar { Some(stack(r.lidar_channels(), &|x| &x.0)?) } else { None };
         let map_t = if net.config.use_map { Some(stack(MapChannel::ALL.len(), &|x| &x.1)?) } else { None };
         let e = net.embed(lidar.as_ref(), map_t.as_ref())?;
