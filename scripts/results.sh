@@ -8,7 +8,7 @@
 # DATA (default out/results) holds the fleet: DATA/{grid,random,spider}/{train,val,test},
 # simulated here if missing with the seeds the shipped checkpoint was trained on. CKPTS
 # (default assets/models) holds the comparison checkpoints (map-only, lidar-only,
-# full-at-500, full, separate); the main model is the built-in one (assets/model).
+# full-at-400, full, separate); the main model is the built-in one (assets/model).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 DATA="${1:-out/results}"
@@ -25,12 +25,12 @@ for net in grid random spider; do
     seed=$((seed + 1))
 done
 TEST=("$DATA/grid/test" "$DATA/random/test" "$DATA/spider/test")
-TRAIN=("$DATA/grid/train" "$DATA/random/train" "$DATA/spider/train")
+TRAIN=("$DATA/grid/train" "$DATA/grid/val" "$DATA/random/train" "$DATA/random/val" "$DATA/spider/train" "$DATA/spider/val")
 
 part=$(mktemp)
 "$BIN" eval --logs "${TEST[@]}" --train-logs "${TRAIN[@]}" \
     --ablation "map=$CKPTS/map-only" --ablation "lidar=$CKPTS/lidar-only" \
-    --ablation "lidar+map, same 500 steps=$CKPTS/full-at-500" \
+    --ablation "lidar+map, same 400 steps=$CKPTS/full-at-400" \
     --base "$CKPTS/full" --separate "$CKPTS/separate" --out "$part"
 
 learned="$DATA/index-learned"
@@ -62,6 +62,9 @@ rm -rf "$learned" "$track"
     echo '```'
     for t in "${TEST[@]}"; do "$BIN" eval-queries --logs "$t" --index "$track"; echo; done
     echo '```'
+    echo
+    # The hand-written reading of the numbers above (update it when they change).
+    cat docs/RESULTS-discussion.md
 } > docs/RESULTS.md
 rm -f "$part"
 echo "wrote docs/RESULTS.md"

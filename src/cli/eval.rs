@@ -47,7 +47,10 @@ pub struct EvalArgs {
 }
 
 pub fn run(args: EvalArgs) -> Result<Outcome> {
-    let command = std::env::args().collect::<Vec<_>>().join(" ");
+    let command = std::iter::once("sdvsearch".to_string())
+        .chain(std::env::args().skip(1))
+        .collect::<Vec<_>>()
+        .join(" ");
     let main = LearnedTagger::new(Checkpoint::load_or_default(args.checkpoint.as_deref())?);
     let mut models: Vec<(String, LearnedTagger)> = vec![("model".into(), main)];
     for spec in &args.ablation {
@@ -102,11 +105,7 @@ pub fn run(args: EvalArgs) -> Result<Outcome> {
     let table = |label: &str| -> &Table { &ev.models[label] };
     let mut md = String::new();
     writeln!(md, "# Tagging quality of the learned tagger\n")?;
-    writeln!(
-        md,
-        "Produced by:\n\n```\n{}\n```\n",
-        command.replace(std::env::args().next().unwrap_or_default().as_str(), "sdvsearch")
-    )?;
+    writeln!(md, "Produced by:\n\n```\n{}\n```\n", command)?;
     writeln!(
         md,
         "{} held-out logs ({} networks: {}), {} timesteps (every {} frame{} with a full {}-sweep history), in {:.0} s.\n",
@@ -123,11 +122,7 @@ pub fn run(args: EvalArgs) -> Result<Outcome> {
         md,
         "Model: `{}`, trained by:\n\n```\n{}\n```\n\n({} steps, {} frames of {} logs, {:.0} s; seed {}).\n",
         main_ckpt.describe(),
-        main_ckpt
-            .meta
-            .training
-            .command
-            .replace(std::env::args().next().unwrap_or_default().as_str(), "sdvsearch"),
+        main_ckpt.meta.training.command,
         main_ckpt.meta.training.steps,
         main_ckpt.meta.training.frames,
         main_ckpt.meta.training.logs,

@@ -82,7 +82,10 @@ pub struct TrainArgs {
 }
 
 pub fn run(args: TrainArgs) -> Result<Outcome> {
-    let command = std::env::args().collect::<Vec<_>>().join(" ");
+    let command = std::iter::once("sdvsearch".to_string())
+        .chain(std::env::args().skip(1))
+        .collect::<Vec<_>>()
+        .join(" ");
     // The network: a continued checkpoint or a fresh one.
     let (mut net, attributes, freeze, from) = match &args.from {
         Some(from) => {
