@@ -99,7 +99,7 @@ fn main() {
         100.0 * gflops / matmul_gflops
     );
 
-    let attrs = &Attribute::ALL[..15];
+    let attrs = &Attribute::ALL.iter().copied().filter(|a| a.is_original()).collect::<Vec<_>>();
     let pixels = r.output.rows * r.output.cols;
     let n = attrs.len() * batch * pixels;
     let targets: Vec<f32> = (0..n).map(|i| if i % 97 == 0 { 1.0 } else { 0.0 }).collect();

@@ -11,7 +11,7 @@ use indicatif::{ProgressBar, ProgressStyle};
 use super::Outcome;
 use crate::eval::{evaluate, misses, region_table, rows_table, training_medians, Table, TABLE_ATTRIBUTES};
 use crate::index::build::find_logs;
-use crate::labels::{Attribute, AttributeGroup};
+use crate::labels::Attribute;
 use crate::model::Checkpoint;
 use crate::query::Region;
 use crate::tagger::LearnedTagger;
@@ -180,8 +180,7 @@ pub fn run(args: EvalArgs) -> Result<Outcome> {
         }
         writeln!(md)?;
     }
-    let new: Vec<Attribute> =
-        Attribute::ALL.iter().copied().filter(|a| a.group() == AttributeGroup::Causal).collect();
+    let new: Vec<Attribute> = Attribute::ALL.iter().copied().filter(|a| !a.is_original()).collect();
     if main_ckpt.net.attributes().iter().any(|a| new.contains(a)) {
         writeln!(md, "## Continual learning (region `full` and mean over regions)\n")?;
         let mut rows: Vec<(&str, &Table)> =

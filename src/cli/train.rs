@@ -109,7 +109,7 @@ pub fn run(args: TrainArgs) -> Result<Outcome> {
                 cfg.embedding_dim = d;
             }
             let attributes = if args.attributes.is_empty() {
-                Attribute::ALL[..15].to_vec()
+                Attribute::ALL.iter().copied().filter(|a| a.is_original()).collect()
             } else {
                 args.attributes.clone()
             };

@@ -446,8 +446,18 @@ mod tests {
 
     #[test]
     fn initialisation_is_deterministic_and_continual_rows_leave_the_rest_alone() {
-        let a = EmbeddingNet::new(ModelConfig::small(), &Attribute::ALL[..15], 3).unwrap();
-        let mut b = EmbeddingNet::new(ModelConfig::small(), &Attribute::ALL[..15], 3).unwrap();
+        let a = EmbeddingNet::new(
+            ModelConfig::small(),
+            &Attribute::ALL.iter().copied().filter(|a| a.is_original()).collect::<Vec<_>>(),
+            3,
+        )
+        .unwrap();
+        let mut b = EmbeddingNet::new(
+            ModelConfig::small(),
+            &Attribute::ALL.iter().copied().filter(|a| a.is_original()).collect::<Vec<_>>(),
+            3,
+        )
+        .unwrap();
         let before: Vec<f32> =
             b.params()["lidar.stage0.down.weight"].flatten_all().unwrap().to_vec1().unwrap();
         let added = b.add_attributes(Attribute::ALL, 9).unwrap();
