@@ -14,6 +14,7 @@
 
 use std::time::Instant;
 
+use sdvsearch::index::retag::RetagAttribute;
 use sdvsearch::index::{build::Quiet, BuildOptions};
 use sdvsearch::labels::Attribute;
 use sdvsearch::log::read::{read_log, ReadOptions};
@@ -107,8 +108,12 @@ fn main() {
     let mut retag_s = Vec::new();
     for _ in 0..5 {
         let t = Instant::now();
-        let r =
-            sdvsearch::index::retag::retag(&index, &id, &[(Attribute::Stopped, row.clone())], 64).unwrap();
+        let attr = RetagAttribute {
+            attribute: Attribute::Stopped,
+            row: row.clone(),
+            logit_offset: net.logit_offset(Attribute::Stopped),
+        };
+        let r = sdvsearch::index::retag::retag(&index, &id, &[attr], 64).unwrap();
         retag_s.push(t.elapsed().as_secs_f64());
         assert_eq!(r.logs, 1);
     }

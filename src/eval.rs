@@ -17,9 +17,11 @@ use serde::Serialize;
 use crate::labels::{Attribute, AttributeKind};
 use crate::log::read::{read_log, ReadOptions};
 use crate::log::Log;
+use crate::model::{AttributeCalibration, Calibration, Checkpoint};
 use crate::pool::{pool_log, Column, FrameScores};
 use crate::query::Region;
 use crate::raster::RasterConfig;
+use crate::tagger::sigmoid;
 use crate::tagger::{LearnedTagger, TrackTagger};
 use crate::train::dataset::training_times;
 
@@ -173,6 +175,131 @@ pub fn evaluate(
     }
     ev.networks = networks.into_iter().collect();
     Ok(ev)
+}
+
+/// Logs a job could not use, with why.
+pub type Skipped = Vec<(PathBuf, String)>;
+
+/// Chooses the decision threshold of every discrete attribute of each checkpoint on the
+/// calibration `logs` (never the test split): the threshold on the pooled, uncalibrated
+/// probability that maximizes F1 over every (timestep, region) decision, ties going to the
+/// threshold nearest 0.5. Attributes without a positive in the calibration logs are left
+/// uncalibrated. Each log is read once for all checkpoints. Logs that cannot be used are
+/// skipped and returned.
+pub fn calibrate(
+    logs: &[PathBuf],
+    checkpoints: Vec<Checkpoint>,
+    stride: usize,
+    command: String,
+    on_log: &dyn Fn(&std::path::Path),
+) -> Result<(Vec<Calibration>, Skipped)> {
+    let taggers: Vec<LearnedTagger> = checkpoints
+        .into_iter()
+        .map(|mut c| {
+            c.net.calibration = None;
+            LearnedTagger::new(c)
+        })
+        .collect();
+    let raster = taggers.first().context("no checkpoint to calibrate")?.checkpoint.net.raster.clone();
+    if taggers.iter().any(|t| t.checkpoint.net.raster != raster) {
+        anyhow::bail!("the checkpoints rasterize differently: calibrate them separately");
+    }
+    let discrete = |t: &LearnedTagger| -> Vec<Attribute> {
+        t.checkpoint
+            .net
+            .attributes()
+            .iter()
+            .copied()
+            .filter(|a| a.kind() == AttributeKind::Discrete)
+            .collect()
+    };
+    let mut decisions: Vec<BTreeMap<Attribute, Vec<(f32, bool)>>> = vec![BTreeMap::new(); taggers.len()];
+    let mut skipped = Vec::new();
+    let (mut used, mut frames) = (0, 0);
+    for path in logs {
+        on_log(path);
+        let log = match read_log(path, &ReadOptions::default()) {
+            Ok(l) => l,
+            Err(e) => {
+                skipped.push((path.clone(), e.to_string()));
+                continue;
+            }
+        };
+        let times = training_times(&log, &raster, stride);
+        let gt = match truth(&log, &raster, &times) {
+            Ok(t) if !t.is_empty() => t,
+            Ok(_) => {
+                skipped.push((path.clone(), "no frame with a full sweep history".into()));
+                continue;
+            }
+            Err(e) => {
+                skipped.push((path.clone(), format!("{e:#}")));
+                continue;
+            }
+        };
+        for (tagger, decisions) in taggers.iter().zip(&mut decisions) {
+            let tagged = tagger.tag_at(&log, &times).with_context(|| path.display().to_string())?;
+            let pred = pool_log(&raster.output, &tagged, log.map.as_ref());
+            for (p, t) in pred.iter().zip(&gt) {
+                for a in discrete(tagger) {
+                    let d = decisions.entry(a).or_default();
+                    for &r in Region::ALL {
+                        let c = Column::Score(a, r);
+                        d.push((p.get(c), t.get(c) >= 0.5));
+                    }
+                }
+            }
+        }
+        used += 1;
+        frames += gt.len();
+    }
+    let calibrations = decisions
+        .into_iter()
+        .map(|d| Calibration {
+            command: command.clone(),
+            logs: used,
+            frames,
+            attributes: d.into_iter().filter_map(|(a, d)| Some((a, best_threshold(&d)?))).collect(),
+        })
+        .collect();
+    Ok((calibrations, skipped))
+}
+
+/// The F1-maximizing threshold of scored decisions (None without a positive).
+fn best_threshold(decisions: &[(f32, bool)]) -> Option<AttributeCalibration> {
+    let positives = decisions.iter().filter(|d| d.1).count();
+    if positives == 0 {
+        return None;
+    }
+    let f1_at = |t: f32| {
+        let (mut tp, mut fp) = (0usize, 0usize);
+        for &(s, truth) in decisions {
+            if s >= t {
+                if truth {
+                    tp += 1;
+                } else {
+                    fp += 1;
+                }
+            }
+        }
+        100.0 * 2.0 * tp as f64 / (tp + fp + positives) as f64
+    };
+    let f1_before = f1_at(0.5);
+    // Thresholds evenly spaced in logit space, 0.5 among them.
+    let mut best = (f1_before, 0.0f32);
+    for k in -200..=200 {
+        let x = k as f32 * 0.05;
+        let f1 = f1_at(sigmoid(x));
+        if f1 > best.0 + 1e-9 || (f1 > best.0 - 1e-9 && x.abs() < best.1.abs()) {
+            best = (f1, x);
+        }
+    }
+    Some(AttributeCalibration {
+        logit_offset: best.1,
+        threshold: sigmoid(best.1),
+        f1_before,
+        f1_after: best.0,
+    })
 }
 
 /// The training split's median pooled value per attribute and region (densities and
@@ -341,5 +468,20 @@ mod tests {
         l.add(AttributeKind::Density, 1.0, 1.5);
         assert!((l.value(AttributeKind::Density).unwrap() - 1.25).abs() < 1e-9);
         assert_eq!(Score::default().value(AttributeKind::Discrete), None);
+    }
+
+    #[test]
+    fn calibration_picks_the_threshold_with_the_best_f1() {
+        // An underconfident tagger: positives score 0.2-0.3, negatives below 0.1.
+        let d = [(0.3, true), (0.2, true), (0.25, true), (0.05, false), (0.08, false), (0.01, false)];
+        let c = best_threshold(&d).unwrap();
+        assert_eq!(c.f1_before, 0.0);
+        assert_eq!(c.f1_after, 100.0);
+        assert!(c.threshold > 0.08 && c.threshold <= 0.2, "{c:?}");
+        assert!((sigmoid(c.logit_offset) - c.threshold).abs() < 1e-6);
+        // Already right at 0.5: the offset stays 0 (ties go to 0.5).
+        let d = [(0.9, true), (0.1, false)];
+        assert_eq!(best_threshold(&d).unwrap().logit_offset, 0.0);
+        assert!(best_threshold(&[(0.9, false)]).is_none());
     }
 }

@@ -2,7 +2,7 @@
 //! preset so that it runs in seconds: training is deterministic and resumes exactly,
 //! continual learning leaves the old model alone, the learned tagger indexes logs and keeps
 //! their embeddings, `index retag` from stored embeddings gives the scores full tagging
-//! gives, and bad inputs get clear errors.
+//! gives (with calibrated thresholds), and bad inputs get clear errors.
 
 use std::fs;
 use std::path::{Path, PathBuf};
@@ -110,6 +110,19 @@ fn training_is_deterministic_resumes_exactly_and_continual_learning_keeps_the_ol
     assert_eq!(ca.meta.backbone_id, cf.meta.backbone_id);
     assert_eq!(cf.net.attributes().len(), 19);
 
+    // --init: a further run on every weight of a checkpoint, its attributes kept.
+    let i = dir.path().join("i");
+    let log = ok(&["train", "--logs", s(&fleet().join("train")), "--out", s(&i), "--init", s(&a)]
+        .into_iter()
+        .chain(["--batch", "2", "--stage1-steps", "0", "--stage2-steps", "2", "--warmup-steps", "1"])
+        .chain(["--frame-stride", "3"])
+        .collect::<Vec<_>>());
+    assert!(log.contains("trained 2 steps"), "{log}");
+    let ci = Checkpoint::load(&i).unwrap();
+    assert_eq!(ci.net.attributes(), ca.net.attributes());
+    assert_ne!(ci.meta.backbone_id, ca.meta.backbone_id, "the backbone trained on");
+    assert_eq!(ci.meta.training.from.as_deref(), Some(s(&a)));
+
     // Bad inputs.
     let o = run(&[
         "train",
@@ -147,6 +160,30 @@ fn learned_index_keeps_embeddings_and_retag_matches_full_tagging() {
         .chain(["--add", "causes_blocked,causes_braking,causes_sdv_blocked,causes_sdv_braking"])
         .chain(["--batch", "2", "--stage2-steps", "2", "--warmup-steps", "1", "--frame-stride", "3"])
         .collect::<Vec<_>>());
+
+    // Calibrate both checkpoints on the val split (one pass): thresholds in model.json, the
+    // backbone untouched, and the old attributes, which continual learning left alone,
+    // calibrated alike. One offset of a new attribute is then set by hand so that the
+    // comparison below sees a non-zero one whatever the tiny model's thresholds came out as.
+    let backbone = Checkpoint::load(&full).unwrap().meta.backbone_id;
+    let val = fleet().join("val");
+    let out = ok(&["calibrate", "--checkpoint", s(&base), "--checkpoint", s(&full), "--logs", s(&val)]
+        .into_iter()
+        .chain(["--frame-stride", "3"])
+        .collect::<Vec<_>>());
+    assert!(out.contains("threshold") && out.matches("calibrated on 1 logs").count() == 2, "{out}");
+    let (cb, cf) = (Checkpoint::load(&base).unwrap(), Checkpoint::load(&full).unwrap());
+    for &a in cb.net.attributes() {
+        assert_eq!(cb.net.logit_offset(a), cf.net.logit_offset(a), "{a}");
+    }
+    let meta_path = full.join("model.json");
+    let mut meta: serde_json::Value = serde_json::from_str(&fs::read_to_string(&meta_path).unwrap()).unwrap();
+    assert_eq!(meta["backbone_id"], backbone.as_str());
+    assert_eq!(meta["calibration"]["logs"], 1);
+    meta["calibration"]["attributes"]["causes_blocked"] =
+        serde_json::json!({"logit_offset": -1.5, "threshold": 0.18, "f1_before": 0.0, "f1_after": 0.0});
+    fs::write(&meta_path, serde_json::to_string_pretty(&meta).unwrap()).unwrap();
+    assert_eq!(Checkpoint::load(&full).unwrap().net.logit_offset(Attribute::CausesBlocked), -1.5);
 
     // Index with the base model, keeping embeddings; then retag the new attributes from
     // the continued checkpoint.

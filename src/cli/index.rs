@@ -142,7 +142,7 @@ fn run_retag(args: RetagArgs) -> Result<Outcome> {
             .attribute_matrix(&[a])
             .and_then(|m| m.flatten_all()?.to_vec1())
             .map_err(|_| anyhow::anyhow!("{}: has no embedding for `{a}`", ckpt.source))?;
-        rows.push((a, row));
+        rows.push(index::retag::RetagAttribute { attribute: a, row, logit_offset: ckpt.net.logit_offset(a) });
     }
     let report = index::retag::retag(&args.index, &ckpt.meta.backbone_id, &rows, args.commit_every)?;
     for (path, why) in &report.failed {

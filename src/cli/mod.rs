@@ -1,6 +1,7 @@
 //! The command line: argument parsing and printing. Each subcommand is a thin layer over
 //! the library; errors come back here and are printed as one line with exit code 2.
 
+mod calibrate;
 mod eval;
 mod eval_queries;
 mod index;
@@ -50,6 +51,8 @@ enum Command {
     Train(train::TrainArgs),
     /// The learned tagger's scene-tagging quality on held-out logs (markdown).
     Eval(eval::EvalArgs),
+    /// Choose the decision thresholds of a checkpoint's discrete tags on held-out logs.
+    Calibrate(calibrate::CalibrateArgs),
 }
 
 /// How a command that returned without an error ended: exit code 0, or 2 when some items
@@ -84,6 +87,7 @@ pub fn main() -> ExitCode {
         Some(Command::Export(args)) => render::run_export(args),
         Some(Command::Train(args)) => train::run(args),
         Some(Command::Eval(args)) => eval::run(args),
+        Some(Command::Calibrate(args)) => calibrate::run(args),
         None => search::run(cli.search),
     };
     match result {

@@ -38,6 +38,11 @@ pub struct TrainArgs {
     /// --add are trained.
     #[arg(long, value_name = "CKPT", requires = "add")]
     from: Option<PathBuf>,
+    /// Start from this checkpoint's weights and train all of them (a fresh optimizer and
+    /// schedule): a longer or second run on top of an earlier one. Takes the
+    /// checkpoint's attributes unless --attributes names some of them.
+    #[arg(long, value_name = "CKPT", conflicts_with_all = ["from", "preset", "inputs", "embedding_dim"])]
+    init: Option<PathBuf>,
     /// Attributes to add to --from's checkpoint, comma-separated.
     #[arg(long, value_delimiter = ',', value_parser = super::render::parse_attribute, requires = "from")]
     add: Vec<Attribute>,
@@ -76,6 +81,9 @@ pub struct TrainArgs {
     /// Weight of the densities' smooth L1 after sum-pooling over the scene.
     #[arg(long, default_value_t = LossConfig::default().density_sum_weight)]
     density_sum_weight: f64,
+    /// Smooth L1's beta for the densities' per-pixel term.
+    #[arg(long, default_value_t = LossConfig::default().density_beta)]
+    density_beta: f64,
     /// Stop (and save) after this many steps of this run; continue later with --resume.
     #[arg(long, value_name = "STEPS")]
     stop_after: Option<usize>,
@@ -87,8 +95,27 @@ pub fn run(args: TrainArgs) -> Result<Outcome> {
         .collect::<Vec<_>>()
         .join(" ");
     // The network: a continued checkpoint or a fresh one.
-    let (mut net, attributes, freeze, from) = match &args.from {
-        Some(from) => {
+    let (mut net, attributes, freeze, from) = match (&args.from, &args.init) {
+        (_, Some(init)) => {
+            let mut net = Checkpoint::load(init)?.net;
+            // The weights will change: the old decision offsets no longer apply.
+            net.calibration = None;
+            let attributes = if args.attributes.is_empty() {
+                net.attributes().to_vec()
+            } else {
+                for a in &args.attributes {
+                    if !net.attributes().contains(a) {
+                        bail!(
+                            "{}: has no embedding for `{a}` (add it with --from ... --add)",
+                            init.display()
+                        );
+                    }
+                }
+                args.attributes.clone()
+            };
+            (net, attributes, false, Some(init.display().to_string()))
+        }
+        (Some(from), None) => {
             let ckpt = Checkpoint::load(from)?;
             let mut net = ckpt.net;
             let added = net.add_attributes(&args.add, args.seed)?;
@@ -97,7 +124,7 @@ pub fn run(args: TrainArgs) -> Result<Outcome> {
             }
             (net, added, true, Some(from.display().to_string()))
         }
-        None => {
+        (None, None) => {
             let mut cfg = ModelConfig::preset(&args.preset)?;
             match args.inputs.as_str() {
                 "lidar+map" | "both" => {}
@@ -171,6 +198,7 @@ pub fn run(args: TrainArgs) -> Result<Outcome> {
             speed_weight: args.speed_weight,
             density_pixel_weight: args.density_pixel_weight,
             density_sum_weight: args.density_sum_weight,
+            density_beta: args.density_beta,
             ..LossConfig::default()
         },
         save_every: args.save_every,

@@ -34,12 +34,20 @@ pub struct RetagReport {
     pub elapsed_s: f64,
 }
 
-/// Rescores `attributes` (each with its embedding row a) in every log of the index at
-/// `dir`, whose scores must come from the backbone `backbone_id`.
+/// An attribute to rescore: its row of A and its calibration offset, from a checkpoint.
+#[derive(Clone, Debug)]
+pub struct RetagAttribute {
+    pub attribute: Attribute,
+    pub row: Vec<f32>,
+    pub logit_offset: f32,
+}
+
+/// Rescores `attributes` in every log of the index at `dir`, whose scores must come from
+/// the backbone `backbone_id`.
 pub fn retag(
     dir: &Path,
     backbone_id: &str,
-    attributes: &[(Attribute, Vec<f32>)],
+    attributes: &[RetagAttribute],
     commit_every: usize,
 ) -> Result<RetagReport> {
     let started = Instant::now();
@@ -104,9 +112,9 @@ pub fn retag(
         let mut series = searcher.all_columns(log)?;
         report.read_s += t0.elapsed().as_secs_f64();
         let t0 = Instant::now();
-        for (attribute, row) in attributes {
+        for RetagAttribute { attribute, row, logit_offset } in attributes {
             let pooled = stored
-                .pool_attribute(*attribute, row)
+                .pool_attribute(*attribute, row, *logit_offset)
                 .map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
             for (r, &region) in Region::ALL.iter().enumerate() {
                 let column = &mut series.values[Column::Score(*attribute, region).slot()];
@@ -138,7 +146,7 @@ pub fn retag(
     writer.commit().with_context(|| format!("{}: commit failed", dir.display()))?;
     writer.wait_merging_threads()?;
     report.write_s += t0.elapsed().as_secs_f64();
-    for (a, _) in attributes {
+    for RetagAttribute { attribute: a, .. } in attributes {
         if !manifest.attributes.iter().any(|x| x == a.name()) {
             manifest.attributes.push(a.name().to_string());
         }

@@ -34,7 +34,8 @@ pub struct TrainingRecord {
     pub frames: usize,
     /// Logs the training set came from.
     pub logs: usize,
-    /// The checkpoint this one continued from, if any (continual learning).
+    /// The checkpoint this one started from, if any (`--from`: continual learning;
+    /// `--init`: a further run on all weights).
     pub from: Option<String>,
     /// Wall-clock seconds spent training.
     pub seconds: f64,
@@ -51,6 +52,9 @@ pub struct CheckpointMeta {
     /// Hash of every parameter but A (hex).
     pub backbone_id: String,
     pub training: TrainingRecord,
+    /// Decision offsets of discrete tags (`sdvsearch calibrate`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub calibration: Option<super::Calibration>,
 }
 
 #[derive(Debug, thiserror::Error)]
@@ -102,8 +106,9 @@ impl Checkpoint {
         let tensors = candle_core::safetensors::load_buffer(weights, &Device::Cpu)
             .map_err(|e| invalid(format!("{WEIGHTS_FILE}: {e}")))?;
         let tensors: BTreeMap<String, Tensor> = tensors.into_iter().collect();
-        let net = EmbeddingNet::from_tensors(meta.config.clone(), meta.attributes.clone(), &tensors)
+        let mut net = EmbeddingNet::from_tensors(meta.config.clone(), meta.attributes.clone(), &tensors)
             .map_err(|e| invalid(format!("{WEIGHTS_FILE}: {e}")))?;
+        net.calibration = meta.calibration.clone();
         let id = backbone_id(&net).map_err(|e| invalid(e.to_string()))?;
         if id != meta.backbone_id {
             return Err(invalid(format!(
@@ -129,6 +134,8 @@ impl Checkpoint {
 
 /// Writes a network as a checkpoint directory (created if needed). Files are written
 /// beside their final names and renamed, so a killed save leaves the old checkpoint.
+///
+/// The calibration saved is the network's ([`EmbeddingNet::calibration`]).
 pub fn save(net: &EmbeddingNet, dir: &Path, training: TrainingRecord) -> anyhow::Result<CheckpointMeta> {
     std::fs::create_dir_all(dir)?;
     let meta = CheckpointMeta {
@@ -137,6 +144,7 @@ pub fn save(net: &EmbeddingNet, dir: &Path, training: TrainingRecord) -> anyhow:
         attributes: net.attributes().to_vec(),
         backbone_id: backbone_id(net)?,
         training,
+        calibration: net.calibration.clone(),
     };
     let tensors: HashMap<String, Tensor> =
         net.params().iter().map(|(k, v)| (k.clone(), v.as_tensor().clone())).collect();

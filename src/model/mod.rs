@@ -197,6 +197,42 @@ pub struct EmbeddingNet {
     params: BTreeMap<String, Var>,
     /// The attributes with an embedding, in the order of A's rows.
     attributes: Vec<Attribute>,
+    /// Decision offsets of discrete tags chosen on held-out logs (`sdvsearch calibrate`);
+    /// `None` until calibrated.
+    pub calibration: Option<Calibration>,
+}
+
+/// Per discrete attribute, a logit offset subtracted from V before the sigmoid, so that
+/// a pooled probability of 0.5 is the decision threshold that maximized F1 on the
+/// calibration logs (max pooling commutes with the shift, so this is exactly a
+/// per-attribute threshold on the pooled score). Not part of the backbone: stored
+/// embeddings stay valid.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct Calibration {
+    /// The command that chose the offsets.
+    pub command: String,
+    /// Logs and timesteps it saw.
+    pub logs: usize,
+    pub frames: usize,
+    pub attributes: BTreeMap<Attribute, AttributeCalibration>,
+}
+
+#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct AttributeCalibration {
+    /// Subtracted from V before the sigmoid.
+    pub logit_offset: f32,
+    /// The uncalibrated pooled probability that became 0.5.
+    pub threshold: f32,
+    /// F1 (percent, every region's decisions together) on the calibration logs at the
+    /// uncalibrated 0.5 and at the chosen threshold.
+    pub f1_before: f64,
+    pub f1_after: f64,
+}
+
+impl Calibration {
+    pub fn offset(&self, a: Attribute) -> f32 {
+        self.attributes.get(&a).map_or(0.0, |c| c.logit_offset)
+    }
 }
 
 impl EmbeddingNet {
@@ -213,7 +249,8 @@ impl EmbeddingNet {
             params.insert(format!("{}.weight", l.name), normal_var(&mut rng, &[l.c_out, fan_in], std)?);
             params.insert(format!("{}.bias", l.name), Var::zeros(l.c_out, DType::F32, &Device::Cpu)?);
         }
-        let mut net = EmbeddingNet { config, raster, layers, params, attributes: Vec::new() };
+        let mut net =
+            EmbeddingNet { config, raster, layers, params, attributes: Vec::new(), calibration: None };
         net.add_attributes(attributes, seed ^ 0x5eed)?;
         Ok(net)
     }
@@ -260,7 +297,7 @@ impl EmbeddingNet {
         for &a in &attributes {
             take(attribute_param(a), &[1, config.embedding_dim])?;
         }
-        Ok(EmbeddingNet { config, raster, layers, params, attributes })
+        Ok(EmbeddingNet { config, raster, layers, params, attributes, calibration: None })
     }
 
     pub fn attributes(&self) -> &[Attribute] {
@@ -352,11 +389,21 @@ impl EmbeddingNet {
         a.matmul(&e.reshape((de, b * h * w))?)?.reshape((attributes.len(), b, h, w))
     }
 
+    /// The calibration's logit offset of an attribute (0 when uncalibrated).
+    pub fn logit_offset(&self, a: Attribute) -> f32 {
+        self.calibration.as_ref().map_or(0.0, |c| c.offset(a))
+    }
+
     /// What the network reports per attribute: V = E . a, except densities, which are
     /// counts per cell and so `relu(E . a)` (a background of exact zeros instead of noise
-    /// that sums to phantom actors over a region). `(attributes, B, H, W)`.
+    /// that sums to phantom actors over a region), and calibrated discrete tags, whose
+    /// logits are shifted by [`EmbeddingNet::logit_offset`]. `(attributes, B, H, W)`.
     pub fn outputs(&self, e: &Tensor, attributes: &[Attribute]) -> Result<Tensor> {
-        let v = self.values(e, attributes)?;
+        let mut v = self.values(e, attributes)?;
+        if attributes.iter().any(|&a| self.logit_offset(a) != 0.0) {
+            let offsets: Vec<f32> = attributes.iter().map(|&a| self.logit_offset(a)).collect();
+            v = v.broadcast_sub(&Tensor::from_vec(offsets, (attributes.len(), 1, 1, 1), v.device())?)?;
+        }
         if !attributes.iter().any(|a| a.kind() == crate::labels::AttributeKind::Density) {
             return Ok(v);
         }

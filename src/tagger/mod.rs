@@ -9,7 +9,7 @@ mod learned;
 pub mod stored;
 mod track;
 
-pub use learned::LearnedTagger;
+pub use learned::{sigmoid, LearnedTagger};
 pub use track::TrackTagger;
 
 use crate::geom::Pose2;

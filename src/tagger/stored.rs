@@ -186,9 +186,15 @@ impl LogEmbeddings {
     }
 
     /// An attribute's pooled scores per frame and region (`Region::ALL` order) from its
-    /// embedding `a` (De values), as pooling the tagger's grids would give them (up to
-    /// float summation order). Vehicle and map tags only.
-    pub fn pool_attribute(&self, attribute: Attribute, a: &[f32]) -> Result<Vec<[f32; 6]>, StoredError> {
+    /// embedding `a` (De values) and calibration offset
+    /// ([`crate::model::EmbeddingNet::logit_offset`]), as pooling the tagger's grids would
+    /// give them (up to float summation order). Vehicle and map tags only.
+    pub fn pool_attribute(
+        &self,
+        attribute: Attribute,
+        a: &[f32],
+        logit_offset: f32,
+    ) -> Result<Vec<[f32; 6]>, StoredError> {
         let de = self.embedding_dim;
         if a.len() != de {
             return Err(StoredError(format!("the attribute embedding has {} values, E has {de}", a.len())));
@@ -214,7 +220,7 @@ impl LogEmbeddings {
                         continue;
                     }
                     let raw: f32 = f.values[i * de..][..de].iter().zip(a).map(|(e, w)| e.to_f32() * w).sum();
-                    let v = if discrete { sigmoid(raw) } else { raw };
+                    let v = if discrete { sigmoid(raw - logit_offset) } else { raw };
                     for (r, o) in out.iter_mut().enumerate() {
                         if fl & (1 << r) != 0 {
                             *o = o.max(v);
@@ -287,16 +293,19 @@ mod tests {
     fn pools_like_the_tagger_takes_maxima_where_pooling_looks() {
         let e = sample();
         // Densities are refused, with why.
-        let err = e.pool_attribute(Attribute::VehicleDensity, &[1.0, 2.0]).unwrap_err().to_string();
+        let err = e.pool_attribute(Attribute::VehicleDensity, &[1.0, 2.0], 0.0).unwrap_err().to_string();
         assert!(err.contains("sum-pooled"), "{err}");
         // A vehicle tag: only the vehicle pixel (regions 0 and 1), sigmoid of E . a.
-        let v = e.pool_attribute(Attribute::Stopped, &[1.0, 1.0]).unwrap();
+        let v = e.pool_attribute(Attribute::Stopped, &[1.0, 1.0], 0.0).unwrap();
         assert!((v[0][0] - sigmoid(-1.0)).abs() < 1e-6 && (v[0][1] - sigmoid(-1.0)).abs() < 1e-6);
         assert_eq!(v[0][2], 0.0);
+        // Calibrated: the offset comes off the logit before the sigmoid.
+        let c = e.pool_attribute(Attribute::Stopped, &[1.0, 1.0], -2.0).unwrap();
+        assert!((c[0][0] - sigmoid(1.0)).abs() < 1e-6);
         // A map tag: only the intersection pixel (region 0).
-        let m = e.pool_attribute(Attribute::FourWay, &[1.0, 1.0]).unwrap();
+        let m = e.pool_attribute(Attribute::FourWay, &[1.0, 1.0], 0.0).unwrap();
         assert!((m[0][0] - sigmoid(4.5)).abs() < 1e-6);
         assert_eq!(m[0][1], 0.0);
-        assert!(e.pool_attribute(Attribute::Stopped, &[1.0]).is_err());
+        assert!(e.pool_attribute(Attribute::Stopped, &[1.0], 0.0).is_err());
     }
 }

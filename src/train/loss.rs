@@ -27,7 +27,12 @@ pub struct LossConfig {
     pub speed_weight: f64,
     pub density_pixel_weight: f64,
     pub density_sum_weight: f64,
-    /// Smooth L1's beta for per-pixel densities (a car puts ~0.125 on each 1 m cell).
+    /// Smooth L1's beta for per-pixel densities: the density a typical car puts on one
+    /// 1 m cell (~0.125), so that the loss is quadratic over the values densities take and
+    /// a cell's prediction goes to the *mean* of what it might hold. (A much smaller beta
+    /// makes it an L1 loss, whose per-cell optimum is the median: zero wherever the network
+    /// is less than half sure of a vehicle, which leaves most vehicles below the pooling's
+    /// presence threshold.)
     pub density_beta: f64,
 }
 
@@ -37,10 +42,10 @@ impl Default for LossConfig {
             negatives_per_positive: 3,
             min_negatives: 16,
             discrete_weight: 5.0,
-            speed_weight: 0.1,
+            speed_weight: 0.5,
             density_pixel_weight: 0.5,
             density_sum_weight: 0.1,
-            density_beta: 0.01,
+            density_beta: 0.125,
         }
     }
 }

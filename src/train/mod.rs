@@ -109,19 +109,21 @@ impl Adam {
         lr: f64,
     ) -> candle_core::Result<()> {
         for (name, var) in vars {
-            let Some(g) = grads.get(var.as_tensor()) else { continue };
+            // Detached: a gradient computed by candle's own ops can keep its graph (the
+            // step's activations) alive, and the moments would chain every step's graph.
+            let Some(g) = grads.get(var.as_tensor()).map(Tensor::detach) else { continue };
             let (m, v, t) = match self.moments.remove(name) {
                 Some(x) => x,
                 None => (g.zeros_like()?, g.zeros_like()?, 0),
             };
             let t = t + 1;
-            let m = ((m * self.beta1)? + (g * (1.0 - self.beta1))?)?;
+            let m = ((m * self.beta1)? + (&g * (1.0 - self.beta1))?)?;
             let v = ((v * self.beta2)? + (g.sqr()? * (1.0 - self.beta2))?)?;
             let mhat = (&m / (1.0 - self.beta1.powi(t as i32)))?;
             let vhat = (&v / (1.0 - self.beta2.powi(t as i32)))?;
             let update = (mhat / (vhat.sqrt()? + self.eps)?)?;
-            var.set(&(var.as_tensor() - (update * lr)?)?)?;
-            self.moments.insert(name.clone(), (m, v, t));
+            var.set(&(var.as_tensor() - (update * lr)?)?.detach())?;
+            self.moments.insert(name.clone(), (m.detach(), v.detach(), t));
         }
         Ok(())
     }
