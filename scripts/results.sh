@@ -8,7 +8,8 @@
 # DATA (default out/results) holds the fleet: DATA/{grid,random,spider}/{train,val,test},
 # simulated here if missing with the seeds the shipped checkpoint was trained on. CKPTS
 # (default assets/models) holds the comparison checkpoints (map-only, lidar-only,
-# full-at-400, full, separate); the main model is the built-in one (assets/model).
+# full-at-400, full, separate); the main model is the built-in one (assets/model). All are
+# shipped calibrated (see docs/RESULTS.md for the commands that trained and calibrated them).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 DATA="${1:-out/results}"
@@ -22,6 +23,14 @@ for net in grid random spider; do
     n=32
     [ "$net" = spider ] && n=24
     [ -d "$DATA/$net" ] || "$BIN" sim --network "$net" --logs "$n" --out "$DATA/$net" --seed "$seed"
+    seed=$((seed + 1))
+done
+# The calibration fleet (`sdvsearch calibrate` chose the shipped thresholds on it): its own
+# seeds, neither training nor test. Not read below; simulated so that the checkpoints can
+# be recalibrated with the commands in docs/RESULTS.md.
+seed=21
+for net in grid random spider; do
+    [ -d "$DATA/cal/$net" ] || "$BIN" sim --network "$net" --logs 8 --out "$DATA/cal/$net" --seed "$seed"
     seed=$((seed + 1))
 done
 TEST=("$DATA/grid/test" "$DATA/random/test" "$DATA/spider/test")

@@ -129,10 +129,36 @@ pub fn run(args: EvalArgs) -> Result<Outcome> {
         main_ckpt.meta.training.seconds,
         main_ckpt.meta.training.seed
     )?;
+    match &main_ckpt.net.calibration {
+        Some(c) => {
+            writeln!(
+                md,
+                "Decision thresholds of the discrete tags chosen on {} calibration logs ({} timesteps; neither \
+                 training nor test) by:\n\n```\n{}\n```\n",
+                c.logs, c.frames, c.command
+            )?;
+            writeln!(
+                md,
+                "| attribute | threshold | calibration F1 at 0.5 | at the threshold |\n|---|---:|---:|---:|"
+            )?;
+            for (a, t) in &c.attributes {
+                writeln!(
+                    md,
+                    "| {} | {:.3} | {:.1} | {:.1} |",
+                    a.name(),
+                    t.threshold,
+                    t.f1_before,
+                    t.f1_after
+                )?;
+            }
+            writeln!(md)?;
+        }
+        None => writeln!(md, "Not calibrated: discrete tags are decided at a probability of 0.5.\n")?,
+    }
     writeln!(
         md,
-        "F1 (percent) for discrete tags: a timestep is positive in a region when the pooled score is at least 0.5 \
-         (max-pooled; vehicle tags only where the tagger's own vehicle density puts a vehicle). L1 for densities \
+        "F1 (percent) for discrete tags: a timestep is positive in a region when the pooled (calibrated) score is \
+         at least 0.5 (max-pooled; vehicle tags only where the tagger's own vehicle density puts a vehicle). L1 for densities \
          (sum-pooled count of actors) and speed (m/s, the max-pooled speed, over timesteps where the ground truth \
          has at least half a vehicle in the region). Ground truth: the track tagger on the logs' ground-truth tracks.\n"
     )?;
@@ -172,10 +198,11 @@ pub fn run(args: EvalArgs) -> Result<Outcome> {
             let m = &models.iter().find(|(l, _)| l == label).expect("loaded").1.checkpoint;
             writeln!(
                 md,
-                "- `{label}`: `{}`, {} steps, {:.0} s",
+                "- `{label}`: `{}`, {} steps, {:.0} s, {}",
                 m.describe(),
                 m.meta.training.steps,
-                m.meta.training.seconds
+                m.meta.training.seconds,
+                if m.net.calibration.is_some() { "calibrated like the model" } else { "not calibrated" }
             )?;
         }
         writeln!(md)?;
