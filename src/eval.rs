@@ -93,6 +93,22 @@ fn truth(log: &Log, raster: &RasterConfig, times: &[u64]) -> Result<Vec<FrameSco
     Ok(pool_log(&raster.output, &frames, log.map.as_ref()))
 }
 
+/// A log, the timesteps scored in it (every `stride`-th frame with a full sweep history)
+/// and its pooled ground truth there; or why it cannot be scored.
+fn scored_frames(
+    path: &std::path::Path,
+    raster: &RasterConfig,
+    stride: usize,
+) -> std::result::Result<(Log, Vec<u64>, Vec<FrameScores>), String> {
+    let log = read_log(path, &ReadOptions::default()).map_err(|e| e.to_string())?;
+    let times = training_times(&log, raster, stride);
+    match truth(&log, raster, &times) {
+        Ok(gt) if !gt.is_empty() => Ok((log, times, gt)),
+        Ok(_) => Err("no frame with a full sweep history".into()),
+        Err(e) => Err(format!("{e:#}")),
+    }
+}
+
 /// The evaluation of several models on one set of logs.
 #[derive(Debug, Default, Serialize)]
 pub struct Evaluation {
@@ -122,22 +138,10 @@ pub fn evaluate(
     let mut networks = std::collections::BTreeSet::new();
     for path in logs {
         on_log(path);
-        let log = match read_log(path, &ReadOptions::default()) {
-            Ok(l) => l,
-            Err(e) => {
-                ev.skipped.push((path.clone(), e.to_string()));
-                continue;
-            }
-        };
-        let times = training_times(&log, &raster, stride);
-        let gt = match truth(&log, &raster, &times) {
-            Ok(t) if !t.is_empty() => t,
-            Ok(_) => {
-                ev.skipped.push((path.clone(), "no frame with a full sweep history".into()));
-                continue;
-            }
-            Err(e) => {
-                ev.skipped.push((path.clone(), format!("{e:#}")));
+        let (log, times, gt) = match scored_frames(path, &raster, stride) {
+            Ok(x) => x,
+            Err(why) => {
+                ev.skipped.push((path.clone(), why));
                 continue;
             }
         };
@@ -218,22 +222,10 @@ pub fn calibrate(
     let (mut used, mut frames) = (0, 0);
     for path in logs {
         on_log(path);
-        let log = match read_log(path, &ReadOptions::default()) {
-            Ok(l) => l,
-            Err(e) => {
-                skipped.push((path.clone(), e.to_string()));
-                continue;
-            }
-        };
-        let times = training_times(&log, &raster, stride);
-        let gt = match truth(&log, &raster, &times) {
-            Ok(t) if !t.is_empty() => t,
-            Ok(_) => {
-                skipped.push((path.clone(), "no frame with a full sweep history".into()));
-                continue;
-            }
-            Err(e) => {
-                skipped.push((path.clone(), format!("{e:#}")));
+        let (log, times, gt) = match scored_frames(path, &raster, stride) {
+            Ok(x) => x,
+            Err(why) => {
+                skipped.push((path.clone(), why));
                 continue;
             }
         };
