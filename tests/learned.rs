@@ -290,6 +290,7 @@ fn learned_index_keeps_embeddings_and_retag_matches_full_tagging() {
         "## Scene tagging, by region",
         "| crosswalk |",
         "dataset statistics",
+        "baseline in the same regions",
         "paper (Full)",
         "Continual learning",
         "largest change of any table-1 score in any region is 0.000",

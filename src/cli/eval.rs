@@ -164,6 +164,13 @@ pub fn run(args: EvalArgs) -> Result<Outcome> {
     )?;
     writeln!(md, "## Scene tagging, by region\n")?;
     writeln!(md, "{}", region_table(table("model"), &TABLE_ATTRIBUTES))?;
+    if !train.is_empty() {
+        writeln!(
+            md,
+            "The dataset-statistics baseline in the same regions (always positive; the training split's median):\n"
+        )?;
+        writeln!(md, "{}", region_table(&ev.statistics, &TABLE_ATTRIBUTES))?;
+    }
     writeln!(md, "## Against the paper and the dataset statistics (region `full`)\n")?;
     let mut rows: Vec<(&str, &Table)> = Vec::new();
     if !train.is_empty() {
