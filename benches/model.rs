@@ -87,6 +87,42 @@ fn main() {
         layer_flop / t_candle / 1e9
     );
 
+    // Every convolution alone, forward (where inference time goes), on its real input size.
+    let mut in_dims = std::collections::BTreeMap::new();
+    let mut sum_layers = 0.0;
+    for l in net.layers() {
+        let prefix = l.name.split('.').next().unwrap_or("");
+        let (h, w) = if l.name.contains("header") && !l.name.starts_with("header") {
+            // The header part of stage s runs at that stage's resolution.
+            let s: u32 = l.name.chars().last().and_then(|c| c.to_digit(10)).unwrap_or(0);
+            (r.output.rows >> s, r.output.cols >> s)
+        } else if l.name.starts_with("header") {
+            (r.output.rows, r.output.cols)
+        } else {
+            *in_dims.entry(prefix.to_string()).or_insert((r.input.rows, r.input.cols))
+        };
+        let x = occupancy(l.c_in).narrow(2, 0, h).unwrap().narrow(3, 0, w).unwrap().contiguous().unwrap();
+        let wt = Tensor::randn(0f32, 0.1, (l.c_out, l.c_in * l.kernel * l.kernel), &dev).unwrap();
+        let bias = Tensor::zeros(l.c_out, DType::F32, &dev).unwrap();
+        let t =
+            time(runs, || sdvsearch::model::ops::conv2d(&x, &wt, &bias, l.kernel, l.stride, true).unwrap());
+        let (ho, wo) = (h.div_ceil(l.stride), w.div_ceil(l.stride));
+        if l.kernel == 3 {
+            in_dims.insert(prefix.to_string(), (ho, wo));
+        }
+        let f = 2.0 * (l.c_out * l.c_in * l.kernel * l.kernel * batch * ho * wo) as f64;
+        sum_layers += t;
+        println!(
+            "  layer {:<20} {:>3} -> {:>3} at {ho:>3} x {wo:>3}: {:6.1} ms, {:6.1} GFLOP/s",
+            l.name,
+            l.c_in,
+            l.c_out,
+            t * 1e3,
+            f / t / 1e9
+        );
+    }
+    println!("  sum of the layers: {:.1} ms per batch of {batch}", sum_layers * 1e3);
+
     let t_inf = time(runs, || {
         let e = net.embed(Some(&lidar), Some(&map)).unwrap();
         net.values(&e, Attribute::ALL).unwrap()

@@ -96,6 +96,17 @@ impl Pose3 {
         }
     }
 
+    /// The transform as a 3 x 4 matrix `[R | t]`, for applying it to many points.
+    pub fn matrix(&self) -> [[f64; 4]; 3] {
+        let [x, y, z, w] = self.rotation;
+        let t = self.translation;
+        [
+            [1.0 - 2.0 * (y * y + z * z), 2.0 * (x * y - z * w), 2.0 * (x * z + y * w), t[0]],
+            [2.0 * (x * y + z * w), 1.0 - 2.0 * (x * x + z * z), 2.0 * (y * z - x * w), t[1]],
+            [2.0 * (x * z - y * w), 2.0 * (y * z + x * w), 1.0 - 2.0 * (x * x + y * y), t[2]],
+        ]
+    }
+
     pub fn inverse(&self) -> Pose3 {
         let [x, y, z, w] = self.rotation;
         let conj = [-x, -y, -z, w];
@@ -253,6 +264,22 @@ mod tests {
             assert!((back[i] - p[i]).abs() < 1e-12);
         }
         assert!((ab.yaw() - (0.7 - 1.2)).abs() < 1e-12);
+    }
+
+    #[test]
+    fn the_matrix_applies_the_pose() {
+        // A rotation with roll and pitch, not only yaw.
+        let q = [0.1f64, -0.2, 0.3, 0.9];
+        let n = q.iter().map(|v| v * v).sum::<f64>().sqrt();
+        let pose = Pose3 { translation: [4.0, -3.0, 1.5], rotation: q.map(|v| v / n) };
+        let m = pose.matrix();
+        for p in [[0.3, 4.0, -1.0], [-20.0, 7.5, 0.25], [0.0, 0.0, 0.0]] {
+            let want = pose.apply(p);
+            for (i, row) in m.iter().enumerate() {
+                let got = row[0] * p[0] + row[1] * p[1] + row[2] * p[2] + row[3];
+                assert!((got - want[i]).abs() < 1e-12, "{got} vs {}", want[i]);
+            }
+        }
     }
 
     #[test]

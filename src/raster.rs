@@ -140,36 +140,70 @@ impl RasterConfig {
 /// a log with fewer sweeps leaves the older channels empty.
 pub fn rasterize_lidar(log: &Log, t: Nanos, cfg: &RasterConfig) -> Array3<f32> {
     let g = cfg.input;
-    let mut out = Array3::<f32>::zeros((cfg.lidar_channels(), g.rows, g.cols));
-    let Some(now) = log.ego_pose_at(t) else { return out };
-    let ego_now_inv = now.inverse();
-    // The newest sweep at or before t, then every stride-th older one.
-    let newest = log.sweeps.partition_point(|s| s.time <= t);
-    for k in 0..cfg.sweeps {
-        let Some(i) = newest.checked_sub(1 + k * cfg.sweep_stride.max(1)) else { break };
-        let sweep = &log.sweeps[i];
-        let Some(then) = log.ego_pose_at(sweep.time) else { continue };
-        // sensor -> ego(then) -> map -> ego(now)
-        let m = ego_now_inv.compose(&then.compose(&log.ego_from_lidar));
-        for p in &sweep.points {
-            let q = m.apply([f64::from(p[0]), f64::from(p[1]), f64::from(p[2])]);
-            let z = ((q[2] - cfg.z_min) / cfg.z_step).floor();
-            if z < 0.0 || z >= cfg.z_bins as f64 {
-                continue;
+    let plane = g.rows * g.cols;
+    let mut out = vec![0f32; cfg.lidar_channels() * plane];
+    if let Some(now) = log.ego_pose_at(t) {
+        let ego_now_inv = now.inverse();
+        // Grid coordinates as in `BevGrid::to_grid_coords`, with the divisions hoisted.
+        let inv_res = 1.0 / g.resolution_m;
+        let inv_z = 1.0 / cfg.z_step;
+        let (rows, cols, bins) = (g.rows as f64, g.cols as f64, cfg.z_bins as f64);
+        // One sweep's channels as bytes: the points land in random order, and a byte per
+        // cell keeps those writes in cache (a quarter of the f32 channels' size).
+        let mut hits = vec![0u8; cfg.z_bins * plane];
+        // The newest sweep at or before t, then every stride-th older one.
+        let newest = log.sweeps.partition_point(|s| s.time <= t);
+        for k in 0..cfg.sweeps {
+            let Some(i) = newest.checked_sub(1 + k * cfg.sweep_stride.max(1)) else { break };
+            let sweep = &log.sweeps[i];
+            let Some(then) = log.ego_pose_at(sweep.time) else { continue };
+            // sensor -> ego(then) -> map -> ego(now), as one matrix for every point.
+            let m = ego_now_inv.compose(&then.compose(&log.ego_from_lidar)).matrix();
+            hits.fill(0);
+            for p in &sweep.points {
+                let (x, y, z) = (f64::from(p[0]), f64::from(p[1]), f64::from(p[2]));
+                let q = |row: &[f64; 4]| row[0] * x + row[1] * y + row[2] * z + row[3];
+                let zb = (q(&m[2]) - cfg.z_min) * inv_z;
+                let r = (g.left_m - q(&m[1])) * inv_res;
+                let c = (q(&m[0]) + g.behind_m) * inv_res;
+                // Non-negative, so truncation is the floor (`f64::floor` is a libm call on
+                // the baseline x86-64 target).
+                if zb >= 0.0 && zb < bins && r >= 0.0 && r < rows && c >= 0.0 && c < cols {
+                    hits[zb as usize * plane + r as usize * g.cols + c as usize] = 1;
+                }
             }
-            if let Some((r, c)) = g.cell_at(Point::new(q[0], q[1])) {
-                out[[k * cfg.z_bins + z as usize, r, c]] = 1.0;
+            for (o, &h) in out[k * cfg.z_bins * plane..][..cfg.z_bins * plane].iter_mut().zip(&hits) {
+                *o = f32::from(h);
             }
         }
     }
-    out
+    Array3::from_shape_vec((cfg.lidar_channels(), g.rows, g.cols), out).expect("the shape fits the buffer")
+}
+
+/// Whether any part of a map-frame point set can fall on the grid of an SDV at `sdv`: its
+/// bounding box against the disc that holds the whole grid. Cheap, conservative culling.
+fn near_grid(g: &BevGrid, sdv: Pose2, points: &[Point]) -> bool {
+    let Some((lo, hi)) = crate::geom::bounds(points) else { return false };
+    let front = g.cols as f64 * g.resolution_m - g.behind_m;
+    let right = g.rows as f64 * g.resolution_m - g.left_m;
+    let reach = g.behind_m.abs().max(front.abs()).hypot(g.left_m.abs().max(right.abs())) + g.resolution_m;
+    let dx = (lo.x - sdv.x).max(sdv.x - hi.x).max(0.0);
+    let dy = (lo.y - sdv.y).max(sdv.y - hi.y).max(0.0);
+    dx.hypot(dy) <= reach
 }
 
 /// Marks the cells a polyline passes through (sampled every quarter cell).
 fn for_cells_on_line(g: &BevGrid, sdv: Pose2, line: &[Point], mut f: impl FnMut(usize, usize)) {
+    if !near_grid(g, sdv, line) {
+        return;
+    }
+    let to_local = crate::regions::local_frame(sdv);
     let step = g.resolution_m / 4.0;
     for w in line.windows(2) {
-        let (a, b) = (sdv.inverse_apply(w[0]), sdv.inverse_apply(w[1]));
+        if !near_grid(g, sdv, w) {
+            continue;
+        }
+        let (a, b) = (to_local(w[0]), to_local(w[1]));
         let n = ((a.dist(b) / step).ceil() as usize).max(1);
         for i in 0..=n {
             let f_ = i as f64 / n as f64;
@@ -181,54 +215,64 @@ fn for_cells_on_line(g: &BevGrid, sdv: Pose2, line: &[Point], mut f: impl FnMut(
     }
 }
 
+/// `for_cells_in_polygon` for map elements, skipping those far from the grid.
+fn fill(g: &BevGrid, sdv: Pose2, polygon: &[Point], f: impl FnMut(usize, usize)) {
+    if near_grid(g, sdv, polygon) {
+        for_cells_in_polygon(g, sdv, polygon, f);
+    }
+}
+
 /// The map's channels (15 x rows x cols) in the frame of an SDV at `sdv` (map frame).
 pub fn rasterize_map(map: &HdMap, sdv: Pose2, g: &BevGrid) -> Array3<f32> {
-    let mut out = Array3::<f32>::zeros((MapChannel::ALL.len(), g.rows, g.cols));
-    let ch = |c: MapChannel| c.index();
+    let plane = g.rows * g.cols;
+    let mut out = vec![0f32; MapChannel::ALL.len() * plane];
+    let at = |c: MapChannel, r: usize, col: usize| c.index() * plane + r * g.cols + col;
     for d in map.drivable_areas.values() {
-        for_cells_in_polygon(g, sdv, &d.area_boundary, |r, c| {
-            out[[ch(MapChannel::DrivableArea), r, c]] = 1.0
-        });
+        fill(g, sdv, &d.area_boundary, |r, c| out[at(MapChannel::DrivableArea, r, c)] = 1.0);
     }
     for lane in map.lane_segments.values() {
         let poly = lane.polygon();
         // Direction of the lane from its centreline's ends, relative to the SDV's heading.
-        let heading = match (lane.centerline.first(), lane.centerline.last()) {
-            (Some(a), Some(b)) if a.dist(*b) > 1e-6 => Some((b.y - a.y).atan2(b.x - a.x) - sdv.yaw),
+        let direction = match (lane.centerline.first(), lane.centerline.last()) {
+            (Some(a), Some(b)) if a.dist(*b) > 1e-6 => {
+                let h = (b.y - a.y).atan2(b.x - a.x) - sdv.yaw;
+                Some((h.cos() as f32, h.sin() as f32))
+            }
             _ => None,
         };
         let speed = (lane.speed_limit / 30.0).clamp(0.0, 2.0) as f32;
-        for_cells_in_polygon(g, sdv, &poly, |r, c| {
-            out[[ch(MapChannel::Lanes), r, c]] = 1.0;
-            if let Some(h) = heading {
-                out[[ch(MapChannel::LaneDirectionCos), r, c]] = h.cos() as f32;
-                out[[ch(MapChannel::LaneDirectionSin), r, c]] = h.sin() as f32;
+        let turn = match lane.turn_direction {
+            TurnDirection::Left | TurnDirection::Uturn => Some(MapChannel::LeftTurnLanes),
+            TurnDirection::Right => Some(MapChannel::RightTurnLanes),
+            TurnDirection::Straight => None,
+        };
+        fill(g, sdv, &poly, |r, c| {
+            out[at(MapChannel::Lanes, r, c)] = 1.0;
+            if let Some((cos, sin)) = direction {
+                out[at(MapChannel::LaneDirectionCos, r, c)] = cos;
+                out[at(MapChannel::LaneDirectionSin, r, c)] = sin;
             }
             if lane.is_intersection {
-                out[[ch(MapChannel::IntersectionLanes), r, c]] = 1.0;
+                out[at(MapChannel::IntersectionLanes, r, c)] = 1.0;
             }
-            match lane.turn_direction {
-                TurnDirection::Left | TurnDirection::Uturn => {
-                    out[[ch(MapChannel::LeftTurnLanes), r, c]] = 1.0
-                }
-                TurnDirection::Right => out[[ch(MapChannel::RightTurnLanes), r, c]] = 1.0,
-                TurnDirection::Straight => {}
+            if let Some(turn) = turn {
+                out[at(turn, r, c)] = 1.0;
             }
-            out[[ch(MapChannel::SpeedLimit), r, c]] = speed;
+            out[at(MapChannel::SpeedLimit, r, c)] = speed;
         });
-        for_cells_on_line(g, sdv, &lane.centerline, |r, c| out[[ch(MapChannel::Centerlines), r, c]] = 1.0);
+        for_cells_on_line(g, sdv, &lane.centerline, |r, c| out[at(MapChannel::Centerlines, r, c)] = 1.0);
         for line in [&lane.left_lane_boundary, &lane.right_lane_boundary] {
-            for_cells_on_line(g, sdv, line, |r, c| out[[ch(MapChannel::LaneBoundaries), r, c]] = 1.0);
+            for_cells_on_line(g, sdv, line, |r, c| out[at(MapChannel::LaneBoundaries, r, c)] = 1.0);
         }
     }
     for i in map.intersections.values() {
-        for_cells_in_polygon(g, sdv, &i.polygon, |r, c| out[[ch(MapChannel::Intersections), r, c]] = 1.0);
+        fill(g, sdv, &i.polygon, |r, c| out[at(MapChannel::Intersections, r, c)] = 1.0);
     }
     for x in map.pedestrian_crossings.values() {
-        for_cells_in_polygon(g, sdv, &x.polygon, |r, c| out[[ch(MapChannel::Crossings), r, c]] = 1.0);
+        fill(g, sdv, &x.polygon, |r, c| out[at(MapChannel::Crossings, r, c)] = 1.0);
     }
     for s in map.sidewalks.values() {
-        for_cells_in_polygon(g, sdv, &s.polygon, |r, c| out[[ch(MapChannel::Sidewalks), r, c]] = 1.0);
+        fill(g, sdv, &s.polygon, |r, c| out[at(MapChannel::Sidewalks, r, c)] = 1.0);
     }
     for l in map.traffic_lights.values() {
         let disc: Vec<Point> = (0..12)
@@ -237,12 +281,12 @@ pub fn rasterize_map(map: &HdMap, sdv: Pose2, g: &BevGrid) -> Array3<f32> {
                 Point::new(l.position.x + 1.5 * a.cos(), l.position.y + 1.5 * a.sin())
             })
             .collect();
-        for_cells_in_polygon(g, sdv, &disc, |r, c| out[[ch(MapChannel::TrafficLights), r, c]] = 1.0);
+        fill(g, sdv, &disc, |r, c| out[at(MapChannel::TrafficLights, r, c)] = 1.0);
     }
     for s in map.stop_lines.values() {
-        for_cells_on_line(g, sdv, &s.line, |r, c| out[[ch(MapChannel::StopLines), r, c]] = 1.0);
+        for_cells_on_line(g, sdv, &s.line, |r, c| out[at(MapChannel::StopLines, r, c)] = 1.0);
     }
-    out
+    Array3::from_shape_vec((MapChannel::ALL.len(), g.rows, g.cols), out).expect("the shape fits the buffer")
 }
 
 /// Where an attribute is supervised.

@@ -4,7 +4,7 @@
 //! y left); `intersection` and `crosswalk` are the cells whose centres lie inside the map's
 //! intersection or pedestrian-crossing polygons. Pure: no IO.
 
-use crate::geom::{point_in_polygon, Point, Pose2};
+use crate::geom::{Point, Pose2};
 use crate::labels::BevGrid;
 use crate::log::HdMap;
 use crate::query::Region;
@@ -93,8 +93,14 @@ fn paint_polygon(mask: &mut Mask, bev: &BevGrid, sdv: Pose2, polygon: &[Point]) 
     for_cells_in_polygon(bev, sdv, polygon, |r, c| mask.data[r * cols + c] = true);
 }
 
-/// Calls `f(row, col)` for every cell whose centre lies inside `polygon` (map frame); only
-/// the cells under the polygon's bounding box are tested.
+/// Calls `f(row, col)` for every cell whose centre lies inside `polygon` (map frame), by
+/// the even-odd rule of [`crate::geom::point_in_polygon`].
+///
+/// Scanline form of that test: a grid row has one `y` for all its cell centres, so the
+/// edges the row's horizontal ray can cross and where they cross it are computed once per
+/// row (with the very expression `point_in_polygon` evaluates), and a cell is inside when
+/// an odd number of those crossings lie to the right of its centre. Same cells, bit for
+/// bit, in O(rows x edges + cells) instead of O(cells x edges).
 pub(crate) fn for_cells_in_polygon(
     bev: &BevGrid,
     sdv: Pose2,
@@ -104,7 +110,8 @@ pub(crate) fn for_cells_in_polygon(
     if polygon.len() < 3 {
         return;
     }
-    let local: Vec<Point> = polygon.iter().map(|&p| sdv.inverse_apply(p)).collect();
+    let to_local = local_frame(sdv);
+    let local: Vec<Point> = polygon.iter().map(|&p| to_local(p)).collect();
     let (mut r0, mut r1, mut c0, mut c1) =
         (f64::INFINITY, f64::NEG_INFINITY, f64::INFINITY, f64::NEG_INFINITY);
     for &p in &local {
@@ -120,22 +127,87 @@ pub(crate) fn for_cells_in_polygon(
     let clamp = |v: f64, n: usize| v.max(0.0).min(n as f64) as usize;
     let (r0, r1) = (clamp(r0.floor(), bev.rows), clamp(r1.ceil(), bev.rows));
     let (c0, c1) = (clamp(c0.floor(), bev.cols), clamp(c1.ceil(), bev.cols));
+    let mut crossings = Vec::new();
     for r in r0..r1 {
+        let y = bev.cell_center(r, c0).y;
+        crossings.clear();
+        let mut j = local.len() - 1;
+        for i in 0..local.len() {
+            let (a, b) = (local[i], local[j]);
+            if (a.y > y) != (b.y > y) {
+                crossings.push((b.x - a.x) * (y - a.y) / (b.y - a.y) + a.x);
+            }
+            j = i;
+        }
+        if crossings.is_empty() {
+            continue;
+        }
+        crossings.sort_by(f64::total_cmp);
+        // `left`: how many crossings lie at or left of the current centre.
+        let mut left = 0;
         for c in c0..c1 {
-            if point_in_polygon(bev.cell_center(r, c), &local) {
+            let x = bev.cell_center(r, c).x;
+            while left < crossings.len() && crossings[left] <= x {
+                left += 1;
+            }
+            if (crossings.len() - left) % 2 == 1 {
                 f(r, c);
             }
         }
     }
 }
 
+/// `Pose2::inverse_apply` with the sine and cosine taken once, for many points.
+pub(crate) fn local_frame(sdv: Pose2) -> impl Fn(Point) -> Point {
+    let (s, c) = sdv.yaw.sin_cos();
+    move |p: Point| {
+        let (dx, dy) = (p.x - sdv.x, p.y - sdv.y);
+        Point { x: c * dx + s * dy, y: -s * dx + c * dy, z: p.z }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::geom::point_in_polygon;
     use crate::log::map::{Intersection, PedestrianCrossing};
 
     fn bev() -> BevGrid {
         BevGrid::new(1.0, 70.0, 70.0, 40.0, 40.0)
+    }
+
+    #[test]
+    fn the_scanline_fill_marks_the_cells_point_in_polygon_accepts() {
+        use rand::{Rng, SeedableRng};
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(7);
+        let grid = BevGrid::paper();
+        for case in 0..200 {
+            // A star-shaped (often concave) polygon, sometimes larger than the grid.
+            let n = rng.gen_range(3..40);
+            let (cx, cy) = (rng.gen_range(-60.0..60.0), rng.gen_range(-60.0..60.0));
+            let radius = if case % 10 == 0 { 200.0 } else { 25.0 };
+            let polygon: Vec<Point> = (0..n)
+                .map(|k| {
+                    let a = k as f64 / n as f64 * std::f64::consts::TAU;
+                    let r = rng.gen_range(0.1..1.0) * radius;
+                    Point::new(cx + r * a.cos(), cy + r * a.sin())
+                })
+                .collect();
+            let sdv = Pose2 {
+                x: rng.gen_range(-5.0..5.0),
+                y: rng.gen_range(-5.0..5.0),
+                yaw: rng.gen_range(-3.2..3.2),
+            };
+            let mut scan = Mask::empty(grid.rows, grid.cols);
+            for_cells_in_polygon(&grid, sdv, &polygon, |r, c| scan.data[r * grid.cols + c] = true);
+            let local: Vec<Point> = polygon.iter().map(|&p| sdv.inverse_apply(p)).collect();
+            for r in 0..grid.rows {
+                for c in 0..grid.cols {
+                    let want = point_in_polygon(grid.cell_center(r, c), &local);
+                    assert_eq!(scan.get(r, c), want, "case {case}, cell ({r}, {c})");
+                }
+            }
+        }
     }
 
     fn square(cx: f64, cy: f64, half: f64) -> Vec<Point> {

@@ -71,8 +71,51 @@ fn a_simulated_log_rasterizes_at_the_paper_preset() {
         .count();
     assert!(near.is_empty() || seen * 2 >= near.len(), "{seen} of {} nearby vehicles seen", near.len());
 
+    // The same occupancy as moving every point with `Pose3::apply` and binning it with
+    // `BevGrid::cell_at` (the kernel uses a matrix and hoisted divisions: a point exactly
+    // on a cell or bin border may land on the other side, nothing more).
+    let mut reference = ndarray::Array3::<f32>::zeros((30, 160, 280));
+    let now = log.ego_pose_at(t).unwrap().inverse();
+    let newest = log.sweeps.partition_point(|s| s.time <= t);
+    for k in 0..cfg.sweeps {
+        let sweep = &log.sweeps[newest - 1 - k * cfg.sweep_stride];
+        let m = now.compose(&log.ego_pose_at(sweep.time).unwrap().compose(&log.ego_from_lidar));
+        for p in &sweep.points {
+            let q = m.apply([f64::from(p[0]), f64::from(p[1]), f64::from(p[2])]);
+            let z = ((q[2] - cfg.z_min) / cfg.z_step).floor();
+            if (0.0..cfg.z_bins as f64).contains(&z) {
+                if let Some((r, c)) = cfg.input.cell_at(Point::new(q[0], q[1])) {
+                    reference[[k * cfg.z_bins + z as usize, r, c]] = 1.0;
+                }
+            }
+        }
+    }
+    let differ = lidar.iter().zip(reference.iter()).filter(|(a, b)| a != b).count();
+    assert!(
+        differ * 10_000 <= reference.sum() as usize,
+        "{differ} of {} occupied cells differ",
+        reference.sum()
+    );
+
     let map = rasterize_map(log.map.as_ref().unwrap(), sdv, &cfg.input);
     assert_eq!(map.shape(), &[15, 160, 280]);
+    // Culling far elements changes nothing: drivable area and intersections are exactly
+    // the cells whose centres a polygon holds.
+    let hd = log.map.as_ref().unwrap();
+    for r in 0..160 {
+        for c in 0..280 {
+            let centre = sdv.apply(cfg.input.cell_center(r, c));
+            let inside = |p: &Vec<Point>| sdvsearch::geom::point_in_polygon(centre, p);
+            let drivable = hd.drivable_areas.values().any(|d| inside(&d.area_boundary));
+            let junction = hd.intersections.values().any(|i| inside(&i.polygon));
+            assert_eq!(map[[MapChannel::DrivableArea.index(), r, c]] == 1.0, drivable, "drivable at {r},{c}");
+            assert_eq!(
+                map[[MapChannel::Intersections.index(), r, c]] == 1.0,
+                junction,
+                "junction at {r},{c}"
+            );
+        }
+    }
     let area = |c: MapChannel| map.index_axis(ndarray::Axis(0), c.index()).sum() / (160.0 * 280.0);
     assert!(area(MapChannel::DrivableArea) > 0.05 && area(MapChannel::Lanes) > 0.05);
     assert!(area(MapChannel::Lanes) <= area(MapChannel::DrivableArea) + 0.05);

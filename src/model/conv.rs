@@ -280,7 +280,8 @@ fn forward(g: &Geo, x: &[f32], w: &[f32], bias: &[f32], relu: bool) -> Vec<f32> 
     y
 }
 
-/// The backward pass: gradients of the input, the weights and the bias.
+/// The backward pass: gradients of the input (when `input_grad`: not for the network's
+/// inputs, where it is the costliest part and unused), the weights and the bias.
 fn backward(
     g: &Geo,
     x: &[f32],
@@ -288,7 +289,8 @@ fn backward(
     y: &[f32],
     gy: &[f32],
     relu: bool,
-) -> (Vec<f32>, Vec<f32>, Vec<f32>) {
+    input_grad: bool,
+) -> (Option<Vec<f32>>, Vec<f32>, Vec<f32>) {
     let (n, kk) = (g.n(), g.kk());
     // Through the ReLU: the output is zero exactly where it was clipped.
     let gz: Vec<f32> = if relu {
@@ -345,6 +347,9 @@ fn backward(
         }
     });
 
+    if !input_grad {
+        return (None, gw, gb);
+    }
     // Input gradient.
     let mut gx = vec![0f32; g.c * g.b * g.h * g.w];
     let gxp = SyncPtr(gx.as_mut_ptr());
@@ -407,7 +412,7 @@ fn backward(
             );
         }
     }
-    (gx, gw, gb)
+    (Some(gx), gw, gb)
 }
 
 fn with_slice<T>(t: &Tensor, what: &str, f: impl FnOnce(&[f32]) -> T) -> Result<T> {
@@ -458,16 +463,21 @@ impl CustomOp3 for Conv {
     ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
         let g = Geo::new(x.dims(), w.dim(0)?, self.kernel, self.stride)?;
         let grad_res = grad_res.contiguous()?;
+        // An input that is neither a variable nor computed from one (the rasterized
+        // frames) gets no gradient.
+        let input_grad = x.track_op();
         let (gx, gw, gb) = with_slice(x, "input", |xs| {
             with_slice(w, "weight", |ws| {
                 with_slice(res, "output", |ys| {
-                    with_slice(&grad_res, "gradient", |gys| backward(&g, xs, ws, ys, gys, self.relu))
+                    with_slice(&grad_res, "gradient", |gys| {
+                        backward(&g, xs, ws, ys, gys, self.relu, input_grad)
+                    })
                 })
             })
         })????;
         let dev = x.device();
         Ok((
-            Some(Tensor::from_vec(gx, x.dims(), dev)?),
+            gx.map(|gx| Tensor::from_vec(gx, x.dims(), dev)).transpose()?,
             Some(Tensor::from_vec(gw, w.dims(), dev)?),
             Some(Tensor::from_vec(gb, bias.dims(), dev)?),
         ))

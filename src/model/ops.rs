@@ -205,6 +205,29 @@ mod tests {
         }
     }
 
+    /// The network's inputs are plain tensors: their gradient is skipped, the weights' is
+    /// the same as with a variable input.
+    #[test]
+    fn a_plain_input_gets_no_gradient_and_the_weights_the_same_one() {
+        let x = random(&[3, 2, 9, 8], 1);
+        let xv = Var::from_tensor(&x).unwrap();
+        let w = Var::from_tensor(&random(&[4, 27], 2)).unwrap();
+        let bias = Var::from_tensor(&random(&[4], 3)).unwrap();
+        let loss = |x: &Tensor| {
+            conv2d(x, w.as_tensor(), bias.as_tensor(), 3, 2, true)
+                .unwrap()
+                .sum_all()
+                .unwrap()
+                .backward()
+                .unwrap()
+        };
+        let (plain, var) = (loss(&x), loss(xv.as_tensor()));
+        assert!(plain.get(&x).is_none());
+        assert!(var.get(xv.as_tensor()).is_some());
+        assert_eq!(max_diff(plain.get(w.as_tensor()).unwrap(), var.get(w.as_tensor()).unwrap()), 0.0);
+        assert_eq!(max_diff(plain.get(bias.as_tensor()).unwrap(), var.get(bias.as_tensor()).unwrap()), 0.0);
+    }
+
     #[test]
     fn merge_is_relu_of_the_upsampled_sum_forward_and_backward() {
         let a = Var::from_tensor(&random(&[2, 1, 8, 12], 1)).unwrap();
