@@ -7,18 +7,21 @@
 //! - `index build` of one log with the built-in checkpoint and `--keep-embeddings`
 //!   (read the MCAP, rasterize 250 frames, run the network, pool, write the index):
 //!   target under 5 s per log;
-//! - the same stages separately (read; rasterize + network + pool) for where time goes;
+//! - the same stages separately (read; rasterize + network + pool; rasterizing alone) for
+//!   where time goes;
 //! - `index retag` of one attribute of that log from its stored embeddings (read the
 //!   embeddings file, score, rewrite the log's documents): target at least 100x faster
 //!   than full tagging. Also prints the stored embeddings' bytes per log.
 
 use std::time::Instant;
 
+use rayon::prelude::*;
 use sdvsearch::index::retag::RetagAttribute;
 use sdvsearch::index::{build::Quiet, BuildOptions};
 use sdvsearch::labels::Attribute;
 use sdvsearch::log::read::{read_log, ReadOptions};
 use sdvsearch::model::Checkpoint;
+use sdvsearch::raster::{rasterize_lidar, rasterize_map};
 use sdvsearch::sim::fleet::{simulate_fleet, FleetConfig};
 use sdvsearch::tagger::{LearnedTagger, Tagger};
 
@@ -54,12 +57,22 @@ fn main() {
 
     // Stages.
     let mut read_s = Vec::new();
+    let mut raster_s = Vec::new();
     let mut tag_s = Vec::new();
     let mut frames = 0;
     for _ in 0..3 {
         let t = Instant::now();
         let log = read_log(one, &ReadOptions::default()).unwrap();
         read_s.push(t.elapsed().as_secs_f64());
+        // Rasterization alone, in parallel over frames as the tagger does it.
+        let t = Instant::now();
+        let r = &net.raster;
+        let map = log.map.as_ref().unwrap();
+        LearnedTagger::times(&log).par_iter().for_each(|&time| {
+            let sdv = log.ego_pose_at(time).unwrap().to_pose2();
+            std::hint::black_box((rasterize_lidar(&log, time, r), rasterize_map(map, sdv, &r.input)));
+        });
+        raster_s.push(t.elapsed().as_secs_f64());
         let t = Instant::now();
         let tagged = tagger.tag(&log).unwrap();
         let _ = sdvsearch::pool::pool_log(&tagger.grid(), &tagged, log.map.as_ref());
@@ -67,10 +80,11 @@ fn main() {
         frames = tagged.len();
     }
     println!(
-        "stages: read {:.2} s, rasterize + network + pool {:.2} s for {frames} frames ({:.1} frames/s)",
+        "stages: read {:.2} s; rasterize + network + pool {:.2} s for {frames} frames ({:.1} frames/s), of which rasterizing {:.2} s",
         median(read_s.clone()),
         median(tag_s.clone()),
-        frames as f64 / median(tag_s)
+        frames as f64 / median(tag_s),
+        median(raster_s)
     );
 
     // End to end: index build of the one log, fresh index each time.
