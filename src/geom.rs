@@ -49,9 +49,17 @@ impl Pose2 {
 
     /// Transforms a point given in the parent frame into this pose's frame.
     pub fn inverse_apply(&self, p: Point) -> Point {
+        self.inverse_transform()(p)
+    }
+
+    /// [`Pose2::inverse_apply`] with the sine and cosine taken once, for many points.
+    pub fn inverse_transform(&self) -> impl Fn(Point) -> Point {
         let (s, c) = self.yaw.sin_cos();
-        let (dx, dy) = (p.x - self.x, p.y - self.y);
-        Point { x: c * dx + s * dy, y: -s * dx + c * dy, z: p.z }
+        let (x, y) = (self.x, self.y);
+        move |p: Point| {
+            let (dx, dy) = (p.x - x, p.y - y);
+            Point { x: c * dx + s * dy, y: -s * dx + c * dy, z: p.z }
+        }
     }
 }
 

@@ -197,7 +197,7 @@ fn for_cells_on_line(g: &BevGrid, sdv: Pose2, line: &[Point], mut f: impl FnMut(
     if !near_grid(g, sdv, line) {
         return;
     }
-    let to_local = crate::regions::local_frame(sdv);
+    let to_local = sdv.inverse_transform();
     let step = g.resolution_m / 4.0;
     for w in line.windows(2) {
         if !near_grid(g, sdv, w) {

@@ -110,7 +110,7 @@ pub(crate) fn for_cells_in_polygon(
     if polygon.len() < 3 {
         return;
     }
-    let to_local = local_frame(sdv);
+    let to_local = sdv.inverse_transform();
     let local: Vec<Point> = polygon.iter().map(|&p| to_local(p)).collect();
     let (mut r0, mut r1, mut c0, mut c1) =
         (f64::INFINITY, f64::NEG_INFINITY, f64::INFINITY, f64::NEG_INFINITY);
@@ -154,15 +154,6 @@ pub(crate) fn for_cells_in_polygon(
                 f(r, c);
             }
         }
-    }
-}
-
-/// `Pose2::inverse_apply` with the sine and cosine taken once, for many points.
-pub(crate) fn local_frame(sdv: Pose2) -> impl Fn(Point) -> Point {
-    let (s, c) = sdv.yaw.sin_cos();
-    move |p: Point| {
-        let (dx, dy) = (p.x - sdv.x, p.y - sdv.y);
-        Point { x: c * dx + s * dy, y: -s * dx + c * dy, z: p.z }
     }
 }
 
