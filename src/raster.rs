@@ -180,30 +180,18 @@ pub fn rasterize_lidar(log: &Log, t: Nanos, cfg: &RasterConfig) -> Array3<f32> {
     Array3::from_shape_vec((cfg.lidar_channels(), g.rows, g.cols), out).expect("the shape fits the buffer")
 }
 
-/// Whether any part of a map-frame point set can fall on the grid of an SDV at `sdv`: its
-/// bounding box against the disc that holds the whole grid. Cheap, conservative culling.
-fn near_grid(g: &BevGrid, sdv: Pose2, points: &[Point]) -> bool {
-    let Some((lo, hi)) = crate::geom::bounds(points) else { return false };
-    let front = g.cols as f64 * g.resolution_m - g.behind_m;
-    let right = g.rows as f64 * g.resolution_m - g.left_m;
-    let reach = g.behind_m.abs().max(front.abs()).hypot(g.left_m.abs().max(right.abs())) + g.resolution_m;
-    let dx = (lo.x - sdv.x).max(sdv.x - hi.x).max(0.0);
-    let dy = (lo.y - sdv.y).max(sdv.y - hi.y).max(0.0);
-    dx.hypot(dy) <= reach
-}
-
-/// Marks the cells a polyline passes through (sampled every quarter cell).
+/// Marks the cells a polyline passes through (sampled every quarter cell). Segments whose
+/// bounding box misses the grid are skipped: none of their samples could land on it.
 fn for_cells_on_line(g: &BevGrid, sdv: Pose2, line: &[Point], mut f: impl FnMut(usize, usize)) {
-    if !near_grid(g, sdv, line) {
-        return;
-    }
     let to_local = sdv.inverse_transform();
+    let (x0, x1) = (-g.behind_m, g.cols as f64 * g.resolution_m - g.behind_m);
+    let (y0, y1) = (g.left_m - g.rows as f64 * g.resolution_m, g.left_m);
     let step = g.resolution_m / 4.0;
     for w in line.windows(2) {
-        if !near_grid(g, sdv, w) {
+        let (a, b) = (to_local(w[0]), to_local(w[1]));
+        if a.x.max(b.x) < x0 || a.x.min(b.x) > x1 || a.y.max(b.y) < y0 || a.y.min(b.y) > y1 {
             continue;
         }
-        let (a, b) = (to_local(w[0]), to_local(w[1]));
         let n = ((a.dist(b) / step).ceil() as usize).max(1);
         for i in 0..=n {
             let f_ = i as f64 / n as f64;
@@ -215,20 +203,13 @@ fn for_cells_on_line(g: &BevGrid, sdv: Pose2, line: &[Point], mut f: impl FnMut(
     }
 }
 
-/// `for_cells_in_polygon` for map elements, skipping those far from the grid.
-fn fill(g: &BevGrid, sdv: Pose2, polygon: &[Point], f: impl FnMut(usize, usize)) {
-    if near_grid(g, sdv, polygon) {
-        for_cells_in_polygon(g, sdv, polygon, f);
-    }
-}
-
 /// The map's channels (15 x rows x cols) in the frame of an SDV at `sdv` (map frame).
 pub fn rasterize_map(map: &HdMap, sdv: Pose2, g: &BevGrid) -> Array3<f32> {
     let plane = g.rows * g.cols;
     let mut out = vec![0f32; MapChannel::ALL.len() * plane];
     let at = |c: MapChannel, r: usize, col: usize| c.index() * plane + r * g.cols + col;
     for d in map.drivable_areas.values() {
-        fill(g, sdv, &d.area_boundary, |r, c| out[at(MapChannel::DrivableArea, r, c)] = 1.0);
+        for_cells_in_polygon(g, sdv, &d.area_boundary, |r, c| out[at(MapChannel::DrivableArea, r, c)] = 1.0);
     }
     for lane in map.lane_segments.values() {
         let poly = lane.polygon();
@@ -246,7 +227,7 @@ pub fn rasterize_map(map: &HdMap, sdv: Pose2, g: &BevGrid) -> Array3<f32> {
             TurnDirection::Right => Some(MapChannel::RightTurnLanes),
             TurnDirection::Straight => None,
         };
-        fill(g, sdv, &poly, |r, c| {
+        for_cells_in_polygon(g, sdv, &poly, |r, c| {
             out[at(MapChannel::Lanes, r, c)] = 1.0;
             if let Some((cos, sin)) = direction {
                 out[at(MapChannel::LaneDirectionCos, r, c)] = cos;
@@ -266,13 +247,13 @@ pub fn rasterize_map(map: &HdMap, sdv: Pose2, g: &BevGrid) -> Array3<f32> {
         }
     }
     for i in map.intersections.values() {
-        fill(g, sdv, &i.polygon, |r, c| out[at(MapChannel::Intersections, r, c)] = 1.0);
+        for_cells_in_polygon(g, sdv, &i.polygon, |r, c| out[at(MapChannel::Intersections, r, c)] = 1.0);
     }
     for x in map.pedestrian_crossings.values() {
-        fill(g, sdv, &x.polygon, |r, c| out[at(MapChannel::Crossings, r, c)] = 1.0);
+        for_cells_in_polygon(g, sdv, &x.polygon, |r, c| out[at(MapChannel::Crossings, r, c)] = 1.0);
     }
     for s in map.sidewalks.values() {
-        fill(g, sdv, &s.polygon, |r, c| out[at(MapChannel::Sidewalks, r, c)] = 1.0);
+        for_cells_in_polygon(g, sdv, &s.polygon, |r, c| out[at(MapChannel::Sidewalks, r, c)] = 1.0);
     }
     for l in map.traffic_lights.values() {
         let disc: Vec<Point> = (0..12)
@@ -281,7 +262,7 @@ pub fn rasterize_map(map: &HdMap, sdv: Pose2, g: &BevGrid) -> Array3<f32> {
                 Point::new(l.position.x + 1.5 * a.cos(), l.position.y + 1.5 * a.sin())
             })
             .collect();
-        fill(g, sdv, &disc, |r, c| out[at(MapChannel::TrafficLights, r, c)] = 1.0);
+        for_cells_in_polygon(g, sdv, &disc, |r, c| out[at(MapChannel::TrafficLights, r, c)] = 1.0);
     }
     for s in map.stop_lines.values() {
         for_cells_on_line(g, sdv, &s.line, |r, c| out[at(MapChannel::StopLines, r, c)] = 1.0);
