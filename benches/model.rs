@@ -4,6 +4,8 @@
 //! - candle's f32 matmul on a 1024 x 1024 x 1024 product (GFLOP/s): the reference rate;
 //! - the first layer (3x3 stride 2 over the 30 LiDAR channels) with this project's
 //!   convolution kernel and with candle's `conv2d`;
+//! - every layer alone, with the forward kernel the network uses (the direct AVX-512
+//!   kernel where the CPU has it) beside the banded GEMM;
 //! - inference: `embed` + `values` for a batch of 8 frames (frames/s, GFLOP/s, and the
 //!   ratio to the matmul rate; target >= 50 %);
 //! - a training step: forward, loss and backward for a batch of 8 frames (ratio to an
@@ -16,6 +18,7 @@ use std::time::Instant;
 
 use candle_core::{DType, Device, Tensor};
 use sdvsearch::labels::Attribute;
+use sdvsearch::model::conv::Path;
 use sdvsearch::model::{EmbeddingNet, ModelConfig};
 
 #[global_allocator]
@@ -40,6 +43,7 @@ fn time<T>(runs: usize, mut f: impl FnMut() -> T) -> f64 {
 }
 
 fn main() {
+    sdvsearch::keep_freed_memory();
     let quick = std::env::args().any(|a| a == "--quick");
     let runs = if quick { 3 } else { 7 };
     let dev = Device::Cpu;
@@ -79,6 +83,14 @@ fn main() {
     let layer_flop =
         2.0 * 32.0 * (r.lidar_channels() * 9) as f64 * (batch * r.output.rows * r.output.cols) as f64;
     println!(
+        "forward kernel: {}",
+        if Path::direct_available() {
+            "direct AVX-512 (the banded GEMM beside it per layer)"
+        } else {
+            "banded GEMM"
+        }
+    );
+    println!(
         "first layer (3x3 stride 2, {} -> 32): ours {:.1} ms ({:.1} GFLOP/s), candle conv2d {:.1} ms ({:.1} GFLOP/s)",
         r.lidar_channels(),
         t_ours * 1e3,
@@ -89,7 +101,7 @@ fn main() {
 
     // Every convolution alone, forward (where inference time goes), on its real input size.
     let mut in_dims = std::collections::BTreeMap::new();
-    let mut sum_layers = 0.0;
+    let (mut sum_layers, mut sum_gemm) = (0.0, 0.0);
     for l in net.layers() {
         let prefix = l.name.split('.').next().unwrap_or("");
         let (h, w) = if l.name.contains("header") && !l.name.starts_with("header") {
@@ -104,24 +116,35 @@ fn main() {
         let x = occupancy(l.c_in).narrow(2, 0, h).unwrap().narrow(3, 0, w).unwrap().contiguous().unwrap();
         let wt = Tensor::randn(0f32, 0.1, (l.c_out, l.c_in * l.kernel * l.kernel), &dev).unwrap();
         let bias = Tensor::zeros(l.c_out, DType::F32, &dev).unwrap();
-        let t =
-            time(runs, || sdvsearch::model::ops::conv2d(&x, &wt, &bias, l.kernel, l.stride, true).unwrap());
+        let on = |path| {
+            time(runs, || {
+                sdvsearch::model::ops::conv2d_on(&x, &wt, &bias, l.kernel, l.stride, true, path).unwrap()
+            })
+        };
+        let (t, t_gemm) = (on(Path::Auto), on(Path::Gemm));
         let (ho, wo) = (h.div_ceil(l.stride), w.div_ceil(l.stride));
         if l.kernel == 3 {
             in_dims.insert(prefix.to_string(), (ho, wo));
         }
         let f = 2.0 * (l.c_out * l.c_in * l.kernel * l.kernel * batch * ho * wo) as f64;
         sum_layers += t;
+        sum_gemm += t_gemm;
         println!(
-            "  layer {:<20} {:>3} -> {:>3} at {ho:>3} x {wo:>3}: {:6.1} ms, {:6.1} GFLOP/s",
+            "  layer {:<20} {:>3} -> {:>3} at {ho:>3} x {wo:>3}: {:6.1} ms, {:6.1} GFLOP/s (banded GEMM {:6.1} ms, {:6.1} GFLOP/s)",
             l.name,
             l.c_in,
             l.c_out,
             t * 1e3,
-            f / t / 1e9
+            f / t / 1e9,
+            t_gemm * 1e3,
+            f / t_gemm / 1e9
         );
     }
-    println!("  sum of the layers: {:.1} ms per batch of {batch}", sum_layers * 1e3);
+    println!(
+        "  sum of the layers: {:.1} ms per batch of {batch} (banded GEMM everywhere: {:.1} ms)",
+        sum_layers * 1e3,
+        sum_gemm * 1e3
+    );
 
     let t_inf = time(runs, || {
         let e = net.embed(Some(&lidar), Some(&map)).unwrap();

@@ -34,6 +34,7 @@ fn median(mut v: Vec<f64>) -> f64 {
 }
 
 fn main() {
+    sdvsearch::keep_freed_memory();
     let dir = tempfile::tempdir().unwrap();
     let logs = dir.path().join("logs");
     let mut cfg = FleetConfig::new("grid", 3, &logs);

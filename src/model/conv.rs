@@ -21,6 +21,8 @@ use candle_core::{CpuStorage, CustomOp3, Layout, Result, Shape, Storage, Tensor}
 use gemm::{gemm, Parallelism};
 use rayon::prelude::*;
 
+mod direct;
+
 /// Target bytes of one band's column buffer.
 const BAND_BYTES: usize = 1 << 20;
 
@@ -30,6 +32,25 @@ pub struct Conv {
     pub kernel: usize,
     pub stride: usize,
     pub relu: bool,
+    pub path: Path,
+}
+
+/// Which kernels run, forward and backward.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub enum Path {
+    /// The direct AVX-512 kernels ([`direct`]) where the CPU has them (the forward pass,
+    /// 3x3 weight gradients, stride-1 input gradients), else the banded GEMM.
+    #[default]
+    Auto,
+    /// The banded im2col + GEMM everywhere (what every CPU runs).
+    Gemm,
+}
+
+impl Path {
+    /// Whether `Auto` runs the direct kernel on this CPU.
+    pub fn direct_available() -> bool {
+        direct::available()
+    }
 }
 
 #[derive(Clone, Copy, Debug)]
@@ -247,7 +268,12 @@ fn slice<'a>(storage: &'a CpuStorage, layout: &Layout, what: &str) -> Result<&'a
 }
 
 /// The forward pass on raw slices.
-fn forward(g: &Geo, x: &[f32], w: &[f32], bias: &[f32], relu: bool) -> Vec<f32> {
+fn forward(g: &Geo, x: &[f32], w: &[f32], bias: &[f32], relu: bool, path: Path) -> Vec<f32> {
+    if path == Path::Auto {
+        if let Some(y) = direct::forward(g, x, w, bias, relu) {
+            return y;
+        }
+    }
     let (n, kk) = (g.n(), g.kk());
     let mut y = vec![0f32; g.c_out * n];
     let yp = SyncPtr(y.as_mut_ptr());
@@ -288,9 +314,10 @@ fn backward(
     w: &[f32],
     y: &[f32],
     gy: &[f32],
-    relu: bool,
+    op: Conv,
     input_grad: bool,
 ) -> (Option<Vec<f32>>, Vec<f32>, Vec<f32>) {
+    let (relu, direct) = (op.relu, op.path == Path::Auto);
     let (n, kk) = (g.n(), g.kk());
     // Through the ReLU: the output is zero exactly where it was clipped.
     let gz: Vec<f32> = if relu {
@@ -301,56 +328,21 @@ fn backward(
     let gb: Vec<f32> = (0..g.c_out).into_par_iter().map(|co| gz[co * n..][..n].iter().sum()).collect();
 
     let bands = g.bands();
-    // Weight gradient: one partial per band, summed in band order.
-    let partials: Vec<Vec<f32>> = bands
-        .par_iter()
-        .map_init(Vec::new, |cols: &mut Vec<f32>, &band| {
-            let (b, y0, y1) = band;
-            let t = (y1 - y0) * g.wo;
-            let off = (b * g.ho + y0) * g.wo;
-            let mut part = vec![0f32; g.c_out * kk];
-            // SAFETY: all pointers address live slices of the stated sizes.
-            unsafe {
-                let (rhs, rhs_cs) = if g.direct() {
-                    (x.as_ptr().add(b * g.h * g.w + y0 * g.w), g.b * g.h * g.w)
-                } else {
-                    cols.resize(kk * t, 0.0);
-                    g.fill(x, band, cols);
-                    (cols.as_ptr(), t)
-                };
-                // part (c_out x kk) = gz_band (c_out x t) @ cols^T (t x kk)
-                matmul(
-                    g.c_out,
-                    kk,
-                    t,
-                    part.as_mut_ptr(),
-                    kk,
-                    1,
-                    false,
-                    gz.as_ptr().add(off),
-                    n,
-                    1,
-                    rhs,
-                    1,
-                    rhs_cs,
-                );
-            }
-            part
-        })
-        .collect();
-    let mut gw = vec![0f32; g.c_out * kk];
-    gw.par_chunks_mut(kk).enumerate().for_each(|(co, row)| {
-        for p in &partials {
-            for (d, s) in row.iter_mut().zip(&p[co * kk..][..kk]) {
-                *d += s;
-            }
-        }
-    });
+    let gw = direct
+        .then(|| direct::weight_grad(g, x, &gz))
+        .flatten()
+        .unwrap_or_else(|| gemm_weight_grad(g, x, &gz, &bands));
 
     if !input_grad {
         return (None, gw, gb);
     }
-    // Input gradient.
+    // Input gradient. At stride 1 it is the convolution of the output gradient with the
+    // flipped, transposed kernel (same padding): the direct kernel's job where it runs.
+    if g.s == 1 && direct {
+        if let Some(gx) = transposed_direct(g, w, &gz) {
+            return (Some(gx), gw, gb);
+        }
+    }
     let mut gx = vec![0f32; g.c * g.b * g.h * g.w];
     let gxp = SyncPtr(gx.as_mut_ptr());
     if g.direct() {
@@ -415,6 +407,81 @@ fn backward(
     (Some(gx), gw, gb)
 }
 
+/// The weight gradient by the banded GEMM: per band `gz_band @ cols^T`, one partial per
+/// band, summed in band order.
+fn gemm_weight_grad(g: &Geo, x: &[f32], gz: &[f32], bands: &[(usize, usize, usize)]) -> Vec<f32> {
+    let (n, kk) = (g.n(), g.kk());
+    let partials: Vec<Vec<f32>> = bands
+        .par_iter()
+        .map_init(Vec::new, |cols: &mut Vec<f32>, &band| {
+            let (b, y0, y1) = band;
+            let t = (y1 - y0) * g.wo;
+            let off = (b * g.ho + y0) * g.wo;
+            let mut part = vec![0f32; g.c_out * kk];
+            // SAFETY: all pointers address live slices of the stated sizes.
+            unsafe {
+                let (rhs, rhs_cs) = if g.direct() {
+                    (x.as_ptr().add(b * g.h * g.w + y0 * g.w), g.b * g.h * g.w)
+                } else {
+                    cols.resize(kk * t, 0.0);
+                    g.fill(x, band, cols);
+                    (cols.as_ptr(), t)
+                };
+                // part (c_out x kk) = gz_band (c_out x t) @ cols^T (t x kk)
+                matmul(
+                    g.c_out,
+                    kk,
+                    t,
+                    part.as_mut_ptr(),
+                    kk,
+                    1,
+                    false,
+                    gz.as_ptr().add(off),
+                    n,
+                    1,
+                    rhs,
+                    1,
+                    rhs_cs,
+                );
+            }
+            part
+        })
+        .collect();
+    sum_partials(&partials, kk)
+}
+
+/// The sum of per-task partial weight gradients (`C_out x row`), added in task order (so
+/// the same whatever the thread count), one output channel per thread.
+fn sum_partials(partials: &[Vec<f32>], row: usize) -> Vec<f32> {
+    let len = partials.first().map_or(0, Vec::len);
+    let mut sum = vec![0f32; len];
+    sum.par_chunks_mut(row.max(1)).enumerate().for_each(|(co, dst)| {
+        for p in partials {
+            for (d, s) in dst.iter_mut().zip(&p[co * row..][..row]) {
+                *d += s;
+            }
+        }
+    });
+    sum
+}
+
+/// The input gradient of a stride-1 convolution by the direct kernel: `gz` convolved
+/// with `w'[c][co, k-1-ky, k-1-kx] = w[co][c, ky, kx]`. `None` where the direct kernel
+/// does not run.
+fn transposed_direct(g: &Geo, w: &[f32], gz: &[f32]) -> Option<Vec<f32>> {
+    let (k, kk) = (g.k, g.k * g.k);
+    let gt = Geo::new(&[g.c_out, g.b, g.ho, g.wo], g.c, k, 1).ok()?;
+    let mut wt = vec![0f32; g.c * g.c_out * kk];
+    for co in 0..g.c_out {
+        for c in 0..g.c {
+            for t in 0..kk {
+                wt[(c * g.c_out + co) * kk + (kk - 1 - t)] = w[(co * g.c + c) * kk + t];
+            }
+        }
+    }
+    direct::forward(&gt, gz, &wt, &vec![0f32; g.c], false)
+}
+
 fn with_slice<T>(t: &Tensor, what: &str, f: impl FnOnce(&[f32]) -> T) -> Result<T> {
     let (storage, layout) = t.storage_and_layout();
     let Storage::Cpu(cpu) = &*storage else { candle_core::bail!("conv: CPU tensors only") };
@@ -448,8 +515,14 @@ impl CustomOp3 for Conv {
                 l1.dims()
             );
         }
-        let y =
-            forward(&g, slice(s1, l1, "input")?, slice(s2, l2, "weight")?, slice(s3, l3, "bias")?, self.relu);
+        let y = forward(
+            &g,
+            slice(s1, l1, "input")?,
+            slice(s2, l2, "weight")?,
+            slice(s3, l3, "bias")?,
+            self.relu,
+            self.path,
+        );
         Ok((CpuStorage::F32(y), Shape::from((c_out, g.b, g.ho, g.wo))))
     }
 
@@ -469,9 +542,7 @@ impl CustomOp3 for Conv {
         let (gx, gw, gb) = with_slice(x, "input", |xs| {
             with_slice(w, "weight", |ws| {
                 with_slice(res, "output", |ys| {
-                    with_slice(&grad_res, "gradient", |gys| {
-                        backward(&g, xs, ws, ys, gys, self.relu, input_grad)
-                    })
+                    with_slice(&grad_res, "gradient", |gys| backward(&g, xs, ws, ys, gys, *self, input_grad))
                 })
             })
         })????;

@@ -68,10 +68,23 @@ pub fn conv2d(
     stride: usize,
     relu: bool,
 ) -> Result<Tensor> {
+    conv2d_on(x, weight, bias, kernel, stride, relu, super::conv::Path::Auto)
+}
+
+/// [`conv2d`] with the forward kernel chosen (tests and benches compare them).
+pub fn conv2d_on(
+    x: &Tensor,
+    weight: &Tensor,
+    bias: &Tensor,
+    kernel: usize,
+    stride: usize,
+    relu: bool,
+    path: super::conv::Path,
+) -> Result<Tensor> {
     x.contiguous()?.apply_op3(
         &weight.contiguous()?,
         &bias.contiguous()?,
-        super::conv::Conv { kernel, stride, relu },
+        super::conv::Conv { kernel, stride, relu, path },
     )
 }
 
@@ -166,42 +179,94 @@ mod tests {
     }
 
     /// Our conv on (C, B, H, W) against candle's conv2d on (B, C, H, W), forward and both
-    /// gradients, for 3x3 stride 1 and 2 (odd and even sizes) and 1x1.
+    /// gradients, for 3x3 stride 1 and 2 (odd and even sizes, partial tiles) and 1x1, by
+    /// both kernel paths.
     #[test]
     fn conv_matches_candle_forward_and_backward() {
-        for (i, &(c, b, h, w, c_out, k, s)) in
-            [(3, 2, 7, 9, 4, 3, 1), (5, 1, 8, 10, 3, 3, 2), (4, 2, 7, 5, 6, 3, 2), (6, 3, 4, 4, 2, 1, 1)]
-                .iter()
-                .enumerate()
+        use crate::model::conv::Path;
+        for (i, &(c, b, h, w, c_out, k, s)) in [
+            (3, 2, 7, 9, 4, 3, 1),
+            (5, 1, 8, 10, 3, 3, 2),
+            (4, 2, 7, 5, 6, 3, 2),
+            (6, 3, 4, 4, 2, 1, 1),
+            (5, 2, 11, 53, 9, 3, 1),
+            (9, 1, 6, 40, 13, 1, 1),
+            (4, 2, 19, 71, 11, 3, 2),
+        ]
+        .iter()
+        .enumerate()
         {
             let x_cbhw = Var::from_tensor(&random(&[c, b, h, w], i as u64)).unwrap();
             let w4 = random(&[c_out, c, k, k], 100 + i as u64);
             let w2 = Var::from_tensor(&w4.reshape((c_out, c * k * k)).unwrap()).unwrap();
             let bias = Var::from_tensor(&random(&[c_out], 200 + i as u64)).unwrap();
-            let ours = conv2d(x_cbhw.as_tensor(), w2.as_tensor(), bias.as_tensor(), k, s, false).unwrap();
+            for path in [Path::Auto, Path::Gemm] {
+                let ours = conv2d_on(x_cbhw.as_tensor(), w2.as_tensor(), bias.as_tensor(), k, s, false, path)
+                    .unwrap();
 
-            let x_bchw = Var::from_tensor(&x_cbhw.as_tensor().permute((1, 0, 2, 3)).unwrap()).unwrap();
-            let w4v = Var::from_tensor(&w4).unwrap();
-            let theirs = x_bchw
-                .as_tensor()
-                .conv2d(w4v.as_tensor(), k / 2, s, 1, 1)
+                let x_bchw = Var::from_tensor(&x_cbhw.as_tensor().permute((1, 0, 2, 3)).unwrap()).unwrap();
+                let w4v = Var::from_tensor(&w4).unwrap();
+                let theirs = x_bchw
+                    .as_tensor()
+                    .conv2d(w4v.as_tensor(), k / 2, s, 1, 1)
+                    .unwrap()
+                    .broadcast_add(&bias.as_tensor().reshape((1, c_out, 1, 1)).unwrap())
+                    .unwrap();
+                let theirs_cbhw = theirs.permute((1, 0, 2, 3)).unwrap();
+                assert_eq!(ours.dims(), theirs_cbhw.dims(), "case {i}");
+                assert!(max_diff(&ours, &theirs_cbhw) < 1e-4, "forward, case {i} {path:?}");
+
+                // A loss that weights every output differently.
+                let weights = random(ours.dims(), 300 + i as u64);
+                let g_ours = (&ours * &weights).unwrap().sum_all().unwrap().backward().unwrap();
+                let g_theirs = (&theirs_cbhw * &weights).unwrap().sum_all().unwrap().backward().unwrap();
+                let gx_ours = g_ours.get(x_cbhw.as_tensor()).unwrap();
+                let gx_theirs = g_theirs.get(x_bchw.as_tensor()).unwrap().permute((1, 0, 2, 3)).unwrap();
+                assert!(max_diff(gx_ours, &gx_theirs) < 1e-4, "input gradient, case {i} {path:?}");
+                let gw_ours = g_ours.get(w2.as_tensor()).unwrap();
+                let gw_theirs = g_theirs.get(w4v.as_tensor()).unwrap().reshape((c_out, c * k * k)).unwrap();
+                assert!(max_diff(gw_ours, &gw_theirs) < 1e-3, "weight gradient, case {i} {path:?}");
+            }
+        }
+    }
+
+    /// Both forward kernels against candle, on shapes that cut into partial tiles (output
+    /// widths around multiples of 16 and 48, output channels not multiples of 8, more
+    /// rows than one task), with and without the ReLU.
+    #[test]
+    fn both_forward_kernels_match_candle() {
+        use crate::model::conv::Path;
+        let cases = [
+            (3, 2, 19, 1, 5, 3, 1),
+            (2, 1, 9, 15, 8, 3, 1),
+            (4, 2, 17, 33, 13, 3, 2),
+            (5, 1, 12, 97, 17, 3, 1),
+            (3, 3, 21, 50, 9, 3, 2),
+            (7, 2, 10, 49, 16, 1, 1),
+            (2, 1, 5, 32, 3, 3, 2),
+        ];
+        for (i, &(c, b, h, w, c_out, k, s)) in cases.iter().enumerate() {
+            let x = random(&[c, b, h, w], 10 + i as u64);
+            let w4 = random(&[c_out, c, k, k], 110 + i as u64);
+            let w2 = w4.reshape((c_out, c * k * k)).unwrap();
+            let bias = random(&[c_out], 210 + i as u64);
+            let theirs = x
+                .permute((1, 0, 2, 3))
                 .unwrap()
-                .broadcast_add(&bias.as_tensor().reshape((1, c_out, 1, 1)).unwrap())
+                .conv2d(&w4, k / 2, s, 1, 1)
+                .unwrap()
+                .broadcast_add(&bias.reshape((1, c_out, 1, 1)).unwrap())
+                .unwrap()
+                .permute((1, 0, 2, 3))
                 .unwrap();
-            let theirs_cbhw = theirs.permute((1, 0, 2, 3)).unwrap();
-            assert_eq!(ours.dims(), theirs_cbhw.dims(), "case {i}");
-            assert!(max_diff(&ours, &theirs_cbhw) < 1e-4, "forward, case {i}");
-
-            // A loss that weights every output differently.
-            let weights = random(ours.dims(), 300 + i as u64);
-            let g_ours = (&ours * &weights).unwrap().sum_all().unwrap().backward().unwrap();
-            let g_theirs = (&theirs_cbhw * &weights).unwrap().sum_all().unwrap().backward().unwrap();
-            let gx_ours = g_ours.get(x_cbhw.as_tensor()).unwrap();
-            let gx_theirs = g_theirs.get(x_bchw.as_tensor()).unwrap().permute((1, 0, 2, 3)).unwrap();
-            assert!(max_diff(gx_ours, &gx_theirs) < 1e-4, "input gradient, case {i}");
-            let gw_ours = g_ours.get(w2.as_tensor()).unwrap();
-            let gw_theirs = g_theirs.get(w4v.as_tensor()).unwrap().reshape((c_out, c * k * k)).unwrap();
-            assert!(max_diff(gw_ours, &gw_theirs) < 1e-3, "weight gradient, case {i}");
+            for relu in [false, true] {
+                let theirs = if relu { theirs.relu().unwrap() } else { theirs.clone() };
+                for path in [Path::Auto, Path::Gemm] {
+                    let ours = conv2d_on(&x, &w2, &bias, k, s, relu, path).unwrap();
+                    assert_eq!(ours.dims(), theirs.dims(), "case {i} {path:?}");
+                    assert!(max_diff(&ours, &theirs) < 1e-4, "case {i} {path:?} relu {relu}");
+                }
+            }
         }
     }
 

@@ -15,6 +15,7 @@
 //! carry no gradient.
 
 use candle_core::{Result, Tensor};
+use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
 use crate::labels::{Attribute, AttributeKind};
@@ -59,11 +60,147 @@ pub struct LossParts {
     pub density: f64,
 }
 
-/// Smooth L1 of `d` elementwise with a per-row beta `(rows, 1)`.
-fn smooth_l1(d: &Tensor, beta: &Tensor) -> Result<Tensor> {
-    let ad = d.abs()?;
-    let q = ad.broadcast_minimum(beta)?;
-    q.sqr()?.broadcast_div(&(beta * 2.0)?)? + (ad - q)?
+/// The derivative of smooth L1 (`d^2 / (2 beta)` below `beta`, `|d| - beta / 2` above).
+fn smooth_l1_grad(d: f32, beta: f32) -> f32 {
+    if d.abs() < beta {
+        d / beta
+    } else {
+        d.signum()
+    }
+}
+
+/// The loss terms of [`loss`], per attribute, in one pass over V (`attributes x (B
+/// pixels)`), with their gradient: the same function as candle's graph of them (a test
+/// compares both), which took ~110 ms of a training step at the `paper` preset in 20-odd
+/// elementwise ops over 1.3 M values and their backward passes.
+///
+/// Per value: `w_bce (max(x, 0) - x t + ln(1 + exp(-|x|)))` + `w_l1 smooth_l1(x - t,
+/// beta)`; per frame and attribute: `w_sum smooth_l1(sum relu(x) - sum t, 1)`.
+struct Terms {
+    na: usize,
+    b: usize,
+    pixels: usize,
+    targets: Vec<f32>,
+    w_bce: Vec<f32>,
+    w_l1: Vec<f32>,
+    /// Per attribute.
+    beta: Vec<f32>,
+    /// Per attribute and frame.
+    w_sum: Vec<f32>,
+}
+
+impl Terms {
+    /// `(sum relu(x), sum t)` of frame `j` of attribute `k`.
+    fn sums(&self, x: &[f32], k: usize, j: usize) -> (f32, f32) {
+        let at = (k * self.b + j) * self.pixels;
+        let xs: f32 = x[at..at + self.pixels].iter().map(|v| v.max(0.0)).sum();
+        let ts: f32 = self.targets[at..at + self.pixels].iter().sum();
+        (xs, ts)
+    }
+
+    fn attribute(&self, x: &[f32], k: usize) -> f32 {
+        let n = self.b * self.pixels;
+        let mut total = 0f32;
+        let range = k * n..(k + 1) * n;
+        let beta = self.beta[k];
+        for (((&v, &t), &wb), &wl) in x[range.clone()]
+            .iter()
+            .zip(&self.targets[range.clone()])
+            .zip(&self.w_bce[range.clone()])
+            .zip(&self.w_l1[range])
+        {
+            if wb != 0.0 {
+                total += wb * (v.max(0.0) - v * t + (-v.abs()).exp().ln_1p());
+            }
+            if wl != 0.0 {
+                let d = (v - t).abs();
+                let q = d.min(beta);
+                total += wl * (q * q / (2.0 * beta) + (d - q));
+            }
+        }
+        for j in 0..self.b {
+            let w = self.w_sum[k * self.b + j];
+            if w != 0.0 {
+                let (xs, ts) = self.sums(x, k, j);
+                let d = (xs - ts).abs();
+                let q = d.min(1.0);
+                total += w * (q * q / 2.0 + (d - q));
+            }
+        }
+        total
+    }
+
+    /// d(attribute k's term)/dx, times `g`, into `dx` (attribute k's values).
+    fn attribute_grad(&self, x: &[f32], k: usize, g: f32, dx: &mut [f32]) {
+        let n = self.b * self.pixels;
+        for j in 0..self.b {
+            let w = self.w_sum[k * self.b + j];
+            let sum_grad = if w != 0.0 {
+                let (xs, ts) = self.sums(x, k, j);
+                w * smooth_l1_grad(xs - ts, 1.0)
+            } else {
+                0.0
+            };
+            for p in 0..self.pixels {
+                let local = j * self.pixels + p;
+                let i = k * n + local;
+                let (v, t) = (x[i], self.targets[i]);
+                let mut d = 0.0;
+                if self.w_bce[i] != 0.0 {
+                    d += self.w_bce[i] * (1.0 / (1.0 + (-v).exp()) - t);
+                }
+                if self.w_l1[i] != 0.0 {
+                    d += self.w_l1[i] * smooth_l1_grad(v - t, self.beta[k]);
+                }
+                if v > 0.0 {
+                    d += sum_grad;
+                }
+                dx[local] = g * d;
+            }
+        }
+    }
+}
+
+impl candle_core::CustomOp1 for Terms {
+    fn name(&self) -> &'static str {
+        "sdvsearch-loss-terms"
+    }
+
+    fn cpu_fwd(
+        &self,
+        storage: &candle_core::CpuStorage,
+        layout: &candle_core::Layout,
+    ) -> Result<(candle_core::CpuStorage, candle_core::Shape)> {
+        let x = values(storage, layout, self.na * self.b * self.pixels)?;
+        let out: Vec<f32> = (0..self.na).into_par_iter().map(|k| self.attribute(x, k)).collect();
+        Ok((candle_core::CpuStorage::F32(out), candle_core::Shape::from(self.na)))
+    }
+
+    fn bwd(&self, arg: &Tensor, _res: &Tensor, grad_res: &Tensor) -> Result<Option<Tensor>> {
+        let g: Vec<f32> = grad_res.to_vec1()?;
+        let n = self.b * self.pixels;
+        let (storage, layout) = arg.storage_and_layout();
+        let candle_core::Storage::Cpu(cpu) = &*storage else {
+            candle_core::bail!("loss terms: CPU tensors only")
+        };
+        let x = values(cpu, layout, self.na * n)?;
+        let mut dx = vec![0f32; self.na * n];
+        dx.par_chunks_mut(n).enumerate().for_each(|(k, d)| self.attribute_grad(x, k, g[k], d));
+        drop(storage);
+        Ok(Some(Tensor::from_vec(dx, arg.dims(), arg.device())?))
+    }
+}
+
+fn values<'a>(
+    storage: &'a candle_core::CpuStorage,
+    layout: &candle_core::Layout,
+    len: usize,
+) -> Result<&'a [f32]> {
+    let candle_core::CpuStorage::F32(data) = storage else { candle_core::bail!("loss terms: f32 only") };
+    match layout.contiguous_offsets() {
+        Some((a, b)) if b - a == len => Ok(&data[a..b]),
+        _ => candle_core::bail!("loss terms: values must be contiguous, {len} of them"),
+    }
 }
 
 /// Per-pixel weights of the cross-entropy for one (attribute, frame): 1 on positives and on
@@ -158,22 +295,8 @@ pub fn loss(
             }
         }
     }
-    let dev = v.device();
-    let t = Tensor::from_vec(targets, (na, n), dev)?;
-    let w_bce = Tensor::from_vec(w_bce, (na, n), dev)?;
-    let w_l1 = Tensor::from_vec(w_l1, (na, n), dev)?;
-    let beta = Tensor::from_vec(beta, (na, 1), dev)?;
-    let w_sum = Tensor::from_vec(w_sum, (na, b), dev)?;
-    let ones = Tensor::ones((na, 1), v.dtype(), dev)?;
-
-    // BCE with logits: max(x, 0) - x t + log(1 + exp(-|x|)).
-    let bce = ((x.relu()? - (&x * &t)?)? + (x.abs()?.neg()?.exp()? + 1.0)?.log()?)?;
-    let bce = (bce * &w_bce)?.sum(1)?; // per attribute
-    let l1 = (smooth_l1(&(&x - &t)?, &beta)? * &w_l1)?.sum(1)?;
-    let sums = x.relu()?.reshape((na, b, pixels))?.sum(2)?;
-    let target_sums = t.reshape((na, b, pixels))?.sum(2)?;
-    let sum_l1 = (smooth_l1(&(sums - target_sums)?, &ones)? * &w_sum)?.sum(1)?;
-    let per_attribute = ((bce + l1)? + sum_l1)?;
+    let terms = Terms { na, b, pixels, targets, w_bce, w_l1, beta, w_sum };
+    let per_attribute = x.apply_op1(terms)?;
     let total = per_attribute.sum_all()?;
 
     let values: Vec<f32> = per_attribute.to_vec1()?;
@@ -233,5 +356,59 @@ mod tests {
         let (l, parts) = loss(&bad, t, m, &attrs, &LossConfig::default()).unwrap();
         assert!(l.to_scalar::<f32>().unwrap() > 0.5, "{parts:?}");
         assert!(parts.discrete > 0.3 && parts.speed > 0.1 && parts.density > 0.1, "{parts:?}");
+    }
+
+    /// The fused terms against candle's graph of the same function (the loss's form
+    /// before it was fused), values and gradients, on random weights with zeros.
+    #[test]
+    fn fused_terms_match_candle_forward_and_backward() {
+        use rand::{Rng, SeedableRng};
+        fn smooth_l1(d: &Tensor, beta: &Tensor) -> Result<Tensor> {
+            let ad = d.abs()?;
+            let q = ad.broadcast_minimum(beta)?;
+            q.sqr()?.broadcast_div(&(beta * 2.0)?)? + (ad - q)?
+        }
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(7);
+        let (na, b, pixels) = (4, 3, 50);
+        let n = b * pixels;
+        let mut r = |lo: f32, hi: f32, zeros: f64| -> Vec<f32> {
+            (0..na * n).map(|_| if rng.gen_bool(zeros) { 0.0 } else { rng.gen_range(lo..hi) }).collect()
+        };
+        let (x, targets, w_bce, w_l1) =
+            (r(-4.0, 4.0, 0.0), r(0.0, 1.0, 0.5), r(0.0, 1.0, 0.5), r(0.0, 1.0, 0.5));
+        let w_sum: Vec<f32> = (0..na * b).map(|i| if i % 2 == 0 { 0.3 } else { 0.0 }).collect();
+        let beta = vec![1.0, 0.125, 0.5, 2.0];
+        let dev = Device::Cpu;
+        let xv = candle_core::Var::from_tensor(&Tensor::from_vec(x, (na, n), &dev).unwrap()).unwrap();
+        let weights = Tensor::from_vec(vec![1.0f32, -2.0, 0.5, 3.0], na, &dev).unwrap();
+
+        let t = Tensor::from_vec(targets.clone(), (na, n), &dev).unwrap();
+        let (wb, wl) = (
+            Tensor::from_vec(w_bce.clone(), (na, n), &dev).unwrap(),
+            Tensor::from_vec(w_l1.clone(), (na, n), &dev).unwrap(),
+        );
+        let be = Tensor::from_vec(beta.clone(), (na, 1), &dev).unwrap();
+        let ws = Tensor::from_vec(w_sum.clone(), (na, b), &dev).unwrap();
+        let x = xv.as_tensor();
+        let bce = ((x.relu().unwrap() - (x * &t).unwrap()).unwrap()
+            + (x.abs().unwrap().neg().unwrap().exp().unwrap() + 1.0).unwrap().log().unwrap())
+        .unwrap();
+        let bce = (bce * &wb).unwrap().sum(1).unwrap();
+        let l1 = (smooth_l1(&(x - &t).unwrap(), &be).unwrap() * &wl).unwrap().sum(1).unwrap();
+        let sums = x.relu().unwrap().reshape((na, b, pixels)).unwrap().sum(2).unwrap();
+        let target_sums = t.reshape((na, b, pixels)).unwrap().sum(2).unwrap();
+        let ones = Tensor::ones((na, 1), candle_core::DType::F32, &dev).unwrap();
+        let sum_l1 =
+            (smooth_l1(&(sums - target_sums).unwrap(), &ones).unwrap() * &ws).unwrap().sum(1).unwrap();
+        let theirs = ((bce + l1).unwrap() + sum_l1).unwrap();
+
+        let ours = x.apply_op1(Terms { na, b, pixels, targets, w_bce, w_l1, beta, w_sum }).unwrap();
+        let diff = |a: &Tensor, b: &Tensor| -> f32 {
+            (a - b).unwrap().abs().unwrap().flatten_all().unwrap().max(0).unwrap().to_scalar().unwrap()
+        };
+        assert!(diff(&ours, &theirs) < 1e-3, "{ours} {theirs}");
+        let g_ours = (&ours * &weights).unwrap().sum_all().unwrap().backward().unwrap();
+        let g_theirs = (&theirs * &weights).unwrap().sum_all().unwrap().backward().unwrap();
+        assert!(diff(g_ours.get(x).unwrap(), g_theirs.get(x).unwrap()) < 1e-4);
     }
 }
