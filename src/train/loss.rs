@@ -12,7 +12,8 @@
 //!
 //! Each term is averaged over its frames and attributes and weighted by [`LossConfig`].
 //! The weights of hard negative mining are chosen from the logits' current values and
-//! carry no gradient.
+//! carry no gradient. The terms are computed in one pass over V with their gradient (a
+//! candle custom op, tested against candle's graph of the same terms).
 
 use candle_core::{Result, Tensor};
 use rayon::prelude::*;

@@ -230,8 +230,9 @@ pub fn train(
             .map_err(|e| anyhow::anyhow!("{}: {e}", state_path.display()))?;
         if state.config != *cfg {
             anyhow::bail!(
-                "{}: the run there was started with other settings; train into a new --out or drop --resume",
-                state_path.display()
+                "{}: the run there was started with other settings ({}); train into a new --out or drop --resume",
+                state_path.display(),
+                setting_differences(&state.config, cfg)
             );
         }
         let ckpt = crate::model::Checkpoint::load(out)?;
@@ -324,5 +325,50 @@ fn mean(x: &[f64]) -> f64 {
         0.0
     } else {
         x.iter().sum::<f64>() / x.len() as f64
+    }
+}
+
+/// The settings in which two training configs differ, as `name: old there, new here`
+/// (nested settings by their path, `loss.density_beta`).
+fn setting_differences<T: Serialize>(there: &T, here: &T) -> String {
+    fn walk(path: &str, a: &serde_json::Value, b: &serde_json::Value, out: &mut Vec<String>) {
+        match (a, b) {
+            (serde_json::Value::Object(x), serde_json::Value::Object(y)) => {
+                let keys: std::collections::BTreeSet<&String> = x.keys().chain(y.keys()).collect();
+                for k in keys {
+                    let null = serde_json::Value::Null;
+                    let p = if path.is_empty() { k.clone() } else { format!("{path}.{k}") };
+                    walk(&p, x.get(k).unwrap_or(&null), y.get(k).unwrap_or(&null), out);
+                }
+            }
+            _ if a != b => out.push(format!("{path}: {a} there, {b} here")),
+            _ => {}
+        }
+    }
+    let (a, b) = (serde_json::to_value(there), serde_json::to_value(here));
+    let mut out = Vec::new();
+    if let (Ok(a), Ok(b)) = (a, b) {
+        walk("", &a, &b, &mut out);
+    }
+    if out.is_empty() {
+        "they serialize the same".into()
+    } else {
+        out.join("; ")
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn setting_differences_name_each_changed_setting() {
+        let a = serde_json::json!({"save_every": 200, "lr": 0.001, "loss": {"beta": 0.125, "w": 1}});
+        let b = serde_json::json!({"save_every": 100, "lr": 0.001, "loss": {"beta": 0.5, "w": 1}});
+        assert_eq!(
+            setting_differences(&a, &b),
+            "loss.beta: 0.125 there, 0.5 here; save_every: 200 there, 100 here"
+        );
+        assert_eq!(setting_differences(&a, &a), "they serialize the same");
     }
 }
