@@ -242,12 +242,12 @@ pub fn run(args: TrainArgs) -> Result<Outcome> {
         "trained {} steps{} in {:.0} s ({:.2} s/step); loss over the last 50 steps {:.4}; checkpoint {}",
         summary.steps - summary.resumed_from,
         if summary.resumed_from > 0 {
-            format!(" (resumed at {})", summary.resumed_from)
+            format!(" (resumed at {}; {:.0} s of training in all)", summary.resumed_from, summary.seconds)
         } else {
             String::new()
         },
-        summary.seconds,
-        summary.seconds / (summary.steps.max(1)) as f64,
+        summary.seconds_here,
+        summary.seconds_here / (summary.steps - summary.resumed_from).max(1) as f64,
         summary.final_loss,
         args.out.display()
     );

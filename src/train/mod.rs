@@ -183,7 +183,10 @@ pub struct StepReport {
 pub struct TrainSummary {
     pub steps: usize,
     pub resumed_from: usize,
+    /// Training time of the whole run, every resumed piece included.
     pub seconds: f64,
+    /// Training time of this invocation's steps (`steps - resumed_from` of them).
+    pub seconds_here: f64,
     pub final_loss: f64,
 }
 
@@ -316,6 +319,7 @@ pub fn train(
         steps: end,
         resumed_from: start,
         seconds: seconds_before + t0.elapsed().as_secs_f64(),
+        seconds_here: t0.elapsed().as_secs_f64(),
         final_loss: mean(&recent),
     })
 }

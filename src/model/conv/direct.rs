@@ -118,8 +118,9 @@ impl Buffer {
                     if g.s == 1 {
                         d[lo..hi].copy_from_slice(&line[lo + q - g.p..hi + q - g.p]);
                     } else {
-                        for (j, v) in d[lo..hi].iter_mut().enumerate() {
-                            *v = line[g.s * (lo + j) + q - g.p];
+                        let first = g.s * lo + q - g.p;
+                        for (v, x) in d[lo..hi].iter_mut().zip(line[first..].iter().step_by(g.s)) {
+                            *v = *x;
                         }
                     }
                 }
