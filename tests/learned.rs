@@ -86,11 +86,9 @@ fn training_is_deterministic_resumes_exactly_and_continual_learning_keeps_the_ol
     let o =
         run(&["train", "--preset", "small", "--logs", s(&fleet().join("train")), "--out", s(&c), "--resume"]);
     assert_eq!(o.status.code(), Some(2));
-    assert!(
-        String::from_utf8_lossy(&o.stderr).contains("other settings"),
-        "{}",
-        String::from_utf8_lossy(&o.stderr)
-    );
+    // ... and the message names what differs (the steps: the default schedule, not 4).
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(err.contains("other settings") && err.contains("steps:") && err.contains(" there, "), "{err}");
 
     // Continual learning: four new rows; everything else bit for bit the same.
     let f = dir.path().join("f");

@@ -239,15 +239,20 @@ pub fn run(args: TrainArgs) -> Result<Outcome> {
     .with_context(|| format!("training into {}", args.out.display()))?;
     bar.finish_and_clear();
     eprintln!(
-        "trained {} steps{} in {:.0} s ({:.2} s/step); loss over the last 50 steps {:.4}; checkpoint {}",
+        "trained {} steps{} in {:.0} s ({:.2} s/step{}); loss over the last 50 steps {:.4}; checkpoint {}",
         summary.steps - summary.resumed_from,
         if summary.resumed_from > 0 {
-            format!(" (resumed at {}; {:.0} s of training in all)", summary.resumed_from, summary.seconds)
+            format!(" (resumed at {})", summary.resumed_from)
         } else {
             String::new()
         },
         summary.seconds_here,
         summary.seconds_here / (summary.steps - summary.resumed_from).max(1) as f64,
+        if summary.resumed_from > 0 {
+            format!("; {:.0} s of training in all", summary.seconds)
+        } else {
+            String::new()
+        },
         summary.final_loss,
         args.out.display()
     );
