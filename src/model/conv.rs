@@ -1,6 +1,6 @@
 //! The convolution kernel: im2col + GEMM in cache-sized bands, bias and ReLU fused, with
 //! its backward pass. On CPUs with AVX-512F the forward pass, the 3x3 weight gradients and
-//! the stride-1 input gradients run on the direct kernel instead ([`direct`]; [`Path`]).
+//! the stride-1 input gradients run on the direct kernel instead (`conv::direct`; [`Path`]).
 //!
 //! candle's CPU `conv2d` reaches 20-40 GFLOP/s on this network's layers and its backward
 //! 4-9, where its matmul reaches 150-300; a plain im2col + candle matmul still streams a
@@ -39,7 +39,7 @@ pub struct Conv {
 /// Which kernels run, forward and backward.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
 pub enum Path {
-    /// The direct AVX-512 kernels ([`direct`]) where the CPU has them (the forward pass,
+    /// The direct AVX-512 kernels (`conv::direct`) where the CPU has them (the forward pass,
     /// 3x3 weight gradients, stride-1 input gradients), else the banded GEMM.
     #[default]
     Auto,
