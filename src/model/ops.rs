@@ -178,6 +178,18 @@ mod tests {
         (a - b).unwrap().abs().unwrap().flatten_all().unwrap().max(0).unwrap().to_scalar().unwrap()
     }
 
+    /// candle's `conv2d` (on `(B, C, H, W)`) plus the bias, for a `(C, B, H, W)` input.
+    fn candle_conv(x: &Tensor, w4: &Tensor, bias: &Tensor, k: usize, s: usize) -> Tensor {
+        x.permute((1, 0, 2, 3))
+            .unwrap()
+            .conv2d(w4, k / 2, s, 1, 1)
+            .unwrap()
+            .broadcast_add(&bias.reshape((1, bias.dim(0).unwrap(), 1, 1)).unwrap())
+            .unwrap()
+            .permute((1, 0, 2, 3))
+            .unwrap()
+    }
+
     /// Our conv on (C, B, H, W) against candle's conv2d on (B, C, H, W), forward and both
     /// gradients, for 3x3 stride 1 and 2 (odd and even sizes, partial tiles) and 1x1, by
     /// both kernel paths.
@@ -200,31 +212,22 @@ mod tests {
             let w4 = random(&[c_out, c, k, k], 100 + i as u64);
             let w2 = Var::from_tensor(&w4.reshape((c_out, c * k * k)).unwrap()).unwrap();
             let bias = Var::from_tensor(&random(&[c_out], 200 + i as u64)).unwrap();
+            let w4v = Var::from_tensor(&w4).unwrap();
+            let theirs = candle_conv(x_cbhw.as_tensor(), w4v.as_tensor(), bias.as_tensor(), k, s);
+            // A loss that weights every output differently.
+            let weights = random(theirs.dims(), 300 + i as u64);
+            let g_theirs = (&theirs * &weights).unwrap().sum_all().unwrap().backward().unwrap();
+            let gx_theirs = g_theirs.get(x_cbhw.as_tensor()).unwrap();
+            let gw_theirs = g_theirs.get(w4v.as_tensor()).unwrap().reshape((c_out, c * k * k)).unwrap();
             for path in [Path::Auto, Path::Gemm] {
                 let ours = conv2d_on(x_cbhw.as_tensor(), w2.as_tensor(), bias.as_tensor(), k, s, false, path)
                     .unwrap();
-
-                let x_bchw = Var::from_tensor(&x_cbhw.as_tensor().permute((1, 0, 2, 3)).unwrap()).unwrap();
-                let w4v = Var::from_tensor(&w4).unwrap();
-                let theirs = x_bchw
-                    .as_tensor()
-                    .conv2d(w4v.as_tensor(), k / 2, s, 1, 1)
-                    .unwrap()
-                    .broadcast_add(&bias.as_tensor().reshape((1, c_out, 1, 1)).unwrap())
-                    .unwrap();
-                let theirs_cbhw = theirs.permute((1, 0, 2, 3)).unwrap();
-                assert_eq!(ours.dims(), theirs_cbhw.dims(), "case {i}");
-                assert!(max_diff(&ours, &theirs_cbhw) < 1e-4, "forward, case {i} {path:?}");
-
-                // A loss that weights every output differently.
-                let weights = random(ours.dims(), 300 + i as u64);
+                assert_eq!(ours.dims(), theirs.dims(), "case {i}");
+                assert!(max_diff(&ours, &theirs) < 1e-4, "forward, case {i} {path:?}");
                 let g_ours = (&ours * &weights).unwrap().sum_all().unwrap().backward().unwrap();
-                let g_theirs = (&theirs_cbhw * &weights).unwrap().sum_all().unwrap().backward().unwrap();
                 let gx_ours = g_ours.get(x_cbhw.as_tensor()).unwrap();
-                let gx_theirs = g_theirs.get(x_bchw.as_tensor()).unwrap().permute((1, 0, 2, 3)).unwrap();
-                assert!(max_diff(gx_ours, &gx_theirs) < 1e-4, "input gradient, case {i} {path:?}");
+                assert!(max_diff(gx_ours, gx_theirs) < 1e-4, "input gradient, case {i} {path:?}");
                 let gw_ours = g_ours.get(w2.as_tensor()).unwrap();
-                let gw_theirs = g_theirs.get(w4v.as_tensor()).unwrap().reshape((c_out, c * k * k)).unwrap();
                 assert!(max_diff(gw_ours, &gw_theirs) < 1e-3, "weight gradient, case {i} {path:?}");
             }
         }
@@ -250,15 +253,7 @@ mod tests {
             let w4 = random(&[c_out, c, k, k], 110 + i as u64);
             let w2 = w4.reshape((c_out, c * k * k)).unwrap();
             let bias = random(&[c_out], 210 + i as u64);
-            let theirs = x
-                .permute((1, 0, 2, 3))
-                .unwrap()
-                .conv2d(&w4, k / 2, s, 1, 1)
-                .unwrap()
-                .broadcast_add(&bias.reshape((1, c_out, 1, 1)).unwrap())
-                .unwrap()
-                .permute((1, 0, 2, 3))
-                .unwrap();
+            let theirs = candle_conv(&x, &w4, &bias, k, s);
             for relu in [false, true] {
                 let theirs = if relu { theirs.relu().unwrap() } else { theirs.clone() };
                 for path in [Path::Auto, Path::Gemm] {
