@@ -11,6 +11,7 @@
 use crate::labels::{Attribute, AttributeGrids, AttributeGroup, AttributeKind, BevGrid, Pooling};
 use crate::query::Region;
 use crate::regions::Mask;
+use rayon::prelude::*;
 
 /// Footprint of a typical car (4.5 m x 1.8 m), for the vehicle-presence threshold.
 pub const TYPICAL_CAR_AREA_M2: f64 = 8.0;
@@ -164,7 +165,7 @@ pub fn pool_log(
     map: Option<&crate::log::HdMap>,
 ) -> Vec<FrameScores> {
     frames
-        .iter()
+        .par_iter()
         .map(|frame| {
             let masks = crate::regions::all_region_masks(grid, frame.sdv, map);
             let pooled = pool_frame(grid, &frame.grids, &masks);

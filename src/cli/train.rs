@@ -43,6 +43,12 @@ pub struct TrainArgs {
     /// checkpoint's attributes unless --attributes names some of them.
     #[arg(long, value_name = "CKPT", conflicts_with_all = ["from", "preset", "inputs", "embedding_dim"])]
     init: Option<PathBuf>,
+    /// With --init: append a coarser stage (half the last one's resolution, its widths) to
+    /// both backbones, its convolutions fresh and its parts of the header zero, so the
+    /// network starts out computing exactly what CKPT computes and grows its receptive
+    /// field from there.
+    #[arg(long, requires = "init")]
+    add_stage: bool,
     /// Attributes to add to --from's checkpoint, comma-separated.
     #[arg(long, value_delimiter = ',', value_parser = super::render::parse_attribute, requires = "from")]
     add: Vec<Attribute>,
@@ -100,6 +106,15 @@ pub fn run(args: TrainArgs) -> Result<Outcome> {
             let mut net = Checkpoint::load(init)?.net;
             // The weights will change: the old decision offsets no longer apply.
             net.calibration = None;
+            if args.add_stage {
+                let before = net.config.stages();
+                let added = net.add_stage(args.seed)?;
+                eprintln!(
+                    "added stage {before} to both backbones ({} new parameters, {} of them)",
+                    added.len(),
+                    added.iter().map(|n| net.params()[n].elem_count()).sum::<usize>()
+                );
+            }
             let attributes = if args.attributes.is_empty() {
                 net.attributes().to_vec()
             } else {

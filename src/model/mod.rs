@@ -1,8 +1,10 @@
 //! The universal embedding network (Segal et al., section 3.2), in candle.
 //!
 //! - Two independent backbones, one over the LiDAR occupancy and one over the map
-//!   channels of [`crate::raster`]. Each has three stages (stride 2, then two 3x3
-//!   convolutions per stage), giving features at 1/2, 1/4 and 1/8 of the input resolution.
+//!   channels of [`crate::raster`]. Each has three or more stages (a stride-2 3x3
+//!   convolution, then a 3x3 one), giving features at 1/2, 1/4, 1/8 (and 1/16, ...) of the
+//!   input resolution; the `paper` preset has four (a receptive field of 91 input pixels,
+//!   45 m).
 //! - Every stage's features (both backbones) are upsampled (nearest) to the output grid
 //!   (1/2 of the input: the paper's r = 2) and concatenated; a header of two 1x1
 //!   convolutions (ReLU between) produces the embedding E with `embedding_dim` channels
@@ -15,7 +17,7 @@
 //! - Each attribute has a learned embedding a (a row of A, `1 x embedding_dim`); its values
 //!   are V = E . a per pixel, with nothing else learned per attribute (logits for discrete
 //!   tags, values for speed, `relu(E . a)` for densities, which cannot be negative:
-//!   [`EmbeddingNet::outputs`]).
+//!   [`crate::tagger::learned::post_process`]).
 //!
 //! Tensors are `(C, B, H, W)` (see [`ops`]). Pure: loading and saving weights is in
 //! [`checkpoint`].
@@ -36,6 +38,11 @@ use crate::raster::RasterConfig;
 
 pub use checkpoint::{Checkpoint, CheckpointError, TrainingRecord};
 
+/// Stages per backbone: the header merges the first three exactly ([`ops::merge`]); each
+/// stage past them is added into the one before it ([`ops::add_up2`]).
+pub const MIN_STAGES: usize = 3;
+pub const MAX_STAGES: usize = 6;
+
 /// The network's shape. Stored beside the weights.
 #[derive(Clone, Debug, PartialEq, Eq, Serialize, Deserialize)]
 pub struct ModelConfig {
@@ -43,10 +50,11 @@ pub struct ModelConfig {
     pub raster: String,
     /// De, channels of E (paper: 64).
     pub embedding_dim: usize,
-    /// Channels of the LiDAR backbone's three stages.
-    pub lidar_widths: [usize; 3],
-    /// Channels of the map backbone's three stages.
-    pub map_widths: [usize; 3],
+    /// Channels of the LiDAR backbone's stages (at 1/2, 1/4, 1/8, ... of the input; at
+    /// least 3 stages, as many as the map backbone's).
+    pub lidar_widths: Vec<usize>,
+    /// Channels of the map backbone's stages.
+    pub map_widths: Vec<usize>,
     /// Channels of the header's hidden layer.
     pub header_width: usize,
     /// Which inputs the network reads (the input ablation turns one off).
@@ -61,9 +69,11 @@ pub enum ConfigError {
     #[error("the network needs at least one input (LiDAR or map)")]
     NoInput,
     #[error(
-        "output grid {rows} x {cols} must be a multiple of 4 (the backbones downsample to 1/8 of the input)"
+        "output grid {rows} x {cols} must be a multiple of 4 (the header merges 1/1, 1/2 and 1/4 of it exactly)"
     )]
     GridNotDivisible { rows: usize, cols: usize },
+    #[error("the backbones have {lidar} and {map} stages: they need the same number, {MIN_STAGES} to {MAX_STAGES}")]
+    Stages { lidar: usize, map: usize },
 }
 
 impl ModelConfig {
@@ -72,8 +82,8 @@ impl ModelConfig {
         ModelConfig {
             raster: "paper".into(),
             embedding_dim: 64,
-            lidar_widths: [32, 64, 128],
-            map_widths: [16, 32, 64],
+            lidar_widths: vec![32, 64, 128, 128],
+            map_widths: vec![16, 32, 64, 64],
             header_width: 64,
             use_lidar: true,
             use_map: true,
@@ -85,8 +95,8 @@ impl ModelConfig {
         ModelConfig {
             raster: "small".into(),
             embedding_dim: 16,
-            lidar_widths: [8, 16, 16],
-            map_widths: [4, 8, 8],
+            lidar_widths: vec![8, 16, 16, 16],
+            map_widths: vec![4, 8, 8, 8],
             header_width: 16,
             use_lidar: true,
             use_map: true,
@@ -114,11 +124,20 @@ impl ModelConfig {
         if !self.use_lidar && !self.use_map {
             return Err(ConfigError::NoInput);
         }
+        let (lidar, map) = (self.lidar_widths.len(), self.map_widths.len());
+        if lidar != map || !(MIN_STAGES..=MAX_STAGES).contains(&lidar) {
+            return Err(ConfigError::Stages { lidar, map });
+        }
         let r = self.raster_config()?;
         if r.output.rows % 4 != 0 || r.output.cols % 4 != 0 {
             return Err(ConfigError::GridNotDivisible { rows: r.output.rows, cols: r.output.cols });
         }
         Ok(r)
+    }
+
+    /// Stages per backbone.
+    pub fn stages(&self) -> usize {
+        self.lidar_widths.len()
     }
 
     /// Which inputs, in words (`lidar+map`, `lidar`, `map`).
@@ -142,9 +161,10 @@ pub struct Layer {
     pub stride: usize,
 }
 
-/// Every convolution of a backbone named `prefix`, in forward order: six 3x3 (stages)
-/// then its three parts of the header's first 1x1 convolution (`{prefix}.header{s}`).
-fn backbone_layers(prefix: &str, c_in: usize, widths: [usize; 3], header: usize) -> Vec<Layer> {
+/// Every convolution of a backbone named `prefix`, in forward order: two 3x3 per stage,
+/// then its parts of the header's first 1x1 convolution, one per stage
+/// (`{prefix}.header{s}`).
+fn backbone_layers(prefix: &str, c_in: usize, widths: &[usize], header: usize) -> Vec<Layer> {
     let mut out = Vec::new();
     let mut c = c_in;
     for (s, &w) in widths.iter().enumerate() {
@@ -162,13 +182,13 @@ fn backbone_layers(prefix: &str, c_in: usize, widths: [usize; 3], header: usize)
 pub fn layers(cfg: &ModelConfig, raster: &RasterConfig) -> Vec<Layer> {
     let mut out = Vec::new();
     if cfg.use_lidar {
-        out.extend(backbone_layers("lidar", raster.lidar_channels(), cfg.lidar_widths, cfg.header_width));
+        out.extend(backbone_layers("lidar", raster.lidar_channels(), &cfg.lidar_widths, cfg.header_width));
     }
     if cfg.use_map {
         out.extend(backbone_layers(
             "map",
             crate::raster::MapChannel::ALL.len(),
-            cfg.map_widths,
+            &cfg.map_widths,
             cfg.header_width,
         ));
     }
@@ -330,12 +350,13 @@ impl EmbeddingNet {
         ops::conv2d(x, w, b, l.kernel, l.stride, relu)
     }
 
-    /// One backbone: its three stages' parts of the header's first layer, each at the
-    /// stage's resolution (1/1, 1/2, 1/4 of the output grid).
+    /// One backbone: each stage's part of the header's first layer, at the stage's
+    /// resolution (1/1, 1/2, 1/4, ... of the output grid).
     fn backbone(&self, prefix: &str, x: &Tensor) -> Result<Vec<Tensor>> {
         let mut h = x.clone();
-        let mut out = Vec::with_capacity(3);
-        for s in 0..3 {
+        let stages = self.config.stages();
+        let mut out = Vec::with_capacity(stages);
+        for s in 0..stages {
             h = self.conv(&format!("{prefix}.stage{s}.down"), &h, true)?;
             h = self.conv(&format!("{prefix}.stage{s}.conv"), &h, true)?;
             out.push(self.conv(&format!("{prefix}.header{s}"), &h, false)?);
@@ -363,7 +384,13 @@ impl EmbeddingNet {
             let x = map.ok_or_else(|| candle_core::Error::Msg("this network reads the map".into()))?;
             add(self.backbone("map", x)?)?;
         }
-        let s = scales.expect("validated: at least one input");
+        let mut s = scales.expect("validated: at least one input");
+        // Stages past the third, coarsest first, each upsampled into the one before it.
+        while s.len() > 3 {
+            let coarse = s.pop().expect("more than 3");
+            let finer = s.pop().expect("more than 3");
+            s.push(ops::add_up2(&finer, &coarse)?);
+        }
         let hidden = ops::merge(&s[0], &s[1], &s[2])?;
         self.conv("header.embedding", &hidden, false)
     }
@@ -394,41 +421,54 @@ impl EmbeddingNet {
         self.calibration.as_ref().map_or(0.0, |c| c.offset(a))
     }
 
-    /// What the network reports per attribute: V = E . a, except densities, which are
-    /// counts per cell and so `relu(E . a)` (a background of exact zeros instead of noise
-    /// that sums to phantom actors over a region), and calibrated discrete tags, whose
-    /// logits are shifted by [`EmbeddingNet::logit_offset`]. `(attributes, B, H, W)`.
-    pub fn outputs(&self, e: &Tensor, attributes: &[Attribute]) -> Result<Tensor> {
-        let mut v = self.values(e, attributes)?;
-        if attributes.iter().any(|&a| self.logit_offset(a) != 0.0) {
-            let offsets: Vec<f32> = attributes.iter().map(|&a| self.logit_offset(a)).collect();
-            v = v.broadcast_sub(&Tensor::from_vec(offsets, (attributes.len(), 1, 1, 1), v.device())?)?;
-        }
-        if !attributes.iter().any(|a| a.kind() == crate::labels::AttributeKind::Density) {
-            return Ok(v);
-        }
-        let mask: Vec<f32> = attributes
-            .iter()
-            .map(|a| f32::from(u8::from(a.kind() == crate::labels::AttributeKind::Density)))
-            .collect();
-        let m = Tensor::from_vec(mask, (attributes.len(), 1, 1, 1), v.device())?;
-        let keep = (m.ones_like()? - &m)?;
-        v.relu()?.broadcast_mul(&m)? + v.broadcast_mul(&keep)?
-    }
-
     /// Multiply-adds per frame of the embedding network (A excluded). Stage `s` and its
-    /// its header part work at `1 / 2^s` of the output grid; the header on the output grid.
+    /// header part work at `1 / 2^s` of the output grid (rounded up, as the stride-2
+    /// convolutions round); the header on the output grid.
     pub fn macs_per_frame(&self) -> u64 {
         let (rows, cols) = (self.raster.output.rows, self.raster.output.cols);
         self.layers
             .iter()
             .map(|l| {
                 let s = l.name.chars().rev().find(|c| c.is_ascii_digit()).and_then(|c| c.to_digit(10));
-                let s = if l.name.starts_with("header") { 0 } else { s.unwrap_or(0) as usize };
-                let pixels = (rows >> s) * (cols >> s);
+                let s = if l.name.starts_with("header") { 0 } else { s.unwrap_or(0) };
+                let pixels = rows.div_ceil(1 << s) * cols.div_ceil(1 << s);
                 (l.c_out * l.c_in * l.kernel * l.kernel * pixels) as u64
             })
             .sum()
+    }
+
+    /// Appends a coarser stage to both backbones (the last stage's widths, half its
+    /// resolution): its convolutions initialised from `seed` (He-normal), its parts of the
+    /// header zero, so that the network still computes exactly what it did and training
+    /// grows the new stage from there (`sdvsearch train --init CKPT --add-stage`).
+    /// Returns the new parameters' names.
+    pub fn add_stage(&mut self, seed: u64) -> anyhow::Result<Vec<String>> {
+        let mut config = self.config.clone();
+        let last = |w: &[usize]| *w.last().expect("validated: at least 3 stages");
+        config.lidar_widths.push(last(&config.lidar_widths));
+        config.map_widths.push(last(&config.map_widths));
+        let raster = config.validate()?;
+        let layers = layers(&config, &raster);
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed ^ 0x57a6e);
+        let mut added = Vec::new();
+        for l in &layers {
+            let (w, b) = (format!("{}.weight", l.name), format!("{}.bias", l.name));
+            if self.params.contains_key(&w) {
+                continue;
+            }
+            let fan_in = l.c_in * l.kernel * l.kernel;
+            let weight = if l.name.contains(".header") {
+                Var::zeros((l.c_out, fan_in), DType::F32, &Device::Cpu)?
+            } else {
+                normal_var(&mut rng, &[l.c_out, fan_in], (2.0 / fan_in as f64).sqrt())?
+            };
+            self.params.insert(w.clone(), weight);
+            self.params.insert(b.clone(), Var::zeros(l.c_out, DType::F32, &Device::Cpu)?);
+            added.extend([w, b]);
+        }
+        self.config = config;
+        self.layers = layers;
+        Ok(added)
     }
 
     /// Number of learned values.
@@ -521,5 +561,33 @@ mod tests {
             1
         )
         .is_err());
+    }
+
+    #[test]
+    fn an_added_stage_starts_out_computing_what_the_network_did() {
+        let config =
+            ModelConfig { lidar_widths: vec![8, 16, 16], map_widths: vec![4, 8, 8], ..ModelConfig::small() };
+        let mut net = EmbeddingNet::new(config, &[Attribute::Parked], 5).unwrap();
+        let r = net.raster.clone();
+        let lidar =
+            super::ops::tests_support::random(&[r.lidar_channels(), 2, r.input.rows, r.input.cols], 1);
+        let map = super::ops::tests_support::random(&[15, 2, r.input.rows, r.input.cols], 2);
+        let before: Vec<f32> =
+            net.embed(Some(&lidar), Some(&map)).unwrap().flatten_all().unwrap().to_vec1().unwrap();
+        let macs = net.macs_per_frame();
+        let added = net.add_stage(7).unwrap();
+        assert_eq!(net.config.stages(), 4);
+        assert_eq!(added.len(), 2 * 3 * 2, "down, conv and header part per backbone, weight and bias");
+        assert!(net.macs_per_frame() > macs);
+        let after: Vec<f32> =
+            net.embed(Some(&lidar), Some(&map)).unwrap().flatten_all().unwrap().to_vec1().unwrap();
+        assert_eq!(before, after);
+        // The new stage is live: its header part gets a gradient.
+        let e = net.embed(Some(&lidar), Some(&map)).unwrap();
+        let grads = e.sqr().unwrap().sum_all().unwrap().backward().unwrap();
+        let g = grads.get(net.params()["lidar.header3.weight"].as_tensor()).unwrap();
+        assert!(g.abs().unwrap().sum_all().unwrap().to_scalar::<f32>().unwrap() > 0.0);
+        let bad = ModelConfig { map_widths: vec![4, 8, 8], ..ModelConfig::small() };
+        assert!(matches!(bad.validate(), Err(ConfigError::Stages { lidar: 4, map: 3 })));
     }
 }

@@ -1,15 +1,15 @@
 //! The network's CPU ops as candle custom ops with their backward passes: the
 //! convolution ([`conv2d`], implemented in [`super::conv`]) and the header's multi-scale
-//! sum ([`merge`]: nearest upsampling fused with the sum and the ReLU; candle's own
-//! upsampling differentiates through a grouped conv2d, [`BlockSum`] sums the blocks
-//! directly).
+//! sum ([`merge`]: nearest upsampling fused with the sum and the ReLU, and [`add_up2`]
+//! for stages past the third; candle's own upsampling differentiates through a grouped
+//! conv2d, [`BlockSum`] sums the blocks directly).
 //!
 //! Activations are laid out `(C, B, H, W)` ("channels, batch, rows, cols"), so that a
 //! convolution is a `(C_out x C k k) @ (C k k x B H W)` product whose output is already in
 //! that layout. The unit tests compare every op with candle's own result, forward and
 //! backward.
 
-use candle_core::{CpuStorage, CustomOp1, CustomOp3, Layout, Result, Shape, Tensor};
+use candle_core::{CpuStorage, CustomOp1, CustomOp2, CustomOp3, Layout, Result, Shape, Tensor};
 use rayon::prelude::*;
 
 fn contiguous_f32<'a>(storage: &'a CpuStorage, layout: &Layout, op: &str) -> Result<&'a [f32]> {
@@ -23,7 +23,8 @@ fn contiguous_f32<'a>(storage: &'a CpuStorage, layout: &Layout, op: &str) -> Res
 }
 
 /// Sums `factor x factor` blocks of the last two dimensions (the adjoint of nearest
-/// upsampling).
+/// upsampling); a size that is not a multiple of `factor` ends in partial blocks
+/// (`ceil(h / factor) x ceil(w / factor)` out).
 #[derive(Clone, Copy, Debug)]
 pub struct BlockSum {
     pub factor: usize,
@@ -39,11 +40,12 @@ impl CustomOp1 for BlockSum {
         let dims = layout.dims();
         let [lead @ .., h, w] = dims else { candle_core::bail!("block sum: needs at least 2 dims") };
         let f = self.factor;
-        if h % f != 0 || w % f != 0 {
-            candle_core::bail!("block sum: {h} x {w} is not a multiple of {f}");
+        if f == 0 {
+            candle_core::bail!("block sum: factor 0");
         }
-        let (ho, wo) = (h / f, w / f);
-        let mut out = vec![0f32; x.len() / (f * f)];
+        let (ho, wo) = (h.div_ceil(f), w.div_ceil(f));
+        let planes = x.len() / (h * w).max(1);
+        let mut out = vec![0f32; planes * ho * wo];
         out.par_chunks_mut(ho * wo).zip(x.par_chunks(h * w)).for_each(|(dst, src)| {
             for y in 0..*h {
                 for (xi, v) in src[y * w..][..*w].iter().enumerate() {
@@ -161,18 +163,114 @@ pub fn merge(a: &Tensor, b: &Tensor, c: &Tensor) -> Result<Tensor> {
     a.contiguous()?.apply_op3(&b.contiguous()?, &c.contiguous()?, Merge)
 }
 
-#[cfg(test)]
-mod tests {
-    use super::*;
-    use candle_core::{Device, Var};
+/// `a + up2(b)` for `(C, B, h, w)` and `(C, B, ceil(h/2), ceil(w/2))` tensors: a stage past
+/// the third added into the one before it (nearest upsampling, the last row and column
+/// of `up2(b)` cut off where `h` or `w` is odd). Backward: the gradient, and its 2x2
+/// block sums.
+#[derive(Clone, Copy, Debug)]
+pub struct AddUp2;
 
-    fn random(shape: &[usize], seed: u64) -> Tensor {
+impl CustomOp2 for AddUp2 {
+    fn name(&self) -> &'static str {
+        "sdvsearch-add-up2"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let (a, b) = (contiguous_f32(s1, l1, self.name())?, contiguous_f32(s2, l2, self.name())?);
+        let [ch, n, h, w] = l1.dims() else { candle_core::bail!("add_up2: (C, B, H, W) inputs") };
+        let (h, w) = (*h, *w);
+        let (hb, wb) = (h.div_ceil(2), w.div_ceil(2));
+        if l2.dims() != [*ch, *n, hb, wb] {
+            candle_core::bail!(
+                "add_up2: shapes {:?} {:?} are not 1 and 1/2 (rounded up)",
+                l1.dims(),
+                l2.dims()
+            );
+        }
+        let mut out = a.to_vec();
+        out.par_chunks_mut(h * w).zip(b.par_chunks(hb * wb)).for_each(|(dst, b)| {
+            for y in 0..h {
+                let bl = &b[(y / 2) * wb..][..wb];
+                for (x, d) in dst[y * w..][..w].iter_mut().enumerate() {
+                    *d += bl[x / 2];
+                }
+            }
+        });
+        Ok((CpuStorage::F32(out), l1.shape().clone()))
+    }
+
+    fn bwd(
+        &self,
+        _a: &Tensor,
+        _b: &Tensor,
+        _res: &Tensor,
+        grad_res: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>)> {
+        let g = grad_res.contiguous()?;
+        let g2 = g.apply_op1_no_bwd(&BlockSum { factor: 2 })?;
+        Ok((Some(g), Some(g2)))
+    }
+}
+
+/// [`AddUp2`] as a function.
+pub fn add_up2(a: &Tensor, b: &Tensor) -> Result<Tensor> {
+    a.contiguous()?.apply_op2(&b.contiguous()?, AddUp2)
+}
+
+/// Rounds every value to the nearest f16 and back (the precision stored embeddings keep),
+/// in parallel. Inference only: no backward pass.
+#[derive(Clone, Copy, Debug)]
+pub struct RoundToF16;
+
+impl CustomOp1 for RoundToF16 {
+    fn name(&self) -> &'static str {
+        "sdvsearch-round-to-f16"
+    }
+
+    fn cpu_fwd(&self, storage: &CpuStorage, layout: &Layout) -> Result<(CpuStorage, Shape)> {
+        use half::slice::HalfFloatSliceExt;
+        let x = contiguous_f32(storage, layout, self.name())?;
+        let mut out = vec![0f32; x.len()];
+        out.par_chunks_mut(1 << 14).zip(x.par_chunks(1 << 14)).for_each(|(dst, src)| {
+            let mut h = [half::f16::ZERO; 1 << 14];
+            let h = &mut h[..src.len()];
+            h.convert_from_f32_slice(src);
+            h.convert_to_f32_slice(dst);
+        });
+        Ok((CpuStorage::F32(out), layout.shape().clone()))
+    }
+}
+
+/// [`RoundToF16`] as a function.
+pub fn round_to_f16(x: &Tensor) -> Result<Tensor> {
+    x.contiguous()?.apply_op1_no_bwd(&RoundToF16)
+}
+
+#[cfg(test)]
+pub(crate) mod tests_support {
+    use candle_core::{Device, Tensor};
+
+    /// A tensor of uniform values in [-1, 1), the same for the same seed.
+    pub fn random(shape: &[usize], seed: u64) -> Tensor {
         use rand::{Rng, SeedableRng};
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
         let n: usize = shape.iter().product();
         let v: Vec<f32> = (0..n).map(|_| rng.gen_range(-1.0..1.0)).collect();
         Tensor::from_vec(v, shape, &Device::Cpu).unwrap()
     }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::tests_support::random;
+    use super::*;
+    use candle_core::Var;
 
     fn max_diff(a: &Tensor, b: &Tensor) -> f32 {
         (a - b).unwrap().abs().unwrap().flatten_all().unwrap().max(0).unwrap().to_scalar().unwrap()
@@ -307,5 +405,39 @@ mod tests {
         for v in [&a, &b, &c] {
             assert!(max_diff(g1.get(v.as_tensor()).unwrap(), g2.get(v.as_tensor()).unwrap()) < 1e-5);
         }
+    }
+
+    /// Odd and even sizes: the cut-off last row and column get no gradient.
+    #[test]
+    fn add_up2_is_the_sum_with_the_upsampled_coarse_stage_forward_and_backward() {
+        for (i, &(h, w)) in [(4usize, 6usize), (5, 7), (20, 35), (1, 1)].iter().enumerate() {
+            let (hb, wb) = (h.div_ceil(2), w.div_ceil(2));
+            let a = Var::from_tensor(&random(&[3, 2, h, w], 10 + i as u64)).unwrap();
+            let b = Var::from_tensor(&random(&[3, 2, hb, wb], 20 + i as u64)).unwrap();
+            let ours = add_up2(a.as_tensor(), b.as_tensor()).unwrap();
+            let up = b.as_tensor().upsample_nearest2d(2 * hb, 2 * wb).unwrap();
+            let theirs = (a.as_tensor() + up.narrow(2, 0, h).unwrap().narrow(3, 0, w).unwrap()).unwrap();
+            assert!(max_diff(&ours, &theirs) < 1e-6, "{h} x {w}");
+            let weights = random(ours.dims(), 30 + i as u64);
+            let g1 = (&ours * &weights).unwrap().sum_all().unwrap().backward().unwrap();
+            let g2 = (&theirs * &weights).unwrap().sum_all().unwrap().backward().unwrap();
+            for v in [&a, &b] {
+                assert!(max_diff(g1.get(v.as_tensor()).unwrap(), g2.get(v.as_tensor()).unwrap()) < 1e-5);
+            }
+        }
+        let a = random(&[3, 2, 5, 7], 1);
+        assert!(add_up2(&a, &random(&[3, 2, 2, 4], 2)).is_err(), "1/2 rounded down is refused");
+    }
+
+    #[test]
+    fn round_to_f16_is_candles_round_trip() {
+        let x = (random(&[3, 2, 70, 130], 5) * 1000.0).unwrap();
+        let ours = round_to_f16(&x).unwrap();
+        let theirs = x.to_dtype(candle_core::DType::F16).unwrap().to_dtype(candle_core::DType::F32).unwrap();
+        let (a, b): (Vec<f32>, Vec<f32>) = (
+            ours.flatten_all().unwrap().to_vec1().unwrap(),
+            theirs.flatten_all().unwrap().to_vec1().unwrap(),
+        );
+        assert_eq!(a, b);
     }
 }

@@ -4,11 +4,13 @@
 //! For each timestep (the log's actor frames, or its sweeps when it has no tracks): the
 //! rasterized inputs at the SDV's pose ([`crate::raster`]), E from the network (rounded to
 //! f16, the precision stored embeddings keep, so that retagging from them gives the same
-//! values), and V = E . a per attribute. Discrete tags become probabilities (sigmoid); map
-//! tags are kept inside the map's intersections (the only place they are learned).
+//! values), and V = E . a per attribute ([`post_process`]: discrete tags become calibrated
+//! probabilities; map tags are kept inside the map's intersections, the only place they
+//! are learned; densities cannot be negative). Frames are rasterized and post-processed
+//! in parallel, and the network runs on batches of them.
 //! Pure: the checkpoint is loaded by the caller.
 
-use candle_core::{DType, Device, Tensor};
+use candle_core::{Device, Tensor};
 use rayon::prelude::*;
 
 use super::stored::{FrameEmbeddings, LogEmbeddings};
@@ -114,74 +116,105 @@ impl LearnedTagger {
                     Vec::new()
                 };
                 let m = match (net.config.use_map, map) {
-                    (true, Some(map)) => rasterize_map(map, sdv, &r.input)
-                        .into_raw_vec_and_offset()
-                        .0
-                        .into_iter()
-                        .map(crate::train::dataset::quantized_map_value)
-                        .collect(),
+                    (true, Some(map)) => rasterize_map(map, sdv, &r.input).into_raw_vec_and_offset().0,
                     _ => Vec::new(),
                 };
                 (lidar, m)
             })
             .collect();
-        let stack =
-            |channels: usize, pick: &dyn Fn(&FrameInputs) -> &Vec<f32>| -> candle_core::Result<Tensor> {
-                let mut out = vec![0f32; channels * b * plane];
-                for (j, x) in inputs.iter().enumerate() {
-                    let x = pick(x);
-                    for c in 0..channels {
-                        out[(c * b + j) * plane..][..plane].copy_from_slice(&x[c * plane..][..plane]);
-                    }
+        // `(C, B, H, W)`, one plane per task; map values through the byte quantization the
+        // training set keeps them in.
+        let stack = |channels: usize, pick: &(dyn Fn(&FrameInputs) -> &Vec<f32> + Sync), quantize: bool| {
+            let mut out = vec![0f32; channels * b * plane];
+            out.par_chunks_mut(plane).enumerate().for_each(|(i, dst)| {
+                let src = &pick(&inputs[i % b])[(i / b) * plane..][..plane];
+                if quantize {
+                    dst.iter_mut()
+                        .zip(src)
+                        .for_each(|(d, &s)| *d = crate::train::dataset::quantized_map_value(s));
+                } else {
+                    dst.copy_from_slice(src);
                 }
-                Tensor::from_vec(out, (channels, b, r.input.rows, r.input.cols), &Device::Cpu)
-            };
-        let lidar = if net.config.use_lidar { Some(stack(r.lidar_channels(), &|x| &x.0)?) } else { None };
-        let map_t = if net.config.use_map { Some(stack(MapChannel::ALL.len(), &|x| &x.1)?) } else { None };
-        let e = net.embed(lidar.as_ref(), map_t.as_ref())?;
-        // The precision stored embeddings keep.
-        let e = e.to_dtype(DType::F16)?.to_dtype(DType::F32)?;
+            });
+            Tensor::from_vec(out, (channels, b, r.input.rows, r.input.cols), &Device::Cpu)
+        };
+        let lidar =
+            if net.config.use_lidar { Some(stack(r.lidar_channels(), &|x| &x.0, false)?) } else { None };
+        let map_t =
+            if net.config.use_map { Some(stack(MapChannel::ALL.len(), &|x| &x.1, true)?) } else { None };
+        drop(inputs);
+        // E at the precision stored embeddings keep, then V = E . a (one product for every
+        // attribute and frame).
+        let e = crate::model::ops::round_to_f16(&net.embed(lidar.as_ref(), map_t.as_ref())?)?;
+        drop((lidar, map_t));
         let attrs = net.attributes();
-        let v: Vec<f32> = net.outputs(&e, attrs)?.flatten_all()?.to_vec1()?;
+        let v = net.values(&e, attrs)?;
+        let offsets: Vec<f32> = attrs.iter().map(|&a| net.logit_offset(a)).collect();
+        let (e_guard, e_layout) = e.storage_and_layout();
+        let (v_guard, v_layout) = v.storage_and_layout();
+        let e_flat = cpu_f32(&e_guard, e_layout)?;
+        let v_flat = cpu_f32(&v_guard, v_layout)?;
         let g = r.output;
         let pixels = g.rows * g.cols;
-        let e_flat: Option<Vec<f32>> = if keep { Some(e.flatten_all()?.to_vec1()?) } else { None };
-        let mut frames = Vec::with_capacity(b);
-        let mut kept = keep.then(Vec::new);
-        for j in 0..b {
-            let sdv = poses[j];
-            let intersections = crate::regions::region_mask(Region::Intersection, &g, sdv, map);
-            let grids: Vec<Grid> = attrs
-                .iter()
-                .enumerate()
-                .map(|(k, &a)| {
-                    let raw = &v[(k * b + j) * pixels..][..pixels];
-                    Grid { rows: g.rows, cols: g.cols, data: post_process(a, raw, &intersections) }
-                })
-                .collect();
-            let grids = AttributeGrids { attributes: attrs.to_vec(), grids };
-            if let (Some(kept), Some(e)) = (kept.as_mut(), e_flat.as_ref()) {
-                let masks = all_region_masks(&g, sdv, map);
-                kept.push(FrameEmbeddings::from_frame(times[j], e, j, b, &g, &grids, &intersections, &masks));
-            }
-            frames.push(TaggedFrame { time: times[j], sdv, grids });
-        }
-        Ok((frames, kept))
+        // Per frame, in parallel: the reported grids and what stored embeddings keep.
+        let out: Vec<(TaggedFrame, Option<FrameEmbeddings>)> = (0..b)
+            .into_par_iter()
+            .map(|j| {
+                let sdv = poses[j];
+                let intersections = crate::regions::region_mask(Region::Intersection, &g, sdv, map);
+                let grids: Vec<Grid> = attrs
+                    .iter()
+                    .enumerate()
+                    .map(|(k, &a)| {
+                        let raw = &v_flat[(k * b + j) * pixels..][..pixels];
+                        Grid {
+                            rows: g.rows,
+                            cols: g.cols,
+                            data: post_process(a, raw, offsets[k], &intersections),
+                        }
+                    })
+                    .collect();
+                let grids = AttributeGrids { attributes: attrs.to_vec(), grids };
+                let kept = keep.then(|| {
+                    let masks = all_region_masks(&g, sdv, map);
+                    FrameEmbeddings::from_frame(times[j], e_flat, j, b, &g, &grids, &intersections, &masks)
+                });
+                (TaggedFrame { time: times[j], sdv, grids }, kept)
+            })
+            .collect();
+        let (frames, kept): (Vec<TaggedFrame>, Vec<Option<FrameEmbeddings>>) = out.into_iter().unzip();
+        Ok((frames, keep.then(|| kept.into_iter().flatten().collect())))
     }
 }
 
-/// The network's outputs ([`crate::model::EmbeddingNet::outputs`]) to what the tagger
-/// reports: probabilities for discrete tags, map tags only inside intersections,
-/// densities and speed as they are.
-pub fn post_process(a: Attribute, raw: &[f32], intersections: &Mask) -> Vec<f32> {
+/// A contiguous f32 CPU tensor's values, borrowed.
+fn cpu_f32<'a>(
+    storage: &'a candle_core::Storage,
+    layout: &candle_core::Layout,
+) -> candle_core::Result<&'a [f32]> {
+    match (storage, layout.contiguous_offsets()) {
+        (candle_core::Storage::Cpu(candle_core::CpuStorage::F32(v)), Some((start, end))) => {
+            Ok(&v[start..end])
+        }
+        _ => candle_core::bail!("expected a contiguous f32 CPU tensor"),
+    }
+}
+
+/// V (the network's values, [`crate::model::EmbeddingNet::values`]) to what the tagger
+/// reports: discrete tags as probabilities after the calibration's logit offset
+/// ([`crate::model::EmbeddingNet::logit_offset`]), map tags only inside intersections,
+/// densities through a ReLU (counts per cell cannot be negative: a background of exact
+/// zeros instead of noise that sums to phantom actors over a region), speed as it is.
+pub fn post_process(a: Attribute, raw: &[f32], logit_offset: f32, intersections: &Mask) -> Vec<f32> {
     match (a.kind(), a.group()) {
         (AttributeKind::Discrete, AttributeGroup::Map) => raw
             .iter()
             .zip(&intersections.data)
-            .map(|(&x, &inside)| if inside { sigmoid(x) } else { 0.0 })
+            .map(|(&x, &inside)| if inside { sigmoid(x - logit_offset) } else { 0.0 })
             .collect(),
-        (AttributeKind::Discrete, _) => raw.iter().map(|&x| sigmoid(x)).collect(),
-        _ => raw.to_vec(),
+        (AttributeKind::Discrete, _) => raw.iter().map(|&x| sigmoid(x - logit_offset)).collect(),
+        (AttributeKind::Density, _) => raw.iter().map(|&x| x.max(0.0)).collect(),
+        (AttributeKind::Continuous, _) => raw.to_vec(),
     }
 }
 

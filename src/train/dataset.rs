@@ -31,9 +31,21 @@ pub struct Sample {
     pub positives: u32,
 }
 
-/// Map values are in [-1, 2] (direction cosines and sines, speed limits up to 60 m/s).
+/// Map values are in [-1, 2] (direction cosines and sines, speed limits up to 60 m/s):
+/// `round((v + 1) / 3 * 255)` clamped to a byte (NaN to 0).
 fn quantize_map(v: f32) -> u8 {
-    (((v + 1.0) / 3.0 * 255.0).round()).clamp(0.0, 255.0) as u8
+    let q = (v + 1.0) / 3.0 * 255.0;
+    // `f32::round` (half away from zero) is a libm call on the baseline x86-64 target and
+    // was most of this function's time: rounded by hand instead, the same bytes.
+    if q.is_nan() || q <= 0.0 {
+        return 0;
+    }
+    if q >= 254.5 {
+        return 255;
+    }
+    let t = q as u32;
+    // Exact: q and its integer part are below 2^8.
+    (if q - t as f32 >= 0.5 { t + 1 } else { t }) as u8
 }
 
 fn dequantize_map(q: u8) -> f32 {
@@ -250,5 +262,25 @@ impl Dataset {
             .iter()
             .map(|s| s.lidar.len() * 8 + s.map.len() + s.targets.len() * 8 + s.mask.len() * 8)
             .sum()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn map_quantization_rounds_like_f32_round() {
+        let reference = |v: f32| (((v + 1.0) / 3.0 * 255.0).round()).clamp(0.0, 255.0) as u8;
+        let mut values: Vec<f32> = (-3000..=9000).map(|i| i as f32 / 2000.0).collect();
+        // Every byte's boundary, and the float on either side of it.
+        for k in 0..=256 {
+            let v = (k as f32 - 0.5) / 255.0 * 3.0 - 1.0;
+            values.extend([v, v.next_down(), v.next_up()]);
+        }
+        values.extend([f32::NAN, f32::INFINITY, f32::NEG_INFINITY, 1e30, -1e30, 0.0, -0.0]);
+        for v in values {
+            assert_eq!(quantize_map(v), reference(v), "{v}");
+        }
     }
 }
