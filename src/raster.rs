@@ -135,6 +135,102 @@ impl RasterConfig {
     }
 }
 
+/// Points per call of [`ToCells::cells`].
+const CELL_BLOCK: usize = 256;
+/// [`ToCells::cells`] of a point outside the grid or the height bins.
+const OUTSIDE: u32 = u32::MAX;
+
+/// Sensor points to LiDAR cells (`z_bin * rows * cols + row * cols + col`) for one sweep:
+/// its sensor -> SDV(now) matrix and the grid, with the divisions of
+/// `BevGrid::to_grid_coords` hoisted.
+struct ToCells {
+    m: [[f64; 4]; 3],
+    z_min: f64,
+    inv_z: f64,
+    inv_res: f64,
+    left_m: f64,
+    behind_m: f64,
+    rows: f64,
+    cols: f64,
+    bins: f64,
+    grid_cols: u32,
+    plane: u32,
+}
+
+impl ToCells {
+    fn new(m: [[f64; 4]; 3], cfg: &RasterConfig) -> ToCells {
+        let g = cfg.input;
+        ToCells {
+            m,
+            z_min: cfg.z_min,
+            inv_z: 1.0 / cfg.z_step,
+            inv_res: 1.0 / g.resolution_m,
+            left_m: g.left_m,
+            behind_m: g.behind_m,
+            rows: g.rows as f64,
+            cols: g.cols as f64,
+            bins: cfg.z_bins as f64,
+            grid_cols: g.cols as u32,
+            plane: (g.rows * g.cols) as u32,
+        }
+    }
+
+    /// The cell of each point, or [`OUTSIDE`]. A branch-free loop that the compiler
+    /// vectorizes; on CPUs with AVX-512 (or AVX2), checked at run time, compiled for
+    /// them: the same f64 arithmetic lane by lane, so the same cells on every CPU.
+    fn cells(&self, points: &[[f32; 3]], out: &mut [u32]) {
+        #[cfg(target_arch = "x86_64")]
+        {
+            if std::arch::is_x86_feature_detected!("avx512f") {
+                // SAFETY: the CPU has AVX-512F, checked just above.
+                return unsafe { self.cells_avx512(points, out) };
+            }
+            if std::arch::is_x86_feature_detected!("avx2") {
+                // SAFETY: the CPU has AVX2, checked just above.
+                return unsafe { self.cells_avx2(points, out) };
+            }
+        }
+        self.cells_portable(points, out)
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx512f")]
+    unsafe fn cells_avx512(&self, points: &[[f32; 3]], out: &mut [u32]) {
+        self.cells_portable(points, out)
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2")]
+    unsafe fn cells_avx2(&self, points: &[[f32; 3]], out: &mut [u32]) {
+        self.cells_portable(points, out)
+    }
+
+    #[inline(always)]
+    fn cells_portable(&self, points: &[[f32; 3]], out: &mut [u32]) {
+        let m = &self.m;
+        for (p, o) in points.iter().zip(out.iter_mut()) {
+            let (x, y, z) = (f64::from(p[0]), f64::from(p[1]), f64::from(p[2]));
+            let zb = (m[2][0] * x + m[2][1] * y + m[2][2] * z + m[2][3] - self.z_min) * self.inv_z;
+            let r = (self.left_m - (m[1][0] * x + m[1][1] * y + m[1][2] * z + m[1][3])) * self.inv_res;
+            let c = (m[0][0] * x + m[0][1] * y + m[0][2] * z + m[0][3] + self.behind_m) * self.inv_res;
+            // `&` rather than `&&`: no branches.
+            let inside =
+                (zb >= 0.0) & (zb < self.bins) & (r >= 0.0) & (r < self.rows) & (c >= 0.0) & (c < self.cols);
+            // Inside the grid all three are non-negative, so truncation is the floor.
+            // Clamped first (NaN to 0), which changes no inside value's integer part, so
+            // that the cast needs no saturation and vectorizes (a saturating `as` does not).
+            let floor = |v: f64, n: f64| -> u32 {
+                // SAFETY: the clamped value is finite and in [0, n - 1], which a u32 holds.
+                unsafe { v.max(0.0).min(n - 1.0).to_int_unchecked::<u32>() }
+            };
+            let cell = floor(zb, self.bins) * self.plane
+                + floor(r, self.rows) * self.grid_cols
+                + floor(c, self.cols);
+            *o = if inside { cell } else { OUTSIDE };
+        }
+    }
+}
+
 /// Occupancy of the last sweeps at or before `t`, in the SDV frame at `t`
 /// (`lidar_channels()` x rows x cols). Sweeps with no pose to compensate them are skipped;
 /// a log with fewer sweeps leaves the older channels empty.
@@ -144,13 +240,10 @@ pub fn rasterize_lidar(log: &Log, t: Nanos, cfg: &RasterConfig) -> Array3<f32> {
     let mut out = vec![0f32; cfg.lidar_channels() * plane];
     if let Some(now) = log.ego_pose_at(t) {
         let ego_now_inv = now.inverse();
-        // Grid coordinates as in `BevGrid::to_grid_coords`, with the divisions hoisted.
-        let inv_res = 1.0 / g.resolution_m;
-        let inv_z = 1.0 / cfg.z_step;
-        let (rows, cols, bins) = (g.rows as f64, g.cols as f64, cfg.z_bins as f64);
         // One sweep's channels as bytes: the points land in random order, and a byte per
         // cell keeps those writes in cache (a quarter of the f32 channels' size).
         let mut hits = vec![0u8; cfg.z_bins * plane];
+        let mut cells = [0u32; CELL_BLOCK];
         // The newest sweep at or before t, then every stride-th older one.
         let newest = log.sweeps.partition_point(|s| s.time <= t);
         for k in 0..cfg.sweeps {
@@ -158,18 +251,16 @@ pub fn rasterize_lidar(log: &Log, t: Nanos, cfg: &RasterConfig) -> Array3<f32> {
             let sweep = &log.sweeps[i];
             let Some(then) = log.ego_pose_at(sweep.time) else { continue };
             // sensor -> ego(then) -> map -> ego(now), as one matrix for every point.
-            let m = ego_now_inv.compose(&then.compose(&log.ego_from_lidar)).matrix();
+            let to_cells =
+                ToCells::new(ego_now_inv.compose(&then.compose(&log.ego_from_lidar)).matrix(), cfg);
             hits.fill(0);
-            for p in &sweep.points {
-                let (x, y, z) = (f64::from(p[0]), f64::from(p[1]), f64::from(p[2]));
-                let q = |row: &[f64; 4]| row[0] * x + row[1] * y + row[2] * z + row[3];
-                let zb = (q(&m[2]) - cfg.z_min) * inv_z;
-                let r = (g.left_m - q(&m[1])) * inv_res;
-                let c = (q(&m[0]) + g.behind_m) * inv_res;
-                // Non-negative, so truncation is the floor (`f64::floor` is a libm call on
-                // the baseline x86-64 target).
-                if zb >= 0.0 && zb < bins && r >= 0.0 && r < rows && c >= 0.0 && c < cols {
-                    hits[zb as usize * plane + r as usize * g.cols + c as usize] = 1;
+            for points in sweep.points.chunks(CELL_BLOCK) {
+                let cells = &mut cells[..points.len()];
+                to_cells.cells(points, cells);
+                for &c in cells.iter() {
+                    if c != OUTSIDE {
+                        hits[c as usize] = 1;
+                    }
                 }
             }
             for (o, &h) in out[k * cfg.z_bins * plane..][..cfg.z_bins * plane].iter_mut().zip(&hits) {
@@ -345,6 +436,55 @@ mod tests {
         }
         log.ego_from_lidar = Pose3::from_xyz_yaw(0.0, 0.0, 0.0, 0.0);
         log
+    }
+
+    /// The vectorized cell computation against the plain per-point test it replaced, on
+    /// points inside, outside and exactly on cell edges.
+    #[test]
+    fn lidar_cells_match_the_scalar_rule() {
+        use rand::{Rng, SeedableRng};
+        let cfg = RasterConfig::paper();
+        let g = cfg.input;
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(3);
+        let (yaw, pitch) = (0.3f64, 0.02f64);
+        let m = [
+            [yaw.cos() * pitch.cos(), -yaw.sin(), yaw.cos() * pitch.sin(), 1.7],
+            [yaw.sin() * pitch.cos(), yaw.cos(), yaw.sin() * pitch.sin(), -0.4],
+            [-pitch.sin(), 0.0, pitch.cos(), 1.9],
+        ];
+        let mut points: Vec<[f32; 3]> = (0..20_000)
+            .map(|_| [rng.gen_range(-150.0..150.0), rng.gen_range(-90.0..90.0), rng.gen_range(-4.0..3.0)])
+            .collect();
+        points.extend((0..2_000).map(|i| [i as f32 * 0.5 - 40.0, (i % 160) as f32 * 0.5 - 40.0, -1.9]));
+        points.extend([[f32::NAN, 0.0, 0.0], [f32::INFINITY, 1.0, 0.0], [0.0, 0.0, f32::NEG_INFINITY]]);
+        let to_cells = ToCells::new(m, &cfg);
+        let mut got = vec![0u32; points.len()];
+        for (p, o) in points.chunks(CELL_BLOCK).zip(got.chunks_mut(CELL_BLOCK)) {
+            to_cells.cells(p, o);
+        }
+        let plane = g.rows * g.cols;
+        let mut inside = 0;
+        for (p, &cell) in points.iter().zip(&got) {
+            let (x, y, z) = (f64::from(p[0]), f64::from(p[1]), f64::from(p[2]));
+            let q = |row: &[f64; 4]| row[0] * x + row[1] * y + row[2] * z + row[3];
+            let zb = (q(&m[2]) - cfg.z_min) / cfg.z_step;
+            let r = (g.left_m - q(&m[1])) / g.resolution_m;
+            let c = (q(&m[0]) + g.behind_m) / g.resolution_m;
+            let expected = if zb >= 0.0
+                && zb < cfg.z_bins as f64
+                && r >= 0.0
+                && r < g.rows as f64
+                && c >= 0.0
+                && c < g.cols as f64
+            {
+                inside += 1;
+                (zb.floor() as usize * plane + r.floor() as usize * g.cols + c.floor() as usize) as u32
+            } else {
+                OUTSIDE
+            };
+            assert_eq!(cell, expected, "{p:?}");
+        }
+        assert!(inside > 1_000, "{inside} points inside");
     }
 
     #[test]

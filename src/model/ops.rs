@@ -223,6 +223,15 @@ pub fn add_up2(a: &Tensor, b: &Tensor) -> Result<Tensor> {
     a.contiguous()?.apply_op2(&b.contiguous()?, AddUp2)
 }
 
+/// Calls `f` with a contiguous f32 CPU tensor's values, borrowed (no copy).
+pub fn with_f32<R>(t: &Tensor, f: impl FnOnce(&[f32]) -> R) -> Result<R> {
+    let (storage, layout) = t.storage_and_layout();
+    match (&*storage, layout.contiguous_offsets()) {
+        (candle_core::Storage::Cpu(CpuStorage::F32(v)), Some((start, end))) => Ok(f(&v[start..end])),
+        _ => candle_core::bail!("expected a contiguous f32 CPU tensor"),
+    }
+}
+
 /// Rounds every value to the nearest f16 and back (the precision stored embeddings keep),
 /// in parallel. Inference only: no backward pass.
 #[derive(Clone, Copy, Debug)]

@@ -17,6 +17,7 @@ use super::stored::{FrameEmbeddings, LogEmbeddings};
 use super::{TagError, TaggedFrame, Tagger};
 use crate::labels::{Attribute, AttributeGrids, AttributeGroup, AttributeKind, BevGrid, Grid};
 use crate::log::{Log, Nanos};
+use crate::model::ops::with_f32;
 use crate::model::Checkpoint;
 use crate::query::Region;
 use crate::raster::{rasterize_lidar, rasterize_map, MapChannel};
@@ -150,53 +151,48 @@ impl LearnedTagger {
         let attrs = net.attributes();
         let v = net.values(&e, attrs)?;
         let offsets: Vec<f32> = attrs.iter().map(|&a| net.logit_offset(a)).collect();
-        let (e_guard, e_layout) = e.storage_and_layout();
-        let (v_guard, v_layout) = v.storage_and_layout();
-        let e_flat = cpu_f32(&e_guard, e_layout)?;
-        let v_flat = cpu_f32(&v_guard, v_layout)?;
         let g = r.output;
         let pixels = g.rows * g.cols;
         // Per frame, in parallel: the reported grids and what stored embeddings keep.
-        let out: Vec<(TaggedFrame, Option<FrameEmbeddings>)> = (0..b)
-            .into_par_iter()
-            .map(|j| {
-                let sdv = poses[j];
-                let intersections = crate::regions::region_mask(Region::Intersection, &g, sdv, map);
-                let grids: Vec<Grid> = attrs
-                    .iter()
-                    .enumerate()
-                    .map(|(k, &a)| {
-                        let raw = &v_flat[(k * b + j) * pixels..][..pixels];
-                        Grid {
-                            rows: g.rows,
-                            cols: g.cols,
-                            data: post_process(a, raw, offsets[k], &intersections),
-                        }
-                    })
-                    .collect();
-                let grids = AttributeGrids { attributes: attrs.to_vec(), grids };
-                let kept = keep.then(|| {
-                    let masks = all_region_masks(&g, sdv, map);
-                    FrameEmbeddings::from_frame(times[j], e_flat, j, b, &g, &grids, &intersections, &masks)
-                });
-                (TaggedFrame { time: times[j], sdv, grids }, kept)
-            })
-            .collect();
+        let per_frame = |e_flat: &[f32], v_flat: &[f32]| -> Vec<(TaggedFrame, Option<FrameEmbeddings>)> {
+            (0..b)
+                .into_par_iter()
+                .map(|j| {
+                    let sdv = poses[j];
+                    let intersections = crate::regions::region_mask(Region::Intersection, &g, sdv, map);
+                    let grids: Vec<Grid> = attrs
+                        .iter()
+                        .enumerate()
+                        .map(|(k, &a)| {
+                            let raw = &v_flat[(k * b + j) * pixels..][..pixels];
+                            Grid {
+                                rows: g.rows,
+                                cols: g.cols,
+                                data: post_process(a, raw, offsets[k], &intersections),
+                            }
+                        })
+                        .collect();
+                    let grids = AttributeGrids { attributes: attrs.to_vec(), grids };
+                    let kept = keep.then(|| {
+                        let masks = all_region_masks(&g, sdv, map);
+                        FrameEmbeddings::from_frame(
+                            times[j],
+                            e_flat,
+                            j,
+                            b,
+                            &g,
+                            &grids,
+                            &intersections,
+                            &masks,
+                        )
+                    });
+                    (TaggedFrame { time: times[j], sdv, grids }, kept)
+                })
+                .collect()
+        };
+        let out = with_f32(&e, |e_flat| with_f32(&v, |v_flat| per_frame(e_flat, v_flat)))??;
         let (frames, kept): (Vec<TaggedFrame>, Vec<Option<FrameEmbeddings>>) = out.into_iter().unzip();
         Ok((frames, keep.then(|| kept.into_iter().flatten().collect())))
-    }
-}
-
-/// A contiguous f32 CPU tensor's values, borrowed.
-fn cpu_f32<'a>(
-    storage: &'a candle_core::Storage,
-    layout: &candle_core::Layout,
-) -> candle_core::Result<&'a [f32]> {
-    match (storage, layout.contiguous_offsets()) {
-        (candle_core::Storage::Cpu(candle_core::CpuStorage::F32(v)), Some((start, end))) => {
-            Ok(&v[start..end])
-        }
-        _ => candle_core::bail!("expected a contiguous f32 CPU tensor"),
     }
 }
 
