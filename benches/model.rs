@@ -4,8 +4,9 @@
 //! - candle's f32 matmul on a 1024 x 1024 x 1024 product (GFLOP/s): the reference rate;
 //! - the first layer (3x3 stride 2 over the 30 LiDAR channels) with this project's
 //!   convolution kernel and with candle's `conv2d`;
-//! - every layer alone, with the forward kernel the network uses (the direct AVX-512
-//!   kernel where the CPU has it) beside the banded GEMM;
+//! - every layer alone, with the direct AVX-512 kernel (where the CPU has it) beside the
+//!   banded GEMM (the network's `Path::Auto` takes the GEMM for layers narrower than
+//!   `conv::MIN_DIRECT_WIDTH`);
 //! - inference: `embed` + `values` for a batch of 8 frames (frames/s, GFLOP/s, and the
 //!   ratio to the matmul rate; target >= 50 %);
 //! - a training step: forward, loss and backward for a batch of 8 frames (ratio to an
@@ -101,13 +102,13 @@ fn main() {
 
     // Every convolution alone, forward (where inference time goes), on its real input size.
     let mut in_dims = std::collections::BTreeMap::new();
-    let (mut sum_layers, mut sum_gemm) = (0.0, 0.0);
+    let (mut sum_layers, mut sum_gemm, mut sum_auto) = (0.0, 0.0, 0.0);
     for l in net.layers() {
         let prefix = l.name.split('.').next().unwrap_or("");
         let (h, w) = if l.name.contains("header") && !l.name.starts_with("header") {
             // The header part of stage s runs at that stage's resolution.
             let s: u32 = l.name.chars().last().and_then(|c| c.to_digit(10)).unwrap_or(0);
-            (r.output.rows >> s, r.output.cols >> s)
+            (r.output.rows.div_ceil(1 << s), r.output.cols.div_ceil(1 << s))
         } else if l.name.starts_with("header") {
             (r.output.rows, r.output.cols)
         } else {
@@ -121,7 +122,7 @@ fn main() {
                 sdvsearch::model::ops::conv2d_on(&x, &wt, &bias, l.kernel, l.stride, true, path).unwrap()
             })
         };
-        let (t, t_gemm) = (on(Path::Auto), on(Path::Gemm));
+        let (t, t_gemm) = (on(Path::Direct), on(Path::Gemm));
         let (ho, wo) = (h.div_ceil(l.stride), w.div_ceil(l.stride));
         if l.kernel == 3 {
             in_dims.insert(prefix.to_string(), (ho, wo));
@@ -129,6 +130,7 @@ fn main() {
         let f = 2.0 * (l.c_out * l.c_in * l.kernel * l.kernel * batch * ho * wo) as f64;
         sum_layers += t;
         sum_gemm += t_gemm;
+        sum_auto += if wo >= sdvsearch::model::conv::MIN_DIRECT_WIDTH { t } else { t_gemm };
         println!(
             "  layer {:<20} {:>3} -> {:>3} at {ho:>3} x {wo:>3}: {:6.1} ms, {:6.1} GFLOP/s (banded GEMM {:6.1} ms, {:6.1} GFLOP/s)",
             l.name,
@@ -141,9 +143,10 @@ fn main() {
         );
     }
     println!(
-        "  sum of the layers: {:.1} ms per batch of {batch} (banded GEMM everywhere: {:.1} ms)",
+        "  sum of the layers: {:.1} ms per batch of {batch} (banded GEMM everywhere: {:.1} ms; the network's choice per layer: {:.1} ms)",
         sum_layers * 1e3,
-        sum_gemm * 1e3
+        sum_gemm * 1e3,
+        sum_auto * 1e3
     );
 
     let t_inf = time(runs, || {

@@ -40,12 +40,21 @@ pub struct Conv {
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
 pub enum Path {
     /// The direct AVX-512 kernels (`conv::direct`) where the CPU has them (the forward pass,
-    /// 3x3 weight gradients, stride-1 input gradients), else the banded GEMM.
+    /// 3x3 weight gradients, stride-1 input gradients), else the banded GEMM; the forward
+    /// pass of layers narrower than [`MIN_DIRECT_WIDTH`] output pixels on the GEMM.
     #[default]
     Auto,
+    /// The direct kernels wherever the CPU has them, whatever the width (tests, benches).
+    Direct,
     /// The banded im2col + GEMM everywhere (what every CPU runs).
     Gemm,
 }
+
+/// Output rows narrower than this run the forward pass on the banded GEMM under
+/// [`Path::Auto`]: the direct kernel's tiles are 48 pixels of a row, and on the fourth
+/// stage's 10 x 18 layers it took 3.2-7.2 ms against the GEMM's 1.8-4.4 (`cargo bench
+/// --bench model`, per layer); at 35 pixels the two were level.
+pub const MIN_DIRECT_WIDTH: usize = 32;
 
 impl Path {
     /// Whether `Auto` runs the direct kernel on this CPU.
@@ -270,7 +279,7 @@ fn slice<'a>(storage: &'a CpuStorage, layout: &Layout, what: &str) -> Result<&'a
 
 /// The forward pass on raw slices.
 fn forward(g: &Geo, x: &[f32], w: &[f32], bias: &[f32], relu: bool, path: Path) -> Vec<f32> {
-    if path == Path::Auto {
+    if path == Path::Direct || (path == Path::Auto && g.wo >= MIN_DIRECT_WIDTH) {
         if let Some(y) = direct::forward(g, x, w, bias, relu) {
             return y;
         }
@@ -318,7 +327,7 @@ fn backward(
     op: Conv,
     input_grad: bool,
 ) -> (Option<Vec<f32>>, Vec<f32>, Vec<f32>) {
-    let (relu, direct) = (op.relu, op.path == Path::Auto);
+    let (relu, direct) = (op.relu, op.path != Path::Gemm);
     let (n, kk) = (g.n(), g.kk());
     // Through the ReLU: the output is zero exactly where it was clipped.
     let gz: Vec<f32> = if relu {

@@ -326,7 +326,7 @@ mod tests {
             let g_theirs = (&theirs * &weights).unwrap().sum_all().unwrap().backward().unwrap();
             let gx_theirs = g_theirs.get(x_cbhw.as_tensor()).unwrap();
             let gw_theirs = g_theirs.get(w4v.as_tensor()).unwrap().reshape((c_out, c * k * k)).unwrap();
-            for path in [Path::Auto, Path::Gemm] {
+            for path in [Path::Auto, Path::Direct, Path::Gemm] {
                 let ours = conv2d_on(x_cbhw.as_tensor(), w2.as_tensor(), bias.as_tensor(), k, s, false, path)
                     .unwrap();
                 assert_eq!(ours.dims(), theirs.dims(), "case {i}");
@@ -363,7 +363,7 @@ mod tests {
             let theirs = candle_conv(&x, &w4, &bias, k, s);
             for relu in [false, true] {
                 let theirs = if relu { theirs.relu().unwrap() } else { theirs.clone() };
-                for path in [Path::Auto, Path::Gemm] {
+                for path in [Path::Auto, Path::Direct, Path::Gemm] {
                     let ours = conv2d_on(&x, &w2, &bias, k, s, relu, path).unwrap();
                     assert_eq!(ours.dims(), theirs.dims(), "case {i} {path:?}");
                     assert!(max_diff(&ours, &theirs) < 1e-4, "case {i} {path:?} relu {relu}");
