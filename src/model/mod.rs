@@ -264,9 +264,7 @@ impl EmbeddingNet {
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
         let mut params = BTreeMap::new();
         for l in &layers {
-            let fan_in = l.c_in * l.kernel * l.kernel;
-            let std = (2.0 / fan_in as f64).sqrt();
-            params.insert(format!("{}.weight", l.name), normal_var(&mut rng, &[l.c_out, fan_in], std)?);
+            params.insert(format!("{}.weight", l.name), he_normal(&mut rng, l)?);
             params.insert(format!("{}.bias", l.name), Var::zeros(l.c_out, DType::F32, &Device::Cpu)?);
         }
         let mut net =
@@ -456,11 +454,10 @@ impl EmbeddingNet {
             if self.params.contains_key(&w) {
                 continue;
             }
-            let fan_in = l.c_in * l.kernel * l.kernel;
             let weight = if l.name.contains(".header") {
-                Var::zeros((l.c_out, fan_in), DType::F32, &Device::Cpu)?
+                Var::zeros((l.c_out, l.c_in * l.kernel * l.kernel), DType::F32, &Device::Cpu)?
             } else {
-                normal_var(&mut rng, &[l.c_out, fan_in], (2.0 / fan_in as f64).sqrt())?
+                he_normal(&mut rng, l)?
             };
             self.params.insert(w.clone(), weight);
             self.params.insert(b.clone(), Var::zeros(l.c_out, DType::F32, &Device::Cpu)?);
@@ -475,6 +472,12 @@ impl EmbeddingNet {
     pub fn num_params(&self) -> usize {
         self.params.values().map(|v| v.elem_count()).sum()
     }
+}
+
+/// A layer's weights `(C_out, C k k)`, He-normal: std `sqrt(2 / fan_in)`.
+fn he_normal(rng: &mut rand_chacha::ChaCha8Rng, l: &Layer) -> Result<Var> {
+    let fan_in = l.c_in * l.kernel * l.kernel;
+    normal_var(rng, &[l.c_out, fan_in], (2.0 / fan_in as f64).sqrt())
 }
 
 fn normal_var(rng: &mut rand_chacha::ChaCha8Rng, shape: &[usize], std: f64) -> Result<Var> {

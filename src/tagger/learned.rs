@@ -159,7 +159,15 @@ impl LearnedTagger {
                 .into_par_iter()
                 .map(|j| {
                     let sdv = poses[j];
-                    let intersections = crate::regions::region_mask(Region::Intersection, &g, sdv, map);
+                    // Every region when stored embeddings are kept (they record which
+                    // regions hold each pixel), else only what post-processing needs.
+                    let masks = keep.then(|| all_region_masks(&g, sdv, map));
+                    let intersections =
+                        match masks.as_ref().and_then(|m| m.iter().find(|(r, _)| *r == Region::Intersection))
+                        {
+                            Some((_, m)) => m.clone(),
+                            None => crate::regions::region_mask(Region::Intersection, &g, sdv, map),
+                        };
                     let grids: Vec<Grid> = attrs
                         .iter()
                         .enumerate()
@@ -173,8 +181,7 @@ impl LearnedTagger {
                         })
                         .collect();
                     let grids = AttributeGrids { attributes: attrs.to_vec(), grids };
-                    let kept = keep.then(|| {
-                        let masks = all_region_masks(&g, sdv, map);
+                    let kept = masks.map(|masks| {
                         FrameEmbeddings::from_frame(
                             times[j],
                             e_flat,
