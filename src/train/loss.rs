@@ -4,6 +4,13 @@
 //!   supervised, with **hard negative mining**: every positive pixel, and per frame the
 //!   highest-scoring negatives, at most `negatives_per_positive` per positive (at least
 //!   `min_negatives` in a frame with no positive, so that frames teach "nothing here" too).
+//!   Map tags (`three_way`, `four_way`) are supervised only inside intersections, which
+//!   already balances them, and take every supervised pixel: a frame usually shows one
+//!   intersection, so it holds only positives or only negatives of a map tag, and the
+//!   top-scoring negatives of the negative frames then penalize any spread of the logits
+//!   while nothing rewards it until features tell 3 arms from 4; trained that way, E
+//!   inside intersections collapsed to a constant (per-channel spread 0.84 at
+//!   initialisation, 0.001 after 600 steps of the map tags alone) and never learned them.
 //! - Speed: smooth L1 per supervised pixel (beta 1 m/s).
 //! - Densities: smooth L1 per pixel (beta `density_beta`) on V, and smooth L1 of the sum
 //!   over the scene (a count, beta 1) of `relu(V)`, what the tagger reports
@@ -19,7 +26,7 @@ use candle_core::{Result, Tensor};
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
-use crate::labels::{Attribute, AttributeKind};
+use crate::labels::{Attribute, AttributeGroup, AttributeKind};
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct LossConfig {
@@ -205,8 +212,16 @@ fn values<'a>(
 }
 
 /// Per-pixel weights of the cross-entropy for one (attribute, frame): 1 on positives and on
-/// the top-scoring negatives, 0 elsewhere. Returns how many pixels were selected.
-fn mine(logits: &[f32], targets: &[f32], mask: &[f32], cfg: &LossConfig, weights: &mut [f32]) -> usize {
+/// the top-scoring negatives (on every supervised negative with `every_negative`), 0
+/// elsewhere. Returns how many pixels were selected.
+fn mine(
+    logits: &[f32],
+    targets: &[f32],
+    mask: &[f32],
+    cfg: &LossConfig,
+    every_negative: bool,
+    weights: &mut [f32],
+) -> usize {
     let mut negatives = Vec::new();
     let mut positives = 0;
     for i in 0..logits.len() {
@@ -221,7 +236,7 @@ fn mine(logits: &[f32], targets: &[f32], mask: &[f32], cfg: &LossConfig, weights
         }
     }
     let k = (positives * cfg.negatives_per_positive).max(cfg.min_negatives).min(negatives.len());
-    if k < negatives.len() {
+    if !every_negative && k < negatives.len() {
         // Highest logits first; ties by pixel index so the choice is deterministic.
         negatives.select_nth_unstable_by(k, |&a, &b| logits[b].total_cmp(&logits[a]).then(a.cmp(&b)));
         negatives.truncate(k);
@@ -268,6 +283,7 @@ pub fn loss(
                         &targets[range.clone()],
                         &masks[range.clone()],
                         cfg,
+                        a.group() == AttributeGroup::Map,
                         &mut w_bce[range.clone()],
                     );
                     if sel > 0 {
@@ -327,12 +343,18 @@ mod tests {
         mask[6] = 0.0; // not supervised: never chosen, however high
         let cfg = LossConfig { min_negatives: 1, ..LossConfig::default() };
         let mut w = [0.0; 8];
-        assert_eq!(mine(&logits, &targets, &mask, &cfg, &mut w), 4);
+        assert_eq!(mine(&logits, &targets, &mask, &cfg, false, &mut w), 4);
         assert_eq!(w, [1.0, 1.0, 0.0, 1.0, 0.0, 1.0, 0.0, 0.0]);
         // No positive: min_negatives of the highest.
         let mut w = [0.0; 8];
-        assert_eq!(mine(&logits, &[0.0; 8], &mask, &cfg, &mut w), 1);
+        assert_eq!(mine(&logits, &[0.0; 8], &mask, &cfg, false, &mut w), 1);
         assert_eq!(w[1], 1.0);
+        // Every supervised negative (map tags), with or without positives.
+        let mut w = [0.0; 8];
+        assert_eq!(mine(&logits, &targets, &mask, &cfg, true, &mut w), 7);
+        assert_eq!(w, [1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 0.0, 1.0]);
+        let mut w = [0.0; 8];
+        assert_eq!(mine(&logits, &[0.0; 8], &mask, &cfg, true, &mut w), 7);
     }
 
     #[test]
@@ -357,6 +379,28 @@ mod tests {
         let (l, parts) = loss(&bad, t, m, &attrs, &LossConfig::default()).unwrap();
         assert!(l.to_scalar::<f32>().unwrap() > 0.5, "{parts:?}");
         assert!(parts.discrete > 0.3 && parts.speed > 0.1 && parts.density > 0.1, "{parts:?}");
+    }
+
+    /// A frame without positives: `parked` trains on its `min_negatives` highest-scoring
+    /// supervised pixels, the map tag `three_way` on every supervised pixel.
+    #[test]
+    fn map_tags_train_on_every_supervised_pixel() {
+        let attrs = [Attribute::Parked, Attribute::ThreeWay];
+        let (b, h, w) = (1, 4, 5);
+        let n = b * h * w;
+        let cfg = LossConfig { min_negatives: 2, ..LossConfig::default() };
+        // Pixel 19 is not supervised; the logits rise with the pixel index.
+        let mut m = vec![1f32; 2 * n];
+        m[19] = 0.0;
+        m[n + 19] = 0.0;
+        let x: Vec<f32> = (0..2 * n).map(|i| (i % n) as f32 * 0.1).collect();
+        let v =
+            candle_core::Var::from_tensor(&Tensor::from_vec(x, (2, b, h, w), &Device::Cpu).unwrap()).unwrap();
+        let (l, _) = loss(v.as_tensor(), vec![0f32; 2 * n], m, &attrs, &cfg).unwrap();
+        let g: Vec<f32> = l.backward().unwrap().get(&v).unwrap().flatten_all().unwrap().to_vec1().unwrap();
+        let trained = |k: usize| (0..n).filter(|&p| g[k * n + p] != 0.0).collect::<Vec<_>>();
+        assert_eq!(trained(0), vec![17, 18]);
+        assert_eq!(trained(1), (0..19).collect::<Vec<_>>());
     }
 
     /// The fused terms against candle's graph of the same function (the loss's form
