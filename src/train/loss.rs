@@ -4,13 +4,14 @@
 //!   supervised, with **hard negative mining**: every positive pixel, and per frame the
 //!   highest-scoring negatives, at most `negatives_per_positive` per positive (at least
 //!   `min_negatives` in a frame with no positive, so that frames teach "nothing here" too).
-//!   Map tags (`three_way`, `four_way`) are supervised only inside intersections, which
-//!   already balances them, and take every supervised pixel: a frame usually shows one
-//!   intersection, so it holds only positives or only negatives of a map tag, and the
-//!   top-scoring negatives of the negative frames then penalize any spread of the logits
-//!   while nothing rewards it until features tell 3 arms from 4; trained that way, E
-//!   inside intersections collapsed to a constant (per-channel spread 0.84 at
-//!   initialisation, 0.001 after 600 steps of the map tags alone) and never learned them.
+//!   Tags supervised only inside intersections (the map tags `three_way` and `four_way`;
+//!   [`crate::raster::supervision`]) are balanced by that mask already and take every
+//!   supervised pixel: a frame usually shows one intersection, so it holds only positives
+//!   or only negatives of a map tag, and the top-scoring negatives of the negative frames
+//!   then penalize any spread of the logits while nothing rewards it until features tell
+//!   3 arms from 4; trained that way, E inside intersections collapsed to a constant
+//!   (per-channel spread 0.84 at initialisation, 0.001 after 600 steps of the map tags
+//!   alone) and never learned them.
 //! - Speed: smooth L1 per supervised pixel (beta 1 m/s).
 //! - Densities: smooth L1 per pixel (beta `density_beta`) on V, and smooth L1 of the sum
 //!   over the scene (a count, beta 1) of `relu(V)`, what the tagger reports
@@ -26,7 +27,8 @@ use candle_core::{Result, Tensor};
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
-use crate::labels::{Attribute, AttributeGroup, AttributeKind};
+use crate::labels::{Attribute, AttributeKind};
+use crate::raster::{supervision, Supervision};
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct LossConfig {
@@ -283,7 +285,7 @@ pub fn loss(
                         &targets[range.clone()],
                         &masks[range.clone()],
                         cfg,
-                        a.group() == AttributeGroup::Map,
+                        supervision(*a) == Supervision::Intersections,
                         &mut w_bce[range.clone()],
                     );
                     if sel > 0 {
