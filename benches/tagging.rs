@@ -76,7 +76,8 @@ fn main() {
         raster_s.push(t.elapsed().as_secs_f64());
         let t = Instant::now();
         let tagged = tagger.tag(&log).unwrap();
-        let _ = sdvsearch::pool::pool_log(&tagger.grid(), &tagged, log.map.as_ref());
+        let _ =
+            sdvsearch::pool::pool_log(&tagger.grid(), &tagged, log.map.as_ref(), tagger.vehicle_threshold());
         tag_s.push(t.elapsed().as_secs_f64());
         frames = tagged.len();
     }
@@ -121,6 +122,7 @@ fn main() {
         net.attribute_matrix(&[Attribute::Stopped]).unwrap().flatten_all().unwrap().to_vec1().unwrap();
     let id = tagger.checkpoint.meta.backbone_id.clone();
     let mut retag_s = Vec::new();
+    let mut parts = Vec::new();
     for _ in 0..5 {
         let t = Instant::now();
         let attr = RetagAttribute {
@@ -131,11 +133,17 @@ fn main() {
         let r = sdvsearch::index::retag::retag(&index, &id, &[attr], 64).unwrap();
         retag_s.push(t.elapsed().as_secs_f64());
         assert_eq!(r.logs, 1);
+        parts.push((r.read_s, r.score_s, r.write_s));
     }
     let retag = median(retag_s);
+    let part = |f: fn(&(f64, f64, f64)) -> f64| median(parts.iter().map(f).collect()) * 1e3;
     println!(
-        "index retag of one attribute, same log: median {:.1} ms, {:.0}x faster than full tagging (target >= 100x)",
+        "index retag of one attribute, same log: median {:.1} ms, {:.0}x faster than full tagging (target >= 100x); \
+         of which reading the embeddings and the log's columns {:.1} ms, scoring {:.1} ms, writing the index {:.1} ms",
         retag * 1e3,
-        full / retag
+        full / retag,
+        part(|p| p.0),
+        part(|p| p.1),
+        part(|p| p.2),
     );
 }

@@ -18,11 +18,11 @@ use crate::labels::{Attribute, AttributeKind};
 use crate::log::read::{read_log, ReadOptions};
 use crate::log::Log;
 use crate::model::{AttributeCalibration, Calibration, Checkpoint};
-use crate::pool::{pool_log, Column, FrameScores};
+use crate::pool::{pool_log, rule, vehicle_cell_threshold, Column, FrameScores, Rule};
 use crate::query::Region;
 use crate::raster::RasterConfig;
 use crate::tagger::sigmoid;
-use crate::tagger::{LearnedTagger, TrackTagger};
+use crate::tagger::{LearnedTagger, Tagger, TrackTagger};
 use crate::train::dataset::training_times;
 
 /// A vehicle counts as in a region when the ground truth's pooled vehicle density there
@@ -90,7 +90,7 @@ fn accumulate(table: &mut Table, attributes: &[Attribute], pred: &[FrameScores],
 fn truth(log: &Log, raster: &RasterConfig, times: &[u64]) -> Result<Vec<FrameScores>> {
     let tagger = TrackTagger { grid: raster.output, ..TrackTagger::default() };
     let frames = tagger.tag_at(log, times)?;
-    Ok(pool_log(&raster.output, &frames, log.map.as_ref()))
+    Ok(pool_log(&raster.output, &frames, log.map.as_ref(), tagger.vehicle_threshold()))
 }
 
 /// A log, the timesteps scored in it (every `stride`-th frame with a full sweep history)
@@ -148,7 +148,7 @@ pub fn evaluate(
         for (label, tagger) in models {
             let frames =
                 tagger.tag_at(&log, &times).with_context(|| format!("{}: model {label}", path.display()))?;
-            let pred = pool_log(&raster.output, &frames, log.map.as_ref());
+            let pred = pool_log(&raster.output, &frames, log.map.as_ref(), tagger.vehicle_threshold());
             accumulate(
                 ev.models.entry(label.clone()).or_default(),
                 tagger.checkpoint.net.attributes(),
@@ -184,12 +184,21 @@ pub fn evaluate(
 /// Logs a job could not use, with why.
 pub type Skipped = Vec<(PathBuf, String)>;
 
-/// Chooses the decision threshold of every discrete attribute of each checkpoint on the
-/// calibration `logs` (never the test split): the threshold on the pooled, uncalibrated
-/// probability that maximizes F1 over every (timestep, region) decision, ties going to the
-/// threshold nearest 0.5. Attributes without a positive in the calibration logs are left
-/// uncalibrated. Each log is read once for all checkpoints. Logs that cannot be used are
-/// skipped and returned.
+/// The vehicle thresholds [`calibrate`] tries, as fractions of the ground truth's
+/// ([`vehicle_cell_threshold`]). A network's vehicle density is smoother than a box's (a
+/// car's mass spread over more, fainter cells), so the cells where its vehicle tags are
+/// best read often start below the density a box puts on its cells.
+pub const VEHICLE_THRESHOLD_SCALES: [f32; 6] = [1.0, 0.5, 0.25, 0.125, 0.0625, 0.03125];
+
+/// Chooses, for each checkpoint on the calibration `logs` (never the test split), the
+/// decision threshold of every discrete attribute: the threshold on the pooled,
+/// uncalibrated probability that maximizes F1 over every (timestep, region) decision, ties
+/// going to the threshold nearest 0.5; and the tagger's vehicle threshold
+/// ([`crate::tagger::Tagger::vehicle_threshold`]): of [`VEHICLE_THRESHOLD_SCALES`], the one
+/// whose calibrated vehicle tags (those pooled where a vehicle is; the original ones where
+/// the checkpoint has them) have the highest mean F1, ties going to the higher threshold. Attributes without a positive in the
+/// calibration logs are left uncalibrated. Each log is read once for all checkpoints. Logs
+/// that cannot be used are skipped and returned.
 pub fn calibrate(
     logs: &[PathBuf],
     checkpoints: Vec<Checkpoint>,
@@ -217,7 +226,11 @@ pub fn calibrate(
             .filter(|a| a.kind() == AttributeKind::Discrete)
             .collect()
     };
-    let mut decisions: Vec<BTreeMap<Attribute, Vec<(f32, bool)>>> = vec![BTreeMap::new(); taggers.len()];
+    let default_tau = vehicle_cell_threshold(&raster.output);
+    // Per checkpoint, per vehicle threshold: each attribute's (score, truth) decisions.
+    type Decisions = BTreeMap<Attribute, Vec<(f32, bool)>>;
+    let mut decisions: Vec<Vec<Decisions>> =
+        vec![vec![BTreeMap::new(); VEHICLE_THRESHOLD_SCALES.len()]; taggers.len()];
     let mut skipped = Vec::new();
     let (mut used, mut frames) = (0, 0);
     for path in logs {
@@ -231,13 +244,15 @@ pub fn calibrate(
         };
         for (tagger, decisions) in taggers.iter().zip(&mut decisions) {
             let tagged = tagger.tag_at(&log, &times).with_context(|| path.display().to_string())?;
-            let pred = pool_log(&raster.output, &tagged, log.map.as_ref());
-            for (p, t) in pred.iter().zip(&gt) {
-                for a in discrete(tagger) {
-                    let d = decisions.entry(a).or_default();
-                    for &r in Region::ALL {
-                        let c = Column::Score(a, r);
-                        d.push((p.get(c), t.get(c) >= 0.5));
+            for (scale, decisions) in VEHICLE_THRESHOLD_SCALES.iter().zip(decisions.iter_mut()) {
+                let pred = pool_log(&raster.output, &tagged, log.map.as_ref(), scale * default_tau);
+                for (p, t) in pred.iter().zip(&gt) {
+                    for a in discrete(tagger) {
+                        let d = decisions.entry(a).or_default();
+                        for &r in Region::ALL {
+                            let c = Column::Score(a, r);
+                            d.push((p.get(c), t.get(c) >= 0.5));
+                        }
                     }
                 }
             }
@@ -247,11 +262,44 @@ pub fn calibrate(
     }
     let calibrations = decisions
         .into_iter()
-        .map(|d| Calibration {
-            command: command.clone(),
-            logs: used,
-            frames,
-            attributes: d.into_iter().filter_map(|(a, d)| Some((a, best_threshold(&d)?))).collect(),
+        .map(|by_scale| {
+            let thresholds: Vec<BTreeMap<Attribute, AttributeCalibration>> = by_scale
+                .iter()
+                .map(|d| d.iter().filter_map(|(&a, d)| Some((a, best_threshold(d)?))).collect())
+                .collect();
+            // The original vehicle tags decide where there are any: continual learning leaves
+            // them (and the vehicle density) as they were, so a continued checkpoint gets
+            // its base's threshold and the index's columns stay comparable.
+            let gated = |a: Attribute| rule(a) == Rule::MaxWhereVehicle;
+            let original = thresholds[0].keys().any(|&a| gated(a) && a.is_original());
+            let gated_f1 = |t: &BTreeMap<Attribute, AttributeCalibration>| {
+                let f1: Vec<f64> = t
+                    .iter()
+                    .filter(|(&a, _)| gated(a) && (a.is_original() || !original))
+                    .map(|(_, c)| c.f1_after)
+                    .collect();
+                f1.iter().sum::<f64>() / f1.len().max(1) as f64
+            };
+            let mut best = 0;
+            for (k, t) in thresholds.iter().enumerate() {
+                if gated_f1(t) > gated_f1(&thresholds[best]) + 1e-9 {
+                    best = k;
+                }
+            }
+            // "F1 at 0.5" stays the uncalibrated tagger's: 0.5 at the ground truth's threshold.
+            let mut attributes = thresholds[best].clone();
+            for (a, c) in attributes.iter_mut() {
+                if let Some(uncalibrated) = thresholds[0].get(a) {
+                    c.f1_before = uncalibrated.f1_before;
+                }
+            }
+            Calibration {
+                command: command.clone(),
+                logs: used,
+                frames,
+                attributes,
+                vehicle_threshold: Some(VEHICLE_THRESHOLD_SCALES[best] * default_tau),
+            }
         })
         .collect();
     Ok((calibrations, skipped))

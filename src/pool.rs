@@ -5,8 +5,10 @@
 //! - vehicle tags (actions, interactions, speed, the causal set): they are only defined
 //!   where vehicles are, so they pool through the paper's compositional tag: `max` over the
 //!   region of `1[vehicle density >= τ] · V`, so that "braking IN front" means a braking
-//!   vehicle in front. τ is [`vehicle_cell_threshold`]: a quarter of the density a typical
-//!   car puts on one cell it covers. Pure: no IO.
+//!   vehicle in front. τ is the tagger's ([`crate::tagger::Tagger::vehicle_threshold`]):
+//!   for ground truth [`vehicle_cell_threshold`], a quarter of the density a typical car
+//!   puts on one cell it covers; a learned tagger's calibration may set it lower, since a
+//!   network's density is smoother than a box's. Pure: no IO.
 
 use crate::labels::{Attribute, AttributeGrids, AttributeGroup, AttributeKind, BevGrid, Pooling};
 use crate::query::Region;
@@ -56,9 +58,9 @@ impl PooledFrame {
     }
 }
 
-/// Pools one frame's grids over the given region masks (same shape as the grids).
-pub fn pool_frame(grid: &BevGrid, grids: &AttributeGrids, masks: &[(Region, Mask)]) -> PooledFrame {
-    let tau = vehicle_cell_threshold(grid);
+/// Pools one frame's grids over the given region masks (same shape as the grids); a
+/// vehicle is present on a cell where the vehicle density is at least `tau`.
+pub fn pool_frame(grids: &AttributeGrids, masks: &[(Region, Mask)], tau: f32) -> PooledFrame {
     let vehicles = grids.get(Attribute::VehicleDensity);
     let scores = grids
         .attributes
@@ -158,17 +160,19 @@ fn overlaps(a: &Mask, b: &Mask) -> bool {
 }
 
 /// Pools every tagged frame of a log over the standard regions: the per-timestep columns
-/// the index stores.
+/// the index stores. `tau` is the tagger's vehicle threshold
+/// ([`crate::tagger::Tagger::vehicle_threshold`]).
 pub fn pool_log(
     grid: &BevGrid,
     frames: &[crate::tagger::TaggedFrame],
     map: Option<&crate::log::HdMap>,
+    tau: f32,
 ) -> Vec<FrameScores> {
     frames
         .par_iter()
         .map(|frame| {
             let masks = crate::regions::all_region_masks(grid, frame.sdv, map);
-            let pooled = pool_frame(grid, &frame.grids, &masks);
+            let pooled = pool_frame(&frame.grids, &masks, tau);
             let mut values = vec![0.0; Column::COUNT];
             for (a, &attribute) in pooled.attributes.iter().enumerate() {
                 for (r, &region) in pooled.regions.iter().enumerate() {
@@ -185,4 +189,41 @@ pub fn pool_log(
             FrameScores { time: frame.time, values }
         })
         .collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::labels::Grid;
+
+    /// One row of four cells: vehicle density, and `stopped` on the same cells.
+    fn frame(density: [f32; 4], stopped: [f32; 4]) -> AttributeGrids {
+        AttributeGrids {
+            attributes: vec![Attribute::VehicleDensity, Attribute::Stopped, Attribute::FourWay],
+            grids: vec![
+                Grid { rows: 1, cols: 4, data: density.to_vec() },
+                Grid { rows: 1, cols: 4, data: stopped.to_vec() },
+                Grid { rows: 1, cols: 4, data: stopped.to_vec() },
+            ],
+        }
+    }
+
+    #[test]
+    fn vehicle_tags_are_read_where_the_density_reaches_the_threshold() {
+        let all = Mask { rows: 1, cols: 4, data: vec![true; 4] };
+        let left = Mask { rows: 1, cols: 4, data: vec![true, true, false, false] };
+        let masks = [(Region::Full, all), (Region::Front, left)];
+        // A faint vehicle on cell 1 (0.02) says stopped 0.9; a clear one on cell 2 says 0.3.
+        let grids = frame([0.0, 0.02, 0.2, 0.0], [0.1, 0.9, 0.3, 0.95]);
+        let at = |tau: f32, a: Attribute, r: Region| pool_frame(&grids, &masks, tau).get(a, r).unwrap();
+        assert_eq!(at(0.05, Attribute::Stopped, Region::Full), 0.3);
+        assert_eq!(at(0.05, Attribute::Stopped, Region::Front), 0.0);
+        assert_eq!(at(0.01, Attribute::Stopped, Region::Full), 0.9);
+        assert_eq!(at(0.01, Attribute::Stopped, Region::Front), 0.9);
+        // Densities sum and map tags take the maximum whatever the threshold.
+        for tau in [0.01, 0.05] {
+            assert!((at(tau, Attribute::VehicleDensity, Region::Full) - 0.22).abs() < 1e-6);
+            assert_eq!(at(tau, Attribute::FourWay, Region::Full), 0.95);
+        }
+    }
 }

@@ -86,7 +86,7 @@ fn truth_log(path: &Path) -> Result<TruthLog> {
     let log = read_log(path, &ReadOptions::without_lidar())?;
     let tagger = TrackTagger::default();
     let frames = tagger.tag(&log)?;
-    let frames = pool_log(&tagger.grid(), &frames, log.map.as_ref());
+    let frames = pool_log(&tagger.grid(), &frames, log.map.as_ref(), tagger.vehicle_threshold());
     let start = frames.first().map_or(0, |f| f.time);
     let key = std::fs::canonicalize(path)
         .with_context(|| format!("{}: cannot resolve", path.display()))?

@@ -66,7 +66,7 @@ fn pooled_scores_match_the_scene() {
     let grid = tagger.grid();
     let at = |i: usize| {
         let f = &frames[i];
-        pool_frame(&grid, &f.grids, &all_region_masks(&grid, f.sdv, log.map.as_ref()))
+        pool_frame(&f.grids, &all_region_masks(&grid, f.sdv, log.map.as_ref()), tagger.vehicle_threshold())
     };
     let mid = at(20); // t = 2 s: braking hard at 6 m/s, 33 m ahead
     let s = |a: Attribute, r: Region| mid.get(a, r).unwrap();

@@ -37,6 +37,7 @@ pub fn run(args: CalibrateArgs) -> Result<Outcome> {
     for p in &args.checkpoint {
         ckpts.push(Checkpoint::load(p)?);
     }
+    let grid = ckpts.first().map(|c| c.net.raster.output);
     let mut logs = Vec::new();
     for d in &args.logs {
         logs.extend(find_logs(d)?);
@@ -64,6 +65,12 @@ pub fn run(args: CalibrateArgs) -> Result<Outcome> {
         println!("  {:<22} {:>9} {:>12} {:>11}", "attribute", "threshold", "F1 at 0.5", "F1 chosen");
         for (a, c) in &calibration.attributes {
             println!("  {:<22} {:>9.3} {:>12.1} {:>11.1}", a.name(), c.threshold, c.f1_before, c.f1_after);
+        }
+        if let (Some(tau), Some(grid)) = (calibration.vehicle_threshold, grid) {
+            println!(
+                "  vehicle threshold {tau:.5} (vehicle density per cell; the ground truth's is {:.5})",
+                crate::pool::vehicle_cell_threshold(&grid)
+            );
         }
         let logs = calibration.logs;
         // Reloaded: the weights are rewritten as they were, model.json with the calibration.

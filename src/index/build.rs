@@ -412,7 +412,7 @@ fn tag_log(
     if frames.is_empty() {
         bail!("{}: no timesteps to index (no tagged frames)", path.display());
     }
-    let scores = pool_log(&tagger.grid(), &frames, log.map.as_ref());
+    let scores = pool_log(&tagger.grid(), &frames, log.map.as_ref(), tagger.vehicle_threshold());
     let start = scores[0].time;
     let times_ms: Vec<u64> = scores.iter().map(|f| f.time.saturating_sub(start) / 1_000_000).collect();
     let frame_ms = crate::query::eval::median_frame_ms(&times_ms);

@@ -5,7 +5,10 @@
 //! attribute's pooled scores per timestep and region; the log's other columns are read
 //! back from the index; the log's documents are replaced in one batch (as `index build`
 //! does), so a killed retag leaves every log either retagged or as it was. The checkpoint's
-//! backbone must be the one the index (and each file) was built with.
+//! backbone must be the one the index (and each file) was built with. Vehicle tags are read
+//! where the build flagged vehicles (its tagger's vehicle threshold, in each file's header),
+//! so the new columns agree with the index's other vehicle tags; a checkpoint continued from
+//! the one that built the index has the same threshold, and then retagging equals tagging.
 
 use std::fs;
 use std::path::{Path, PathBuf};

@@ -235,6 +235,11 @@ pub struct Calibration {
     pub logs: usize,
     pub frames: usize,
     pub attributes: BTreeMap<Attribute, AttributeCalibration>,
+    /// The vehicle density on a cell at which the tagger reads its vehicle tags
+    /// ([`crate::tagger::Tagger::vehicle_threshold`]), chosen with the offsets; `None`:
+    /// the ground truth's ([`crate::pool::vehicle_cell_threshold`]).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub vehicle_threshold: Option<f32>,
 }
 
 #[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]

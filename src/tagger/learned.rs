@@ -81,7 +81,8 @@ impl LearnedTagger {
             return Err(unusable("the learned tagger needs the HD map and the log has none".into()));
         }
         let mut frames = Vec::with_capacity(times.len());
-        let mut stored = keep.then(|| LogEmbeddings::new(&self.checkpoint, self.grid()));
+        let mut stored =
+            keep.then(|| LogEmbeddings::new(&self.checkpoint, self.grid(), self.vehicle_threshold()));
         for chunk in times.chunks(self.batch.max(1)) {
             let (mut f, e) =
                 self.tag_times(log, chunk, keep).map_err(|e| unusable(format!("network: {e}")))?;
@@ -153,6 +154,7 @@ impl LearnedTagger {
         let offsets: Vec<f32> = attrs.iter().map(|&a| net.logit_offset(a)).collect();
         let g = r.output;
         let pixels = g.rows * g.cols;
+        let tau = self.vehicle_threshold();
         // Per frame, in parallel: the reported grids and what stored embeddings keep.
         let per_frame = |e_flat: &[f32], v_flat: &[f32]| -> Vec<(TaggedFrame, Option<FrameEmbeddings>)> {
             (0..b)
@@ -191,6 +193,7 @@ impl LearnedTagger {
                             &grids,
                             &intersections,
                             &masks,
+                            tau,
                         )
                     });
                     (TaggedFrame { time: times[j], sdv, grids }, kept)
@@ -240,6 +243,15 @@ impl Tagger for LearnedTagger {
 
     fn needs_lidar(&self) -> bool {
         self.checkpoint.net.config.use_lidar
+    }
+
+    fn vehicle_threshold(&self) -> f32 {
+        self.checkpoint
+            .net
+            .calibration
+            .as_ref()
+            .and_then(|c| c.vehicle_threshold)
+            .unwrap_or_else(|| crate::pool::vehicle_cell_threshold(&self.grid()))
     }
 
     fn model_id(&self) -> Option<String> {

@@ -48,6 +48,12 @@ pub trait Tagger: Send + Sync {
     fn model_id(&self) -> Option<String> {
         None
     }
+    /// The vehicle density on a cell at which pooling counts a vehicle as present there
+    /// and reads the vehicle tags ([`crate::pool`]): [`crate::pool::vehicle_cell_threshold`]
+    /// for a tagger that draws boxes; a learned tagger's calibration may choose another.
+    fn vehicle_threshold(&self) -> f32 {
+        crate::pool::vehicle_cell_threshold(&self.grid())
+    }
     /// One frame per timestep of the log, in time order.
     fn tag(&self, log: &Log) -> Result<Vec<TaggedFrame>, TagError>;
     /// [`Tagger::tag`], also returning the stored-embedding file of the log

@@ -6,30 +6,37 @@
 //! vehicle density) and of map tags only inside intersections ([`crate::pool::rule`]). So
 //! a frame keeps E (f16, the precision the tagger itself uses) at those pixels, with a byte
 //! of flags per pixel: which regions contain it, and whether it is a vehicle or an
-//! intersection pixel. That is everything pooling reads for the vehicle and map tags,
+//! intersection pixel (a vehicle pixel: the tagger's vehicle density at least its vehicle
+//! threshold, recorded in the header). That is everything pooling reads for the vehicle and map tags,
 //! which is what continual learning adds. Densities are sum-pooled over every pixel of a
 //! region through a ReLU, so they would need all of E; retagging them is refused.
 //!
-//! File format (`.sdve`, zstd-compressed): magic `SDVE`, a u32 version, a u32 header
-//! length and a JSON header ([`Header`]), then per frame: time (u64), pixel count n (u32),
-//! pixel indices (n u16), flags (n u8), values (n x De f16), all little-endian. Pure
-//! (bytes in, bytes out).
+//! File format (`.sdve`): magic `SDVE`, a u32 version, a u32 header length and a JSON
+//! header ([`Header`]), a u32 block count, then per block a u32 length and that many bytes
+//! of zstd data: [`BLOCK_FRAMES`] frames each (the last block fewer), compressed apart so
+//! that they decode in parallel. A frame is its time (u64), pixel count n (u32), pixel
+//! indices (n u16), flags (n u8) and values (n x De f16), all little-endian. Pure (bytes
+//! in, bytes out).
 
 use half::f16;
+use half::slice::HalfFloatSliceExt;
+use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
 use super::learned::sigmoid;
 use crate::labels::{Attribute, AttributeGrids, AttributeGroup, AttributeKind, BevGrid};
 use crate::log::Nanos;
 use crate::model::Checkpoint;
-use crate::pool::{rule, vehicle_cell_threshold, Rule};
+use crate::pool::{rule, Rule};
 use crate::query::Region;
 use crate::regions::Mask;
 
 const MAGIC: &[u8; 4] = b"SDVE";
-const VERSION: u32 = 2;
+const VERSION: u32 = 3;
 const VEHICLE: u8 = 1 << 6;
 const INTERSECTION: u8 = 1 << 7;
+/// Frames per independently compressed block.
+pub const BLOCK_FRAMES: usize = 16;
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct Header {
@@ -38,6 +45,9 @@ pub struct Header {
     pub embedding_dim: usize,
     pub rows: usize,
     pub cols: usize,
+    /// The vehicle density at which pixels were flagged as vehicle pixels
+    /// ([`crate::tagger::Tagger::vehicle_threshold`]).
+    pub vehicle_threshold: f32,
     /// Region order of flag bits 0-5.
     pub regions: Vec<String>,
     pub frames: usize,
@@ -58,6 +68,8 @@ pub struct LogEmbeddings {
     pub embedding_dim: usize,
     pub rows: usize,
     pub cols: usize,
+    /// See [`Header::vehicle_threshold`].
+    pub vehicle_threshold: f32,
     pub frames: Vec<FrameEmbeddings>,
 }
 
@@ -67,7 +79,8 @@ pub struct StoredError(pub String);
 
 impl FrameEmbeddings {
     /// Picks what pooling reads out of frame `j` of a batch's E (`De x B x pixels`,
-    /// flattened) and the frame's reported grids.
+    /// flattened) and the frame's reported grids, with vehicles present where the vehicle
+    /// density is at least `tau`.
     #[allow(clippy::too_many_arguments)]
     pub fn from_frame(
         time: Nanos,
@@ -78,11 +91,11 @@ impl FrameEmbeddings {
         grids: &AttributeGrids,
         intersections: &Mask,
         masks: &[(Region, Mask)],
+        tau: f32,
     ) -> FrameEmbeddings {
         let pixels = grid.rows * grid.cols;
         let de = e.len() / (batch * pixels);
         let at = |d: usize, p: usize| e[(d * batch + j) * pixels + p];
-        let tau = vehicle_cell_threshold(grid);
         let vehicles = grids.get(Attribute::VehicleDensity);
         let (mut px, mut flags, mut values) = (Vec::new(), Vec::new(), Vec::new());
         for p in 0..pixels {
@@ -110,12 +123,13 @@ impl FrameEmbeddings {
 }
 
 impl LogEmbeddings {
-    pub fn new(checkpoint: &Checkpoint, grid: BevGrid) -> LogEmbeddings {
+    pub fn new(checkpoint: &Checkpoint, grid: BevGrid, vehicle_threshold: f32) -> LogEmbeddings {
         LogEmbeddings {
             backbone_id: checkpoint.meta.backbone_id.clone(),
             embedding_dim: checkpoint.meta.config.embedding_dim,
             rows: grid.rows,
             cols: grid.cols,
+            vehicle_threshold,
             frames: Vec::new(),
         }
     }
@@ -126,61 +140,104 @@ impl LogEmbeddings {
             embedding_dim: self.embedding_dim,
             rows: self.rows,
             cols: self.cols,
+            vehicle_threshold: self.vehicle_threshold,
             regions: region_names(),
             frames: self.frames.len(),
         };
         let h = serde_json::to_vec(&header).expect("header serializes");
-        let mut out = Vec::new();
+        let blocks: Vec<Vec<u8>> = self
+            .frames
+            .par_chunks(BLOCK_FRAMES)
+            .map(|frames| {
+                let mut raw = Vec::new();
+                for f in frames {
+                    raw.extend(f.time.to_le_bytes());
+                    raw.extend((f.pixels.len() as u32).to_le_bytes());
+                    f.pixels.iter().for_each(|v| raw.extend(v.to_le_bytes()));
+                    raw.extend(&f.flags);
+                    f.values.iter().for_each(|v| raw.extend(v.to_le_bytes()));
+                }
+                zstd::encode_all(&raw[..], 3).expect("in-memory compression")
+            })
+            .collect();
+        let mut out = Vec::with_capacity(16 + h.len() + blocks.iter().map(|b| b.len() + 4).sum::<usize>());
         out.extend(MAGIC);
         out.extend(VERSION.to_le_bytes());
         out.extend((h.len() as u32).to_le_bytes());
         out.extend(&h);
-        for f in &self.frames {
-            out.extend(f.time.to_le_bytes());
-            out.extend((f.pixels.len() as u32).to_le_bytes());
-            f.pixels.iter().for_each(|v| out.extend(v.to_le_bytes()));
-            out.extend(&f.flags);
-            f.values.iter().for_each(|v| out.extend(v.to_le_bytes()));
+        out.extend((blocks.len() as u32).to_le_bytes());
+        for b in &blocks {
+            out.extend((b.len() as u32).to_le_bytes());
+            out.extend(b);
         }
-        zstd::encode_all(&out[..], 3).expect("in-memory compression")
+        out
     }
 
-    pub fn from_bytes(compressed: &[u8]) -> Result<LogEmbeddings, StoredError> {
+    pub fn from_bytes(bytes: &[u8]) -> Result<LogEmbeddings, StoredError> {
         let err = |s: String| StoredError(s);
-        let data = zstd::decode_all(compressed).map_err(|e| err(format!("not zstd data: {e}")))?;
-        let mut r = Reader { data: &data, at: 0 };
-        if r.take(4)? != MAGIC {
+        let mut r = Reader { data: bytes, at: 0 };
+        if r.take(4).ok() != Some(&MAGIC[..]) {
             return Err(err("not an .sdve file (bad magic)".into()));
         }
         let version = r.u32()?;
         if version != VERSION {
-            return Err(err(format!("version {version}, this build reads {VERSION}")));
+            return Err(err(format!(
+                "version {version}, this build reads {VERSION} (rebuild the index with --keep-embeddings)"
+            )));
         }
         let hl = r.u32()? as usize;
         let header: Header = serde_json::from_slice(r.take(hl)?).map_err(|e| err(format!("header: {e}")))?;
         if header.regions != region_names() {
             return Err(err("written with another region order".into()));
         }
-        let de = header.embedding_dim;
-        let mut frames = Vec::with_capacity(header.frames);
-        for _ in 0..header.frames {
-            let time = u64::from_le_bytes(r.take(8)?.try_into().expect("8 bytes"));
-            let n = r.u32()? as usize;
-            let pixels =
-                r.take(2 * n)?.chunks(2).map(|c| u16::from_le_bytes(c.try_into().expect("2"))).collect();
-            let flags = r.take(n)?.to_vec();
-            let values =
-                r.take(2 * n * de)?.chunks(2).map(|c| f16::from_le_bytes(c.try_into().expect("2"))).collect();
-            frames.push(FrameEmbeddings { time, pixels, flags, values });
+        let n_blocks = r.u32()? as usize;
+        if n_blocks != header.frames.div_ceil(BLOCK_FRAMES) {
+            return Err(err(format!("{n_blocks} blocks for {} frames", header.frames)));
         }
-        if r.at != data.len() {
-            return Err(err(format!("{} trailing bytes", data.len() - r.at)));
+        let mut blocks = Vec::with_capacity(n_blocks);
+        for _ in 0..n_blocks {
+            let len = r.u32()? as usize;
+            blocks.push((r.at, r.take(len)?));
+        }
+        if r.at != bytes.len() {
+            return Err(err(format!("{} trailing bytes", bytes.len() - r.at)));
+        }
+        let de = header.embedding_dim;
+        let decoded: Vec<Result<Vec<FrameEmbeddings>, StoredError>> = blocks
+            .par_iter()
+            .map(|&(at, block)| {
+                let data = zstd::decode_all(block).map_err(|e| err(format!("block at byte {at}: {e}")))?;
+                let mut r = Reader { data: &data, at: 0 };
+                let mut frames = Vec::with_capacity(BLOCK_FRAMES);
+                while r.at < data.len() {
+                    let time = u64::from_le_bytes(r.take(8)?.try_into().expect("8 bytes"));
+                    let n = r.u32()? as usize;
+                    let pixels =
+                        r.take(2 * n)?.chunks_exact(2).map(|c| u16::from_le_bytes([c[0], c[1]])).collect();
+                    let flags = r.take(n)?.to_vec();
+                    let values = r
+                        .take(2 * n * de)?
+                        .chunks_exact(2)
+                        .map(|c| f16::from_bits(u16::from_le_bytes([c[0], c[1]])))
+                        .collect();
+                    frames.push(FrameEmbeddings { time, pixels, flags, values });
+                }
+                Ok(frames)
+            })
+            .collect();
+        let mut frames = Vec::with_capacity(header.frames);
+        for block in decoded {
+            frames.extend(block?);
+        }
+        if frames.len() != header.frames {
+            return Err(err(format!("{} frames, the header says {}", frames.len(), header.frames)));
         }
         Ok(LogEmbeddings {
             backbone_id: header.backbone_id,
             embedding_dim: de,
             rows: header.rows,
             cols: header.cols,
+            vehicle_threshold: header.vehicle_threshold,
             frames,
         })
     }
@@ -212,14 +269,17 @@ impl LogEmbeddings {
         let discrete = attribute.kind() == AttributeKind::Discrete;
         Ok(self
             .frames
-            .iter()
-            .map(|f| {
+            .par_iter()
+            .map_init(Vec::new, |e, f| {
+                // The frame's E in f32 at once (vectorized where the CPU converts f16).
+                e.resize(f.values.len(), 0f32);
+                f.values.convert_to_f32_slice(e);
                 let mut out = [0f32; 6];
                 for (i, &fl) in f.flags.iter().enumerate() {
                     if fl & flag == 0 {
                         continue;
                     }
-                    let raw: f32 = f.values[i * de..][..de].iter().zip(a).map(|(e, w)| e.to_f32() * w).sum();
+                    let raw: f32 = e[i * de..][..de].iter().zip(a).map(|(e, w)| e * w).sum();
                     let v = if discrete { sigmoid(raw - logit_offset) } else { raw };
                     for (r, o) in out.iter_mut().enumerate() {
                         if fl & (1 << r) != 0 {
@@ -273,6 +333,7 @@ mod tests {
             embedding_dim: 2,
             rows: 4,
             cols: 4,
+            vehicle_threshold: 0.01,
             frames: vec![frame(1), frame(2)],
         }
     }
@@ -282,11 +343,21 @@ mod tests {
         let e = sample();
         let bytes = e.to_bytes();
         assert_eq!(LogEmbeddings::from_bytes(&bytes).unwrap(), e);
-        let raw = zstd::decode_all(&bytes[..]).unwrap();
-        let cut = zstd::encode_all(&raw[..raw.len() - 3], 3).unwrap();
-        let err = LogEmbeddings::from_bytes(&cut).unwrap_err().to_string();
+        let err = LogEmbeddings::from_bytes(&bytes[..bytes.len() - 3]).unwrap_err().to_string();
         assert!(err.contains("truncated"), "{err}");
-        assert!(LogEmbeddings::from_bytes(b"garbage").unwrap_err().to_string().contains("zstd"));
+        assert!(LogEmbeddings::from_bytes(b"garbage").unwrap_err().to_string().contains("magic"));
+        // A block whose data is not zstd: named by its byte offset.
+        let mut bad = bytes.clone();
+        let hl = u32::from_le_bytes(bad[8..12].try_into().unwrap()) as usize;
+        let block = 12 + hl + 4 + 4;
+        bad[block..block + 4].copy_from_slice(b"junk");
+        let err = LogEmbeddings::from_bytes(&bad).unwrap_err().to_string();
+        assert!(err.contains("block at byte"), "{err}");
+        // Many frames: several blocks, decoded back in order.
+        let mut many = sample();
+        many.frames = (0..40).map(|t| FrameEmbeddings { time: t, ..sample().frames[0].clone() }).collect();
+        let back = LogEmbeddings::from_bytes(&many.to_bytes()).unwrap();
+        assert_eq!(back, many);
     }
 
     #[test]
