@@ -267,25 +267,7 @@ pub fn calibrate(
                 .iter()
                 .map(|d| d.iter().filter_map(|(&a, d)| Some((a, best_threshold(d)?))).collect())
                 .collect();
-            // The original vehicle tags decide where there are any: continual learning leaves
-            // them (and the vehicle density) as they were, so a continued checkpoint gets
-            // its base's threshold and the index's columns stay comparable.
-            let gated = |a: Attribute| rule(a) == Rule::MaxWhereVehicle;
-            let original = thresholds[0].keys().any(|&a| gated(a) && a.is_original());
-            let gated_f1 = |t: &BTreeMap<Attribute, AttributeCalibration>| {
-                let f1: Vec<f64> = t
-                    .iter()
-                    .filter(|(&a, _)| gated(a) && (a.is_original() || !original))
-                    .map(|(_, c)| c.f1_after)
-                    .collect();
-                f1.iter().sum::<f64>() / f1.len().max(1) as f64
-            };
-            let mut best = 0;
-            for (k, t) in thresholds.iter().enumerate() {
-                if gated_f1(t) > gated_f1(&thresholds[best]) + 1e-9 {
-                    best = k;
-                }
-            }
+            let best = vehicle_threshold_choice(&thresholds);
             // "F1 at 0.5" stays the uncalibrated tagger's: 0.5 at the ground truth's threshold.
             let mut attributes = thresholds[best].clone();
             for (a, c) in attributes.iter_mut() {
@@ -303,6 +285,32 @@ pub fn calibrate(
         })
         .collect();
     Ok((calibrations, skipped))
+}
+
+/// Which of the per-vehicle-threshold calibrations (one per [`VEHICLE_THRESHOLD_SCALES`]
+/// entry) [`calibrate`] keeps: the highest mean F1 over the vehicle tags (pooled where a
+/// vehicle is), ties to the earlier (higher) threshold. The original vehicle tags decide
+/// where there are any: continual learning leaves them (and the vehicle density) as they
+/// were, so a continued checkpoint gets its base's threshold and the index's columns stay
+/// comparable.
+fn vehicle_threshold_choice(thresholds: &[BTreeMap<Attribute, AttributeCalibration>]) -> usize {
+    let gated = |a: Attribute| rule(a) == Rule::MaxWhereVehicle;
+    let original = thresholds.iter().flat_map(|t| t.keys()).any(|&a| gated(a) && a.is_original());
+    let mean_f1 = |t: &BTreeMap<Attribute, AttributeCalibration>| {
+        let f1: Vec<f64> = t
+            .iter()
+            .filter(|(&a, _)| gated(a) && (a.is_original() || !original))
+            .map(|(_, c)| c.f1_after)
+            .collect();
+        f1.iter().sum::<f64>() / f1.len().max(1) as f64
+    };
+    let mut best = 0;
+    for (k, t) in thresholds.iter().enumerate() {
+        if mean_f1(t) > mean_f1(&thresholds[best]) + 1e-9 {
+            best = k;
+        }
+    }
+    best
 }
 
 /// The F1-maximizing threshold of scored decisions (None without a positive).
@@ -494,6 +502,27 @@ pub fn misses(t: &Table) -> Vec<(Attribute, f64, f64)> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_vehicle_threshold_is_chosen_by_the_original_vehicle_tags() {
+        let cal = |f1: f64| AttributeCalibration { f1_after: f1, ..Default::default() };
+        let at = |tags: &[(Attribute, f64)]| tags.iter().map(|&(a, f1)| (a, cal(f1))).collect();
+        use Attribute::*;
+        // The map tag and the causal (continual) tag would pick the first; the original
+        // vehicle tags pick the second.
+        let t = [
+            at(&[(Stopped, 50.0), (Braking, 40.0), (FourWay, 99.0), (CausesBlocked, 90.0)]),
+            at(&[(Stopped, 52.0), (Braking, 41.0), (FourWay, 10.0), (CausesBlocked, 10.0)]),
+            at(&[(Stopped, 53.0), (Braking, 30.0), (FourWay, 99.0), (CausesBlocked, 90.0)]),
+        ];
+        assert_eq!(vehicle_threshold_choice(&t), 1);
+        // Ties go to the higher threshold (the earlier entry).
+        let tie = [at(&[(Stopped, 50.0)]), at(&[(Stopped, 50.0)])];
+        assert_eq!(vehicle_threshold_choice(&tie), 0);
+        // A checkpoint with only new attributes: they decide.
+        let new = [at(&[(CausesBlocked, 20.0)]), at(&[(CausesBlocked, 30.0)])];
+        assert_eq!(vehicle_threshold_choice(&new), 1);
+    }
 
     #[test]
     fn scores_are_f1_for_tags_and_mean_l1_otherwise() {

@@ -174,6 +174,11 @@ fn learned_index_keeps_embeddings_and_retag_matches_full_tagging() {
     for &a in cb.net.attributes() {
         assert_eq!(cb.net.logit_offset(a), cf.net.logit_offset(a), "{a}");
     }
+    // And the vehicle threshold: only the original vehicle tags choose it, so the continued
+    // checkpoint reads vehicles where its base does.
+    let tau = |c: &Checkpoint| c.net.calibration.as_ref().and_then(|c| c.vehicle_threshold);
+    assert!(tau(&cb).is_some_and(|t| t > 0.0), "{:?}", tau(&cb));
+    assert_eq!(tau(&cb), tau(&cf));
     let meta_path = full.join("model.json");
     let mut meta: serde_json::Value = serde_json::from_str(&fs::read_to_string(&meta_path).unwrap()).unwrap();
     assert_eq!(meta["backbone_id"], backbone.as_str());

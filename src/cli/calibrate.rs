@@ -1,5 +1,6 @@
 //! `sdvsearch calibrate`: choose the decision threshold of each discrete tag of a
-//! checkpoint on held-out calibration logs and store it in the checkpoint's `model.json`.
+//! checkpoint, and its vehicle threshold (the vehicle density at which pooling reads vehicle
+//! tags), on held-out calibration logs and store them in the checkpoint's `model.json`.
 
 use std::path::PathBuf;
 

@@ -51,7 +51,8 @@ enum Command {
     Train(train::TrainArgs),
     /// The learned tagger's scene-tagging quality on held-out logs (markdown).
     Eval(eval::EvalArgs),
-    /// Choose the decision thresholds of a checkpoint's discrete tags on held-out logs.
+    /// Choose the decision thresholds of a checkpoint's discrete tags, and where its
+    /// vehicle tags are read, on held-out logs.
     Calibrate(calibrate::CalibrateArgs),
 }
 
