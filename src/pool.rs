@@ -62,26 +62,28 @@ impl PooledFrame {
 /// vehicle is present on a cell where the vehicle density is at least `tau`.
 pub fn pool_frame(grids: &AttributeGrids, masks: &[(Region, Mask)], tau: f32) -> PooledFrame {
     let vehicles = grids.get(Attribute::VehicleDensity);
+    // Each region's cells, and those of them where a vehicle is, once for every attribute.
+    let cells: Vec<Vec<usize>> = masks
+        .iter()
+        .map(|(_, mask)| mask.data.iter().enumerate().filter(|(_, m)| **m).map(|(i, _)| i).collect())
+        .collect();
+    let vehicle_cells: Vec<Vec<usize>> = match vehicles {
+        Some(veh) => {
+            cells.iter().map(|c| c.iter().copied().filter(|&i| veh.data[i] >= tau).collect()).collect()
+        }
+        None => cells.clone(),
+    };
     let scores = grids
         .attributes
         .iter()
         .zip(&grids.grids)
         .map(|(&attribute, values)| {
-            masks
-                .iter()
-                .map(|(_, mask)| {
-                    let cells = mask.data.iter().zip(&values.data).enumerate().filter(|(_, (m, _))| **m);
-                    match rule(attribute) {
-                        Rule::Sum => cells.map(|(_, (_, v))| f64::from(*v)).sum::<f64>() as f32,
-                        Rule::Max => cells.map(|(_, (_, v))| *v).fold(0.0, f32::max),
-                        Rule::MaxWhereVehicle => match vehicles {
-                            Some(veh) => cells
-                                .filter(|(i, _)| veh.data[*i] >= tau)
-                                .map(|(_, (_, v))| *v)
-                                .fold(0.0, f32::max),
-                            None => cells.map(|(_, (_, v))| *v).fold(0.0, f32::max),
-                        },
-                    }
+            let v = &values.data;
+            (0..masks.len())
+                .map(|r| match rule(attribute) {
+                    Rule::Sum => cells[r].iter().map(|&i| f64::from(v[i])).sum::<f64>() as f32,
+                    Rule::Max => cells[r].iter().map(|&i| v[i]).fold(0.0, f32::max),
+                    Rule::MaxWhereVehicle => vehicle_cells[r].iter().map(|&i| v[i]).fold(0.0, f32::max),
                 })
                 .collect()
         })

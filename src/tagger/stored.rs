@@ -95,9 +95,8 @@ impl FrameEmbeddings {
     ) -> FrameEmbeddings {
         let pixels = grid.rows * grid.cols;
         let de = e.len() / (batch * pixels);
-        let at = |d: usize, p: usize| e[(d * batch + j) * pixels + p];
         let vehicles = grids.get(Attribute::VehicleDensity);
-        let (mut px, mut flags, mut values) = (Vec::new(), Vec::new(), Vec::new());
+        let (mut px, mut flags) = (Vec::new(), Vec::new());
         for p in 0..pixels {
             let mut f = 0u8;
             if vehicles.is_some_and(|v| v.data[p] >= tau) {
@@ -116,7 +115,15 @@ impl FrameEmbeddings {
             }
             px.push(p as u16);
             flags.push(f);
-            values.extend((0..de).map(|d| f16::from_f32(at(d, p))));
+        }
+        // E is channel-major (`De x B x pixels`): one pass over each channel's plane, in
+        // pixel order, rather than De reads a plane apart per pixel.
+        let mut values = vec![f16::ZERO; px.len() * de];
+        for d in 0..de {
+            let plane = &e[(d * batch + j) * pixels..][..pixels];
+            for (i, &p) in px.iter().enumerate() {
+                values[i * de + d] = f16::from_f32(plane[p as usize]);
+            }
         }
         FrameEmbeddings { time, pixels: px, flags, values }
     }
