@@ -37,6 +37,8 @@ const VEHICLE: u8 = 1 << 6;
 const INTERSECTION: u8 = 1 << 7;
 /// Frames per independently compressed block.
 pub const BLOCK_FRAMES: usize = 16;
+/// The largest embedding size a file may declare (the `paper` preset's is 64).
+const MAX_EMBEDDING_DIM: usize = 4096;
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct Header {
@@ -197,11 +199,15 @@ impl LogEmbeddings {
         if header.regions != region_names() {
             return Err(err("written with another region order".into()));
         }
+        if !(1..=MAX_EMBEDDING_DIM).contains(&header.embedding_dim) {
+            return Err(err(format!("embedding size {} in the header", header.embedding_dim)));
+        }
         let n_blocks = r.u32()? as usize;
         if n_blocks != header.frames.div_ceil(BLOCK_FRAMES) {
             return Err(err(format!("{n_blocks} blocks for {} frames", header.frames)));
         }
-        let mut blocks = Vec::with_capacity(n_blocks);
+        // Sized by what the file holds, never by the header's counts alone.
+        let mut blocks = Vec::new();
         for _ in 0..n_blocks {
             let len = r.u32()? as usize;
             blocks.push((r.at, r.take(len)?));
@@ -223,7 +229,7 @@ impl LogEmbeddings {
                         r.take(2 * n)?.chunks_exact(2).map(|c| u16::from_le_bytes([c[0], c[1]])).collect();
                     let flags = r.take(n)?.to_vec();
                     let values = r
-                        .take(2 * n * de)?
+                        .take(2 * de * n)?
                         .chunks_exact(2)
                         .map(|c| f16::from_bits(u16::from_le_bytes([c[0], c[1]])))
                         .collect();
@@ -232,7 +238,7 @@ impl LogEmbeddings {
                 Ok(frames)
             })
             .collect();
-        let mut frames = Vec::with_capacity(header.frames);
+        let mut frames = Vec::new();
         for block in decoded {
             frames.extend(block?);
         }
@@ -360,6 +366,11 @@ mod tests {
         bad[block..block + 4].copy_from_slice(b"junk");
         let err = LogEmbeddings::from_bytes(&bad).unwrap_err().to_string();
         assert!(err.contains("block at byte"), "{err}");
+        // A header that declares an impossible embedding size is refused, not allocated for.
+        let mut odd = sample();
+        odd.embedding_dim = 1 << 40;
+        let err = LogEmbeddings::from_bytes(&odd.to_bytes()).unwrap_err().to_string();
+        assert!(err.contains("embedding size"), "{err}");
         // Many frames: several blocks, decoded back in order.
         let mut many = sample();
         many.frames = (0..40).map(|t| FrameEmbeddings { time: t, ..sample().frames[0].clone() }).collect();
