@@ -130,7 +130,7 @@ fn main() {
             row: row.clone(),
             logit_offset: net.logit_offset(Attribute::Stopped),
         };
-        let r = sdvsearch::index::retag::retag(&index, &id, &[attr], 64).unwrap();
+        let r = sdvsearch::index::retag::retag(&index, &id, &[attr], tagger.vehicle_threshold(), 64).unwrap();
         retag_s.push(t.elapsed().as_secs_f64());
         assert_eq!(r.logs, 1);
         parts.push((r.read_s, r.score_s, r.write_s));

@@ -209,6 +209,7 @@ fn learned_index_keeps_embeddings_and_retag_matches_full_tagging() {
     let new = "causes_blocked,causes_braking,causes_sdv_blocked,causes_sdv_braking";
     let out = ok(&["index", "retag", "--index", s(&retagged), "--attr", new, "--checkpoint", s(&full)]);
     assert!(out.contains("in 6 logs") && out.contains("0 failed"), "{out}");
+    assert!(!out.contains("note:"), "the continued checkpoint reads vehicles where its base did: {out}");
     // The same logs tagged in full by the continued checkpoint.
     ok(&["index", "build", "--logs", s(logs), "--index", s(&reference), "--checkpoint", s(&full)]);
 
@@ -248,6 +249,29 @@ fn learned_index_keeps_embeddings_and_retag_matches_full_tagging() {
     let manifest: serde_json::Value =
         serde_json::from_str(&fs::read_to_string(retagged.join("sdvsearch-index.json")).unwrap()).unwrap();
     assert!(manifest["attributes"].as_array().unwrap().iter().any(|a| a == "causes_sdv_braking"));
+
+    // A checkpoint recalibrated to another vehicle threshold: retagging still works (the
+    // files' flags decide), and says that those logs follow the index's threshold.
+    let recal = dir.path().join("recal");
+    fs::create_dir_all(&recal).unwrap();
+    for f in ["model.json", "model.safetensors"] {
+        fs::copy(full.join(f), recal.join(f)).unwrap();
+    }
+    let mut meta: serde_json::Value =
+        serde_json::from_str(&fs::read_to_string(recal.join("model.json")).unwrap()).unwrap();
+    meta["calibration"]["vehicle_threshold"] = serde_json::json!(0.5);
+    fs::write(recal.join("model.json"), serde_json::to_string_pretty(&meta).unwrap()).unwrap();
+    let out = ok(&[
+        "index",
+        "retag",
+        "--index",
+        s(&retagged),
+        "--attr",
+        "causes_blocked",
+        "--checkpoint",
+        s(&recal),
+    ]);
+    assert!(out.contains("note: 6 logs") && out.contains("0.50000"), "{out}");
 
     // A corrupt embeddings file: that log is skipped and reported, the rest retagged.
     let victim = fs::read_dir(retagged.join("embeddings")).unwrap().next().unwrap().unwrap().path();

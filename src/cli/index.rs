@@ -134,7 +134,8 @@ struct RetagArgs {
 }
 
 fn run_retag(args: RetagArgs) -> Result<Outcome> {
-    let ckpt = Checkpoint::load_or_default(args.checkpoint.as_deref())?;
+    let tagger = LearnedTagger::new(Checkpoint::load_or_default(args.checkpoint.as_deref())?);
+    let ckpt = &tagger.checkpoint;
     let mut rows = Vec::new();
     for &a in &args.attributes {
         let row: Vec<f32> = ckpt
@@ -144,9 +145,18 @@ fn run_retag(args: RetagArgs) -> Result<Outcome> {
             .map_err(|_| anyhow::anyhow!("{}: has no embedding for `{a}`", ckpt.source))?;
         rows.push(index::retag::RetagAttribute { attribute: a, row, logit_offset: ckpt.net.logit_offset(a) });
     }
-    let report = index::retag::retag(&args.index, &ckpt.meta.backbone_id, &rows, args.commit_every)?;
+    let tau = tagger.vehicle_threshold();
+    let report = index::retag::retag(&args.index, &ckpt.meta.backbone_id, &rows, tau, args.commit_every)?;
     for (path, why) in &report.failed {
         eprintln!("skipped: {}: {why}", path.display());
+    }
+    if let Some((_, theirs)) = report.other_vehicle_threshold.first() {
+        eprintln!(
+            "note: {} logs' stored embeddings flag vehicles at density {theirs:.5}, the checkpoint reads them at \
+             {tau:.5} (recalibrated since the index was built): their new columns follow the index's threshold; \
+             `sdvsearch index rebuild --keep-embeddings` tags them as the checkpoint would",
+            report.other_vehicle_threshold.len()
+        );
     }
     println!(
         "{}: retagged {} in {} logs ({} timesteps) in {:.2} s (reading {:.2} s, scoring {:.2} s, writing {:.2} s), {} failed",

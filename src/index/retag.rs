@@ -30,6 +30,10 @@ pub struct RetagReport {
     pub steps: u64,
     /// Logs left as they were, with why.
     pub failed: Vec<(PathBuf, String)>,
+    /// Retagged logs whose embeddings flag vehicles at another vehicle threshold than the
+    /// checkpoint's (it was recalibrated since the build), with the file's threshold: their
+    /// new columns follow the index, not a full tagging with the checkpoint.
+    pub other_vehicle_threshold: Vec<(PathBuf, f32)>,
     /// Seconds reading and decoding stored embeddings, scoring, and writing the index.
     pub read_s: f64,
     pub score_s: f64,
@@ -46,11 +50,13 @@ pub struct RetagAttribute {
 }
 
 /// Rescores `attributes` in every log of the index at `dir`, whose scores must come from
-/// the backbone `backbone_id`.
+/// the backbone `backbone_id`; `vehicle_threshold` is the checkpoint's
+/// ([`crate::tagger::Tagger::vehicle_threshold`]), compared with each file's.
 pub fn retag(
     dir: &Path,
     backbone_id: &str,
     attributes: &[RetagAttribute],
+    vehicle_threshold: f32,
     commit_every: usize,
 ) -> Result<RetagReport> {
     let started = Instant::now();
@@ -106,7 +112,13 @@ pub fn retag(
                 ));
                 continue;
             }
-            Ok(s) => s,
+            Ok(s) => {
+                if (s.vehicle_threshold - vehicle_threshold).abs() > 1e-6 * vehicle_threshold.abs().max(1e-6)
+                {
+                    report.other_vehicle_threshold.push((meta.path.clone(), s.vehicle_threshold));
+                }
+                s
+            }
             Err(e) => {
                 report.failed.push((meta.path.clone(), format!("{e:#}")));
                 continue;
