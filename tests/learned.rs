@@ -261,32 +261,18 @@ fn learned_index_keeps_embeddings_and_retag_matches_full_tagging() {
         serde_json::from_str(&fs::read_to_string(recal.join("model.json")).unwrap()).unwrap();
     meta["calibration"]["vehicle_threshold"] = serde_json::json!(0.5);
     fs::write(recal.join("model.json"), serde_json::to_string_pretty(&meta).unwrap()).unwrap();
-    let out = ok(&[
-        "index",
-        "retag",
-        "--index",
-        s(&retagged),
-        "--attr",
-        "causes_blocked",
-        "--checkpoint",
-        s(&recal),
-    ]);
-    assert!(out.contains("note: 6 logs") && out.contains("0.50000"), "{out}");
+    let retag = |attr: &str, ckpt: &Path| {
+        run(&["index", "retag", "--index", s(&retagged), "--attr", attr, "--checkpoint", s(ckpt)])
+    };
+    let o = retag("causes_blocked", &recal);
+    let out = format!("{}{}", String::from_utf8_lossy(&o.stdout), String::from_utf8_lossy(&o.stderr));
+    assert!(o.status.success() && out.contains("note: 6 logs") && out.contains("0.50000"), "{out}");
 
     // A corrupt embeddings file: that log is skipped and reported, the rest retagged.
     let victim = fs::read_dir(retagged.join("embeddings")).unwrap().next().unwrap().unwrap().path();
     let bytes = fs::read(&victim).unwrap();
     fs::write(&victim, &bytes[..bytes.len() / 2]).unwrap();
-    let o = run(&[
-        "index",
-        "retag",
-        "--index",
-        s(&retagged),
-        "--attr",
-        "causes_blocked",
-        "--checkpoint",
-        s(&full),
-    ]);
+    let o = retag("causes_blocked", &full);
     assert_eq!(o.status.code(), Some(2));
     let err = String::from_utf8_lossy(&o.stderr);
     assert!(err.contains(victim.file_name().unwrap().to_str().unwrap()), "{err}");
@@ -294,7 +280,7 @@ fn learned_index_keeps_embeddings_and_retag_matches_full_tagging() {
     // A checkpoint with another backbone is refused, naming both.
     let other = dir.path().join("other");
     train_small(&other, "2", &["--seed", "99"]);
-    let o = run(&["index", "retag", "--index", s(&retagged), "--attr", "parked", "--checkpoint", s(&other)]);
+    let o = retag("parked", &other);
     assert_eq!(o.status.code(), Some(2));
     assert!(
         String::from_utf8_lossy(&o.stderr).contains("backbone"),
