@@ -4,9 +4,9 @@
 //! - candle's f32 matmul on a 1024 x 1024 x 1024 product (GFLOP/s): the reference rate;
 //! - the first layer (3x3 stride 2 over the 30 LiDAR channels) with this project's
 //!   convolution kernel and with candle's `conv2d`;
-//! - every layer alone, with the direct AVX-512 kernel (where the CPU has it) beside the
-//!   banded GEMM (the network's `Path::Auto` takes the GEMM for layers narrower than
-//!   `conv::MIN_DIRECT_WIDTH`);
+//! - every layer alone, with the direct kernel (AVX-512 or AVX2, where the CPU has it)
+//!   beside the banded GEMM (the network's `Path::Auto` takes the GEMM where
+//!   `Path::auto_runs_direct` says so);
 //! - inference: `embed` + `values` for a batch of 8 frames (frames/s, GFLOP/s, and the
 //!   ratio to the matmul rate; target >= 50 %);
 //! - a training step: forward, loss and backward for a batch of 8 frames (ratio to an
@@ -85,10 +85,9 @@ fn main() {
         2.0 * 32.0 * (r.lidar_channels() * 9) as f64 * (batch * r.output.rows * r.output.cols) as f64;
     println!(
         "forward kernel: {}",
-        if Path::direct_available() {
-            "direct AVX-512 (the banded GEMM beside it per layer)"
-        } else {
-            "banded GEMM"
+        match Path::direct_isa() {
+            Some(isa) => format!("direct {isa} (the banded GEMM beside it per layer)"),
+            None => "banded GEMM".to_string(),
         }
     );
     println!(
@@ -130,7 +129,7 @@ fn main() {
         let f = 2.0 * (l.c_out * l.c_in * l.kernel * l.kernel * batch * ho * wo) as f64;
         sum_layers += t;
         sum_gemm += t_gemm;
-        sum_auto += if wo >= sdvsearch::model::conv::MIN_DIRECT_WIDTH { t } else { t_gemm };
+        sum_auto += if Path::auto_runs_direct(l.kernel, wo) { t } else { t_gemm };
         println!(
             "  layer {:<20} {:>3} -> {:>3} at {ho:>3} x {wo:>3}: {:6.1} ms, {:6.1} GFLOP/s (banded GEMM {:6.1} ms, {:6.1} GFLOP/s)",
             l.name,

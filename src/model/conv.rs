@@ -1,6 +1,7 @@
 //! The convolution kernel: im2col + GEMM in cache-sized bands, bias and ReLU fused, with
-//! its backward pass. On CPUs with AVX-512F the forward pass, the 3x3 weight gradients and
-//! the stride-1 input gradients run on the direct kernel instead (`conv::direct`; [`Path`]).
+//! its backward pass. On CPUs with AVX-512F, or AVX2 and FMA, the forward pass (of the layers
+//! where it pays), the 3x3 weight gradients and the stride-1 input gradients run on the
+//! direct kernel instead (`conv::direct`; [`Path`]).
 //!
 //! candle's CPU `conv2d` reaches 20-40 GFLOP/s on this network's layers and its backward
 //! 4-9, where its matmul reaches 150-300; a plain im2col + candle matmul still streams a
@@ -39,9 +40,9 @@ pub struct Conv {
 /// Which kernels run, forward and backward.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
 pub enum Path {
-    /// The direct AVX-512 kernels (`conv::direct`) where the CPU has them (the forward pass,
-    /// 3x3 weight gradients, stride-1 input gradients), else the banded GEMM; the forward
-    /// pass of layers narrower than [`MIN_DIRECT_WIDTH`] output pixels on the GEMM.
+    /// The direct kernels (`conv::direct`, AVX-512 or AVX2) where the CPU has them (the
+    /// forward pass, 3x3 weight gradients, stride-1 input gradients), else the banded GEMM;
+    /// the forward pass on the GEMM where it is faster ([`Path::auto_runs_direct`]).
     #[default]
     Auto,
     /// The direct kernels wherever the CPU has them, whatever the width (tests, benches).
@@ -50,16 +51,19 @@ pub enum Path {
     Gemm,
 }
 
-/// Output rows narrower than this run the forward pass on the banded GEMM under
-/// [`Path::Auto`]: the direct kernel's tiles are 48 pixels of a row, and on the fourth
-/// stage's 10 x 18 layers it took 3.2-7.2 ms against the GEMM's 1.8-4.4 (`cargo bench
-/// --bench model`, per layer); at 35 pixels the two were level.
-pub const MIN_DIRECT_WIDTH: usize = 32;
-
 impl Path {
-    /// Whether `Auto` runs the direct kernel on this CPU.
-    pub fn direct_available() -> bool {
-        direct::available()
+    /// The instruction set the direct kernels run on with this CPU (`"AVX-512"`, `"AVX2"`),
+    /// if any.
+    pub fn direct_isa() -> Option<&'static str> {
+        direct::Isa::detect().map(direct::Isa::name)
+    }
+
+    /// Whether `Auto` runs the forward pass of a `kernel x kernel` convolution with output
+    /// rows `out_width` pixels wide on the direct kernel, on this CPU: on AVX-512 every 1x1
+    /// and 3x3 layer whose rows are at least 32 pixels wide, on AVX2 the 3x3 layers at least
+    /// 64 wide (see `direct::Isa::pays`).
+    pub fn auto_runs_direct(kernel: usize, out_width: usize) -> bool {
+        direct::Isa::detect().is_some_and(|isa| isa.pays(kernel, out_width))
     }
 }
 
@@ -279,7 +283,7 @@ fn slice<'a>(storage: &'a CpuStorage, layout: &Layout, what: &str) -> Result<&'a
 
 /// The forward pass on raw slices.
 fn forward(g: &Geo, x: &[f32], w: &[f32], bias: &[f32], relu: bool, path: Path) -> Vec<f32> {
-    if path == Path::Direct || (path == Path::Auto && g.wo >= MIN_DIRECT_WIDTH) {
+    if path == Path::Direct || (path == Path::Auto && Path::auto_runs_direct(g.k, g.wo)) {
         if let Some(y) = direct::forward(g, x, w, bias, relu) {
             return y;
         }

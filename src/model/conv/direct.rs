@@ -1,12 +1,16 @@
-//! Direct convolution on AVX-512: the forward pass without a column matrix, for x86-64
-//! CPUs with AVX-512F (detected at run time; elsewhere the banded im2col + GEMM runs).
+//! Direct convolution on AVX-512 or AVX2: the forward pass without a column matrix, for
+//! x86-64 CPUs with AVX-512F, or AVX2 and FMA (detected at run time; elsewhere the banded
+//! im2col + GEMM runs).
 //!
 //! Why: on this network's thin products (16-64 output channels, 16-64 input channels)
 //! `gemm` reaches a third of its square-matrix rate, and the im2col writes and reads nine
-//! copies of the input. Here a tile of 8 output channels x 48 output pixels of one row
-//! lives in 24 vector registers; each tap of each input channel loads 3 vectors of 16
-//! input pixels and adds them, times 8 broadcast weights, into the tile: 24 FMAs per 3
-//! loads and 8 broadcasts.
+//! copies of the input. Here a tile of output channels x output pixels of one row lives in
+//! vector registers: on AVX-512, 8 channels x 48 pixels in 24 of its 32 registers; on AVX2,
+//! 4 channels x 16 pixels in 8 of its 16. Each tap of each input channel loads the tile's
+//! vectors of input pixels and adds them, times one broadcast weight per channel, into the
+//! tile (24 FMAs per 3 loads and 8 broadcasts on AVX-512, 8 per 2 and 4 on AVX2). With 12
+//! accumulators on AVX2 (4 x 24 pixels) LLVM kept one on the stack and shuffled the rest
+//! between registers every tap: 62-77 GFLOP/s against 100-155 for this tile.
 //!
 //! Each task is a few output rows of one image. It first copies the input rows they read
 //! into a per-thread buffer, with the zero padding and, for stride `s > 1`, split into
@@ -14,17 +18,18 @@
 //! unaligned load of consecutive floats. The buffer is a few hundred KB: it is read back
 //! from the cache.
 //!
-//! Every output is summed by one thread in a fixed order (input channels, then taps): the
-//! result does not depend on the thread count. It differs from the GEMM path by rounding.
+//! The kernels are written once, generic over the instruction set ([`Isa`]; the `Simd`
+//! trait of each is a handful of intrinsics, always inlined), and compiled per instruction
+//! set behind `#[target_feature]` entry points. Every output is summed by one thread in a
+//! fixed order (input channels, then taps): the result does not depend on the thread
+//! count. It differs from the GEMM path (and the two instruction sets from each other) by
+//! rounding only.
 
 use super::Geo;
 
-/// Output channels per tile.
-const NC: usize = 8;
-/// Floats per vector.
-const LANES: usize = 16;
-/// Vectors (of 16 output pixels) per tile.
-const NV: usize = 3;
+/// Floats per vector of the widest instruction set: rows in the task buffer are padded to
+/// whole vectors of it, which are whole vectors of the narrower one too.
+const PAD_LANES: usize = 16;
 /// Output channels per weight-gradient tile.
 const WG: usize = 4;
 /// Output rows per task.
@@ -32,38 +37,94 @@ const ROWS: usize = 8;
 /// The largest kernel the direct path takes (3 x 3); larger ones run on the GEMM.
 const MAX_TAPS: usize = 9;
 
-/// Whether this CPU runs the direct kernel.
-pub(super) fn available() -> bool {
-    #[cfg(target_arch = "x86_64")]
-    {
-        std::arch::is_x86_feature_detected!("avx512f")
+/// The vector instruction sets the direct kernels are compiled for.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub(crate) enum Isa {
+    /// AVX-512F: 16 floats per vector, tiles of 8 output channels.
+    Avx512,
+    /// AVX2 and FMA: 8 floats per vector, tiles of 4 output channels.
+    Avx2,
+}
+
+impl Isa {
+    /// The widest instruction set this CPU runs the direct kernels on, if any.
+    pub(super) fn detect() -> Option<Isa> {
+        #[cfg(target_arch = "x86_64")]
+        {
+            if std::arch::is_x86_feature_detected!("avx512f") {
+                return Some(Isa::Avx512);
+            }
+            if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
+                return Some(Isa::Avx2);
+            }
+        }
+        None
     }
-    #[cfg(not(target_arch = "x86_64"))]
-    {
-        false
+
+    pub(super) fn name(self) -> &'static str {
+        match self {
+            Isa::Avx512 => "AVX-512",
+            Isa::Avx2 => "AVX2",
+        }
+    }
+
+    /// Whether the direct forward kernel beats the banded GEMM on a layer, by `cargo bench
+    /// --bench model` (per layer, both paths side by side). On AVX-512 it does on every 1x1
+    /// and 3x3 layer at least 32 output pixels wide: its tiles are 48 pixels of a row, and on
+    /// the fourth stage's 10 x 18 layers it took 3.2-7.2 ms against the GEMM's 1.8-4.4; at
+    /// 35 pixels the two were level. On AVX2 (16-pixel tiles of 4 channels) it does on the
+    /// 3x3 layers of 70 and 140 pixels (10.7 against 13.7 ms on the first stage's
+    /// convolution), not at 35 (15.5 against 12.2 ms on the third's), nor on the 1x1 layers
+    /// with 64 input channels, where the GEMM's wider tiles win (10.4 against 8.6 ms on the
+    /// header's last one).
+    pub(super) fn pays(self, kernel: usize, out_width: usize) -> bool {
+        match self {
+            Isa::Avx512 => kernel <= 3 && out_width >= 32,
+            Isa::Avx2 => kernel == 3 && out_width >= 64,
+        }
+    }
+
+    /// Whether this CPU has this instruction set.
+    #[cfg(test)]
+    fn present(self) -> bool {
+        match Isa::detect() {
+            Some(Isa::Avx512) => true,
+            Some(Isa::Avx2) => self == Isa::Avx2,
+            None => false,
+        }
     }
 }
 
 /// `relu(conv(x, w) + b)` (or without the ReLU), `(C_out, B, H', W')`; `None` where the
-/// CPU lacks AVX-512F.
+/// CPU has neither instruction set or the kernel is larger than 3 x 3.
 pub(super) fn forward(g: &Geo, x: &[f32], w: &[f32], bias: &[f32], relu: bool) -> Option<Vec<f32>> {
+    forward_on(Isa::detect()?, g, x, w, bias, relu)
+}
+
+/// [`forward`] on a given instruction set (the caller checked the CPU has it).
+fn forward_on(isa: Isa, g: &Geo, x: &[f32], w: &[f32], bias: &[f32], relu: bool) -> Option<Vec<f32>> {
     #[cfg(target_arch = "x86_64")]
-    if g.k * g.k <= MAX_TAPS && available() {
-        return Some(x86::forward(g, x, w, bias, relu));
+    if g.k * g.k <= MAX_TAPS {
+        return Some(x86::forward(isa, g, x, w, bias, relu));
     }
-    let _ = (g, x, w, bias, relu);
+    let _ = (isa, g, x, w, bias, relu);
     None
 }
 
 /// The weight gradient `(C_out, C k k)` of a 3x3 convolution from its input `x` and the
 /// gradient `gz` of its output before the ReLU; `None` where the direct kernel does not
-/// run (other kernel sizes, CPUs without AVX-512F).
+/// run (other kernel sizes, CPUs without either instruction set).
 pub(super) fn weight_grad(g: &Geo, x: &[f32], gz: &[f32]) -> Option<Vec<f32>> {
+    weight_grad_on(Isa::detect()?, g, x, gz)
+}
+
+/// [`weight_grad`] on a given instruction set (the caller checked the CPU has it).
+fn weight_grad_on(isa: Isa, g: &Geo, x: &[f32], gz: &[f32]) -> Option<Vec<f32>> {
     #[cfg(target_arch = "x86_64")]
-    if g.k == 3 && available() {
-        return Some(x86::weight_grad(g, x, gz));
+    if g.k == 3 {
+        return Some(x86::weight_grad(isa, g, x, gz));
     }
-    let _ = (g, x, gz);
+    let _ = (isa, g, x, gz);
     None
 }
 
@@ -84,7 +145,7 @@ struct Buffer {
 
 impl Buffer {
     fn new(g: &Geo) -> Buffer {
-        let len = g.wo.div_ceil(LANES) * LANES + (g.k - 1) / g.s;
+        let len = g.wo.div_ceil(PAD_LANES) * PAD_LANES + (g.k - 1) / g.s;
         Buffer { len, rows: g.s * (ROWS - 1) + g.k }
     }
 
@@ -135,20 +196,166 @@ mod x86 {
 
     use rayon::prelude::*;
 
-    use super::{tasks, Buffer, Geo, LANES, MAX_TAPS, NC, NV, ROWS, WG};
+    use super::{tasks, Buffer, Geo, Isa, MAX_TAPS, ROWS, WG};
     use crate::model::conv::{sum_partials, SyncPtr};
 
-    pub(super) fn forward(g: &Geo, x: &[f32], w: &[f32], bias: &[f32], relu: bool) -> Vec<f32> {
+    /// The vector operations the kernels use, on one instruction set. Every method is
+    /// always inlined, so that the generic kernels compile, inside their `#[target_feature]`
+    /// entry points (`tile_*`, `row_sums_*`), to the intrinsics themselves.
+    trait Simd {
+        /// Floats per vector.
+        const LANES: usize;
+        type V: Copy;
+        unsafe fn zero() -> Self::V;
+        unsafe fn splat(x: f32) -> Self::V;
+        unsafe fn load(p: *const f32) -> Self::V;
+        /// The first `n` (less than `LANES`) floats at `p`, zeros after them; reads only
+        /// those `n`.
+        unsafe fn load_first(p: *const f32, n: usize) -> Self::V;
+        unsafe fn store(p: *mut f32, v: Self::V);
+        /// Writes the first `n` (less than `LANES`) lanes of `v` at `p`, and nothing after.
+        unsafe fn store_first(p: *mut f32, v: Self::V, n: usize);
+        /// `a * b + c`.
+        unsafe fn fmadd(a: Self::V, b: Self::V, c: Self::V) -> Self::V;
+        unsafe fn max(a: Self::V, b: Self::V) -> Self::V;
+        /// The sum of the lanes, in a fixed order.
+        unsafe fn sum(v: Self::V) -> f32;
+    }
+
+    struct Avx512;
+
+    impl Simd for Avx512 {
+        const LANES: usize = 16;
+        type V = __m512;
+        #[inline(always)]
+        unsafe fn zero() -> __m512 {
+            _mm512_setzero_ps()
+        }
+        #[inline(always)]
+        unsafe fn splat(x: f32) -> __m512 {
+            _mm512_set1_ps(x)
+        }
+        #[inline(always)]
+        unsafe fn load(p: *const f32) -> __m512 {
+            _mm512_loadu_ps(p)
+        }
+        #[inline(always)]
+        unsafe fn load_first(p: *const f32, n: usize) -> __m512 {
+            _mm512_maskz_loadu_ps(((1u32 << n) - 1) as __mmask16, p)
+        }
+        #[inline(always)]
+        unsafe fn store(p: *mut f32, v: __m512) {
+            _mm512_storeu_ps(p, v)
+        }
+        #[inline(always)]
+        unsafe fn store_first(p: *mut f32, v: __m512, n: usize) {
+            _mm512_mask_storeu_ps(p, ((1u32 << n) - 1) as __mmask16, v)
+        }
+        #[inline(always)]
+        unsafe fn fmadd(a: __m512, b: __m512, c: __m512) -> __m512 {
+            _mm512_fmadd_ps(a, b, c)
+        }
+        #[inline(always)]
+        unsafe fn max(a: __m512, b: __m512) -> __m512 {
+            _mm512_max_ps(a, b)
+        }
+        #[inline(always)]
+        unsafe fn sum(v: __m512) -> f32 {
+            _mm512_reduce_add_ps(v)
+        }
+    }
+
+    struct Avx2;
+
+    impl Avx2 {
+        /// The mask of the first `n` lanes.
+        #[inline(always)]
+        unsafe fn first(n: usize) -> __m256i {
+            _mm256_cmpgt_epi32(_mm256_set1_epi32(n as i32), _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7))
+        }
+    }
+
+    impl Simd for Avx2 {
+        const LANES: usize = 8;
+        type V = __m256;
+        #[inline(always)]
+        unsafe fn zero() -> __m256 {
+            _mm256_setzero_ps()
+        }
+        #[inline(always)]
+        unsafe fn splat(x: f32) -> __m256 {
+            _mm256_set1_ps(x)
+        }
+        #[inline(always)]
+        unsafe fn load(p: *const f32) -> __m256 {
+            _mm256_loadu_ps(p)
+        }
+        #[inline(always)]
+        unsafe fn load_first(p: *const f32, n: usize) -> __m256 {
+            _mm256_maskload_ps(p, Avx2::first(n))
+        }
+        #[inline(always)]
+        unsafe fn store(p: *mut f32, v: __m256) {
+            _mm256_storeu_ps(p, v)
+        }
+        #[inline(always)]
+        unsafe fn store_first(p: *mut f32, v: __m256, n: usize) {
+            _mm256_maskstore_ps(p, Avx2::first(n), v)
+        }
+        #[inline(always)]
+        unsafe fn fmadd(a: __m256, b: __m256, c: __m256) -> __m256 {
+            _mm256_fmadd_ps(a, b, c)
+        }
+        #[inline(always)]
+        unsafe fn max(a: __m256, b: __m256) -> __m256 {
+            _mm256_max_ps(a, b)
+        }
+        #[inline(always)]
+        unsafe fn sum(v: __m256) -> f32 {
+            let s = _mm_add_ps(_mm256_castps256_ps128(v), _mm256_extractf128_ps::<1>(v));
+            let s = _mm_add_ps(s, _mm_movehl_ps(s, s));
+            _mm_cvtss_f32(_mm_add_ss(s, _mm_shuffle_ps::<1>(s, s)))
+        }
+    }
+
+    impl Isa {
+        /// Output channels per forward tile.
+        fn channels(self) -> usize {
+            match self {
+                Isa::Avx512 => 8,
+                Isa::Avx2 => 4,
+            }
+        }
+
+        /// Vectors of output pixels per forward tile.
+        fn vectors(self) -> usize {
+            match self {
+                Isa::Avx512 => 3,
+                Isa::Avx2 => 2,
+            }
+        }
+
+        /// Floats per vector.
+        fn lanes(self) -> usize {
+            match self {
+                Isa::Avx512 => Avx512::LANES,
+                Isa::Avx2 => Avx2::LANES,
+            }
+        }
+    }
+
+    pub(super) fn forward(isa: Isa, g: &Geo, x: &[f32], w: &[f32], bias: &[f32], relu: bool) -> Vec<f32> {
+        let (nc, nv_max, lanes) = (isa.channels(), isa.vectors(), isa.lanes());
         let kk = g.k * g.k;
-        let blocks = g.c_out.div_ceil(NC);
-        // Weights as [tile][input channel][tap][8 output channels], zero past C_out.
-        let mut wp = vec![0f32; blocks * g.c * kk * NC];
-        let mut bp = vec![0f32; blocks * NC];
+        let blocks = g.c_out.div_ceil(nc);
+        // Weights as [tile][input channel][tap][nc output channels], zero past C_out.
+        let mut wp = vec![0f32; blocks * g.c * kk * nc];
+        let mut bp = vec![0f32; blocks * nc];
         for co in 0..g.c_out {
-            let (tile, j) = (co / NC, co % NC);
+            let (tile, j) = (co / nc, co % nc);
             for ci in 0..g.c {
                 for t in 0..kk {
-                    wp[((tile * g.c + ci) * kk + t) * NC + j] = w[co * g.c * kk + ci * kk + t];
+                    wp[((tile * g.c + ci) * kk + t) * nc + j] = w[co * g.c * kk + ci * kk + t];
                 }
             }
             bp[co] = bias[co];
@@ -174,14 +381,14 @@ mod x86 {
                 let taps = &taps[..kk];
                 let mut ox = 0;
                 while ox < g.wo {
-                    let nv = (g.wo - ox).div_ceil(LANES).min(NV);
+                    let nv = (g.wo - ox).div_ceil(lanes).min(nv_max);
                     for tile in 0..blocks {
-                        let co = tile * NC;
-                        // SAFETY: AVX-512F is present (`available`). The kernel reads
-                        // `pad` at `ox + taps + channels` up to `nv` vectors on, inside
-                        // the buffer (`Buffer::len` covers the furthest tap of the last
-                        // vector), the weights and biases of its tile, and writes only
-                        // its own outputs, each exactly once.
+                        let co = tile * nc;
+                        // SAFETY: the CPU has `isa` (`Isa::detect`, or the caller's check).
+                        // The kernel reads `pad` at `ox + taps + channels` up to `nv`
+                        // vectors on, inside the buffer (`Buffer::len` covers the furthest
+                        // tap of the last vector), the weights and biases of its tile, and
+                        // writes only its own outputs, each exactly once.
                         unsafe {
                             let args = (
                                 g.c,
@@ -192,18 +399,20 @@ mod x86 {
                                 bp.as_ptr().add(co),
                                 yp.get().add(co * n + (b * g.ho + oy) * g.wo + ox),
                                 n,
-                                (g.c_out - co).min(NC),
+                                (g.c_out - co).min(nc),
                                 relu,
                                 g.wo - ox,
                             );
-                            match nv {
-                                3 => tile_kernel::<3>(args),
-                                2 => tile_kernel::<2>(args),
-                                _ => tile_kernel::<1>(args),
+                            match (isa, nv) {
+                                (Isa::Avx512, 3) => tile_avx512::<3>(args),
+                                (Isa::Avx512, 2) => tile_avx512::<2>(args),
+                                (Isa::Avx512, _) => tile_avx512::<1>(args),
+                                (Isa::Avx2, 2) => tile_avx2::<2>(args),
+                                (Isa::Avx2, _) => tile_avx2::<1>(args),
                             }
                         }
                     }
-                    ox += nv * LANES;
+                    ox += nv * lanes;
                 }
             }
         });
@@ -216,18 +425,28 @@ mod x86 {
     type Args<'a> =
         (usize, &'a [usize], usize, *const f32, *const f32, *const f32, *mut f32, usize, usize, bool, usize);
 
-    /// One tile: `channels` (at most 8) output channels x `16 V` output pixels of a row.
-    /// `(input channels, tap offsets, floats per input channel, input at the tile's first
-    /// column, the tile's packed weights, its biases, its first output, floats per output
-    /// channel, channels, relu, output columns left in the row)`. Plain arguments and no
-    /// early exit: LLVM then keeps the 8 V accumulators in registers (through a struct
-    /// and a `break`, it stored each to the stack after every FMA).
     #[target_feature(enable = "avx512f")]
-    unsafe fn tile_kernel<const V: usize>(args: Args<'_>) {
+    unsafe fn tile_avx512<const V: usize>(args: Args<'_>) {
+        tile::<Avx512, 8, V>(args)
+    }
+
+    #[target_feature(enable = "avx2,fma")]
+    unsafe fn tile_avx2<const V: usize>(args: Args<'_>) {
+        tile::<Avx2, 4, V>(args)
+    }
+
+    /// One tile: `channels` (at most `NC`) output channels x `V` vectors of output pixels of
+    /// a row. `(input channels, tap offsets, floats per input channel, input at the tile's
+    /// first column, the tile's packed weights, its biases, its first output, floats per
+    /// output channel, channels, relu, output columns left in the row)`. Plain arguments
+    /// and no early exit: LLVM then keeps the `NC V` accumulators in registers (through a
+    /// struct and a `break`, it stored each to the stack after every FMA).
+    #[inline(always)]
+    unsafe fn tile<S: Simd, const NC: usize, const V: usize>(args: Args<'_>) {
         let (c, taps, channel, mut pad, mut w, bias, dst, n, channels, relu, left) = args;
-        let mut acc = [[_mm512_setzero_ps(); V]; NC];
+        let mut acc = [[S::zero(); V]; NC];
         for (j, row) in acc.iter_mut().enumerate() {
-            let b = _mm512_set1_ps(*bias.add(j));
+            let b = S::splat(*bias.add(j));
             for a in row.iter_mut() {
                 *a = b;
             }
@@ -235,39 +454,39 @@ mod x86 {
         for _ in 0..c {
             for &t in taps {
                 let src = pad.add(t);
-                let mut xs = [_mm512_setzero_ps(); V];
+                let mut xs = [S::zero(); V];
                 for (v, xv) in xs.iter_mut().enumerate() {
-                    *xv = _mm512_loadu_ps(src.add(v * LANES));
+                    *xv = S::load(src.add(v * S::LANES));
                 }
                 for (j, row) in acc.iter_mut().enumerate() {
-                    let wv = _mm512_set1_ps(*w.add(j));
+                    let wv = S::splat(*w.add(j));
                     for (a, xv) in row.iter_mut().zip(&xs) {
-                        *a = _mm512_fmadd_ps(wv, *xv, *a);
+                        *a = S::fmadd(wv, *xv, *a);
                     }
                 }
                 w = w.add(NC);
             }
             pad = pad.add(channel);
         }
-        let zero = _mm512_setzero_ps();
+        let zero = S::zero();
         for (j, row) in acc.iter().enumerate() {
             if j >= channels {
                 continue;
             }
             for (v, &a) in row.iter().enumerate() {
-                let r = if relu { _mm512_max_ps(a, zero) } else { a };
-                let out = dst.add(j * n + v * LANES);
-                let rest = left - v * LANES;
-                if rest >= LANES {
-                    _mm512_storeu_ps(out, r);
+                let r = if relu { S::max(a, zero) } else { a };
+                let out = dst.add(j * n + v * S::LANES);
+                let rest = left - v * S::LANES;
+                if rest >= S::LANES {
+                    S::store(out, r);
                 } else {
-                    _mm512_mask_storeu_ps(out, ((1u32 << rest) - 1) as __mmask16, r);
+                    S::store_first(out, r, rest);
                 }
             }
         }
     }
 
-    pub(super) fn weight_grad(g: &Geo, x: &[f32], gz: &[f32]) -> Vec<f32> {
+    pub(super) fn weight_grad(isa: Isa, g: &Geo, x: &[f32], gz: &[f32]) -> Vec<f32> {
         const K: usize = 3;
         let kk = K * K;
         let buf = Buffer::new(g);
@@ -289,11 +508,28 @@ mod x86 {
                             // Tap kx of output column ox reads phase kx % s at ox + kx / s.
                             let taps: [usize; K] =
                                 std::array::from_fn(|kx| (kx % g.s) * buf.len + kx / g.s + c * channel);
-                            // SAFETY: AVX-512F is present (`available`); the reads stay
-                            // inside `pad` (as in the forward kernel) and inside this
-                            // task's rows of `gz` (the last vector of a row masked).
+                            let at = RowSums {
+                                g,
+                                buf: &buf,
+                                pad,
+                                gz,
+                                n,
+                                b,
+                                rows: rows.clone(),
+                                oy0,
+                                ky,
+                                co,
+                                channels,
+                                taps,
+                            };
+                            // SAFETY: the CPU has `isa`; the reads stay inside `pad` (as in
+                            // the forward kernel) and inside this task's rows of `gz` (the
+                            // last vector of a row masked).
                             let sums = unsafe {
-                                row_sums(g, &buf, pad, gz, n, b, rows.clone(), oy0, ky, co, channels, taps)
+                                match isa {
+                                    Isa::Avx512 => row_sums_avx512(&at),
+                                    Isa::Avx2 => row_sums_avx2(&at),
+                                }
                             };
                             for (j, per_tap) in sums.iter().enumerate().take(channels) {
                                 for (kx, v) in per_tap.iter().enumerate() {
@@ -309,17 +545,14 @@ mod x86 {
         sum_partials(&partials, g.c * kk)
     }
 
-    /// For output channels `co..co + channels` (at most 4), input channel `c` (in `taps`)
-    /// and kernel row `ky`: the sums over this task's output pixels of the output gradient
-    /// times the input each of the three taps `kx` reads. 12 accumulators of 16 pixels
-    /// (with 24, LLVM spilled some to the stack in the pixel loop).
-    #[allow(clippy::too_many_arguments)]
-    #[target_feature(enable = "avx512f")]
-    unsafe fn row_sums(
-        g: &Geo,
-        buf: &Buffer,
-        pad: &[f32],
-        gz: &[f32],
+    /// What one call of `row_sums` sums over: output channels `co..co + channels` (at most
+    /// `WG`), input channel `c` (in `taps`: each tap's offset in `pad`) and kernel row `ky`,
+    /// over this task's `rows` (the first is `oy0`) of image `b`.
+    struct RowSums<'a> {
+        g: &'a Geo,
+        buf: &'a Buffer,
+        pad: &'a [f32],
+        gz: &'a [f32],
         n: usize,
         b: usize,
         rows: std::ops::Range<usize>,
@@ -328,12 +561,29 @@ mod x86 {
         co: usize,
         channels: usize,
         taps: [usize; 3],
-    ) -> [[f32; 3]; WG] {
-        let mut acc = [[_mm512_setzero_ps(); 3]; WG];
+    }
+
+    #[target_feature(enable = "avx512f")]
+    unsafe fn row_sums_avx512(at: &RowSums<'_>) -> [[f32; 3]; WG] {
+        row_sums::<Avx512>(at)
+    }
+
+    #[target_feature(enable = "avx2,fma")]
+    unsafe fn row_sums_avx2(at: &RowSums<'_>) -> [[f32; 3]; WG] {
+        row_sums::<Avx2>(at)
+    }
+
+    /// The sums over the pixels of `at` of the output gradient times the input each of the
+    /// three taps `kx` reads. 12 accumulators (with 24 on AVX-512, LLVM spilled some to the
+    /// stack in the pixel loop).
+    #[inline(always)]
+    unsafe fn row_sums<S: Simd>(at: &RowSums<'_>) -> [[f32; 3]; WG] {
+        let RowSums { g, buf, pad, gz, n, b, ref rows, oy0, ky, co, channels, taps } = *at;
+        let mut acc = [[S::zero(); 3]; WG];
         let (gzp, padp) = (gz.as_ptr(), pad.as_ptr());
-        let full = g.wo / LANES;
-        let tail = g.wo % LANES;
-        for oy in rows {
+        let full = g.wo / S::LANES;
+        let tail = g.wo % S::LANES;
+        for oy in rows.clone() {
             let row = padp.add(buf.at(g, 0, g.s * (oy - oy0) + ky, 0));
             let x = [row.add(taps[0]), row.add(taps[1]), row.add(taps[2])];
             let out = (b * g.ho + oy) * g.wo;
@@ -341,30 +591,22 @@ mod x86 {
             let gp: [*const f32; WG] =
                 std::array::from_fn(|j| gzp.add((co + if j < channels { j } else { 0 }) * n + out));
             for v in 0..full {
-                let o = v * LANES;
-                let xs = [
-                    _mm512_loadu_ps(x[0].add(o)),
-                    _mm512_loadu_ps(x[1].add(o)),
-                    _mm512_loadu_ps(x[2].add(o)),
-                ];
+                let o = v * S::LANES;
+                let xs = [S::load(x[0].add(o)), S::load(x[1].add(o)), S::load(x[2].add(o))];
                 for (a, p) in acc.iter_mut().zip(&gp) {
-                    let gv = _mm512_loadu_ps(p.add(o));
+                    let gv = S::load(p.add(o));
                     for (av, xv) in a.iter_mut().zip(&xs) {
-                        *av = _mm512_fmadd_ps(gv, *xv, *av);
+                        *av = S::fmadd(gv, *xv, *av);
                     }
                 }
             }
             if tail > 0 {
-                let (o, mask) = (full * LANES, ((1u32 << tail) - 1) as __mmask16);
-                let xs = [
-                    _mm512_loadu_ps(x[0].add(o)),
-                    _mm512_loadu_ps(x[1].add(o)),
-                    _mm512_loadu_ps(x[2].add(o)),
-                ];
+                let o = full * S::LANES;
+                let xs = [S::load(x[0].add(o)), S::load(x[1].add(o)), S::load(x[2].add(o))];
                 for (a, p) in acc.iter_mut().zip(&gp) {
-                    let gv = _mm512_maskz_loadu_ps(mask, p.add(o));
+                    let gv = S::load_first(p.add(o), tail);
                     for (av, xv) in a.iter_mut().zip(&xs) {
-                        *av = _mm512_fmadd_ps(gv, *xv, *av);
+                        *av = S::fmadd(gv, *xv, *av);
                     }
                 }
             }
@@ -372,9 +614,69 @@ mod x86 {
         let mut sums = [[0f32; 3]; WG];
         for (s, a) in sums.iter_mut().zip(&acc) {
             for (v, av) in s.iter_mut().zip(a) {
-                *v = _mm512_reduce_add_ps(*av);
+                *v = S::sum(*av);
             }
         }
         sums
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::super::{forward as conv_forward, gemm_weight_grad, Geo, Path};
+    use super::{forward_on, weight_grad_on, Isa};
+
+    fn values(len: usize, seed: u32) -> Vec<f32> {
+        // A small LCG: reproducible values in [-1, 1).
+        let mut s = seed.wrapping_mul(2_654_435_761).wrapping_add(1);
+        (0..len)
+            .map(|_| {
+                s = s.wrapping_mul(1_664_525).wrapping_add(1_013_904_223);
+                (s >> 8) as f32 / (1u32 << 23) as f32 - 1.0
+            })
+            .collect()
+    }
+
+    fn close(a: &[f32], b: &[f32], what: &str) {
+        assert_eq!(a.len(), b.len(), "{what}: lengths");
+        for (i, (x, y)) in a.iter().zip(b).enumerate() {
+            assert!((x - y).abs() <= 1e-4 * (1.0 + y.abs()), "{what}: element {i}: {x} against {y}");
+        }
+    }
+
+    /// Each instruction set this CPU has, against the banded GEMM, forward and 3x3 weight
+    /// gradients, on shapes with partial channel tiles, partial vectors and both strides.
+    /// (The network-level tests in `model::ops` run the widest one against candle.)
+    #[test]
+    fn every_instruction_set_matches_the_gemm() {
+        let isas: Vec<Isa> = [Isa::Avx512, Isa::Avx2].into_iter().filter(|i| i.present()).collect();
+        if isas.is_empty() {
+            eprintln!("skipped: this CPU has neither AVX-512F nor AVX2 + FMA");
+            return;
+        }
+        for (i, &(c, b, h, w, c_out, k, s)) in
+            [(5, 2, 9, 37, 6, 3, 1), (3, 1, 11, 50, 13, 3, 2), (4, 2, 7, 33, 5, 1, 1), (2, 1, 6, 70, 9, 3, 2)]
+                .iter()
+                .enumerate()
+        {
+            let g = Geo::new(&[c, b, h, w], c_out, k, s).unwrap();
+            let x = values(c * b * h * w, 3 * i as u32);
+            let wt = values(c_out * c * k * k, 3 * i as u32 + 1);
+            let bias = values(c_out, 3 * i as u32 + 2);
+            let gz = values(c_out * g.n(), 3 * i as u32 + 3);
+            let y = conv_forward(&g, &x, &wt, &bias, true, Path::Gemm);
+            let gw = gemm_weight_grad(&g, &x, &gz, &g.bands());
+            for &isa in &isas {
+                let what = format!("{isa:?} on {c}x{b}x{h}x{w} -> {c_out}, k {k}, s {s}");
+                close(&forward_on(isa, &g, &x, &wt, &bias, true).unwrap(), &y, &format!("{what}: forward"));
+                if k == 3 {
+                    close(
+                        &weight_grad_on(isa, &g, &x, &gz).unwrap(),
+                        &gw,
+                        &format!("{what}: weight gradient"),
+                    );
+                }
+            }
+        }
     }
 }
