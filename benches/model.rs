@@ -12,8 +12,13 @@
 //! - a training step: forward, loss and backward for a batch of 8 frames (ratio to an
 //!   inference step of the same batch; target <= 3x).
 //!
-//! Inputs are random occupancy at about the density of a real sweep (8 % of cells); speed
-//! does not depend on the values.
+//! Inputs are random occupancy at the densities of the simulated fleet's frames: 3 % of the
+//! LiDAR cells (2.6-3.1 % measured over the test logs of each network) and 8 % of the map's
+//! (7-21 %). Speed depends on the values only through that density: the first LiDAR layer
+//! takes the sparse kernels (`conv::sparse`, inputs at most 1/16 non-zero). In the per-layer
+//! times that layer gets the LiDAR's density and every other layer the map's (the dense
+//! kernels' speed does not depend on it). GFLOP/s are the dense layer's FLOPs over the time
+//! taken, whichever kernel ran.
 
 use std::time::Instant;
 
@@ -57,16 +62,16 @@ fn main() {
     let net = EmbeddingNet::new(ModelConfig::paper(), Attribute::ALL, 1).unwrap();
     let r = net.raster.clone();
     let batch = 8;
-    let occupancy = |c: usize| {
+    let occupancy = |c: usize, density: f64| {
         Tensor::rand(0f32, 1.0, (c, batch, r.input.rows, r.input.cols), &dev)
             .unwrap()
-            .ge(0.92)
+            .ge(1.0 - density)
             .unwrap()
             .to_dtype(DType::F32)
             .unwrap()
     };
-    let lidar = occupancy(r.lidar_channels());
-    let map = occupancy(15);
+    let lidar = occupancy(r.lidar_channels(), 0.03);
+    let map = occupancy(15, 0.08);
     let flop = 2.0 * net.macs_per_frame() as f64;
     println!(
         "network (paper preset): {} parameters, {:.3} GFLOP per frame, batch {batch}",
@@ -113,7 +118,14 @@ fn main() {
         } else {
             *in_dims.entry(prefix.to_string()).or_insert((r.input.rows, r.input.cols))
         };
-        let x = occupancy(l.c_in).narrow(2, 0, h).unwrap().narrow(3, 0, w).unwrap().contiguous().unwrap();
+        let density = if l.name == "lidar.stage0.down" { 0.03 } else { 0.08 };
+        let x = occupancy(l.c_in, density)
+            .narrow(2, 0, h)
+            .unwrap()
+            .narrow(3, 0, w)
+            .unwrap()
+            .contiguous()
+            .unwrap();
         let wt = Tensor::randn(0f32, 0.1, (l.c_out, l.c_in * l.kernel * l.kernel), &dev).unwrap();
         let bias = Tensor::zeros(l.c_out, DType::F32, &dev).unwrap();
         let on = |path| {

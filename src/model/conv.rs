@@ -24,6 +24,7 @@ use gemm::{gemm, Parallelism};
 use rayon::prelude::*;
 
 mod direct;
+mod sparse;
 
 /// Target bytes of one band's column buffer.
 const BAND_BYTES: usize = 1 << 20;
@@ -283,6 +284,9 @@ fn slice<'a>(storage: &'a CpuStorage, layout: &Layout, what: &str) -> Result<&'a
 
 /// The forward pass on raw slices.
 fn forward(g: &Geo, x: &[f32], w: &[f32], bias: &[f32], relu: bool, path: Path) -> Vec<f32> {
+    if path != Path::Gemm && sparse::pays(g, x) {
+        return sparse::forward(g, x, w, bias, relu);
+    }
     if path == Path::Direct || (path == Path::Auto && Path::auto_runs_direct(g.k, g.wo)) {
         if let Some(y) = direct::forward(g, x, w, bias, relu) {
             return y;
@@ -342,10 +346,12 @@ fn backward(
     let gb: Vec<f32> = (0..g.c_out).into_par_iter().map(|co| gz[co * n..][..n].iter().sum()).collect();
 
     let bands = g.bands();
-    let gw = direct
-        .then(|| direct::weight_grad(g, x, &gz))
-        .flatten()
-        .unwrap_or_else(|| gemm_weight_grad(g, x, &gz, &bands));
+    let gw = if direct && sparse::pays(g, x) {
+        Some(sparse::weight_grad(g, x, &gz))
+    } else {
+        direct.then(|| direct::weight_grad(g, x, &gz)).flatten()
+    }
+    .unwrap_or_else(|| gemm_weight_grad(g, x, &gz, &bands));
 
     if !input_grad {
         return (None, gw, gb);

@@ -34,18 +34,14 @@ pub struct Sample {
 /// Map values are in [-1, 2] (direction cosines and sines, speed limits up to 60 m/s):
 /// `round((v + 1) / 3 * 255)` clamped to a byte (NaN to 0).
 fn quantize_map(v: f32) -> u8 {
-    let q = (v + 1.0) / 3.0 * 255.0;
     // `f32::round` (half away from zero) is a libm call on the baseline x86-64 target and
-    // was most of this function's time: rounded by hand instead, the same bytes.
-    if q.is_nan() || q <= 0.0 {
-        return 0;
-    }
-    if q >= 254.5 {
-        return 255;
-    }
+    // was most of this function's time: rounded by hand instead, the same bytes, and
+    // without branches, so that loops over planes vectorize.
+    let q = ((v + 1.0) / 3.0 * 255.0).clamp(0.0, 255.0);
     let t = q as u32;
-    // Exact: q and its integer part are below 2^8.
-    (if q - t as f32 >= 0.5 { t + 1 } else { t }) as u8
+    // Exact: q and its integer part are at most 255. NaN stays NaN through the clamp, casts
+    // to 0 and compares false.
+    (t + u32::from(q - t as f32 >= 0.5)) as u8
 }
 
 fn dequantize_map(q: u8) -> f32 {

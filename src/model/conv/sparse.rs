@@ -1,0 +1,395 @@
+//! Convolution of a sparse input: the forward pass and the weight gradient computed from
+//! the input's non-zero values alone, for the network's LiDAR occupancy (about 3 % of its
+//! cells are set in the simulated fleet's logs; [`MAX_DENSITY`] decides).
+//!
+//! A dense kernel multiplies every input value by every weight that reads it; here each
+//! non-zero value `v` at `(c, iy, ix)` adds `v` times the weights of each tap that reads it
+//! (`C_out` of them, contiguous) onto that output pixel's accumulator: the same products,
+//! the zero ones skipped. Accumulators are pixel-major (`C_out` floats per output pixel,
+//! rounded up to whole vectors) in a per-task buffer of a few output rows, transposed into
+//! the network's channel-major layout at the end. Plain Rust loops the compiler vectorizes,
+//! compiled twice: for the baseline CPU and, behind a run-time check, with AVX2 and FMA
+//! (fused multiply-adds; the two differ by rounding).
+//!
+//! Every output (and every weight gradient) is summed in a fixed order: input channels,
+//! input rows, input columns, taps; the weight gradient's per-task partials in task order.
+//! The result does not depend on the thread count; it differs from the dense kernels by
+//! rounding only.
+
+use rayon::prelude::*;
+
+use super::{sum_partials, Geo};
+
+/// Inputs with at most this fraction of non-zero values take the sparse kernels. Each
+/// product costs several times a dense kernel's, so the break-even is well below 1.
+pub(super) const MAX_DENSITY: f64 = 1.0 / 16.0;
+/// Output rows per task.
+const ROWS: usize = 8;
+/// Accumulators per output pixel are `C_out` rounded up to a multiple of this.
+const CHUNK: usize = 8;
+/// Input values per block when looking for non-zeros: a block's non-zeros are the set bits
+/// of one mask.
+const BLOCK: usize = 16;
+
+/// Whether `v` is not zero (either sign; NaN counts as non-zero): its bits past the sign.
+/// Integer arithmetic, so that loops over values vectorize.
+fn nonzero(v: f32) -> bool {
+    v.to_bits() << 1 != 0
+}
+
+/// Bit `j` set where `chunk[j]` (at most [`BLOCK`] values) is not zero. With `AVX2` (only
+/// where the CPU has it: the caller is compiled for it), two vector comparisons.
+#[inline(always)]
+fn nonzero_mask<const AVX2: bool>(chunk: &[f32]) -> u32 {
+    #[cfg(target_arch = "x86_64")]
+    if AVX2 && chunk.len() == 16 {
+        use std::arch::x86_64::*;
+        // SAFETY: the CPU has AVX2 (`AVX2`); 16 floats are read from a slice of 16.
+        unsafe {
+            let z = _mm256_setzero_ps();
+            let lo = _mm256_cmp_ps::<_CMP_NEQ_UQ>(_mm256_loadu_ps(chunk.as_ptr()), z);
+            let hi = _mm256_cmp_ps::<_CMP_NEQ_UQ>(_mm256_loadu_ps(chunk.as_ptr().add(8)), z);
+            return _mm256_movemask_ps(lo) as u32 | (_mm256_movemask_ps(hi) as u32) << 8;
+        }
+    }
+    chunk.iter().enumerate().fold(0u32, |m, (j, &v)| m | u32::from(nonzero(v)) << j)
+}
+
+/// The non-zero values of `x` (at most 2^32 of them: callers pass pieces).
+fn nonzeros(x: &[f32]) -> usize {
+    x.iter().map(|&v| u32::from(nonzero(v))).sum::<u32>() as usize
+}
+
+/// Whether the sparse kernels run on input `x` of `g`: at most [`MAX_DENSITY`] of it is
+/// non-zero, by a count over every eighth block of 4096 values (the choice changes the
+/// speed only, and rounding; the same input always gets the same choice). A few blocks are
+/// looked at first, so that dense inputs (those of every layer after the first) cost
+/// almost nothing to turn down.
+pub(super) fn pays(g: &Geo, x: &[f32]) -> bool {
+    const SAMPLE: usize = 4096;
+    if g.k * g.k > 9 {
+        return false;
+    }
+    let blocks: Vec<&[f32]> = x.chunks(SAMPLE).step_by(8).collect();
+    let first = &blocks[..blocks.len().min(4)];
+    let seen: usize = first.iter().map(|b| nonzeros(b)).sum();
+    let len: usize = first.iter().map(|b| b.len()).sum();
+    if seen as f64 > 2.0 * MAX_DENSITY * len as f64 {
+        return false;
+    }
+    let seen: usize = blocks.par_iter().map(|b| nonzeros(b)).sum();
+    let len: usize = blocks.iter().map(|b| b.len()).sum();
+    seen as f64 <= MAX_DENSITY * len as f64
+}
+
+/// The tasks: (image, first output row) of every `ROWS` output rows.
+fn tasks(g: &Geo) -> Vec<(usize, usize)> {
+    (0..g.b).flat_map(|b| (0..g.ho).step_by(ROWS).map(move |oy| (b, oy))).collect()
+}
+
+/// The taps that read each input position along one axis: for input index `i` (a row or
+/// a column), every `(tap, output index)` with `s out + tap - p = i`, `out < outputs`.
+/// Computed once per call, so that the loops over non-zeros do no division.
+struct Hits {
+    /// Entries of input `i`: `at[i]..at[i + 1]`.
+    at: Vec<usize>,
+    entries: Vec<(usize, usize)>,
+}
+
+impl Hits {
+    fn new(inputs: usize, outputs: usize, g: &Geo) -> Hits {
+        let mut at = Vec::with_capacity(inputs + 1);
+        let mut entries = Vec::new();
+        for i in 0..inputs {
+            at.push(entries.len());
+            for tap in 0..g.k {
+                let Some(t) = (i + g.p).checked_sub(tap) else { continue };
+                if t % g.s == 0 && t / g.s < outputs {
+                    entries.push((tap, t / g.s));
+                }
+            }
+        }
+        at.push(entries.len());
+        Hits { at, entries }
+    }
+
+    fn of(&self, i: usize) -> &[(usize, usize)] {
+        &self.entries[self.at[i]..self.at[i + 1]]
+    }
+}
+
+/// Calls `f(c, tap, v, pixel)` for every non-zero input value `v` of image `b` and every
+/// tap that reads it for an output row in `rows`: `tap = ky k + kx`, `pixel` the output
+/// pixel's index among those rows (`(oy - rows.start) W' + ox`). In the order input
+/// channel, input row, input column, tap.
+#[inline(always)]
+fn visit<const AVX2: bool>(
+    g: &Geo,
+    (rows_hits, cols_hits): (&Hits, &Hits),
+    x: &[f32],
+    b: usize,
+    rows: std::ops::Range<usize>,
+    mut f: impl FnMut(usize, usize, f32, usize),
+) {
+    let plane = g.h * g.w;
+    // Output row oy reads input rows s oy - p .. s oy - p + k.
+    let iy_lo = (g.s * rows.start).saturating_sub(g.p);
+    let iy_hi = (g.s * (rows.end - 1) + g.k).saturating_sub(g.p).min(g.h);
+    let mut here = [(0usize, 0usize); 3];
+    for c in 0..g.c {
+        let src = &x[(c * g.b + b) * plane..][..plane];
+        for iy in iy_lo..iy_hi {
+            // The taps of this input row that land in `rows`: (ky k, first pixel of the row).
+            let mut n = 0;
+            for &(ky, oy) in rows_hits.of(iy) {
+                if rows.contains(&oy) {
+                    here[n] = (ky * g.k, (oy - rows.start) * g.wo);
+                    n += 1;
+                }
+            }
+            let here = &here[..n];
+            let line = &src[iy * g.w..][..g.w];
+            for (blk, chunk) in line.chunks(BLOCK).enumerate() {
+                // One bit per non-zero value of the block, then each set bit in order.
+                let mut set = nonzero_mask::<AVX2>(chunk);
+                while set != 0 {
+                    let j = set.trailing_zeros() as usize;
+                    set &= set - 1;
+                    let v = chunk[j];
+                    let cols = cols_hits.of(blk * BLOCK + j);
+                    for &(ky, row) in here {
+                        for &(kx, ox) in cols {
+                            f(c, ky + kx, v, row + ox);
+                        }
+                    }
+                }
+            }
+        }
+    }
+}
+
+/// What every task of one call shares.
+struct Task<'a> {
+    g: &'a Geo,
+    hits: (&'a Hits, &'a Hits),
+    x: &'a [f32],
+    relu: bool,
+    /// Accumulators per output pixel.
+    cp: usize,
+}
+
+impl Task<'_> {
+    /// Whether this CPU runs the AVX2 + FMA build of the tasks.
+    fn fast() -> bool {
+        #[cfg(target_arch = "x86_64")]
+        {
+            std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
+        }
+        #[cfg(not(target_arch = "x86_64"))]
+        {
+            false
+        }
+    }
+
+    /// Output rows `oy0..` of image `b`, channel-major over those rows.
+    fn forward(&self, wt: &[f32], first: &[f32], b: usize, oy0: usize) -> Vec<f32> {
+        #[cfg(target_arch = "x86_64")]
+        if Task::fast() {
+            // SAFETY: the CPU has AVX2 and FMA (checked just above).
+            return unsafe { self.forward_avx2(wt, first, b, oy0) };
+        }
+        self.forward_body::<false>(wt, first, b, oy0)
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2,fma")]
+    unsafe fn forward_avx2(&self, wt: &[f32], first: &[f32], b: usize, oy0: usize) -> Vec<f32> {
+        self.forward_body::<true>(wt, first, b, oy0)
+    }
+
+    /// With `FMA`, AVX2 comparisons and fused multiply-adds (compiled only where the CPU has
+    /// them: without, a multiply-add is a library call).
+    #[inline(always)]
+    fn forward_body<const FMA: bool>(&self, wt: &[f32], first: &[f32], b: usize, oy0: usize) -> Vec<f32> {
+        let (g, cp, kk) = (self.g, self.cp, self.g.k * self.g.k);
+        let rows = oy0..(oy0 + ROWS).min(g.ho);
+        let pixels = rows.len() * g.wo;
+        let mut acc = first.repeat(pixels);
+        visit::<FMA>(g, self.hits, self.x, b, rows, |c, tap, v, at| {
+            let wr = &wt[(c * kk + tap) * cp..][..cp];
+            for (a, &w) in acc[at * cp..][..cp].iter_mut().zip(wr) {
+                *a = if FMA { v.mul_add(w, *a) } else { *a + v * w };
+            }
+        });
+        // Channel-major, one output channel at a time (sequential writes).
+        let mut out = vec![0f32; g.c_out * pixels];
+        for (co, dst) in out.chunks_exact_mut(pixels).enumerate() {
+            for (d, a) in dst.iter_mut().zip(acc.chunks_exact(cp)) {
+                let v = a[co];
+                *d = if self.relu { v.max(0.0) } else { v };
+            }
+        }
+        out
+    }
+
+    /// The weight gradient's partial over output rows `oy0..` of image `b`:
+    /// `[input channel][tap][cp output channels]`.
+    fn weight_grad(&self, gz: &[f32], b: usize, oy0: usize) -> Vec<f32> {
+        #[cfg(target_arch = "x86_64")]
+        if Task::fast() {
+            // SAFETY: the CPU has AVX2 and FMA (checked just above).
+            return unsafe { self.weight_grad_avx2(gz, b, oy0) };
+        }
+        self.weight_grad_body::<false>(gz, b, oy0)
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2,fma")]
+    unsafe fn weight_grad_avx2(&self, gz: &[f32], b: usize, oy0: usize) -> Vec<f32> {
+        self.weight_grad_body::<true>(gz, b, oy0)
+    }
+
+    #[inline(always)]
+    fn weight_grad_body<const FMA: bool>(&self, gz: &[f32], b: usize, oy0: usize) -> Vec<f32> {
+        let (g, cp, kk, n) = (self.g, self.cp, self.g.k * self.g.k, self.g.n());
+        let rows = oy0..(oy0 + ROWS).min(g.ho);
+        let pixels = rows.len() * g.wo;
+        // This task's output gradient, pixel-major.
+        let mut gl = vec![0f32; pixels * cp];
+        for co in 0..g.c_out {
+            for (p, &v) in gz[co * n + (b * g.ho + oy0) * g.wo..][..pixels].iter().enumerate() {
+                gl[p * cp + co] = v;
+            }
+        }
+        let mut part = vec![0f32; g.c * kk * cp];
+        visit::<FMA>(g, self.hits, self.x, b, rows, |c, tap, v, at| {
+            let gr = &gl[at * cp..][..cp];
+            for (d, &gv) in part[(c * kk + tap) * cp..][..cp].iter_mut().zip(gr) {
+                *d = if FMA { v.mul_add(gv, *d) } else { *d + v * gv };
+            }
+        });
+        part
+    }
+}
+
+/// `relu(conv(x, w) + b)` (or without the ReLU), `(C_out, B, H', W')`.
+pub(super) fn forward(g: &Geo, x: &[f32], w: &[f32], bias: &[f32], relu: bool) -> Vec<f32> {
+    let (kk, cp, n) = (g.k * g.k, g.c_out.next_multiple_of(CHUNK), g.n());
+    // Weights as [input channel][tap][cp output channels], zero past C_out.
+    let mut wt = vec![0f32; g.c * kk * cp];
+    for co in 0..g.c_out {
+        for i in 0..g.c * kk {
+            wt[i * cp + co] = w[co * g.c * kk + i];
+        }
+    }
+    let mut first = vec![0f32; cp];
+    first[..g.c_out].copy_from_slice(&bias[..g.c_out]);
+    let tasks = tasks(g);
+    let hits = (&Hits::new(g.h, g.ho, g), &Hits::new(g.w, g.wo, g));
+    let task = Task { g, hits, x, relu, cp };
+    // Each task's outputs, channel-major over its rows: `C_out x rows W'`.
+    let outs: Vec<Vec<f32>> = tasks.par_iter().map(|&(b, oy0)| task.forward(&wt, &first, b, oy0)).collect();
+    let mut y = vec![0f32; g.c_out * n];
+    y.par_chunks_mut(n).enumerate().for_each(|(co, plane)| {
+        for (&(b, oy0), out) in tasks.iter().zip(&outs) {
+            let pixels = out.len() / g.c_out;
+            plane[(b * g.ho + oy0) * g.wo..][..pixels].copy_from_slice(&out[co * pixels..][..pixels]);
+        }
+    });
+    y
+}
+
+/// The weight gradient `(C_out, C k k)` from the input `x` and the gradient `gz` of the
+/// output before the ReLU.
+pub(super) fn weight_grad(g: &Geo, x: &[f32], gz: &[f32]) -> Vec<f32> {
+    let (kk, cp) = (g.k * g.k, g.c_out.next_multiple_of(CHUNK));
+    let hits = (&Hits::new(g.h, g.ho, g), &Hits::new(g.w, g.wo, g));
+    let task = Task { g, hits, x, relu: false, cp };
+    let partials: Vec<Vec<f32>> = tasks(g).par_iter().map(|&(b, oy0)| task.weight_grad(gz, b, oy0)).collect();
+    let sum = sum_partials(&partials, cp);
+    let mut gw = vec![0f32; g.c_out * g.c * kk];
+    for (i, s) in sum.chunks_exact(cp).enumerate() {
+        for (co, &v) in s[..g.c_out].iter().enumerate() {
+            gw[co * g.c * kk + i] = v;
+        }
+    }
+    gw
+}
+
+#[cfg(test)]
+mod tests {
+    use super::super::{forward as conv_forward, gemm_weight_grad, Geo, Path};
+    use super::{forward, pays, weight_grad, MAX_DENSITY};
+
+    /// Reproducible sparse values: about `density` of them non-zero, in [-1, 1).
+    fn sparse_values(len: usize, density: f64, seed: u32) -> Vec<f32> {
+        let mut s = seed.wrapping_mul(2_654_435_761).wrapping_add(7);
+        let mut next = move || {
+            s = s.wrapping_mul(1_664_525).wrapping_add(1_013_904_223);
+            (s >> 8) as f64 / (1u32 << 24) as f64
+        };
+        (0..len).map(|_| if next() < density { (2.0 * next() - 1.0) as f32 } else { 0.0 }).collect()
+    }
+
+    fn close(a: &[f32], b: &[f32], what: &str) {
+        assert_eq!(a.len(), b.len(), "{what}: lengths");
+        for (i, (x, y)) in a.iter().zip(b).enumerate() {
+            assert!((x - y).abs() <= 1e-4 * (1.0 + y.abs()), "{what}: element {i}: {x} against {y}");
+        }
+    }
+
+    /// The sparse kernels against the banded GEMM, forward and weight gradient, for 3x3
+    /// kernels at strides 1 and 2 and 1x1 kernels, on shapes with partial tasks and
+    /// partial accumulator vectors, and on inputs with non-zeros at every border.
+    #[test]
+    fn sparse_kernels_match_the_gemm() {
+        for (i, &(c, b, h, w, c_out, k, s)) in [
+            (5, 2, 19, 37, 6, 3, 1),
+            (30, 1, 21, 50, 32, 3, 2),
+            (4, 2, 9, 33, 13, 1, 1),
+            (3, 1, 6, 7, 9, 3, 2),
+        ]
+        .iter()
+        .enumerate()
+        {
+            let g = Geo::new(&[c, b, h, w], c_out, k, s).unwrap();
+            let mut x = sparse_values(c * b * h * w, 0.05, 4 * i as u32);
+            // Corners and edges of every plane.
+            for p in x.chunks_mut(h * w) {
+                for at in [0, w - 1, (h - 1) * w, h * w - 1, w / 2, (h / 2) * w] {
+                    p[at] = 0.75;
+                }
+            }
+            let wt = sparse_values(c_out * c * k * k, 1.0, 4 * i as u32 + 1);
+            let bias = sparse_values(c_out, 1.0, 4 * i as u32 + 2);
+            let gz = sparse_values(c_out * g.n(), 1.0, 4 * i as u32 + 3);
+            let what = format!("{c}x{b}x{h}x{w} -> {c_out}, k {k}, s {s}");
+            for relu in [true, false] {
+                close(
+                    &forward(&g, &x, &wt, &bias, relu),
+                    &conv_forward(&g, &x, &wt, &bias, relu, Path::Gemm),
+                    &format!("{what}: forward, relu {relu}"),
+                );
+            }
+            close(
+                &weight_grad(&g, &x, &gz),
+                &gemm_weight_grad(&g, &x, &gz, &g.bands()),
+                &format!("{what}: weight gradient"),
+            );
+        }
+    }
+
+    #[test]
+    fn only_sparse_inputs_take_the_sparse_kernels() {
+        let g = Geo::new(&[30, 2, 160, 280], 32, 3, 2).unwrap();
+        let len = 30 * 2 * 160 * 280;
+        assert!(pays(&g, &sparse_values(len, 0.03, 1)));
+        assert!(pays(&g, &vec![0f32; len]));
+        assert!(!pays(&g, &sparse_values(len, 2.0 * MAX_DENSITY, 2)));
+        assert!(!pays(&g, &sparse_values(len, 0.5, 3)));
+        // Sparse where the first samples look, dense further on: the count decides.
+        let mut x = sparse_values(len, 0.01, 4);
+        x[len / 2..].iter_mut().for_each(|v| *v = 1.0);
+        assert!(!pays(&g, &x));
+    }
+}
