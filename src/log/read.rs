@@ -8,6 +8,12 @@
 //! topic, so `/lidar` can be a `foxglove.PointCloud` or a ROS 2 `sensor_msgs/msg/PointCloud2`
 //! on whatever topic a fleet uses.
 //!
+//! Point clouds (most of a log's bytes) are decoded on other threads while the reader goes
+//! on decompressing chunks: each message's bytes are copied out of its chunk and decoded by
+//! a rayon task, at most [`MAX_CLOUDS_IN_FLIGHT`] at once (beyond that the reader decodes
+//! the message itself), and the sweeps are put back in file order. A bad point cloud fails
+//! the read with the same error, at the same position, as if it had been decoded in turn.
+//!
 //! Errors name the file, the byte position the reader had reached, and what is wrong.
 
 use std::collections::{BTreeMap, HashMap};
@@ -15,6 +21,8 @@ use std::fmt;
 use std::fs::File;
 use std::io::Read;
 use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicUsize, Ordering};
+use std::sync::mpsc;
 
 use foxglove::messages as fg;
 use mcap::records::Record;
@@ -23,8 +31,12 @@ use prost::Message as _;
 
 use super::pointcloud2::{decode_foxglove_pointcloud, decode_pointcloud2};
 use super::schema::*;
-use super::{ActorClass, ActorFrame, ActorState, EgoPose, HdMap, Log, Nanos, TagFrame};
+use super::{ActorClass, ActorFrame, ActorState, EgoPose, HdMap, Log, Nanos, Sweep, TagFrame};
 use crate::geom::Pose3;
+
+/// Point clouds copied out and waiting for (or in) decoding, at most: bounds the memory the
+/// copies take when decoding falls behind reading.
+pub const MAX_CLOUDS_IN_FLIGHT: usize = 32;
 
 /// Default bound on any single record (and decompressed chunk): 512 MiB.
 pub const DEFAULT_RECORD_LENGTH_LIMIT: usize = 512 << 20;
@@ -132,7 +144,36 @@ struct State<'a> {
     lidar_channel: Option<u16>,
     log: Log,
     saw_meta: bool,
+    /// Point clouds met in the last record, to decode (`read_log_detailed` takes them).
+    clouds: Vec<Cloud>,
+    /// Point clouds met so far: the next one's index in file order.
+    cloud_count: usize,
 }
+
+/// A point-cloud message, copied out of its chunk.
+struct Cloud {
+    /// Its place among the file's point clouds.
+    index: usize,
+    ros2: bool,
+    log_time: Nanos,
+    data: Vec<u8>,
+    /// What an error decoding it begins with ("message at log time ... on ...").
+    context: String,
+}
+
+impl Cloud {
+    fn decode(&self) -> Result<Sweep, String> {
+        let sweep = if self.ros2 {
+            decode_pointcloud2(&self.data, self.log_time)
+        } else {
+            decode_foxglove_pointcloud(&self.data, self.log_time)
+        };
+        sweep.map_err(|e| format!("{}: {e}", self.context))
+    }
+}
+
+/// A decoded point cloud: its index, the reader's position after its record, the sweep.
+type Decoded = (usize, u64, Result<Sweep, String>);
 
 /// Reads a whole log. See the module docs for what it accepts.
 pub fn read_log(path: &Path, options: &ReadOptions) -> Result<Log, LogError> {
@@ -157,24 +198,58 @@ pub fn read_log_detailed(path: &Path, options: &ReadOptions) -> Result<ReadLog, 
         lidar_channel: None,
         log: Log::default(),
         saw_meta: false,
+        clouds: Vec::new(),
+        cloud_count: 0,
     };
-    let mut fed: u64 = 0;
-    while let Some(event) = reader.next_event() {
-        let event = event.map_err(|e| err(Some(fed), describe_mcap_error(&e, file_size)))?;
-        match event {
-            LinearReadEvent::ReadRequest(n) => {
-                let buf = reader.insert(n);
-                let read = file.read(buf).map_err(|e| err(Some(fed), format!("read failed: {e}")))?;
-                reader.notify_read(read);
-                fed += read as u64;
-            }
-            LinearReadEvent::Record { data, opcode } => {
-                let record = mcap::parse_record(opcode, data)
-                    .map_err(|e| err(Some(fed), format!("bad record (opcode {opcode:#04x}): {e}")))?;
-                state.handle(record).map_err(|what| err(Some(fed), what))?;
+    let (tx, rx) = mpsc::channel::<Decoded>();
+    let in_flight = AtomicUsize::new(0);
+    let read = rayon::scope(|scope| -> Result<(), LogError> {
+        let mut fed: u64 = 0;
+        while let Some(event) = reader.next_event() {
+            let event = event.map_err(|e| err(Some(fed), describe_mcap_error(&e, file_size)))?;
+            match event {
+                LinearReadEvent::ReadRequest(n) => {
+                    let buf = reader.insert(n);
+                    let read = file.read(buf).map_err(|e| err(Some(fed), format!("read failed: {e}")))?;
+                    reader.notify_read(read);
+                    fed += read as u64;
+                }
+                LinearReadEvent::Record { data, opcode } => {
+                    let record = mcap::parse_record(opcode, data)
+                        .map_err(|e| err(Some(fed), format!("bad record (opcode {opcode:#04x}): {e}")))?;
+                    state.handle(record).map_err(|what| err(Some(fed), what))?;
+                    for cloud in state.clouds.drain(..) {
+                        if in_flight.load(Ordering::Acquire) >= MAX_CLOUDS_IN_FLIGHT {
+                            // Decoding is behind: this one here, rather than a further copy.
+                            let _ = tx.send((cloud.index, fed, cloud.decode()));
+                            continue;
+                        }
+                        in_flight.fetch_add(1, Ordering::AcqRel);
+                        let (tx, in_flight) = (tx.clone(), &in_flight);
+                        scope.spawn(move |_| {
+                            let _ = tx.send((cloud.index, fed, cloud.decode()));
+                            in_flight.fetch_sub(1, Ordering::AcqRel);
+                        });
+                    }
+                }
             }
         }
+        Ok(())
+    });
+    drop(tx);
+    let mut decoded: Vec<Decoded> = rx.into_iter().collect();
+    decoded.sort_by_key(|d| d.0);
+    // The first error in the file wins, as if every cloud had been decoded in turn.
+    let bad = decoded.iter().find_map(|(_, at, r)| r.as_ref().err().map(|what| (*at, what)));
+    match (read, bad) {
+        (Err(e), Some((at, what))) if at <= e.offset.unwrap_or(u64::MAX) => {
+            return Err(err(Some(at), what.clone()))
+        }
+        (Err(e), _) => return Err(e),
+        (Ok(()), Some((at, what))) => return Err(err(Some(at), what.clone())),
+        (Ok(()), None) => {}
     }
+    state.log.sweeps = decoded.into_iter().filter_map(|(_, _, r)| r.ok()).collect();
     state.finish().map_err(|what| err(None, what)).map(|(log, topics, lidar_topic)| ReadLog {
         log,
         topics,
@@ -297,12 +372,14 @@ impl State<'_> {
                 {
                     return Ok(());
                 }
-                let sweep = if kind == Kind::Ros2PointCloud2 {
-                    decode_pointcloud2(data, log_time)
-                } else {
-                    decode_foxglove_pointcloud(data, log_time)
-                };
-                self.log.sweeps.push(sweep.map_err(|e| e.to_string())?);
+                self.clouds.push(Cloud {
+                    index: self.cloud_count,
+                    ros2: kind == Kind::Ros2PointCloud2,
+                    log_time,
+                    data: data.to_vec(),
+                    context: format!("message at log time {log_time} on {}", self.channels[&id].topic),
+                });
+                self.cloud_count += 1;
             }
             Kind::FrameTransforms => {
                 let msg =
