@@ -36,6 +36,23 @@ pub struct Conv {
     pub stride: usize,
     pub relu: bool,
     pub path: Path,
+    /// Round the output to the nearest f16 (and back to f32), in place: the precision the
+    /// learned tagger and stored embeddings keep E at. For inference: the backward pass
+    /// ignores it.
+    pub round_f16: bool,
+}
+
+/// Rounds every value to the nearest f16 and back, in place and in parallel (F16C where
+/// the CPU has it, by the `half` crate's run-time check).
+fn round_to_f16_in_place(y: &mut [f32]) {
+    use half::slice::HalfFloatSliceExt;
+    const CHUNK: usize = 1 << 12;
+    y.par_chunks_mut(CHUNK).for_each(|v| {
+        let mut h = [half::f16::ZERO; CHUNK];
+        let h = &mut h[..v.len()];
+        h.convert_from_f32_slice(v);
+        h.convert_to_f32_slice(v);
+    });
 }
 
 /// Which kernels run, forward and backward.
@@ -535,7 +552,7 @@ impl CustomOp3 for Conv {
                 l1.dims()
             );
         }
-        let y = forward(
+        let mut y = forward(
             &g,
             slice(s1, l1, "input")?,
             slice(s2, l2, "weight")?,
@@ -543,6 +560,9 @@ impl CustomOp3 for Conv {
             self.relu,
             self.path,
         );
+        if self.round_f16 {
+            round_to_f16_in_place(&mut y);
+        }
         Ok((CpuStorage::F32(y), Shape::from((c_out, g.b, g.ho, g.wo))))
     }
 

@@ -347,10 +347,16 @@ impl EmbeddingNet {
     }
 
     fn conv(&self, name: &str, x: &Tensor, relu: bool) -> Result<Tensor> {
+        self.conv_with(name, x, relu, false)
+    }
+
+    /// Layer `name` on `x`, with its output rounded to f16 when `f16` is set.
+    fn conv_with(&self, name: &str, x: &Tensor, relu: bool, f16: bool) -> Result<Tensor> {
         let l = self.layers.iter().find(|l| l.name == name).expect("layer exists for this config");
         let w = self.params[&format!("{name}.weight")].as_tensor();
         let b = self.params[&format!("{name}.bias")].as_tensor();
-        ops::conv2d(x, w, b, l.kernel, l.stride, relu)
+        let conv = if f16 { ops::conv2d_f16 } else { ops::conv2d };
+        conv(x, w, b, l.kernel, l.stride, relu)
     }
 
     /// One backbone: each stage's part of the header's first layer, at the stage's
@@ -371,6 +377,16 @@ impl EmbeddingNet {
     /// (either may be `None` when the config does not read it); the result is
     /// `(De, B, H_out, W_out)`.
     pub fn embed(&self, lidar: Option<&Tensor>, map: Option<&Tensor>) -> Result<Tensor> {
+        self.embed_rounded(lidar, map, false)
+    }
+
+    /// [`EmbeddingNet::embed`] with E rounded to the nearest f16 (the precision the tagger
+    /// and stored embeddings keep), in place by the last convolution. Inference only.
+    pub fn embed_f16(&self, lidar: Option<&Tensor>, map: Option<&Tensor>) -> Result<Tensor> {
+        self.embed_rounded(lidar, map, true)
+    }
+
+    fn embed_rounded(&self, lidar: Option<&Tensor>, map: Option<&Tensor>, f16: bool) -> Result<Tensor> {
         let mut scales: Option<Vec<Tensor>> = None;
         let mut add = |parts: Vec<Tensor>| -> Result<()> {
             scales = Some(match scales.take() {
@@ -395,7 +411,7 @@ impl EmbeddingNet {
             s.push(ops::add_up2(&finer, &coarse)?);
         }
         let hidden = ops::merge(&s[0], &s[1], &s[2])?;
-        self.conv("header.embedding", &hidden, false)
+        self.conv_with("header.embedding", &hidden, false, f16)
     }
 
     /// A for these attributes: `(attributes, De)`.

@@ -86,7 +86,24 @@ pub fn conv2d_on(
     x.contiguous()?.apply_op3(
         &weight.contiguous()?,
         &bias.contiguous()?,
-        super::conv::Conv { kernel, stride, relu, path },
+        super::conv::Conv { kernel, stride, relu, path, round_f16: false },
+    )
+}
+
+/// [`conv2d`] with its output rounded to the nearest f16 and back (inference: the backward
+/// pass ignores the rounding).
+pub fn conv2d_f16(
+    x: &Tensor,
+    weight: &Tensor,
+    bias: &Tensor,
+    kernel: usize,
+    stride: usize,
+    relu: bool,
+) -> Result<Tensor> {
+    x.contiguous()?.apply_op3(
+        &weight.contiguous()?,
+        &bias.contiguous()?,
+        super::conv::Conv { kernel, stride, relu, path: super::conv::Path::Auto, round_f16: true },
     )
 }
 
@@ -230,35 +247,6 @@ pub fn with_f32<R>(t: &Tensor, f: impl FnOnce(&[f32]) -> R) -> Result<R> {
         (candle_core::Storage::Cpu(CpuStorage::F32(v)), Some((start, end))) => Ok(f(&v[start..end])),
         _ => candle_core::bail!("expected a contiguous f32 CPU tensor"),
     }
-}
-
-/// Rounds every value to the nearest f16 and back (the precision stored embeddings keep),
-/// in parallel. Inference only: no backward pass.
-#[derive(Clone, Copy, Debug)]
-pub struct RoundToF16;
-
-impl CustomOp1 for RoundToF16 {
-    fn name(&self) -> &'static str {
-        "sdvsearch-round-to-f16"
-    }
-
-    fn cpu_fwd(&self, storage: &CpuStorage, layout: &Layout) -> Result<(CpuStorage, Shape)> {
-        use half::slice::HalfFloatSliceExt;
-        let x = contiguous_f32(storage, layout, self.name())?;
-        let mut out = vec![0f32; x.len()];
-        out.par_chunks_mut(1 << 14).zip(x.par_chunks(1 << 14)).for_each(|(dst, src)| {
-            let mut h = [half::f16::ZERO; 1 << 14];
-            let h = &mut h[..src.len()];
-            h.convert_from_f32_slice(src);
-            h.convert_to_f32_slice(dst);
-        });
-        Ok((CpuStorage::F32(out), layout.shape().clone()))
-    }
-}
-
-/// [`RoundToF16`] as a function.
-pub fn round_to_f16(x: &Tensor) -> Result<Tensor> {
-    x.contiguous()?.apply_op1_no_bwd(&RoundToF16)
 }
 
 #[cfg(test)]
@@ -439,10 +427,16 @@ mod tests {
     }
 
     #[test]
-    fn round_to_f16_is_candles_round_trip() {
+    fn conv2d_f16_is_conv2d_through_candles_f16_round_trip() {
         let x = (random(&[3, 2, 70, 130], 5) * 1000.0).unwrap();
-        let ours = round_to_f16(&x).unwrap();
-        let theirs = x.to_dtype(candle_core::DType::F16).unwrap().to_dtype(candle_core::DType::F32).unwrap();
+        let (w, b) = (random(&[5, 3], 6), random(&[5], 7));
+        let ours = conv2d_f16(&x, &w, &b, 1, 1, false).unwrap();
+        let theirs = conv2d(&x, &w, &b, 1, 1, false)
+            .unwrap()
+            .to_dtype(candle_core::DType::F16)
+            .unwrap()
+            .to_dtype(candle_core::DType::F32)
+            .unwrap();
         let (a, b): (Vec<f32>, Vec<f32>) = (
             ours.flatten_all().unwrap().to_vec1().unwrap(),
             theirs.flatten_all().unwrap().to_vec1().unwrap(),

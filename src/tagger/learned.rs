@@ -147,7 +147,7 @@ impl LearnedTagger {
         drop(inputs);
         // E at the precision stored embeddings keep, then V = E . a (one product for every
         // attribute and frame).
-        let e = crate::model::ops::round_to_f16(&net.embed(lidar.as_ref(), map_t.as_ref())?)?;
+        let e = net.embed_f16(lidar.as_ref(), map_t.as_ref())?;
         drop((lidar, map_t));
         let attrs = net.attributes();
         let v = net.values(&e, attrs)?;

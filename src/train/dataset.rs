@@ -45,8 +45,20 @@ fn quantize_map(v: f32) -> u8 {
 }
 
 fn dequantize_map(q: u8) -> f32 {
-    f32::from(q) / 255.0 * 3.0 - 1.0
+    DEQUANTIZED[usize::from(q)]
 }
+
+/// `q / 255 * 3 - 1` for every byte, computed at compile time (the same IEEE operations):
+/// a table lookup instead of a division per value.
+const DEQUANTIZED: [f32; 256] = {
+    let mut t = [0f32; 256];
+    let mut q = 0;
+    while q < 256 {
+        t[q] = q as f32 / 255.0 * 3.0 - 1.0;
+        q += 1;
+    }
+    t
+};
 
 /// The map tensor as the network sees it at training time: every value passed through the
 /// byte quantization, so inference can do the same and match.
@@ -264,6 +276,13 @@ impl Dataset {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_dequantization_table_is_the_formula() {
+        for q in 0..=255u8 {
+            assert_eq!(dequantize_map(q).to_bits(), (f32::from(q) / 255.0 * 3.0 - 1.0).to_bits(), "{q}");
+        }
+    }
 
     #[test]
     fn map_quantization_rounds_like_f32_round() {
