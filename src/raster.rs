@@ -238,6 +238,16 @@ pub fn rasterize_lidar(log: &Log, t: Nanos, cfg: &RasterConfig) -> Array3<f32> {
     let g = cfg.input;
     let plane = g.rows * g.cols;
     let mut out = vec![0f32; cfg.lidar_channels() * plane];
+    rasterize_lidar_into(log, t, cfg, &mut out.chunks_mut(plane).collect::<Vec<_>>());
+    Array3::from_shape_vec((cfg.lidar_channels(), g.rows, g.cols), out).expect("the shape fits the buffer")
+}
+
+/// [`rasterize_lidar`] into `planes` (its channels, one slice of rows x cols each), every
+/// value written: the tagger rasterizes a batch straight into the network's input tensor.
+pub fn rasterize_lidar_into(log: &Log, t: Nanos, cfg: &RasterConfig, planes: &mut [&mut [f32]]) {
+    let plane = cfg.input.rows * cfg.input.cols;
+    assert_eq!(planes.len(), cfg.lidar_channels(), "one plane per LiDAR channel");
+    let mut written = 0;
     if let Some(now) = log.ego_pose_at(t) {
         let ego_now_inv = now.inverse();
         // One sweep's channels as bytes: the points land in random order, and a byte per
@@ -247,9 +257,14 @@ pub fn rasterize_lidar(log: &Log, t: Nanos, cfg: &RasterConfig) -> Array3<f32> {
         // The newest sweep at or before t, then every stride-th older one.
         let newest = log.sweeps.partition_point(|s| s.time <= t);
         for k in 0..cfg.sweeps {
+            let out = &mut planes[k * cfg.z_bins..][..cfg.z_bins];
             let Some(i) = newest.checked_sub(1 + k * cfg.sweep_stride.max(1)) else { break };
             let sweep = &log.sweeps[i];
-            let Some(then) = log.ego_pose_at(sweep.time) else { continue };
+            written = k + 1;
+            let Some(then) = log.ego_pose_at(sweep.time) else {
+                out.iter_mut().for_each(|p| p.fill(0.0));
+                continue;
+            };
             // sensor -> ego(then) -> map -> ego(now), as one matrix for every point.
             let to_cells =
                 ToCells::new(ego_now_inv.compose(&then.compose(&log.ego_from_lidar)).matrix(), cfg);
@@ -263,12 +278,15 @@ pub fn rasterize_lidar(log: &Log, t: Nanos, cfg: &RasterConfig) -> Array3<f32> {
                     }
                 }
             }
-            for (o, &h) in out[k * cfg.z_bins * plane..][..cfg.z_bins * plane].iter_mut().zip(&hits) {
-                *o = f32::from(h);
+            for (p, h) in out.iter_mut().zip(hits.chunks_exact(plane)) {
+                for (o, &h) in p.iter_mut().zip(h) {
+                    *o = f32::from(h);
+                }
             }
         }
     }
-    Array3::from_shape_vec((cfg.lidar_channels(), g.rows, g.cols), out).expect("the shape fits the buffer")
+    // Sweeps before the log's first: empty.
+    planes[written * cfg.z_bins..].iter_mut().for_each(|p| p.fill(0.0));
 }
 
 /// Marks the cells a polyline passes through (sampled every quarter cell). Segments whose
@@ -298,9 +316,19 @@ fn for_cells_on_line(g: &BevGrid, sdv: Pose2, line: &[Point], mut f: impl FnMut(
 pub fn rasterize_map(map: &HdMap, sdv: Pose2, g: &BevGrid) -> Array3<f32> {
     let plane = g.rows * g.cols;
     let mut out = vec![0f32; MapChannel::ALL.len() * plane];
-    let at = |c: MapChannel, r: usize, col: usize| c.index() * plane + r * g.cols + col;
+    rasterize_map_into(map, sdv, g, &mut out.chunks_mut(plane).collect::<Vec<_>>());
+    Array3::from_shape_vec((MapChannel::ALL.len(), g.rows, g.cols), out).expect("the shape fits the buffer")
+}
+
+/// [`rasterize_map`] into `planes` (its 15 channels, one zeroed slice of rows x cols each):
+/// the tagger rasterizes a batch straight into the network's input tensor.
+pub fn rasterize_map_into(map: &HdMap, sdv: Pose2, g: &BevGrid, out: &mut [&mut [f32]]) {
+    assert_eq!(out.len(), MapChannel::ALL.len(), "one plane per map channel");
+    let at = |r: usize, col: usize| r * g.cols + col;
     for d in map.drivable_areas.values() {
-        for_cells_in_polygon(g, sdv, &d.area_boundary, |r, c| out[at(MapChannel::DrivableArea, r, c)] = 1.0);
+        for_cells_in_polygon(g, sdv, &d.area_boundary, |r, c| {
+            out[MapChannel::DrivableArea.index()][at(r, c)] = 1.0
+        });
     }
     for lane in map.lane_segments.values() {
         let poly = lane.polygon();
@@ -319,32 +347,36 @@ pub fn rasterize_map(map: &HdMap, sdv: Pose2, g: &BevGrid) -> Array3<f32> {
             TurnDirection::Straight => None,
         };
         for_cells_in_polygon(g, sdv, &poly, |r, c| {
-            out[at(MapChannel::Lanes, r, c)] = 1.0;
+            out[MapChannel::Lanes.index()][at(r, c)] = 1.0;
             if let Some((cos, sin)) = direction {
-                out[at(MapChannel::LaneDirectionCos, r, c)] = cos;
-                out[at(MapChannel::LaneDirectionSin, r, c)] = sin;
+                out[MapChannel::LaneDirectionCos.index()][at(r, c)] = cos;
+                out[MapChannel::LaneDirectionSin.index()][at(r, c)] = sin;
             }
             if lane.is_intersection {
-                out[at(MapChannel::IntersectionLanes, r, c)] = 1.0;
+                out[MapChannel::IntersectionLanes.index()][at(r, c)] = 1.0;
             }
             if let Some(turn) = turn {
-                out[at(turn, r, c)] = 1.0;
+                out[turn.index()][at(r, c)] = 1.0;
             }
-            out[at(MapChannel::SpeedLimit, r, c)] = speed;
+            out[MapChannel::SpeedLimit.index()][at(r, c)] = speed;
         });
-        for_cells_on_line(g, sdv, &lane.centerline, |r, c| out[at(MapChannel::Centerlines, r, c)] = 1.0);
+        for_cells_on_line(g, sdv, &lane.centerline, |r, c| {
+            out[MapChannel::Centerlines.index()][at(r, c)] = 1.0
+        });
         for line in [&lane.left_lane_boundary, &lane.right_lane_boundary] {
-            for_cells_on_line(g, sdv, line, |r, c| out[at(MapChannel::LaneBoundaries, r, c)] = 1.0);
+            for_cells_on_line(g, sdv, line, |r, c| out[MapChannel::LaneBoundaries.index()][at(r, c)] = 1.0);
         }
     }
     for i in map.intersections.values() {
-        for_cells_in_polygon(g, sdv, &i.polygon, |r, c| out[at(MapChannel::Intersections, r, c)] = 1.0);
+        for_cells_in_polygon(g, sdv, &i.polygon, |r, c| {
+            out[MapChannel::Intersections.index()][at(r, c)] = 1.0
+        });
     }
     for x in map.pedestrian_crossings.values() {
-        for_cells_in_polygon(g, sdv, &x.polygon, |r, c| out[at(MapChannel::Crossings, r, c)] = 1.0);
+        for_cells_in_polygon(g, sdv, &x.polygon, |r, c| out[MapChannel::Crossings.index()][at(r, c)] = 1.0);
     }
     for s in map.sidewalks.values() {
-        for_cells_in_polygon(g, sdv, &s.polygon, |r, c| out[at(MapChannel::Sidewalks, r, c)] = 1.0);
+        for_cells_in_polygon(g, sdv, &s.polygon, |r, c| out[MapChannel::Sidewalks.index()][at(r, c)] = 1.0);
     }
     for l in map.traffic_lights.values() {
         let disc: Vec<Point> = (0..12)
@@ -353,12 +385,11 @@ pub fn rasterize_map(map: &HdMap, sdv: Pose2, g: &BevGrid) -> Array3<f32> {
                 Point::new(l.position.x + 1.5 * a.cos(), l.position.y + 1.5 * a.sin())
             })
             .collect();
-        for_cells_in_polygon(g, sdv, &disc, |r, c| out[at(MapChannel::TrafficLights, r, c)] = 1.0);
+        for_cells_in_polygon(g, sdv, &disc, |r, c| out[MapChannel::TrafficLights.index()][at(r, c)] = 1.0);
     }
     for s in map.stop_lines.values() {
-        for_cells_on_line(g, sdv, &s.line, |r, c| out[at(MapChannel::StopLines, r, c)] = 1.0);
+        for_cells_on_line(g, sdv, &s.line, |r, c| out[MapChannel::StopLines.index()][at(r, c)] = 1.0);
     }
-    Array3::from_shape_vec((MapChannel::ALL.len(), g.rows, g.cols), out).expect("the shape fits the buffer")
 }
 
 /// Where an attribute is supervised.

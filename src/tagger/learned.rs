@@ -20,11 +20,18 @@ use crate::log::{Log, Nanos};
 use crate::model::ops::with_f32;
 use crate::model::Checkpoint;
 use crate::query::Region;
-use crate::raster::{rasterize_lidar, rasterize_map, MapChannel};
+use crate::raster::{rasterize_lidar_into, rasterize_map_into, MapChannel};
 use crate::regions::{all_region_masks, Mask};
 
-/// One frame's rasterized LiDAR and map channels, flattened (empty when not read).
-type FrameInputs = (Vec<f32>, Vec<f32>);
+/// The planes of a `(C, B, H, W)` batch buffer, by frame: frame `j` gets planes
+/// `c B + j` for every channel `c`, in channel order (none when the buffer is empty).
+fn frame_planes(buf: &mut [f32], b: usize, plane: usize) -> Vec<Vec<&mut [f32]>> {
+    let mut frames: Vec<Vec<&mut [f32]>> = (0..b).map(|_| Vec::new()).collect();
+    for (i, p) in buf.chunks_mut(plane).enumerate() {
+        frames[i % b].push(p);
+    }
+    frames
+}
 
 /// Frames per network call.
 pub const DEFAULT_BATCH: usize = 8;
@@ -107,44 +114,33 @@ impl LearnedTagger {
             times.iter().map(|&t| log.ego_pose_at(t).map(|p| p.to_pose2()).unwrap_or_default()).collect();
         let b = times.len();
         let plane = r.input.rows * r.input.cols;
-        // Rasterize the frames in parallel.
-        let inputs: Vec<FrameInputs> = times
-            .par_iter()
-            .zip(&poses)
-            .map(|(&t, &sdv)| {
-                let lidar = if net.config.use_lidar {
-                    rasterize_lidar(log, t, r).into_raw_vec_and_offset().0
-                } else {
-                    Vec::new()
-                };
-                let m = match (net.config.use_map, map) {
-                    (true, Some(map)) => rasterize_map(map, sdv, &r.input).into_raw_vec_and_offset().0,
-                    _ => Vec::new(),
-                };
-                (lidar, m)
-            })
+        // The batch's input tensors, `(C, B, H, W)`, each frame rasterized straight into
+        // its planes, in parallel; map values through the byte quantization the training
+        // set keeps them in.
+        let lidar_c = if net.config.use_lidar { r.lidar_channels() } else { 0 };
+        let map_c = if net.config.use_map && map.is_some() { MapChannel::ALL.len() } else { 0 };
+        let mut lidar_buf = vec![0f32; lidar_c * b * plane];
+        let mut map_buf = vec![0f32; map_c * b * plane];
+        let mut planes: Vec<_> = frame_planes(&mut lidar_buf, b, plane)
+            .into_iter()
+            .zip(frame_planes(&mut map_buf, b, plane))
             .collect();
-        // `(C, B, H, W)`, one plane per task; map values through the byte quantization the
-        // training set keeps them in.
-        let stack = |channels: usize, pick: &(dyn Fn(&FrameInputs) -> &Vec<f32> + Sync), quantize: bool| {
-            let mut out = vec![0f32; channels * b * plane];
-            out.par_chunks_mut(plane).enumerate().for_each(|(i, dst)| {
-                let src = &pick(&inputs[i % b])[(i / b) * plane..][..plane];
-                if quantize {
-                    dst.iter_mut()
-                        .zip(src)
-                        .for_each(|(d, &s)| *d = crate::train::dataset::quantized_map_value(s));
-                } else {
-                    dst.copy_from_slice(src);
+        planes.par_iter_mut().zip(times.par_iter().zip(&poses)).for_each(|((lp, mp), (&t, &sdv))| {
+            if lidar_c > 0 {
+                rasterize_lidar_into(log, t, r, lp);
+            }
+            if let (true, Some(map)) = (map_c > 0, map) {
+                rasterize_map_into(map, sdv, &r.input, mp);
+                for v in mp.iter_mut().flat_map(|p| p.iter_mut()) {
+                    *v = crate::train::dataset::quantized_map_value(*v);
                 }
-            });
-            Tensor::from_vec(out, (channels, b, r.input.rows, r.input.cols), &Device::Cpu)
-        };
+            }
+        });
+        drop(planes);
+        let shape = |c| (c, b, r.input.rows, r.input.cols);
         let lidar =
-            if net.config.use_lidar { Some(stack(r.lidar_channels(), &|x| &x.0, false)?) } else { None };
-        let map_t =
-            if net.config.use_map { Some(stack(MapChannel::ALL.len(), &|x| &x.1, true)?) } else { None };
-        drop(inputs);
+            (lidar_c > 0).then(|| Tensor::from_vec(lidar_buf, shape(lidar_c), &Device::Cpu)).transpose()?;
+        let map_t = (map_c > 0).then(|| Tensor::from_vec(map_buf, shape(map_c), &Device::Cpu)).transpose()?;
         // E at the precision stored embeddings keep, then V = E . a (one product for every
         // attribute and frame).
         let e = net.embed_f16(lidar.as_ref(), map_t.as_ref())?;
