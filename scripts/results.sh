@@ -8,7 +8,7 @@
 # DATA (default out/results) holds the fleet: DATA/{grid,random,spider}/{train,val,test},
 # simulated here if missing with the seeds the shipped checkpoint was trained on. CKPTS
 # (default assets/models) holds the comparison checkpoints (map-only, lidar-only,
-# full-at-400, full, separate); the main model is the built-in one (assets/model). All are
+# full-at-1500, full, separate); the main model is the built-in one (assets/model). All are
 # shipped calibrated (see docs/RESULTS.md for the commands that trained and calibrated them).
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -39,7 +39,7 @@ TRAIN=("$DATA/grid/train" "$DATA/grid/val" "$DATA/random/train" "$DATA/random/va
 part=$(mktemp)
 "$BIN" eval --logs "${TEST[@]}" --train-logs "${TRAIN[@]}" \
     --ablation "map=$CKPTS/map-only" --ablation "lidar=$CKPTS/lidar-only" \
-    --ablation "lidar+map, same 400 steps=$CKPTS/full-at-400" \
+    --ablation "lidar+map, same 1500 steps=$CKPTS/full-at-1500" \
     --base "$CKPTS/full" --separate "$CKPTS/separate" --out "$part"
 
 learned="$DATA/index-learned"
