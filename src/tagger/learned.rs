@@ -33,6 +33,15 @@ fn frame_planes(buf: &mut [f32], b: usize, plane: usize) -> Vec<Vec<&mut [f32]>>
     frames
 }
 
+/// One batch's timesteps, SDV poses and network inputs (`(C, B, H, W)`; `None` for an input
+/// the network does not read).
+struct Batch<'t> {
+    times: &'t [Nanos],
+    poses: Vec<crate::geom::Pose2>,
+    lidar: Option<Tensor>,
+    map: Option<Tensor>,
+}
+
 /// Frames per network call.
 pub const DEFAULT_BATCH: usize = 8;
 
@@ -90,9 +99,20 @@ impl LearnedTagger {
         let mut frames = Vec::with_capacity(times.len());
         let mut stored =
             keep.then(|| LogEmbeddings::new(&self.checkpoint, self.grid(), self.vehicle_threshold()));
-        for chunk in times.chunks(self.batch.max(1)) {
-            let (mut f, e) =
-                self.tag_times(log, chunk, keep).map_err(|e| unusable(format!("network: {e}")))?;
+        let network = |e: candle_core::Error| unusable(format!("network: {e}"));
+        // The next batch is rasterized while the network runs on this one: both share the
+        // thread pool, and rasterizing fills the network's idle moments (its small layers
+        // and the syncs between layers).
+        let chunks: Vec<&[Nanos]> = times.chunks(self.batch.max(1)).collect();
+        let mut next = chunks.first().map(|c| self.rasterize_batch(log, c));
+        for i in 0..chunks.len() {
+            let batch = next.take().expect("each batch is rasterized before its turn").map_err(network)?;
+            let (tagged, following) = rayon::join(
+                || self.tag_batch(log, batch, keep),
+                || chunks.get(i + 1).map(|c| self.rasterize_batch(log, c)),
+            );
+            next = following;
+            let (mut f, e) = tagged.map_err(network)?;
             frames.append(&mut f);
             if let (Some(s), Some(e)) = (stored.as_mut(), e) {
                 s.frames.extend(e);
@@ -101,12 +121,8 @@ impl LearnedTagger {
         Ok((frames, stored))
     }
 
-    fn tag_times(
-        &self,
-        log: &Log,
-        times: &[Nanos],
-        keep: bool,
-    ) -> candle_core::Result<(Vec<TaggedFrame>, Option<Vec<FrameEmbeddings>>)> {
+    /// The network's inputs for these timesteps.
+    fn rasterize_batch<'t>(&self, log: &Log, times: &'t [Nanos]) -> candle_core::Result<Batch<'t>> {
         let net = &self.checkpoint.net;
         let r = &net.raster;
         let map = log.map.as_ref();
@@ -141,6 +157,22 @@ impl LearnedTagger {
         let lidar =
             (lidar_c > 0).then(|| Tensor::from_vec(lidar_buf, shape(lidar_c), &Device::Cpu)).transpose()?;
         let map_t = (map_c > 0).then(|| Tensor::from_vec(map_buf, shape(map_c), &Device::Cpu)).transpose()?;
+        Ok(Batch { times, poses, lidar, map: map_t })
+    }
+
+    /// The network on a rasterized batch, and each frame's grids (and stored embeddings
+    /// when `keep`).
+    fn tag_batch(
+        &self,
+        log: &Log,
+        batch: Batch<'_>,
+        keep: bool,
+    ) -> candle_core::Result<(Vec<TaggedFrame>, Option<Vec<FrameEmbeddings>>)> {
+        let net = &self.checkpoint.net;
+        let r = &net.raster;
+        let map = log.map.as_ref();
+        let Batch { times, poses, lidar, map: map_t } = batch;
+        let b = times.len();
         // E at the precision stored embeddings keep, then V = E . a (one product for every
         // attribute and frame).
         let e = net.embed_f16(lidar.as_ref(), map_t.as_ref())?;
