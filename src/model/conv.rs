@@ -594,3 +594,24 @@ impl CustomOp3 for Conv {
         ))
     }
 }
+
+#[cfg(test)]
+mod test_support {
+    /// Reproducible values in [-1, 1), about `density` of them non-zero (1.0: all).
+    pub(super) fn values(len: usize, density: f64, seed: u32) -> Vec<f32> {
+        let mut s = seed.wrapping_mul(2_654_435_761).wrapping_add(7);
+        let mut next = move || {
+            s = s.wrapping_mul(1_664_525).wrapping_add(1_013_904_223);
+            (s >> 8) as f64 / (1u32 << 24) as f64
+        };
+        (0..len).map(|_| if next() < density { (2.0 * next() - 1.0) as f32 } else { 0.0 }).collect()
+    }
+
+    /// Asserts that two kernels' results agree up to rounding.
+    pub(super) fn close(a: &[f32], b: &[f32], what: &str) {
+        assert_eq!(a.len(), b.len(), "{what}: lengths");
+        for (i, (x, y)) in a.iter().zip(b).enumerate() {
+            assert!((x - y).abs() <= 1e-4 * (1.0 + y.abs()), "{what}: element {i}: {x} against {y}");
+        }
+    }
+}

@@ -83,11 +83,7 @@ pub fn conv2d_on(
     relu: bool,
     path: super::conv::Path,
 ) -> Result<Tensor> {
-    x.contiguous()?.apply_op3(
-        &weight.contiguous()?,
-        &bias.contiguous()?,
-        super::conv::Conv { kernel, stride, relu, path, round_f16: false },
-    )
+    apply_conv(x, weight, bias, super::conv::Conv { kernel, stride, relu, path, round_f16: false })
 }
 
 /// [`conv2d`] with its output rounded to the nearest f16 and back (inference: the backward
@@ -100,11 +96,12 @@ pub fn conv2d_f16(
     stride: usize,
     relu: bool,
 ) -> Result<Tensor> {
-    x.contiguous()?.apply_op3(
-        &weight.contiguous()?,
-        &bias.contiguous()?,
-        super::conv::Conv { kernel, stride, relu, path: super::conv::Path::Auto, round_f16: true },
-    )
+    let path = super::conv::Path::Auto;
+    apply_conv(x, weight, bias, super::conv::Conv { kernel, stride, relu, path, round_f16: true })
+}
+
+fn apply_conv(x: &Tensor, weight: &Tensor, bias: &Tensor, op: super::conv::Conv) -> Result<Tensor> {
+    x.contiguous()?.apply_op3(&weight.contiguous()?, &bias.contiguous()?, op)
 }
 
 /// `relu(a + up2(b) + up4(c))` for `(C, B, H, W)`, `(C, B, H/2, W/2)` and

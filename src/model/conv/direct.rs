@@ -623,26 +623,9 @@ mod x86 {
 
 #[cfg(test)]
 mod tests {
+    use super::super::test_support::{close, values};
     use super::super::{forward as conv_forward, gemm_weight_grad, Geo, Path};
     use super::{forward_on, weight_grad_on, Isa};
-
-    fn values(len: usize, seed: u32) -> Vec<f32> {
-        // A small LCG: reproducible values in [-1, 1).
-        let mut s = seed.wrapping_mul(2_654_435_761).wrapping_add(1);
-        (0..len)
-            .map(|_| {
-                s = s.wrapping_mul(1_664_525).wrapping_add(1_013_904_223);
-                (s >> 8) as f32 / (1u32 << 23) as f32 - 1.0
-            })
-            .collect()
-    }
-
-    fn close(a: &[f32], b: &[f32], what: &str) {
-        assert_eq!(a.len(), b.len(), "{what}: lengths");
-        for (i, (x, y)) in a.iter().zip(b).enumerate() {
-            assert!((x - y).abs() <= 1e-4 * (1.0 + y.abs()), "{what}: element {i}: {x} against {y}");
-        }
-    }
 
     /// Each instruction set this CPU has, against the banded GEMM, forward and 3x3 weight
     /// gradients, on shapes with partial channel tiles, partial vectors and both strides.
@@ -660,10 +643,10 @@ mod tests {
                 .enumerate()
         {
             let g = Geo::new(&[c, b, h, w], c_out, k, s).unwrap();
-            let x = values(c * b * h * w, 3 * i as u32);
-            let wt = values(c_out * c * k * k, 3 * i as u32 + 1);
-            let bias = values(c_out, 3 * i as u32 + 2);
-            let gz = values(c_out * g.n(), 3 * i as u32 + 3);
+            let x = values(c * b * h * w, 1.0, 3 * i as u32);
+            let wt = values(c_out * c * k * k, 1.0, 3 * i as u32 + 1);
+            let bias = values(c_out, 1.0, 3 * i as u32 + 2);
+            let gz = values(c_out * g.n(), 1.0, 3 * i as u32 + 3);
             let y = conv_forward(&g, &x, &wt, &bias, true, Path::Gemm);
             let gw = gemm_weight_grad(&g, &x, &gz, &g.bands());
             for &isa in &isas {

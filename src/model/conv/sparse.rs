@@ -318,25 +318,9 @@ pub(super) fn weight_grad(g: &Geo, x: &[f32], gz: &[f32]) -> Vec<f32> {
 
 #[cfg(test)]
 mod tests {
+    use super::super::test_support::{close, values as sparse_values};
     use super::super::{forward as conv_forward, gemm_weight_grad, Geo, Path};
     use super::{forward, pays, weight_grad, MAX_DENSITY};
-
-    /// Reproducible sparse values: about `density` of them non-zero, in [-1, 1).
-    fn sparse_values(len: usize, density: f64, seed: u32) -> Vec<f32> {
-        let mut s = seed.wrapping_mul(2_654_435_761).wrapping_add(7);
-        let mut next = move || {
-            s = s.wrapping_mul(1_664_525).wrapping_add(1_013_904_223);
-            (s >> 8) as f64 / (1u32 << 24) as f64
-        };
-        (0..len).map(|_| if next() < density { (2.0 * next() - 1.0) as f32 } else { 0.0 }).collect()
-    }
-
-    fn close(a: &[f32], b: &[f32], what: &str) {
-        assert_eq!(a.len(), b.len(), "{what}: lengths");
-        for (i, (x, y)) in a.iter().zip(b).enumerate() {
-            assert!((x - y).abs() <= 1e-4 * (1.0 + y.abs()), "{what}: element {i}: {x} against {y}");
-        }
-    }
 
     /// The sparse kernels against the banded GEMM, forward and weight gradient, for 3x3
     /// kernels at strides 1 and 2 and 1x1 kernels, on shapes with partial tasks and
