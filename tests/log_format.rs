@@ -374,3 +374,34 @@ fn our_logs_read_correctly_with_an_independent_reader() {
         assert_eq!(v["metadata"]["sdvsearch.log"]["seed"], "42");
     }
 }
+
+/// Point clouds are decoded on other threads while the reader goes on; with many bad ones,
+/// the error is still the first in the file, at its position.
+#[test]
+fn the_first_bad_point_cloud_in_the_file_is_the_error() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("bad-clouds.mcap");
+    {
+        let mut w =
+            mcap::Writer::new(std::io::BufWriter::new(std::fs::File::create(&path).unwrap())).unwrap();
+        let schema = w.add_schema("foxglove.PointCloud", "protobuf", b"").unwrap();
+        let channel = w.add_channel(schema, "/lidar", "protobuf", &Default::default()).unwrap();
+        for i in 0..64u32 {
+            // Not a protobuf message: field 15, wire type 7 (invalid), then noise.
+            let data = [0x7f, 0xff, 0xff, 0xff, i as u8];
+            let header = mcap::records::MessageHeader {
+                channel_id: channel,
+                sequence: i,
+                log_time: 1_000 + u64::from(i),
+                publish_time: 1_000 + u64::from(i),
+            };
+            w.write_to_known_channel(&header, &data).unwrap();
+        }
+        w.finish().unwrap();
+    }
+    for _ in 0..5 {
+        let e = read_log(&path, &ReadOptions::default()).unwrap_err().to_string();
+        assert!(e.contains("bad-clouds.mcap"), "{e}");
+        assert!(e.contains("message at log time 1000 on /lidar"), "{e}");
+    }
+}

@@ -21,7 +21,7 @@ use std::fmt;
 use std::fs::File;
 use std::io::Read;
 use std::path::{Path, PathBuf};
-use std::sync::atomic::{AtomicUsize, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
 use std::sync::mpsc;
 
 use foxglove::messages as fg;
@@ -203,9 +203,15 @@ pub fn read_log_detailed(path: &Path, options: &ReadOptions) -> Result<ReadLog, 
     };
     let (tx, rx) = mpsc::channel::<Decoded>();
     let in_flight = AtomicUsize::new(0);
+    // Set by a cloud that failed to decode: nothing later in the file can be reported
+    // first, so the reader stops.
+    let failed = AtomicBool::new(false);
     let read = rayon::scope(|scope| -> Result<(), LogError> {
         let mut fed: u64 = 0;
         while let Some(event) = reader.next_event() {
+            if failed.load(Ordering::Acquire) {
+                break;
+            }
             let event = event.map_err(|e| err(Some(fed), describe_mcap_error(&e, file_size)))?;
             match event {
                 LinearReadEvent::ReadRequest(n) => {
@@ -219,15 +225,23 @@ pub fn read_log_detailed(path: &Path, options: &ReadOptions) -> Result<ReadLog, 
                         .map_err(|e| err(Some(fed), format!("bad record (opcode {opcode:#04x}): {e}")))?;
                     state.handle(record).map_err(|what| err(Some(fed), what))?;
                     for cloud in state.clouds.drain(..) {
+                        let (at, failed) = (fed, &failed);
+                        let decode = move |cloud: Cloud, tx: &mpsc::Sender<Decoded>| {
+                            let sweep = cloud.decode();
+                            if sweep.is_err() {
+                                failed.store(true, Ordering::Release);
+                            }
+                            let _ = tx.send((cloud.index, at, sweep));
+                        };
                         if in_flight.load(Ordering::Acquire) >= MAX_CLOUDS_IN_FLIGHT {
                             // Decoding is behind: this one here, rather than a further copy.
-                            let _ = tx.send((cloud.index, fed, cloud.decode()));
+                            decode(cloud, &tx);
                             continue;
                         }
                         in_flight.fetch_add(1, Ordering::AcqRel);
                         let (tx, in_flight) = (tx.clone(), &in_flight);
                         scope.spawn(move |_| {
-                            let _ = tx.send((cloud.index, fed, cloud.decode()));
+                            decode(cloud, &tx);
                             in_flight.fetch_sub(1, Ordering::AcqRel);
                         });
                     }
