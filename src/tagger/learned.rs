@@ -6,8 +6,9 @@
 //! f16, the precision stored embeddings keep, so that retagging from them gives the same
 //! values), and V = E . a per attribute ([`post_process`]: discrete tags become calibrated
 //! probabilities; map tags are kept inside the map's intersections, the only place they
-//! are learned; densities cannot be negative). Frames are rasterized and post-processed
-//! in parallel, and the network runs on batches of them.
+//! are learned; densities cannot be negative). Frames are rasterized (straight into the
+//! batch's input tensors) and post-processed in parallel, the network runs on batches of
+//! them, and the next batch is rasterized while the network runs on this one.
 //! Pure: the checkpoint is loaded by the caller.
 
 use candle_core::{Device, Tensor};
