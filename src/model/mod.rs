@@ -355,8 +355,9 @@ impl EmbeddingNet {
         let l = self.layers.iter().find(|l| l.name == name).expect("layer exists for this config");
         let w = self.params[&format!("{name}.weight")].as_tensor();
         let b = self.params[&format!("{name}.bias")].as_tensor();
-        let conv = if f16 { ops::conv2d_f16 } else { ops::conv2d };
-        conv(x, w, b, l.kernel, l.stride, relu)
+        let op =
+            conv::Conv { kernel: l.kernel, stride: l.stride, relu, path: conv::Path::Auto, round_f16: f16 };
+        ops::conv2d_with(x, w, b, op)
     }
 
     /// One backbone: each stage's part of the header's first layer, at the stage's

@@ -83,24 +83,12 @@ pub fn conv2d_on(
     relu: bool,
     path: super::conv::Path,
 ) -> Result<Tensor> {
-    apply_conv(x, weight, bias, super::conv::Conv { kernel, stride, relu, path, round_f16: false })
+    conv2d_with(x, weight, bias, super::conv::Conv { kernel, stride, relu, path, round_f16: false })
 }
 
-/// [`conv2d`] with its output rounded to the nearest f16 and back (inference: the backward
-/// pass ignores the rounding).
-pub fn conv2d_f16(
-    x: &Tensor,
-    weight: &Tensor,
-    bias: &Tensor,
-    kernel: usize,
-    stride: usize,
-    relu: bool,
-) -> Result<Tensor> {
-    let path = super::conv::Path::Auto;
-    apply_conv(x, weight, bias, super::conv::Conv { kernel, stride, relu, path, round_f16: true })
-}
-
-fn apply_conv(x: &Tensor, weight: &Tensor, bias: &Tensor, op: super::conv::Conv) -> Result<Tensor> {
+/// The convolution `op` (kernel, stride, ReLU, path, f16 rounding of the output) on a
+/// `(C, B, H, W)` input, as [`conv2d`] describes.
+pub fn conv2d_with(x: &Tensor, weight: &Tensor, bias: &Tensor, op: super::conv::Conv) -> Result<Tensor> {
     x.contiguous()?.apply_op3(&weight.contiguous()?, &bias.contiguous()?, op)
 }
 
@@ -424,10 +412,17 @@ mod tests {
     }
 
     #[test]
-    fn conv2d_f16_is_conv2d_through_candles_f16_round_trip() {
+    fn f16_rounding_is_conv2d_through_candles_f16_round_trip() {
         let x = (random(&[3, 2, 70, 130], 5) * 1000.0).unwrap();
         let (w, b) = (random(&[5, 3], 6), random(&[5], 7));
-        let ours = conv2d_f16(&x, &w, &b, 1, 1, false).unwrap();
+        let op = crate::model::conv::Conv {
+            kernel: 1,
+            stride: 1,
+            relu: false,
+            path: crate::model::conv::Path::Auto,
+            round_f16: true,
+        };
+        let ours = conv2d_with(&x, &w, &b, op).unwrap();
         let theirs = conv2d(&x, &w, &b, 1, 1, false)
             .unwrap()
             .to_dtype(candle_core::DType::F16)
