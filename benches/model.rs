@@ -160,6 +160,51 @@ fn main() {
         sum_auto * 1e3
     );
 
+    // The header's full-resolution layers: one by one (training's path) and fused (the
+    // tagger's), on the first stages' real shapes.
+    {
+        let (h, w) = (r.output.rows, r.output.cols);
+        let feat = |c: usize, rows: usize, cols: usize| {
+            occupancy(c, 0.5).narrow(2, 0, rows).unwrap().narrow(3, 0, cols).unwrap().contiguous().unwrap()
+        };
+        let param = |name: &str| net.params()[name].as_tensor().clone();
+        let (l0, m0) = (feat(32, h, w), feat(16, h, w));
+        let (c1, c2) = (feat(64, h / 2, w / 2), feat(64, h / 4, w / 4));
+        let (lw, lb, mw, mb) = (
+            param("lidar.header0.weight"),
+            param("lidar.header0.bias"),
+            param("map.header0.weight"),
+            param("map.header0.bias"),
+        );
+        let (ew, eb) = (param("header.embedding.weight"), param("header.embedding.bias"));
+        let ops = |x: &Tensor, w: &Tensor, b: &Tensor, relu| {
+            sdvsearch::model::ops::conv2d(x, w, b, 1, 1, relu).unwrap()
+        };
+        let t_layers = time(runs, || {
+            let s0 = (ops(&l0, &lw, &lb, false) + ops(&m0, &mw, &mb, false)).unwrap();
+            let hidden = sdvsearch::model::ops::merge(&s0, &c1, &c2).unwrap();
+            ops(&hidden, &ew, &eb, false)
+        });
+        let t_fused = time(runs, || {
+            sdvsearch::model::ops::fused_header(
+                &[(&l0, &lw, &lb), (&m0, &mw, &mb)],
+                [&c1, &c2],
+                (&ew, &eb),
+                true,
+            )
+            .unwrap()
+        });
+        let f = 2.0 * ((32 + 16) * 64 + 64 * 64) as f64 * (batch * h * w) as f64;
+        println!(
+            "header at full resolution (two 1x1 parts, sum, merge, 1x1 embedding): layers one by one {:.1} ms ({:.1} GFLOP/s), fused {:.1} ms ({:.1} GFLOP/s){}",
+            t_layers * 1e3,
+            f / t_layers / 1e9,
+            t_fused * 1e3,
+            f / t_fused / 1e9,
+            if Path::direct_isa().is_none() { " (no fused kernel on this CPU: the layers)" } else { "" }
+        );
+    }
+
     let t_inf = time(runs, || {
         let e = net.embed(Some(&lidar), Some(&map)).unwrap();
         net.values(&e, Attribute::ALL).unwrap()
@@ -170,6 +215,20 @@ fn main() {
         "inference: median {:.1} ms per batch of {batch}, {fps:.1} frames/s, {gflops:.1} GFLOP/s = {:.0} % of matmul",
         t_inf * 1e3,
         100.0 * gflops / matmul_gflops
+    );
+
+    // What the tagger runs: E rounded to f16, the header's full-resolution layers fused
+    // where the CPU has the kernels.
+    let t_tag = time(runs, || {
+        let e = net.embed_f16(Some(&lidar), Some(&map)).unwrap();
+        net.values(&e, Attribute::ALL).unwrap()
+    });
+    let gflops_tag = flop * batch as f64 / t_tag / 1e9;
+    println!(
+        "inference as the tagger runs it (f16 E, fused header): median {:.1} ms per batch of {batch}, {:.1} frames/s, {gflops_tag:.1} GFLOP/s = {:.0} % of matmul",
+        t_tag * 1e3,
+        batch as f64 / t_tag,
+        100.0 * gflops_tag / matmul_gflops
     );
 
     let attrs = &Attribute::ALL.iter().copied().filter(|a| a.is_original()).collect::<Vec<_>>();
@@ -188,8 +247,9 @@ fn main() {
         vars.iter().filter(|v| grads.get(v.as_tensor()).is_some()).count()
     });
     println!(
-        "training step (forward, loss, backward): median {:.1} ms per batch of {batch}, {:.2}x inference",
+        "training step (forward, loss, backward): median {:.1} ms per batch of {batch}, {:.2}x inference, {:.2}x the tagger's",
         t_train * 1e3,
-        t_train / t_inf
+        t_train / t_inf,
+        t_train / t_tag
     );
 }

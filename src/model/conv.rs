@@ -24,6 +24,9 @@ use gemm::{gemm, Parallelism};
 use rayon::prelude::*;
 
 mod direct;
+pub(super) mod header;
+#[cfg(target_arch = "x86_64")]
+mod simd;
 mod sparse;
 
 /// Target bytes of one band's column buffer.

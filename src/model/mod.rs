@@ -363,15 +363,65 @@ impl EmbeddingNet {
     /// One backbone: each stage's part of the header's first layer, at the stage's
     /// resolution (1/1, 1/2, 1/4, ... of the output grid).
     fn backbone(&self, prefix: &str, x: &Tensor) -> Result<Vec<Tensor>> {
+        let features = self.features(prefix, x)?;
+        features
+            .iter()
+            .enumerate()
+            .map(|(s, h)| self.conv(&format!("{prefix}.header{s}"), h, false))
+            .collect()
+    }
+
+    /// One backbone's stage outputs (1/1, 1/2, 1/4, ... of the output grid).
+    fn features(&self, prefix: &str, x: &Tensor) -> Result<Vec<Tensor>> {
         let mut h = x.clone();
         let stages = self.config.stages();
         let mut out = Vec::with_capacity(stages);
         for s in 0..stages {
             h = self.conv(&format!("{prefix}.stage{s}.down"), &h, true)?;
             h = self.conv(&format!("{prefix}.stage{s}.conv"), &h, true)?;
-            out.push(self.conv(&format!("{prefix}.header{s}"), &h, false)?);
+            out.push(h.clone());
         }
         Ok(out)
+    }
+
+    /// The backbones this config reads, with their inputs.
+    fn inputs<'a>(
+        &self,
+        lidar: Option<&'a Tensor>,
+        map: Option<&'a Tensor>,
+    ) -> Result<Vec<(&'static str, &'a Tensor)>> {
+        let mut out = Vec::with_capacity(2);
+        if self.config.use_lidar {
+            out.push((
+                "lidar",
+                lidar.ok_or_else(|| candle_core::Error::Msg("this network reads LiDAR".into()))?,
+            ));
+        }
+        if self.config.use_map {
+            out.push((
+                "map",
+                map.ok_or_else(|| candle_core::Error::Msg("this network reads the map".into()))?,
+            ));
+        }
+        Ok(out)
+    }
+
+    /// Adds the coarsest stage into the one before it (upsampled), until `left` are left.
+    fn fold_coarse_stages(mut s: Vec<Tensor>, left: usize) -> Result<Vec<Tensor>> {
+        while s.len() > left {
+            let coarse = s.pop().expect("more than `left`");
+            let finer = s.pop().expect("more than `left`");
+            s.push(ops::add_up2(&finer, &coarse)?);
+        }
+        Ok(s)
+    }
+
+    /// Sums the inputs' parts stage by stage.
+    fn sum_parts(acc: Option<Vec<Tensor>>, parts: Vec<Tensor>) -> Result<Vec<Tensor>> {
+        match acc {
+            None => Ok(parts),
+            Some(acc) => acc.iter().zip(&parts).map(|(a, b)| a + b).collect(),
+        }
     }
 
     /// E for a batch: `lidar` is `(sweeps z_bins, B, H_in, W_in)`, `map` `(15, B, H_in, W_in)`
@@ -382,37 +432,60 @@ impl EmbeddingNet {
     }
 
     /// [`EmbeddingNet::embed`] with E rounded to the nearest f16 (the precision the tagger
-    /// and stored embeddings keep), in place by the last convolution. Inference only.
+    /// and stored embeddings keep). Inference only: where the CPU has the kernels, the
+    /// header's full-resolution layers run fused (`ops::fused_header`), else the last
+    /// convolution rounds E in place.
     pub fn embed_f16(&self, lidar: Option<&Tensor>, map: Option<&Tensor>) -> Result<Tensor> {
         self.embed_rounded(lidar, map, true)
     }
 
     fn embed_rounded(&self, lidar: Option<&Tensor>, map: Option<&Tensor>, f16: bool) -> Result<Tensor> {
-        let mut scales: Option<Vec<Tensor>> = None;
-        let mut add = |parts: Vec<Tensor>| -> Result<()> {
-            scales = Some(match scales.take() {
-                None => parts,
-                Some(acc) => acc.iter().zip(&parts).map(|(a, b)| a + b).collect::<Result<_>>()?,
-            });
-            Ok(())
-        };
-        if self.config.use_lidar {
-            let x = lidar.ok_or_else(|| candle_core::Error::Msg("this network reads LiDAR".into()))?;
-            add(self.backbone("lidar", x)?)?;
+        let inputs = self.inputs(lidar, map)?;
+        if f16 {
+            if let Some(e) = self.embed_fused(&inputs)? {
+                return Ok(e);
+            }
         }
-        if self.config.use_map {
-            let x = map.ok_or_else(|| candle_core::Error::Msg("this network reads the map".into()))?;
-            add(self.backbone("map", x)?)?;
+        let mut scales = None;
+        for (prefix, x) in &inputs {
+            scales = Some(Self::sum_parts(scales, self.backbone(prefix, x)?)?);
         }
-        let mut s = scales.expect("validated: at least one input");
-        // Stages past the third, coarsest first, each upsampled into the one before it.
-        while s.len() > 3 {
-            let coarse = s.pop().expect("more than 3");
-            let finer = s.pop().expect("more than 3");
-            s.push(ops::add_up2(&finer, &coarse)?);
-        }
+        let s = Self::fold_coarse_stages(scales.expect("validated: at least one input"), 3)?;
         let hidden = ops::merge(&s[0], &s[1], &s[2])?;
         self.conv_with("header.embedding", &hidden, false, f16)
+    }
+
+    /// E rounded to f16 by the fused header (`ops::fused_header`): each backbone's
+    /// full-resolution features go into it with their header weights, its coarser stages'
+    /// parts summed as in [`EmbeddingNet::embed`]. `None` where the CPU has no kernel for it.
+    fn embed_fused(&self, inputs: &[(&'static str, &Tensor)]) -> Result<Option<Tensor>> {
+        let mut full = Vec::with_capacity(inputs.len());
+        let mut coarse = None;
+        for (prefix, x) in inputs {
+            let mut features = self.features(prefix, x)?;
+            let rest = features.split_off(1);
+            let parts = rest
+                .iter()
+                .enumerate()
+                .map(|(s, h)| self.conv(&format!("{prefix}.header{}", s + 1), h, false))
+                .collect::<Result<Vec<_>>>()?;
+            coarse = Some(Self::sum_parts(coarse, parts)?);
+            full.push((prefix, features.remove(0)));
+        }
+        let coarse = Self::fold_coarse_stages(coarse.expect("validated: at least one input"), 2)?;
+        let param = |name: String| self.params[&name].as_tensor();
+        let parts: Vec<(&Tensor, &Tensor, &Tensor)> = full
+            .iter()
+            .map(|(prefix, x)| {
+                (x, param(format!("{prefix}.header0.weight")), param(format!("{prefix}.header0.bias")))
+            })
+            .collect();
+        ops::fused_header(
+            &parts,
+            [&coarse[0], &coarse[1]],
+            (param("header.embedding.weight".into()), param("header.embedding.bias".into())),
+            true,
+        )
     }
 
     /// A for these attributes: `(attributes, De)`.
@@ -554,6 +627,45 @@ mod tests {
             .to_vec1::<f32>()
             .unwrap()[0];
         assert!((got - expected).abs() < 1e-5);
+    }
+
+    /// The tagger's path (`embed_f16`: the fused header where the CPU has it) against the
+    /// layers one by one, E rounded to f16 after: both inputs, one input, and five stages
+    /// (two folded into the third), with every weight and bias random.
+    #[test]
+    fn the_fused_header_computes_what_the_layers_do() {
+        for (use_lidar, use_map, stages) in [(true, true, 4), (true, false, 3), (false, true, 5)] {
+            let mut cfg = ModelConfig::small();
+            (cfg.use_lidar, cfg.use_map) = (use_lidar, use_map);
+            cfg.lidar_widths.resize(stages, 16);
+            cfg.map_widths.resize(stages, 8);
+            let net = EmbeddingNet::new(cfg, &[Attribute::Parked], 1).unwrap();
+            let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(stages as u64);
+            for var in net.params().values() {
+                var.set(&normal_var(&mut rng, var.dims(), 0.3).unwrap()).unwrap();
+            }
+            let r = net.raster.clone();
+            let input = |c: usize, rng: &mut rand_chacha::ChaCha8Rng| {
+                let t = normal_var(rng, &[c, 2, r.input.rows, r.input.cols], 1.0).unwrap();
+                t.as_tensor().relu().unwrap()
+            };
+            let (lidar, map) = (input(r.lidar_channels(), &mut rng), input(15, &mut rng));
+            let what = format!("lidar {use_lidar}, map {use_map}, {stages} stages");
+            let inputs = net.inputs(Some(&lidar), Some(&map)).unwrap();
+            let fused = net.embed_fused(&inputs).unwrap();
+            assert_eq!(fused.is_some(), conv::Path::direct_isa().is_some(), "{what}: the fused header runs");
+            let layers: Vec<f32> =
+                net.embed(Some(&lidar), Some(&map)).unwrap().flatten_all().unwrap().to_vec1().unwrap();
+            let tagger: Vec<f32> =
+                net.embed_f16(Some(&lidar), Some(&map)).unwrap().flatten_all().unwrap().to_vec1().unwrap();
+            assert_eq!(layers.len(), tagger.len());
+            let spread = layers.iter().map(|v| v.abs()).fold(0f32, f32::max);
+            assert!(spread > 0.1, "{what}: E is not trivial ({spread})");
+            for (i, (t, l)) in tagger.iter().zip(&layers).enumerate() {
+                let rounded = half::f16::from_f32(*l).to_f32();
+                assert!((t - rounded).abs() <= 2e-3 * l.abs() + 1e-4, "{what}: element {i}: {t} against {l}");
+            }
+        }
     }
 
     #[test]

@@ -225,6 +225,77 @@ pub fn add_up2(a: &Tensor, b: &Tensor) -> Result<Tensor> {
     a.contiguous()?.apply_op2(&b.contiguous()?, AddUp2)
 }
 
+/// The header's full-resolution layers, fused, for inference (`conv::header`; no
+/// backward pass): `parts` are each input's full-resolution features `(C, B, H, W)` with
+/// the weight `(hidden, C)` and bias of its 1x1 part of the first header layer, `coarse`
+/// the coarser stages' summed parts `(hidden, B, H/2, W/2)` and `(hidden, B, H/4, W/4)`,
+/// `embedding` the last layer's weight `(De, hidden)` and bias. The result is what
+/// [`conv2d`] of each part, their sum, [`merge`] and the embedding layer compute, E
+/// `(De, B, H, W)`, rounded to f16 when `round_f16` is set; `None` where the CPU has no
+/// kernel for it (the caller runs the layers one by one).
+pub fn fused_header(
+    parts: &[(&Tensor, &Tensor, &Tensor)],
+    coarse: [&Tensor; 2],
+    embedding: (&Tensor, &Tensor),
+    round_f16: bool,
+) -> Result<Option<Tensor>> {
+    let Some((first, ..)) = parts.first() else { candle_core::bail!("fused header: no inputs") };
+    let [_, b, h, w] = first.dims() else { candle_core::bail!("fused header: (C, B, H, W) inputs") };
+    let (b, h, w) = (*b, *h, *w);
+    let (de, hidden) = embedding.0.dims2()?;
+    // Every tensor contiguous, borrowed for the kernel's duration.
+    let mut owned = Vec::new();
+    for (x, weight, bias) in parts {
+        owned.extend([x.contiguous()?, weight.contiguous()?, bias.contiguous()?]);
+    }
+    owned.extend([coarse[0].contiguous()?, coarse[1].contiguous()?]);
+    owned.extend([embedding.0.contiguous()?, embedding.1.contiguous()?]);
+    let guards: Vec<_> = owned.iter().map(|t| t.storage_and_layout()).collect();
+    let slices: Vec<&[f32]> = guards
+        .iter()
+        .map(|(s, l)| match (&**s, l.contiguous_offsets()) {
+            (candle_core::Storage::Cpu(CpuStorage::F32(v)), Some((start, end))) => Ok(&v[start..end]),
+            _ => candle_core::bail!("fused header: contiguous f32 CPU tensors only"),
+        })
+        .collect::<Result<_>>()?;
+    let k = parts.len();
+    let mut bias = vec![0f32; hidden];
+    let mut kparts = Vec::with_capacity(k);
+    for (i, (x, ..)) in parts.iter().enumerate() {
+        let (x_s, w_s, b_s) = (slices[3 * i], slices[3 * i + 1], slices[3 * i + 2]);
+        if x.dims()[1..] != [b, h, w] || b_s.len() != hidden {
+            candle_core::bail!("fused header: part {i} has shape {:?}, bias {}", x.dims(), b_s.len());
+        }
+        for (acc, v) in bias.iter_mut().zip(b_s) {
+            *acc += v;
+        }
+        kparts.push(super::conv::header::Part { x: x_s, channels: x.dims()[0], weight: w_s });
+    }
+    let hd = super::conv::header::Header {
+        parts: &kparts,
+        bias: &bias,
+        coarse: [slices[3 * k], slices[3 * k + 1]],
+        embedding: slices[3 * k + 2],
+        embedding_bias: slices[3 * k + 3],
+        b,
+        h,
+        w,
+        hidden,
+        de,
+    };
+    if !hd.is_consistent() {
+        candle_core::bail!(
+            "fused header: shapes do not match: parts {:?}, coarse {:?} {:?}, embedding {:?}",
+            parts.iter().map(|p| (p.0.dims().to_vec(), p.1.dims().to_vec())).collect::<Vec<_>>(),
+            coarse[0].dims(),
+            coarse[1].dims(),
+            embedding.0.dims()
+        );
+    }
+    let Some(e) = super::conv::header::forward(&hd, round_f16) else { return Ok(None) };
+    Ok(Some(Tensor::from_vec(e, (de, b, h, w), first.device())?))
+}
+
 /// Calls `f` with a contiguous f32 CPU tensor's values, borrowed (no copy).
 pub fn with_f32<R>(t: &Tensor, f: impl FnOnce(&[f32]) -> R) -> Result<R> {
     let (storage, layout) = t.storage_and_layout();

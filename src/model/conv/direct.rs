@@ -19,7 +19,7 @@
 //! from the cache.
 //!
 //! The kernels are written once, generic over the instruction set ([`Isa`]; the `Simd`
-//! trait of each is a handful of intrinsics, always inlined), and compiled per instruction
+//! trait of `conv::simd` is a handful of intrinsics per set, always inlined), and compiled per instruction
 //! set behind `#[target_feature]` entry points. Every output is summed by one thread in a
 //! fixed order (input channels, then taps): the result does not depend on the thread
 //! count. It differs from the GEMM path (and the two instruction sets from each other) by
@@ -86,7 +86,7 @@ impl Isa {
 
     /// Whether this CPU has this instruction set.
     #[cfg(test)]
-    fn present(self) -> bool {
+    pub(super) fn present(self) -> bool {
         match Isa::detect() {
             Some(Isa::Avx512) => true,
             Some(Isa::Avx2) => self == Isa::Avx2,
@@ -192,135 +192,15 @@ impl Buffer {
 
 #[cfg(target_arch = "x86_64")]
 mod x86 {
-    use std::arch::x86_64::*;
-
     use rayon::prelude::*;
 
     use super::{tasks, Buffer, Geo, Isa, MAX_TAPS, ROWS, WG};
+    use crate::model::conv::simd::{Avx2, Avx512, Simd};
     use crate::model::conv::{sum_partials, SyncPtr};
-
-    /// The vector operations the kernels use, on one instruction set. Every method is
-    /// always inlined, so that the generic kernels compile, inside their `#[target_feature]`
-    /// entry points (`tile_*`, `row_sums_*`), to the intrinsics themselves.
-    trait Simd {
-        /// Floats per vector.
-        const LANES: usize;
-        type V: Copy;
-        unsafe fn zero() -> Self::V;
-        unsafe fn splat(x: f32) -> Self::V;
-        unsafe fn load(p: *const f32) -> Self::V;
-        /// The first `n` (less than `LANES`) floats at `p`, zeros after them; reads only
-        /// those `n`.
-        unsafe fn load_first(p: *const f32, n: usize) -> Self::V;
-        unsafe fn store(p: *mut f32, v: Self::V);
-        /// Writes the first `n` (less than `LANES`) lanes of `v` at `p`, and nothing after.
-        unsafe fn store_first(p: *mut f32, v: Self::V, n: usize);
-        /// `a * b + c`.
-        unsafe fn fmadd(a: Self::V, b: Self::V, c: Self::V) -> Self::V;
-        unsafe fn max(a: Self::V, b: Self::V) -> Self::V;
-        /// The sum of the lanes, in a fixed order.
-        unsafe fn sum(v: Self::V) -> f32;
-    }
-
-    struct Avx512;
-
-    impl Simd for Avx512 {
-        const LANES: usize = 16;
-        type V = __m512;
-        #[inline(always)]
-        unsafe fn zero() -> __m512 {
-            _mm512_setzero_ps()
-        }
-        #[inline(always)]
-        unsafe fn splat(x: f32) -> __m512 {
-            _mm512_set1_ps(x)
-        }
-        #[inline(always)]
-        unsafe fn load(p: *const f32) -> __m512 {
-            _mm512_loadu_ps(p)
-        }
-        #[inline(always)]
-        unsafe fn load_first(p: *const f32, n: usize) -> __m512 {
-            _mm512_maskz_loadu_ps(((1u32 << n) - 1) as __mmask16, p)
-        }
-        #[inline(always)]
-        unsafe fn store(p: *mut f32, v: __m512) {
-            _mm512_storeu_ps(p, v)
-        }
-        #[inline(always)]
-        unsafe fn store_first(p: *mut f32, v: __m512, n: usize) {
-            _mm512_mask_storeu_ps(p, ((1u32 << n) - 1) as __mmask16, v)
-        }
-        #[inline(always)]
-        unsafe fn fmadd(a: __m512, b: __m512, c: __m512) -> __m512 {
-            _mm512_fmadd_ps(a, b, c)
-        }
-        #[inline(always)]
-        unsafe fn max(a: __m512, b: __m512) -> __m512 {
-            _mm512_max_ps(a, b)
-        }
-        #[inline(always)]
-        unsafe fn sum(v: __m512) -> f32 {
-            _mm512_reduce_add_ps(v)
-        }
-    }
-
-    struct Avx2;
-
-    impl Avx2 {
-        /// The mask of the first `n` lanes.
-        #[inline(always)]
-        unsafe fn first(n: usize) -> __m256i {
-            _mm256_cmpgt_epi32(_mm256_set1_epi32(n as i32), _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7))
-        }
-    }
-
-    impl Simd for Avx2 {
-        const LANES: usize = 8;
-        type V = __m256;
-        #[inline(always)]
-        unsafe fn zero() -> __m256 {
-            _mm256_setzero_ps()
-        }
-        #[inline(always)]
-        unsafe fn splat(x: f32) -> __m256 {
-            _mm256_set1_ps(x)
-        }
-        #[inline(always)]
-        unsafe fn load(p: *const f32) -> __m256 {
-            _mm256_loadu_ps(p)
-        }
-        #[inline(always)]
-        unsafe fn load_first(p: *const f32, n: usize) -> __m256 {
-            _mm256_maskload_ps(p, Avx2::first(n))
-        }
-        #[inline(always)]
-        unsafe fn store(p: *mut f32, v: __m256) {
-            _mm256_storeu_ps(p, v)
-        }
-        #[inline(always)]
-        unsafe fn store_first(p: *mut f32, v: __m256, n: usize) {
-            _mm256_maskstore_ps(p, Avx2::first(n), v)
-        }
-        #[inline(always)]
-        unsafe fn fmadd(a: __m256, b: __m256, c: __m256) -> __m256 {
-            _mm256_fmadd_ps(a, b, c)
-        }
-        #[inline(always)]
-        unsafe fn max(a: __m256, b: __m256) -> __m256 {
-            _mm256_max_ps(a, b)
-        }
-        #[inline(always)]
-        unsafe fn sum(v: __m256) -> f32 {
-            let s = _mm_add_ps(_mm256_castps256_ps128(v), _mm256_extractf128_ps::<1>(v));
-            let s = _mm_add_ps(s, _mm_movehl_ps(s, s));
-            _mm_cvtss_f32(_mm_add_ss(s, _mm_shuffle_ps::<1>(s, s)))
-        }
-    }
 
     impl Isa {
         /// Output channels per forward tile.
-        fn channels(self) -> usize {
+        pub(in crate::model::conv) fn channels(self) -> usize {
             match self {
                 Isa::Avx512 => 8,
                 Isa::Avx2 => 4,
@@ -328,7 +208,7 @@ mod x86 {
         }
 
         /// Vectors of output pixels per forward tile.
-        fn vectors(self) -> usize {
+        pub(in crate::model::conv) fn vectors(self) -> usize {
             match self {
                 Isa::Avx512 => 3,
                 Isa::Avx2 => 2,
@@ -336,7 +216,7 @@ mod x86 {
         }
 
         /// Floats per vector.
-        fn lanes(self) -> usize {
+        pub(in crate::model::conv) fn lanes(self) -> usize {
             match self {
                 Isa::Avx512 => Avx512::LANES,
                 Isa::Avx2 => Avx2::LANES,

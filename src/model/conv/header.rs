@@ -1,0 +1,399 @@
+//! The header's full-resolution layers in one pass, for inference: each input's 1x1 part
+//! of the first header layer, the coarser stages' parts upsampled and added, the ReLU, and
+//! the 1x1 embedding layer, on AVX-512F or AVX2 + FMA (`conv::direct`'s instruction sets
+//! and tile shapes).
+//!
+//! Why: run one by one, these layers stream seven tensors of `hidden x B H W` floats (23
+//! MB per batch of 8 at the `paper` preset) through memory: two convolutions' outputs,
+//! their sum, the merge's output, the embedding's input and output. Their products are
+//! thin (16-64 input channels), where `gemm` runs at a third of its rate. Here a task is
+//! two output rows of one image: the coarser stages' rows, upsampled and added to the
+//! bias, are where both rows' hidden layer starts; each row's input channels are copied
+//! into a buffer; then a chunk of the row (one vector tile wide: 16 or 48 pixels) goes
+//! through the hidden layer's tiles into a small buffer that stays in the L1 cache, and
+//! through E's tiles from there. Only the inputs and E touch memory.
+//!
+//! It has no backward pass: training runs the layers one by one (`model::ops`), and the
+//! model's unit tests compare the two.
+
+use super::direct::Isa;
+
+/// One input's part: its full-resolution features `(channels, B, H, W)` and the weights
+/// `(hidden, channels)` of its 1x1 part of the header's first layer.
+pub(crate) struct Part<'a> {
+    pub x: &'a [f32],
+    pub channels: usize,
+    pub weight: &'a [f32],
+}
+
+/// The header at an output grid of `b x h x w` pixels (`h` and `w` multiples of 4).
+pub(crate) struct Header<'a> {
+    pub parts: &'a [Part<'a>],
+    /// The first layer's bias (`hidden`): the sum of the parts' biases.
+    pub bias: &'a [f32],
+    /// The coarser stages' summed parts of the first layer: `(hidden, B, H/2, W/2)`, and
+    /// `(hidden, B, H/4, W/4)` with every stage past the third added in.
+    pub coarse: [&'a [f32]; 2],
+    /// The embedding layer: weights `(de, hidden)` and bias `(de)`.
+    pub embedding: &'a [f32],
+    pub embedding_bias: &'a [f32],
+    pub b: usize,
+    pub h: usize,
+    pub w: usize,
+    pub hidden: usize,
+    pub de: usize,
+}
+
+impl Header<'_> {
+    /// Whether the slices have the sizes the dimensions say.
+    pub(crate) fn is_consistent(&self) -> bool {
+        let n = self.b * self.h * self.w;
+        self.h.is_multiple_of(4)
+            && self.w.is_multiple_of(4)
+            && self
+                .parts
+                .iter()
+                .all(|p| p.x.len() == p.channels * n && p.weight.len() == self.hidden * p.channels)
+            && self.bias.len() == self.hidden
+            && self.coarse[0].len() == self.hidden * n / 4
+            && self.coarse[1].len() == self.hidden * n / 16
+            && self.embedding.len() == self.de * self.hidden
+            && self.embedding_bias.len() == self.de
+    }
+}
+
+/// E `(de, B, H, W)`, rounded to the nearest f16 when `round_f16` is set; `None` where the
+/// CPU has neither instruction set.
+pub(crate) fn forward(hd: &Header, round_f16: bool) -> Option<Vec<f32>> {
+    forward_on(Isa::detect()?, hd, round_f16)
+}
+
+/// [`forward`] on a given instruction set (the caller checked the CPU has it).
+pub(crate) fn forward_on(isa: Isa, hd: &Header, round_f16: bool) -> Option<Vec<f32>> {
+    assert!(hd.is_consistent(), "header: the slices do not match the dimensions");
+    #[cfg(target_arch = "x86_64")]
+    return Some(x86::forward(isa, hd, round_f16));
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        let _ = (isa, hd, round_f16);
+        None
+    }
+}
+
+/// Weights `(rows, k)` (`at(row, col)`) packed as `[tile][col][nc]`, zero past `rows`.
+fn pack(rows: usize, k: usize, nc: usize, at: impl Fn(usize, usize) -> f32) -> Vec<f32> {
+    let tiles = rows.div_ceil(nc);
+    let mut out = vec![0f32; tiles * k * nc];
+    for r in 0..rows {
+        for c in 0..k {
+            out[((r / nc) * k + c) * nc + r % nc] = at(r, c);
+        }
+    }
+    out
+}
+
+#[cfg(target_arch = "x86_64")]
+mod x86 {
+    use half::slice::HalfFloatSliceExt;
+    use rayon::prelude::*;
+
+    use super::{pack, Header, Isa};
+    use crate::model::conv::simd::{Avx2, Avx512, Simd};
+    use crate::model::conv::SyncPtr;
+
+    pub(super) fn forward(isa: Isa, hd: &Header, round_f16: bool) -> Vec<f32> {
+        let (nc, nv, lanes) = (isa.channels(), isa.vectors(), isa.lanes());
+        let chunk = nv * lanes;
+        let (b, h, w, hidden, de) = (hd.b, hd.h, hd.w, hd.hidden, hd.de);
+        let n = b * h * w;
+        let k0: usize = hd.parts.iter().map(|p| p.channels).sum();
+        // The parts' weights side by side, in the order their channels are copied below.
+        let w0 = pack(hidden, k0, nc, |r, c| {
+            let mut c = c;
+            for p in hd.parts {
+                if c < p.channels {
+                    return p.weight[r * p.channels + c];
+                }
+                c -= p.channels;
+            }
+            unreachable!("column inside the parts")
+        });
+        let we = pack(de, hidden, nc, |r, c| hd.embedding[r * hidden + c]);
+        let mut be = hd.embedding_bias.to_vec();
+        be.resize(de.div_ceil(nc) * nc, 0.0);
+        let hidden_rows = hidden.div_ceil(nc) * nc;
+        let (c1, c2) = (hd.coarse[0], hd.coarse[1]);
+        let (h2, w2, h4, w4) = (h / 2, w / 2, h / 4, w / 4);
+
+        let mut e: Vec<f32> = Vec::with_capacity(de * n);
+        let ep = SyncPtr(e.as_mut_ptr());
+        // Rows in the task buffers: whole chunks, zero past the row's end.
+        let wpad = w.div_ceil(chunk) * chunk;
+        // One task per two output rows of one image: they share the coarser stages' rows.
+        (0..b * h / 2).into_par_iter().for_each_init(
+            || {
+                let xs = vec![0f32; k0 * wpad];
+                let start = vec![0f32; hidden_rows * wpad];
+                (xs, start, vec![0f32; hidden_rows * chunk], vec![half::f16::ZERO; w])
+            },
+            |(xs, start, hb, half), pair| {
+                let (img, y0) = (pair / (h / 2), 2 * (pair % (h / 2)));
+                // The hidden layer starts from the bias and the coarser stages, upsampled.
+                for c in 0..hidden {
+                    let l1 = &c1[((c * b + img) * h2 + y0 / 2) * w2..][..w2];
+                    let l2 = &c2[((c * b + img) * h4 + y0 / 4) * w4..][..w4];
+                    let d = &mut start[c * wpad..][..w];
+                    for (x2, (v, u)) in d.chunks_exact_mut(2).zip(l1).enumerate() {
+                        let s = hd.bias[c] + u + l2[x2 / 2];
+                        v[0] = s;
+                        v[1] = s;
+                    }
+                }
+                for y in y0..y0 + 2 {
+                    let row = img * h + y;
+                    // The row's input channels.
+                    let mut r = 0;
+                    for p in hd.parts {
+                        for ci in 0..p.channels {
+                            xs[r * wpad..][..w].copy_from_slice(&p.x[ci * n + row * w..][..w]);
+                            r += 1;
+                        }
+                    }
+                    for ox in (0..w).step_by(chunk) {
+                        // SAFETY: the CPU has `isa` (`Isa::detect`, or the caller's check).
+                        // Every tile reads `k` rows of `chunk` floats of `xs` or `hb`, its
+                        // packed weights (`k nc` floats) and its biases or starting rows
+                        // in `start`; it writes its own rows of `hb`, or its own rows of E
+                        // at this row's pixels `ox..` (up to the row's end): no two tasks
+                        // write one element.
+                        unsafe {
+                            for t in 0..hidden_rows / nc {
+                                let args = (
+                                    start.as_ptr().add(t * nc * wpad + ox),
+                                    wpad,
+                                    xs.as_ptr().add(ox),
+                                    wpad,
+                                    k0,
+                                    w0.as_ptr().add(t * k0 * nc),
+                                    hb.as_mut_ptr().add(t * nc * chunk),
+                                    chunk,
+                                    nc,
+                                    true,
+                                    chunk,
+                                );
+                                run(isa, args);
+                            }
+                            for t in 0..de.div_ceil(nc) {
+                                let args = (
+                                    be.as_ptr().add(t * nc),
+                                    0,
+                                    hb.as_ptr(),
+                                    chunk,
+                                    hidden,
+                                    we.as_ptr().add(t * hidden * nc),
+                                    ep.get().add(t * nc * n + row * w + ox),
+                                    n,
+                                    (de - t * nc).min(nc),
+                                    false,
+                                    w - ox,
+                                );
+                                run(isa, args);
+                            }
+                        }
+                    }
+                    if round_f16 {
+                        for c in 0..de {
+                            // SAFETY: this task wrote this row of every channel of E above,
+                            // and no other task touches it.
+                            let line =
+                                unsafe { std::slice::from_raw_parts_mut(ep.get().add(c * n + row * w), w) };
+                            half.convert_from_f32_slice(line);
+                            half.convert_to_f32_slice(line);
+                        }
+                    }
+                }
+            },
+        );
+        // SAFETY: the tasks wrote every element: every pair of rows of every image, every
+        // chunk of each row, every channel of E.
+        unsafe { e.set_len(de * n) };
+        e
+    }
+
+    /// `(init, init stride: 0 for one value per channel, input, input stride, input rows,
+    /// packed weights, output, output stride, output channels, relu, output pixels)`.
+    type Args =
+        (*const f32, usize, *const f32, usize, usize, *const f32, *mut f32, usize, usize, bool, usize);
+
+    unsafe fn run(isa: Isa, args: Args) {
+        match isa {
+            Isa::Avx512 => tile_avx512(args),
+            Isa::Avx2 => tile_avx2(args),
+        }
+    }
+
+    // The tile shapes are `Isa::channels` x `Isa::vectors`.
+    #[target_feature(enable = "avx512f")]
+    unsafe fn tile_avx512(args: Args) {
+        tile::<Avx512, 8, 3>(args)
+    }
+
+    #[target_feature(enable = "avx2,fma")]
+    unsafe fn tile_avx2(args: Args) {
+        tile::<Avx2, 4, 2>(args)
+    }
+
+    /// One tile of a 1x1 layer: `NC` output channels x `V` vectors of pixels, starting
+    /// from the biases (init stride 0) or from rows of earlier sums, plus the weights times
+    /// `k` input rows, each `V` whole vectors. The first `channels` rows are written, each
+    /// up to `left` pixels (the last vector masked). Plain arguments, no early exit, as in
+    /// `conv::direct`: LLVM keeps the accumulators in registers.
+    #[inline(always)]
+    unsafe fn tile<S: Simd, const NC: usize, const V: usize>(args: Args) {
+        let (init, init_stride, mut x, x_stride, k, mut w, dst, dst_stride, channels, relu, left) = args;
+        let mut acc = [[S::zero(); V]; NC];
+        for (j, row) in acc.iter_mut().enumerate() {
+            for (v, a) in row.iter_mut().enumerate() {
+                *a = if init_stride == 0 {
+                    S::splat(*init.add(j))
+                } else {
+                    S::load(init.add(j * init_stride + v * S::LANES))
+                };
+            }
+        }
+        for _ in 0..k {
+            let mut xs = [S::zero(); V];
+            for (v, xv) in xs.iter_mut().enumerate() {
+                *xv = S::load(x.add(v * S::LANES));
+            }
+            for (j, row) in acc.iter_mut().enumerate() {
+                let wv = S::splat(*w.add(j));
+                for (a, xv) in row.iter_mut().zip(&xs) {
+                    *a = S::fmadd(wv, *xv, *a);
+                }
+            }
+            w = w.add(NC);
+            x = x.add(x_stride);
+        }
+        let zero = S::zero();
+        for (j, row) in acc.iter().enumerate() {
+            if j >= channels {
+                continue;
+            }
+            for (v, &a) in row.iter().enumerate() {
+                let r = if relu { S::max(a, zero) } else { a };
+                let out = dst.add(j * dst_stride + v * S::LANES);
+                let rest = left.saturating_sub(v * S::LANES);
+                if rest >= S::LANES {
+                    S::store(out, r);
+                } else if rest > 0 {
+                    S::store_first(out, r, rest);
+                }
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::super::test_support::{close, values};
+    use super::{forward_on, Header, Isa, Part};
+
+    /// The header by plain loops: `relu(bias + sum of W x + up2(c1) + up4(c2))`, then E.
+    fn reference(hd: &Header) -> Vec<f32> {
+        let (b, h, w, hidden, de) = (hd.b, hd.h, hd.w, hd.hidden, hd.de);
+        let n = b * h * w;
+        let mut e = vec![0f32; de * n];
+        for img in 0..b {
+            for y in 0..h {
+                for x in 0..w {
+                    let px = (img * h + y) * w + x;
+                    let hid: Vec<f32> = (0..hidden)
+                        .map(|c| {
+                            let mut v = hd.bias[c]
+                                + hd.coarse[0][((c * b + img) * (h / 2) + y / 2) * (w / 2) + x / 2]
+                                + hd.coarse[1][((c * b + img) * (h / 4) + y / 4) * (w / 4) + x / 4];
+                            for p in hd.parts {
+                                for ci in 0..p.channels {
+                                    v += p.weight[c * p.channels + ci] * p.x[ci * n + px];
+                                }
+                            }
+                            v.max(0.0)
+                        })
+                        .collect();
+                    for o in 0..de {
+                        let row = &hd.embedding[o * hidden..][..hidden];
+                        e[o * n + px] =
+                            hd.embedding_bias[o] + row.iter().zip(&hid).map(|(a, b)| a * b).sum::<f32>();
+                    }
+                }
+            }
+        }
+        e
+    }
+
+    /// Each instruction set this CPU has against the plain loops, on rows that end in a
+    /// partial vector, channel counts that are not whole tiles, one or two inputs. (The
+    /// model's tests compare the fused header with the layers run one by one.)
+    #[test]
+    fn every_instruction_set_matches_the_loops() {
+        let isas: Vec<Isa> = [Isa::Avx512, Isa::Avx2].into_iter().filter(|i| i.present()).collect();
+        if isas.is_empty() {
+            eprintln!("skipped: this CPU has neither AVX-512F nor AVX2 + FMA");
+            return;
+        }
+        for (i, &(b, h, w, channels, hidden, de)) in
+            [(2, 8, 36, &[5, 3][..], 6, 5), (1, 4, 100, &[7][..], 16, 8), (2, 12, 20, &[4, 9][..], 9, 12)]
+                .iter()
+                .enumerate()
+        {
+            let n = b * h * w;
+            let seed = 10 * i as u32;
+            let xs: Vec<Vec<f32>> =
+                channels.iter().enumerate().map(|(j, &c)| values(c * n, 0.5, seed + j as u32)).collect();
+            let ws: Vec<Vec<f32>> = channels
+                .iter()
+                .enumerate()
+                .map(|(j, &c)| values(hidden * c, 1.0, seed + 3 + j as u32))
+                .collect();
+            let parts: Vec<Part> = channels
+                .iter()
+                .zip(&xs)
+                .zip(&ws)
+                .map(|((&c, x), w)| Part { x, channels: c, weight: w })
+                .collect();
+            let (bias, c1, c2) = (
+                values(hidden, 1.0, seed + 6),
+                values(hidden * n / 4, 1.0, seed + 7),
+                values(hidden * n / 16, 1.0, seed + 8),
+            );
+            let (we, be) = (values(de * hidden, 1.0, seed + 9), values(de, 1.0, seed + 10));
+            let hd = Header {
+                parts: &parts,
+                bias: &bias,
+                coarse: [&c1, &c2],
+                embedding: &we,
+                embedding_bias: &be,
+                b,
+                h,
+                w,
+                hidden,
+                de,
+            };
+            let expected = reference(&hd);
+            for &isa in &isas {
+                let what = format!("{isa:?} on {b}x{h}x{w}, inputs {channels:?}, hidden {hidden}, De {de}");
+                close(&forward_on(isa, &hd, false).unwrap(), &expected, &what);
+                let rounded: Vec<f32> = expected.iter().map(|&v| half::f16::from_f32(v).to_f32()).collect();
+                let got = forward_on(isa, &hd, true).unwrap();
+                for (j, (g, r)) in got.iter().zip(&rounded).enumerate() {
+                    assert!(
+                        (g - r).abs() <= 1e-3 * r.abs() + 1e-6,
+                        "{what}, rounded: element {j}: {g} against {r}"
+                    );
+                    assert_eq!(half::f16::from_f32(*g).to_f32(), *g, "{what}: element {j} is not an f16");
+                }
+            }
+        }
+    }
+}
