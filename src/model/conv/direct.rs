@@ -6,11 +6,14 @@
 //! `gemm` reaches a third of its square-matrix rate, and the im2col writes and reads nine
 //! copies of the input. Here a tile of output channels x output pixels of one row lives in
 //! vector registers: on AVX-512, 8 channels x 48 pixels in 24 of its 32 registers; on AVX2,
-//! 4 channels x 16 pixels in 8 of its 16. Each tap of each input channel loads the tile's
+//! 6 channels x 16 pixels in 12 of its 16. Each tap of each input channel loads the tile's
 //! vectors of input pixels and adds them, times one broadcast weight per channel, into the
-//! tile (24 FMAs per 3 loads and 8 broadcasts on AVX-512, 8 per 2 and 4 on AVX2). With 12
-//! accumulators on AVX2 (4 x 24 pixels) LLVM kept one on the stack and shuffled the rest
-//! between registers every tap: 62-77 GFLOP/s against 100-155 for this tile.
+//! tile (24 FMAs per 3 loads and 8 broadcasts on AVX-512, 12 per 2 and 6 on AVX2). An FMA
+//! takes 4-5 cycles and two issue per cycle, so about ten independent accumulators keep
+//! the units busy: with 8 (4 channels x 16 pixels) the AVX2 tile was 10-20 % slower on
+//! most layers (best of 25 runs, alternating builds); with 12 as 4 channels x 24 pixels
+//! (3 input vectors live instead of 2) LLVM kept one on the stack and shuffled the rest
+//! between registers every tap, 62-77 GFLOP/s against 100-155.
 //!
 //! Each task is a few output rows of one image. It first copies the input rows they read
 //! into a per-thread buffer, with the zero padding and, for stride `s > 1`, split into
@@ -42,7 +45,7 @@ const MAX_TAPS: usize = 9;
 pub(crate) enum Isa {
     /// AVX-512F: 16 floats per vector, tiles of 8 output channels.
     Avx512,
-    /// AVX2 and FMA: 8 floats per vector, tiles of 4 output channels.
+    /// AVX2 and FMA: 8 floats per vector, tiles of 6 output channels.
     Avx2,
 }
 
@@ -72,7 +75,8 @@ impl Isa {
     /// --bench model` (per layer, both paths side by side). On AVX-512 it does on every 1x1
     /// and 3x3 layer at least 32 output pixels wide: its tiles are 48 pixels of a row, and on
     /// the fourth stage's 10 x 18 layers it took 3.2-7.2 ms against the GEMM's 1.8-4.4; at
-    /// 35 pixels the two were level. On AVX2 (16-pixel tiles of 4 channels) it does on the
+    /// 35 pixels the two were level. On AVX2 (16-pixel tiles of 4 channels, measured before the tiles became 6 channels;
+    /// with 6 the per-layer bench still puts the line between 35 and 70 pixels) it does on the
     /// 3x3 layers of 70 and 140 pixels (10.7 against 13.7 ms on the first stage's
     /// convolution), not at 35 (15.5 against 12.2 ms on the third's), nor on the 1x1 layers
     /// with 64 input channels, where the GEMM's wider tiles win (10.4 against 8.6 ms on the
@@ -203,7 +207,7 @@ mod x86 {
         pub(in crate::model::conv) fn channels(self) -> usize {
             match self {
                 Isa::Avx512 => 8,
-                Isa::Avx2 => 4,
+                Isa::Avx2 => 6,
             }
         }
 
@@ -312,7 +316,7 @@ mod x86 {
 
     #[target_feature(enable = "avx2,fma")]
     unsafe fn tile_avx2<const V: usize>(args: Args<'_>) {
-        tile::<Avx2, 4, V>(args)
+        tile::<Avx2, 6, V>(args)
     }
 
     /// One tile: `channels` (at most `NC`) output channels x `V` vectors of output pixels of

@@ -240,7 +240,7 @@ mod x86 {
 
     #[target_feature(enable = "avx2,fma")]
     unsafe fn tile_avx2(args: Args) {
-        tile::<Avx2, 4, 2>(args)
+        tile::<Avx2, 6, 2>(args)
     }
 
     /// One tile of a 1x1 layer: `NC` output channels x `V` vectors of pixels, starting
