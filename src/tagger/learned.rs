@@ -148,8 +148,8 @@ impl LearnedTagger {
             }
             if let (true, Some(map)) = (map_c > 0, map) {
                 rasterize_map_into(map, sdv, &r.input, mp);
-                for v in mp.iter_mut().flat_map(|p| p.iter_mut()) {
-                    *v = crate::train::dataset::quantized_map_value(*v);
+                for p in mp.iter_mut() {
+                    crate::train::dataset::quantize_map_in_place(p);
                 }
             }
         });

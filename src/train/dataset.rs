@@ -66,6 +66,18 @@ pub fn quantized_map_value(v: f32) -> f32 {
     dequantize_map(quantize_map(v))
 }
 
+/// [`quantized_map_value`] of every value, in place: the same operations written so that
+/// the loop vectorizes (an i32 conversion, which x86 has in vectors where it has no u32
+/// one, and the table's formula instead of its lookup). The same bits (tested).
+pub fn quantize_map_in_place(values: &mut [f32]) {
+    for v in values {
+        let q = ((*v + 1.0) / 3.0 * 255.0).clamp(0.0, 255.0);
+        let t = q as i32;
+        let byte = t + i32::from(q - t as f32 >= 0.5);
+        *v = byte as f32 / 255.0 * 3.0 - 1.0;
+    }
+}
+
 fn set_bit(bits: &mut [u64], i: usize) {
     bits[i / 64] |= 1 << (i % 64);
 }
@@ -294,8 +306,13 @@ mod tests {
             values.extend([v, v.next_down(), v.next_up()]);
         }
         values.extend([f32::NAN, f32::INFINITY, f32::NEG_INFINITY, 1e30, -1e30, 0.0, -0.0]);
-        for v in values {
+        for &v in &values {
             assert_eq!(quantize_map(v), reference(v), "{v}");
+        }
+        let mut in_place = values.clone();
+        quantize_map_in_place(&mut in_place);
+        for (v, q) in values.iter().zip(&in_place) {
+            assert_eq!(q.to_bits(), quantized_map_value(*v).to_bits(), "{v}");
         }
     }
 }
