@@ -12,11 +12,16 @@
 //! region through a ReLU, so they would need all of E; retagging them is refused.
 //!
 //! File format (`.sdve`): magic `SDVE`, a u32 version, a u32 header length and a JSON
-//! header ([`Header`]), a u32 block count, then per block a u32 length and that many bytes
-//! of zstd data: [`BLOCK_FRAMES`] frames each (the last block fewer), compressed apart so
-//! that they decode in parallel. A frame is its time (u64), pixel count n (u32), pixel
-//! indices (n u16), flags (n u8) and values (n x De f16), all little-endian. Pure (bytes
-//! in, bytes out).
+//! header ([`Header`]), a u32 block count, then per block a u32 length, the CRC-32 of the
+//! block's bytes (u32) and the bytes: [`BLOCK_FRAMES`] frames each (the last block fewer),
+//! apart so that they decode in parallel. A frame is its time (u64), pixel count n (u32),
+//! pixel indices (n u16), flags (n u8) and values (n x De f16), all little-endian. Pure
+//! (bytes in, bytes out).
+//!
+//! The blocks are not compressed: E's f16 values are mostly mantissa noise, and zstd (level
+//! 3, version 3 of this format) saved 10 % of a 25 s log's file (20.9 MB against 23.3) for
+//! 18-37 ms of decompression in every `index retag`, where reading the uncompressed file
+//! takes 3-4 ms from the page cache. The checksum still catches a damaged block.
 
 use half::f16;
 use half::slice::HalfFloatSliceExt;
@@ -32,7 +37,7 @@ use crate::query::Region;
 use crate::regions::Mask;
 
 const MAGIC: &[u8; 4] = b"SDVE";
-const VERSION: u32 = 3;
+const VERSION: u32 = 4;
 const VEHICLE: u8 = 1 << 6;
 const INTERSECTION: u8 = 1 << 7;
 /// Frames per independently compressed block.
@@ -158,18 +163,19 @@ impl LogEmbeddings {
             .frames
             .par_chunks(BLOCK_FRAMES)
             .map(|frames| {
-                let mut raw = Vec::new();
+                let len = frames.iter().map(|f| 12 + 3 * f.pixels.len() + 2 * f.values.len()).sum();
+                let mut raw = Vec::with_capacity(len);
                 for f in frames {
                     raw.extend(f.time.to_le_bytes());
                     raw.extend((f.pixels.len() as u32).to_le_bytes());
-                    f.pixels.iter().for_each(|v| raw.extend(v.to_le_bytes()));
+                    raw.extend(f.pixels.iter().flat_map(|v| v.to_le_bytes()));
                     raw.extend(&f.flags);
-                    f.values.iter().for_each(|v| raw.extend(v.to_le_bytes()));
+                    raw.extend(f.values.iter().flat_map(|v| v.to_bits().to_le_bytes()));
                 }
-                zstd::encode_all(&raw[..], 3).expect("in-memory compression")
+                raw
             })
             .collect();
-        let mut out = Vec::with_capacity(16 + h.len() + blocks.iter().map(|b| b.len() + 4).sum::<usize>());
+        let mut out = Vec::with_capacity(16 + h.len() + blocks.iter().map(|b| b.len() + 8).sum::<usize>());
         out.extend(MAGIC);
         out.extend(VERSION.to_le_bytes());
         out.extend((h.len() as u32).to_le_bytes());
@@ -177,6 +183,7 @@ impl LogEmbeddings {
         out.extend((blocks.len() as u32).to_le_bytes());
         for b in &blocks {
             out.extend((b.len() as u32).to_le_bytes());
+            out.extend(crc32fast::hash(b).to_le_bytes());
             out.extend(b);
         }
         out
@@ -210,7 +217,8 @@ impl LogEmbeddings {
         let mut blocks = Vec::new();
         for _ in 0..n_blocks {
             let len = r.u32()? as usize;
-            blocks.push((r.at, r.take(len)?));
+            let crc = r.u32()?;
+            blocks.push((r.at, crc, r.take(len)?));
         }
         if r.at != bytes.len() {
             return Err(err(format!("{} trailing bytes", bytes.len() - r.at)));
@@ -218,21 +226,21 @@ impl LogEmbeddings {
         let de = header.embedding_dim;
         let decoded: Vec<Result<Vec<FrameEmbeddings>, StoredError>> = blocks
             .par_iter()
-            .map(|&(at, block)| {
-                let data = zstd::decode_all(block).map_err(|e| err(format!("block at byte {at}: {e}")))?;
-                let mut r = Reader { data: &data, at: 0 };
+            .map(|&(at, crc, data)| {
+                if crc32fast::hash(data) != crc {
+                    return Err(err(format!("block at byte {at}: checksum mismatch (the file is damaged)")));
+                }
+                let mut r = Reader { data, at: 0 };
                 let mut frames = Vec::with_capacity(BLOCK_FRAMES);
                 while r.at < data.len() {
                     let time = u64::from_le_bytes(r.take(8)?.try_into().expect("8 bytes"));
                     let n = r.u32()? as usize;
-                    let pixels =
-                        r.take(2 * n)?.chunks_exact(2).map(|c| u16::from_le_bytes([c[0], c[1]])).collect();
+                    let mut pixels = vec![0u16; n];
+                    read_u16s(r.take(2 * n)?, &mut pixels);
                     let flags = r.take(n)?.to_vec();
-                    let values = r
-                        .take(2 * de * n)?
-                        .chunks_exact(2)
-                        .map(|c| f16::from_bits(u16::from_le_bytes([c[0], c[1]])))
-                        .collect();
+                    let mut bits = vec![0u16; de * n];
+                    read_u16s(r.take(2 * de * n)?, &mut bits);
+                    let values = bits.into_iter().map(f16::from_bits).collect();
                     frames.push(FrameEmbeddings { time, pixels, flags, values });
                 }
                 Ok(frames)
@@ -306,6 +314,14 @@ impl LogEmbeddings {
     }
 }
 
+/// Little-endian u16s into `out` (as many as it holds), in a loop LLVM turns into vector
+/// moves (collecting `chunks_exact(2)` was a third of `index retag`'s time).
+fn read_u16s(bytes: &[u8], out: &mut [u16]) {
+    for (o, c) in out.iter_mut().zip(bytes.chunks_exact(2)) {
+        *o = u16::from_le_bytes([c[0], c[1]]);
+    }
+}
+
 fn region_names() -> Vec<String> {
     Region::ALL.iter().map(|r| r.name().to_string()).collect()
 }
@@ -359,13 +375,20 @@ mod tests {
         let err = LogEmbeddings::from_bytes(&bytes[..bytes.len() - 3]).unwrap_err().to_string();
         assert!(err.contains("truncated"), "{err}");
         assert!(LogEmbeddings::from_bytes(b"garbage").unwrap_err().to_string().contains("magic"));
-        // A block whose data is not zstd: named by its byte offset.
-        let mut bad = bytes.clone();
-        let hl = u32::from_le_bytes(bad[8..12].try_into().unwrap()) as usize;
-        let block = 12 + hl + 4 + 4;
-        bad[block..block + 4].copy_from_slice(b"junk");
-        let err = LogEmbeddings::from_bytes(&bad).unwrap_err().to_string();
-        assert!(err.contains("block at byte"), "{err}");
+        // A block with a changed byte: named by its byte offset.
+        let hl = u32::from_le_bytes(bytes[8..12].try_into().unwrap()) as usize;
+        let block = 12 + hl + 4 + 4 + 4;
+        for at in [block, block + 13, bytes.len() - 1] {
+            let mut bad = bytes.clone();
+            bad[at] ^= 0x10;
+            let err = LogEmbeddings::from_bytes(&bad).unwrap_err().to_string();
+            assert!(err.contains(&format!("block at byte {block}: checksum mismatch")), "{err}");
+        }
+        // A file of another version is refused with what to do.
+        let mut old = bytes.clone();
+        old[4..8].copy_from_slice(&3u32.to_le_bytes());
+        let err = LogEmbeddings::from_bytes(&old).unwrap_err().to_string();
+        assert!(err.contains("version 3") && err.contains("--keep-embeddings"), "{err}");
         // A header that declares an impossible embedding size is refused, not allocated for.
         let mut odd = sample();
         odd.embedding_dim = 1 << 40;
