@@ -190,6 +190,7 @@ fn main() {
                 &[(&l0, &lw, &lb), (&m0, &mw, &mb)],
                 [&c1, &c2],
                 (&ew, &eb),
+                None,
                 true,
             )
             .unwrap()
@@ -219,13 +220,10 @@ fn main() {
 
     // What the tagger runs: E rounded to f16, the header's full-resolution layers fused
     // where the CPU has the kernels.
-    let t_tag = time(runs, || {
-        let e = net.embed_f16(Some(&lidar), Some(&map)).unwrap();
-        net.values(&e, Attribute::ALL).unwrap()
-    });
+    let t_tag = time(runs, || net.embed_and_values_f16(Some(&lidar), Some(&map), Attribute::ALL).unwrap());
     let gflops_tag = flop * batch as f64 / t_tag / 1e9;
     println!(
-        "inference as the tagger runs it (f16 E, fused header): median {:.1} ms per batch of {batch}, {:.1} frames/s, {gflops_tag:.1} GFLOP/s = {:.0} % of matmul",
+        "inference as the tagger runs it (f16 E, fused header with V): median {:.1} ms per batch of {batch}, {:.1} frames/s, {gflops_tag:.1} GFLOP/s = {:.0} % of matmul",
         t_tag * 1e3,
         batch as f64 / t_tag,
         100.0 * gflops_tag / matmul_gflops

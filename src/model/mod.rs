@@ -439,10 +439,29 @@ impl EmbeddingNet {
         self.embed_rounded(lidar, map, true)
     }
 
+    /// [`EmbeddingNet::embed_f16`] and V of that E for `attributes` ([`EmbeddingNet::values`]),
+    /// what the tagger needs of a batch: where the header runs fused, V comes out of the
+    /// same pass (E's chunks are in the cache there), else from the product after it.
+    pub fn embed_and_values_f16(
+        &self,
+        lidar: Option<&Tensor>,
+        map: Option<&Tensor>,
+        attributes: &[Attribute],
+    ) -> Result<(Tensor, Tensor)> {
+        let inputs = self.inputs(lidar, map)?;
+        let a = self.attribute_matrix(attributes)?;
+        if let Some((e, Some(v))) = self.embed_fused(&inputs, Some(&a))? {
+            return Ok((e, v));
+        }
+        let e = self.embed_rounded(lidar, map, true)?;
+        let v = self.values(&e, attributes)?;
+        Ok((e, v))
+    }
+
     fn embed_rounded(&self, lidar: Option<&Tensor>, map: Option<&Tensor>, f16: bool) -> Result<Tensor> {
         let inputs = self.inputs(lidar, map)?;
         if f16 {
-            if let Some(e) = self.embed_fused(&inputs)? {
+            if let Some((e, _)) = self.embed_fused(&inputs, None)? {
                 return Ok(e);
             }
         }
@@ -457,8 +476,13 @@ impl EmbeddingNet {
 
     /// E rounded to f16 by the fused header (`ops::fused_header`): each backbone's
     /// full-resolution features go into it with their header weights, its coarser stages'
-    /// parts summed as in [`EmbeddingNet::embed`]. `None` where the CPU has no kernel for it.
-    fn embed_fused(&self, inputs: &[(&'static str, &Tensor)]) -> Result<Option<Tensor>> {
+    /// parts summed as in [`EmbeddingNet::embed`], and V for the rows of `a` (A) if given.
+    /// `None` where the CPU has no kernel for it.
+    fn embed_fused(
+        &self,
+        inputs: &[(&'static str, &Tensor)],
+        a: Option<&Tensor>,
+    ) -> Result<Option<(Tensor, Option<Tensor>)>> {
         let mut full = Vec::with_capacity(inputs.len());
         let mut coarse = None;
         for (prefix, x) in inputs {
@@ -484,6 +508,7 @@ impl EmbeddingNet {
             &parts,
             [&coarse[0], &coarse[1]],
             (param("header.embedding.weight".into()), param("header.embedding.bias".into())),
+            a,
             true,
         )
     }
@@ -639,7 +664,8 @@ mod tests {
             (cfg.use_lidar, cfg.use_map) = (use_lidar, use_map);
             cfg.lidar_widths.resize(stages, 16);
             cfg.map_widths.resize(stages, 8);
-            let net = EmbeddingNet::new(cfg, &[Attribute::Parked], 1).unwrap();
+            let attrs = [Attribute::Parked, Attribute::Speed, Attribute::FourWay];
+            let net = EmbeddingNet::new(cfg, &attrs, 1).unwrap();
             let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(stages as u64);
             for var in net.params().values() {
                 var.set(&normal_var(&mut rng, var.dims(), 0.3).unwrap()).unwrap();
@@ -652,7 +678,7 @@ mod tests {
             let (lidar, map) = (input(r.lidar_channels(), &mut rng), input(15, &mut rng));
             let what = format!("lidar {use_lidar}, map {use_map}, {stages} stages");
             let inputs = net.inputs(Some(&lidar), Some(&map)).unwrap();
-            let fused = net.embed_fused(&inputs).unwrap();
+            let fused = net.embed_fused(&inputs, None).unwrap();
             assert_eq!(fused.is_some(), conv::Path::direct_isa().is_some(), "{what}: the fused header runs");
             let layers: Vec<f32> =
                 net.embed(Some(&lidar), Some(&map)).unwrap().flatten_all().unwrap().to_vec1().unwrap();
@@ -664,6 +690,16 @@ mod tests {
             for (i, (t, l)) in tagger.iter().zip(&layers).enumerate() {
                 let rounded = half::f16::from_f32(*l).to_f32();
                 assert!((t - rounded).abs() <= 2e-3 * l.abs() + 1e-4, "{what}: element {i}: {t} against {l}");
+            }
+            // V out of the same pass is the product with that E.
+            let (e, v) = net.embed_and_values_f16(Some(&lidar), Some(&map), &attrs).unwrap();
+            let e_flat: Vec<f32> = e.flatten_all().unwrap().to_vec1().unwrap();
+            assert_eq!(e_flat, tagger, "{what}: E with V is E alone");
+            let product: Vec<f32> = net.values(&e, &attrs).unwrap().flatten_all().unwrap().to_vec1().unwrap();
+            let v: Vec<f32> = v.flatten_all().unwrap().to_vec1().unwrap();
+            assert_eq!(v.len(), product.len());
+            for (i, (x, y)) in v.iter().zip(&product).enumerate() {
+                assert!((x - y).abs() <= 1e-4 * (1.0 + y.abs()), "{what}: V element {i}: {x} against {y}");
             }
         }
     }

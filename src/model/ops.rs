@@ -231,14 +231,16 @@ pub fn add_up2(a: &Tensor, b: &Tensor) -> Result<Tensor> {
 /// the coarser stages' summed parts `(hidden, B, H/2, W/2)` and `(hidden, B, H/4, W/4)`,
 /// `embedding` the last layer's weight `(De, hidden)` and bias. The result is what
 /// [`conv2d`] of each part, their sum, [`merge`] and the embedding layer compute, E
-/// `(De, B, H, W)`, rounded to f16 when `round_f16` is set; `None` where the CPU has no
-/// kernel for it (the caller runs the layers one by one).
+/// `(De, B, H, W)`, rounded to f16 when `round_f16` is set, and with `attributes` (A,
+/// `(attributes, De)`) V = E . a of that E, `(attributes, B, H, W)`; `None` where the CPU
+/// has no kernel for it (the caller runs the layers one by one).
 pub fn fused_header(
     parts: &[(&Tensor, &Tensor, &Tensor)],
     coarse: [&Tensor; 2],
     embedding: (&Tensor, &Tensor),
+    attributes: Option<&Tensor>,
     round_f16: bool,
-) -> Result<Option<Tensor>> {
+) -> Result<Option<(Tensor, Option<Tensor>)>> {
     let Some((first, ..)) = parts.first() else { candle_core::bail!("fused header: no inputs") };
     let [_, b, h, w] = first.dims() else { candle_core::bail!("fused header: (C, B, H, W) inputs") };
     let (b, h, w) = (*b, *h, *w);
@@ -250,6 +252,12 @@ pub fn fused_header(
     }
     owned.extend([coarse[0].contiguous()?, coarse[1].contiguous()?]);
     owned.extend([embedding.0.contiguous()?, embedding.1.contiguous()?]);
+    if let Some(a) = attributes {
+        if a.dims2()?.1 != de {
+            candle_core::bail!("fused header: A has shape {:?}, E has {de} channels", a.dims());
+        }
+        owned.push(a.contiguous()?);
+    }
     let guards: Vec<_> = owned.iter().map(|t| t.storage_and_layout()).collect();
     let slices: Vec<&[f32]> = guards
         .iter()
@@ -277,6 +285,7 @@ pub fn fused_header(
         coarse: [slices[3 * k], slices[3 * k + 1]],
         embedding: slices[3 * k + 2],
         embedding_bias: slices[3 * k + 3],
+        attributes: slices.get(3 * k + 4).copied().unwrap_or(&[]),
         b,
         h,
         w,
@@ -292,8 +301,13 @@ pub fn fused_header(
             embedding.0.dims()
         );
     }
-    let Some(e) = super::conv::header::forward(&hd, round_f16) else { return Ok(None) };
-    Ok(Some(Tensor::from_vec(e, (de, b, h, w), first.device())?))
+    let Some((e, v)) = super::conv::header::forward(&hd, round_f16) else { return Ok(None) };
+    let e = Tensor::from_vec(e, (de, b, h, w), first.device())?;
+    let v = match attributes {
+        Some(a) => Some(Tensor::from_vec(v, (a.dims()[0], b, h, w), first.device())?),
+        None => None,
+    };
+    Ok(Some((e, v)))
 }
 
 /// Calls `f` with a contiguous f32 CPU tensor's values, borrowed (no copy).

@@ -174,12 +174,11 @@ impl LearnedTagger {
         let map = log.map.as_ref();
         let Batch { times, poses, lidar, map: map_t } = batch;
         let b = times.len();
-        // E at the precision stored embeddings keep, then V = E . a (one product for every
-        // attribute and frame).
-        let e = net.embed_f16(lidar.as_ref(), map_t.as_ref())?;
-        drop((lidar, map_t));
+        // E at the precision stored embeddings keep, and V = E . a of it for every attribute
+        // and frame (out of the fused header's pass where it runs).
         let attrs = net.attributes();
-        let v = net.values(&e, attrs)?;
+        let (e, v) = net.embed_and_values_f16(lidar.as_ref(), map_t.as_ref(), attrs)?;
+        drop((lidar, map_t));
         let offsets: Vec<f32> = attrs.iter().map(|&a| net.logit_offset(a)).collect();
         let g = r.output;
         let pixels = g.rows * g.cols;

@@ -11,7 +11,9 @@
 //! bias, are where both rows' hidden layer starts; each row's input channels are copied
 //! into a buffer; then a chunk of the row (one vector tile wide: 16 or 48 pixels) goes
 //! through the hidden layer's tiles into a small buffer that stays in the L1 cache, and
-//! through E's tiles from there. Only the inputs and E touch memory.
+//! through E's tiles into a third; that chunk of E is rounded to f16 there, copied out,
+//! and multiplied with the attribute embeddings for V (the tagger's values), so that E
+//! is not read back from memory for them. Only the inputs, E and V touch memory.
 //!
 //! It has no backward pass: training runs the layers one by one (`model::ops`), and the
 //! model's unit tests compare the two.
@@ -37,6 +39,9 @@ pub(crate) struct Header<'a> {
     /// The embedding layer: weights `(de, hidden)` and bias `(de)`.
     pub embedding: &'a [f32],
     pub embedding_bias: &'a [f32],
+    /// The attribute embeddings A `(attributes, de)` whose V = E . a is wanted with E (none:
+    /// E only).
+    pub attributes: &'a [f32],
     pub b: usize,
     pub h: usize,
     pub w: usize,
@@ -59,17 +64,24 @@ impl Header<'_> {
             && self.coarse[1].len() == self.hidden * n / 16
             && self.embedding.len() == self.de * self.hidden
             && self.embedding_bias.len() == self.de
+            && self.attributes.len().is_multiple_of(self.de.max(1))
+    }
+
+    /// Rows of A.
+    fn num_attributes(&self) -> usize {
+        self.attributes.len() / self.de.max(1)
     }
 }
 
-/// E `(de, B, H, W)`, rounded to the nearest f16 when `round_f16` is set; `None` where the
-/// CPU has neither instruction set.
-pub(crate) fn forward(hd: &Header, round_f16: bool) -> Option<Vec<f32>> {
+/// E `(de, B, H, W)`, rounded to the nearest f16 when `round_f16` is set, and V = E . a
+/// `(attributes, B, H, W)` of that E for every row of [`Header::attributes`]; `None` where
+/// the CPU has neither instruction set.
+pub(crate) fn forward(hd: &Header, round_f16: bool) -> Option<(Vec<f32>, Vec<f32>)> {
     forward_on(Isa::detect()?, hd, round_f16)
 }
 
 /// [`forward`] on a given instruction set (the caller checked the CPU has it).
-pub(crate) fn forward_on(isa: Isa, hd: &Header, round_f16: bool) -> Option<Vec<f32>> {
+pub(crate) fn forward_on(isa: Isa, hd: &Header, round_f16: bool) -> Option<(Vec<f32>, Vec<f32>)> {
     assert!(hd.is_consistent(), "header: the slices do not match the dimensions");
     #[cfg(target_arch = "x86_64")]
     return Some(x86::forward(isa, hd, round_f16));
@@ -101,7 +113,7 @@ mod x86 {
     use crate::model::conv::simd::{Avx2, Avx512, Simd};
     use crate::model::conv::SyncPtr;
 
-    pub(super) fn forward(isa: Isa, hd: &Header, round_f16: bool) -> Vec<f32> {
+    pub(super) fn forward(isa: Isa, hd: &Header, round_f16: bool) -> (Vec<f32>, Vec<f32>) {
         let (nc, nv, lanes) = (isa.channels(), isa.vectors(), isa.lanes());
         let chunk = nv * lanes;
         let (b, h, w, hidden, de) = (hd.b, hd.h, hd.w, hd.hidden, hd.de);
@@ -120,13 +132,19 @@ mod x86 {
         });
         let we = pack(de, hidden, nc, |r, c| hd.embedding[r * hidden + c]);
         let mut be = hd.embedding_bias.to_vec();
-        be.resize(de.div_ceil(nc) * nc, 0.0);
+        let de_rows = de.div_ceil(nc) * nc;
+        be.resize(de_rows, 0.0);
+        let na = hd.num_attributes();
+        let wa = pack(na, de, nc, |r, c| hd.attributes[r * de + c]);
+        let zeros = vec![0f32; nc];
         let hidden_rows = hidden.div_ceil(nc) * nc;
         let (c1, c2) = (hd.coarse[0], hd.coarse[1]);
         let (h2, w2, h4, w4) = (h / 2, w / 2, h / 4, w / 4);
 
         let mut e: Vec<f32> = Vec::with_capacity(de * n);
         let ep = SyncPtr(e.as_mut_ptr());
+        let mut v: Vec<f32> = Vec::with_capacity(na * n);
+        let vp = SyncPtr(v.as_mut_ptr());
         // Rows in the task buffers: whole chunks, zero past the row's end.
         let wpad = w.div_ceil(chunk) * chunk;
         // One task per two output rows of one image: they share the coarser stages' rows.
@@ -134,9 +152,10 @@ mod x86 {
             || {
                 let xs = vec![0f32; k0 * wpad];
                 let start = vec![0f32; hidden_rows * wpad];
-                (xs, start, vec![0f32; hidden_rows * chunk], vec![half::f16::ZERO; w])
+                let (hb, eb) = (vec![0f32; hidden_rows * chunk], vec![0f32; de_rows * chunk]);
+                (xs, start, hb, eb, vec![half::f16::ZERO; de_rows * chunk])
             },
-            |(xs, start, hb, half), pair| {
+            |(xs, start, hb, eb, half), pair| {
                 let (img, y0) = (pair / (h / 2), 2 * (pair % (h / 2)));
                 // The hidden layer starts from the bias and the coarser stages, upsampled.
                 for c in 0..hidden {
@@ -161,11 +180,11 @@ mod x86 {
                     }
                     for ox in (0..w).step_by(chunk) {
                         // SAFETY: the CPU has `isa` (`Isa::detect`, or the caller's check).
-                        // Every tile reads `k` rows of `chunk` floats of `xs` or `hb`, its
-                        // packed weights (`k nc` floats) and its biases or starting rows
-                        // in `start`; it writes its own rows of `hb`, or its own rows of E
-                        // at this row's pixels `ox..` (up to the row's end): no two tasks
-                        // write one element.
+                        // Every tile reads `k` rows of `chunk` floats of `xs`, `hb` or `eb`,
+                        // its packed weights (`k nc` floats) and its biases or starting rows
+                        // in `start`; it writes its own rows of `hb` or `eb`, or its own rows
+                        // of V at this row's pixels `ox..` (up to the row's end): no two
+                        // tasks write one element.
                         unsafe {
                             for t in 0..hidden_rows / nc {
                                 let args = (
@@ -183,7 +202,7 @@ mod x86 {
                                 );
                                 run(isa, args);
                             }
-                            for t in 0..de.div_ceil(nc) {
+                            for t in 0..de_rows / nc {
                                 let args = (
                                     be.as_ptr().add(t * nc),
                                     0,
@@ -191,9 +210,42 @@ mod x86 {
                                     chunk,
                                     hidden,
                                     we.as_ptr().add(t * hidden * nc),
-                                    ep.get().add(t * nc * n + row * w + ox),
+                                    eb.as_mut_ptr().add(t * nc * chunk),
+                                    chunk,
+                                    nc,
+                                    false,
+                                    chunk,
+                                );
+                                run(isa, args);
+                            }
+                        }
+                        // E's chunk rounded, then into E; V from the rounded values.
+                        if round_f16 {
+                            half.convert_from_f32_slice(eb);
+                            half.convert_to_f32_slice(eb);
+                        }
+                        let valid = (w - ox).min(chunk);
+                        for c in 0..de {
+                            // SAFETY: this task's row, this chunk's pixels, of channel c:
+                            // inside E and written by no other task.
+                            let dst = unsafe {
+                                std::slice::from_raw_parts_mut(ep.get().add(c * n + row * w + ox), valid)
+                            };
+                            dst.copy_from_slice(&eb[c * chunk..][..valid]);
+                        }
+                        // SAFETY: as above; V's tiles read the `de` rows of `eb`.
+                        unsafe {
+                            for t in 0..na.div_ceil(nc) {
+                                let args = (
+                                    zeros.as_ptr(),
+                                    0,
+                                    eb.as_ptr(),
+                                    chunk,
+                                    de,
+                                    wa.as_ptr().add(t * de * nc),
+                                    vp.get().add(t * nc * n + row * w + ox),
                                     n,
-                                    (de - t * nc).min(nc),
+                                    (na - t * nc).min(nc),
                                     false,
                                     w - ox,
                                 );
@@ -201,23 +253,16 @@ mod x86 {
                             }
                         }
                     }
-                    if round_f16 {
-                        for c in 0..de {
-                            // SAFETY: this task wrote this row of every channel of E above,
-                            // and no other task touches it.
-                            let line =
-                                unsafe { std::slice::from_raw_parts_mut(ep.get().add(c * n + row * w), w) };
-                            half.convert_from_f32_slice(line);
-                            half.convert_to_f32_slice(line);
-                        }
-                    }
                 }
             },
         );
         // SAFETY: the tasks wrote every element: every pair of rows of every image, every
-        // chunk of each row, every channel of E.
-        unsafe { e.set_len(de * n) };
-        e
+        // chunk of each row, every channel of E and every row of V.
+        unsafe {
+            e.set_len(de * n);
+            v.set_len(na * n);
+        }
+        (e, v)
     }
 
     /// `(init, init stride: 0 for one value per channel, input, input stride, input rows,
@@ -368,12 +413,16 @@ mod tests {
                 values(hidden * n / 16, 1.0, seed + 8),
             );
             let (we, be) = (values(de * hidden, 1.0, seed + 9), values(de, 1.0, seed + 10));
+            // Attribute rows: a partial tile, none at all, more than one tile.
+            let na = [5, 0, 13][i];
+            let attributes = values(na * de, 1.0, seed + 11);
             let hd = Header {
                 parts: &parts,
                 bias: &bias,
                 coarse: [&c1, &c2],
                 embedding: &we,
                 embedding_bias: &be,
+                attributes: &attributes,
                 b,
                 h,
                 w,
@@ -381,11 +430,20 @@ mod tests {
                 de,
             };
             let expected = reference(&hd);
+            let v_of = |e: &[f32]| -> Vec<f32> {
+                (0..na * n)
+                    .map(|i| (0..de).map(|d| attributes[(i / n) * de + d] * e[d * n + i % n]).sum())
+                    .collect()
+            };
             for &isa in &isas {
                 let what = format!("{isa:?} on {b}x{h}x{w}, inputs {channels:?}, hidden {hidden}, De {de}");
-                close(&forward_on(isa, &hd, false).unwrap(), &expected, &what);
+                let (e, v) = forward_on(isa, &hd, false).unwrap();
+                close(&e, &expected, &what);
+                close(&v, &v_of(&expected), &format!("{what}: V"));
                 let rounded: Vec<f32> = expected.iter().map(|&v| half::f16::from_f32(v).to_f32()).collect();
-                let got = forward_on(isa, &hd, true).unwrap();
+                let (got, v) = forward_on(isa, &hd, true).unwrap();
+                // V is the product with the rounded E the kernel returns.
+                close(&v, &v_of(&got), &format!("{what}: V of the rounded E"));
                 for (j, (g, r)) in got.iter().zip(&rounded).enumerate() {
                     assert!(
                         (g - r).abs() <= 1e-3 * r.abs() + 1e-6,
