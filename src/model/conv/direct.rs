@@ -37,6 +37,12 @@ const PAD_LANES: usize = 16;
 const WG: usize = 4;
 /// Output rows per task.
 const ROWS: usize = 8;
+/// Output rows per weight-gradient task: every call of its kernel sums a task's rows into
+/// 12 vector accumulators and then reduces each to one value, so taller tasks spend less
+/// of their time reducing. On AVX2, best of 12 backward passes, builds alternating: 16
+/// rows took about 10 % less than 8 on the 64-channel 40 x 70 layer and were level on the
+/// others; 4 rows lost on every layer, 32 won on none.
+const WG_ROWS: usize = 16;
 /// The largest kernel the direct path takes (3 x 3); larger ones run on the GEMM.
 const MAX_TAPS: usize = 9;
 
@@ -132,9 +138,9 @@ fn weight_grad_on(isa: Isa, g: &Geo, x: &[f32], gz: &[f32]) -> Option<Vec<f32>> 
     None
 }
 
-/// The tasks: (image, first output row) of every `ROWS` output rows.
-fn tasks(g: &Geo) -> Vec<(usize, usize)> {
-    (0..g.b).flat_map(|b| (0..g.ho).step_by(ROWS).map(move |oy| (b, oy))).collect()
+/// The tasks: (image, first output row) of every `rows` output rows.
+fn tasks(g: &Geo, rows: usize) -> Vec<(usize, usize)> {
+    (0..g.b).flat_map(|b| (0..g.ho).step_by(rows).map(move |oy| (b, oy))).collect()
 }
 
 /// Where a task's input rows lie in its buffer.
@@ -148,9 +154,10 @@ struct Buffer {
 }
 
 impl Buffer {
-    fn new(g: &Geo) -> Buffer {
+    /// The buffer of a task of `rows` output rows.
+    fn new(g: &Geo, rows: usize) -> Buffer {
         let len = g.wo.div_ceil(PAD_LANES) * PAD_LANES + (g.k - 1) / g.s;
-        Buffer { len, rows: g.s * (ROWS - 1) + g.k }
+        Buffer { len, rows: g.s * (rows - 1) + g.k }
     }
 
     /// Offset of channel `c`, local padded row `r`, phase `q`.
@@ -198,7 +205,7 @@ impl Buffer {
 mod x86 {
     use rayon::prelude::*;
 
-    use super::{tasks, Buffer, Geo, Isa, MAX_TAPS, ROWS, WG};
+    use super::{tasks, Buffer, Geo, Isa, MAX_TAPS, ROWS, WG, WG_ROWS};
     use crate::model::conv::simd::{Avx2, Avx512, Simd};
     use crate::model::conv::{sum_partials, SyncPtr};
 
@@ -244,11 +251,11 @@ mod x86 {
             }
             bp[co] = bias[co];
         }
-        let buf = Buffer::new(g);
+        let buf = Buffer::new(g, ROWS);
         let n = g.n();
         let mut y: Vec<f32> = Vec::with_capacity(g.c_out * n);
         let yp = SyncPtr(y.as_mut_ptr());
-        tasks(g).into_par_iter().for_each_init(Vec::new, |pad: &mut Vec<f32>, (b, oy0)| {
+        tasks(g, ROWS).into_par_iter().for_each_init(Vec::new, |pad: &mut Vec<f32>, (b, oy0)| {
             pad.resize(g.c * buf.rows * g.s * buf.len, 0.0);
             buf.fill(g, x, b, oy0, pad);
             let channel = buf.at(g, 1, 0, 0);
@@ -373,18 +380,18 @@ mod x86 {
     pub(super) fn weight_grad(isa: Isa, g: &Geo, x: &[f32], gz: &[f32]) -> Vec<f32> {
         const K: usize = 3;
         let kk = K * K;
-        let buf = Buffer::new(g);
+        let buf = Buffer::new(g, WG_ROWS);
         let n = g.n();
         let channel = buf.at(g, 1, 0, 0);
         // One partial per task, summed in task order below: the same sums whatever the
         // thread count.
-        let partials: Vec<Vec<f32>> = tasks(g)
+        let partials: Vec<Vec<f32>> = tasks(g, WG_ROWS)
             .into_par_iter()
             .map_init(Vec::new, |pad: &mut Vec<f32>, (b, oy0)| {
                 pad.resize(g.c * buf.rows * g.s * buf.len, 0.0);
                 buf.fill(g, x, b, oy0, pad);
                 let mut part = vec![0f32; g.c_out * g.c * kk];
-                let rows = oy0..(oy0 + ROWS).min(g.ho);
+                let rows = oy0..(oy0 + WG_ROWS).min(g.ho);
                 for co in (0..g.c_out).step_by(WG) {
                     let channels = (g.c_out - co).min(WG);
                     for c in 0..g.c {
