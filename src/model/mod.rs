@@ -483,6 +483,9 @@ impl EmbeddingNet {
         inputs: &[(&'static str, &Tensor)],
         a: Option<&Tensor>,
     ) -> Result<Option<(Tensor, Option<Tensor>)>> {
+        if !ops::fused_header_available() {
+            return Ok(None);
+        }
         let mut full = Vec::with_capacity(inputs.len());
         let mut coarse = None;
         for (prefix, x) in inputs {

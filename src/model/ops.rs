@@ -225,6 +225,11 @@ pub fn add_up2(a: &Tensor, b: &Tensor) -> Result<Tensor> {
     a.contiguous()?.apply_op2(&b.contiguous()?, AddUp2)
 }
 
+/// Whether this CPU has the kernels [`fused_header`] runs on (else it returns `None`).
+pub fn fused_header_available() -> bool {
+    super::conv::header::available()
+}
+
 /// The header's full-resolution layers, fused, for inference (`conv::header`; no
 /// backward pass): `parts` are each input's full-resolution features `(C, B, H, W)` with
 /// the weight `(hidden, C)` and bias of its 1x1 part of the first header layer, `coarse`

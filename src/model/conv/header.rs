@@ -73,6 +73,11 @@ impl Header<'_> {
     }
 }
 
+/// Whether this CPU runs the fused header ([`forward`] returns `Some`).
+pub(crate) fn available() -> bool {
+    Isa::detect().is_some()
+}
+
 /// E `(de, B, H, W)`, rounded to the nearest f16 when `round_f16` is set, and V = E . a
 /// `(attributes, B, H, W)` of that E for every row of [`Header::attributes`]; `None` where
 /// the CPU has neither instruction set.
