@@ -34,14 +34,20 @@ pub struct Sample {
 /// Map values are in [-1, 2] (direction cosines and sines, speed limits up to 60 m/s):
 /// `round((v + 1) / 3 * 255)` clamped to a byte (NaN to 0).
 fn quantize_map(v: f32) -> u8 {
-    // `f32::round` (half away from zero) is a libm call on the baseline x86-64 target and
-    // was most of this function's time: rounded by hand instead, the same bytes, and
-    // without branches, so that loops over planes vectorize.
+    quantized_byte(v) as u8
+}
+
+/// [`quantize_map`]'s byte as an i32. `f32::round` (half away from zero) is a libm call on
+/// the baseline x86-64 target and was most of the time: rounded by hand instead, the same
+/// bytes, and without branches, through an i32 (x86 converts vectors of floats to i32,
+/// not to u32), so that loops over planes vectorize.
+#[inline(always)]
+fn quantized_byte(v: f32) -> i32 {
     let q = ((v + 1.0) / 3.0 * 255.0).clamp(0.0, 255.0);
-    let t = q as u32;
+    let t = q as i32;
     // Exact: q and its integer part are at most 255. NaN stays NaN through the clamp, casts
     // to 0 and compares false.
-    (t + u32::from(q - t as f32 >= 0.5)) as u8
+    t + i32::from(q - t as f32 >= 0.5)
 }
 
 fn dequantize_map(q: u8) -> f32 {
@@ -66,15 +72,11 @@ pub fn quantized_map_value(v: f32) -> f32 {
     dequantize_map(quantize_map(v))
 }
 
-/// [`quantized_map_value`] of every value, in place: the same operations written so that
-/// the loop vectorizes (an i32 conversion, which x86 has in vectors where it has no u32
-/// one, and the table's formula instead of its lookup). The same bits (tested).
+/// [`quantized_map_value`] of every value, in place, in a loop that vectorizes: the
+/// table's formula instead of its lookup, the same bits (tested).
 pub fn quantize_map_in_place(values: &mut [f32]) {
     for v in values {
-        let q = ((*v + 1.0) / 3.0 * 255.0).clamp(0.0, 255.0);
-        let t = q as i32;
-        let byte = t + i32::from(q - t as f32 >= 0.5);
-        *v = byte as f32 / 255.0 * 3.0 - 1.0;
+        *v = quantized_byte(*v) as f32 / 255.0 * 3.0 - 1.0;
     }
 }
 
