@@ -206,7 +206,7 @@ mod x86 {
     use rayon::prelude::*;
 
     use super::{tasks, Buffer, Geo, Isa, MAX_TAPS, ROWS, WG, WG_ROWS};
-    use crate::model::conv::simd::{Avx2, Avx512, Simd};
+    use crate::model::conv::simd::{store_tile, tile_step, Avx2, Avx512, Simd};
     use crate::model::conv::{sum_partials, SyncPtr};
 
     impl Isa {
@@ -344,37 +344,12 @@ mod x86 {
         }
         for _ in 0..c {
             for &t in taps {
-                let src = pad.add(t);
-                let mut xs = [S::zero(); V];
-                for (v, xv) in xs.iter_mut().enumerate() {
-                    *xv = S::load(src.add(v * S::LANES));
-                }
-                for (j, row) in acc.iter_mut().enumerate() {
-                    let wv = S::splat(*w.add(j));
-                    for (a, xv) in row.iter_mut().zip(&xs) {
-                        *a = S::fmadd(wv, *xv, *a);
-                    }
-                }
+                tile_step::<S, NC, V>(&mut acc, pad.add(t), w);
                 w = w.add(NC);
             }
             pad = pad.add(channel);
         }
-        let zero = S::zero();
-        for (j, row) in acc.iter().enumerate() {
-            if j >= channels {
-                continue;
-            }
-            for (v, &a) in row.iter().enumerate() {
-                let r = if relu { S::max(a, zero) } else { a };
-                let out = dst.add(j * n + v * S::LANES);
-                let rest = left - v * S::LANES;
-                if rest >= S::LANES {
-                    S::store(out, r);
-                } else {
-                    S::store_first(out, r, rest);
-                }
-            }
-        }
+        store_tile::<S, NC, V>(&acc, dst, n, channels, relu, left);
     }
 
     pub(super) fn weight_grad(isa: Isa, g: &Geo, x: &[f32], gz: &[f32]) -> Vec<f32> {

@@ -115,7 +115,7 @@ mod x86 {
     use rayon::prelude::*;
 
     use super::{pack, Header, Isa};
-    use crate::model::conv::simd::{Avx2, Avx512, Simd};
+    use crate::model::conv::simd::{store_tile, tile_step, Avx2, Avx512, Simd};
     use crate::model::conv::SyncPtr;
 
     pub(super) fn forward(isa: Isa, hd: &Header, round_f16: bool) -> (Vec<f32>, Vec<f32>) {
@@ -312,35 +312,11 @@ mod x86 {
             }
         }
         for _ in 0..k {
-            let mut xs = [S::zero(); V];
-            for (v, xv) in xs.iter_mut().enumerate() {
-                *xv = S::load(x.add(v * S::LANES));
-            }
-            for (j, row) in acc.iter_mut().enumerate() {
-                let wv = S::splat(*w.add(j));
-                for (a, xv) in row.iter_mut().zip(&xs) {
-                    *a = S::fmadd(wv, *xv, *a);
-                }
-            }
+            tile_step::<S, NC, V>(&mut acc, x, w);
             w = w.add(NC);
             x = x.add(x_stride);
         }
-        let zero = S::zero();
-        for (j, row) in acc.iter().enumerate() {
-            if j >= channels {
-                continue;
-            }
-            for (v, &a) in row.iter().enumerate() {
-                let r = if relu { S::max(a, zero) } else { a };
-                let out = dst.add(j * dst_stride + v * S::LANES);
-                let rest = left.saturating_sub(v * S::LANES);
-                if rest >= S::LANES {
-                    S::store(out, r);
-                } else if rest > 0 {
-                    S::store_first(out, r, rest);
-                }
-            }
-        }
+        store_tile::<S, NC, V>(&acc, dst, dst_stride, channels, relu, left);
     }
 }
 

@@ -121,3 +121,54 @@ impl Simd for Avx2 {
         _mm_cvtss_f32(_mm_add_ss(s, _mm_shuffle_ps::<1>(s, s)))
     }
 }
+
+/// One input row of a register tile of `NC` output channels x `V` vectors of pixels:
+/// `acc[j][v] += w[j] * x[v]`, with the `V` vectors loaded at `x` and the `NC` weights at
+/// `w` broadcast. The tile kernels of `conv::direct` and `conv::header` are loops of it.
+#[inline(always)]
+pub(super) unsafe fn tile_step<S: Simd, const NC: usize, const V: usize>(
+    acc: &mut [[S::V; V]; NC],
+    x: *const f32,
+    w: *const f32,
+) {
+    let mut xs = [S::zero(); V];
+    for (v, xv) in xs.iter_mut().enumerate() {
+        *xv = S::load(x.add(v * S::LANES));
+    }
+    for (j, row) in acc.iter_mut().enumerate() {
+        let wv = S::splat(*w.add(j));
+        for (a, xv) in row.iter_mut().zip(&xs) {
+            *a = S::fmadd(wv, *xv, *a);
+        }
+    }
+}
+
+/// Writes the first `channels` rows of a register tile (through a ReLU if `relu`), rows
+/// `stride` floats apart, each up to `left` pixels (the last vector masked, vectors past
+/// `left` not written).
+#[inline(always)]
+pub(super) unsafe fn store_tile<S: Simd, const NC: usize, const V: usize>(
+    acc: &[[S::V; V]; NC],
+    dst: *mut f32,
+    stride: usize,
+    channels: usize,
+    relu: bool,
+    left: usize,
+) {
+    let zero = S::zero();
+    for (j, row) in acc.iter().enumerate() {
+        if j >= channels {
+            continue;
+        }
+        for (v, &a) in row.iter().enumerate() {
+            let r = if relu { S::max(a, zero) } else { a };
+            let out = dst.add(j * stride + v * S::LANES);
+            let rest = left.saturating_sub(v * S::LANES);
+            if rest >= S::LANES {
+                S::store(out, r);
+            } else if rest > 0 {
+                S::store_first(out, r, rest);
+            }
+        }
+    }
+}
