@@ -431,17 +431,12 @@ impl EmbeddingNet {
         self.embed_rounded(lidar, map, false)
     }
 
-    /// [`EmbeddingNet::embed`] with E rounded to the nearest f16 (the precision the tagger
-    /// and stored embeddings keep). Inference only: where the CPU has the kernels, the
-    /// header's full-resolution layers run fused (`ops::fused_header`), else the last
-    /// convolution rounds E in place.
-    pub fn embed_f16(&self, lidar: Option<&Tensor>, map: Option<&Tensor>) -> Result<Tensor> {
-        self.embed_rounded(lidar, map, true)
-    }
-
-    /// [`EmbeddingNet::embed_f16`] and V of that E for `attributes` ([`EmbeddingNet::values`]),
-    /// what the tagger needs of a batch: where the header runs fused, V comes out of the
-    /// same pass (E's chunks are in the cache there), else from the product after it.
+    /// What the tagger needs of a batch, for inference only: [`EmbeddingNet::embed`] with E
+    /// rounded to the nearest f16 (the precision the tagger and stored embeddings keep), and
+    /// V of that E for `attributes` ([`EmbeddingNet::values`]). Where the CPU has the
+    /// kernels, the header's full-resolution layers run fused (`ops::fused_header`) and V
+    /// comes out of the same pass (E's chunks are in the cache there); else the last
+    /// convolution rounds E in place and V is the product after it.
     pub fn embed_and_values_f16(
         &self,
         lidar: Option<&Tensor>,
@@ -460,11 +455,6 @@ impl EmbeddingNet {
 
     fn embed_rounded(&self, lidar: Option<&Tensor>, map: Option<&Tensor>, f16: bool) -> Result<Tensor> {
         let inputs = self.inputs(lidar, map)?;
-        if f16 {
-            if let Some((e, _)) = self.embed_fused(&inputs, None)? {
-                return Ok(e);
-            }
-        }
         let mut scales = None;
         for (prefix, x) in &inputs {
             scales = Some(Self::sum_parts(scales, self.backbone(prefix, x)?)?);
@@ -657,7 +647,7 @@ mod tests {
         assert!((got - expected).abs() < 1e-5);
     }
 
-    /// The tagger's path (`embed_f16`: the fused header where the CPU has it) against the
+    /// The tagger's path (`embed_and_values_f16`: the fused header where the CPU has it) against the
     /// layers one by one, E rounded to f16 after: both inputs, one input, and five stages
     /// (two folded into the third), with every weight and bias random.
     #[test]
@@ -685,8 +675,8 @@ mod tests {
             assert_eq!(fused.is_some(), conv::Path::direct_isa().is_some(), "{what}: the fused header runs");
             let layers: Vec<f32> =
                 net.embed(Some(&lidar), Some(&map)).unwrap().flatten_all().unwrap().to_vec1().unwrap();
-            let tagger: Vec<f32> =
-                net.embed_f16(Some(&lidar), Some(&map)).unwrap().flatten_all().unwrap().to_vec1().unwrap();
+            let (e, v) = net.embed_and_values_f16(Some(&lidar), Some(&map), &attrs).unwrap();
+            let tagger: Vec<f32> = e.flatten_all().unwrap().to_vec1().unwrap();
             assert_eq!(layers.len(), tagger.len());
             let spread = layers.iter().map(|v| v.abs()).fold(0f32, f32::max);
             assert!(spread > 0.1, "{what}: E is not trivial ({spread})");
@@ -695,9 +685,6 @@ mod tests {
                 assert!((t - rounded).abs() <= 2e-3 * l.abs() + 1e-4, "{what}: element {i}: {t} against {l}");
             }
             // V out of the same pass is the product with that E.
-            let (e, v) = net.embed_and_values_f16(Some(&lidar), Some(&map), &attrs).unwrap();
-            let e_flat: Vec<f32> = e.flatten_all().unwrap().to_vec1().unwrap();
-            assert_eq!(e_flat, tagger, "{what}: E with V is E alone");
             let product: Vec<f32> = net.values(&e, &attrs).unwrap().flatten_all().unwrap().to_vec1().unwrap();
             let v: Vec<f32> = v.flatten_all().unwrap().to_vec1().unwrap();
             assert_eq!(v.len(), product.len());

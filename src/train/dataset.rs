@@ -67,13 +67,9 @@ const DEQUANTIZED: [f32; 256] = {
 };
 
 /// The map tensor as the network sees it at training time: every value passed through the
-/// byte quantization, so inference can do the same and match.
-pub fn quantized_map_value(v: f32) -> f32 {
-    dequantize_map(quantize_map(v))
-}
-
-/// [`quantized_map_value`] of every value, in place, in a loop that vectorizes: the
-/// table's formula instead of its lookup, the same bits (tested).
+/// byte quantization (`dequantize_map(quantize_map(v))`), so that inference matches. In
+/// place, in a loop that vectorizes: the table's formula instead of its lookup, the same
+/// bits (tested).
 pub fn quantize_map_in_place(values: &mut [f32]) {
     for v in values {
         *v = quantized_byte(*v) as f32 / 255.0 * 3.0 - 1.0;
@@ -314,7 +310,7 @@ mod tests {
         let mut in_place = values.clone();
         quantize_map_in_place(&mut in_place);
         for (v, q) in values.iter().zip(&in_place) {
-            assert_eq!(q.to_bits(), quantized_map_value(*v).to_bits(), "{v}");
+            assert_eq!(q.to_bits(), dequantize_map(quantize_map(*v)).to_bits(), "{v}");
         }
     }
 }

@@ -81,9 +81,9 @@ impl Isa {
     /// --bench model` (per layer, both paths side by side). On AVX-512 it does on every 1x1
     /// and 3x3 layer at least 32 output pixels wide: its tiles are 48 pixels of a row, and on
     /// the fourth stage's 10 x 18 layers it took 3.2-7.2 ms against the GEMM's 1.8-4.4; at
-    /// 35 pixels the two were level. On AVX2 (16-pixel tiles of 4 channels, measured before the tiles became 6 channels;
-    /// with 6 the per-layer bench still puts the line between 35 and 70 pixels) it does on the
-    /// 3x3 layers of 70 and 140 pixels (10.7 against 13.7 ms on the first stage's
+    /// 35 pixels the two were level. On AVX2 (16-pixel tiles of 4 channels, measured before
+    /// the tiles became 6 channels; with 6 the per-layer bench still puts the line between 35
+    /// and 70 pixels) it does on the 3x3 layers of 70 and 140 pixels (10.7 against 13.7 ms on the first stage's
     /// convolution), not at 35 (15.5 against 12.2 ms on the third's), nor on the 1x1 layers
     /// with 64 input channels, where the GEMM's wider tiles win (10.4 against 8.6 ms on the
     /// header's last one).
@@ -94,9 +94,15 @@ impl Isa {
         }
     }
 
+    /// Every instruction set this CPU has (the tests run each).
+    #[cfg(test)]
+    pub(super) fn all_present() -> Vec<Isa> {
+        [Isa::Avx512, Isa::Avx2].into_iter().filter(|i| i.present()).collect()
+    }
+
     /// Whether this CPU has this instruction set.
     #[cfg(test)]
-    pub(super) fn present(self) -> bool {
+    fn present(self) -> bool {
         match Isa::detect() {
             Some(Isa::Avx512) => true,
             Some(Isa::Avx2) => self == Isa::Avx2,
@@ -498,7 +504,7 @@ mod tests {
     /// (The network-level tests in `model::ops` run the widest one against candle.)
     #[test]
     fn every_instruction_set_matches_the_gemm() {
-        let isas: Vec<Isa> = [Isa::Avx512, Isa::Avx2].into_iter().filter(|i| i.present()).collect();
+        let isas = Isa::all_present();
         if isas.is_empty() {
             eprintln!("skipped: this CPU has neither AVX-512F nor AVX2 + FMA");
             return;

@@ -363,7 +363,7 @@ mod tests {
     /// model's tests compare the fused header with the layers run one by one.)
     #[test]
     fn every_instruction_set_matches_the_loops() {
-        let isas: Vec<Isa> = [Isa::Avx512, Isa::Avx2].into_iter().filter(|i| i.present()).collect();
+        let isas = Isa::all_present();
         if isas.is_empty() {
             eprintln!("skipped: this CPU has neither AVX-512F nor AVX2 + FMA");
             return;
