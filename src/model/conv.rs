@@ -355,31 +355,54 @@ fn backward(
     op: Conv,
     input_grad: bool,
 ) -> (Option<Vec<f32>>, Vec<f32>, Vec<f32>) {
-    let (relu, direct) = (op.relu, op.path != Path::Gemm);
     let (n, kk) = (g.n(), g.kk());
-    // Through the ReLU: the output is zero exactly where it was clipped.
-    let gz: Vec<f32> = if relu {
-        gy.par_iter().zip(y.par_iter()).map(|(&d, &v)| if v > 0.0 { d } else { 0.0 }).collect()
+    // Through the ReLU (the output is zero exactly where it was clipped), with the bias
+    // gradient in the same pass; without a ReLU the output gradient is used as it is.
+    let (gz, gb): (std::borrow::Cow<[f32]>, Vec<f32>) = if op.relu {
+        let mut gz = vec![0f32; gy.len()];
+        let gb = gz
+            .par_chunks_mut(n.max(1))
+            .zip(gy.par_chunks(n.max(1)))
+            .zip(y.par_chunks(n.max(1)))
+            .map(|((dst, gy), y)| {
+                let mut sum = 0f32;
+                for ((d, &gv), &v) in dst.iter_mut().zip(gy).zip(y) {
+                    *d = if v > 0.0 { gv } else { 0.0 };
+                    sum += *d;
+                }
+                sum
+            })
+            .collect();
+        (gz.into(), gb)
     } else {
-        gy.to_vec()
+        let gb = gy.par_chunks(n.max(1)).map(|c| c.iter().sum()).collect();
+        (gy.into(), gb)
     };
-    let gb: Vec<f32> = (0..g.c_out).into_par_iter().map(|co| gz[co * n..][..n].iter().sum()).collect();
+    let gz = &*gz;
 
+    // The weight gradient: the sparse kernel on a sparse input, the direct one where its
+    // forward pass pays (short rows lose to the GEMM here too: on AVX2, 22.2 against 30.7 ms
+    // on the 128-channel 3x3 layer at 20 x 35), else the banded GEMM.
     let bands = g.bands();
-    let gw = if direct && sparse::pays(g, x) {
-        Some(sparse::weight_grad(g, x, &gz))
+    let direct_wg = match op.path {
+        Path::Gemm => false,
+        Path::Direct => true,
+        Path::Auto => Path::auto_runs_direct(g.k, g.wo),
+    };
+    let gw = if op.path != Path::Gemm && sparse::pays(g, x) {
+        Some(sparse::weight_grad(g, x, gz))
     } else {
-        direct.then(|| direct::weight_grad(g, x, &gz)).flatten()
+        direct_wg.then(|| direct::weight_grad(g, x, gz)).flatten()
     }
-    .unwrap_or_else(|| gemm_weight_grad(g, x, &gz, &bands));
+    .unwrap_or_else(|| gemm_weight_grad(g, x, gz, &bands));
 
     if !input_grad {
         return (None, gw, gb);
     }
     // Input gradient. At stride 1 it is the convolution of the output gradient with the
-    // flipped, transposed kernel (same padding): the direct kernel's job where it runs.
-    if g.s == 1 && direct {
-        if let Some(gx) = transposed_direct(g, w, &gz) {
+    // flipped, transposed kernel (same padding), on the forward pass's kernels.
+    if g.s == 1 && op.path != Path::Gemm {
+        if let Some(gx) = transposed(g, w, gz, op.path) {
             return (Some(gx), gw, gb);
         }
     }
@@ -505,10 +528,10 @@ fn sum_partials(partials: &[Vec<f32>], row: usize) -> Vec<f32> {
     sum
 }
 
-/// The input gradient of a stride-1 convolution by the direct kernel: `gz` convolved
-/// with `w'[c][co, k-1-ky, k-1-kx] = w[co][c, ky, kx]`. `None` where the direct kernel
-/// does not run.
-fn transposed_direct(g: &Geo, w: &[f32], gz: &[f32]) -> Option<Vec<f32>> {
+/// The input gradient of a stride-1 convolution: `gz` convolved with
+/// `w'[c][co, k-1-ky, k-1-kx] = w[co][c, ky, kx]`, by the forward pass on `path`. `None`
+/// where the geometry does not fit.
+fn transposed(g: &Geo, w: &[f32], gz: &[f32], path: Path) -> Option<Vec<f32>> {
     let (k, kk) = (g.k, g.k * g.k);
     let gt = Geo::new(&[g.c_out, g.b, g.ho, g.wo], g.c, k, 1).ok()?;
     let mut wt = vec![0f32; g.c * g.c_out * kk];
@@ -519,7 +542,7 @@ fn transposed_direct(g: &Geo, w: &[f32], gz: &[f32]) -> Option<Vec<f32>> {
             }
         }
     }
-    direct::forward(&gt, gz, &wt, &vec![0f32; g.c], false)
+    Some(forward(&gt, gz, &wt, &vec![0f32; g.c], false, path))
 }
 
 fn with_slice<T>(t: &Tensor, what: &str, f: impl FnOnce(&[f32]) -> T) -> Result<T> {

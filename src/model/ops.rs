@@ -153,11 +153,51 @@ impl CustomOp3 for Merge {
         res: &Tensor,
         grad_res: &Tensor,
     ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
-        let g = (grad_res * res.gt(0f32)?.to_dtype(grad_res.dtype())?)?.contiguous()?;
-        let g2 = g.apply_op1_no_bwd(&BlockSum { factor: 2 })?;
-        let g4 = g.apply_op1_no_bwd(&BlockSum { factor: 4 })?;
-        Ok((Some(g), Some(g2), Some(g4)))
+        let grad_res = grad_res.contiguous()?;
+        let (g, g2, g4) = {
+            let (rs, rl) = res.storage_and_layout();
+            let (gs, gl) = grad_res.storage_and_layout();
+            let (candle_core::Storage::Cpu(rs), candle_core::Storage::Cpu(gs)) = (&*rs, &*gs) else {
+                candle_core::bail!("merge: CPU tensors only");
+            };
+            let [_, _, h, w] = rl.dims() else { candle_core::bail!("merge: (C, B, H, W) output") };
+            merge_grad(contiguous_f32(rs, rl, self.name())?, contiguous_f32(gs, gl, self.name())?, *h, *w)
+        };
+        let [ch, n, h, w] = res.dims() else { candle_core::bail!("merge: (C, B, H, W) output") };
+        let dev = res.device();
+        Ok((
+            Some(Tensor::from_vec(g, res.shape(), dev)?),
+            Some(Tensor::from_vec(g2, (*ch, *n, h / 2, w / 2), dev)?),
+            Some(Tensor::from_vec(g4, (*ch, *n, h / 4, w / 4), dev)?),
+        ))
     }
+}
+
+/// [`Merge`]'s backward pass in one pass over the planes: the gradient through the ReLU
+/// (`res` is zero exactly where it clipped) and its 2x2 and 4x4 block sums, each block
+/// summed in row-major order (as [`BlockSum`] does).
+fn merge_grad(res: &[f32], grad: &[f32], h: usize, w: usize) -> (Vec<f32>, Vec<f32>, Vec<f32>) {
+    let (p1, p2, p4) = (h * w, (h / 2) * (w / 2), (h / 4) * (w / 4));
+    let planes = res.len() / p1.max(1);
+    let mut g = vec![0f32; res.len()];
+    let (mut g2, mut g4) = (vec![0f32; planes * p2], vec![0f32; planes * p4]);
+    g.par_chunks_mut(p1.max(1))
+        .zip(g2.par_chunks_mut(p2.max(1)))
+        .zip(g4.par_chunks_mut(p4.max(1)))
+        .enumerate()
+        .for_each(|(i, ((g, g2), g4))| {
+            let (res, grad) = (&res[i * p1..][..p1], &grad[i * p1..][..p1]);
+            for y in 0..h {
+                let (b2, b4) = (&mut g2[(y / 2) * (w / 2)..][..w / 2], &mut g4[(y / 4) * (w / 4)..][..w / 4]);
+                for x in 0..w {
+                    let v = if res[y * w + x] > 0.0 { grad[y * w + x] } else { 0.0 };
+                    g[y * w + x] = v;
+                    b2[x / 2] += v;
+                    b4[x / 4] += v;
+                }
+            }
+        });
+    (g, g2, g4)
 }
 
 /// [`Merge`] as a function.
@@ -360,9 +400,10 @@ mod tests {
             .unwrap()
     }
 
-    /// Our conv on (C, B, H, W) against candle's conv2d on (B, C, H, W), forward and both
-    /// gradients, for 3x3 stride 1 and 2 (odd and even sizes, partial tiles) and 1x1, by
-    /// both kernel paths.
+    /// Our conv on (C, B, H, W) against candle's conv2d on (B, C, H, W), forward and the
+    /// three gradients, with and without the ReLU, for 3x3 stride 1 and 2 (odd and even
+    /// sizes, partial tiles, rows on either side of where `Path::Auto` switches kernels) and
+    /// 1x1, on every path.
     #[test]
     fn conv_matches_candle_forward_and_backward() {
         use crate::model::conv::Path;
@@ -374,23 +415,30 @@ mod tests {
             (5, 2, 11, 53, 9, 3, 1),
             (9, 1, 6, 40, 13, 1, 1),
             (4, 2, 19, 71, 11, 3, 2),
+            (3, 2, 5, 70, 7, 3, 1),
         ]
         .iter()
         .enumerate()
         {
+            // With the ReLU on every other case: its backward masks the gradient.
+            let relu = i % 2 == 1;
             let x_cbhw = Var::from_tensor(&random(&[c, b, h, w], i as u64)).unwrap();
             let w4 = random(&[c_out, c, k, k], 100 + i as u64);
             let w2 = Var::from_tensor(&w4.reshape((c_out, c * k * k)).unwrap()).unwrap();
             let bias = Var::from_tensor(&random(&[c_out], 200 + i as u64)).unwrap();
             let w4v = Var::from_tensor(&w4).unwrap();
-            let theirs = candle_conv(x_cbhw.as_tensor(), w4v.as_tensor(), bias.as_tensor(), k, s);
+            let mut theirs = candle_conv(x_cbhw.as_tensor(), w4v.as_tensor(), bias.as_tensor(), k, s);
+            if relu {
+                theirs = theirs.relu().unwrap();
+            }
             // A loss that weights every output differently.
             let weights = random(theirs.dims(), 300 + i as u64);
             let g_theirs = (&theirs * &weights).unwrap().sum_all().unwrap().backward().unwrap();
             let gx_theirs = g_theirs.get(x_cbhw.as_tensor()).unwrap();
             let gw_theirs = g_theirs.get(w4v.as_tensor()).unwrap().reshape((c_out, c * k * k)).unwrap();
+            let gb_theirs = g_theirs.get(bias.as_tensor()).unwrap();
             for path in [Path::Auto, Path::Direct, Path::Gemm] {
-                let ours = conv2d_on(x_cbhw.as_tensor(), w2.as_tensor(), bias.as_tensor(), k, s, false, path)
+                let ours = conv2d_on(x_cbhw.as_tensor(), w2.as_tensor(), bias.as_tensor(), k, s, relu, path)
                     .unwrap();
                 assert_eq!(ours.dims(), theirs.dims(), "case {i}");
                 assert!(max_diff(&ours, &theirs) < 1e-4, "forward, case {i} {path:?}");
@@ -399,6 +447,8 @@ mod tests {
                 assert!(max_diff(gx_ours, gx_theirs) < 1e-4, "input gradient, case {i} {path:?}");
                 let gw_ours = g_ours.get(w2.as_tensor()).unwrap();
                 assert!(max_diff(gw_ours, &gw_theirs) < 1e-3, "weight gradient, case {i} {path:?}");
+                let gb_ours = g_ours.get(bias.as_tensor()).unwrap();
+                assert!(max_diff(gb_ours, gb_theirs) < 1e-3, "bias gradient, case {i} {path:?}");
             }
         }
     }
