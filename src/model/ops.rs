@@ -153,6 +153,7 @@ impl CustomOp3 for Merge {
         res: &Tensor,
         grad_res: &Tensor,
     ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        let &[ch, n, h, w] = res.dims() else { candle_core::bail!("merge: (C, B, H, W) output") };
         let grad_res = grad_res.contiguous()?;
         let (g, g2, g4) = {
             let (rs, rl) = res.storage_and_layout();
@@ -160,15 +161,13 @@ impl CustomOp3 for Merge {
             let (candle_core::Storage::Cpu(rs), candle_core::Storage::Cpu(gs)) = (&*rs, &*gs) else {
                 candle_core::bail!("merge: CPU tensors only");
             };
-            let [_, _, h, w] = rl.dims() else { candle_core::bail!("merge: (C, B, H, W) output") };
-            merge_grad(contiguous_f32(rs, rl, self.name())?, contiguous_f32(gs, gl, self.name())?, *h, *w)
+            merge_grad(contiguous_f32(rs, rl, self.name())?, contiguous_f32(gs, gl, self.name())?, h, w)
         };
-        let [ch, n, h, w] = res.dims() else { candle_core::bail!("merge: (C, B, H, W) output") };
         let dev = res.device();
         Ok((
             Some(Tensor::from_vec(g, res.shape(), dev)?),
-            Some(Tensor::from_vec(g2, (*ch, *n, h / 2, w / 2), dev)?),
-            Some(Tensor::from_vec(g4, (*ch, *n, h / 4, w / 4), dev)?),
+            Some(Tensor::from_vec(g2, (ch, n, h / 2, w / 2), dev)?),
+            Some(Tensor::from_vec(g4, (ch, n, h / 4, w / 4), dev)?),
         ))
     }
 }
