@@ -2,7 +2,8 @@
 # The main job end to end on the embedded default: install SUMO, simulate a small fleet on
 # generated networks, index it with the built-in learned tagger, run a few saved scenario
 # queries (printing their hits), and measure tagging and retrieval on the held-out split
-# (retrieval also with the track tagger on ground truth, the upper bound).
+# (retrieval also with the track tagger on the ground truth of the actors the LiDAR saw, the
+# upper bound).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 scripts/install-deps.sh >/dev/null
@@ -30,8 +31,8 @@ echo
 echo "== retrieval with the learned tagger (the index above)"
 "$BIN" eval-queries --logs "$OUT/logs/test" --index "$INDEX"
 echo
-echo "== retrieval with the track tagger on ground-truth tracks (upper bound)"
-"$BIN" index build --logs "$OUT/logs" --index "$OUT/index-track" --tagger track >/dev/null
+echo "== retrieval with the track tagger on the observed ground-truth tracks (upper bound)"
+"$BIN" index build --logs "$OUT/logs" --index "$OUT/index-track" --tagger track-observed >/dev/null
 "$BIN" eval-queries --logs "$OUT/logs/test" --index "$OUT/index-track"
 echo
 echo "== scene tagging of the learned tagger on the held-out split"

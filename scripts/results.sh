@@ -46,18 +46,20 @@ learned="$DATA/index-learned"
 track="$DATA/index-track"
 rm -rf "$learned" "$track"
 "$BIN" index build --logs "${TEST[@]}" --index "$learned" >/dev/null
-"$BIN" index build --logs "${TEST[@]}" --index "$track" --tagger track >/dev/null
+"$BIN" index build --logs "${TEST[@]}" --index "$track" --tagger track-observed >/dev/null
 {
     cat "$part"
     echo "## Retrieval: the saved queries on the held-out split"
     echo
     echo "Balanced accuracy of each saved query's hits (log level and timestamp level) against the same"
-    echo "query evaluated on ground truth, with the learned tagger and with the track tagger on the"
-    echo "ground-truth tracks (the upper bound). Produced by \`scripts/results.sh\`:"
+    echo "query evaluated on the ground truth of the actors the LiDAR saw (docs/ATTRIBUTES.md, \"Observed"
+    echo "actors\"), with the learned tagger and with the track tagger on those actors' tracks (the upper"
+    echo "bound). Produced by \`scripts/results.sh\`:"
     echo
     echo '```'
     echo "sdvsearch index build --logs ${TEST[*]} --index $learned"
     echo "sdvsearch eval-queries --logs ${TEST[*]} --index $learned"
+    echo "sdvsearch index build --logs ${TEST[*]} --index $track --tagger track-observed"
     echo '```'
     echo
     echo "Learned tagger:"

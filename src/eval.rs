@@ -86,9 +86,15 @@ fn accumulate(table: &mut Table, attributes: &[Attribute], pred: &[FrameScores],
     }
 }
 
-/// The ground truth of a log at `times`, pooled.
-fn truth(log: &Log, raster: &RasterConfig, times: &[u64]) -> Result<Vec<FrameScores>> {
-    let tagger = TrackTagger { grid: raster.output, ..TrackTagger::default() };
+/// The ground truth of a log at `times`, pooled: the actors with at least
+/// `min_lidar_points` returns on them ([`TrackTagger::min_lidar_points`]; 0: every actor).
+fn truth(
+    log: &Log,
+    raster: &RasterConfig,
+    times: &[u64],
+    min_lidar_points: usize,
+) -> Result<Vec<FrameScores>> {
+    let tagger = TrackTagger { grid: raster.output, min_lidar_points, ..TrackTagger::default() };
     let frames = tagger.tag_at(log, times)?;
     Ok(pool_log(&raster.output, &frames, log.map.as_ref(), tagger.vehicle_threshold()))
 }
@@ -99,10 +105,11 @@ fn scored_frames(
     path: &std::path::Path,
     raster: &RasterConfig,
     stride: usize,
+    min_lidar_points: usize,
 ) -> std::result::Result<(Log, Vec<u64>, Vec<FrameScores>), String> {
     let log = read_log(path, &ReadOptions::default()).map_err(|e| e.to_string())?;
     let times = training_times(&log, raster, stride);
-    match truth(&log, raster, &times) {
+    match truth(&log, raster, &times, min_lidar_points) {
         Ok(gt) if !gt.is_empty() => Ok((log, times, gt)),
         Ok(_) => Err("no frame with a full sweep history".into()),
         Err(e) => Err(format!("{e:#}")),
@@ -122,6 +129,10 @@ pub struct Evaluation {
     /// Always-positive (F1) and training-median (L1) baseline.
     #[serde(skip)]
     pub statistics: Table,
+    /// Vehicles and pedestrians on the tag grid, summed over the scored timesteps: in the
+    /// ground truth (`[vehicles, pedestrians]`) and among every actor of the tracks.
+    pub actors_in_truth: [f64; 2],
+    pub actors_in_tracks: [f64; 2],
 }
 
 /// Evaluates every model on `logs` at every `stride`-th frame with a full sweep history.
@@ -131,6 +142,7 @@ pub fn evaluate(
     models: &[(String, &LearnedTagger)],
     medians: &BTreeMap<(Attribute, Region), f32>,
     stride: usize,
+    min_lidar_points: usize,
     on_log: &dyn Fn(&std::path::Path),
 ) -> Result<Evaluation> {
     let raster = models.first().context("no model to evaluate")?.1.checkpoint.net.raster.clone();
@@ -138,7 +150,7 @@ pub fn evaluate(
     let mut networks = std::collections::BTreeSet::new();
     for path in logs {
         on_log(path);
-        let (log, times, gt) = match scored_frames(path, &raster, stride) {
+        let (log, times, gt) = match scored_frames(path, &raster, stride, min_lidar_points) {
             Ok(x) => x,
             Err(why) => {
                 ev.skipped.push((path.clone(), why));
@@ -173,6 +185,19 @@ pub fn evaluate(
             })
             .collect();
         accumulate(&mut ev.statistics, Attribute::ALL, &stats, &gt);
+        let every = if min_lidar_points == 0 {
+            None
+        } else {
+            Some(truth(&log, &raster, &times, 0).with_context(|| path.display().to_string())?)
+        };
+        for (k, a) in [Attribute::VehicleDensity, Attribute::PedestrianDensity].into_iter().enumerate() {
+            let total = |frames: &[FrameScores]| -> f64 {
+                frames.iter().map(|f| f64::from(f.get(Column::Score(a, Region::Full)))).sum()
+            };
+            let in_truth = total(&gt);
+            ev.actors_in_truth[k] += in_truth;
+            ev.actors_in_tracks[k] += every.as_deref().map_or(in_truth, total);
+        }
         ev.logs += 1;
         ev.frames += gt.len();
         networks.insert(log.meta.network.clone());
@@ -203,6 +228,7 @@ pub fn calibrate(
     logs: &[PathBuf],
     checkpoints: Vec<Checkpoint>,
     stride: usize,
+    min_lidar_points: usize,
     command: String,
     on_log: &dyn Fn(&std::path::Path),
 ) -> Result<(Vec<Calibration>, Skipped)> {
@@ -235,7 +261,7 @@ pub fn calibrate(
     let (mut used, mut frames) = (0, 0);
     for path in logs {
         on_log(path);
-        let (log, times, gt) = match scored_frames(path, &raster, stride) {
+        let (log, times, gt) = match scored_frames(path, &raster, stride, min_lidar_points) {
             Ok(x) => x,
             Err(why) => {
                 skipped.push((path.clone(), why));
@@ -356,13 +382,16 @@ pub fn training_medians(
     logs: &[PathBuf],
     raster: &RasterConfig,
     stride: usize,
+    min_lidar_points: usize,
 ) -> Result<BTreeMap<(Attribute, Region), f32>> {
     let mut values: BTreeMap<(Attribute, Region), Vec<f32>> = BTreeMap::new();
+    // The observed actors need the sweeps; every actor does not.
+    let read = if min_lidar_points > 0 { ReadOptions::default() } else { ReadOptions::without_lidar() };
     for path in logs {
-        let log = read_log(path, &ReadOptions::without_lidar())?;
+        let log = read_log(path, &read)?;
         // Without sweeps, `training_times` has no history to check: take the actor frames.
         let times: Vec<u64> = log.actors.iter().map(|f| f.time).step_by(stride.max(1)).collect();
-        for f in truth(&log, raster, &times)? {
+        for f in truth(&log, raster, &times, min_lidar_points)? {
             for &a in Attribute::ALL {
                 if a.kind() == AttributeKind::Discrete {
                     continue;

@@ -70,6 +70,9 @@ pub struct EvalReport {
     pub logs_dir: PathBuf,
     pub logs: usize,
     pub timestamps: u64,
+    /// The ground truth's actors: those with at least this many LiDAR returns on them
+    /// (0: every actor of the tracks; [`TrackTagger::min_lidar_points`]).
+    pub min_lidar_points: usize,
     pub queries: Vec<QueryEval>,
     /// Logs that could not be read, or are not in the index (skipped).
     pub skipped: Vec<(PathBuf, String)>,
@@ -82,9 +85,10 @@ struct TruthLog {
     frames: Vec<FrameScores>,
 }
 
-fn truth_log(path: &Path) -> Result<TruthLog> {
-    let log = read_log(path, &ReadOptions::without_lidar())?;
-    let tagger = TrackTagger::default();
+fn truth_log(path: &Path, min_lidar_points: usize) -> Result<TruthLog> {
+    let read = if min_lidar_points > 0 { ReadOptions::default() } else { ReadOptions::without_lidar() };
+    let log = read_log(path, &read)?;
+    let tagger = TrackTagger { min_lidar_points, ..TrackTagger::default() };
     let frames = tagger.tag(&log)?;
     let frames = pool_log(&tagger.grid(), &frames, log.map.as_ref(), tagger.vehicle_threshold());
     let start = frames.first().map_or(0, |f| f.time);
@@ -109,10 +113,11 @@ pub fn eval_queries(
     logs_dir: &Path,
     queries: &[(String, Plan)],
     opts: SpanOptions,
+    min_lidar_points: usize,
 ) -> Result<EvalReport> {
     let paths = find_logs(logs_dir)?;
     let loaded: Vec<(PathBuf, Result<TruthLog>)> =
-        paths.into_par_iter().map(|p| (p.clone(), truth_log(&p))).collect();
+        paths.into_par_iter().map(|p| (p.clone(), truth_log(&p, min_lidar_points))).collect();
     let mut skipped = Vec::new();
     let mut truths = Vec::new();
     for (path, t) in loaded {
@@ -179,6 +184,7 @@ pub fn eval_queries(
     }
     Ok(EvalReport {
         logs_dir: logs_dir.to_path_buf(),
+        min_lidar_points,
         logs: truths.len(),
         timestamps: truths.iter().map(|t| t.times_ms.len() as u64).sum(),
         queries: out,

@@ -307,6 +307,8 @@ fn learned_index_keeps_embeddings_and_retag_matches_full_tagging() {
         "paper (Full)",
         "Continual learning",
         "largest change of any table-1 score in any region is 0.000",
+        "Ground truth: the actors with a LiDAR return on them (`--min-lidar-points 1`)",
+        "% of the vehicles and",
     ] {
         assert!(text.contains(needle), "{needle} missing from:\n{text}");
     }

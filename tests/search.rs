@@ -109,14 +109,39 @@ fn fleet_index() -> &'static Path {
     })
 }
 
+/// The track tagger on every actor against the ground truth of every actor, and on the
+/// observed actors against the observed ones (`eval-queries`' default).
 #[test]
 fn eval_queries_with_the_track_tagger_is_perfect() {
-    let index = fleet_index();
-    let o = run(&["eval-queries", "--logs", s(fleet()), "--index", s(index), "--json"]);
-    let (stdout, stderr) = text(&o);
+    let all = fleet_index();
+    let observed = tempfile::tempdir().unwrap().keep().join("index");
+    let o =
+        run(&["index", "build", "--tagger", "track-observed", "--logs", s(fleet()), "--index", s(&observed)]);
+    assert!(o.status.success(), "{:?}", text(&o));
+    let mut positives = Vec::new();
+    for (index, truth) in [(all, "0"), (observed.as_path(), "1")] {
+        let o = run(&[
+            "eval-queries",
+            "--logs",
+            s(fleet()),
+            "--index",
+            s(index),
+            "--min-lidar-points",
+            truth,
+            "--json",
+        ]);
+        positives.push(check_perfect(&o));
+    }
+    assert_ne!(positives[0], positives[1], "hidden actors change some queries' positive timestamps");
+}
+
+/// Asserts that an `eval-queries` report is perfect; returns its positive timestamps.
+fn check_perfect(o: &Output) -> u64 {
+    let (stdout, stderr) = text(o);
     assert!(o.status.success(), "{stdout}\n{stderr}");
     let report: serde_json::Value = serde_json::from_str(&stdout).unwrap();
     assert_eq!(report["logs"], 6);
+    let mut total = 0;
     let queries = report["queries"].as_array().unwrap();
     assert!(queries.len() >= 10, "{queries:?}");
     let mut with_positives = 0;
@@ -125,12 +150,15 @@ fn eval_queries_with_the_track_tagger_is_perfect() {
             let ba = q[level].as_f64().unwrap();
             assert!(ba > 0.999_999, "{}: {level} = {ba}", q["name"]);
         }
-        if q["timestamps"]["tp"].as_u64().unwrap() > 0 {
+        let tp = q["timestamps"]["tp"].as_u64().unwrap();
+        total += tp;
+        if tp > 0 {
             with_positives += 1;
         }
     }
     // The check means something only if the queries find things in the fleet.
     assert!(with_positives >= 5, "only {with_positives} saved queries have positives: {stdout}");
+    total
 }
 
 #[test]

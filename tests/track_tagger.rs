@@ -99,3 +99,47 @@ fn a_log_without_tracks_is_a_clear_error() {
     let err = TrackTagger::default().tag(&log).unwrap_err().to_string();
     assert!(err.contains("/ground_truth/actors"), "{err}");
 }
+
+/// The ground truth of a sensor tagger: with `min_lidar_points`, only the actors with
+/// returns on them go into the grids. Here the sweeps see the lead car and not the
+/// parked one (hidden); the lead's tags are the same either way.
+#[test]
+fn the_observed_ground_truth_leaves_out_actors_without_returns() {
+    use sdvsearch::geom::Pose3;
+    use sdvsearch::log::{EgoPose, Sweep};
+    let mut log = scene();
+    for f in &log.actors {
+        let lead = f.actors.iter().find(|a| a.track_id == "lead").unwrap();
+        // The SDV stands at the origin facing +x with the sensor there: sensor frame = map
+        // frame. Two returns on the lead's back, one on the ground beside the parked car.
+        let back = (lead.x - 2.2) as f32;
+        log.sweeps.push(Sweep {
+            time: f.time,
+            points: vec![[back, 0.2, 0.8], [back, -0.3, 1.2], [-15.0, -6.0, 0.05]],
+            intensity: None,
+        });
+        log.ego_poses.push(EgoPose { time: f.time, map_from_ego: Pose3::default() });
+    }
+    let all = TrackTagger::default();
+    let observed = TrackTagger { min_lidar_points: 1, ..TrackTagger::default() };
+    assert_eq!((all.name(), observed.name()), ("track", "track-observed"));
+    assert!(observed.needs_lidar() && !all.needs_lidar());
+    let grid = all.grid();
+    let pooled_in = |log: &Log, t: &TrackTagger| {
+        let f = &t.tag(log).unwrap()[20];
+        pool_frame(&f.grids, &all_region_masks(&grid, f.sdv, log.map.as_ref()), t.vehicle_threshold())
+    };
+    let (a, o) = (pooled_in(&log, &all), pooled_in(&log, &observed));
+    let s = |p: &sdvsearch::pool::PooledFrame, a: Attribute, r: Region| p.get(a, r).unwrap();
+    assert!((s(&a, Attribute::VehicleDensity, Region::Behind) - 1.0).abs() < 1e-3);
+    assert_eq!(s(&o, Attribute::VehicleDensity, Region::Behind), 0.0, "the parked car is hidden");
+    assert_eq!(s(&o, Attribute::Parked, Region::Behind), 0.0);
+    assert!((s(&o, Attribute::VehicleDensity, Region::Front) - 1.0).abs() < 1e-3, "the lead is seen");
+    for attr in [Attribute::Braking, Attribute::Speed, Attribute::FourWay] {
+        assert_eq!(s(&o, attr, Region::Front), s(&a, attr, Region::Front), "{attr}");
+    }
+    // With no sweeps at all, nothing but the SDV is observed.
+    log.sweeps.clear();
+    let empty = pooled_in(&log, &observed);
+    assert_eq!(s(&empty, Attribute::VehicleDensity, Region::Full), 0.0);
+}

@@ -41,6 +41,11 @@ pub struct EvalArgs {
     /// Evaluate every N-th frame (with a full sweep history).
     #[arg(long, default_value_t = 5)]
     frame_stride: usize,
+    /// The ground truth's actors: those with at least N LiDAR returns on them in the
+    /// frame's newest sweep, what a sensor can be held to (0: every actor of the tracks,
+    /// also those hidden from the SDV).
+    #[arg(long, value_name = "N", default_value_t = crate::labels::observed::DEFAULT_MIN_POINTS)]
+    min_lidar_points: usize,
     /// Write the markdown report here (default: print it).
     #[arg(long)]
     out: Option<PathBuf>,
@@ -82,7 +87,7 @@ pub fn run(args: EvalArgs) -> Result<Outcome> {
     let medians = if train.is_empty() {
         Default::default()
     } else {
-        training_medians(&train, &raster, args.frame_stride)?
+        training_medians(&train, &raster, args.frame_stride, args.min_lidar_points)?
     };
     let bar = ProgressBar::new(logs.len() as u64);
     bar.set_style(
@@ -93,7 +98,7 @@ pub fn run(args: EvalArgs) -> Result<Outcome> {
     );
     let refs: Vec<(String, &LearnedTagger)> = models.iter().map(|(l, m)| (l.clone(), m)).collect();
     let t0 = std::time::Instant::now();
-    let ev = evaluate(&logs, &refs, &medians, args.frame_stride, &|_| bar.inc(1))?;
+    let ev = evaluate(&logs, &refs, &medians, args.frame_stride, args.min_lidar_points, &|_| bar.inc(1))?;
     bar.finish_and_clear();
     for (p, why) in &ev.skipped {
         eprintln!("skipped: {}: {why}", p.display());
@@ -117,6 +122,16 @@ pub fn run(args: EvalArgs) -> Result<Outcome> {
         if args.frame_stride == 1 { "" } else { "s" },
         raster.sweeps,
         t0.elapsed().as_secs_f64()
+    )?;
+    let share = |k: usize| 100.0 * ev.actors_in_truth[k] / ev.actors_in_tracks[k].max(1e-9);
+    writeln!(
+        md,
+        "Ground truth: {} (`--min-lidar-points {}`): {:.1} % of the vehicles and {:.1} % of the pedestrians \
+         of the tracks on the tag grid, summed over the timesteps (docs/ATTRIBUTES.md, \"Observed actors\").\n",
+        crate::labels::observed::describe(args.min_lidar_points),
+        args.min_lidar_points,
+        share(0),
+        share(1)
     )?;
     writeln!(
         md,

@@ -39,6 +39,10 @@ enum TaggerKind {
     Learned,
     /// From the log's actor tracks and map, by the ground-truth rules.
     Track,
+    /// The track tagger on the actors the LiDAR saw (a return on them in the frame's
+    /// newest sweep): the upper bound of a sensor tagger, what `eval-queries` compares
+    /// against by default.
+    TrackObserved,
 }
 
 #[derive(Args, Debug)]
@@ -108,11 +112,13 @@ impl BuildProgress for Bar {
 fn tagger(kind: TaggerKind, checkpoint: Option<&Path>) -> Result<Box<dyn Tagger>> {
     Ok(match kind {
         TaggerKind::Learned => Box::new(LearnedTagger::new(Checkpoint::load_or_default(checkpoint)?)),
-        TaggerKind::Track => {
+        TaggerKind::Track | TaggerKind::TrackObserved => {
             if checkpoint.is_some() {
                 bail!("--checkpoint is for the learned tagger");
             }
-            Box::new(TrackTagger::default())
+            let min_lidar_points =
+                if kind == TaggerKind::Track { 0 } else { crate::labels::observed::DEFAULT_MIN_POINTS };
+            Box::new(TrackTagger { min_lidar_points, ..TrackTagger::default() })
         }
     })
 }

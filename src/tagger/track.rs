@@ -1,26 +1,37 @@
 //! The track tagger: V from actor tracks and the map, by the ground-truth rules.
 
 use super::{TagError, TaggedFrame, Tagger};
-use crate::labels::{label_log, rasterize_frame, sdv_pose, Attribute, BevGrid, LabelConfig};
+use crate::labels::{label_log, observed_frame, rasterize_frame, sdv_pose, Attribute, BevGrid, LabelConfig};
 use crate::log::Log;
 
 /// Tags from `/ground_truth/actors` (or any tracks in that form). The log's own
 /// `/ground_truth/tags` are used when they cover every actor frame; otherwise the tags are
-/// computed from the tracks with [`label_log`].
+/// computed from the tracks with [`label_log`] (always from every actor, so that an
+/// actor's interactions with hidden ones are kept).
 pub struct TrackTagger {
     pub grid: BevGrid,
     pub labels: LabelConfig,
+    /// 0: every actor of the tracks goes into the grids. `n > 0`: only the actors with at
+    /// least `n` LiDAR returns on them in the frame's newest sweep
+    /// ([`crate::labels::observed`]): what a sensor can be held to. A simulator's tracks
+    /// list every vehicle, also those hidden behind buildings and queues of others; the
+    /// learned tagger is trained and evaluated on the observed ones.
+    pub min_lidar_points: usize,
 }
 
 impl Default for TrackTagger {
     fn default() -> TrackTagger {
-        TrackTagger { grid: BevGrid::paper_output(), labels: LabelConfig::default() }
+        TrackTagger { grid: BevGrid::paper_output(), labels: LabelConfig::default(), min_lidar_points: 0 }
     }
 }
 
 impl Tagger for TrackTagger {
     fn name(&self) -> &str {
-        "track"
+        if self.min_lidar_points == 0 {
+            "track"
+        } else {
+            "track-observed"
+        }
     }
 
     fn attributes(&self) -> &[Attribute] {
@@ -28,7 +39,7 @@ impl Tagger for TrackTagger {
     }
 
     fn needs_lidar(&self) -> bool {
-        false
+        self.min_lidar_points > 0
     }
 
     fn grid(&self) -> BevGrid {
@@ -86,8 +97,14 @@ impl TrackTagger {
                     what: format!("no SDV pose at {} ns (no is_sdv actor and no /tf)", frame.time),
                 });
             };
-            let grids =
-                rasterize_frame(&self.grid, sdv, &frame.actors, tag, log.map.as_ref(), Attribute::ALL);
+            let observed;
+            let actors = if self.min_lidar_points > 0 {
+                observed = observed_frame(log, frame, self.min_lidar_points);
+                &observed.actors
+            } else {
+                &frame.actors
+            };
+            let grids = rasterize_frame(&self.grid, sdv, actors, tag, log.map.as_ref(), Attribute::ALL);
             out.push(TaggedFrame { time: frame.time, sdv, grids });
         }
         Ok(out)

@@ -106,15 +106,17 @@ pub fn training_times(log: &Log, raster: &RasterConfig, stride: usize) -> Vec<Na
     log.actors.iter().map(|f| f.time).filter(|&t| t >= first_sweep + history).step_by(stride.max(1)).collect()
 }
 
-/// Rasterizes the frames of one log at `times`.
+/// Rasterizes the frames of one log at `times`, the targets from the actors with at least
+/// `min_lidar_points` LiDAR returns on them (0: every actor; [`TrackTagger::min_lidar_points`]).
 pub fn log_samples(
     log: &Log,
     log_index: usize,
     raster: &RasterConfig,
     times: &[Nanos],
+    min_lidar_points: usize,
 ) -> anyhow::Result<Vec<Sample>> {
     let map = log.map.as_ref().ok_or_else(|| anyhow::anyhow!("log {} has no HD map", log.meta.log_id))?;
-    let tagger = TrackTagger { grid: raster.output, ..TrackTagger::default() };
+    let tagger = TrackTagger { grid: raster.output, min_lidar_points, ..TrackTagger::default() };
     let frames = tagger.tag_at(log, times)?;
     let out_pixels = raster.output.rows * raster.output.cols;
     let mut out = Vec::with_capacity(frames.len());
@@ -173,11 +175,13 @@ pub struct Dataset {
 
 impl Dataset {
     /// Reads and rasterizes every log (in parallel, one log per worker), keeping every
-    /// `stride`-th usable frame. Unreadable or unlabelled logs are skipped and reported.
+    /// `stride`-th usable frame, with targets from the actors with at least `min_lidar_points`
+    /// returns on them. Unreadable or unlabelled logs are skipped and reported.
     pub fn build(
         paths: &[PathBuf],
         raster: &RasterConfig,
         stride: usize,
+        min_lidar_points: usize,
         on_log_done: &(dyn Fn(&Path) + Sync),
     ) -> Dataset {
         let results: Vec<(PathBuf, anyhow::Result<Vec<Sample>>)> = paths
@@ -190,7 +194,7 @@ impl Dataset {
                     if times.is_empty() {
                         anyhow::bail!("no frame with {} sweeps of history and ground truth", raster.sweeps);
                     }
-                    log_samples(&log, i, raster, &times)
+                    log_samples(&log, i, raster, &times, min_lidar_points)
                 })();
                 on_log_done(p);
                 (p.clone(), r)
