@@ -213,7 +213,7 @@ pub type Skipped = Vec<(PathBuf, String)>;
 /// ([`vehicle_cell_threshold`]). A network's vehicle density is smoother than a box's (a
 /// car's mass spread over more, fainter cells), so the cells where its vehicle tags are
 /// best read often start below the density a box puts on its cells.
-pub const VEHICLE_THRESHOLD_SCALES: [f32; 6] = [1.0, 0.5, 0.25, 0.125, 0.0625, 0.03125];
+pub const VEHICLE_THRESHOLD_SCALES: [f32; 8] = [1.0, 0.5, 0.25, 0.125, 0.0625, 0.03125, 0.015625, 0.0078125];
 
 /// Chooses, for each checkpoint on the calibration `logs` (never the test split), the
 /// decision threshold of every discrete attribute: the threshold on the pooled,

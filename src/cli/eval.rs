@@ -175,7 +175,8 @@ pub fn run(args: EvalArgs) -> Result<Outcome> {
         "F1 (percent) for discrete tags: a timestep is positive in a region when the pooled (calibrated) score is \
          at least 0.5 (max-pooled; vehicle tags only where the tagger's own vehicle density puts a vehicle). L1 for densities \
          (sum-pooled count of actors) and speed (m/s, the max-pooled speed, over timesteps where the ground truth \
-         has at least half a vehicle in the region). Ground truth: the track tagger on the logs' ground-truth tracks.\n"
+         has at least half a vehicle in the region). Ground truth: the track tagger on the logs' ground-truth tracks, \
+         of the actors above.\n"
     )?;
     writeln!(md, "## Scene tagging, by region\n")?;
     writeln!(md, "{}", region_table(table("model"), &TABLE_ATTRIBUTES))?;
