@@ -386,7 +386,7 @@ pub fn training_medians(
 ) -> Result<BTreeMap<(Attribute, Region), f32>> {
     let mut values: BTreeMap<(Attribute, Region), Vec<f32>> = BTreeMap::new();
     // The observed actors need the sweeps; every actor does not.
-    let read = if min_lidar_points > 0 { ReadOptions::default() } else { ReadOptions::without_lidar() };
+    let read = TrackTagger { min_lidar_points, ..TrackTagger::default() }.read_options();
     for path in logs {
         let log = read_log(path, &read)?;
         // Without sweeps, `training_times` has no history to check: take the actor frames.

@@ -17,7 +17,7 @@ use serde::Serialize;
 
 use crate::index::build::find_logs;
 use crate::index::{SearchOptions, Searcher};
-use crate::log::read::{read_log, ReadOptions};
+use crate::log::read::read_log;
 use crate::pool::{pool_log, FrameScores};
 use crate::query::eval::{median_frame_ms, score_frames, spans, LogSeries, SpanOptions};
 use crate::query::Plan;
@@ -86,9 +86,8 @@ struct TruthLog {
 }
 
 fn truth_log(path: &Path, min_lidar_points: usize) -> Result<TruthLog> {
-    let read = if min_lidar_points > 0 { ReadOptions::default() } else { ReadOptions::without_lidar() };
-    let log = read_log(path, &read)?;
     let tagger = TrackTagger { min_lidar_points, ..TrackTagger::default() };
+    let log = read_log(path, &tagger.read_options())?;
     let frames = tagger.tag(&log)?;
     let frames = pool_log(&tagger.grid(), &frames, log.map.as_ref(), tagger.vehicle_threshold());
     let start = frames.first().map_or(0, |f| f.time);

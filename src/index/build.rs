@@ -26,7 +26,7 @@ use super::search::IndexedLog;
 use super::{
     generation_name, generation_number, remove_stale_generations, DirLock, Manifest, EMBEDDINGS_DIR, FORMAT,
 };
-use crate::log::read::{read_log, ReadOptions};
+use crate::log::read::read_log;
 use crate::pool::{pool_log, Column, FrameScores};
 use crate::tagger::Tagger;
 
@@ -391,8 +391,7 @@ fn tag_log(
     fields: &Fields,
     keep: Option<&Path>,
 ) -> Result<(Vec<UserOperation>, u64)> {
-    let read = if tagger.needs_lidar() { ReadOptions::default() } else { ReadOptions::without_lidar() };
-    let log = read_log(path, &read)?;
+    let log = read_log(path, &tagger.read_options())?;
     let frames = match keep {
         Some(index_dir) => {
             let (frames, bytes) = tagger.tag_keeping_embeddings(&log)?;

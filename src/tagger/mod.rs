@@ -14,6 +14,7 @@ pub use track::TrackTagger;
 
 use crate::geom::Pose2;
 use crate::labels::{Attribute, AttributeGrids, BevGrid};
+use crate::log::read::ReadOptions;
 use crate::log::{Log, Nanos};
 
 /// V at one timestep: a grid per attribute, in the SDV's frame at `sdv`.
@@ -42,6 +43,15 @@ pub trait Tagger: Send + Sync {
     /// Whether [`Tagger::tag`] reads LiDAR sweeps (the indexer skips decoding them if not).
     fn needs_lidar(&self) -> bool {
         true
+    }
+    /// How to read a log for [`Tagger::tag`]: without decoding the sweeps where it does
+    /// not need them.
+    fn read_options(&self) -> ReadOptions {
+        if self.needs_lidar() {
+            ReadOptions::default()
+        } else {
+            ReadOptions::without_lidar()
+        }
     }
     /// What identifies the model behind the scores beyond the name (the learned tagger's
     /// backbone hash), recorded in the index manifest.
