@@ -27,11 +27,8 @@ pub struct CalibrateArgs {
     /// Use every N-th frame (with a full sweep history).
     #[arg(long, default_value_t = 5)]
     frame_stride: usize,
-    /// The ground truth's actors: those with at least N LiDAR returns on them in the
-    /// frame's newest sweep, what a sensor can be held to (0: every actor of the tracks,
-    /// also those hidden from the SDV).
-    #[arg(long, value_name = "N", default_value_t = crate::labels::observed::DEFAULT_MIN_POINTS)]
-    min_lidar_points: usize,
+    #[command(flatten)]
+    truth: super::GroundTruthArgs,
 }
 
 pub fn run(args: CalibrateArgs) -> Result<Outcome> {
@@ -59,7 +56,7 @@ pub fn run(args: CalibrateArgs) -> Result<Outcome> {
         .progress_chars("=> "),
     );
     let (calibrations, skipped) =
-        calibrate(&logs, ckpts, args.frame_stride, args.min_lidar_points, command, &|_| bar.inc(1))?;
+        calibrate(&logs, ckpts, args.frame_stride, args.truth.min_lidar_points, command, &|_| bar.inc(1))?;
     bar.finish_and_clear();
     for (p, why) in &skipped {
         eprintln!("skipped: {}: {why}", p.display());

@@ -41,11 +41,8 @@ pub struct EvalArgs {
     /// Evaluate every N-th frame (with a full sweep history).
     #[arg(long, default_value_t = 5)]
     frame_stride: usize,
-    /// The ground truth's actors: those with at least N LiDAR returns on them in the
-    /// frame's newest sweep, what a sensor can be held to (0: every actor of the tracks,
-    /// also those hidden from the SDV).
-    #[arg(long, value_name = "N", default_value_t = crate::labels::observed::DEFAULT_MIN_POINTS)]
-    min_lidar_points: usize,
+    #[command(flatten)]
+    truth: super::GroundTruthArgs,
     /// Write the markdown report here (default: print it).
     #[arg(long)]
     out: Option<PathBuf>,
@@ -87,7 +84,7 @@ pub fn run(args: EvalArgs) -> Result<Outcome> {
     let medians = if train.is_empty() {
         Default::default()
     } else {
-        training_medians(&train, &raster, args.frame_stride, args.min_lidar_points)?
+        training_medians(&train, &raster, args.frame_stride, args.truth.min_lidar_points)?
     };
     let bar = ProgressBar::new(logs.len() as u64);
     bar.set_style(
@@ -98,7 +95,8 @@ pub fn run(args: EvalArgs) -> Result<Outcome> {
     );
     let refs: Vec<(String, &LearnedTagger)> = models.iter().map(|(l, m)| (l.clone(), m)).collect();
     let t0 = std::time::Instant::now();
-    let ev = evaluate(&logs, &refs, &medians, args.frame_stride, args.min_lidar_points, &|_| bar.inc(1))?;
+    let ev =
+        evaluate(&logs, &refs, &medians, args.frame_stride, args.truth.min_lidar_points, &|_| bar.inc(1))?;
     bar.finish_and_clear();
     for (p, why) in &ev.skipped {
         eprintln!("skipped: {}: {why}", p.display());
@@ -128,8 +126,8 @@ pub fn run(args: EvalArgs) -> Result<Outcome> {
         md,
         "Ground truth: {} (`--min-lidar-points {}`): {:.1} % of the vehicles and {:.1} % of the pedestrians \
          of the tracks on the tag grid, summed over the timesteps (docs/ATTRIBUTES.md, \"Observed actors\").\n",
-        crate::labels::observed::describe(args.min_lidar_points),
-        args.min_lidar_points,
+        crate::labels::observed::describe(args.truth.min_lidar_points),
+        args.truth.min_lidar_points,
         share(0),
         share(1)
     )?;

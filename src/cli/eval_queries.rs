@@ -31,11 +31,8 @@ pub struct EvalQueriesArgs {
     min_score: f32,
     #[arg(long, default_value = "500ms", value_parser = parse_millis, value_name = "DURATION")]
     gap: u64,
-    /// The ground truth's actors: those with at least N LiDAR returns on them in the
-    /// frame's newest sweep, what a sensor can be held to (0: every actor of the tracks,
-    /// also those hidden from the SDV).
-    #[arg(long, value_name = "N", default_value_t = crate::labels::observed::DEFAULT_MIN_POINTS)]
-    min_lidar_points: usize,
+    #[command(flatten)]
+    truth: super::GroundTruthArgs,
     /// Print JSON.
     #[arg(long)]
     json: bool,
@@ -56,7 +53,7 @@ pub fn run(args: EvalQueriesArgs) -> Result<Outcome> {
     }
     let searcher = Searcher::open(&args.index)?;
     let opts = SpanOptions { min_score: args.min_score, max_gap_ms: args.gap };
-    let report = eval_queries(&searcher, &args.logs, &queries, opts, args.min_lidar_points)?;
+    let report = eval_queries(&searcher, &args.logs, &queries, opts, args.truth.min_lidar_points)?;
     for (path, why) in &report.skipped {
         eprintln!("skipped: {}: {}", path.display(), why.replace('\n', " "));
     }
@@ -70,7 +67,7 @@ pub fn run(args: EvalQueriesArgs) -> Result<Outcome> {
             report.logs_dir.display(),
             args.index.display(),
             searcher.manifest().tagger,
-            crate::labels::observed::describe(args.min_lidar_points)
+            crate::labels::observed::describe(args.truth.min_lidar_points)
         );
         let fmt = |v: Option<f64>| v.map_or("n/a".to_string(), |v| format!("{v:.3}"));
         let rows: Vec<[String; 5]> = report

@@ -14,7 +14,18 @@ mod train;
 
 use std::process::ExitCode;
 
-use clap::{Parser, Subcommand};
+use clap::{Args, Parser, Subcommand};
+
+/// Which actors the ground truth holds a tagger to (`train`'s targets, `eval`,
+/// `calibrate`, `eval-queries`).
+#[derive(Args, Debug, Clone, Copy)]
+pub(crate) struct GroundTruthArgs {
+    /// Only the actors with at least N LiDAR returns on them in the frame's newest sweep,
+    /// what a sensor can be held to (0: every actor of the tracks, also those hidden from
+    /// the SDV).
+    #[arg(long, value_name = "N", default_value_t = crate::labels::observed::DEFAULT_MIN_POINTS)]
+    pub min_lidar_points: usize,
+}
 
 /// Find when and where things happen in self-driving logs.
 ///

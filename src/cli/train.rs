@@ -69,11 +69,8 @@ pub struct TrainArgs {
     /// Use every N-th frame of each log (consecutive frames are nearly the same).
     #[arg(long, default_value_t = 5)]
     frame_stride: usize,
-    /// The targets' actors: those with at least N LiDAR returns on them in the
-    /// frame's newest sweep, what a sensor can be held to (0: every actor of the tracks,
-    /// also those hidden from the SDV).
-    #[arg(long, value_name = "N", default_value_t = crate::labels::observed::DEFAULT_MIN_POINTS)]
-    min_lidar_points: usize,
+    #[command(flatten)]
+    truth: super::GroundTruthArgs,
     /// Save a checkpoint every N steps.
     #[arg(long, default_value_t = 100)]
     save_every: usize,
@@ -189,7 +186,8 @@ pub fn run(args: TrainArgs) -> Result<Outcome> {
         )?
         .progress_chars("=> "),
     );
-    let data = Dataset::build(&paths, &raster, args.frame_stride, args.min_lidar_points, &|_| bar.inc(1));
+    let data =
+        Dataset::build(&paths, &raster, args.frame_stride, args.truth.min_lidar_points, &|_| bar.inc(1));
     bar.finish_and_clear();
     for (p, why) in &data.skipped {
         eprintln!("skipped: {}: {why}", p.display());
