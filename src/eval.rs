@@ -14,7 +14,7 @@ use std::path::PathBuf;
 use anyhow::{Context, Result};
 use serde::Serialize;
 
-use crate::labels::{Attribute, AttributeKind};
+use crate::labels::{Attribute, AttributeKind, BevGrid};
 use crate::log::read::{read_log, ReadOptions};
 use crate::log::Log;
 use crate::model::{AttributeCalibration, Calibration, Checkpoint};
@@ -22,7 +22,7 @@ use crate::pool::{pool_log, rule, vehicle_cell_threshold, Column, FrameScores, R
 use crate::query::Region;
 use crate::raster::RasterConfig;
 use crate::tagger::sigmoid;
-use crate::tagger::{LearnedTagger, Tagger, TrackTagger};
+use crate::tagger::{LearnedTagger, TaggedFrame, Tagger, TrackTagger};
 use crate::train::dataset::training_times;
 
 /// A vehicle counts as in a region when the ground truth's pooled vehicle density there
@@ -94,23 +94,78 @@ fn truth(
     times: &[u64],
     min_lidar_points: usize,
 ) -> Result<Vec<FrameScores>> {
-    let tagger = TrackTagger { grid: raster.output, min_lidar_points, ..TrackTagger::default() };
-    let frames = tagger.tag_at(log, times)?;
-    Ok(pool_log(&raster.output, &frames, log.map.as_ref(), tagger.vehicle_threshold()))
+    Ok(pool_truth(log, raster, &truth_frames(log, raster, times, min_lidar_points)?))
 }
 
-/// A log, the timesteps scored in it (every `stride`-th frame with a full sweep history)
-/// and its pooled ground truth there; or why it cannot be scored.
+/// The ground truth's grids of a log at `times` (see [`truth`]).
+fn truth_frames(
+    log: &Log,
+    raster: &RasterConfig,
+    times: &[u64],
+    min_lidar_points: usize,
+) -> Result<Vec<TaggedFrame>> {
+    let tagger = TrackTagger { grid: raster.output, min_lidar_points, ..TrackTagger::default() };
+    Ok(tagger.tag_at(log, times)?)
+}
+
+fn pool_truth(log: &Log, raster: &RasterConfig, frames: &[TaggedFrame]) -> Vec<FrameScores> {
+    pool_log(&raster.output, frames, log.map.as_ref(), vehicle_cell_threshold(&raster.output))
+}
+
+/// The bands of distance from the SDV's origin (metres) of [`Evaluation::vehicles_by_range`].
+pub const RANGE_BANDS_M: [f64; 6] = [0.0, 10.0, 20.0, 30.0, 50.0, f64::INFINITY];
+
+/// Vehicle density summed over the frames, per band of [`RANGE_BANDS_M`] (by the distance
+/// of each cell's centre).
+fn vehicles_by_range(grid: &BevGrid, frames: &[TaggedFrame]) -> [f64; 5] {
+    let mut out = [0f64; 5];
+    let band: Vec<usize> = (0..grid.rows * grid.cols)
+        .map(|i| {
+            let (r, c) = (i / grid.cols, i % grid.cols);
+            let x = -grid.behind_m + (c as f64 + 0.5) * grid.resolution_m;
+            let y = grid.left_m - (r as f64 + 0.5) * grid.resolution_m;
+            let d = x.hypot(y);
+            RANGE_BANDS_M.windows(2).position(|w| d >= w[0] && d < w[1]).unwrap_or(4)
+        })
+        .collect();
+    for f in frames {
+        if let Some(g) = f.grids.get(Attribute::VehicleDensity) {
+            if g.data.len() == band.len() {
+                for (v, &b) in g.data.iter().zip(&band) {
+                    out[b] += f64::from(*v);
+                }
+            }
+        }
+    }
+    out
+}
+
+/// A log ready to score.
+struct Scored {
+    log: Log,
+    /// The timesteps scored (every `stride`-th frame with a full sweep history).
+    times: Vec<u64>,
+    /// The pooled ground truth there.
+    truth: Vec<FrameScores>,
+    /// The ground truth's [`vehicles_by_range`].
+    vehicles_by_range: [f64; 5],
+}
+
+/// A log and its ground truth at the scored timesteps, or why it cannot be scored.
 fn scored_frames(
     path: &std::path::Path,
     raster: &RasterConfig,
     stride: usize,
     min_lidar_points: usize,
-) -> std::result::Result<(Log, Vec<u64>, Vec<FrameScores>), String> {
+) -> std::result::Result<Scored, String> {
     let log = read_log(path, &ReadOptions::default()).map_err(|e| e.to_string())?;
     let times = training_times(&log, raster, stride);
-    match truth(&log, raster, &times, min_lidar_points) {
-        Ok(gt) if !gt.is_empty() => Ok((log, times, gt)),
+    match truth_frames(&log, raster, &times, min_lidar_points) {
+        Ok(gt) if !gt.is_empty() => {
+            let vehicles_by_range = vehicles_by_range(&raster.output, &gt);
+            let truth = pool_truth(&log, raster, &gt);
+            Ok(Scored { log, times, truth, vehicles_by_range })
+        }
         Ok(_) => Err("no frame with a full sweep history".into()),
         Err(e) => Err(format!("{e:#}")),
     }
@@ -133,6 +188,10 @@ pub struct Evaluation {
     /// ground truth (`[vehicles, pedestrians]`) and among every actor of the tracks.
     pub actors_in_truth: [f64; 2],
     pub actors_in_tracks: [f64; 2],
+    /// Vehicles per band of distance from the SDV ([`RANGE_BANDS_M`]), summed over the
+    /// scored timesteps: in the ground truth, and by model label.
+    pub truth_vehicles_by_range: [f64; 5],
+    pub vehicles_by_range: BTreeMap<String, [f64; 5]>,
 }
 
 /// Evaluates every model on `logs` at every `stride`-th frame with a full sweep history.
@@ -150,16 +209,22 @@ pub fn evaluate(
     let mut networks = std::collections::BTreeSet::new();
     for path in logs {
         on_log(path);
-        let (log, times, gt) = match scored_frames(path, &raster, stride, min_lidar_points) {
-            Ok(x) => x,
-            Err(why) => {
-                ev.skipped.push((path.clone(), why));
-                continue;
-            }
-        };
+        let Scored { log, times, truth: gt, vehicles_by_range: gt_by_range } =
+            match scored_frames(path, &raster, stride, min_lidar_points) {
+                Ok(x) => x,
+                Err(why) => {
+                    ev.skipped.push((path.clone(), why));
+                    continue;
+                }
+            };
+        add_bands(&mut ev.truth_vehicles_by_range, &gt_by_range);
         for (label, tagger) in models {
             let frames =
                 tagger.tag_at(&log, &times).with_context(|| format!("{}: model {label}", path.display()))?;
+            add_bands(
+                ev.vehicles_by_range.entry(label.clone()).or_default(),
+                &vehicles_by_range(&raster.output, &frames),
+            );
             let pred = pool_log(&raster.output, &frames, log.map.as_ref(), tagger.vehicle_threshold());
             accumulate(
                 ev.models.entry(label.clone()).or_default(),
@@ -204,6 +269,10 @@ pub fn evaluate(
     }
     ev.networks = networks.into_iter().collect();
     Ok(ev)
+}
+
+fn add_bands(acc: &mut [f64; 5], x: &[f64; 5]) {
+    acc.iter_mut().zip(x).for_each(|(a, b)| *a += b);
 }
 
 /// Logs a job could not use, with why.
@@ -261,13 +330,14 @@ pub fn calibrate(
     let (mut used, mut frames) = (0, 0);
     for path in logs {
         on_log(path);
-        let (log, times, gt) = match scored_frames(path, &raster, stride, min_lidar_points) {
-            Ok(x) => x,
-            Err(why) => {
-                skipped.push((path.clone(), why));
-                continue;
-            }
-        };
+        let Scored { log, times, truth: gt, .. } =
+            match scored_frames(path, &raster, stride, min_lidar_points) {
+                Ok(x) => x,
+                Err(why) => {
+                    skipped.push((path.clone(), why));
+                    continue;
+                }
+            };
         for (tagger, decisions) in taggers.iter().zip(&mut decisions) {
             let tagged = tagger.tag_at(&log, &times).with_context(|| path.display().to_string())?;
             for (scale, decisions) in VEHICLE_THRESHOLD_SCALES.iter().zip(decisions.iter_mut()) {
@@ -531,6 +601,26 @@ pub fn misses(t: &Table) -> Vec<(Attribute, f64, f64)> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// Density at 5, 15 and 60 m ahead and 25 m to the left lands in its band.
+    #[test]
+    fn vehicles_are_counted_in_their_distance_band() {
+        use crate::geom::Point;
+        use crate::labels::AttributeGrids;
+        let g = BevGrid::paper_output();
+        let mut grid = g.zeros();
+        for (x, y, v) in [(5.2, 0.3, 1.0), (15.0, 0.0, 0.5), (60.0, 0.0, 2.0), (0.0, 25.0, 0.25)] {
+            let (r, c) = g.cell_at(Point::new(x, y)).unwrap();
+            grid.data[r * g.cols + c] += v;
+        }
+        let frame = TaggedFrame {
+            time: 0,
+            sdv: Default::default(),
+            grids: AttributeGrids { attributes: vec![Attribute::VehicleDensity], grids: vec![grid] },
+        };
+        let bands = vehicles_by_range(&g, &[frame.clone(), frame]);
+        assert_eq!(bands, [2.0, 1.0, 0.5, 0.0, 4.0]);
+    }
 
     #[test]
     fn the_vehicle_threshold_is_chosen_by_the_original_vehicle_tags() {

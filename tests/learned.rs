@@ -108,14 +108,16 @@ fn training_is_deterministic_resumes_exactly_and_continual_learning_keeps_the_ol
     assert_eq!(ca.meta.backbone_id, cf.meta.backbone_id);
     assert_eq!(cf.net.attributes().len(), 19);
 
-    // --init: a further run on every weight of a checkpoint, its attributes kept.
+    // --init: a further run on every weight of a checkpoint, its attributes kept (here
+    // also reviving its dead channels, which the model's unit tests check in detail).
     let i = dir.path().join("i");
     let log = ok(&["train", "--logs", s(&fleet().join("train")), "--out", s(&i), "--init", s(&a)]
         .into_iter()
         .chain(["--batch", "2", "--stage1-steps", "0", "--stage2-steps", "2", "--warmup-steps", "1"])
-        .chain(["--frame-stride", "3"])
+        .chain(["--frame-stride", "3", "--revive-dead"])
         .collect::<Vec<_>>());
     assert!(log.contains("trained 2 steps"), "{log}");
+    assert!(log.contains("dead channels"), "--revive-dead reports what it found: {log}");
     let ci = Checkpoint::load(&i).unwrap();
     assert_eq!(ci.net.attributes(), ca.net.attributes());
     assert_ne!(ci.meta.backbone_id, ca.meta.backbone_id, "the backbone trained on");
@@ -309,6 +311,8 @@ fn learned_index_keeps_embeddings_and_retag_matches_full_tagging() {
         "largest change of any table-1 score in any region is 0.000",
         "Ground truth: the actors with a LiDAR return on them (`--min-lidar-points 1`)",
         "% of the vehicles and",
+        "## Vehicles by distance from the SDV",
+        "| 50 m and more |",
     ] {
         assert!(text.contains(needle), "{needle} missing from:\n{text}");
     }

@@ -202,6 +202,26 @@ pub fn run(args: EvalArgs) -> Result<Outcome> {
         }
         writeln!(md)?;
     }
+    writeln!(md, "## Vehicles by distance from the SDV (region `full`)\n")?;
+    writeln!(
+        md,
+        "Mean vehicles per timestep (the sum-pooled `vehicle_density` of `full`, split by the distance of each \
+         cell's centre from the SDV): an L1 that is small over the scene can hide counts that are right in \
+         total and wrong in place.\n"
+    )?;
+    writeln!(md, "| distance | ground truth | model | model - truth |\n|---|---:|---:|---:|")?;
+    let per_frame = |x: f64| x / ev.frames.max(1) as f64;
+    let model_bands = ev.vehicles_by_range.get("model").copied().unwrap_or_default();
+    for (b, w) in crate::eval::RANGE_BANDS_M.windows(2).enumerate() {
+        let band = if w[1].is_finite() {
+            format!("{:.0}-{:.0} m", w[0], w[1])
+        } else {
+            format!("{:.0} m and more", w[0])
+        };
+        let (t, m) = (per_frame(ev.truth_vehicles_by_range[b]), per_frame(model_bands[b]));
+        writeln!(md, "| {band} | {t:.2} | {m:.2} | {:+.2} |", m - t)?;
+    }
+    writeln!(md)?;
     if !args.ablation.is_empty() {
         writeln!(md, "## Input ablation (region `full`)\n")?;
         let mut rows: Vec<(&str, &Table)> = Vec::new();

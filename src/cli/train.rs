@@ -49,6 +49,11 @@ pub struct TrainArgs {
     /// field from there.
     #[arg(long, requires = "init")]
     add_stage: bool,
+    /// With --init: re-initialise the channels of the backbones' convolutions that are
+    /// never positive on 64 training frames (dead ReLUs, which nothing trains), with the
+    /// weights that read them zero, so the network starts out computing what CKPT does.
+    #[arg(long, requires = "init")]
+    revive_dead: bool,
     /// Attributes to add to --from's checkpoint, comma-separated.
     #[arg(long, value_delimiter = ',', value_parser = super::render::parse_attribute, requires = "from")]
     add: Vec<Attribute>,
@@ -92,6 +97,12 @@ pub struct TrainArgs {
     /// Smooth L1's beta for the densities' per-pixel term.
     #[arg(long, default_value_t = LossConfig::default().density_beta)]
     density_beta: f64,
+    /// Weight of the densities' smooth L1 after sum-pooling over tiles (0: none).
+    #[arg(long, default_value_t = LossConfig::default().density_tile_weight)]
+    density_tile_weight: f64,
+    /// Side of the tiles of --density-tile-weight, in cells of the output grid.
+    #[arg(long, default_value_t = LossConfig::default().density_tile)]
+    density_tile: usize,
     /// Stop (and save) after this many steps of this run; continue later with --resume.
     #[arg(long, value_name = "STEPS")]
     stop_after: Option<usize>,
@@ -201,6 +212,9 @@ pub fn run(args: TrainArgs) -> Result<Outcome> {
         paths.len() - data.skipped.len(),
         data.memory_bytes() as f64 / 1e6
     );
+    if args.revive_dead {
+        revive_dead(&mut net, &data, args.seed)?;
+    }
     let cfg = TrainConfig {
         seed: args.seed,
         batch: args.batch.max(1),
@@ -217,6 +231,8 @@ pub fn run(args: TrainArgs) -> Result<Outcome> {
             density_pixel_weight: args.density_pixel_weight,
             density_sum_weight: args.density_sum_weight,
             density_beta: args.density_beta,
+            density_tile_weight: args.density_tile_weight,
+            density_tile: args.density_tile.max(1),
             ..LossConfig::default()
         },
         save_every: args.save_every,
@@ -275,4 +291,27 @@ pub fn run(args: TrainArgs) -> Result<Outcome> {
         args.out.display()
     );
     Ok(Outcome::Success)
+}
+
+/// `--revive-dead`: the dead channels on 64 frames spread over the training set.
+fn revive_dead(net: &mut EmbeddingNet, data: &Dataset, seed: u64) -> Result<()> {
+    let n = data.samples.len();
+    let frames: Vec<usize> = (0..64.min(n)).map(|i| i * n / 64.min(n)).collect();
+    let mut maxima: std::collections::BTreeMap<String, Vec<f32>> = Default::default();
+    for batch in frames.chunks(8) {
+        let (lidar, map) = data.inputs(batch)?;
+        let (lidar, map) = (net.config.use_lidar.then_some(&lidar), net.config.use_map.then_some(&map));
+        for (layer, m) in net.channel_maxima(lidar, map)? {
+            let acc = maxima.entry(layer).or_insert_with(|| vec![f32::NEG_INFINITY; m.len()]);
+            acc.iter_mut().zip(&m).for_each(|(a, b)| *a = a.max(*b));
+        }
+    }
+    let revived = net.revive_dead_channels(&maxima, seed)?;
+    if revived.is_empty() {
+        eprintln!("no dead channels on {} frames", frames.len());
+    }
+    for (layer, count) in revived {
+        eprintln!("revived {count} dead channels of the {} in {layer}", maxima[&layer].len());
+    }
+    Ok(())
 }

@@ -581,6 +581,101 @@ impl EmbeddingNet {
         Ok(added)
     }
 
+    /// Per ReLU layer (the backbones' 3x3 convolutions), the largest output of each
+    /// channel on this batch: a channel whose largest output is 0 is dead there (its ReLU
+    /// never lets anything through, so nothing trains its weights).
+    pub fn channel_maxima(
+        &self,
+        lidar: Option<&Tensor>,
+        map: Option<&Tensor>,
+    ) -> Result<BTreeMap<String, Vec<f32>>> {
+        let mut out = BTreeMap::new();
+        for (prefix, x) in self.inputs(lidar, map)? {
+            let mut h = x.clone();
+            for s in 0..self.config.stages() {
+                for part in ["down", "conv"] {
+                    let name = format!("{prefix}.stage{s}.{part}");
+                    h = self.conv(&name, &h, true)?;
+                    let c = h.dim(0)?;
+                    out.insert(name, h.reshape((c, ()))?.max(1)?.to_vec1::<f32>()?);
+                }
+            }
+        }
+        Ok(out)
+    }
+
+    /// Re-initialises the dead channels (largest output <= 0 in `maxima`, from
+    /// [`EmbeddingNet::channel_maxima`]): each one's weights He-normal from `seed` and
+    /// bias 0, and the weights that read it in the layers after it zero, so that the
+    /// network computes exactly what it did (a dead channel's output was 0, and nothing
+    /// reads the revived one yet) while both sides of it train again. Returns, per layer
+    /// with dead channels, how many were revived.
+    pub fn revive_dead_channels(
+        &mut self,
+        maxima: &BTreeMap<String, Vec<f32>>,
+        seed: u64,
+    ) -> Result<Vec<(String, usize)>> {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed ^ 0xdead);
+        let mut report = Vec::new();
+        for (name, max) in maxima {
+            let dead: Vec<usize> = (0..max.len()).filter(|&c| max[c] <= 0.0).collect();
+            let Some(layer) = self.layers.iter().find(|l| &l.name == name).cloned() else { continue };
+            if dead.is_empty() || max.len() != layer.c_out {
+                continue;
+            }
+            let fan_in = layer.c_in * layer.kernel * layer.kernel;
+            let normal = Normal::new(0.0, (2.0 / fan_in as f64).sqrt()).expect("positive std");
+            self.edit(&format!("{name}.weight"), |w| {
+                for &c in &dead {
+                    w[c * fan_in..(c + 1) * fan_in]
+                        .iter_mut()
+                        .for_each(|v| *v = normal.sample(&mut rng) as f32);
+                }
+            })?;
+            self.edit(&format!("{name}.bias"), |b| dead.iter().for_each(|&c| b[c] = 0.0))?;
+            for reader in self.readers(name) {
+                let k2 = reader.kernel * reader.kernel;
+                let row = reader.c_in * k2;
+                self.edit(&format!("{}.weight", reader.name), |w| {
+                    for o in 0..reader.c_out {
+                        for &c in &dead {
+                            w[o * row + c * k2..o * row + (c + 1) * k2].iter_mut().for_each(|v| *v = 0.0);
+                        }
+                    }
+                })?;
+            }
+            report.push((name.clone(), dead.len()));
+        }
+        Ok(report)
+    }
+
+    /// The layers that read layer `name`'s output: a stage's `down` is read by its `conv`,
+    /// a stage's `conv` by the next stage's `down` and by its part of the header.
+    fn readers(&self, name: &str) -> Vec<Layer> {
+        let mut names = Vec::new();
+        if let Some((prefix, rest)) = name.split_once(".stage") {
+            if let Some((s, part)) = rest.split_once('.') {
+                if let Ok(s) = s.parse::<usize>() {
+                    if part == "down" {
+                        names.push(format!("{prefix}.stage{s}.conv"));
+                    } else {
+                        names.push(format!("{prefix}.stage{}.down", s + 1));
+                        names.push(format!("{prefix}.header{s}"));
+                    }
+                }
+            }
+        }
+        self.layers.iter().filter(|l| names.contains(&l.name)).cloned().collect()
+    }
+
+    /// Rewrites a parameter's values in place (same shape).
+    fn edit(&self, param: &str, f: impl FnOnce(&mut [f32])) -> Result<()> {
+        let var = &self.params[param];
+        let mut values = var.as_tensor().flatten_all()?.to_vec1::<f32>()?;
+        f(&mut values);
+        var.set(&Tensor::from_vec(values, var.dims(), var.device())?)
+    }
+
     /// Number of learned values.
     pub fn num_params(&self) -> usize {
         self.params.values().map(|v| v.elem_count()).sum()
@@ -752,5 +847,42 @@ mod tests {
         assert!(g.abs().unwrap().sum_all().unwrap().to_scalar::<f32>().unwrap() > 0.0);
         let bad = ModelConfig { map_widths: vec![4, 8, 8], ..ModelConfig::small() };
         assert!(matches!(bad.validate(), Err(ConfigError::Stages { lidar: 4, map: 3 })));
+    }
+
+    /// Kills two channels (weights 0, bias -1), then revives them: the network computes
+    /// exactly what it did, the channels are alive again and their weights train.
+    #[test]
+    fn revived_channels_change_nothing_until_they_train() {
+        let mut net = EmbeddingNet::new(ModelConfig::small(), &[Attribute::Parked], 5).unwrap();
+        let r = net.raster.clone();
+        let lidar =
+            super::ops::tests_support::random(&[r.lidar_channels(), 2, r.input.rows, r.input.cols], 1);
+        let map = super::ops::tests_support::random(&[15, 2, r.input.rows, r.input.cols], 2);
+        let name = "lidar.stage1.conv";
+        let fan_in = 16 * 9;
+        net.edit(&format!("{name}.weight"), |w| w[3 * fan_in..5 * fan_in].iter_mut().for_each(|v| *v = 0.0))
+            .unwrap();
+        net.edit(&format!("{name}.bias"), |b| b[3..5].iter_mut().for_each(|v| *v = -1.0)).unwrap();
+        let maxima = net.channel_maxima(Some(&lidar), Some(&map)).unwrap();
+        assert_eq!(maxima.len(), 2 * 2 * 4, "two ReLU layers per stage and backbone");
+        assert!(maxima[name][3] <= 0.0 && maxima[name][4] <= 0.0 && maxima[name][5] > 0.0);
+        let before: Vec<f32> =
+            net.embed(Some(&lidar), Some(&map)).unwrap().flatten_all().unwrap().to_vec1().unwrap();
+        let report = net.revive_dead_channels(&maxima, 1).unwrap();
+        assert!(report.contains(&(name.to_string(), 2)), "{report:?}");
+        let after: Vec<f32> =
+            net.embed(Some(&lidar), Some(&map)).unwrap().flatten_all().unwrap().to_vec1().unwrap();
+        assert_eq!(before, after);
+        let maxima = net.channel_maxima(Some(&lidar), Some(&map)).unwrap();
+        assert!(maxima[name][3] > 0.0 && maxima[name][4] > 0.0);
+        // What reads the revived channels trains (the next stage and the header part).
+        let e = net.embed(Some(&lidar), Some(&map)).unwrap();
+        let grads = e.sqr().unwrap().sum_all().unwrap().backward().unwrap();
+        for reader in ["lidar.header1.weight", "lidar.stage2.down.weight"] {
+            let g: Vec<f32> =
+                grads.get(net.params()[reader].as_tensor()).unwrap().to_vec2::<f32>().unwrap()[0].clone();
+            let k2 = if reader.contains("header") { 1 } else { 9 };
+            assert!(g[3 * k2..5 * k2].iter().any(|v| *v != 0.0), "{reader}");
+        }
     }
 }

@@ -17,6 +17,12 @@
 //!   over the scene (a count, beta 1) of `relu(V)`, what the tagger reports
 //!   ([`crate::model::EmbeddingNet::outputs`]): the per-pixel term keeps every pixel's
 //!   gradient alive, the count term removes the positive noise the ReLU lets through.
+//!   Also the same count over square tiles of `density_tile` cells (8 m at the `paper`
+//!   preset), weighted per occupied tile: the scene's count alone pushes every cell
+//!   the same way, so a network trained on it (with the per-pixel term, whose gradient at
+//!   a cell is ~50x smaller) got the scene's total right and put the vehicles in the wrong
+//!   places, under-counting by 30 % within 20 m of the SDV and over-counting beyond 50 m
+//!   (session 15, docs/RESULTS-discussion.md). The tiles count where the regions do.
 //!
 //! Each term is averaged over its frames and attributes and weighted by [`LossConfig`].
 //! The weights of hard negative mining are chosen from the logits' current values and
@@ -45,6 +51,16 @@ pub struct LossConfig {
     /// is less than half sure of a vehicle, which leaves most vehicles below the pooling's
     /// presence threshold.)
     pub density_beta: f64,
+    /// Weight of the tile counts (0: none, as in checkpoints trained before them).
+    #[serde(default)]
+    pub density_tile_weight: f64,
+    /// Side of a tile of the tile counts, in cells of V.
+    #[serde(default = "default_tile")]
+    pub density_tile: usize,
+}
+
+fn default_tile() -> usize {
+    8
 }
 
 impl Default for LossConfig {
@@ -57,6 +73,8 @@ impl Default for LossConfig {
             density_pixel_weight: 0.5,
             density_sum_weight: 0.1,
             density_beta: 0.125,
+            density_tile_weight: 1.0,
+            density_tile: default_tile(),
         }
     }
 }
@@ -85,11 +103,15 @@ fn smooth_l1_grad(d: f32, beta: f32) -> f32 {
 /// elementwise ops over 1.3 M values and their backward passes.
 ///
 /// Per value: `w_bce (max(x, 0) - x t + ln(1 + exp(-|x|)))` + `w_l1 smooth_l1(x - t,
-/// beta)`; per frame and attribute: `w_sum smooth_l1(sum relu(x) - sum t, 1)`.
+/// beta)`; per frame and attribute: `w_sum smooth_l1(sum relu(x) - sum t, 1)` and, per
+/// tile of `tile x tile` pixels, `w_tile smooth_l1(sum_tile relu(x) - sum_tile t, 1)`.
 struct Terms {
     na: usize,
     b: usize,
     pixels: usize,
+    /// Columns of a frame (`pixels / cols` rows), for the tiles.
+    cols: usize,
+    tile: usize,
     targets: Vec<f32>,
     w_bce: Vec<f32>,
     w_l1: Vec<f32>,
@@ -97,6 +119,8 @@ struct Terms {
     beta: Vec<f32>,
     /// Per attribute and frame.
     w_sum: Vec<f32>,
+    /// Per attribute and frame.
+    w_tile: Vec<f32>,
 }
 
 impl Terms {
@@ -106,6 +130,26 @@ impl Terms {
         let xs: f32 = x[at..at + self.pixels].iter().map(|v| v.max(0.0)).sum();
         let ts: f32 = self.targets[at..at + self.pixels].iter().sum();
         (xs, ts)
+    }
+
+    fn tiles_across(&self) -> usize {
+        self.cols.div_ceil(self.tile)
+    }
+
+    /// The tile of pixel `p` of a frame.
+    fn tile_of(&self, p: usize) -> usize {
+        (p / self.cols / self.tile) * self.tiles_across() + (p % self.cols) / self.tile
+    }
+
+    /// Per tile of frame `j` of attribute `k`: `sum relu(x) - sum t`.
+    fn tile_errors(&self, x: &[f32], k: usize, j: usize) -> Vec<f32> {
+        let rows = self.pixels / self.cols;
+        let mut err = vec![0f32; rows.div_ceil(self.tile) * self.tiles_across()];
+        let at = (k * self.b + j) * self.pixels;
+        for p in 0..self.pixels {
+            err[self.tile_of(p)] += x[at + p].max(0.0) - self.targets[at + p];
+        }
+        err
     }
 
     fn attribute(&self, x: &[f32], k: usize) -> f32 {
@@ -136,6 +180,14 @@ impl Terms {
                 let q = d.min(1.0);
                 total += w * (q * q / 2.0 + (d - q));
             }
+            let w = self.w_tile[k * self.b + j];
+            if w != 0.0 {
+                for e in self.tile_errors(x, k, j) {
+                    let d = e.abs();
+                    let q = d.min(1.0);
+                    total += w * (q * q / 2.0 + (d - q));
+                }
+            }
         }
         total
     }
@@ -151,6 +203,12 @@ impl Terms {
             } else {
                 0.0
             };
+            let w = self.w_tile[k * self.b + j];
+            let tile_grad: Vec<f32> = if w != 0.0 {
+                self.tile_errors(x, k, j).into_iter().map(|e| w * smooth_l1_grad(e, 1.0)).collect()
+            } else {
+                Vec::new()
+            };
             for p in 0..self.pixels {
                 let local = j * self.pixels + p;
                 let i = k * n + local;
@@ -164,6 +222,9 @@ impl Terms {
                 }
                 if v > 0.0 {
                     d += sum_grad;
+                    if !tile_grad.is_empty() {
+                        d += tile_grad[self.tile_of(p)];
+                    }
                 }
                 dx[local] = g * d;
             }
@@ -272,6 +333,8 @@ pub fn loss(
     let mut w_l1 = vec![0f32; na * n];
     let mut beta = vec![1f32; na];
     let mut w_sum = vec![0f32; na * b];
+    let mut w_tile = vec![0f32; na * b];
+    let tile = cfg.density_tile.max(1);
     let mut group = vec![0u8; na];
     for (k, a) in attributes.iter().enumerate() {
         for j in 0..b {
@@ -308,13 +371,23 @@ pub fn loss(
                     beta[k] = cfg.density_beta as f32;
                     let occupied = targets[range.clone()].iter().filter(|t| **t > 0.0).count().max(1);
                     let s = (cfg.density_pixel_weight / (occupied as f64 * b as f64 * n_dens)) as f32;
-                    w_l1[range].iter_mut().for_each(|x| *x = s);
+                    w_l1[range.clone()].iter_mut().for_each(|x| *x = s);
                     w_sum[k * b + j] = (cfg.density_sum_weight / (b as f64 * n_dens)) as f32;
+                    if cfg.density_tile_weight > 0.0 {
+                        let mut occupied = std::collections::HashSet::new();
+                        for (p, &t) in targets[range].iter().enumerate() {
+                            if t > 0.0 {
+                                occupied.insert((p / w / tile, (p % w) / tile));
+                            }
+                        }
+                        let tiles = occupied.len().max(1) as f64;
+                        w_tile[k * b + j] = (cfg.density_tile_weight / (tiles * b as f64 * n_dens)) as f32;
+                    }
                 }
             }
         }
     }
-    let terms = Terms { na, b, pixels, targets, w_bce, w_l1, beta, w_sum };
+    let terms = Terms { na, b, pixels, cols: w, tile, targets, w_bce, w_l1, beta, w_sum, w_tile };
     let per_attribute = x.apply_op1(terms)?;
     let total = per_attribute.sum_all()?;
 
@@ -424,6 +497,10 @@ mod tests {
         let (x, targets, w_bce, w_l1) =
             (r(-4.0, 4.0, 0.0), r(0.0, 1.0, 0.5), r(0.0, 1.0, 0.5), r(0.0, 1.0, 0.5));
         let w_sum: Vec<f32> = (0..na * b).map(|i| if i % 2 == 0 { 0.3 } else { 0.0 }).collect();
+        let w_tile: Vec<f32> = (0..na * b).map(|i| if i % 3 != 1 { 0.2 } else { 0.0 }).collect();
+        // Frames of 5 x 10 pixels in tiles of 3 x 3: 2 x 4 tiles, the last row and column
+        // of tiles partial.
+        let (cols, tile, tiles) = (10, 3, 8);
         let beta = vec![1.0, 0.125, 0.5, 2.0];
         let dev = Device::Cpu;
         let xv = candle_core::Var::from_tensor(&Tensor::from_vec(x, (na, n), &dev).unwrap()).unwrap();
@@ -447,9 +524,22 @@ mod tests {
         let ones = Tensor::ones((na, 1), candle_core::DType::F32, &dev).unwrap();
         let sum_l1 =
             (smooth_l1(&(sums - target_sums).unwrap(), &ones).unwrap() * &ws).unwrap().sum(1).unwrap();
-        let theirs = ((bce + l1).unwrap() + sum_l1).unwrap();
+        let mut one_hot = vec![0f32; pixels * tiles];
+        for p in 0..pixels {
+            one_hot[p * tiles + (p / cols / tile) * 4 + (p % cols) / tile] = 1.0;
+        }
+        let one_hot = Tensor::from_vec(one_hot, (pixels, tiles), &dev).unwrap();
+        let tile_sums = |v: &Tensor| v.reshape((na * b, pixels)).unwrap().matmul(&one_hot).unwrap();
+        let tile_err = (tile_sums(&x.relu().unwrap()) - tile_sums(&t)).unwrap();
+        let ones_t = Tensor::ones((na * b, 1), candle_core::DType::F32, &dev).unwrap();
+        let wt = Tensor::from_vec(w_tile.clone(), (na * b, 1), &dev).unwrap();
+        let tile_l1 = smooth_l1(&tile_err, &ones_t).unwrap().broadcast_mul(&wt).unwrap();
+        let tile_l1 = tile_l1.reshape((na, b * tiles)).unwrap().sum(1).unwrap();
+        let theirs = (((bce + l1).unwrap() + sum_l1).unwrap() + tile_l1).unwrap();
 
-        let ours = x.apply_op1(Terms { na, b, pixels, targets, w_bce, w_l1, beta, w_sum }).unwrap();
+        let ours = x
+            .apply_op1(Terms { na, b, pixels, cols, tile, targets, w_bce, w_l1, beta, w_sum, w_tile })
+            .unwrap();
         let diff = |a: &Tensor, b: &Tensor| -> f32 {
             (a - b).unwrap().abs().unwrap().flatten_all().unwrap().max(0).unwrap().to_scalar().unwrap()
         };
