@@ -311,7 +311,7 @@ fn revive_dead(net: &mut EmbeddingNet, data: &Dataset, seed: u64) -> Result<()> 
         eprintln!("no dead channels on {} frames", frames.len());
     }
     for (layer, count) in revived {
-        eprintln!("revived {count} dead channels of the {} in {layer}", maxima[&layer].len());
+        eprintln!("{layer}: {count} of its {} channels were dead; revived", maxima[&layer].len());
     }
     Ok(())
 }
