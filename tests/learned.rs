@@ -117,7 +117,10 @@ fn training_is_deterministic_resumes_exactly_and_continual_learning_keeps_the_ol
         .chain(["--frame-stride", "3", "--revive-dead"])
         .collect::<Vec<_>>());
     assert!(log.contains("trained 2 steps"), "{log}");
-    assert!(log.contains("dead channels"), "--revive-dead reports what it found: {log}");
+    assert!(
+        log.contains("no dead channels") || log.contains("channels were dead; revived"),
+        "--revive-dead reports what it found: {log}"
+    );
     let ci = Checkpoint::load(&i).unwrap();
     assert_eq!(ci.net.attributes(), ca.net.attributes());
     assert_ne!(ci.meta.backbone_id, ca.meta.backbone_id, "the backbone trained on");
