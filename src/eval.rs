@@ -121,10 +121,8 @@ fn vehicles_by_range(grid: &BevGrid, frames: &[TaggedFrame]) -> [f64; 5] {
     let mut out = [0f64; 5];
     let band: Vec<usize> = (0..grid.rows * grid.cols)
         .map(|i| {
-            let (r, c) = (i / grid.cols, i % grid.cols);
-            let x = -grid.behind_m + (c as f64 + 0.5) * grid.resolution_m;
-            let y = grid.left_m - (r as f64 + 0.5) * grid.resolution_m;
-            let d = x.hypot(y);
+            let p = grid.cell_center(i / grid.cols, i % grid.cols);
+            let d = p.x.hypot(p.y);
             RANGE_BANDS_M.windows(2).position(|w| d >= w[0] && d < w[1]).unwrap_or(4)
         })
         .collect();
@@ -145,10 +143,8 @@ struct Scored {
     log: Log,
     /// The timesteps scored (every `stride`-th frame with a full sweep history).
     times: Vec<u64>,
-    /// The pooled ground truth there.
-    truth: Vec<FrameScores>,
-    /// The ground truth's [`vehicles_by_range`].
-    vehicles_by_range: [f64; 5],
+    /// The ground truth's grids there.
+    truth: Vec<TaggedFrame>,
 }
 
 /// A log and its ground truth at the scored timesteps, or why it cannot be scored.
@@ -161,11 +157,7 @@ fn scored_frames(
     let log = read_log(path, &ReadOptions::default()).map_err(|e| e.to_string())?;
     let times = training_times(&log, raster, stride);
     match truth_frames(&log, raster, &times, min_lidar_points) {
-        Ok(gt) if !gt.is_empty() => {
-            let vehicles_by_range = vehicles_by_range(&raster.output, &gt);
-            let truth = pool_truth(&log, raster, &gt);
-            Ok(Scored { log, times, truth, vehicles_by_range })
-        }
+        Ok(truth) if !truth.is_empty() => Ok(Scored { log, times, truth }),
         Ok(_) => Err("no frame with a full sweep history".into()),
         Err(e) => Err(format!("{e:#}")),
     }
@@ -209,7 +201,7 @@ pub fn evaluate(
     let mut networks = std::collections::BTreeSet::new();
     for path in logs {
         on_log(path);
-        let Scored { log, times, truth: gt, vehicles_by_range: gt_by_range } =
+        let Scored { log, times, truth: truth_grids } =
             match scored_frames(path, &raster, stride, min_lidar_points) {
                 Ok(x) => x,
                 Err(why) => {
@@ -217,7 +209,8 @@ pub fn evaluate(
                     continue;
                 }
             };
-        add_bands(&mut ev.truth_vehicles_by_range, &gt_by_range);
+        add_bands(&mut ev.truth_vehicles_by_range, &vehicles_by_range(&raster.output, &truth_grids));
+        let gt = pool_truth(&log, &raster, &truth_grids);
         for (label, tagger) in models {
             let frames =
                 tagger.tag_at(&log, &times).with_context(|| format!("{}: model {label}", path.display()))?;
@@ -330,14 +323,14 @@ pub fn calibrate(
     let (mut used, mut frames) = (0, 0);
     for path in logs {
         on_log(path);
-        let Scored { log, times, truth: gt, .. } =
-            match scored_frames(path, &raster, stride, min_lidar_points) {
-                Ok(x) => x,
-                Err(why) => {
-                    skipped.push((path.clone(), why));
-                    continue;
-                }
-            };
+        let Scored { log, times, truth } = match scored_frames(path, &raster, stride, min_lidar_points) {
+            Ok(x) => x,
+            Err(why) => {
+                skipped.push((path.clone(), why));
+                continue;
+            }
+        };
+        let gt = pool_truth(&log, &raster, &truth);
         for (tagger, decisions) in taggers.iter().zip(&mut decisions) {
             let tagged = tagger.tag_at(&log, &times).with_context(|| path.display().to_string())?;
             for (scale, decisions) in VEHICLE_THRESHOLD_SCALES.iter().zip(decisions.iter_mut()) {
