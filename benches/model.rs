@@ -10,7 +10,11 @@
 //! - inference: `embed` + `values` for a batch of 8 frames (frames/s, GFLOP/s, and the
 //!   ratio to the matmul rate; target >= 50 %);
 //! - a training step: forward, loss and backward for a batch of 8 frames (ratio to an
-//!   inference step of the same batch; target <= 3x).
+//!   inference step of the same batch; target <= 3x), by the network's own backward pass
+//!   (`model::backprop`, what `train` runs) and by candle's autograd.
+//!
+//! The matmul, the two inference paths and the two training steps run round robin (one of
+//! each per round), so that their ratios compare the same minutes of a shared machine.
 //!
 //! Inputs are random occupancy at the densities of the simulated fleet's frames: 3 % of the
 //! LiDAR cells (2.6-3.1 % measured over the test logs of each network) and 8 % of the map's
@@ -206,36 +210,34 @@ fn main() {
         );
     }
 
-    let t_inf = time(runs, || {
-        let e = net.embed(Some(&lidar), Some(&map)).unwrap();
-        net.values(&e, Attribute::ALL).unwrap()
-    });
-    let fps = batch as f64 / t_inf;
-    let gflops = flop * batch as f64 / t_inf / 1e9;
-    println!(
-        "inference: median {:.1} ms per batch of {batch}, {fps:.1} frames/s, {gflops:.1} GFLOP/s = {:.0} % of matmul",
-        t_inf * 1e3,
-        100.0 * gflops / matmul_gflops
-    );
-
-    // What the tagger runs: E rounded to f16, the header's full-resolution layers fused
-    // where the CPU has the kernels.
-    let t_tag = time(runs, || net.embed_and_values_f16(Some(&lidar), Some(&map), Attribute::ALL).unwrap());
-    let gflops_tag = flop * batch as f64 / t_tag / 1e9;
-    println!(
-        "inference as the tagger runs it (f16 E, fused header with V): median {:.1} ms per batch of {batch}, {:.1} frames/s, {gflops_tag:.1} GFLOP/s = {:.0} % of matmul",
-        t_tag * 1e3,
-        batch as f64 / t_tag,
-        100.0 * gflops_tag / matmul_gflops
-    );
-
     let attrs = &Attribute::ALL.iter().copied().filter(|a| a.is_original()).collect::<Vec<_>>();
     let pixels = r.output.rows * r.output.cols;
     let n = attrs.len() * batch * pixels;
     let targets: Vec<f32> = (0..n).map(|i| if i % 97 == 0 { 1.0 } else { 0.0 }).collect();
     let masks = vec![1f32; n];
     let vars = net.backbone_vars();
-    let t_train = time(runs, || {
+    let inference = || {
+        let e = net.embed(Some(&lidar), Some(&map)).unwrap();
+        net.values(&e, Attribute::ALL).unwrap()
+    };
+    // What the tagger runs: E rounded to f16, the header's full-resolution layers fused
+    // where the CPU has the kernels.
+    let tagger = || net.embed_and_values_f16(Some(&lidar), Some(&map), Attribute::ALL).unwrap();
+    // What `train` runs: the network's own backward pass.
+    let step = || {
+        let trace = net.forward_traced(Some(&lidar), Some(&map), attrs).unwrap();
+        let (_, grad_v) = sdvsearch::train::loss::loss_and_grad(
+            trace.values(),
+            targets.clone(),
+            masks.clone(),
+            attrs,
+            &Default::default(),
+        )
+        .unwrap();
+        trace.backward(&net, &grad_v, true).unwrap().len()
+    };
+    // The same step through candle's autograd (what `train` ran before `model::backprop`).
+    let autograd_step = || {
         let e = net.embed(Some(&lidar), Some(&map)).unwrap();
         let v = net.values(&e, attrs).unwrap();
         let (loss, _) =
@@ -243,11 +245,51 @@ fn main() {
                 .unwrap();
         let grads = loss.backward().unwrap();
         vars.iter().filter(|v| grads.get(v.as_tensor()).is_some()).count()
-    });
+    };
+    // Round robin: each round runs all five once, so that every ratio below compares
+    // times taken in the same minutes of a shared machine.
+    let mut times = [(); 5].map(|_| Vec::new());
+    for round in 0..=runs {
+        let mut clock = |i: usize, f: &dyn Fn() -> usize| {
+            let t = Instant::now();
+            std::hint::black_box(f());
+            if round > 0 {
+                times[i].push(t.elapsed().as_secs_f64()); // round 0 is the warm-up
+            }
+        };
+        clock(0, &|| a.matmul(&b).map(|t| t.elem_count()).unwrap());
+        clock(1, &|| inference().elem_count());
+        clock(2, &|| tagger().1.elem_count());
+        clock(3, &step);
+        clock(4, &autograd_step);
+    }
+    let [t_mm, t_inf, t_tag, t_train, t_autograd] = times.map(median);
+    let matmul_gflops = 2.0 * 1024f64.powi(3) / t_mm / 1e9;
+    println!("in the same rounds: matmul 1024^3 f32 median {:.2} ms, {matmul_gflops:.1} GFLOP/s", t_mm * 1e3);
+    let gflops = flop * batch as f64 / t_inf / 1e9;
     println!(
-        "training step (forward, loss, backward): median {:.1} ms per batch of {batch}, {:.2}x inference, {:.2}x the tagger's",
+        "inference: median {:.1} ms per batch of {batch}, {:.1} frames/s, {gflops:.1} GFLOP/s = {:.0} % of matmul",
+        t_inf * 1e3,
+        batch as f64 / t_inf,
+        100.0 * gflops / matmul_gflops
+    );
+    let gflops_tag = flop * batch as f64 / t_tag / 1e9;
+    println!(
+        "inference as the tagger runs it (f16 E, fused header with V): median {:.1} ms per batch of {batch}, {:.1} frames/s, {gflops_tag:.1} GFLOP/s = {:.0} % of matmul",
+        t_tag * 1e3,
+        batch as f64 / t_tag,
+        100.0 * gflops_tag / matmul_gflops
+    );
+    println!(
+        "training step (forward, loss, backward by model::backprop): median {:.1} ms per batch of {batch}, {:.2}x inference, {:.2}x the tagger's",
         t_train * 1e3,
         t_train / t_inf,
         t_train / t_tag
+    );
+    println!(
+        "  the same step by candle's autograd: median {:.1} ms, {:.2}x inference ({:.0} % longer)",
+        t_autograd * 1e3,
+        t_autograd / t_inf,
+        100.0 * (t_autograd / t_train - 1.0)
     );
 }

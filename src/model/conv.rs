@@ -344,39 +344,68 @@ fn forward(g: &Geo, x: &[f32], w: &[f32], bias: &[f32], relu: bool, path: Path) 
     y
 }
 
+/// The sum of `x` in 16 lanes (`x[i]` into lane `i % 16`), then the lanes in order: a
+/// fixed order that vectorizes, where a single running sum waits on each addition.
+fn lane_sum(x: &[f32]) -> f32 {
+    let mut lanes = [0f32; 16];
+    let chunks = x.chunks_exact(16);
+    let rest = chunks.remainder();
+    for c in chunks {
+        for (l, &v) in lanes.iter_mut().zip(c) {
+            *l += v;
+        }
+    }
+    for (l, &v) in lanes.iter_mut().zip(rest) {
+        *l += v;
+    }
+    lanes.iter().sum()
+}
+
 /// The backward pass: gradients of the input (when `input_grad`: not for the network's
-/// inputs, where it is the costliest part and unused), the weights and the bias.
+/// inputs, where it is the costliest part and unused), the weights and the bias. `gys`
+/// are the gradients of the output, summed (an output that two layers read has one from
+/// each).
 fn backward(
     g: &Geo,
     x: &[f32],
     w: &[f32],
     y: &[f32],
-    gy: &[f32],
+    gys: &[&[f32]],
     op: Conv,
     input_grad: bool,
 ) -> (Option<Vec<f32>>, Vec<f32>, Vec<f32>) {
     let (n, kk) = (g.n(), g.kk());
-    // Through the ReLU (the output is zero exactly where it was clipped), with the bias
-    // gradient in the same pass; without a ReLU the output gradient is used as it is.
-    let (gz, gb): (std::borrow::Cow<[f32]>, Vec<f32>) = if op.relu {
-        let mut gz = vec![0f32; gy.len()];
-        let gb = gz
-            .par_chunks_mut(n.max(1))
-            .zip(gy.par_chunks(n.max(1)))
-            .zip(y.par_chunks(n.max(1)))
-            .map(|((dst, gy), y)| {
-                let mut sum = 0f32;
-                for ((d, &gv), &v) in dst.iter_mut().zip(gy).zip(y) {
-                    *d = if v > 0.0 { gv } else { 0.0 };
-                    sum += *d;
-                }
-                sum
-            })
-            .collect();
-        (gz.into(), gb)
-    } else {
-        let gb = gy.par_chunks(n.max(1)).map(|c| c.iter().sum()).collect();
-        (gy.into(), gb)
+    // Through the ReLU (the output is zero exactly where it was clipped), with the sum of
+    // the output gradients and the bias gradient in the same pass; without a ReLU a single
+    // output gradient is used as it is.
+    let (gz, gb): (std::borrow::Cow<[f32]>, Vec<f32>) = match gys {
+        [gy] if !op.relu => {
+            (std::borrow::Cow::Borrowed(*gy), gy.par_chunks(n.max(1)).map(lane_sum).collect())
+        }
+        _ => {
+            let mut gz = vec![0f32; y.len()];
+            let gb = gz
+                .par_chunks_mut(n.max(1))
+                .enumerate()
+                .map(|(co, dst)| {
+                    let at = co * n;
+                    let len = dst.len();
+                    dst.copy_from_slice(&gys[0][at..at + len]);
+                    for gy in &gys[1..] {
+                        for (d, &gv) in dst.iter_mut().zip(&gy[at..at + len]) {
+                            *d += gv;
+                        }
+                    }
+                    if op.relu {
+                        for (d, &v) in dst.iter_mut().zip(&y[at..at + len]) {
+                            *d = if v > 0.0 { *d } else { 0.0 };
+                        }
+                    }
+                    lane_sum(dst)
+                })
+                .collect();
+            (gz.into(), gb)
+        }
     };
     let gz = &*gz;
 
@@ -600,23 +629,57 @@ impl CustomOp3 for Conv {
         res: &Tensor,
         grad_res: &Tensor,
     ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
-        let g = Geo::new(x.dims(), w.dim(0)?, self.kernel, self.stride)?;
-        let grad_res = grad_res.contiguous()?;
         // An input that is neither a variable nor computed from one (the rasterized
         // frames) gets no gradient.
-        let input_grad = x.track_op();
+        let (gx, gw, gb) = self.grads(x, w, bias, res, &[grad_res], x.track_op())?;
+        Ok((gx, Some(gw), Some(gb)))
+    }
+}
+
+impl Conv {
+    /// The backward pass of `res = conv(x, w, bias)`: the gradients of the input (when
+    /// `input_grad`), the weights and the bias, given the gradients of the output
+    /// `grads_res` (summed: an output that two layers read has one from each). The custom
+    /// op's `bwd` and the network's own backward pass ([`crate::model::backprop`]) run it.
+    pub fn grads(
+        &self,
+        x: &Tensor,
+        w: &Tensor,
+        bias: &Tensor,
+        res: &Tensor,
+        grads_res: &[&Tensor],
+        input_grad: bool,
+    ) -> Result<(Option<Tensor>, Tensor, Tensor)> {
+        let g = Geo::new(x.dims(), w.dim(0)?, self.kernel, self.stride)?;
+        if grads_res.is_empty() {
+            candle_core::bail!("conv: no output gradient");
+        }
+        let grads = grads_res.iter().map(|t| t.contiguous()).collect::<Result<Vec<_>>>()?;
+        for t in &grads {
+            if t.dims() != res.dims() {
+                candle_core::bail!("conv: output gradient {:?} for an output {:?}", t.dims(), res.dims());
+            }
+        }
+        let guards: Vec<_> = grads.iter().map(|t| t.storage_and_layout()).collect();
+        let gys = guards
+            .iter()
+            .map(|(storage, layout)| match &**storage {
+                Storage::Cpu(cpu) => slice(cpu, layout, "gradient"),
+                _ => candle_core::bail!("conv: CPU tensors only"),
+            })
+            .collect::<Result<Vec<&[f32]>>>()?;
         let (gx, gw, gb) = with_slice(x, "input", |xs| {
             with_slice(w, "weight", |ws| {
-                with_slice(res, "output", |ys| {
-                    with_slice(&grad_res, "gradient", |gys| backward(&g, xs, ws, ys, gys, *self, input_grad))
-                })
+                with_slice(res, "output", |ys| backward(&g, xs, ws, ys, &gys, *self, input_grad))
             })
-        })????;
+        })???;
+        drop(gys);
+        drop(guards);
         let dev = x.device();
         Ok((
             gx.map(|gx| Tensor::from_vec(gx, x.dims(), dev)).transpose()?,
-            Some(Tensor::from_vec(gw, w.dims(), dev)?),
-            Some(Tensor::from_vec(gb, bias.dims(), dev)?),
+            Tensor::from_vec(gw, w.dims(), dev)?,
+            Tensor::from_vec(gb, bias.dims(), dev)?,
         ))
     }
 }

@@ -22,6 +22,7 @@
 //! Tensors are `(C, B, H, W)` (see [`ops`]). Pure: loading and saving weights is in
 //! [`checkpoint`].
 
+pub mod backprop;
 pub mod checkpoint;
 pub mod conv;
 pub mod ops;
@@ -352,12 +353,20 @@ impl EmbeddingNet {
 
     /// Layer `name` on `x`, with its output rounded to f16 when `f16` is set.
     fn conv_with(&self, name: &str, x: &Tensor, relu: bool, f16: bool) -> Result<Tensor> {
+        let (op, w, b) = self.conv_op(name, relu, f16);
+        ops::conv2d_with(x, w, b, op)
+    }
+
+    /// Layer `name`'s op, weight and bias.
+    fn conv_op(&self, name: &str, relu: bool, f16: bool) -> (conv::Conv, &Tensor, &Tensor) {
         let l = self.layers.iter().find(|l| l.name == name).expect("layer exists for this config");
         let w = self.params[&format!("{name}.weight")].as_tensor();
         let b = self.params[&format!("{name}.bias")].as_tensor();
-        let op =
-            conv::Conv { kernel: l.kernel, stride: l.stride, relu, path: conv::Path::Auto, round_f16: f16 };
-        ops::conv2d_with(x, w, b, op)
+        (
+            conv::Conv { kernel: l.kernel, stride: l.stride, relu, path: conv::Path::Auto, round_f16: f16 },
+            w,
+            b,
+        )
     }
 
     /// One backbone: each stage's part of the header's first layer, at the stage's

@@ -153,23 +153,33 @@ impl CustomOp3 for Merge {
         res: &Tensor,
         grad_res: &Tensor,
     ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
-        let &[ch, n, h, w] = res.dims() else { candle_core::bail!("merge: (C, B, H, W) output") };
-        let grad_res = grad_res.contiguous()?;
-        let (g, g2, g4) = {
-            let (rs, rl) = res.storage_and_layout();
-            let (gs, gl) = grad_res.storage_and_layout();
-            let (candle_core::Storage::Cpu(rs), candle_core::Storage::Cpu(gs)) = (&*rs, &*gs) else {
-                candle_core::bail!("merge: CPU tensors only");
-            };
-            merge_grad(contiguous_f32(rs, rl, self.name())?, contiguous_f32(gs, gl, self.name())?, h, w)
-        };
-        let dev = res.device();
-        Ok((
-            Some(Tensor::from_vec(g, res.shape(), dev)?),
-            Some(Tensor::from_vec(g2, (ch, n, h / 2, w / 2), dev)?),
-            Some(Tensor::from_vec(g4, (ch, n, h / 4, w / 4), dev)?),
-        ))
+        let (g, g2, g4) = merge_grads(res, grad_res)?;
+        Ok((Some(g), Some(g2), Some(g4)))
     }
+}
+
+/// [`merge`]'s backward pass: the gradients of its three inputs, given its output `res`
+/// and the output's gradient.
+pub fn merge_grads(res: &Tensor, grad_res: &Tensor) -> Result<(Tensor, Tensor, Tensor)> {
+    let &[ch, n, h, w] = res.dims() else { candle_core::bail!("merge: (C, B, H, W) output") };
+    if grad_res.dims() != res.dims() {
+        candle_core::bail!("merge: gradient {:?} for an output {:?}", grad_res.dims(), res.dims());
+    }
+    let grad_res = grad_res.contiguous()?;
+    let (g, g2, g4) = {
+        let (rs, rl) = res.storage_and_layout();
+        let (gs, gl) = grad_res.storage_and_layout();
+        let (candle_core::Storage::Cpu(rs), candle_core::Storage::Cpu(gs)) = (&*rs, &*gs) else {
+            candle_core::bail!("merge: CPU tensors only");
+        };
+        merge_grad(contiguous_f32(rs, rl, "merge")?, contiguous_f32(gs, gl, "merge")?, h, w)
+    };
+    let dev = res.device();
+    Ok((
+        Tensor::from_vec(g, res.shape(), dev)?,
+        Tensor::from_vec(g2, (ch, n, h / 2, w / 2), dev)?,
+        Tensor::from_vec(g4, (ch, n, h / 4, w / 4), dev)?,
+    ))
 }
 
 /// [`Merge`]'s backward pass in one pass over the planes: the gradient through the ReLU
@@ -187,12 +197,17 @@ fn merge_grad(res: &[f32], grad: &[f32], h: usize, w: usize) -> (Vec<f32>, Vec<f
         .for_each(|(i, ((g, g2), g4))| {
             let (res, grad) = (&res[i * p1..][..p1], &grad[i * p1..][..p1]);
             for y in 0..h {
-                let (b2, b4) = (&mut g2[(y / 2) * (w / 2)..][..w / 2], &mut g4[(y / 4) * (w / 4)..][..w / 4]);
-                for x in 0..w {
-                    let v = if res[y * w + x] > 0.0 { grad[y * w + x] } else { 0.0 };
-                    g[y * w + x] = v;
-                    b2[x / 2] += v;
-                    b4[x / 4] += v;
+                let row = &mut g[y * w..][..w];
+                for ((d, &r), &v) in row.iter_mut().zip(&res[y * w..][..w]).zip(&grad[y * w..][..w]) {
+                    *d = if r > 0.0 { v } else { 0.0 };
+                }
+                // Each block's values are added left to right, row by row, as the plain
+                // loop over pixels would (`w` is a multiple of 4).
+                for (b, pair) in g2[(y / 2) * (w / 2)..][..w / 2].iter_mut().zip(row.chunks_exact(2)) {
+                    *b = *b + pair[0] + pair[1];
+                }
+                for (b, quad) in g4[(y / 4) * (w / 4)..][..w / 4].iter_mut().zip(row.chunks_exact(4)) {
+                    *b = *b + quad[0] + quad[1] + quad[2] + quad[3];
                 }
             }
         });
@@ -253,10 +268,14 @@ impl CustomOp2 for AddUp2 {
         _res: &Tensor,
         grad_res: &Tensor,
     ) -> Result<(Option<Tensor>, Option<Tensor>)> {
-        let g = grad_res.contiguous()?;
-        let g2 = g.apply_op1_no_bwd(&BlockSum { factor: 2 })?;
-        Ok((Some(g), Some(g2)))
+        Ok((Some(grad_res.clone()), Some(add_up2_coarse_grad(grad_res)?)))
     }
+}
+
+/// [`add_up2`]'s backward pass for its coarse input, given the output's gradient (the
+/// finer input's gradient is the output's).
+pub fn add_up2_coarse_grad(grad_res: &Tensor) -> Result<Tensor> {
+    grad_res.contiguous()?.apply_op1_no_bwd(&BlockSum { factor: 2 })
 }
 
 /// [`AddUp2`] as a function.

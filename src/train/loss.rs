@@ -311,7 +311,7 @@ fn mine(
 }
 
 /// The loss of V `(attributes, B, H, W)` against flattened targets and masks of the same
-/// shape.
+/// shape, as a candle graph (its gradient by candle's `backward`).
 pub fn loss(
     v: &Tensor,
     targets: Vec<f32>,
@@ -320,10 +320,67 @@ pub fn loss(
     cfg: &LossConfig,
 ) -> Result<(Tensor, LossParts)> {
     let (na, b, h, w) = v.dims4()?;
+    let (terms, group, _) = prepare(v, targets, masks, attributes, cfg)?;
+    let per_attribute = v.reshape((na, b * h * w))?.apply_op1(terms)?;
+    let total = per_attribute.sum_all()?;
+    Ok((total, parts(&per_attribute.to_vec1()?, &group)))
+}
+
+/// [`loss`]'s value and its gradient with respect to V, `(attributes, B, H, W)`, without
+/// a graph: what the network's own backward pass ([`crate::model::backprop`]) starts from.
+pub fn loss_and_grad(
+    v: &Tensor,
+    targets: Vec<f32>,
+    masks: Vec<f32>,
+    attributes: &[Attribute],
+    cfg: &LossConfig,
+) -> Result<(LossParts, Tensor)> {
+    let (terms, group, x) = prepare(v, targets, masks, attributes, cfg)?;
+    let n = terms.b * terms.pixels;
+    let values: Vec<f32> = (0..terms.na).into_par_iter().map(|k| terms.attribute(&x, k)).collect();
+    let mut dx = vec![0f32; terms.na * n];
+    dx.par_chunks_mut(n.max(1)).enumerate().for_each(|(k, d)| terms.attribute_grad(&x, k, 1.0, d));
+    Ok((parts(&values, &group), Tensor::from_vec(dx, v.dims(), v.device())?))
+}
+
+/// The loss's terms by group (0 discrete, 1 speed, 2 density) from their values per
+/// attribute.
+fn parts(values: &[f32], group: &[u8]) -> LossParts {
+    let mut parts = LossParts::default();
+    for (v, g) in values.iter().zip(group) {
+        let v = f64::from(*v);
+        match g {
+            0 => parts.discrete += v,
+            1 => parts.speed += v,
+            _ => parts.density += v,
+        }
+    }
+    parts.total = parts.discrete + parts.speed + parts.density;
+    parts
+}
+
+/// The terms' weights for V, with each attribute's group (see [`parts`]) and V's values
+/// (`attributes x (B pixels)`, flattened).
+fn prepare(
+    v: &Tensor,
+    targets: Vec<f32>,
+    masks: Vec<f32>,
+    attributes: &[Attribute],
+    cfg: &LossConfig,
+) -> Result<(Terms, Vec<u8>, Vec<f32>)> {
+    let (na, b, h, w) = v.dims4()?;
     let pixels = h * w;
     let n = b * pixels;
-    let x = v.reshape((na, n))?;
-    let logits: Vec<f32> = x.flatten_all()?.to_vec1()?;
+    if attributes.len() != na || targets.len() != na * n || masks.len() != na * n {
+        candle_core::bail!(
+            "loss: V {:?} for {} attributes, {} targets and {} masks",
+            v.dims(),
+            attributes.len(),
+            targets.len(),
+            masks.len()
+        );
+    }
+    let logits: Vec<f32> = v.flatten_all()?.to_vec1()?;
 
     let count = |kind: AttributeKind| attributes.iter().filter(|a| a.kind() == kind).count().max(1) as f64;
     let (n_disc, n_cont, n_dens) =
@@ -388,21 +445,7 @@ pub fn loss(
         }
     }
     let terms = Terms { na, b, pixels, cols: w, tile, targets, w_bce, w_l1, beta, w_sum, w_tile };
-    let per_attribute = x.apply_op1(terms)?;
-    let total = per_attribute.sum_all()?;
-
-    let values: Vec<f32> = per_attribute.to_vec1()?;
-    let mut parts = LossParts::default();
-    for (k, v) in values.iter().enumerate() {
-        let v = f64::from(*v);
-        match group[k] {
-            0 => parts.discrete += v,
-            1 => parts.speed += v,
-            _ => parts.density += v,
-        }
-    }
-    parts.total = parts.discrete + parts.speed + parts.density;
-    Ok((total, parts))
+    Ok((terms, group, logits))
 }
 
 #[cfg(test)]

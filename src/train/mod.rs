@@ -105,19 +105,17 @@ impl Adam {
     pub fn step(
         &mut self,
         vars: &[(String, Var)],
-        grads: &candle_core::backprop::GradStore,
+        grads: &BTreeMap<String, Tensor>,
         lr: f64,
     ) -> candle_core::Result<()> {
         for (name, var) in vars {
-            // Detached: a gradient computed by candle's own ops can keep its graph (the
-            // step's activations) alive, and the moments would chain every step's graph.
-            let Some(g) = grads.get(var.as_tensor()).map(Tensor::detach) else { continue };
+            let Some(g) = grads.get(name) else { continue };
             let (m, v, t) = match self.moments.remove(name) {
                 Some(x) => x,
                 None => (g.zeros_like()?, g.zeros_like()?, 0),
             };
             let t = t + 1;
-            let m = ((m * self.beta1)? + (&g * (1.0 - self.beta1))?)?;
+            let m = ((m * self.beta1)? + (g * (1.0 - self.beta1))?)?;
             let v = ((v * self.beta2)? + (g.sqr()? * (1.0 - self.beta2))?)?;
             let mhat = (&m / (1.0 - self.beta1.powi(t as i32)))?;
             let vhat = (&v / (1.0 - self.beta2.powi(t as i32)))?;
@@ -287,14 +285,11 @@ pub fn train(
         let lr = cfg.learning_rate(in_stage, stage_len);
         let batch = sample_batch(cfg.seed, step, cfg.batch, &stage_frames[usize::from(stage - 1)]);
         let (lidar, map) = data.inputs(&batch)?;
-        let mut e = net.embed(Some(&lidar), Some(&map))?;
-        if cfg.freeze_backbone {
-            e = e.detach();
-        }
-        let v = net.values(&e, &attrs)?;
+        // The network's own backward pass (`model::backprop`), not candle's autograd.
+        let trace = net.forward_traced(Some(&lidar), Some(&map), &attrs)?;
         let (targets, masks) = data.targets(&batch, &attrs);
-        let (loss, parts) = loss::loss(&v, targets, masks, &attrs, &cfg.loss)?;
-        let grads = loss.backward()?;
+        let (parts, grad_v) = loss::loss_and_grad(trace.values(), targets, masks, &attrs, &cfg.loss)?;
+        let grads = trace.backward(net, &grad_v, !cfg.freeze_backbone)?;
         let mut trainable: Vec<(String, Var)> = Vec::new();
         for (name, var) in net.params() {
             let is_row = name.starts_with("attribute.");
