@@ -39,7 +39,7 @@ TRAIN=("$DATA/grid/train" "$DATA/grid/val" "$DATA/random/train" "$DATA/random/va
 part=$(mktemp)
 "$BIN" eval --logs "${TEST[@]}" --train-logs "${TRAIN[@]}" \
     --ablation "map=$CKPTS/map-only" --ablation "lidar=$CKPTS/lidar-only" \
-    --ablation "lidar+map, same 2000 steps=$CKPTS/full-at-1500" \
+    --ablation "lidar+map, same 2500 steps=$CKPTS/full-at-1500" \
     --base "$CKPTS/full" --separate "$CKPTS/separate" --out "$part"
 
 learned="$DATA/index-learned"
