@@ -431,11 +431,15 @@ fn best_threshold(decisions: &[(f32, bool)]) -> Option<AttributeCalibration> {
             best = (f1, x);
         }
     }
+    let chosen = decisions.iter().filter(|d| d.0 >= sigmoid(best.1)).count();
+    let pct = |k: usize| 100.0 * k as f64 / decisions.len() as f64;
     Some(AttributeCalibration {
         logit_offset: best.1,
         threshold: sigmoid(best.1),
         f1_before,
         f1_after: best.0,
+        positive_pct: pct(chosen),
+        truth_pct: pct(positives),
     })
 }
 
@@ -660,6 +664,14 @@ mod tests {
         assert_eq!(c.f1_after, 100.0);
         assert!(c.threshold > 0.08 && c.threshold <= 0.2, "{c:?}");
         assert!((sigmoid(c.logit_offset) - c.threshold).abs() < 1e-6);
+        assert_eq!((c.positive_pct, c.truth_pct), (50.0, 50.0));
+        // A tagger with no skill: its best threshold calls everything positive, which is
+        // exactly the F1 of "always positive".
+        let d = [(0.6, false), (0.7, true), (0.65, false), (0.6, true), (0.7, false), (0.62, false)];
+        let c = best_threshold(&d).unwrap();
+        assert_eq!(c.positive_pct, 100.0);
+        assert!((c.truth_pct - 100.0 / 3.0).abs() < 1e-9);
+        assert!((c.f1_after - c.f1_always_positive()).abs() < 1e-9, "{c:?}");
         // Already right at 0.5: the offset stays 0 (ties go to 0.5).
         let d = [(0.9, true), (0.1, false)];
         assert_eq!(best_threshold(&d).unwrap().logit_offset, 0.0);

@@ -66,9 +66,22 @@ pub fn run(args: CalibrateArgs) -> Result<Outcome> {
     }
     for (dir, calibration) in args.checkpoint.iter().zip(calibrations) {
         println!("{}:", dir.display());
-        println!("  {:<22} {:>9} {:>12} {:>11}", "attribute", "threshold", "F1 at 0.5", "F1 chosen");
+        println!(
+            "  {:<22} {:>9} {:>10} {:>10} {:>10} {:>9} {:>7}",
+            "attribute", "threshold", "F1 at 0.5", "F1 chosen", "F1 all on", "positive", "truth"
+        );
         for (a, c) in &calibration.attributes {
-            println!("  {:<22} {:>9.3} {:>12.1} {:>11.1}", a.name(), c.threshold, c.f1_before, c.f1_after);
+            println!(
+                "  {:<22} {:>9.3} {:>10.1} {:>10.1} {:>10.1} {:>8.1}% {:>6.1}%{}",
+                a.name(),
+                c.threshold,
+                c.f1_before,
+                c.f1_after,
+                c.f1_always_positive(),
+                c.positive_pct,
+                c.truth_pct,
+                if c.f1_after <= c.f1_always_positive() + 1.0 { "  (no better than all on)" } else { "" }
+            );
         }
         if let (Some(tau), Some(grid)) = (calibration.vehicle_threshold, grid) {
             println!(

@@ -152,16 +152,38 @@ pub fn run(args: EvalArgs) -> Result<Outcome> {
             )?;
             writeln!(
                 md,
-                "| attribute | threshold | calibration F1 at 0.5 | at the threshold |\n|---|---:|---:|---:|"
+                "| attribute | threshold | calibration F1 at 0.5 | at the threshold | every decision positive | positive at the threshold | truly positive |\n|---|---:|---:|---:|---:|---:|---:|"
             )?;
+            let mut no_skill = Vec::new();
             for (a, t) in &c.attributes {
+                let all_on = t.f1_always_positive();
+                if t.truth_pct > 0.0 && t.f1_after <= all_on + 1.0 {
+                    no_skill.push(format!("`{}`", a.name()));
+                }
                 writeln!(
                     md,
-                    "| {} | {:.3} | {:.1} | {:.1} |",
+                    "| {} | {:.3} | {:.1} | {:.1} | {:.1} | {:.1} % | {:.1} % |",
                     a.name(),
                     t.threshold,
                     t.f1_before,
-                    t.f1_after
+                    t.f1_after,
+                    all_on,
+                    t.positive_pct,
+                    t.truth_pct
+                )?;
+            }
+            writeln!(
+                md,
+                "\nPercentages are of the calibration decisions (timesteps x regions). \"Every decision positive\" is \
+                 the F1 of calling every one positive, which a threshold below every pooled score reaches."
+            )?;
+            if !no_skill.is_empty() {
+                writeln!(
+                    md,
+                    "For {} the chosen threshold is no better than that (within 1 point): on these logs the model \
+                     found no threshold that tells the tag's timesteps apart, and the threshold that maximizes F1 \
+                     marks nearly every timestep positive.",
+                    no_skill.join(", ")
                 )?;
             }
             writeln!(md)?;

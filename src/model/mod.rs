@@ -253,6 +253,25 @@ pub struct AttributeCalibration {
     /// uncalibrated 0.5 and at the chosen threshold.
     pub f1_before: f64,
     pub f1_after: f64,
+    /// Of those decisions, the percentage the chosen threshold makes positive, and the
+    /// percentage truly positive (0 in checkpoints calibrated before these were recorded).
+    #[serde(default)]
+    pub positive_pct: f64,
+    #[serde(default)]
+    pub truth_pct: f64,
+}
+
+impl AttributeCalibration {
+    /// F1 (percent) of calling every decision positive, the score a threshold below every
+    /// pooled score gets: a chosen threshold no better than this has found no skill.
+    pub fn f1_always_positive(&self) -> f64 {
+        let p = self.truth_pct / 100.0;
+        if p > 0.0 {
+            100.0 * 2.0 * p / (1.0 + p)
+        } else {
+            0.0
+        }
+    }
 }
 
 impl Calibration {
