@@ -665,6 +665,7 @@ mod tests {
         assert!(c.threshold > 0.08 && c.threshold <= 0.2, "{c:?}");
         assert!((sigmoid(c.logit_offset) - c.threshold).abs() < 1e-6);
         assert_eq!((c.positive_pct, c.truth_pct), (50.0, 50.0));
+        assert!(!c.no_skill());
         // A tagger with no skill: its best threshold calls everything positive, which is
         // exactly the F1 of "always positive".
         let d = [(0.6, false), (0.7, true), (0.65, false), (0.6, true), (0.7, false), (0.62, false)];
@@ -672,6 +673,7 @@ mod tests {
         assert_eq!(c.positive_pct, 100.0);
         assert!((c.truth_pct - 100.0 / 3.0).abs() < 1e-9);
         assert!((c.f1_after - c.f1_always_positive()).abs() < 1e-9, "{c:?}");
+        assert!(c.no_skill());
         // Already right at 0.5: the offset stays 0 (ties go to 0.5).
         let d = [(0.9, true), (0.1, false)];
         assert_eq!(best_threshold(&d).unwrap().logit_offset, 0.0);

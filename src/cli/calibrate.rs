@@ -80,7 +80,7 @@ pub fn run(args: CalibrateArgs) -> Result<Outcome> {
                 c.f1_always_positive(),
                 c.positive_pct,
                 c.truth_pct,
-                if c.f1_after <= c.f1_always_positive() + 1.0 { "  (no better than all on)" } else { "" }
+                if c.no_skill() { "  (no better than all on)" } else { "" }
             );
         }
         if let (Some(tau), Some(grid)) = (calibration.vehicle_threshold, grid) {

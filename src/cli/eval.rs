@@ -156,8 +156,7 @@ pub fn run(args: EvalArgs) -> Result<Outcome> {
             )?;
             let mut no_skill = Vec::new();
             for (a, t) in &c.attributes {
-                let all_on = t.f1_always_positive();
-                if t.truth_pct > 0.0 && t.f1_after <= all_on + 1.0 {
+                if t.no_skill() {
                     no_skill.push(format!("`{}`", a.name()));
                 }
                 writeln!(
@@ -167,7 +166,7 @@ pub fn run(args: EvalArgs) -> Result<Outcome> {
                     t.threshold,
                     t.f1_before,
                     t.f1_after,
-                    all_on,
+                    t.f1_always_positive(),
                     t.positive_pct,
                     t.truth_pct
                 )?;

@@ -375,9 +375,9 @@ fn backward(
     input_grad: bool,
 ) -> (Option<Vec<f32>>, Vec<f32>, Vec<f32>) {
     let (n, kk) = (g.n(), g.kk());
-    // Through the ReLU (the output is zero exactly where it was clipped), with the sum of
-    // the output gradients and the bias gradient in the same pass; without a ReLU a single
-    // output gradient is used as it is.
+    // Per output channel, while its plane is in the cache: the sum of the output
+    // gradients, through the ReLU (the output is zero exactly where it was clipped), and
+    // the bias gradient; without a ReLU a single output gradient is used as it is.
     let (gz, gb): (std::borrow::Cow<[f32]>, Vec<f32>) = match gys {
         [gy] if !op.relu => {
             (std::borrow::Cow::Borrowed(*gy), gy.par_chunks(n.max(1)).map(lane_sum).collect())

@@ -272,6 +272,13 @@ impl AttributeCalibration {
             0.0
         }
     }
+
+    /// Whether the chosen threshold is no better (within 1 point of F1) than calling
+    /// every decision positive: the model found nothing that tells the tag's decisions
+    /// apart on the calibration logs.
+    pub fn no_skill(&self) -> bool {
+        self.truth_pct > 0.0 && self.f1_after <= self.f1_always_positive() + 1.0
+    }
 }
 
 impl Calibration {
