@@ -35,6 +35,7 @@ pub struct Score {
     pub tp: u64,
     pub fp: u64,
     pub fn_: u64,
+    pub tn: u64,
     pub l1_sum: f64,
     pub n: u64,
 }
@@ -51,13 +52,21 @@ impl Score {
         }
     }
 
+    /// Of a discrete tag's decisions, the percentages positive by the model and by the
+    /// ground truth; `None` with no decision.
+    pub fn positive_pcts(&self) -> Option<(f64, f64)> {
+        let all = self.tp + self.fp + self.fn_ + self.tn;
+        let pct = |k: u64| 100.0 * k as f64 / all as f64;
+        (all > 0).then(|| (pct(self.tp + self.fp), pct(self.tp + self.fn_)))
+    }
+
     fn add(&mut self, kind: AttributeKind, pred: f32, truth: f32) {
         match kind {
             AttributeKind::Discrete => match (pred >= 0.5, truth >= 0.5) {
                 (true, true) => self.tp += 1,
                 (true, false) => self.fp += 1,
                 (false, true) => self.fn_ += 1,
-                (false, false) => {}
+                (false, false) => self.tn += 1,
             },
             _ => {
                 self.l1_sum += f64::from((pred - truth).abs());

@@ -11,7 +11,7 @@ use indicatif::{ProgressBar, ProgressStyle};
 use super::Outcome;
 use crate::eval::{evaluate, misses, region_table, rows_table, training_medians, Table, TABLE_ATTRIBUTES};
 use crate::index::build::find_logs;
-use crate::labels::Attribute;
+use crate::labels::{Attribute, AttributeKind};
 use crate::model::Checkpoint;
 use crate::query::Region;
 use crate::tagger::LearnedTagger;
@@ -241,6 +241,36 @@ pub fn run(args: EvalArgs) -> Result<Outcome> {
         };
         let (t, m) = (per_frame(ev.truth_vehicles_by_range[b]), per_frame(model_bands[b]));
         writeln!(md, "| {band} | {t:.2} | {m:.2} | {:+.2} |", m - t)?;
+    }
+    writeln!(md)?;
+    writeln!(md, "## How often each tag is on (region `full`)\n")?;
+    writeln!(
+        md,
+        "Percent of the timesteps on which the model and the ground truth call each discrete tag positive in \
+         `full`, beside the model's F1 and the F1 of calling every timestep positive: a tag that is on at nearly \
+         every timestep scores that F1 however little it knows, and finds every log in a search.\n"
+    )?;
+    writeln!(
+        md,
+        "| attribute | ground truth | model | model F1 | F1 of every timestep positive (the statistics row) |\n|---|---:|---:|---:|---:|"
+    )?;
+    let mut always_on = Vec::new();
+    for &a in main_ckpt.net.attributes().iter().filter(|a| a.kind() == AttributeKind::Discrete) {
+        let Some(s) = table("model").get(&(a, Region::Full)) else { continue };
+        let (Some((model, truth)), Some(f1)) = (s.positive_pcts(), s.value(a.kind())) else { continue };
+        let p = truth / 100.0;
+        writeln!(
+            md,
+            "| {} | {truth:.1} % | {model:.1} % | {f1:.0} | {:.0} |",
+            a.name(),
+            200.0 * p / (1.0 + p)
+        )?;
+        if model >= 99.0 && truth < 99.0 {
+            always_on.push(format!("`{}`", a.name()));
+        }
+    }
+    if !always_on.is_empty() {
+        writeln!(md, "\nOn at 99 % of the timesteps or more: {}.", always_on.join(", "))?;
     }
     writeln!(md)?;
     if !args.ablation.is_empty() {
