@@ -258,13 +258,8 @@ pub fn run(args: EvalArgs) -> Result<Outcome> {
     for &a in main_ckpt.net.attributes().iter().filter(|a| a.kind() == AttributeKind::Discrete) {
         let Some(s) = table("model").get(&(a, Region::Full)) else { continue };
         let (Some((model, truth)), Some(f1)) = (s.positive_pcts(), s.value(a.kind())) else { continue };
-        let p = truth / 100.0;
-        writeln!(
-            md,
-            "| {} | {truth:.1} % | {model:.1} % | {f1:.0} | {:.0} |",
-            a.name(),
-            200.0 * p / (1.0 + p)
-        )?;
+        let all_on = ev.statistics.get(&(a, Region::Full)).and_then(|s| s.value(a.kind())).unwrap_or(0.0);
+        writeln!(md, "| {} | {truth:.1} % | {model:.1} % | {f1:.0} | {all_on:.0} |", a.name())?;
         if model >= 99.0 && truth < 99.0 {
             always_on.push(format!("`{}`", a.name()));
         }
