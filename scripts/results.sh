@@ -5,8 +5,9 @@
 #
 #   scripts/results.sh [DATA] [CKPTS]
 #
-# DATA (default out/results) holds the fleet: DATA/{grid,random,spider}/{train,val,test},
-# simulated here if missing with the seeds the shipped checkpoint was trained on. CKPTS
+# DATA (default out/results) holds the fleet: DATA/{grid,random,spider}/{train,val,test} and
+# DATA/more/{grid,random,spider}/{train,val,test}, simulated here if missing with the seeds
+# the shipped checkpoint was trained on. CKPTS
 # (default assets/models) holds the comparison checkpoints (map-only, lidar-only,
 # full-at-1500, full, separate); the main model is the built-in one (assets/model). All are
 # shipped calibrated (see docs/RESULTS.md for the commands that trained and calibrated them).
@@ -25,6 +26,14 @@ for net in grid random spider; do
     [ -d "$DATA/$net" ] || "$BIN" sim --network "$net" --logs "$n" --out "$DATA/$net" --seed "$seed"
     seed=$((seed + 1))
 done
+# A larger training fleet (session 17): traffic of its own (seeds 51, 52, 53) on 24 networks
+# per kind. Its train and val splits are training logs; its test split (variants v4, v9,
+# v14, v19, three of them on no other split) is never trained on.
+seed=51
+for net in grid random spider; do
+    [ -d "$DATA/more/$net" ] || "$BIN" sim --network "$net" --logs 96 --networks 24 --out "$DATA/more/$net" --seed "$seed"
+    seed=$((seed + 1))
+done
 # The calibration fleet (`sdvsearch calibrate` chose the shipped thresholds on it): its own
 # seeds, neither training nor test. Not read below; simulated so that the checkpoints can
 # be recalibrated with the commands in docs/RESULTS.md.
@@ -34,13 +43,21 @@ for net in grid random spider; do
     seed=$((seed + 1))
 done
 TEST=("$DATA/grid/test" "$DATA/random/test" "$DATA/spider/test")
-TRAIN=("$DATA/grid/train" "$DATA/grid/val" "$DATA/random/train" "$DATA/random/val" "$DATA/spider/train" "$DATA/spider/val")
+TRAIN=("$DATA/grid/train" "$DATA/grid/val" "$DATA/random/train" "$DATA/random/val" "$DATA/spider/train" "$DATA/spider/val"
+    "$DATA/more/grid/train" "$DATA/more/grid/val" "$DATA/more/random/train" "$DATA/more/random/val"
+    "$DATA/more/spider/train" "$DATA/more/spider/val")
 
 part=$(mktemp)
 "$BIN" eval --logs "${TEST[@]}" --train-logs "${TRAIN[@]}" \
     --ablation "map=$CKPTS/map-only" --ablation "lidar=$CKPTS/lidar-only" \
     --ablation "lidar+map, same 2500 steps=$CKPTS/full-at-1500" \
     --base "$CKPTS/full" --separate "$CKPTS/separate" --out "$part"
+
+# The same model on the larger fleet's held-out split: 48 logs, 9 of its 12 networks on no
+# other split.
+MORE_TEST=("$DATA/more/grid/test" "$DATA/more/random/test" "$DATA/more/spider/test")
+more=$(mktemp)
+"$BIN" eval --logs "${MORE_TEST[@]}" --out "$more"
 
 learned="$DATA/index-learned"
 track="$DATA/index-track"
@@ -49,6 +66,18 @@ rm -rf "$learned" "$track"
 "$BIN" index build --logs "${TEST[@]}" --index "$track" --tagger track-observed >/dev/null
 {
     cat "$part"
+    echo "## The larger held-out fleet"
+    echo
+    echo "The model on the test split of the larger training fleet (\`more/\`, step 10 of \"How the shipped checkpoints were made\"): traffic of its own on"
+    echo "12 networks, 9 of them (variants v9, v14, v19) on no other split. Produced by:"
+    echo
+    echo '```'
+    echo "sdvsearch eval --logs ${MORE_TEST[*]}"
+    echo '```'
+    echo
+    grep -m1 'held-out logs' "$more"
+    echo
+    awk '/^## Scene tagging, by region/{on=1; getline; next} /^## /{on=0} on' "$more"
     echo "## Retrieval: the saved queries on the held-out split"
     echo
     echo "Balanced accuracy of each saved query's hits (log level and timestamp level) against the same"
@@ -77,5 +106,5 @@ rm -rf "$learned" "$track"
     # The hand-written reading of the numbers above (update it when they change).
     cat docs/RESULTS-discussion.md
 } > docs/RESULTS.md
-rm -f "$part"
+rm -f "$part" "$more"
 echo "wrote docs/RESULTS.md"
