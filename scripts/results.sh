@@ -7,9 +7,8 @@
 #
 # DATA (default out/results) holds the fleet: DATA/{grid,random,spider}/{train,val,test} and
 # DATA/more/{grid,random,spider}/{train,val,test}, simulated here if missing with the seeds
-# the shipped checkpoint was trained on. CKPTS
-# (default assets/models) holds the comparison checkpoints (map-only, lidar-only,
-# full-at-1500, full, separate); the main model is the built-in one (assets/model). All are
+# the shipped checkpoint was trained on. CKPTS (default assets/models) holds the comparison
+# checkpoints (map-only, lidar-only, full-at-1500, full, separate); the main model is the built-in one (assets/model). All are
 # shipped calibrated (see docs/RESULTS.md for the commands that trained and calibrated them).
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -35,7 +34,8 @@ for net in grid random spider; do
     seed=$((seed + 1))
 done
 # The calibration fleet (`sdvsearch calibrate` chose the shipped thresholds on it): its own
-# seeds, neither training nor test. Not read below; simulated so that the checkpoints can
+# seeds, neither training nor test logs (its networks, variants v0-v4, are theirs too: a
+# generated network depends on its kind and variant only). Not read below; simulated so that the checkpoints can
 # be recalibrated with the commands in docs/RESULTS.md.
 seed=21
 for net in grid random spider; do
