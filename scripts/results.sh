@@ -8,8 +8,9 @@
 # DATA (default out/results) holds the fleet: DATA/{grid,random,spider}/{train,val,test} and
 # DATA/more/{grid,random,spider}/{train,val,test}, simulated here if missing with the seeds
 # the shipped checkpoint was trained on. CKPTS (default assets/models) holds the comparison
-# checkpoints (map-only, lidar-only, full-at-1500, full, separate); the main model is the built-in one (assets/model). All are
-# shipped calibrated (see docs/RESULTS.md for the commands that trained and calibrated them).
+# checkpoints (map-only, lidar-only, full-at-1500, full, separate); the main model is the
+# built-in one (assets/model). All are shipped calibrated (see docs/RESULTS.md for the
+# commands that trained and calibrated them).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 DATA="${1:-out/results}"
