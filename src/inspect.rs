@@ -200,6 +200,12 @@ pub fn split_stats<'a>(summaries: impl IntoIterator<Item = &'a LogSummary>) -> B
 /// All `.mcap` files under `dir`, recursively, sorted; hidden entries (in-progress files,
 /// work directories) are skipped.
 pub fn find_logs(dir: &Path) -> std::io::Result<Vec<PathBuf>> {
+    find_files(dir, "mcap")
+}
+
+/// The files under `dir` (recursively, hidden entries skipped) whose extension is `ext`,
+/// sorted.
+pub fn find_files(dir: &Path, ext: &str) -> std::io::Result<Vec<PathBuf>> {
     let mut out = Vec::new();
     let mut stack = vec![dir.to_path_buf()];
     while let Some(d) = stack.pop() {
@@ -212,7 +218,7 @@ pub fn find_logs(dir: &Path) -> std::io::Result<Vec<PathBuf>> {
             let path = entry.path();
             if entry.file_type()?.is_dir() {
                 stack.push(path);
-            } else if path.extension().is_some_and(|e| e == "mcap") {
+            } else if path.extension().is_some_and(|e| e == ext) {
                 out.push(path);
             }
         }

@@ -85,7 +85,7 @@ impl MapChannel {
 }
 
 /// Rasterization settings.
-#[derive(Clone, Debug, PartialEq)]
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct RasterConfig {
     /// The input grid (paper: 0.5 m, 160 x 280).
     pub input: BevGrid,

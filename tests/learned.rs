@@ -153,6 +153,56 @@ fn training_is_deterministic_resumes_exactly_and_continual_learning_keeps_the_ol
     assert!(String::from_utf8_lossy(&o.stderr).contains("parked"), "suggests the name");
 }
 
+/// A frames file (`sdvsearch rasterize`) is the training set the logs give: training from
+/// it gives bit for bit the weights training from the logs gives. One made on another grid,
+/// or a damaged one, is refused.
+#[test]
+fn training_from_a_frames_file_matches_training_from_its_logs() {
+    let dir = tempfile::tempdir().unwrap();
+    let frames = dir.path().join("train.frames");
+    let train = fleet().join("train");
+    let log = ok(&["rasterize", "--preset", "small", "--logs", s(&train), "--out", s(&frames)]
+        .into_iter()
+        .chain(["--frame-stride", "3"])
+        .collect::<Vec<_>>());
+    assert!(log.contains("from 4 logs into"), "{log}");
+    let schedule = ["--batch", "2", "--stage1-steps", "2", "--stage2-steps", "3", "--warmup-steps", "1"];
+    let (a, b) = (dir.path().join("a"), dir.path().join("b"));
+    let from_logs =
+        ok(&["train", "--preset", "small", "--logs", s(&train), "--out", s(&a), "--frame-stride", "3"]
+            .into_iter()
+            .chain(schedule)
+            .collect::<Vec<_>>());
+    // A directory holding the frames file is searched for it, as for logs.
+    let from_frames = ok(&["train", "--preset", "small", "--logs", s(dir.path()), "--out", s(&b)]
+        .into_iter()
+        .chain(schedule)
+        .collect::<Vec<_>>());
+    assert!(from_frames.contains("0 logs, 1 frames files"), "{from_frames}");
+    let count = |log: &str| {
+        log.lines()
+            .find(|l| l.starts_with("training set:"))
+            .map(|l| l.split(" from ").next().unwrap().to_string())
+    };
+    assert_eq!(count(&from_logs), count(&from_frames), "{from_logs}\n{from_frames}");
+    assert_eq!(weights(&a), weights(&b), "the frames file is the logs' training set");
+
+    // The paper network's grid is not the small preset's.
+    let o = run(&["train", "--logs", s(&frames), "--out", s(&dir.path().join("c"))]);
+    assert_eq!(o.status.code(), Some(2));
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(err.contains("train.frames") && err.contains("`small` preset"), "{err}");
+    // A truncated file names itself and where it ends.
+    let bytes = fs::read(&frames).unwrap();
+    let cut = dir.path().join("cut.frames");
+    fs::write(&cut, &bytes[..bytes.len() * 2 / 3]).unwrap();
+    let o = run(&["train", "--preset", "small", "--logs", s(&cut), "--out", s(&dir.path().join("d"))]);
+    assert_eq!(o.status.code(), Some(2));
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(err.contains("cut.frames") && err.contains("truncated at byte"), "{err}");
+    assert!(!dir.path().join("d").join("model.safetensors").exists());
+}
+
 #[test]
 fn learned_index_keeps_embeddings_and_retag_matches_full_tagging() {
     let dir = tempfile::tempdir().unwrap();

@@ -7,6 +7,7 @@ mod eval_queries;
 mod index;
 mod inspect;
 mod queries;
+mod rasterize;
 mod render;
 mod search;
 mod sim;
@@ -58,6 +59,8 @@ enum Command {
     Render(render::RenderArgs),
     /// A span of a log as MCAP for Foxglove, with the tags as foxglove.Grid topics.
     Export(render::ExportArgs),
+    /// Rasterize training logs once into a frames file (which `train --logs` takes).
+    Rasterize(rasterize::RasterizeArgs),
     /// Train the universal embedding network (or add attributes to a trained one).
     Train(train::TrainArgs),
     /// The learned tagger's scene-tagging quality on held-out logs (markdown).
@@ -97,6 +100,7 @@ pub fn main() -> ExitCode {
         Some(Command::EvalQueries(args)) => eval_queries::run(args),
         Some(Command::Render(args)) => render::run_render(args),
         Some(Command::Export(args)) => render::run_export(args),
+        Some(Command::Rasterize(args)) => rasterize::run(args),
         Some(Command::Train(args)) => train::run(args),
         Some(Command::Eval(args)) => eval::run(args),
         Some(Command::Calibrate(args)) => calibrate::run(args),

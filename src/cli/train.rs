@@ -15,7 +15,9 @@ use crate::train::{train, Dataset, LossConfig, TrainConfig};
 
 #[derive(Args, Debug)]
 pub struct TrainArgs {
-    /// Training logs: directories (searched recursively for *.mcap) or files.
+    /// Training logs: directories (searched recursively for *.mcap and *.frames) or
+    /// files: MCAP logs, or frames files made by `sdvsearch rasterize` (rasterized once,
+    /// with their own frame stride).
     #[arg(long, num_args = 1.., value_name = "DIR", required = true)]
     logs: Vec<PathBuf>,
     /// The checkpoint directory to write (model.safetensors + model.json, and the
@@ -172,45 +174,34 @@ pub fn run(args: TrainArgs) -> Result<Outcome> {
         }
     };
     let raster = net.raster.clone();
-    let mut paths = Vec::new();
-    for root in &args.logs {
-        paths.extend(find_logs(root)?);
-    }
-    if paths.is_empty() {
-        bail!(
-            "no logs (*.mcap) under {}",
-            args.logs.iter().map(|p| p.display().to_string()).collect::<Vec<_>>().join(", ")
-        );
-    }
+    let (paths, frames_files) = training_inputs(&args.logs)?;
     eprintln!(
-        "network: {} inputs, De {}, {} parameters, {:.2} GFLOP per frame; {} logs",
+        "network: {} inputs, De {}, {} parameters, {:.2} GFLOP per frame; {} logs{}",
         net.config.inputs_name(),
         net.config.embedding_dim,
         net.num_params(),
         2.0 * net.macs_per_frame() as f64 / 1e9,
-        paths.len()
+        paths.len(),
+        if frames_files.is_empty() {
+            String::new()
+        } else {
+            format!(", {} frames files", frames_files.len())
+        }
     );
-    let bar = ProgressBar::new(paths.len() as u64);
-    bar.set_style(
-        ProgressStyle::with_template(
-            "{spinner} rasterizing [{bar:30}] {pos}/{len} logs  {elapsed_precise} (eta {eta})",
-        )?
-        .progress_chars("=> "),
-    );
-    let data =
-        Dataset::build(&paths, &raster, args.frame_stride, args.truth.min_lidar_points, &|_| bar.inc(1));
-    bar.finish_and_clear();
+    let data = training_set(&paths, &frames_files, &raster, &net.config.raster, &args)?;
     for (p, why) in &data.skipped {
         eprintln!("skipped: {}: {why}", p.display());
     }
     if data.samples.is_empty() {
         bail!("no usable training frames");
     }
+    let used_logs = data.logs.len() - data.skipped.len();
     eprintln!(
-        "training set: {} frames from {} logs ({:.0} MB in memory)",
+        "training set: {} frames from {} logs ({:.0} MB in memory, {:.0} MB unpacked)",
         data.samples.len(),
-        paths.len() - data.skipped.len(),
-        data.memory_bytes() as f64 / 1e6
+        used_logs,
+        data.memory_bytes() as f64 / 1e6,
+        data.unpacked_bytes() as f64 / 1e6
     );
     if args.revive_dead {
         revive_dead(&mut net, &data, args.seed)?;
@@ -241,7 +232,7 @@ pub fn run(args: TrainArgs) -> Result<Outcome> {
         command,
         seed: args.seed,
         frames: data.samples.len(),
-        logs: paths.len() - data.skipped.len(),
+        logs: used_logs,
         from,
         ..Default::default()
     };
@@ -291,6 +282,90 @@ pub fn run(args: TrainArgs) -> Result<Outcome> {
         args.out.display()
     );
     Ok(Outcome::Success)
+}
+
+/// The MCAP logs and the frames files that `--logs` names, each list sorted within a
+/// directory and in command-line order across them.
+pub(crate) fn training_inputs(roots: &[PathBuf]) -> Result<(Vec<PathBuf>, Vec<PathBuf>)> {
+    let (mut logs, mut frames) = (Vec::new(), Vec::new());
+    for root in roots {
+        if root.is_file() {
+            if root.extension().is_some_and(|e| e == crate::train::frames::EXTENSION) {
+                frames.push(root.clone());
+            } else {
+                logs.push(root.clone());
+            }
+            continue;
+        }
+        logs.extend(find_logs(root)?);
+        frames.extend(
+            crate::inspect::find_files(root, crate::train::frames::EXTENSION)
+                .with_context(|| format!("{}: cannot list", root.display()))?,
+        );
+    }
+    if logs.is_empty() && frames.is_empty() {
+        bail!(
+            "no logs (*.mcap) or frames files (*.frames) under {}",
+            roots.iter().map(|p| p.display().to_string()).collect::<Vec<_>>().join(", ")
+        );
+    }
+    Ok((logs, frames))
+}
+
+/// Rasterizes the logs and loads the frames files (which must have been rasterized on the
+/// network's grid, with the same ground truth), in that order.
+fn training_set(
+    logs: &[PathBuf],
+    frames_files: &[PathBuf],
+    raster: &crate::raster::RasterConfig,
+    preset: &str,
+    args: &TrainArgs,
+) -> Result<Dataset> {
+    let min_points = args.truth.min_lidar_points;
+    let mut data = if logs.is_empty() {
+        Dataset { raster: raster.clone(), logs: Vec::new(), samples: Vec::new(), skipped: Vec::new() }
+    } else {
+        let bar = ProgressBar::new(logs.len() as u64);
+        bar.set_style(
+            ProgressStyle::with_template(
+                "{spinner} rasterizing [{bar:30}] {pos}/{len} logs  {elapsed_precise} (eta {eta})",
+            )?
+            .progress_chars("=> "),
+        );
+        let data = Dataset::build(logs, raster, args.frame_stride, min_points, &|_| bar.inc(1));
+        bar.finish_and_clear();
+        data
+    };
+    for path in frames_files {
+        let header = crate::train::frames::read_header(path)?;
+        if header.raster != *raster {
+            bail!(
+                "{}: rasterized at the `{}` preset, which is not this network's grid (`{preset}`)",
+                path.display(),
+                header.preset
+            );
+        }
+        if header.min_lidar_points != min_points {
+            bail!(
+                "{}: its targets are the actors with at least {} LiDAR returns, --min-lidar-points is {min_points}",
+                path.display(),
+                header.min_lidar_points
+            );
+        }
+        let bar = ProgressBar::new_spinner();
+        bar.set_message(format!("loading {}", path.display()));
+        let (more, header) = crate::train::frames::load(path, &mut || bar.inc(1))?;
+        bar.finish_and_clear();
+        eprintln!(
+            "{}: {} frames from {} logs (every {} frames)",
+            path.display(),
+            more.samples.len(),
+            more.logs.len() - more.skipped.len(),
+            header.frame_stride
+        );
+        data.append(more);
+    }
+    Ok(data)
 }
 
 /// `--revive-dead`: the dead channels on 64 frames spread over the training set.

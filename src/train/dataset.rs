@@ -1,6 +1,9 @@
 //! The training set: rasterized frames of labelled logs, held compactly in memory
-//! (LiDAR occupancy as bits, map channels as bytes, targets sparse, masks as bits) and
-//! expanded into `(C, B, H, W)` tensors a batch at a time.
+//! (LiDAR occupancy and masks as bits, map channels as bytes, each zstd-compressed; targets
+//! sparse) and expanded into `(C, B, H, W)` tensors a batch at a time. A paper-preset frame
+//! is about 870 kB as plain bits and bytes and about a tenth of that compressed, which is
+//! what lets the trainer hold a fleet of a thousand logs ([`super::frames`] stores the same
+//! samples in a file).
 
 use std::path::{Path, PathBuf};
 
@@ -14,21 +17,61 @@ use crate::raster::{rasterize_lidar, rasterize_map, targets, RasterConfig};
 use crate::tagger::TrackTagger;
 
 /// One rasterized training frame.
+#[derive(Clone, Debug, PartialEq)]
 pub struct Sample {
     /// Which log (index into [`Dataset::logs`]) and when.
     pub log: usize,
     pub time: Nanos,
-    /// LiDAR occupancy, `channels x rows x cols` bits.
-    lidar: Vec<u64>,
+    /// LiDAR occupancy, `channels x rows x cols` bits ([`set_bit`]'s order).
+    pub(crate) lidar: Packed,
     /// Map channels, quantized to bytes ([`quantize_map`]).
-    map: Vec<u8>,
+    pub(crate) map: Packed,
     /// Non-zero targets: `(attribute slot * pixels + pixel, value)`.
-    targets: Vec<(u32, f32)>,
+    pub(crate) targets: Vec<(u32, f32)>,
     /// Supervision masks, `attributes x pixels` bits.
-    mask: Vec<u64>,
+    pub(crate) mask: Packed,
     /// Bit `i`: the frame has a positive for `Attribute::ALL[i]` (what task balancing
     /// samples from).
     pub positives: u32,
+}
+
+/// A zstd-compressed byte array and its length. Rasterized planes are mostly runs (empty
+/// space, constant map areas), which zstd at its fastest level shrinks about tenfold; a
+/// batch of 8 frames decompresses in a few milliseconds, next to a training step of
+/// several hundred.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub(crate) struct Packed {
+    pub(crate) len: usize,
+    pub(crate) bytes: Vec<u8>,
+}
+
+/// zstd's level for [`Packed`]: 1, its fastest, compresses these planes nearly as well as
+/// its default (3) in a third of the time.
+const PACK_LEVEL: i32 = 1;
+
+impl Packed {
+    pub(crate) fn pack(raw: &[u8]) -> Packed {
+        // Compressing an in-memory slice into a vector fails only on allocation failure.
+        let bytes = zstd::bulk::compress(raw, PACK_LEVEL).expect("zstd compresses in memory");
+        Packed { len: raw.len(), bytes }
+    }
+
+    /// The bytes back. An error only if `bytes` were not made by [`Packed::pack`] (a
+    /// frames file that passed its checksums but was written by something else).
+    pub(crate) fn unpack(&self) -> std::io::Result<Vec<u8>> {
+        let raw = zstd::bulk::decompress(&self.bytes, self.len)?;
+        if raw.len() != self.len {
+            return Err(std::io::Error::new(
+                std::io::ErrorKind::InvalidData,
+                format!("a packed plane holds {} bytes, {} expected", raw.len(), self.len),
+            ));
+        }
+        Ok(raw)
+    }
+}
+
+fn unpacked(p: &Packed) -> CandleResult<Vec<u8>> {
+    p.unpack().map_err(|e| candle_core::Error::Msg(format!("a training frame's plane: {e}")))
 }
 
 /// Map values are in [-1, 2] (direction cosines and sines, speed limits up to 60 m/s):
@@ -76,12 +119,12 @@ pub fn quantize_map_in_place(values: &mut [f32]) {
     }
 }
 
-fn set_bit(bits: &mut [u64], i: usize) {
-    bits[i / 64] |= 1 << (i % 64);
+fn set_bit(bits: &mut [u8], i: usize) {
+    bits[i / 8] |= 1 << (i % 8);
 }
 
-fn get_bit(bits: &[u64], i: usize) -> bool {
-    bits[i / 64] >> (i % 64) & 1 == 1
+fn get_bit(bits: &[u8], i: usize) -> bool {
+    bits[i / 8] >> (i % 8) & 1 == 1
 }
 
 /// Whether a frame has a positive for an attribute: a supervised cell above 0.5 for
@@ -122,7 +165,7 @@ pub fn log_samples(
     let mut out = Vec::with_capacity(frames.len());
     for frame in &frames {
         let lidar = rasterize_lidar(log, frame.time, raster);
-        let mut lidar_bits = vec![0u64; lidar.len().div_ceil(64)];
+        let mut lidar_bits = vec![0u8; lidar.len().div_ceil(8)];
         for (i, v) in lidar.iter().enumerate() {
             if *v > 0.0 {
                 set_bit(&mut lidar_bits, i);
@@ -136,7 +179,7 @@ pub fn log_samples(
                 sparse.push((i as u32, *v));
             }
         }
-        let mut mask_bits = vec![0u64; m.len().div_ceil(64)];
+        let mut mask_bits = vec![0u8; m.len().div_ceil(8)];
         for (i, v) in m.iter().enumerate() {
             if *v > 0.0 {
                 set_bit(&mut mask_bits, i);
@@ -151,13 +194,14 @@ pub fn log_samples(
             }
         }
         debug_assert_eq!(t.len(), Attribute::ALL.len() * out_pixels);
+        let map_bytes: Vec<u8> = map_t.iter().map(|&v| quantize_map(v)).collect();
         out.push(Sample {
             log: log_index,
             time: frame.time,
-            lidar: lidar_bits,
-            map: map_t.iter().map(|&v| quantize_map(v)).collect(),
+            lidar: Packed::pack(&lidar_bits),
+            map: Packed::pack(&map_bytes),
             targets: sparse,
-            mask: mask_bits,
+            mask: Packed::pack(&mask_bits),
             positives,
         });
     }
@@ -228,17 +272,27 @@ impl Dataset {
         let mut map = vec![0f32; mc * b * plane];
         for (j, &i) in batch.iter().enumerate() {
             let s = &self.samples[i];
+            let (bits, bytes) = (unpacked(&s.lidar)?, unpacked(&s.map)?);
+            if bits.len() * 8 < lc * plane || bytes.len() < mc * plane {
+                return Err(candle_core::Error::Msg(format!(
+                    "training frame {i} was rasterized on another grid ({} LiDAR bits, {} map bytes; {} and {} expected)",
+                    bits.len() * 8,
+                    bytes.len(),
+                    lc * plane,
+                    mc * plane
+                )));
+            }
             for c in 0..lc {
                 let dst = &mut lidar[(c * b + j) * plane..][..plane];
                 for (p, d) in dst.iter_mut().enumerate() {
-                    if get_bit(&s.lidar, c * plane + p) {
+                    if get_bit(&bits, c * plane + p) {
                         *d = 1.0;
                     }
                 }
             }
             for c in 0..mc {
                 let dst = &mut map[(c * b + j) * plane..][..plane];
-                for (d, q) in dst.iter_mut().zip(&s.map[c * plane..][..plane]) {
+                for (d, q) in dst.iter_mut().zip(&bytes[c * plane..][..plane]) {
                     *d = dequantize_map(*q);
                 }
             }
@@ -252,7 +306,7 @@ impl Dataset {
 
     /// Targets and masks of a batch for these attributes: two `(attributes, B, H, W)`
     /// arrays, flattened.
-    pub fn targets(&self, batch: &[usize], attributes: &[Attribute]) -> (Vec<f32>, Vec<f32>) {
+    pub fn targets(&self, batch: &[usize], attributes: &[Attribute]) -> CandleResult<(Vec<f32>, Vec<f32>)> {
         let pixels = self.raster.output.rows * self.raster.output.cols;
         let b = batch.len();
         let mut t = vec![0f32; attributes.len() * b * pixels];
@@ -265,31 +319,72 @@ impl Dataset {
                     t[(k * b + j) * pixels + p] = v;
                 }
             }
+            let mask = unpacked(&s.mask)?;
             for (k, a) in attributes.iter().enumerate() {
                 let base = a.index() * pixels;
+                if mask.len() * 8 < base + pixels {
+                    return Err(candle_core::Error::Msg(format!(
+                        "training frame {i} has masks for {} pixels, {} expected",
+                        mask.len() * 8,
+                        Attribute::ALL.len() * pixels
+                    )));
+                }
                 let dst = &mut m[(k * b + j) * pixels..][..pixels];
                 for (p, d) in dst.iter_mut().enumerate() {
-                    if get_bit(&s.mask, base + p) {
+                    if get_bit(&mask, base + p) {
                         *d = 1.0;
                     }
                 }
             }
         }
-        (t, m)
+        Ok((t, m))
     }
 
     /// Bytes held in memory.
     pub fn memory_bytes(&self) -> usize {
         self.samples
             .iter()
-            .map(|s| s.lidar.len() * 8 + s.map.len() + s.targets.len() * 8 + s.mask.len() * 8)
+            .map(|s| s.lidar.bytes.len() + s.map.bytes.len() + s.targets.len() * 8 + s.mask.bytes.len())
             .sum()
+    }
+
+    /// Bytes the frames would take as plain bits and bytes, uncompressed.
+    pub fn unpacked_bytes(&self) -> usize {
+        self.samples.iter().map(|s| s.lidar.len + s.map.len + s.targets.len() * 8 + s.mask.len).sum()
+    }
+
+    /// Appends another set's frames (their log indices moved past this set's logs).
+    pub fn append(&mut self, other: Dataset) {
+        let base = self.logs.len();
+        self.logs.extend(other.logs);
+        self.skipped.extend(other.skipped);
+        self.samples.extend(other.samples.into_iter().map(|mut s| {
+            s.log += base;
+            s
+        }));
     }
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn packed_planes_unpack_to_their_bytes_and_foreign_bytes_are_an_error() {
+        let mut bits = vec![0u8; 44_800 * 30 / 8];
+        for i in (0..bits.len() * 8).step_by(37) {
+            set_bit(&mut bits, i);
+        }
+        let p = Packed::pack(&bits);
+        assert!(p.bytes.len() * 4 < bits.len(), "{} of {}", p.bytes.len(), bits.len());
+        assert_eq!(p.unpack().unwrap(), bits);
+        assert!((0..bits.len() * 8).all(|i| get_bit(&bits, i) == (i % 37 == 0)));
+        assert!(Packed::pack(&[]).unpack().unwrap().is_empty());
+        let foreign = Packed { len: 10, bytes: b"not zstd".to_vec() };
+        assert!(foreign.unpack().is_err());
+        let short = Packed { len: bits.len() + 1, bytes: p.bytes.clone() };
+        assert!(short.unpack().is_err());
+    }
 
     #[test]
     fn the_dequantization_table_is_the_formula() {

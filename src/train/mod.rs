@@ -11,9 +11,11 @@
 //!   run would (the batch of step `s` depends only on the seed and `s`).
 //! - **Continual learning**: with a frozen backbone, only the new rows of A are trained.
 //!
-//! IO: reads the training logs (through [`dataset`]) and writes the output directory.
+//! IO: reads the training logs (through [`dataset`]), reads and writes frames files
+//! ([`frames`]) and writes the output directory.
 
 pub mod dataset;
+pub mod frames;
 pub mod loss;
 
 use std::collections::BTreeMap;
@@ -287,7 +289,7 @@ pub fn train(
         let (lidar, map) = data.inputs(&batch)?;
         // The network's own backward pass (`model::backprop`), not candle's autograd.
         let trace = net.forward_traced(Some(&lidar), Some(&map), &attrs)?;
-        let (targets, masks) = data.targets(&batch, &attrs);
+        let (targets, masks) = data.targets(&batch, &attrs)?;
         let (parts, grad_v) = loss::loss_and_grad(trace.values(), targets, masks, &attrs, &cfg.loss)?;
         let grads = trace.backward(net, &grad_v, !cfg.freeze_backbone)?;
         let mut trainable: Vec<(String, Var)> = Vec::new();

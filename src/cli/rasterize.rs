@@ -1,0 +1,70 @@
+//! `sdvsearch rasterize`: rasterize training logs once into a frames file, which
+//! `sdvsearch train --logs` reads in place of the logs.
+
+use std::path::PathBuf;
+
+use anyhow::{bail, Result};
+use clap::Args;
+use indicatif::{ProgressBar, ProgressStyle};
+
+use super::Outcome;
+use crate::model::ModelConfig;
+use crate::train::frames::{self, FramesHeader};
+use crate::train::Dataset;
+
+#[derive(Args, Debug)]
+pub struct RasterizeArgs {
+    /// Training logs: directories (searched recursively for *.mcap) or files.
+    #[arg(long, num_args = 1.., value_name = "DIR", required = true)]
+    logs: Vec<PathBuf>,
+    /// The frames file to write (by convention `NAME.frames`).
+    #[arg(long)]
+    out: PathBuf,
+    /// Rasterization preset: `paper` or `small` (that of the network to be trained).
+    #[arg(long, default_value = "paper")]
+    preset: String,
+    /// Keep every N-th frame of each log (as `train --frame-stride`).
+    #[arg(long, default_value_t = 5)]
+    frame_stride: usize,
+    #[command(flatten)]
+    truth: super::GroundTruthArgs,
+}
+
+pub fn run(args: RasterizeArgs) -> Result<Outcome> {
+    let config = ModelConfig::preset(&args.preset)?;
+    let raster = config.raster_config()?;
+    let (paths, frames_files) = super::train::training_inputs(&args.logs)?;
+    if let Some(f) = frames_files.first() {
+        bail!("{}: already a frames file; give `rasterize` MCAP logs", f.display());
+    }
+    if args.out.extension().is_none_or(|e| e != frames::EXTENSION) {
+        bail!("--out {}: a frames file's name ends in .{}", args.out.display(), frames::EXTENSION);
+    }
+    let bar = ProgressBar::new(paths.len() as u64);
+    bar.set_style(
+        ProgressStyle::with_template(
+            "{spinner} rasterizing [{bar:30}] {pos}/{len} logs  {elapsed_precise} (eta {eta})",
+        )?
+        .progress_chars("=> "),
+    );
+    let data =
+        Dataset::build(&paths, &raster, args.frame_stride, args.truth.min_lidar_points, &|_| bar.inc(1));
+    bar.finish_and_clear();
+    for (p, why) in &data.skipped {
+        eprintln!("skipped: {}: {why}", p.display());
+    }
+    if data.samples.is_empty() {
+        bail!("no usable training frames in {} logs", paths.len());
+    }
+    let header = FramesHeader::new(&args.preset, &data, args.frame_stride, args.truth.min_lidar_points);
+    let bytes = frames::save(&data, &header, &args.out)?;
+    println!(
+        "rasterized {} frames from {} logs into {} ({:.1} MB; {:.1} MB unpacked)",
+        data.samples.len(),
+        paths.len() - data.skipped.len(),
+        args.out.display(),
+        bytes as f64 / 1e6,
+        data.unpacked_bytes() as f64 / 1e6
+    );
+    Ok(if data.skipped.is_empty() { Outcome::Success } else { Outcome::PartialFailure })
+}
