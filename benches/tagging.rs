@@ -12,6 +12,10 @@
 //! - `index retag` of one attribute of that log from its stored embeddings (read the
 //!   embeddings file, score, rewrite the log's documents): target at least 100x faster
 //!   than full tagging. Also prints the stored embeddings' bytes per log.
+//! - the training set of the 3 logs (`train::Dataset`, every 5th frame): bytes per frame
+//!   packed (zstd, what the trainer holds) and unpacked, and drawing a batch of 8 (unpack
+//!   the frames into input tensors, targets and masks) beside a training step on that
+//!   batch (forward, loss, backward), round robin, median of 5.
 
 use std::time::Instant;
 
@@ -24,6 +28,7 @@ use sdvsearch::model::Checkpoint;
 use sdvsearch::raster::{rasterize_lidar, rasterize_map};
 use sdvsearch::sim::fleet::{simulate_fleet, FleetConfig};
 use sdvsearch::tagger::{LearnedTagger, Tagger};
+use sdvsearch::train::Dataset;
 
 #[global_allocator]
 static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
@@ -117,6 +122,8 @@ fn main() {
         emb_bytes as f64 / frames as f64
     );
 
+    training_set(&paths, net);
+
     // Retag one attribute from the stored embeddings.
     let row: Vec<f32> =
         net.attribute_matrix(&[Attribute::Stopped]).unwrap().flatten_all().unwrap().to_vec1().unwrap();
@@ -145,5 +152,56 @@ fn main() {
         part(|p| p.0),
         part(|p| p.1),
         part(|p| p.2),
+    );
+}
+
+/// The training set of the simulated logs: memory per frame, and what drawing a batch costs
+/// next to the training step it feeds.
+fn training_set(paths: &[std::path::PathBuf], net: &sdvsearch::model::EmbeddingNet) {
+    let data = Dataset::build(paths, &net.raster, 5, 1, &|_| {});
+    assert!(data.skipped.is_empty(), "{:?}", data.skipped);
+    let n = data.samples.len();
+    let attrs: Vec<Attribute> = Attribute::ALL.iter().copied().filter(|a| a.is_original()).collect();
+    let batch: Vec<usize> = (0..8).map(|i| i * n / 8).collect();
+    let draw = || {
+        let (lidar, map) = data.inputs(&batch).unwrap();
+        let (t, m) = data.targets(&batch, &attrs).unwrap();
+        (lidar, map, t, m)
+    };
+    let (lidar, map, targets, masks) = draw();
+    let step = || {
+        let trace = net.forward_traced(Some(&lidar), Some(&map), &attrs).unwrap();
+        let (_, grad) = sdvsearch::train::loss::loss_and_grad(
+            trace.values(),
+            targets.clone(),
+            masks.clone(),
+            &attrs,
+            &Default::default(),
+        )
+        .unwrap();
+        trace.backward(net, &grad, true).unwrap().len()
+    };
+    let (mut draw_s, mut step_s) = (Vec::new(), Vec::new());
+    for round in 0..=5 {
+        let t = Instant::now();
+        std::hint::black_box(draw());
+        let d = t.elapsed().as_secs_f64();
+        let t = Instant::now();
+        std::hint::black_box(step());
+        if round > 0 {
+            draw_s.push(d);
+            step_s.push(t.elapsed().as_secs_f64());
+        }
+    }
+    let (d, s) = (median(draw_s), median(step_s));
+    println!(
+        "training set of the 3 logs: {n} frames, {:.1} kB per frame packed, {:.1} kB unpacked ({:.0}x); \
+         drawing a batch of 8 {:.1} ms, {:.1} % of a training step on it ({:.0} ms)",
+        data.memory_bytes() as f64 / n as f64 / 1e3,
+        data.unpacked_bytes() as f64 / n as f64 / 1e3,
+        data.unpacked_bytes() as f64 / data.memory_bytes() as f64,
+        d * 1e3,
+        100.0 * d / s,
+        s * 1e3
     );
 }
