@@ -268,6 +268,36 @@ pub fn run(args: EvalArgs) -> Result<Outcome> {
         writeln!(md, "\nOn at 99 % of the timesteps or more: {}.", always_on.join(", "))?;
     }
     writeln!(md)?;
+    writeln!(md, "## How often each vehicle tag is on at intersections and crosswalks\n")?;
+    writeln!(
+        md,
+        "The same for the regions `intersection` and `crosswalk` (a timestep without such a region in \
+         view is negative for both): ground truth / model percent positive, then the model's F1 / the F1 of every timestep \
+         positive. A model far under the ground truth's share misses the tag there; one near it and \
+         still under the statistics row calls it at the wrong timesteps.\n"
+    )?;
+    writeln!(
+        md,
+        "| attribute | intersection: truth / model | F1 / all on | crosswalk: truth / model | F1 / all on |"
+    )?;
+    writeln!(md, "|---|---:|---:|---:|---:|")?;
+    for &a in main_ckpt.net.attributes().iter().filter(|a| {
+        a.kind() == AttributeKind::Discrete && crate::pool::rule(**a) == crate::pool::Rule::MaxWhereVehicle
+    }) {
+        let mut row = format!("| {} |", a.name());
+        for r in [Region::Intersection, Region::Crosswalk] {
+            let s = table("model").get(&(a, r));
+            match s.and_then(|s| Some((s.positive_pcts()?, s.value(a.kind())?))) {
+                Some(((model, truth), f1)) => {
+                    let all_on = ev.statistics.get(&(a, r)).and_then(|s| s.value(a.kind())).unwrap_or(0.0);
+                    write!(row, " {truth:.1} % / {model:.1} % | {f1:.0} / {all_on:.0} |")?;
+                }
+                None => row.push_str(" - | - |"),
+            }
+        }
+        writeln!(md, "{row}")?;
+    }
+    writeln!(md)?;
     if !args.ablation.is_empty() {
         writeln!(md, "## Input ablation (region `full`)\n")?;
         let mut rows: Vec<(&str, &Table)> = Vec::new();
