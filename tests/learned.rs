@@ -368,6 +368,8 @@ fn learned_index_keeps_embeddings_and_retag_matches_full_tagging() {
         "| 50 m and more |",
         "## How often each tag is on (region `full`)",
         "| attribute | ground truth | model | model F1 | F1 of every timestep positive (the statistics row) |",
+        "## How often each vehicle tag is on at intersections and crosswalks",
+        "| braking | ",
         "| every decision positive | positive at the threshold | truly positive |",
     ] {
         assert!(text.contains(needle), "{needle} missing from:\n{text}");
