@@ -7,6 +7,7 @@
 //! the command line.
 
 pub mod cli;
+mod cursor;
 pub mod eval;
 pub mod export;
 pub mod geom;

@@ -29,6 +29,7 @@ use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
 use super::learned::sigmoid;
+use crate::cursor::Cursor;
 use crate::labels::{Attribute, AttributeGrids, AttributeGroup, AttributeKind, BevGrid};
 use crate::log::Nanos;
 use crate::model::Checkpoint;
@@ -191,7 +192,7 @@ impl LogEmbeddings {
 
     pub fn from_bytes(bytes: &[u8]) -> Result<LogEmbeddings, StoredError> {
         let err = |s: String| StoredError(s);
-        let mut r = Reader { data: bytes, at: 0 };
+        let mut r = Reader(Cursor::new(bytes));
         if r.take(4).ok() != Some(&MAGIC[..]) {
             return Err(err("not an .sdve file (bad magic)".into()));
         }
@@ -218,10 +219,10 @@ impl LogEmbeddings {
         for _ in 0..n_blocks {
             let len = r.u32()? as usize;
             let crc = r.u32()?;
-            blocks.push((r.at, crc, r.take(len)?));
+            blocks.push((r.0.at, crc, r.take(len)?));
         }
-        if r.at != bytes.len() {
-            return Err(err(format!("{} trailing bytes", bytes.len() - r.at)));
+        if !r.0.done() {
+            return Err(err(format!("{} trailing bytes", bytes.len() - r.0.at)));
         }
         let de = header.embedding_dim;
         let decoded: Vec<Result<Vec<FrameEmbeddings>, StoredError>> = blocks
@@ -230,10 +231,10 @@ impl LogEmbeddings {
                 if crc32fast::hash(data) != crc {
                     return Err(err(format!("block at byte {at}: checksum mismatch (the file is damaged)")));
                 }
-                let mut r = Reader { data, at: 0 };
+                let mut r = Reader(Cursor::new(data));
                 let mut frames = Vec::with_capacity(BLOCK_FRAMES);
-                while r.at < data.len() {
-                    let time = u64::from_le_bytes(r.take(8)?.try_into().expect("8 bytes"));
+                while !r.0.done() {
+                    let time = r.u64()?;
                     let n = r.u32()? as usize;
                     let mut pixels = vec![0u16; n];
                     read_u16s(r.take(2 * n)?, &mut pixels);
@@ -326,23 +327,20 @@ fn region_names() -> Vec<String> {
     Region::ALL.iter().map(|r| r.name().to_string()).collect()
 }
 
-struct Reader<'a> {
-    data: &'a [u8],
-    at: usize,
-}
+/// [`Cursor`] with this module's error.
+struct Reader<'a>(Cursor<'a>);
 
 impl<'a> Reader<'a> {
     fn take(&mut self, n: usize) -> Result<&'a [u8], StoredError> {
-        let end = self.at.checked_add(n).filter(|&e| e <= self.data.len()).ok_or_else(|| {
-            StoredError(format!("truncated at byte {} (wanted {n} more of {})", self.at, self.data.len()))
-        })?;
-        let s = &self.data[self.at..end];
-        self.at = end;
-        Ok(s)
+        self.0.take(n).map_err(StoredError)
     }
 
     fn u32(&mut self) -> Result<u32, StoredError> {
-        Ok(u32::from_le_bytes(self.take(4)?.try_into().expect("4 bytes")))
+        self.0.u32().map_err(StoredError)
+    }
+
+    fn u64(&mut self) -> Result<u64, StoredError> {
+        self.0.u64().map_err(StoredError)
     }
 }
 

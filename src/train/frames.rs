@@ -31,6 +31,7 @@ use serde::{Deserialize, Serialize};
 
 use super::dataset::{Packed, Sample};
 use super::Dataset;
+use crate::cursor::Cursor;
 use crate::labels::Attribute;
 use crate::raster::RasterConfig;
 
@@ -138,46 +139,21 @@ fn encode(s: &Sample, out: &mut Vec<u8>) {
     }
 }
 
-/// A cursor over one record that fails, instead of panicking, when the record is short.
-struct Fields<'a> {
-    bytes: &'a [u8],
-    at: usize,
-}
-
-impl<'a> Fields<'a> {
-    fn take(&mut self, n: usize) -> Result<&'a [u8], String> {
-        let end = self.at.checked_add(n).filter(|&e| e <= self.bytes.len()).ok_or_else(|| {
-            format!("the record ends at byte {} of {}, {n} more bytes expected", self.bytes.len(), self.at)
-        })?;
-        let out = &self.bytes[self.at..end];
-        self.at = end;
-        Ok(out)
-    }
-
-    fn u32(&mut self) -> Result<u32, String> {
-        Ok(u32::from_le_bytes(self.take(4)?.try_into().unwrap_or_default()))
-    }
-
-    fn u64(&mut self) -> Result<u64, String> {
-        Ok(u64::from_le_bytes(self.take(8)?.try_into().unwrap_or_default()))
-    }
-
-    fn plane(&mut self) -> Result<Packed, String> {
-        let len = self.u32()? as usize;
-        let packed = self.u32()? as usize;
-        Ok(Packed { len, bytes: self.take(packed)?.to_vec() })
-    }
+fn plane(f: &mut Cursor) -> Result<Packed, String> {
+    let len = f.u32()? as usize;
+    let packed = f.u32()? as usize;
+    Ok(Packed { len, bytes: f.take(packed)?.to_vec() })
 }
 
 fn decode(bytes: &[u8], logs: usize) -> Result<Sample, String> {
-    let mut f = Fields { bytes, at: 0 };
+    let mut f = Cursor::new(bytes);
     let log = f.u32()? as usize;
     if log >= logs {
         return Err(format!("log {log} of a file of {logs} logs"));
     }
     let time = f.u64()?;
     let positives = f.u32()?;
-    let (lidar, map, mask) = (f.plane()?, f.plane()?, f.plane()?);
+    let (lidar, map, mask) = (plane(&mut f)?, plane(&mut f)?, plane(&mut f)?);
     let n = f.u32()? as usize;
     let raw = f.take(n.checked_mul(8).ok_or("too many targets")?)?;
     let targets = raw
@@ -185,12 +161,12 @@ fn decode(bytes: &[u8], logs: usize) -> Result<Sample, String> {
         .map(|c| {
             let (i, v) = c.split_at(4);
             (
-                u32::from_le_bytes(i.try_into().unwrap_or_default()),
-                f32::from_le_bytes(v.try_into().unwrap_or_default()),
+                u32::from_le_bytes(i.try_into().expect("4 bytes")),
+                f32::from_le_bytes(v.try_into().expect("4 bytes")),
             )
         })
         .collect();
-    if f.at != bytes.len() {
+    if !f.done() {
         return Err(format!("{} bytes past the end of the frame", bytes.len() - f.at));
     }
     Ok(Sample { log, time, lidar, map, targets, mask, positives })
