@@ -5,12 +5,10 @@ use std::path::PathBuf;
 
 use anyhow::{bail, Result};
 use clap::Args;
-use indicatif::{ProgressBar, ProgressStyle};
 
 use super::Outcome;
 use crate::model::ModelConfig;
 use crate::train::frames::{self, FramesHeader};
-use crate::train::Dataset;
 
 #[derive(Args, Debug)]
 pub struct RasterizeArgs {
@@ -40,16 +38,7 @@ pub fn run(args: RasterizeArgs) -> Result<Outcome> {
     if args.out.extension().is_none_or(|e| e != frames::EXTENSION) {
         bail!("--out {}: a frames file's name ends in .{}", args.out.display(), frames::EXTENSION);
     }
-    let bar = ProgressBar::new(paths.len() as u64);
-    bar.set_style(
-        ProgressStyle::with_template(
-            "{spinner} rasterizing [{bar:30}] {pos}/{len} logs  {elapsed_precise} (eta {eta})",
-        )?
-        .progress_chars("=> "),
-    );
-    let data =
-        Dataset::build(&paths, &raster, args.frame_stride, args.truth.min_lidar_points, &|_| bar.inc(1));
-    bar.finish_and_clear();
+    let data = super::train::rasterize_logs(&paths, &raster, args.frame_stride, args.truth.min_lidar_points)?;
     for (p, why) in &data.skipped {
         eprintln!("skipped: {}: {why}", p.display());
     }

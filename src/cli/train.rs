@@ -312,6 +312,25 @@ pub(crate) fn training_inputs(roots: &[PathBuf]) -> Result<(Vec<PathBuf>, Vec<Pa
     Ok((logs, frames))
 }
 
+/// [`Dataset::build`] with a progress bar.
+pub(crate) fn rasterize_logs(
+    logs: &[PathBuf],
+    raster: &crate::raster::RasterConfig,
+    frame_stride: usize,
+    min_lidar_points: usize,
+) -> Result<Dataset> {
+    let bar = ProgressBar::new(logs.len() as u64);
+    bar.set_style(
+        ProgressStyle::with_template(
+            "{spinner} rasterizing [{bar:30}] {pos}/{len} logs  {elapsed_precise} (eta {eta})",
+        )?
+        .progress_chars("=> "),
+    );
+    let data = Dataset::build(logs, raster, frame_stride, min_lidar_points, &|_| bar.inc(1));
+    bar.finish_and_clear();
+    Ok(data)
+}
+
 /// Rasterizes the logs and loads the frames files (which must have been rasterized on the
 /// network's grid, with the same ground truth), in that order.
 fn training_set(
@@ -325,16 +344,7 @@ fn training_set(
     let mut data = if logs.is_empty() {
         Dataset { raster: raster.clone(), logs: Vec::new(), samples: Vec::new(), skipped: Vec::new() }
     } else {
-        let bar = ProgressBar::new(logs.len() as u64);
-        bar.set_style(
-            ProgressStyle::with_template(
-                "{spinner} rasterizing [{bar:30}] {pos}/{len} logs  {elapsed_precise} (eta {eta})",
-            )?
-            .progress_chars("=> "),
-        );
-        let data = Dataset::build(logs, raster, args.frame_stride, min_points, &|_| bar.inc(1));
-        bar.finish_and_clear();
-        data
+        rasterize_logs(logs, raster, args.frame_stride, min_points)?
     };
     for path in frames_files {
         let header = crate::train::frames::read_header(path)?;
