@@ -7,16 +7,16 @@
 #   scripts/frames-fleet.sh OUT KIND NETWORKS LOGS SEED [BATCHES [SIM-ARGS...]]
 #
 # writes OUT/KIND-sSEED.frames, OUT/KIND-s(SEED+1).frames, ... (BATCHES of them, default 1),
-# each from `sdvsearch sim --network KIND --networks NETWORKS --logs LOGS --seed S SIM-ARGS`.
-# Batches already in OUT are kept. The test split of every batch is deleted unread: for a
-# generated KIND it is on the test networks (variant v % 5 == 4), which a model must never
-# train on. A named real network is one network, in the split `--split` gives (SIM-ARGS
-# `--split train` to train on it). `sdvsearch train --logs OUT ...` then trains on every
-# frames file in OUT.
+# each from `sdvsearch sim --network KIND --networks NETWORKS --logs LOGS --seed S
+# --only-splits train,val SIM-ARGS`. Batches already in OUT are kept. The test split of
+# every batch is never simulated: for a generated KIND it is on the test networks (variant
+# v % 5 == 4), which a model must never train on. A named real network is one network, in
+# the split `--split` gives (SIM-ARGS `--split train` to train on it). `sdvsearch train
+# --logs OUT ...` then trains on every frames file in OUT.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 if [ $# -lt 5 ]; then
-    sed -n '2,16p' "$0" >&2
+    sed -n '2,17p' "$0" >&2
     exit 2
 fi
 OUT="$1" KIND="$2" NETWORKS="$3" LOGS="$4" SEED="$5" BATCHES="${6:-1}"
@@ -36,7 +36,8 @@ for ((b = 0; b < BATCHES; b++)); do
     [ -f "$frames" ] && continue
     logs="$OUT/.logs-$KIND-s$s"
     rm -rf "$logs"
-    "$BIN" sim --network "$KIND" --networks "$NETWORKS" --logs "$LOGS" --seed "$s" --out "$logs" "$@"
+    "$BIN" sim --network "$KIND" --networks "$NETWORKS" --logs "$LOGS" --seed "$s" --out "$logs" \
+        --only-splits train,val "$@"
     "$BIN" rasterize --logs "$logs/train" "$logs/val" --out "$frames"
     rm -rf "$logs"
 done

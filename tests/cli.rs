@@ -121,6 +121,29 @@ fn sim_is_deterministic_for_a_seed() {
 }
 
 #[test]
+fn sim_only_splits_writes_the_logs_a_full_run_writes() {
+    let out = fleet();
+    let full = logs_in(&out.join("val")).remove(0);
+    let dir = tempfile::tempdir().unwrap();
+    let part = dir.path().join("part");
+    let o = run_sim(&part, &["--only-splits", "val"]);
+    let (stdout, stderr) = text(&o);
+    assert!(o.status.success(), "{stdout}\n{stderr}");
+    assert!(stdout.contains("1 logs written"), "{stdout}");
+    assert!(logs_in(&part.join("train")).is_empty() && logs_in(&part.join("test")).is_empty());
+    let kept = logs_in(&part.join("val"));
+    assert_eq!(kept.len(), 1);
+    assert_eq!(kept[0].file_name(), full.file_name());
+    let (a, b) = (
+        read_log(&full, &ReadOptions::default()).unwrap(),
+        read_log(&kept[0], &ReadOptions::default()).unwrap(),
+    );
+    assert_eq!(a.meta, b.meta);
+    assert_eq!(a.sweeps, b.sweeps);
+    assert_eq!(a.tags, b.tags);
+}
+
+#[test]
 fn inspect_summarises_a_log() {
     let log = logs_in(&fleet().join("train")).remove(0);
     let o = run(&["inspect", log.to_str().unwrap()]);
@@ -189,6 +212,19 @@ fn bad_input_gets_one_line_errors_and_exit_code_2() {
         ),
         (vec!["sim".into(), "--sensor".into(), "lidar9000".into()], "unknown sensor"),
         (vec!["sim".into(), "--seconds=-3".into()], "--seconds"),
+        (vec!["sim".into(), "--only-splits".into(), "train,holdout".into()], "holdout"),
+        (
+            vec![
+                "sim".into(),
+                "--network".into(),
+                "berlin".into(),
+                "--only-splits".into(),
+                "train".into(),
+                "--out".into(),
+                dir.path().join("none").display().to_string(),
+            ],
+            "none of the 20 logs",
+        ),
         (vec!["stats".into(), dir.path().display().to_string()], "no .mcap logs"),
     ];
     for (args, needle) in cases {

@@ -8,7 +8,7 @@ use indicatif::{ProgressBar, ProgressStyle};
 
 use super::{one_line, Outcome};
 use crate::log::write::Compression;
-use crate::sim::fleet::{simulate_fleet, FleetConfig};
+use crate::sim::fleet::{log_splits, simulate_fleet, FleetConfig, SPLITS};
 use crate::sim::lidar::SensorModel;
 
 #[derive(Args, Debug)]
@@ -41,6 +41,11 @@ pub struct SimArgs {
     /// Split for a single given network (a file or a real network).
     #[arg(long, default_value = "test")]
     split: String,
+    /// Simulate only the logs of these splits (comma-separated; default all three). The
+    /// logs kept are those a run of every split writes: `--only-splits train,val` leaves
+    /// out the test networks' logs of a training fleet.
+    #[arg(long, value_delimiter = ',', value_name = "SPLIT")]
+    only_splits: Vec<String>,
     /// Chunk compression: zstd (default), lz4 or none.
     #[arg(long, default_value = "zstd")]
     compression: String,
@@ -68,7 +73,7 @@ pub fn run(args: SimArgs) -> Result<Outcome> {
     if !(args.seconds > 0.0 && args.seconds <= 3600.0) {
         bail!("--seconds must be in (0, 3600], got {}", args.seconds);
     }
-    if !["train", "val", "test"].contains(&args.split.as_str()) {
+    if !SPLITS.contains(&args.split.as_str()) {
         bail!("--split must be train, val or test, got `{}`", args.split);
     }
     let mut cfg = FleetConfig::new(&args.network, args.logs, &args.out);
@@ -83,11 +88,25 @@ pub fn run(args: SimArgs) -> Result<Outcome> {
         bail!("--sdvs-per-run must be within [1, 16], got {}", args.sdvs_per_run);
     }
     cfg.sdvs_per_run = args.sdvs_per_run;
+    if let Some(bad) = args.only_splits.iter().find(|s| !SPLITS.contains(&s.as_str())) {
+        bail!("--only-splits takes train, val and test, got `{bad}`");
+    }
+    if !args.only_splits.is_empty() {
+        cfg.only_splits = args.only_splits;
+    }
+    let planned = log_splits(&cfg)?.iter().filter(|s| cfg.only_splits.contains(s)).count();
+    if planned == 0 {
+        bail!(
+            "none of the {} logs is in --only-splits {} (for a single network, its split is --split)",
+            args.logs,
+            cfg.only_splits.join(",")
+        );
+    }
     if let Some(jobs) = args.jobs {
         cfg.jobs = jobs.max(1);
     }
 
-    let bar = ProgressBar::new(args.logs as u64);
+    let bar = ProgressBar::new(planned as u64);
     bar.set_style(
         ProgressStyle::with_template(
             "{spinner} simulating [{bar:30}] {pos}/{len} logs  {elapsed_precise} (eta {eta})  {msg}",

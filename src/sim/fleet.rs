@@ -51,6 +51,9 @@ pub struct FleetConfig {
     pub warmup_s: f64,
     /// Logs recorded from one SUMO run (one SDV each).
     pub sdvs_per_run: usize,
+    /// The splits whose logs are simulated; the others' are planned (so the logs kept are
+    /// the same ones a full run writes) but not simulated.
+    pub only_splits: Vec<String>,
 }
 
 impl FleetConfig {
@@ -68,9 +71,13 @@ impl FleetConfig {
             write: WriteOptions::default(),
             warmup_s: 60.0,
             sdvs_per_run: 8,
+            only_splits: SPLITS.iter().map(|s| s.to_string()).collect(),
         }
     }
 }
+
+/// The splits of a fleet.
+pub const SPLITS: [&str; 3] = ["train", "val", "test"];
 
 /// The split of generated network variant `v`.
 pub fn split_of_variant(v: usize) -> &'static str {
@@ -158,6 +165,21 @@ pub fn prepare_networks(tools: &SumoTools, cfg: &FleetConfig, work: &Path) -> Re
     Ok(NetworkSet { networks })
 }
 
+/// The split of each log of the fleet, in plan order ([`plan_logs`]), without preparing a
+/// network.
+pub fn log_splits(cfg: &FleetConfig) -> Result<Vec<String>> {
+    let (spec, count) = plan_networks(cfg)?;
+    Ok((0..cfg.logs)
+        .map(|i| {
+            if is_generated(&spec) {
+                split_of_variant(i % count).to_string()
+            } else {
+                cfg.single_network_split.clone()
+            }
+        })
+        .collect())
+}
+
 pub fn plan_logs(cfg: &FleetConfig, set: &NetworkSet) -> Vec<LogPlan> {
     (0..cfg.logs)
         .map(|i| {
@@ -198,8 +220,11 @@ pub fn simulate_fleet(cfg: &FleetConfig, on_done: &(dyn Fn(&LogOutcome) + Sync))
     let work = cfg.out.join(".work");
     std::fs::create_dir_all(&work).with_context(|| format!("{}: cannot create", work.display()))?;
     let set = prepare_networks(&tools, cfg, &work)?;
-    let plans = plan_logs(cfg, &set);
-    for split in ["train", "val", "test"] {
+    let mut plans = plan_logs(cfg, &set);
+    // Each kept log has the index, seed and SUMO run (batches are per network, and a
+    // network is in one split) that it has in a run of every split.
+    plans.retain(|p| cfg.only_splits.contains(&p.split));
+    for split in SPLITS {
         std::fs::create_dir_all(cfg.out.join(split))?;
     }
     let batches = plan_batches(cfg, &plans);
