@@ -109,11 +109,13 @@ fn sim_is_deterministic_for_a_seed() {
     let again = dir.path().join("again");
     let o = run_sim(&again, &["--jobs", "1"]);
     assert!(o.status.success(), "{:?}", text(&o));
-    let second = again.join("test").join(first.file_name().unwrap());
-    let (a, b) = (
-        read_log(&first, &ReadOptions::default()).unwrap(),
-        read_log(&second, &ReadOptions::default()).unwrap(),
-    );
+    assert_same_log(&first, &again.join("test").join(first.file_name().unwrap()));
+}
+
+/// Two logs hold the same content (meta, sweeps, tags, map).
+fn assert_same_log(a: &Path, b: &Path) {
+    let (a, b) =
+        (read_log(a, &ReadOptions::default()).unwrap(), read_log(b, &ReadOptions::default()).unwrap());
     assert_eq!(a.meta, b.meta);
     assert_eq!(a.sweeps, b.sweeps);
     assert_eq!(a.tags, b.tags);
@@ -134,13 +136,7 @@ fn sim_only_splits_writes_the_logs_a_full_run_writes() {
     let kept = logs_in(&part.join("val"));
     assert_eq!(kept.len(), 1);
     assert_eq!(kept[0].file_name(), full.file_name());
-    let (a, b) = (
-        read_log(&full, &ReadOptions::default()).unwrap(),
-        read_log(&kept[0], &ReadOptions::default()).unwrap(),
-    );
-    assert_eq!(a.meta, b.meta);
-    assert_eq!(a.sweeps, b.sweeps);
-    assert_eq!(a.tags, b.tags);
+    assert_same_log(&full, &kept[0]);
 }
 
 #[test]

@@ -154,30 +154,27 @@ pub fn prepare_networks(tools: &SumoTools, cfg: &FleetConfig, work: &Path) -> Re
                 sumo::prepare_network(tools, &spec, v as u32, derive_seed(cfg.seed, 1000 + v as u64), &dir)?;
             let (map, _) = net::load_network(&prepared.net_file, prepared.poly_file.as_deref())
                 .with_context(|| format!("network {}", prepared.name))?;
-            let split = if is_generated(&spec) {
-                split_of_variant(v).to_string()
-            } else {
-                cfg.single_network_split.clone()
-            };
-            Ok((prepared, map, split))
+            Ok((prepared, map, network_split(cfg, &spec, v)))
         })
         .collect::<Result<Vec<_>>>()?;
     Ok(NetworkSet { networks })
+}
+
+/// The split of network `v` of the fleet: by variant for a generated kind, the caller's
+/// for a single network.
+fn network_split(cfg: &FleetConfig, spec: &NetworkSpec, v: usize) -> String {
+    if is_generated(spec) {
+        split_of_variant(v).to_string()
+    } else {
+        cfg.single_network_split.clone()
+    }
 }
 
 /// The split of each log of the fleet, in plan order ([`plan_logs`]), without preparing a
 /// network.
 pub fn log_splits(cfg: &FleetConfig) -> Result<Vec<String>> {
     let (spec, count) = plan_networks(cfg)?;
-    Ok((0..cfg.logs)
-        .map(|i| {
-            if is_generated(&spec) {
-                split_of_variant(i % count).to_string()
-            } else {
-                cfg.single_network_split.clone()
-            }
-        })
-        .collect())
+    Ok((0..cfg.logs).map(|i| network_split(cfg, &spec, i % count)).collect())
 }
 
 pub fn plan_logs(cfg: &FleetConfig, set: &NetworkSet) -> Vec<LogPlan> {
