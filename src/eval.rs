@@ -38,6 +38,10 @@ pub struct Score {
     pub tn: u64,
     pub l1_sum: f64,
     pub n: u64,
+    /// Logs scored, and of them those where the ground truth calls the (discrete) tag
+    /// positive at one timestep or more: how many logs a tag's F1 rests on.
+    pub logs: u64,
+    pub truth_logs: u64,
 }
 
 impl Score {
@@ -79,7 +83,15 @@ impl Score {
 /// Scores by attribute and region.
 pub type Table = BTreeMap<(Attribute, Region), Score>;
 
+/// Adds one log's timesteps to `table`.
 fn accumulate(table: &mut Table, attributes: &[Attribute], pred: &[FrameScores], truth: &[FrameScores]) {
+    for &a in attributes {
+        for &r in Region::ALL {
+            let s = table.entry((a, r)).or_default();
+            s.logs += 1;
+            s.truth_logs += truth.iter().any(|t| t.get(Column::Score(a, r)) >= 0.5) as u64;
+        }
+    }
     for (p, t) in pred.iter().zip(truth) {
         for &a in attributes {
             for &r in Region::ALL {
@@ -662,6 +674,27 @@ mod tests {
         l.add(AttributeKind::Density, 1.0, 1.5);
         assert!((l.value(AttributeKind::Density).unwrap() - 1.25).abs() < 1e-9);
         assert_eq!(Score::default().value(AttributeKind::Discrete), None);
+    }
+
+    #[test]
+    fn tables_count_the_logs_a_tag_is_on_in() {
+        let frame = |time, parked: f32| {
+            let mut values = vec![0.0; Column::COUNT];
+            values[Column::Score(Attribute::Parked, Region::Full).slot()] = parked;
+            FrameScores { time, values }
+        };
+        let mut table = Table::new();
+        // Three logs: the tag is on at one timestep of the first, at none of the others.
+        let logs =
+            [vec![frame(0, 0.0), frame(1, 1.0)], vec![frame(0, 0.0)], vec![frame(0, 0.2), frame(1, 0.4)]];
+        for truth in &logs {
+            let pred: Vec<FrameScores> = truth.iter().map(|f| frame(f.time, 1.0)).collect();
+            accumulate(&mut table, &[Attribute::Parked], &pred, truth);
+        }
+        let s = table[&(Attribute::Parked, Region::Full)];
+        assert_eq!((s.logs, s.truth_logs), (3, 1));
+        assert_eq!((s.tp, s.fp, s.fn_, s.tn), (1, 4, 0, 0));
+        assert_eq!(table[&(Attribute::Parked, Region::Front)].truth_logs, 0);
     }
 
     #[test]

@@ -374,4 +374,19 @@ fn learned_index_keeps_embeddings_and_retag_matches_full_tagging() {
     ] {
         assert!(text.contains(needle), "{needle} missing from:\n{text}");
     }
+    // Each tag's row counts the test logs where the ground truth has it: K of every log.
+    let test_logs = fs::read_dir(fleet().join("test"))
+        .unwrap()
+        .filter(|e| e.as_ref().unwrap().path().extension().is_some_and(|x| x == "mcap"))
+        .count();
+    let how_often = text.split("## How often each tag is on").nth(1).unwrap().split("\n## ").next().unwrap();
+    let rows: Vec<&str> =
+        how_often.lines().filter(|l| l.starts_with("| ") && !l.starts_with("| attribute")).collect();
+    assert!(!rows.is_empty(), "{how_often}");
+    for row in rows {
+        let last = row.trim_end_matches(" |").rsplit(" | ").next().unwrap();
+        let (k, n) = last.split_once(" of ").unwrap_or_else(|| panic!("no log count in {row}"));
+        let (k, n): (usize, usize) = (k.parse().unwrap(), n.parse().unwrap());
+        assert!(n == test_logs && k <= n, "{row}: {test_logs} test logs");
+    }
 }

@@ -248,18 +248,26 @@ pub fn run(args: EvalArgs) -> Result<Outcome> {
         md,
         "Percent of the timesteps on which the model and the ground truth call each discrete tag positive in \
          `full`, beside the model's F1 and the F1 of calling every timestep positive: a tag that is on at nearly \
-         every timestep scores that F1 however little it knows, and finds every log in a search.\n"
+         every timestep scores that F1 however little it knows, and finds every log in a search. The last \
+         column counts the logs where the ground truth has the tag at all: an F1 that rests on one or two \
+         logs is one or two scenes' worth of evidence.\n"
     )?;
     writeln!(
         md,
-        "| attribute | ground truth | model | model F1 | F1 of every timestep positive (the statistics row) |\n|---|---:|---:|---:|---:|"
+        "| attribute | ground truth | model | model F1 | F1 of every timestep positive (the statistics row) | logs with it |\n|---|---:|---:|---:|---:|---:|"
     )?;
     let mut always_on = Vec::new();
     for &a in main_ckpt.net.attributes().iter().filter(|a| a.kind() == AttributeKind::Discrete) {
         let Some(s) = table("model").get(&(a, Region::Full)) else { continue };
         let (Some((model, truth)), Some(f1)) = (s.positive_pcts(), s.value(a.kind())) else { continue };
         let all_on = ev.statistics.get(&(a, Region::Full)).and_then(|s| s.value(a.kind())).unwrap_or(0.0);
-        writeln!(md, "| {} | {truth:.1} % | {model:.1} % | {f1:.0} | {all_on:.0} |", a.name())?;
+        writeln!(
+            md,
+            "| {} | {truth:.1} % | {model:.1} % | {f1:.0} | {all_on:.0} | {} of {} |",
+            a.name(),
+            s.truth_logs,
+            s.logs
+        )?;
         if model >= 99.0 && truth < 99.0 {
             always_on.push(format!("`{}`", a.name()));
         }
