@@ -8,7 +8,7 @@
 # DATA (default out/results) holds the fleet: DATA/{grid,random,spider}/{train,val,test} and
 # DATA/more/{grid,random,spider}/{train,val,test}, simulated here if missing with the seeds
 # the shipped checkpoint was trained on (since session 18 it was also trained on frames files
-# made by scripts/frames-fleet.sh, whose logs are not kept: docs/RESULTS.md, step 11; nothing
+# made by scripts/frames-fleet.sh, whose logs are not kept: docs/RESULTS.md, steps 11-13; nothing
 # below reads them). CKPTS (default assets/models) holds the comparison
 # checkpoints (map-only, lidar-only, full-at-1500, full, separate); the main model is the
 # built-in one (assets/model). All are shipped calibrated (see docs/RESULTS.md for the
