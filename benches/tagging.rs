@@ -169,8 +169,12 @@ fn training_set(paths: &[std::path::PathBuf], net: &sdvsearch::model::EmbeddingN
         (lidar, map, t, m)
     };
     let (lidar, map, targets, masks) = draw();
+    // The step, and the time of its parts (forward with the trace kept, loss, backward).
+    let parts = std::cell::RefCell::new(Vec::new());
     let step = || {
+        let t = Instant::now();
         let trace = net.forward_traced(Some(&lidar), Some(&map), &attrs).unwrap();
+        let t_fwd = t.elapsed().as_secs_f64();
         let (_, grad) = sdvsearch::train::loss::loss_and_grad(
             trace.values(),
             targets.clone(),
@@ -179,21 +183,38 @@ fn training_set(paths: &[std::path::PathBuf], net: &sdvsearch::model::EmbeddingN
             &Default::default(),
         )
         .unwrap();
-        trace.backward(net, &grad, true).unwrap().len()
+        let t_loss = t.elapsed().as_secs_f64() - t_fwd;
+        let n = trace.backward(net, &grad, true).unwrap().len();
+        parts.borrow_mut().push([t_fwd, t_loss, t.elapsed().as_secs_f64() - t_fwd - t_loss]);
+        n
     };
-    let (mut draw_s, mut step_s) = (Vec::new(), Vec::new());
-    for round in 0..=5 {
-        let t = Instant::now();
-        std::hint::black_box(draw());
-        let d = t.elapsed().as_secs_f64();
-        let t = Instant::now();
-        std::hint::black_box(step());
-        if round > 0 {
-            draw_s.push(d);
-            step_s.push(t.elapsed().as_secs_f64());
-        }
+    // The network on these real frames, as the tagger runs it (f16 E, the fused header, V
+    // of every attribute), and a matmul for its rate, in the same rounds as the step: a
+    // trained network's activations and gradients are sparse where a random one's are
+    // not, and the convolutions' kernels are chosen by that sparsity.
+    let all = net.attributes().to_vec();
+    let infer = || net.embed_and_values_f16(Some(&lidar), Some(&map), &all).unwrap().1.elem_count();
+    let dev = candle_core::Device::Cpu;
+    let a = candle_core::Tensor::randn(0f32, 1.0, (1024, 1024), &dev).unwrap();
+    let b = candle_core::Tensor::randn(0f32, 1.0, (1024, 1024), &dev).unwrap();
+    let mm = || a.matmul(&b).unwrap().elem_count();
+    let mut times = [(); 4].map(|_| Vec::new());
+    for round in 0..=7 {
+        let mut clock = |i: usize, f: &dyn Fn() -> usize| {
+            let t = Instant::now();
+            std::hint::black_box(f());
+            if round > 0 {
+                times[i].push(t.elapsed().as_secs_f64()); // round 0 is the warm-up
+            }
+        };
+        clock(0, &|| draw().0.elem_count());
+        clock(1, &step);
+        clock(2, &infer);
+        clock(3, &mm);
     }
-    let (d, s) = (median(draw_s), median(step_s));
+    let [d, s, inf, mm_s] = times.map(median);
+    let parts = parts.into_inner();
+    let part = |i: usize| median(parts[1..].iter().map(|p| p[i]).collect());
     println!(
         "training set of the 3 logs: {n} frames, {:.1} kB per frame packed, {:.1} kB unpacked ({:.0}x); \
          drawing a batch of 8 {:.1} ms, {:.1} % of a training step on it ({:.0} ms)",
@@ -203,5 +224,20 @@ fn training_set(paths: &[std::path::PathBuf], net: &sdvsearch::model::EmbeddingN
         d * 1e3,
         100.0 * d / s,
         s * 1e3
+    );
+    let matmul = 2.0 * 1024f64.powi(3) / mm_s / 1e9;
+    let gflops = 2.0 * net.macs_per_frame() as f64 * 8.0 / inf / 1e9;
+    println!(
+        "the shipped network on that batch of 8 real frames, in the same rounds: inference as the tagger runs it \
+         {:.1} ms ({:.1} frames/s, {gflops:.1} GFLOP/s = {:.0} % of matmul at {matmul:.1} GFLOP/s); \
+         the training step {:.2}x that inference (its forward pass keeping the trace {:.1} ms, loss {:.1} ms, \
+         backward {:.1} ms)",
+        inf * 1e3,
+        8.0 / inf,
+        100.0 * gflops / matmul,
+        s / inf,
+        part(0) * 1e3,
+        part(1) * 1e3,
+        part(2) * 1e3,
     );
 }

@@ -304,7 +304,7 @@ fn slice<'a>(storage: &'a CpuStorage, layout: &Layout, what: &str) -> Result<&'a
 
 /// The forward pass on raw slices.
 fn forward(g: &Geo, x: &[f32], w: &[f32], bias: &[f32], relu: bool, path: Path) -> Vec<f32> {
-    if path != Path::Gemm && sparse::pays(g, x) {
+    if path != Path::Gemm && sparse::pays(g, x, sparse::Pass::Forward) {
         return sparse::forward(g, x, w, bias, relu);
     }
     if path == Path::Direct || (path == Path::Auto && Path::auto_runs_direct(g.k, g.wo)) {
@@ -418,7 +418,7 @@ fn backward(
         Path::Direct => true,
         Path::Auto => Path::auto_runs_direct(g.k, g.wo),
     };
-    let gw = if op.path != Path::Gemm && sparse::pays(g, x) {
+    let gw = if op.path != Path::Gemm && sparse::pays(g, x, sparse::Pass::WeightGrad) {
         Some(sparse::weight_grad(g, x, gz))
     } else {
         direct_wg.then(|| direct::weight_grad(g, x, gz)).flatten()

@@ -1,6 +1,7 @@
 //! Convolution of a sparse input: the forward pass and the weight gradient computed from
 //! the input's non-zero values alone, for the network's LiDAR occupancy (about 3 % of its
-//! cells are set in the simulated fleet's logs; [`MAX_DENSITY`] decides).
+//! cells are set in the simulated fleet's logs), and the sparse activations and gradients of
+//! a trained network ([`max_density`] decides).
 //!
 //! A dense kernel multiplies every input value by every weight that reads it; here each
 //! non-zero value `v` at `(c, iy, ix)` adds `v` times the weights of each tap that reads it
@@ -8,8 +9,9 @@
 //! the zero ones skipped. Accumulators are pixel-major (`C_out` floats per output pixel,
 //! rounded up to whole vectors) in a per-task buffer of a few output rows, transposed into
 //! the network's channel-major layout at the end. Plain Rust loops the compiler vectorizes,
-//! compiled twice: for the baseline CPU and, behind a run-time check, with AVX2 and FMA
-//! (fused multiply-adds; the two differ by rounding).
+//! compiled three times: for the baseline CPU and, behind run-time checks, with AVX2 and FMA
+//! (fused multiply-adds; it differs from the baseline by rounding) and with AVX-512 (the
+//! same fused multiply-adds per lane on vectors twice as wide: the same bits as AVX2).
 //!
 //! Every output (and every weight gradient) is summed in a fixed order: input channels,
 //! input rows, input columns, taps; the weight gradient's per-task partials in task order.
@@ -20,9 +22,36 @@ use rayon::prelude::*;
 
 use super::{sum_partials, Geo};
 
-/// Inputs with at most this fraction of non-zero values take the sparse kernels. Each
-/// product costs several times a dense kernel's, so the break-even is well below 1.
-pub(super) const MAX_DENSITY: f64 = 1.0 / 16.0;
+/// Which pass a sparse kernel would run: their costs differ, and so do their break-evens.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub(super) enum Pass {
+    Forward,
+    WeightGrad,
+}
+
+/// The largest fraction of non-zero input values at which the sparse kernel of `pass` runs
+/// on a 3x3 convolution with `c_out` output channels (none on a 1x1 one).
+///
+/// A non-zero value costs one accumulator update of `C_out` lanes per tap that reads it,
+/// against a dense kernel's `C_out` products per value per tap at several times the rate,
+/// so the break-even grows with `C_out`. Measured per layer inside a training step of the
+/// shipped network on real frames (both kernels on the same call, best of two), the
+/// forward pass broke even near 1/8 non-zero at 64 channels and near 1/5 at 128, and lost
+/// 3x at 16 channels and 15 %; the weight gradient broke even near 1/8 at 32 channels,
+/// won 1.5x at 1/4 at 128 and 2.5x at 1/10 at 64. A 1x1 layer does one update per value:
+/// the sparse forward pass was 1.4-2.3x slower than the dense one on every 1x1 layer, at
+/// 3-6 % non-zero.
+pub(super) fn max_density(k: usize, c_out: usize, pass: Pass) -> f64 {
+    if k != 3 {
+        return 0.0;
+    }
+    let per_channel = match pass {
+        Pass::Forward => 640.0,
+        Pass::WeightGrad => 320.0,
+    };
+    (c_out as f64 / per_channel).min(0.25)
+}
+
 /// Output rows per task.
 const ROWS: usize = 8;
 /// Accumulators per output pixel are `C_out` rounded up to a multiple of this.
@@ -60,26 +89,27 @@ fn nonzeros(x: &[f32]) -> usize {
     x.iter().map(|&v| u32::from(nonzero(v))).sum::<u32>() as usize
 }
 
-/// Whether the sparse kernels run on input `x` of `g`: at most [`MAX_DENSITY`] of it is
-/// non-zero, by a count over every eighth block of 4096 values (the choice changes the
-/// speed only, and rounding; the same input always gets the same choice). A few blocks are
-/// looked at first, so that dense inputs (those of every layer after the first) cost
-/// almost nothing to turn down.
-pub(super) fn pays(g: &Geo, x: &[f32]) -> bool {
+/// Whether the sparse kernel of `pass` runs on input `x` of `g`: at most
+/// [`max_density`] of it is non-zero, by a count over every eighth block of 4096 values
+/// (the choice changes the speed only, and rounding; the same input always gets the same
+/// choice). A few blocks are looked at first, so that dense inputs cost almost nothing to
+/// turn down.
+pub(super) fn pays(g: &Geo, x: &[f32], pass: Pass) -> bool {
     const SAMPLE: usize = 4096;
-    if g.k * g.k > 9 {
+    let max = max_density(g.k, g.c_out, pass);
+    if max <= 0.0 {
         return false;
     }
     let blocks: Vec<&[f32]> = x.chunks(SAMPLE).step_by(8).collect();
     let first = &blocks[..blocks.len().min(4)];
     let seen: usize = first.iter().map(|b| nonzeros(b)).sum();
     let len: usize = first.iter().map(|b| b.len()).sum();
-    if seen as f64 > 2.0 * MAX_DENSITY * len as f64 {
+    if seen as f64 > 2.0 * max * len as f64 {
         return false;
     }
     let seen: usize = blocks.par_iter().map(|b| nonzeros(b)).sum();
     let len: usize = blocks.iter().map(|b| b.len()).sum();
-    seen as f64 <= MAX_DENSITY * len as f64
+    seen as f64 <= max * len as f64
 }
 
 /// The tasks: (image, first output row) of every `ROWS` output rows.
@@ -191,8 +221,26 @@ impl Task<'_> {
         }
     }
 
+    /// Whether this CPU runs the AVX-512 build of the tasks (the same loops, twice the
+    /// vector width for the accumulator updates).
+    fn wide() -> bool {
+        #[cfg(target_arch = "x86_64")]
+        {
+            Task::fast() && std::arch::is_x86_feature_detected!("avx512f")
+        }
+        #[cfg(not(target_arch = "x86_64"))]
+        {
+            false
+        }
+    }
+
     /// Output rows `oy0..` of image `b`, channel-major over those rows.
     fn forward(&self, wt: &[f32], first: &[f32], b: usize, oy0: usize) -> Vec<f32> {
+        #[cfg(target_arch = "x86_64")]
+        if Task::wide() {
+            // SAFETY: the CPU has AVX-512F, AVX2 and FMA (checked just above).
+            return unsafe { self.forward_avx512(wt, first, b, oy0) };
+        }
         #[cfg(target_arch = "x86_64")]
         if Task::fast() {
             // SAFETY: the CPU has AVX2 and FMA (checked just above).
@@ -204,6 +252,12 @@ impl Task<'_> {
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx2,fma")]
     unsafe fn forward_avx2(&self, wt: &[f32], first: &[f32], b: usize, oy0: usize) -> Vec<f32> {
+        self.forward_body::<true>(wt, first, b, oy0)
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx512f,avx2,fma")]
+    unsafe fn forward_avx512(&self, wt: &[f32], first: &[f32], b: usize, oy0: usize) -> Vec<f32> {
         self.forward_body::<true>(wt, first, b, oy0)
     }
 
@@ -236,6 +290,11 @@ impl Task<'_> {
     /// `[input channel][tap][cp output channels]`.
     fn weight_grad(&self, gz: &[f32], b: usize, oy0: usize) -> Vec<f32> {
         #[cfg(target_arch = "x86_64")]
+        if Task::wide() {
+            // SAFETY: the CPU has AVX-512F, AVX2 and FMA (checked just above).
+            return unsafe { self.weight_grad_avx512(gz, b, oy0) };
+        }
+        #[cfg(target_arch = "x86_64")]
         if Task::fast() {
             // SAFETY: the CPU has AVX2 and FMA (checked just above).
             return unsafe { self.weight_grad_avx2(gz, b, oy0) };
@@ -246,6 +305,12 @@ impl Task<'_> {
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx2,fma")]
     unsafe fn weight_grad_avx2(&self, gz: &[f32], b: usize, oy0: usize) -> Vec<f32> {
+        self.weight_grad_body::<true>(gz, b, oy0)
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx512f,avx2,fma")]
+    unsafe fn weight_grad_avx512(&self, gz: &[f32], b: usize, oy0: usize) -> Vec<f32> {
         self.weight_grad_body::<true>(gz, b, oy0)
     }
 
@@ -320,7 +385,7 @@ pub(super) fn weight_grad(g: &Geo, x: &[f32], gz: &[f32]) -> Vec<f32> {
 mod tests {
     use super::super::test_support::{close, values as sparse_values};
     use super::super::{forward as conv_forward, gemm_weight_grad, Geo, Path};
-    use super::{forward, pays, weight_grad, MAX_DENSITY};
+    use super::{forward, max_density, pays, weight_grad, Pass};
 
     /// The sparse kernels against the banded GEMM, forward and weight gradient, for 3x3
     /// kernels at strides 1 and 2 and 1x1 kernels, on shapes with partial tasks and
@@ -363,17 +428,56 @@ mod tests {
         }
     }
 
+    /// The AVX-512 build against the AVX2 one, where the CPU has both: the same fused
+    /// multiply-adds lane by lane, so the same bits.
+    #[cfg(target_arch = "x86_64")]
+    #[test]
+    fn the_avx512_build_gives_the_avx2_builds_bits() {
+        use super::{Hits, Task};
+        if !Task::wide() {
+            return;
+        }
+        let g = Geo::new(&[30, 2, 21, 50], 32, 3, 2).unwrap();
+        let x = sparse_values(30 * 2 * 21 * 50, 0.05, 9);
+        let wt = sparse_values(30 * 9 * 32, 1.0, 10);
+        let first = sparse_values(32, 1.0, 11);
+        let gz = sparse_values(32 * g.n(), 1.0, 12);
+        let hits = (&Hits::new(g.h, g.ho, &g), &Hits::new(g.w, g.wo, &g));
+        let task = Task { g: &g, hits, x: &x, relu: true, cp: 32 };
+        for (b, oy0) in super::tasks(&g) {
+            // SAFETY: the CPU has AVX-512F, AVX2 and FMA (`Task::wide`).
+            unsafe {
+                assert_eq!(task.forward_avx512(&wt, &first, b, oy0), task.forward_avx2(&wt, &first, b, oy0));
+                assert_eq!(task.weight_grad_avx512(&gz, b, oy0), task.weight_grad_avx2(&gz, b, oy0));
+            }
+        }
+    }
+
     #[test]
     fn only_sparse_inputs_take_the_sparse_kernels() {
+        use Pass::{Forward, WeightGrad};
+        // The first LiDAR layer: 32 output channels, sparse below 1/20 forward, 1/10 back.
         let g = Geo::new(&[30, 2, 160, 280], 32, 3, 2).unwrap();
         let len = 30 * 2 * 160 * 280;
-        assert!(pays(&g, &sparse_values(len, 0.03, 1)));
-        assert!(pays(&g, &vec![0f32; len]));
-        assert!(!pays(&g, &sparse_values(len, 2.0 * MAX_DENSITY, 2)));
-        assert!(!pays(&g, &sparse_values(len, 0.5, 3)));
+        let (fwd, wg) = (max_density(3, 32, Forward), max_density(3, 32, WeightGrad));
+        assert_eq!((fwd, wg), (0.05, 0.1));
+        for pass in [Forward, WeightGrad] {
+            assert!(pays(&g, &sparse_values(len, 0.03, 1), pass));
+            assert!(pays(&g, &vec![0f32; len], pass));
+            assert!(!pays(&g, &sparse_values(len, 2.0 * wg, 2), pass));
+            assert!(!pays(&g, &sparse_values(len, 0.5, 3), pass));
+        }
+        // Between the two: the weight gradient only.
+        let between = sparse_values(len, 0.075, 5);
+        assert!(!pays(&g, &between, Forward) && pays(&g, &between, WeightGrad));
         // Sparse where the first samples look, dense further on: the count decides.
         let mut x = sparse_values(len, 0.01, 4);
         x[len / 2..].iter_mut().for_each(|v| *v = 1.0);
-        assert!(!pays(&g, &x));
+        assert!(!pays(&g, &x, Forward));
+        // More output channels, a higher break-even; none for a 1x1 layer, even all zero.
+        let wide = Geo::new(&[64, 2, 40, 70], 128, 3, 1).unwrap();
+        assert!(pays(&wide, &sparse_values(64 * 2 * 40 * 70, 0.15, 6), Forward));
+        let one = Geo::new(&[64, 2, 40, 70], 128, 1, 1).unwrap();
+        assert!(!pays(&one, &vec![0f32; 64 * 2 * 40 * 70], Forward));
     }
 }
