@@ -159,6 +159,40 @@ fn vehicles_by_range(grid: &BevGrid, frames: &[TaggedFrame]) -> [f64; 5] {
     out
 }
 
+/// The bands of the ground truth's speed (m/s) of [`Evaluation::speed_by_truth`].
+pub const SPEED_BANDS_MPS: [f32; 7] = [0.0, 2.0, 5.0, 8.0, 11.0, 14.0, f32::INFINITY];
+
+/// Speed's scored timesteps in one band of the ground truth's speed.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize)]
+pub struct SpeedBand {
+    pub n: u64,
+    pub truth_sum: f64,
+    pub model_sum: f64,
+    pub l1_sum: f64,
+}
+
+/// Speed in region `full` where it is scored (the ground truth has at least
+/// [`SPEED_PRESENCE`] vehicles there), by band of the ground truth's value: where the L1
+/// comes from (a maximum over many noisy readings lands high in slow scenes; a model
+/// that shrinks towards the typical speed reads fast vehicles low).
+fn speed_by_truth(pred: &[FrameScores], truth: &[FrameScores]) -> [SpeedBand; 6] {
+    let mut out = [SpeedBand::default(); 6];
+    let full = |f: &FrameScores, a| f.get(Column::Score(a, Region::Full));
+    for (p, t) in pred.iter().zip(truth) {
+        if full(t, Attribute::VehicleDensity) < SPEED_PRESENCE {
+            continue;
+        }
+        let (tv, pv) = (full(t, Attribute::Speed), full(p, Attribute::Speed));
+        let b = SPEED_BANDS_MPS.windows(2).position(|w| tv >= w[0] && tv < w[1]).unwrap_or(5);
+        let band = &mut out[b];
+        band.n += 1;
+        band.truth_sum += f64::from(tv);
+        band.model_sum += f64::from(pv);
+        band.l1_sum += f64::from((pv - tv).abs());
+    }
+    out
+}
+
 /// A log ready to score.
 struct Scored {
     log: Log,
@@ -205,6 +239,9 @@ pub struct Evaluation {
     /// scored timesteps: in the ground truth, and by model label.
     pub truth_vehicles_by_range: [f64; 5],
     pub vehicles_by_range: BTreeMap<String, [f64; 5]>,
+    /// Speed in `full` by band of the ground truth's speed ([`SPEED_BANDS_MPS`]), by model
+    /// label (models with the attribute).
+    pub speed_by_truth: BTreeMap<String, [SpeedBand; 6]>,
 }
 
 /// Evaluates every model on `logs` at every `stride`-th frame with a full sweep history.
@@ -240,6 +277,15 @@ pub fn evaluate(
                 &vehicles_by_range(&raster.output, &frames),
             );
             let pred = pool_log(&raster.output, &frames, log.map.as_ref(), tagger.vehicle_threshold());
+            if tagger.checkpoint.net.attributes().contains(&Attribute::Speed) {
+                let acc = ev.speed_by_truth.entry(label.clone()).or_default();
+                for (a, b) in acc.iter_mut().zip(speed_by_truth(&pred, &gt)) {
+                    a.n += b.n;
+                    a.truth_sum += b.truth_sum;
+                    a.model_sum += b.model_sum;
+                    a.l1_sum += b.l1_sum;
+                }
+            }
             accumulate(
                 ev.models.entry(label.clone()).or_default(),
                 tagger.checkpoint.net.attributes(),
@@ -638,6 +684,26 @@ mod tests {
         };
         let bands = vehicles_by_range(&g, &[frame.clone(), frame]);
         assert_eq!(bands, [2.0, 1.0, 0.5, 0.0, 4.0]);
+    }
+
+    #[test]
+    fn speed_is_split_by_the_true_speed_where_it_is_scored() {
+        let frame = |vehicles: f32, speed: f32| {
+            let mut values = vec![0f32; Column::COUNT];
+            values[Column::Score(Attribute::VehicleDensity, Region::Full).slot()] = vehicles;
+            values[Column::Score(Attribute::Speed, Region::Full).slot()] = speed;
+            FrameScores { time: 0, values }
+        };
+        // (truth vehicles, truth speed, model speed): a slow scene called fast, a fast one
+        // called slow, a band edge, and a timestep without half a vehicle (not scored).
+        let steps = [(3.0, 1.0, 4.0), (2.0, 1.5, 1.0), (1.0, 15.0, 12.0), (1.0, 5.0, 5.5), (0.2, 9.0, 0.0)];
+        let truth: Vec<_> = steps.iter().map(|&(v, t, _)| frame(v, t)).collect();
+        let pred: Vec<_> = steps.iter().map(|&(_, _, p)| frame(0.0, p)).collect();
+        let bands = speed_by_truth(&pred, &truth);
+        assert_eq!(bands.iter().map(|b| b.n).collect::<Vec<_>>(), [2, 0, 1, 0, 0, 1]);
+        assert_eq!((bands[0].truth_sum, bands[0].model_sum, bands[0].l1_sum), (2.5, 5.0, 3.5));
+        assert_eq!((bands[2].truth_sum, bands[2].l1_sum), (5.0, 0.5));
+        assert_eq!((bands[5].model_sum, bands[5].l1_sum), (12.0, 3.0));
     }
 
     #[test]

@@ -366,6 +366,8 @@ fn learned_index_keeps_embeddings_and_retag_matches_full_tagging() {
         "% of the vehicles and",
         "## Vehicles by distance from the SDV",
         "| 50 m and more |",
+        "## Speed by the true speed (region `full`)",
+        "| 14 m/s and more |",
         "## How often each tag is on (region `full`)",
         "| attribute | ground truth | model | model F1 | F1 of every timestep positive (the statistics row) |",
         "## How often each vehicle tag is on at intersections and crosswalks",

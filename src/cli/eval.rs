@@ -243,6 +243,36 @@ pub fn run(args: EvalArgs) -> Result<Outcome> {
         writeln!(md, "| {band} | {t:.2} | {m:.2} | {:+.2} |", m - t)?;
     }
     writeln!(md)?;
+    if let Some(bands) = ev.speed_by_truth.get("model") {
+        writeln!(md, "## Speed by the true speed (region `full`)\n")?;
+        writeln!(
+            md,
+            "The max-pooled speed of `full` at the timesteps where speed is scored, split by the ground \
+             truth's value (the fastest vehicle's speed, m/s). Where the error is, by the bias in each band: \
+             positive where every vehicle is slow is a maximum over many vehicles' noisy readings landing high; \
+             negative where one is fast is a model shrinking fast vehicles towards the typical speed.\n"
+        )?;
+        writeln!(
+            md,
+            "| true speed | timesteps | ground truth | model | model - truth | L1 |\n|---|---:|---:|---:|---:|---:|"
+        )?;
+        for (b, w) in crate::eval::SPEED_BANDS_MPS.windows(2).enumerate() {
+            let s = &bands[b];
+            let range = if w[1].is_finite() {
+                format!("{:.0}-{:.0} m/s", w[0], w[1])
+            } else {
+                format!("{:.0} m/s and more", w[0])
+            };
+            if s.n == 0 {
+                writeln!(md, "| {range} | 0 | - | - | - | - |")?;
+                continue;
+            }
+            let n = s.n as f64;
+            let (t, m) = (s.truth_sum / n, s.model_sum / n);
+            writeln!(md, "| {range} | {} | {t:.2} | {m:.2} | {:+.2} | {:.2} |", s.n, m - t, s.l1_sum / n)?;
+        }
+        writeln!(md)?;
+    }
     writeln!(md, "## How often each tag is on (region `full`)\n")?;
     writeln!(
         md,
