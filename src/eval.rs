@@ -171,12 +171,11 @@ pub struct SpeedBand {
     pub l1_sum: f64,
 }
 
-/// Speed in region `full` where it is scored (the ground truth has at least
+/// Adds speed in region `full` where it is scored (the ground truth has at least
 /// [`SPEED_PRESENCE`] vehicles there), by band of the ground truth's value: where the L1
 /// comes from (a maximum over many noisy readings lands high in slow scenes; a model
 /// that shrinks towards the typical speed reads fast vehicles low).
-fn speed_by_truth(pred: &[FrameScores], truth: &[FrameScores]) -> [SpeedBand; 6] {
-    let mut out = [SpeedBand::default(); 6];
+fn add_speed_by_truth(out: &mut [SpeedBand; 6], pred: &[FrameScores], truth: &[FrameScores]) {
     let full = |f: &FrameScores, a| f.get(Column::Score(a, Region::Full));
     for (p, t) in pred.iter().zip(truth) {
         if full(t, Attribute::VehicleDensity) < SPEED_PRESENCE {
@@ -190,7 +189,6 @@ fn speed_by_truth(pred: &[FrameScores], truth: &[FrameScores]) -> [SpeedBand; 6]
         band.model_sum += f64::from(pv);
         band.l1_sum += f64::from((pv - tv).abs());
     }
-    out
 }
 
 /// A log ready to score.
@@ -278,13 +276,7 @@ pub fn evaluate(
             );
             let pred = pool_log(&raster.output, &frames, log.map.as_ref(), tagger.vehicle_threshold());
             if tagger.checkpoint.net.attributes().contains(&Attribute::Speed) {
-                let acc = ev.speed_by_truth.entry(label.clone()).or_default();
-                for (a, b) in acc.iter_mut().zip(speed_by_truth(&pred, &gt)) {
-                    a.n += b.n;
-                    a.truth_sum += b.truth_sum;
-                    a.model_sum += b.model_sum;
-                    a.l1_sum += b.l1_sum;
-                }
+                add_speed_by_truth(ev.speed_by_truth.entry(label.clone()).or_default(), &pred, &gt);
             }
             accumulate(
                 ev.models.entry(label.clone()).or_default(),
@@ -699,7 +691,8 @@ mod tests {
         let steps = [(3.0, 1.0, 4.0), (2.0, 1.5, 1.0), (1.0, 15.0, 12.0), (1.0, 5.0, 5.5), (0.2, 9.0, 0.0)];
         let truth: Vec<_> = steps.iter().map(|&(v, t, _)| frame(v, t)).collect();
         let pred: Vec<_> = steps.iter().map(|&(_, _, p)| frame(0.0, p)).collect();
-        let bands = speed_by_truth(&pred, &truth);
+        let mut bands = [SpeedBand::default(); 6];
+        add_speed_by_truth(&mut bands, &pred, &truth);
         assert_eq!(bands.iter().map(|b| b.n).collect::<Vec<_>>(), [2, 0, 1, 0, 0, 1]);
         assert_eq!((bands[0].truth_sum, bands[0].model_sum, bands[0].l1_sum), (2.5, 5.0, 3.5));
         assert_eq!((bands[2].truth_sum, bands[2].l1_sum), (5.0, 0.5));
