@@ -47,10 +47,11 @@ struct Backbone {
     prefix: &'static str,
     input: Tensor,
     /// Per stage: the stride-2 convolution's output, the stage's output and the stage's
-    /// part of the header's first layer.
+    /// part of the header's first layer (none for the first stage where the fused header
+    /// computed it: a layer without a ReLU needs no output for its backward pass).
     down: Vec<Tensor>,
     out: Vec<Tensor>,
-    header: Vec<Tensor>,
+    header: Vec<Option<Tensor>>,
 }
 
 impl EmbeddingNet {
@@ -68,7 +69,23 @@ impl EmbeddingNet {
         map: Option<&Tensor>,
         attributes: &[Attribute],
     ) -> Result<Trace> {
+        self.forward_traced_on(lidar, map, attributes, true)
+    }
+
+    /// [`EmbeddingNet::forward_traced`], with the fused header if `fused` and the CPU has
+    /// it, else its layers one by one (the tests compare the two).
+    fn forward_traced_on(
+        &self,
+        lidar: Option<&Tensor>,
+        map: Option<&Tensor>,
+        attributes: &[Attribute],
+        fused: bool,
+    ) -> Result<Trace> {
         let stages = self.config.stages();
+        // The header's full-resolution layers in one pass (`ops::fused_header_training`),
+        // where the CPU has the kernels: the first stages' parts of the first layer, their
+        // sum, the merge and V, without writing the parts or their sum.
+        let fused = fused && ops::fused_header_available();
         let mut backbones = Vec::with_capacity(2);
         let mut scales = None;
         for (prefix, x) in self.inputs(lidar, map)? {
@@ -83,22 +100,48 @@ impl EmbeddingNet {
                 out.push(self.conv_untracked(&format!("{prefix}.stage{s}.conv"), &d, true)?);
                 down.push(d);
             }
-            let header = (0..stages)
+            // The first stage's part of the header is left to the fused header where the
+            // CPU has it.
+            let first = usize::from(fused);
+            let header = (first..stages)
                 .map(|s| self.conv_untracked(&format!("{prefix}.header{s}"), &out[s], false))
                 .collect::<Result<Vec<_>>>()?;
             scales = Some(Self::sum_parts(scales, header.clone())?);
+            let header = std::iter::repeat_n(None, first).chain(header.into_iter().map(Some)).collect();
             backbones.push(Backbone { prefix, input, down, out, header });
         }
-        let s = Self::fold_coarse_stages(scales.expect("validated: at least one input"), 3)?;
-        let hidden = ops::merge(&s[0], &s[1], &s[2])?;
+        let scales = scales.expect("validated: at least one input");
         // V = (A W) h + A b.
-        let (c, b, h, w) = hidden.dims4()?;
         let (a, weight, bias) = self.last_layer(attributes)?;
-        let values = a
-            .matmul(&weight)?
-            .matmul(&hidden.reshape((c, b * h * w))?)?
-            .broadcast_add(&a.matmul(&bias.unsqueeze(1)?)?)?
-            .reshape((attributes.len(), b, h, w))?;
+        let (aw, ab) = (a.matmul(&weight)?, a.matmul(&bias.unsqueeze(1)?)?);
+        let (hidden, values) = if fused {
+            let coarse = Self::fold_coarse_stages(scales, 2)?;
+            let param = |name: String| self.params[&name].as_tensor().detach();
+            let header0: Vec<(Tensor, Tensor)> = backbones
+                .iter()
+                .map(|bb| {
+                    (
+                        param(format!("{}.header0.weight", bb.prefix)),
+                        param(format!("{}.header0.bias", bb.prefix)),
+                    )
+                })
+                .collect();
+            let parts: Vec<(&Tensor, &Tensor, &Tensor)> =
+                backbones.iter().zip(&header0).map(|(bb, (w, b))| (&bb.out[0], w, b)).collect();
+            ops::fused_header_training(&parts, [&coarse[0], &coarse[1]], (&aw, &ab.squeeze(1)?))?
+                .expect("checked: the CPU has the fused header")
+        } else {
+            let s = Self::fold_coarse_stages(scales, 3)?;
+            let hidden = ops::merge(&s[0], &s[1], &s[2])?;
+            let (c, b, h, w) = hidden.dims4()?;
+            let values = aw.matmul(&hidden.reshape((c, b * h * w))?)?.broadcast_add(&ab)?.reshape((
+                attributes.len(),
+                b,
+                h,
+                w,
+            ))?;
+            (hidden, values)
+        };
         Ok(Trace { backbones, stages, attributes: attributes.to_vec(), hidden, values })
     }
 
@@ -115,7 +158,7 @@ impl EmbeddingNet {
         &self,
         name: &str,
         relu: bool,
-        (x, y): (&Tensor, &Tensor),
+        (x, y): (&Tensor, Option<&Tensor>),
         grads_y: &[&Tensor],
         input_grad: bool,
         grads: &mut BTreeMap<String, Tensor>,
@@ -183,7 +226,7 @@ impl Trace {
                     .conv_grads(
                         &format!("{p}.header{s}"),
                         false,
-                        (&bb.out[s], &bb.header[s]),
+                        (&bb.out[s], bb.header[s].as_ref()),
                         &[&grad_parts[s]],
                         true,
                         &mut grads,
@@ -195,7 +238,7 @@ impl Trace {
                     .conv_grads(
                         &format!("{p}.stage{s}.conv"),
                         true,
-                        (&bb.down[s], &bb.out[s]),
+                        (&bb.down[s], Some(&bb.out[s])),
                         &grads_out,
                         true,
                         &mut grads,
@@ -206,7 +249,7 @@ impl Trace {
                 from_next = net.conv_grads(
                     &format!("{p}.stage{s}.down"),
                     true,
-                    (input, &bb.down[s]),
+                    (input, Some(&bb.down[s])),
                     &[&grad_down],
                     s > 0,
                     &mut grads,
@@ -271,19 +314,37 @@ mod tests {
         let theirs = l.backward().unwrap();
 
         // This module, from the gradient of candle's V (mining picks negatives by their
-        // logits, and V here is summed in another order).
-        let trace = net.forward_traced(Some(&lidar), Some(&map), &attrs).unwrap();
-        let d = max_rel_diff(&v, trace.values());
+        // logits, and V here is summed in another order); with the fused header where the
+        // CPU has it, and with the layers one by one.
+        for fused in [true, false] {
+            compare_trace(&net, (&lidar, &map), &attrs, fused, (&v, &theirs), (&targets, &masks, &parts));
+        }
+    }
+
+    /// `forward_traced_on` and `Trace::backward` against candle's V, loss and gradients.
+    #[allow(clippy::type_complexity)]
+    fn compare_trace(
+        net: &EmbeddingNet,
+        (lidar, map): (&Tensor, &Tensor),
+        attrs: &[Attribute],
+        fused: bool,
+        (v, theirs): (&Tensor, &candle_core::backprop::GradStore),
+        (targets, masks, parts): (&[f32], &[f32], &crate::train::loss::LossParts),
+    ) {
+        let cfg = LossConfig::default();
+        let (targets, masks) = (targets.to_vec(), masks.to_vec());
+        let trace = net.forward_traced_on(Some(lidar), Some(map), attrs, fused).unwrap();
+        let d = max_rel_diff(v, trace.values());
         assert!(d < 1e-5, "V differs by {d} of its largest");
         let v_var = candle_core::Var::from_tensor(&v.detach()).unwrap();
-        let (l_var, _) = loss(v_var.as_tensor(), targets.clone(), masks.clone(), &attrs, &cfg).unwrap();
+        let (l_var, _) = loss(v_var.as_tensor(), targets.clone(), masks.clone(), attrs, &cfg).unwrap();
         let grad_v_candle = l_var.backward().unwrap().get(v_var.as_tensor()).unwrap().clone();
-        let (parts2, grad_v) = loss_and_grad(&v, targets, masks, &attrs, &cfg).unwrap();
-        assert_eq!(parts, parts2);
+        let (parts2, grad_v) = loss_and_grad(v, targets, masks, attrs, &cfg).unwrap();
+        assert_eq!(parts, &parts2);
         assert_eq!(max_rel_diff(&grad_v_candle, &grad_v), 0.0, "dL/dV");
-        let ours = trace.backward(&net, &grad_v, true).unwrap();
-        let trace = net.forward_traced(Some(&lidar), Some(&map), &attrs).unwrap();
-        let only_rows = trace.backward(&net, &grad_v, false).unwrap();
+        let ours = trace.backward(net, &grad_v, true).unwrap();
+        let trace = net.forward_traced_on(Some(lidar), Some(map), attrs, fused).unwrap();
+        let only_rows = trace.backward(net, &grad_v, false).unwrap();
         assert_eq!(only_rows.len(), attrs.len());
         for (name, g) in &only_rows {
             assert_eq!(max_rel_diff(g, &ours[name]), 0.0, "{name}: without the backbone's gradients");

@@ -364,7 +364,7 @@ fn lane_sum(x: &[f32]) -> f32 {
 /// The backward pass: gradients of the input (when `input_grad`: not for the network's
 /// inputs, where it is the costliest part and unused), the weights and the bias. `gys`
 /// are the gradients of the output, summed (an output that two layers read has one from
-/// each).
+/// each); `y` is the output, read for the ReLU's mask only (empty without a ReLU).
 fn backward(
     g: &Geo,
     x: &[f32],
@@ -383,7 +383,7 @@ fn backward(
             (std::borrow::Cow::Borrowed(*gy), gy.par_chunks(n.max(1)).map(lane_sum).collect())
         }
         _ => {
-            let mut gz = vec![0f32; y.len()];
+            let mut gz = vec![0f32; gys[0].len()];
             let gb = gz
                 .par_chunks_mut(n.max(1))
                 .enumerate()
@@ -631,7 +631,7 @@ impl CustomOp3 for Conv {
     ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
         // An input that is neither a variable nor computed from one (the rasterized
         // frames) gets no gradient.
-        let (gx, gw, gb) = self.grads(x, w, bias, res, &[grad_res], x.track_op())?;
+        let (gx, gw, gb) = self.grads(x, w, bias, Some(res), &[grad_res], x.track_op())?;
         Ok((gx, Some(gw), Some(gb)))
     }
 }
@@ -639,14 +639,15 @@ impl CustomOp3 for Conv {
 impl Conv {
     /// The backward pass of `res = conv(x, w, bias)`: the gradients of the input (when
     /// `input_grad`), the weights and the bias, given the gradients of the output
-    /// `grads_res` (summed: an output that two layers read has one from each). The custom
+    /// `grads_res` (summed: an output that two layers read has one from each) and the
+    /// output itself (read for the ReLU's mask: `None` will do for a layer without one). The custom
     /// op's `bwd` and the network's own backward pass ([`crate::model::backprop`]) run it.
     pub fn grads(
         &self,
         x: &Tensor,
         w: &Tensor,
         bias: &Tensor,
-        res: &Tensor,
+        res: Option<&Tensor>,
         grads_res: &[&Tensor],
         input_grad: bool,
     ) -> Result<(Option<Tensor>, Tensor, Tensor)> {
@@ -654,12 +655,19 @@ impl Conv {
         if grads_res.is_empty() {
             candle_core::bail!("conv: no output gradient");
         }
+        let out_dims = [g.c_out, g.b, g.ho, g.wo];
         let grads = grads_res.iter().map(|t| t.contiguous()).collect::<Result<Vec<_>>>()?;
-        for t in &grads {
-            if t.dims() != res.dims() {
-                candle_core::bail!("conv: output gradient {:?} for an output {:?}", t.dims(), res.dims());
+        for t in grads.iter().chain(res) {
+            if t.dims() != out_dims {
+                candle_core::bail!("conv: output or its gradient {:?} for an output {out_dims:?}", t.dims());
             }
         }
+        // The output is read only for the ReLU's mask.
+        let res = match res {
+            Some(r) => Some(r.contiguous()?),
+            None if self.relu => candle_core::bail!("conv: a ReLU layer's backward pass needs its output"),
+            None => None,
+        };
         let guards: Vec<_> = grads.iter().map(|t| t.storage_and_layout()).collect();
         let gys = guards
             .iter()
@@ -669,8 +677,11 @@ impl Conv {
             })
             .collect::<Result<Vec<&[f32]>>>()?;
         let (gx, gw, gb) = with_slice(x, "input", |xs| {
-            with_slice(w, "weight", |ws| {
-                with_slice(res, "output", |ys| backward(&g, xs, ws, ys, &gys, *self, input_grad))
+            with_slice(w, "weight", |ws| match &res {
+                Some(res) => {
+                    with_slice(res, "output", |ys| backward(&g, xs, ws, ys, &gys, *self, input_grad))
+                }
+                None => Ok(backward(&g, xs, ws, &[], &gys, *self, input_grad)),
             })
         })???;
         drop(gys);

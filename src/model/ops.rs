@@ -304,6 +304,36 @@ pub fn fused_header(
     attributes: Option<&Tensor>,
     round_f16: bool,
 ) -> Result<Option<(Tensor, Option<Tensor>)>> {
+    let out = run_fused_header(parts, coarse, embedding, attributes, round_f16, false)?;
+    Ok(out.map(|(e, v, _)| (e, v)))
+}
+
+/// The same pass for training: [`fused_header`] with the hidden layer kept (after its
+/// ReLU, `(hidden, B, H, W)`: what [`merge`] returns, which the backward pass needs) and
+/// `last` `(rows, hidden)` and its bias in place of the embedding layer. With `last` = (A
+/// W, A b) for the last layer's weight W and bias b, the second tensor is V `(rows, B, H,
+/// W)` without E being formed (`model::backprop`). `None` where the CPU has no kernel for
+/// it.
+pub fn fused_header_training(
+    parts: &[(&Tensor, &Tensor, &Tensor)],
+    coarse: [&Tensor; 2],
+    last: (&Tensor, &Tensor),
+) -> Result<Option<(Tensor, Tensor)>> {
+    let out = run_fused_header(parts, coarse, last, None, false, true)?;
+    Ok(out.map(|(v, _, hidden)| (hidden.expect("kept"), v)))
+}
+
+/// [`fused_header`] and [`fused_header_training`]: E (or V), V for `attributes`, and the
+/// hidden layer when `keep_hidden`.
+#[allow(clippy::type_complexity)]
+fn run_fused_header(
+    parts: &[(&Tensor, &Tensor, &Tensor)],
+    coarse: [&Tensor; 2],
+    embedding: (&Tensor, &Tensor),
+    attributes: Option<&Tensor>,
+    round_f16: bool,
+    keep_hidden: bool,
+) -> Result<Option<(Tensor, Option<Tensor>, Option<Tensor>)>> {
     let Some((first, ..)) = parts.first() else { candle_core::bail!("fused header: no inputs") };
     let [_, b, h, w] = first.dims() else { candle_core::bail!("fused header: (C, B, H, W) inputs") };
     let (b, h, w) = (*b, *h, *w);
@@ -354,6 +384,7 @@ pub fn fused_header(
         w,
         hidden,
         de,
+        keep_hidden,
     };
     if !hd.is_consistent() {
         candle_core::bail!(
@@ -364,13 +395,15 @@ pub fn fused_header(
             embedding.0.dims()
         );
     }
-    let Some((e, v)) = super::conv::header::forward(&hd, round_f16) else { return Ok(None) };
-    let e = Tensor::from_vec(e, (de, b, h, w), first.device())?;
+    let Some(out) = super::conv::header::forward(&hd, round_f16) else { return Ok(None) };
+    let dev = first.device();
+    let e = Tensor::from_vec(out.e, (de, b, h, w), dev)?;
     let v = match attributes {
-        Some(a) => Some(Tensor::from_vec(v, (a.dims()[0], b, h, w), first.device())?),
+        Some(a) => Some(Tensor::from_vec(out.v, (a.dims()[0], b, h, w), dev)?),
         None => None,
     };
-    Ok(Some((e, v)))
+    let kept = if keep_hidden { Some(Tensor::from_vec(out.hidden, (hidden, b, h, w), dev)?) } else { None };
+    Ok(Some((e, v, kept)))
 }
 
 /// Calls `f` with a contiguous f32 CPU tensor's values, borrowed (no copy).

@@ -15,8 +15,10 @@
 //! and multiplied with the attribute embeddings for V (the tagger's values), so that E
 //! is not read back from memory for them. Only the inputs, E and V touch memory.
 //!
-//! It has no backward pass: training runs the layers one by one (`model::ops`), and the
-//! model's unit tests compare the two.
+//! Training runs the same pass with its hidden layer kept ([`Header::keep_hidden`]: the
+//! backward pass needs it) and A W and A b as the embedding layer, so that its second
+//! output is V itself (`model::backprop`: training never forms E). It has no backward
+//! pass of its own; the model's unit tests compare it with the layers run one by one.
 
 use super::direct::Isa;
 
@@ -47,6 +49,18 @@ pub(crate) struct Header<'a> {
     pub w: usize,
     pub hidden: usize,
     pub de: usize,
+    /// Also return the hidden layer `(hidden, B, H, W)` (after its ReLU), for training.
+    pub keep_hidden: bool,
+}
+
+/// What [`forward`] returns.
+pub(crate) struct Outputs {
+    /// The embedding layer's output `(de, B, H, W)`: E (or, for training, V).
+    pub e: Vec<f32>,
+    /// V = E . a `(attributes, B, H, W)` for [`Header::attributes`] (empty without them).
+    pub v: Vec<f32>,
+    /// The hidden layer `(hidden, B, H, W)` where [`Header::keep_hidden`] (else empty).
+    pub hidden: Vec<f32>,
 }
 
 impl Header<'_> {
@@ -78,15 +92,15 @@ pub(crate) fn available() -> bool {
     Isa::detect().is_some()
 }
 
-/// E `(de, B, H, W)`, rounded to the nearest f16 when `round_f16` is set, and V = E . a
-/// `(attributes, B, H, W)` of that E for every row of [`Header::attributes`]; `None` where
-/// the CPU has neither instruction set.
-pub(crate) fn forward(hd: &Header, round_f16: bool) -> Option<(Vec<f32>, Vec<f32>)> {
+/// E `(de, B, H, W)`, rounded to the nearest f16 when `round_f16` is set, V = E . a
+/// `(attributes, B, H, W)` of that E for every row of [`Header::attributes`], and the
+/// hidden layer if kept; `None` where the CPU has neither instruction set.
+pub(crate) fn forward(hd: &Header, round_f16: bool) -> Option<Outputs> {
     forward_on(Isa::detect()?, hd, round_f16)
 }
 
 /// [`forward`] on a given instruction set (the caller checked the CPU has it).
-pub(crate) fn forward_on(isa: Isa, hd: &Header, round_f16: bool) -> Option<(Vec<f32>, Vec<f32>)> {
+pub(crate) fn forward_on(isa: Isa, hd: &Header, round_f16: bool) -> Option<Outputs> {
     assert!(hd.is_consistent(), "header: the slices do not match the dimensions");
     #[cfg(target_arch = "x86_64")]
     return Some(x86::forward(isa, hd, round_f16));
@@ -114,11 +128,11 @@ mod x86 {
     use half::slice::HalfFloatSliceExt;
     use rayon::prelude::*;
 
-    use super::{pack, Header, Isa};
+    use super::{pack, Header, Isa, Outputs};
     use crate::model::conv::simd::{store_tile, tile_step, Avx2, Avx512, Simd};
     use crate::model::conv::SyncPtr;
 
-    pub(super) fn forward(isa: Isa, hd: &Header, round_f16: bool) -> (Vec<f32>, Vec<f32>) {
+    pub(super) fn forward(isa: Isa, hd: &Header, round_f16: bool) -> Outputs {
         let (nc, nv, lanes) = (isa.channels(), isa.vectors(), isa.lanes());
         let chunk = nv * lanes;
         let (b, h, w, hidden, de) = (hd.b, hd.h, hd.w, hd.hidden, hd.de);
@@ -150,6 +164,9 @@ mod x86 {
         let ep = SyncPtr(e.as_mut_ptr());
         let mut v: Vec<f32> = Vec::with_capacity(na * n);
         let vp = SyncPtr(v.as_mut_ptr());
+        let kept = if hd.keep_hidden { hidden * n } else { 0 };
+        let mut hid: Vec<f32> = Vec::with_capacity(kept);
+        let hp = SyncPtr(hid.as_mut_ptr());
         // Rows in the task buffers: whole chunks, zero past the row's end.
         let wpad = w.div_ceil(chunk) * chunk;
         // One task per two output rows of one image: they share the coarser stages' rows.
@@ -224,12 +241,22 @@ mod x86 {
                                 run(isa, args);
                             }
                         }
+                        let valid = (w - ox).min(chunk);
+                        if hd.keep_hidden {
+                            for c in 0..hidden {
+                                // SAFETY: this task's row, this chunk's pixels, of channel c:
+                                // inside the hidden layer and written by no other task.
+                                let dst = unsafe {
+                                    std::slice::from_raw_parts_mut(hp.get().add(c * n + row * w + ox), valid)
+                                };
+                                dst.copy_from_slice(&hb[c * chunk..][..valid]);
+                            }
+                        }
                         // E's chunk rounded, then into E; V from the rounded values.
                         if round_f16 {
                             half.convert_from_f32_slice(eb);
                             half.convert_to_f32_slice(eb);
                         }
-                        let valid = (w - ox).min(chunk);
                         for c in 0..de {
                             // SAFETY: this task's row, this chunk's pixels, of channel c:
                             // inside E and written by no other task.
@@ -262,12 +289,14 @@ mod x86 {
             },
         );
         // SAFETY: the tasks wrote every element: every pair of rows of every image, every
-        // chunk of each row, every channel of E and every row of V.
+        // chunk of each row, every channel of E, every row of V and, if kept, every channel
+        // of the hidden layer.
         unsafe {
             e.set_len(de * n);
             v.set_len(na * n);
+            hid.set_len(kept);
         }
-        (e, v)
+        Outputs { e, v, hidden: hid }
     }
 
     /// `(init, init stride: 0 for one value per channel, input, input stride, input rows,
@@ -325,11 +354,13 @@ mod tests {
     use super::super::test_support::{close, values};
     use super::{forward_on, Header, Isa, Part};
 
-    /// The header by plain loops: `relu(bias + sum of W x + up2(c1) + up4(c2))`, then E.
-    fn reference(hd: &Header) -> Vec<f32> {
+    /// The header by plain loops: the hidden layer `relu(bias + sum of W x + up2(c1) +
+    /// up4(c2))`, then E.
+    fn reference(hd: &Header) -> (Vec<f32>, Vec<f32>) {
         let (b, h, w, hidden, de) = (hd.b, hd.h, hd.w, hd.hidden, hd.de);
         let n = b * h * w;
         let mut e = vec![0f32; de * n];
+        let mut kept = vec![0f32; hidden * n];
         for img in 0..b {
             for y in 0..h {
                 for x in 0..w {
@@ -347,6 +378,9 @@ mod tests {
                             v.max(0.0)
                         })
                         .collect();
+                    for (c, &v) in hid.iter().enumerate() {
+                        kept[c * n + px] = v;
+                    }
                     for o in 0..de {
                         let row = &hd.embedding[o * hidden..][..hidden];
                         e[o * n + px] =
@@ -355,7 +389,7 @@ mod tests {
                 }
             }
         }
-        e
+        (e, kept)
     }
 
     /// Each instruction set this CPU has against the plain loops, on rows that end in a
@@ -409,8 +443,10 @@ mod tests {
                 w,
                 hidden,
                 de,
+                // Training's pass keeps it; the tagger's does not.
+                keep_hidden: i != 1,
             };
-            let expected = reference(&hd);
+            let (expected, expected_hidden) = reference(&hd);
             let v_of = |e: &[f32]| -> Vec<f32> {
                 (0..na * n)
                     .map(|i| (0..de).map(|d| attributes[(i / n) * de + d] * e[d * n + i % n]).sum())
@@ -418,11 +454,16 @@ mod tests {
             };
             for &isa in &isas {
                 let what = format!("{isa:?} on {b}x{h}x{w}, inputs {channels:?}, hidden {hidden}, De {de}");
-                let (e, v) = forward_on(isa, &hd, false).unwrap();
-                close(&e, &expected, &what);
-                close(&v, &v_of(&expected), &format!("{what}: V"));
+                let out = forward_on(isa, &hd, false).unwrap();
+                close(&out.e, &expected, &what);
+                close(&out.v, &v_of(&expected), &format!("{what}: V"));
+                if hd.keep_hidden {
+                    close(&out.hidden, &expected_hidden, &format!("{what}: hidden layer"));
+                } else {
+                    assert!(out.hidden.is_empty(), "{what}: hidden layer not asked for");
+                }
                 let rounded: Vec<f32> = expected.iter().map(|&v| half::f16::from_f32(v).to_f32()).collect();
-                let (got, v) = forward_on(isa, &hd, true).unwrap();
+                let super::Outputs { e: got, v, .. } = forward_on(isa, &hd, true).unwrap();
                 // V is the product with the rounded E the kernel returns.
                 close(&v, &v_of(&got), &format!("{what}: V of the rounded E"));
                 for (j, (g, r)) in got.iter().zip(&rounded).enumerate() {
