@@ -186,14 +186,14 @@ impl Trace {
         grad_v: &Tensor,
         backbone: bool,
     ) -> Result<BTreeMap<String, Tensor>> {
-        let (c, b, h, w) = self.hidden.dims4()?;
+        let (_, b, h, w) = self.hidden.dims4()?;
         let n = b * h * w;
         let na = self.attributes.len();
         let (a, weight, bias) = net.last_layer(&self.attributes)?;
         let gv = grad_v.reshape((na, n))?;
-        let hidden = self.hidden.reshape((c, n))?;
-        // dV h^T and dV 1.
-        let gv_h = gv.matmul(&hidden.t()?)?;
+        // dV h^T and dV 1, and with the backbone h's gradient (A W)^T dV through the merge.
+        let awt = if backbone { Some(a.matmul(&weight)?.t()?) } else { None };
+        let (gv_h, merged) = ops::last_layer_and_merge_grads(&self.hidden, grad_v, awt.as_ref())?;
         let gv_1 = gv.sum_keepdim(1)?;
         let grad_a = (gv_h.matmul(&weight.t()?)? + gv_1.matmul(&bias.unsqueeze(0)?)?)?;
         let mut grads: BTreeMap<String, Tensor> = self
@@ -207,10 +207,8 @@ impl Trace {
         }
         grads.insert("header.embedding.weight".into(), a.t()?.matmul(&gv_h)?);
         grads.insert("header.embedding.bias".into(), a.t()?.matmul(&gv_1)?.squeeze(1)?);
-        let grad_hidden = a.matmul(&weight)?.t()?.matmul(&gv)?.reshape((c, b, h, w))?;
         drop(gv);
-        let (g0, g1, g2) = ops::merge_grads(&self.hidden, &grad_hidden)?;
-        drop(grad_hidden);
+        let (g0, g1, g2) = merged.expect("asked for with the backbone");
         // `fold_coarse_stages` added each stage past the third into the one before it.
         let mut grad_parts = vec![g0, g1, g2];
         while grad_parts.len() < self.stages {

@@ -12,6 +12,8 @@
 use candle_core::{CpuStorage, CustomOp1, CustomOp2, CustomOp3, Layout, Result, Shape, Tensor};
 use rayon::prelude::*;
 
+use super::conv::SyncPtr;
+
 fn contiguous_f32<'a>(storage: &'a CpuStorage, layout: &Layout, op: &str) -> Result<&'a [f32]> {
     let CpuStorage::F32(data) = storage else {
         candle_core::bail!("{op}: f32 only");
@@ -212,6 +214,158 @@ fn merge_grad(res: &[f32], grad: &[f32], h: usize, w: usize) -> (Vec<f32>, Vec<f
             }
         });
     (g, g2, g4)
+}
+
+/// The backward pass of training's last step (`V = (A W) h + A b`, with h [`merge`]'s
+/// output) and of the merge, in one pass over the pixels: given h `(C, B, H, W)` and
+/// dL/dV `(rows, B, H, W)`, returns `dV h^T` `(rows, C)` and, given `(A W)^T` `(C,
+/// rows)`, the merge's three input gradients for h's gradient `(A W)^T dV` (what
+/// [`merge_grads`] returns for it). One by one these write and read h's gradient, 23 MB
+/// per batch of 8 at the `paper` preset, and `gemm` runs `dV h^T` (12 x 64 outputs, a
+/// long inner dimension) on one thread. `dV h^T` is the same to the bit with or without
+/// the merge's gradients.
+#[allow(clippy::type_complexity)]
+pub fn last_layer_and_merge_grads(
+    hidden: &Tensor,
+    grad_v: &Tensor,
+    awt: Option<&Tensor>,
+) -> Result<(Tensor, Option<(Tensor, Tensor, Tensor)>)> {
+    let &[c, b, h, w] = hidden.dims() else { candle_core::bail!("header grads: (C, B, H, W) hidden layer") };
+    let rows = grad_v.dim(0)?;
+    if grad_v.dims() != [rows, b, h, w]
+        || awt.is_some_and(|t| t.dims() != [c, rows])
+        || h % 4 != 0
+        || w % 4 != 0
+    {
+        candle_core::bail!(
+            "header grads: hidden {:?}, dL/dV {:?} and (A W)^T {:?} do not fit",
+            hidden.dims(),
+            grad_v.dims(),
+            awt.map(|t| t.dims().to_vec())
+        );
+    }
+    let (hidden, grad_v) = (hidden.contiguous()?, grad_v.contiguous()?);
+    let awt = awt.map(|t| t.contiguous()).transpose()?;
+    let (gvh, merged) = with_f32(&hidden, |hs| {
+        with_f32(&grad_v, |gs| match &awt {
+            Some(awt) => with_f32(awt, |ws| header_grad(hs, gs, Some(ws), [c, rows, b, h, w])),
+            None => Ok(header_grad(hs, gs, None, [c, rows, b, h, w])),
+        })
+    })???;
+    let dev = hidden.device();
+    let merged = match merged {
+        Some((g, g2, g4)) => Some((
+            Tensor::from_vec(g, (c, b, h, w), dev)?,
+            Tensor::from_vec(g2, (c, b, h / 2, w / 2), dev)?,
+            Tensor::from_vec(g4, (c, b, h / 4, w / 4), dev)?,
+        )),
+        None => None,
+    };
+    Ok((Tensor::from_vec(gvh, (rows, c), dev)?, merged))
+}
+
+/// [`last_layer_and_merge_grads`] on slices. A task is four rows of one image (one row of
+/// 4x4 blocks): per channel, each row's gradient `sum over rows r of (A W)^T[c, r] dV[r]`
+/// is built in a buffer, masked by h's ReLU and block-summed as [`merge_grad`] does; `dV
+/// h^T` is summed per task in 16 lanes, the partials in task order.
+#[allow(clippy::type_complexity)]
+fn header_grad(
+    hid: &[f32],
+    gv: &[f32],
+    awt: Option<&[f32]>,
+    [c, rows, b, h, w]: [usize; 5],
+) -> (Vec<f32>, Option<(Vec<f32>, Vec<f32>, Vec<f32>)>) {
+    let n = b * h * w;
+    let (p2, p4) = ((h / 2) * (w / 2), (h / 4) * (w / 4));
+    let len = if awt.is_some() { c * n } else { 0 };
+    let (mut g, mut g2, mut g4) =
+        (Vec::with_capacity(len), Vec::with_capacity(len / 4), Vec::with_capacity(len / 16));
+    let (gp, g2p, g4p) = (SyncPtr(g.as_mut_ptr()), SyncPtr(g2.as_mut_ptr()), SyncPtr(g4.as_mut_ptr()));
+    let tasks: Vec<(usize, usize)> = (0..b).flat_map(|img| (0..h / 4).map(move |q| (img, 4 * q))).collect();
+    let partials: Vec<Vec<f32>> = tasks
+        .par_iter()
+        .map(|&(img, y0)| {
+            let mut part = vec![0f32; rows * c];
+            let mut grad = vec![0f32; w];
+            let (mut b2, mut b4) = (vec![0f32; w / 2], vec![0f32; w / 4]);
+            for ch in 0..c {
+                b4.fill(0.0);
+                for y in y0..y0 + 4 {
+                    let at = (img * h + y) * w;
+                    let hrow = &hid[ch * n + at..][..w];
+                    for r in 0..rows {
+                        part[r * c + ch] += lane_dot(&gv[r * n + at..][..w], hrow);
+                    }
+                    let Some(awt) = awt else { continue };
+                    grad.fill(0.0);
+                    for r in 0..rows {
+                        let k = awt[ch * rows + r];
+                        for (d, &v) in grad.iter_mut().zip(&gv[r * n + at..][..w]) {
+                            *d += k * v;
+                        }
+                    }
+                    for (d, &v) in grad.iter_mut().zip(hrow) {
+                        *d = if v > 0.0 { *d } else { 0.0 };
+                    }
+                    // SAFETY: row y of plane (ch, img): this task's alone.
+                    unsafe { std::ptr::copy_nonoverlapping(grad.as_ptr(), gp.get().add(ch * n + at), w) };
+                    if y % 2 == 0 {
+                        b2.fill(0.0);
+                    }
+                    for (s, pair) in b2.iter_mut().zip(grad.chunks_exact(2)) {
+                        *s = *s + pair[0] + pair[1];
+                    }
+                    for (s, quad) in b4.iter_mut().zip(grad.chunks_exact(4)) {
+                        *s = *s + quad[0] + quad[1] + quad[2] + quad[3];
+                    }
+                    if y % 2 == 1 {
+                        let at2 = (ch * b + img) * p2 + (y / 2) * (w / 2);
+                        // SAFETY: row y / 2 of the 2x2 sums of plane (ch, img): this task's.
+                        unsafe { std::ptr::copy_nonoverlapping(b2.as_ptr(), g2p.get().add(at2), w / 2) };
+                    }
+                }
+                if awt.is_some() {
+                    let at4 = (ch * b + img) * p4 + (y0 / 4) * (w / 4);
+                    // SAFETY: row y0 / 4 of the 4x4 sums of plane (ch, img): this task's.
+                    unsafe { std::ptr::copy_nonoverlapping(b4.as_ptr(), g4p.get().add(at4), w / 4) };
+                }
+            }
+            part
+        })
+        .collect();
+    let mut gvh = vec![0f32; rows * c];
+    for p in &partials {
+        for (d, v) in gvh.iter_mut().zip(p) {
+            *d += v;
+        }
+    }
+    if awt.is_none() {
+        return (gvh, None);
+    }
+    // SAFETY: the tasks wrote every row of every plane: all rows of g, every second row's
+    // 2x2 sums, every fourth row's 4x4 sums.
+    unsafe {
+        g.set_len(len);
+        g2.set_len(len / 4);
+        g4.set_len(len / 16);
+    }
+    (gvh, Some((g, g2, g4)))
+}
+
+/// `a . b` summed in 16 lanes (`a[i] b[i]` into lane `i % 16`), then the lanes in order.
+fn lane_dot(a: &[f32], b: &[f32]) -> f32 {
+    let mut lanes = [0f32; 16];
+    let (ca, cb) = (a.chunks_exact(16), b.chunks_exact(16));
+    let (ra, rb) = (ca.remainder(), cb.remainder());
+    for (x, y) in ca.zip(cb) {
+        for ((l, &u), &v) in lanes.iter_mut().zip(x).zip(y) {
+            *l += u * v;
+        }
+    }
+    for ((l, &u), &v) in lanes.iter_mut().zip(ra).zip(rb) {
+        *l += u * v;
+    }
+    lanes.iter().sum()
 }
 
 /// [`Merge`] as a function.
@@ -578,6 +732,33 @@ mod tests {
         for v in [&a, &b, &c] {
             assert!(max_diff(g1.get(v.as_tensor()).unwrap(), g2.get(v.as_tensor()).unwrap()) < 1e-5);
         }
+    }
+
+    /// The fused last-layer and merge backward against candle's products and
+    /// [`merge_grads`], on a hidden layer with clipped (zero) values, with and without the
+    /// merge's part.
+    #[test]
+    fn last_layer_and_merge_grads_are_the_products_and_merge_grads() {
+        let (c, rows, b, h, w) = (5, 3, 2, 8, 20);
+        let hidden = random(&[c, b, h, w], 1).relu().unwrap();
+        let gv = random(&[rows, b, h, w], 2);
+        let awt = random(&[c, rows], 3);
+        let n = b * h * w;
+        let (gvh, merged) = last_layer_and_merge_grads(&hidden, &gv, Some(&awt)).unwrap();
+        let flat = |t: &Tensor, r: usize| t.reshape((r, n)).unwrap();
+        let expected = flat(&gv, rows).matmul(&flat(&hidden, c).t().unwrap()).unwrap();
+        assert!(max_diff(&gvh, &expected) < 1e-4);
+        let grad_hidden = awt.matmul(&flat(&gv, rows)).unwrap().reshape((c, b, h, w)).unwrap();
+        let (e0, e1, e2) = merge_grads(&hidden, &grad_hidden).unwrap();
+        let (g0, g1, g2) = merged.unwrap();
+        for (ours, theirs) in [(&g0, &e0), (&g1, &e1), (&g2, &e2)] {
+            assert_eq!(ours.dims(), theirs.dims());
+            assert!(max_diff(ours, theirs) < 1e-5);
+        }
+        let (alone, none) = last_layer_and_merge_grads(&hidden, &gv, None).unwrap();
+        assert!(none.is_none());
+        assert_eq!(max_diff(&alone, &gvh), 0.0, "the same bits without the merge's part");
+        assert!(last_layer_and_merge_grads(&hidden, &gv, Some(&random(&[c, rows + 1], 4))).is_err());
     }
 
     /// Odd and even sizes: the cut-off last row and column get no gradient.
