@@ -256,7 +256,7 @@ impl SyncPtr {
 
 /// `dst (m x n) = [dst +] lhs (m x k) @ rhs (k x n)`, strides in elements (row, column).
 #[allow(clippy::too_many_arguments)]
-unsafe fn matmul(
+pub(super) unsafe fn matmul(
     m: usize,
     n: usize,
     k: usize,

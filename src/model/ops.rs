@@ -12,7 +12,7 @@
 use candle_core::{CpuStorage, CustomOp1, CustomOp2, CustomOp3, Layout, Result, Shape, Tensor};
 use rayon::prelude::*;
 
-use super::conv::SyncPtr;
+use super::conv::{matmul, SyncPtr};
 
 fn contiguous_f32<'a>(storage: &'a CpuStorage, layout: &Layout, op: &str) -> Result<&'a [f32]> {
     let CpuStorage::F32(data) = storage else {
@@ -264,10 +264,10 @@ pub fn last_layer_and_merge_grads(
     Ok((Tensor::from_vec(gvh, (rows, c), dev)?, merged))
 }
 
-/// [`last_layer_and_merge_grads`] on slices. A task is four rows of one image (one row of
-/// 4x4 blocks): per channel, each row's gradient `sum over rows r of (A W)^T[c, r] dV[r]`
-/// is built in a buffer, masked by h's ReLU and block-summed as [`merge_grad`] does; `dV
-/// h^T` is summed per task in 16 lanes, the partials in task order.
+/// [`last_layer_and_merge_grads`] on slices. `dV h^T` by `gemm` per image, the images'
+/// products summed in order. Then a task is four rows of one image (one row of 4x4
+/// blocks): per channel, each row's gradient `sum over rows r of (A W)^T[c, r] dV[r]` is
+/// built in a buffer, masked by h's ReLU and block-summed as [`merge_grad`] does.
 #[allow(clippy::type_complexity)]
 fn header_grad(
     hid: &[f32],
@@ -276,59 +276,31 @@ fn header_grad(
     [c, rows, b, h, w]: [usize; 5],
 ) -> (Vec<f32>, Option<(Vec<f32>, Vec<f32>, Vec<f32>)>) {
     let n = b * h * w;
-    let (p2, p4) = ((h / 2) * (w / 2), (h / 4) * (w / 4));
-    let len = if awt.is_some() { c * n } else { 0 };
-    let (mut g, mut g2, mut g4) =
-        (Vec::with_capacity(len), Vec::with_capacity(len / 4), Vec::with_capacity(len / 16));
-    let (gp, g2p, g4p) = (SyncPtr(g.as_mut_ptr()), SyncPtr(g2.as_mut_ptr()), SyncPtr(g4.as_mut_ptr()));
-    let tasks: Vec<(usize, usize)> = (0..b).flat_map(|img| (0..h / 4).map(move |q| (img, 4 * q))).collect();
-    let partials: Vec<Vec<f32>> = tasks
-        .par_iter()
-        .map(|&(img, y0)| {
+    // dV h^T per image (`gemm` runs a product this thin on one thread), summed in image
+    // order.
+    let p1 = h * w;
+    let partials: Vec<Vec<f32>> = (0..b)
+        .into_par_iter()
+        .map(|img| {
             let mut part = vec![0f32; rows * c];
-            let mut grad = vec![0f32; w];
-            let (mut b2, mut b4) = (vec![0f32; w / 2], vec![0f32; w / 4]);
-            for ch in 0..c {
-                b4.fill(0.0);
-                for y in y0..y0 + 4 {
-                    let at = (img * h + y) * w;
-                    let hrow = &hid[ch * n + at..][..w];
-                    for r in 0..rows {
-                        part[r * c + ch] += lane_dot(&gv[r * n + at..][..w], hrow);
-                    }
-                    let Some(awt) = awt else { continue };
-                    grad.fill(0.0);
-                    for r in 0..rows {
-                        let k = awt[ch * rows + r];
-                        for (d, &v) in grad.iter_mut().zip(&gv[r * n + at..][..w]) {
-                            *d += k * v;
-                        }
-                    }
-                    for (d, &v) in grad.iter_mut().zip(hrow) {
-                        *d = if v > 0.0 { *d } else { 0.0 };
-                    }
-                    // SAFETY: row y of plane (ch, img): this task's alone.
-                    unsafe { std::ptr::copy_nonoverlapping(grad.as_ptr(), gp.get().add(ch * n + at), w) };
-                    if y % 2 == 0 {
-                        b2.fill(0.0);
-                    }
-                    for (s, pair) in b2.iter_mut().zip(grad.chunks_exact(2)) {
-                        *s = *s + pair[0] + pair[1];
-                    }
-                    for (s, quad) in b4.iter_mut().zip(grad.chunks_exact(4)) {
-                        *s = *s + quad[0] + quad[1] + quad[2] + quad[3];
-                    }
-                    if y % 2 == 1 {
-                        let at2 = (ch * b + img) * p2 + (y / 2) * (w / 2);
-                        // SAFETY: row y / 2 of the 2x2 sums of plane (ch, img): this task's.
-                        unsafe { std::ptr::copy_nonoverlapping(b2.as_ptr(), g2p.get().add(at2), w / 2) };
-                    }
-                }
-                if awt.is_some() {
-                    let at4 = (ch * b + img) * p4 + (y0 / 4) * (w / 4);
-                    // SAFETY: row y0 / 4 of the 4x4 sums of plane (ch, img): this task's.
-                    unsafe { std::ptr::copy_nonoverlapping(b4.as_ptr(), g4p.get().add(at4), w / 4) };
-                }
+            // SAFETY: dV's rows of this image (`rows x p1`, rows n apart) times h's
+            // (`p1 x c` read transposed), into `rows x c`: live slices of those sizes.
+            unsafe {
+                matmul(
+                    rows,
+                    c,
+                    p1,
+                    part.as_mut_ptr(),
+                    c,
+                    1,
+                    false,
+                    gv.as_ptr().add(img * p1),
+                    n,
+                    1,
+                    hid.as_ptr().add(img * p1),
+                    1,
+                    n,
+                );
             }
             part
         })
@@ -339,9 +311,19 @@ fn header_grad(
             *d += v;
         }
     }
-    if awt.is_none() {
-        return (gvh, None);
-    }
+    let Some(awt) = awt else { return (gvh, None) };
+    let len = c * n;
+    let (mut g, mut g2, mut g4) =
+        (Vec::with_capacity(len), Vec::with_capacity(len / 4), Vec::with_capacity(len / 16));
+    let task = HeaderGrad {
+        hid,
+        gv,
+        awt,
+        dims: [c, rows, b, h, w],
+        out: [SyncPtr(g.as_mut_ptr()), SyncPtr(g2.as_mut_ptr()), SyncPtr(g4.as_mut_ptr())],
+    };
+    let tasks: Vec<(usize, usize)> = (0..b).flat_map(|img| (0..h / 4).map(move |q| (img, 4 * q))).collect();
+    tasks.par_iter().for_each(|&(img, y0)| task.run(img, y0));
     // SAFETY: the tasks wrote every row of every plane: all rows of g, every second row's
     // 2x2 sums, every fourth row's 4x4 sums.
     unsafe {
@@ -352,20 +334,96 @@ fn header_grad(
     (gvh, Some((g, g2, g4)))
 }
 
-/// `a . b` summed in 16 lanes (`a[i] b[i]` into lane `i % 16`), then the lanes in order.
-fn lane_dot(a: &[f32], b: &[f32]) -> f32 {
-    let mut lanes = [0f32; 16];
-    let (ca, cb) = (a.chunks_exact(16), b.chunks_exact(16));
-    let (ra, rb) = (ca.remainder(), cb.remainder());
-    for (x, y) in ca.zip(cb) {
-        for ((l, &u), &v) in lanes.iter_mut().zip(x).zip(y) {
-            *l += u * v;
+/// What the tasks of [`header_grad`] share: h, dV, `(A W)^T`, `[C, rows, B, H, W]` and
+/// where the gradients and their 2x2 and 4x4 block sums go.
+struct HeaderGrad<'a> {
+    hid: &'a [f32],
+    gv: &'a [f32],
+    awt: &'a [f32],
+    dims: [usize; 5],
+    out: [SyncPtr; 3],
+}
+
+impl HeaderGrad<'_> {
+    /// Rows `y0..y0 + 4` of image `img`. Compiled for AVX-512 and for AVX2 + FMA behind
+    /// run-time checks (16 or 8 lanes of fused multiply-adds, where the baseline build has
+    /// 4 lanes and no FMA), else plain.
+    fn run(&self, img: usize, y0: usize) {
+        #[cfg(target_arch = "x86_64")]
+        {
+            let fma = is_x86_feature_detected!("avx2") && is_x86_feature_detected!("fma");
+            if fma && is_x86_feature_detected!("avx512f") {
+                // SAFETY: the CPU has AVX-512F, AVX2 and FMA (checked just above).
+                return unsafe { self.run_avx512(img, y0) };
+            }
+            if fma {
+                // SAFETY: the CPU has AVX2 and FMA (checked just above).
+                return unsafe { self.run_avx2(img, y0) };
+            }
+        }
+        self.body::<false>(img, y0)
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx512f,avx2,fma")]
+    unsafe fn run_avx512(&self, img: usize, y0: usize) {
+        self.body::<true>(img, y0)
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2,fma")]
+    unsafe fn run_avx2(&self, img: usize, y0: usize) {
+        self.body::<true>(img, y0)
+    }
+
+    #[inline(always)]
+    fn body<const FMA: bool>(&self, img: usize, y0: usize) {
+        let [c, rows, b, h, w] = self.dims;
+        let n = b * h * w;
+        let (p2, p4) = ((h / 2) * (w / 2), (h / 4) * (w / 4));
+        let fma = |a: f32, x: f32, acc: f32| if FMA { a.mul_add(x, acc) } else { acc + a * x };
+        let mut grad = vec![0f32; w];
+        let (mut b2, mut b4) = (vec![0f32; w / 2], vec![0f32; w / 4]);
+        for ch in 0..c {
+            b4.fill(0.0);
+            for y in y0..y0 + 4 {
+                let at = (img * h + y) * w;
+                let hrow = &self.hid[ch * n + at..][..w];
+                grad.fill(0.0);
+                for r in 0..rows {
+                    let k = self.awt[ch * rows + r];
+                    for (d, &v) in grad.iter_mut().zip(&self.gv[r * n + at..][..w]) {
+                        *d = fma(k, v, *d);
+                    }
+                }
+                for (d, &v) in grad.iter_mut().zip(hrow) {
+                    *d = if v > 0.0 { *d } else { 0.0 };
+                }
+                let [g, g2, g4] = self.out;
+                // SAFETY: row y of plane (ch, img): this task's alone.
+                unsafe { std::ptr::copy_nonoverlapping(grad.as_ptr(), g.get().add(ch * n + at), w) };
+                if y % 2 == 0 {
+                    b2.fill(0.0);
+                }
+                for (s, pair) in b2.iter_mut().zip(grad.chunks_exact(2)) {
+                    *s = *s + pair[0] + pair[1];
+                }
+                for (s, quad) in b4.iter_mut().zip(grad.chunks_exact(4)) {
+                    *s = *s + quad[0] + quad[1] + quad[2] + quad[3];
+                }
+                if y % 2 == 1 {
+                    let at2 = (ch * b + img) * p2 + (y / 2) * (w / 2);
+                    // SAFETY: row y / 2 of the 2x2 sums of plane (ch, img): this task's.
+                    unsafe { std::ptr::copy_nonoverlapping(b2.as_ptr(), g2.get().add(at2), w / 2) };
+                }
+                if y % 4 == 3 {
+                    let at4 = (ch * b + img) * p4 + (y / 4) * (w / 4);
+                    // SAFETY: row y / 4 of the 4x4 sums of plane (ch, img): this task's.
+                    unsafe { std::ptr::copy_nonoverlapping(b4.as_ptr(), g4.get().add(at4), w / 4) };
+                }
+            }
         }
     }
-    for ((l, &u), &v) in lanes.iter_mut().zip(ra).zip(rb) {
-        *l += u * v;
-    }
-    lanes.iter().sum()
 }
 
 /// [`Merge`] as a function.
