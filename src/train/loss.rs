@@ -388,62 +388,72 @@ fn prepare(
 
     let mut w_bce = vec![0f32; na * n];
     let mut w_l1 = vec![0f32; na * n];
-    let mut beta = vec![1f32; na];
-    let mut w_sum = vec![0f32; na * b];
-    let mut w_tile = vec![0f32; na * b];
     let tile = cfg.density_tile.max(1);
-    let mut group = vec![0u8; na];
-    for (k, a) in attributes.iter().enumerate() {
-        for j in 0..b {
-            let at = k * n + j * pixels;
+    let group: Vec<u8> = attributes
+        .iter()
+        .map(|a| match a.kind() {
+            AttributeKind::Discrete => 0,
+            AttributeKind::Continuous => 1,
+            AttributeKind::Density => 2,
+        })
+        .collect();
+    let beta: Vec<f32> = attributes
+        .iter()
+        .map(|a| if a.kind() == AttributeKind::Density { cfg.density_beta as f32 } else { 1.0 })
+        .collect();
+    // Frame by frame (attribute k, frame j), in parallel: each writes its own pixels'
+    // weights, and returns its scene-sum and tile weights.
+    let frame_weights: Vec<(f32, f32)> = w_bce
+        .par_chunks_mut(pixels.max(1))
+        .zip(w_l1.par_chunks_mut(pixels.max(1)))
+        .enumerate()
+        .map(|(f, (w_bce, w_l1))| {
+            let (k, at) = (f / b, f * pixels);
             let range = at..at + pixels;
+            let (targets, masks) = (&targets[range.clone()], &masks[range.clone()]);
+            let a = attributes[k];
             match a.kind() {
                 AttributeKind::Discrete => {
-                    group[k] = 0;
-                    let sel = mine(
-                        &logits[range.clone()],
-                        &targets[range.clone()],
-                        &masks[range.clone()],
-                        cfg,
-                        supervision(*a) == Supervision::Intersections,
-                        &mut w_bce[range.clone()],
-                    );
+                    let every_negative = supervision(a) == Supervision::Intersections;
+                    let sel = mine(&logits[range], targets, masks, cfg, every_negative, w_bce);
                     if sel > 0 {
                         let s = (cfg.discrete_weight / (sel as f64 * b as f64 * n_disc)) as f32;
-                        w_bce[range].iter_mut().for_each(|x| *x *= s);
+                        w_bce.iter_mut().for_each(|x| *x *= s);
                     }
+                    (0.0, 0.0)
                 }
                 AttributeKind::Continuous => {
-                    group[k] = 1;
-                    let sel = masks[range.clone()].iter().filter(|m| **m > 0.0).count();
+                    let sel = masks.iter().filter(|m| **m > 0.0).count();
                     if sel > 0 {
                         let s = (cfg.speed_weight / (sel as f64 * b as f64 * n_cont)) as f32;
-                        for i in range {
-                            w_l1[i] = masks[i] * s;
+                        for (d, &m) in w_l1.iter_mut().zip(masks) {
+                            *d = m * s;
                         }
                     }
+                    (0.0, 0.0)
                 }
                 AttributeKind::Density => {
-                    group[k] = 2;
-                    beta[k] = cfg.density_beta as f32;
-                    let occupied = targets[range.clone()].iter().filter(|t| **t > 0.0).count().max(1);
+                    let occupied = targets.iter().filter(|t| **t > 0.0).count().max(1);
                     let s = (cfg.density_pixel_weight / (occupied as f64 * b as f64 * n_dens)) as f32;
-                    w_l1[range.clone()].iter_mut().for_each(|x| *x = s);
-                    w_sum[k * b + j] = (cfg.density_sum_weight / (b as f64 * n_dens)) as f32;
+                    w_l1.iter_mut().for_each(|x| *x = s);
+                    let w_sum = (cfg.density_sum_weight / (b as f64 * n_dens)) as f32;
+                    let mut w_tile = 0.0;
                     if cfg.density_tile_weight > 0.0 {
                         let mut occupied = std::collections::HashSet::new();
-                        for (p, &t) in targets[range].iter().enumerate() {
+                        for (p, &t) in targets.iter().enumerate() {
                             if t > 0.0 {
                                 occupied.insert((p / w / tile, (p % w) / tile));
                             }
                         }
                         let tiles = occupied.len().max(1) as f64;
-                        w_tile[k * b + j] = (cfg.density_tile_weight / (tiles * b as f64 * n_dens)) as f32;
+                        w_tile = (cfg.density_tile_weight / (tiles * b as f64 * n_dens)) as f32;
                     }
+                    (w_sum, w_tile)
                 }
             }
-        }
-    }
+        })
+        .collect();
+    let (w_sum, w_tile): (Vec<f32>, Vec<f32>) = frame_weights.into_iter().unzip();
     let terms = Terms { na, b, pixels, cols: w, tile, targets, w_bce, w_l1, beta, w_sum, w_tile };
     Ok((terms, group, logits))
 }
