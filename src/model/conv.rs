@@ -361,6 +361,34 @@ fn lane_sum(x: &[f32]) -> f32 {
     lanes.iter().sum()
 }
 
+/// Writes `dst[i] = sum of gys[..][at + i]`, zero where the ReLU's output `y[at + i]` is
+/// not positive (with a ReLU), 16 values at a time while they are in registers, and
+/// returns their sum in 16 lanes as [`lane_sum`] adds them (the same bits). One pass, and
+/// the output buffer is not zeroed first.
+fn sum_masked(dst: &mut [std::mem::MaybeUninit<f32>], gys: &[&[f32]], y: Option<&[f32]>, at: usize) -> f32 {
+    let mut lanes = [0f32; 16];
+    for (blk, d) in dst.chunks_mut(16).enumerate() {
+        let (o, len) = (at + 16 * blk, d.len());
+        let mut v = [0f32; 16];
+        v[..len].copy_from_slice(&gys[0][o..o + len]);
+        for gy in &gys[1..] {
+            for (a, &g) in v.iter_mut().zip(&gy[o..o + len]) {
+                *a += g;
+            }
+        }
+        if let Some(y) = y {
+            for (a, &out) in v.iter_mut().zip(&y[o..o + len]) {
+                *a = if out > 0.0 { *a } else { 0.0 };
+            }
+        }
+        for ((l, dd), &a) in lanes.iter_mut().zip(d.iter_mut()).zip(&v) {
+            dd.write(a);
+            *l += a;
+        }
+    }
+    lanes.iter().sum()
+}
+
 /// The backward pass: gradients of the input (when `input_grad`: not for the network's
 /// inputs, where it is the costliest part and unused), the weights and the bias. `gys`
 /// are the gradients of the output, summed (an output that two layers read has one from
@@ -383,27 +411,16 @@ fn backward(
             (std::borrow::Cow::Borrowed(*gy), gy.par_chunks(n.max(1)).map(lane_sum).collect())
         }
         _ => {
-            let mut gz = vec![0f32; gys[0].len()];
-            let gb = gz
+            let len = gys[0].len();
+            let mut gz: Vec<f32> = Vec::with_capacity(len);
+            let relu_out = op.relu.then_some(y);
+            let gb = gz.spare_capacity_mut()[..len]
                 .par_chunks_mut(n.max(1))
                 .enumerate()
-                .map(|(co, dst)| {
-                    let at = co * n;
-                    let len = dst.len();
-                    dst.copy_from_slice(&gys[0][at..at + len]);
-                    for gy in &gys[1..] {
-                        for (d, &gv) in dst.iter_mut().zip(&gy[at..at + len]) {
-                            *d += gv;
-                        }
-                    }
-                    if op.relu {
-                        for (d, &v) in dst.iter_mut().zip(&y[at..at + len]) {
-                            *d = if v > 0.0 { *d } else { 0.0 };
-                        }
-                    }
-                    lane_sum(dst)
-                })
+                .map(|(co, dst)| sum_masked(dst, gys, relu_out, co * n))
                 .collect();
+            // SAFETY: `sum_masked` wrote every element of every channel's chunk.
+            unsafe { gz.set_len(len) };
             (gz.into(), gb)
         }
     };
