@@ -275,12 +275,17 @@ impl Task<'_> {
                 *a = if FMA { v.mul_add(w, *a) } else { *a + v * w };
             }
         });
-        // Channel-major, one output channel at a time (sequential writes).
+        // Channel-major, a block of pixels at a time: the block's accumulators (`BLOCK x
+        // cp`) stay in the L1 cache while every channel's row of them is written.
         let mut out = vec![0f32; g.c_out * pixels];
-        for (co, dst) in out.chunks_exact_mut(pixels).enumerate() {
-            for (d, a) in dst.iter_mut().zip(acc.chunks_exact(cp)) {
-                let v = a[co];
-                *d = if self.relu { v.max(0.0) } else { v };
+        for (blk, a) in acc.chunks(BLOCK * cp).enumerate() {
+            let p0 = blk * BLOCK;
+            for co in 0..g.c_out {
+                let dst = &mut out[co * pixels + p0..][..a.len() / cp];
+                for (d, a) in dst.iter_mut().zip(a.chunks_exact(cp)) {
+                    let v = a[co];
+                    *d = if self.relu { v.max(0.0) } else { v };
+                }
             }
         }
         out
@@ -319,11 +324,16 @@ impl Task<'_> {
         let (g, cp, kk, n) = (self.g, self.cp, self.g.k * self.g.k, self.g.n());
         let rows = oy0..(oy0 + ROWS).min(g.ho);
         let pixels = rows.len() * g.wo;
-        // This task's output gradient, pixel-major.
+        // This task's output gradient, pixel-major, a block of pixels at a time (their
+        // `BLOCK x cp` values stay in the L1 cache while every channel is read into them).
         let mut gl = vec![0f32; pixels * cp];
-        for co in 0..g.c_out {
-            for (p, &v) in gz[co * n + (b * g.ho + oy0) * g.wo..][..pixels].iter().enumerate() {
-                gl[p * cp + co] = v;
+        let at = (b * g.ho + oy0) * g.wo;
+        for (blk, dst) in gl.chunks_mut(BLOCK * cp).enumerate() {
+            let (p0, len) = (blk * BLOCK, dst.len() / cp);
+            for co in 0..g.c_out {
+                for (d, &v) in dst.chunks_exact_mut(cp).zip(&gz[co * n + at + p0..][..len]) {
+                    d[co] = v;
+                }
             }
         }
         let mut part = vec![0f32; g.c * kk * cp];
