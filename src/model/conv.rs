@@ -366,11 +366,22 @@ fn lane_sum(x: &[f32]) -> f32 {
 /// returns their sum in 16 lanes as [`lane_sum`] adds them (the same bits). One pass, and
 /// the output buffer is not zeroed first.
 fn sum_masked(dst: &mut [std::mem::MaybeUninit<f32>], gys: &[&[f32]], y: Option<&[f32]>, at: usize) -> f32 {
-    let mut lanes = [0f32; 16];
-    for (blk, d) in dst.chunks_mut(16).enumerate() {
-        let (o, len) = (at + 16 * blk, d.len());
+    // One block of up to 16 values at `o` (`N` a constant for whole blocks, so that the
+    // block is a few vector moves rather than a call to `memcpy`).
+    #[inline(always)]
+    fn block<const N: usize>(
+        d: &mut [std::mem::MaybeUninit<f32>],
+        lanes: &mut [f32; 16],
+        gys: &[&[f32]],
+        y: Option<&[f32]>,
+        o: usize,
+        len: usize,
+    ) {
         let mut v = [0f32; 16];
-        v[..len].copy_from_slice(&gys[0][o..o + len]);
+        let len = if N == 16 { 16 } else { len };
+        for (a, &g) in v.iter_mut().zip(&gys[0][o..o + len]) {
+            *a = g;
+        }
         for gy in &gys[1..] {
             for (a, &g) in v.iter_mut().zip(&gy[o..o + len]) {
                 *a += g;
@@ -386,6 +397,16 @@ fn sum_masked(dst: &mut [std::mem::MaybeUninit<f32>], gys: &[&[f32]], y: Option<
             *l += a;
         }
     }
+    let mut lanes = [0f32; 16];
+    let mut blocks = dst.chunks_exact_mut(16);
+    let mut o = at;
+    for d in &mut blocks {
+        block::<16>(d, &mut lanes, gys, y, o, 16);
+        o += 16;
+    }
+    let rest = blocks.into_remainder();
+    let len = rest.len();
+    block::<0>(rest, &mut lanes, gys, y, o, len);
     lanes.iter().sum()
 }
 

@@ -54,6 +54,9 @@ pub(super) fn max_density(k: usize, c_out: usize, pass: Pass) -> f64 {
 
 /// Output rows per task.
 const ROWS: usize = 8;
+/// Partial sums of a weight gradient, each over consecutive tasks' rows: enough to keep 2
+/// to 4 threads busy, few enough that zeroing and summing them is small beside the work.
+const WEIGHT_GRAD_PARTIALS: usize = 8;
 /// Accumulators per output pixel are `C_out` rounded up to a multiple of this.
 const CHUNK: usize = 8;
 /// Input values per block when looking for non-zeros: a block's non-zeros are the set bits
@@ -277,72 +280,77 @@ impl Task<'_> {
         });
         // Channel-major, a block of pixels at a time: the block's accumulators (`BLOCK x
         // cp`) stay in the L1 cache while every channel's row of them is written.
-        let mut out = vec![0f32; g.c_out * pixels];
+        let mut out: Vec<f32> = Vec::with_capacity(g.c_out * pixels);
+        let spare = &mut out.spare_capacity_mut()[..g.c_out * pixels];
         for (blk, a) in acc.chunks(BLOCK * cp).enumerate() {
             let p0 = blk * BLOCK;
             for co in 0..g.c_out {
-                let dst = &mut out[co * pixels + p0..][..a.len() / cp];
+                let dst = &mut spare[co * pixels + p0..][..a.len() / cp];
                 for (d, a) in dst.iter_mut().zip(a.chunks_exact(cp)) {
                     let v = a[co];
-                    *d = if self.relu { v.max(0.0) } else { v };
+                    d.write(if self.relu { v.max(0.0) } else { v });
                 }
             }
         }
+        // SAFETY: the blocks cover every pixel, and each writes every channel's row.
+        unsafe { out.set_len(g.c_out * pixels) };
         out
     }
 
-    /// The weight gradient's partial over output rows `oy0..` of image `b`:
-    /// `[input channel][tap][cp output channels]`.
-    fn weight_grad(&self, gz: &[f32], b: usize, oy0: usize) -> Vec<f32> {
+    /// The weight gradient's partial over `blocks`, each [`ROWS`] output rows `oy0..` of
+    /// image `b`: `[input channel][tap][cp output channels]`.
+    fn weight_grad(&self, gz: &[f32], blocks: &[(usize, usize)]) -> Vec<f32> {
         #[cfg(target_arch = "x86_64")]
         if Task::wide() {
             // SAFETY: the CPU has AVX-512F, AVX2 and FMA (checked just above).
-            return unsafe { self.weight_grad_avx512(gz, b, oy0) };
+            return unsafe { self.weight_grad_avx512(gz, blocks) };
         }
         #[cfg(target_arch = "x86_64")]
         if Task::fast() {
             // SAFETY: the CPU has AVX2 and FMA (checked just above).
-            return unsafe { self.weight_grad_avx2(gz, b, oy0) };
+            return unsafe { self.weight_grad_avx2(gz, blocks) };
         }
-        self.weight_grad_body::<false>(gz, b, oy0)
+        self.weight_grad_body::<false>(gz, blocks)
     }
 
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx2,fma")]
-    unsafe fn weight_grad_avx2(&self, gz: &[f32], b: usize, oy0: usize) -> Vec<f32> {
-        self.weight_grad_body::<true>(gz, b, oy0)
+    unsafe fn weight_grad_avx2(&self, gz: &[f32], blocks: &[(usize, usize)]) -> Vec<f32> {
+        self.weight_grad_body::<true>(gz, blocks)
     }
 
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx512f,avx2,fma")]
-    unsafe fn weight_grad_avx512(&self, gz: &[f32], b: usize, oy0: usize) -> Vec<f32> {
-        self.weight_grad_body::<true>(gz, b, oy0)
+    unsafe fn weight_grad_avx512(&self, gz: &[f32], blocks: &[(usize, usize)]) -> Vec<f32> {
+        self.weight_grad_body::<true>(gz, blocks)
     }
 
     #[inline(always)]
-    fn weight_grad_body<const FMA: bool>(&self, gz: &[f32], b: usize, oy0: usize) -> Vec<f32> {
+    fn weight_grad_body<const FMA: bool>(&self, gz: &[f32], blocks: &[(usize, usize)]) -> Vec<f32> {
         let (g, cp, kk, n) = (self.g, self.cp, self.g.k * self.g.k, self.g.n());
-        let rows = oy0..(oy0 + ROWS).min(g.ho);
-        let pixels = rows.len() * g.wo;
-        // This task's output gradient, pixel-major, a block of pixels at a time (their
-        // `BLOCK x cp` values stay in the L1 cache while every channel is read into them).
-        let mut gl = vec![0f32; pixels * cp];
-        let at = (b * g.ho + oy0) * g.wo;
-        for (blk, dst) in gl.chunks_mut(BLOCK * cp).enumerate() {
-            let (p0, len) = (blk * BLOCK, dst.len() / cp);
-            for co in 0..g.c_out {
-                for (d, &v) in dst.chunks_exact_mut(cp).zip(&gz[co * n + at + p0..][..len]) {
-                    d[co] = v;
+        let mut gl = vec![0f32; ROWS * g.wo * cp];
+        let mut part = vec![0f32; g.c * kk * cp];
+        for &(b, oy0) in blocks {
+            let rows = oy0..(oy0 + ROWS).min(g.ho);
+            let pixels = rows.len() * g.wo;
+            // This block's output gradient, pixel-major, 16 pixels at a time (their `16 x
+            // cp` values stay in the L1 cache while every channel is read into them).
+            let at = (b * g.ho + oy0) * g.wo;
+            for (blk, dst) in gl[..pixels * cp].chunks_mut(BLOCK * cp).enumerate() {
+                let (p0, len) = (blk * BLOCK, dst.len() / cp);
+                for co in 0..g.c_out {
+                    for (d, &v) in dst.chunks_exact_mut(cp).zip(&gz[co * n + at + p0..][..len]) {
+                        d[co] = v;
+                    }
                 }
             }
+            visit::<FMA>(g, self.hits, self.x, b, rows, |c, tap, v, at| {
+                let gr = &gl[at * cp..][..cp];
+                for (d, &gv) in part[(c * kk + tap) * cp..][..cp].iter_mut().zip(gr) {
+                    *d = if FMA { v.mul_add(gv, *d) } else { *d + v * gv };
+                }
+            });
         }
-        let mut part = vec![0f32; g.c * kk * cp];
-        visit::<FMA>(g, self.hits, self.x, b, rows, |c, tap, v, at| {
-            let gr = &gl[at * cp..][..cp];
-            for (d, &gv) in part[(c * kk + tap) * cp..][..cp].iter_mut().zip(gr) {
-                *d = if FMA { v.mul_add(gv, *d) } else { *d + v * gv };
-            }
-        });
         part
     }
 }
@@ -364,13 +372,18 @@ pub(super) fn forward(g: &Geo, x: &[f32], w: &[f32], bias: &[f32], relu: bool) -
     let task = Task { g, hits, x, relu, cp };
     // Each task's outputs, channel-major over its rows: `C_out x rows W'`.
     let outs: Vec<Vec<f32>> = tasks.par_iter().map(|&(b, oy0)| task.forward(&wt, &first, b, oy0)).collect();
-    let mut y = vec![0f32; g.c_out * n];
-    y.par_chunks_mut(n).enumerate().for_each(|(co, plane)| {
+    let mut y: Vec<f32> = Vec::with_capacity(g.c_out * n);
+    y.spare_capacity_mut()[..g.c_out * n].par_chunks_mut(n.max(1)).enumerate().for_each(|(co, plane)| {
         for (&(b, oy0), out) in tasks.iter().zip(&outs) {
             let pixels = out.len() / g.c_out;
-            plane[(b * g.ho + oy0) * g.wo..][..pixels].copy_from_slice(&out[co * pixels..][..pixels]);
+            let dst = &mut plane[(b * g.ho + oy0) * g.wo..][..pixels];
+            for (d, &v) in dst.iter_mut().zip(&out[co * pixels..][..pixels]) {
+                d.write(v);
+            }
         }
     });
+    // SAFETY: the tasks' rows cover every image's output rows, in every channel's plane.
+    unsafe { y.set_len(g.c_out * n) };
     y
 }
 
@@ -380,7 +393,11 @@ pub(super) fn weight_grad(g: &Geo, x: &[f32], gz: &[f32]) -> Vec<f32> {
     let (kk, cp) = (g.k * g.k, g.c_out.next_multiple_of(CHUNK));
     let hits = (&Hits::new(g.h, g.ho, g), &Hits::new(g.w, g.wo, g));
     let task = Task { g, hits, x, relu: false, cp };
-    let partials: Vec<Vec<f32>> = tasks(g).par_iter().map(|&(b, oy0)| task.weight_grad(gz, b, oy0)).collect();
+    // Consecutive blocks of rows share a partial: at most `WEIGHT_GRAD_PARTIALS` of
+    // them to zero and sum (a partial of a 128-channel layer is 590 kB).
+    let blocks = tasks(g);
+    let per = blocks.len().div_ceil(WEIGHT_GRAD_PARTIALS).max(1);
+    let partials: Vec<Vec<f32>> = blocks.par_chunks(per).map(|blocks| task.weight_grad(gz, blocks)).collect();
     let sum = sum_partials(&partials, cp);
     let mut gw = vec![0f32; g.c_out * g.c * kk];
     for (i, s) in sum.chunks_exact(cp).enumerate() {
@@ -407,6 +424,8 @@ mod tests {
             (30, 1, 21, 50, 32, 3, 2),
             (4, 2, 9, 33, 13, 1, 1),
             (3, 1, 6, 7, 9, 3, 2),
+            // 3 x 9 blocks of rows: more than one per partial of the weight gradient.
+            (6, 3, 70, 20, 16, 3, 1),
         ]
         .iter()
         .enumerate()
@@ -454,11 +473,18 @@ mod tests {
         let gz = sparse_values(32 * g.n(), 1.0, 12);
         let hits = (&Hits::new(g.h, g.ho, &g), &Hits::new(g.w, g.wo, &g));
         let task = Task { g: &g, hits, x: &x, relu: true, cp: 32 };
-        for (b, oy0) in super::tasks(&g) {
+        let blocks = super::tasks(&g);
+        for &(b, oy0) in &blocks {
             // SAFETY: the CPU has AVX-512F, AVX2 and FMA (`Task::wide`).
             unsafe {
                 assert_eq!(task.forward_avx512(&wt, &first, b, oy0), task.forward_avx2(&wt, &first, b, oy0));
-                assert_eq!(task.weight_grad_avx512(&gz, b, oy0), task.weight_grad_avx2(&gz, b, oy0));
+            }
+        }
+        // One block, and several into one partial.
+        for blocks in [&blocks[..1], &blocks[..]] {
+            // SAFETY: as above.
+            unsafe {
+                assert_eq!(task.weight_grad_avx512(&gz, blocks), task.weight_grad_avx2(&gz, blocks));
             }
         }
     }
