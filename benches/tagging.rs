@@ -15,7 +15,9 @@
 //! - the training set of the 3 logs (`train::Dataset`, every 5th frame): bytes per frame
 //!   packed (zstd, what the trainer holds) and unpacked, and drawing a batch of 8 (unpack
 //!   the frames into input tensors, targets and masks) beside a training step on that
-//!   batch (forward, loss, backward), round robin, median of 5.
+//!   batch (forward, loss, backward), round robin with the shipped network's inference on
+//!   that batch (as the tagger runs it) and a matmul, median of 11 rounds; the step's
+//!   ratio to inference is the median of each round's ratio.
 
 use std::time::Instant;
 
@@ -199,7 +201,7 @@ fn training_set(paths: &[std::path::PathBuf], net: &sdvsearch::model::EmbeddingN
     let b = candle_core::Tensor::randn(0f32, 1.0, (1024, 1024), &dev).unwrap();
     let mm = || a.matmul(&b).unwrap().elem_count();
     let mut times = [(); 4].map(|_| Vec::new());
-    for round in 0..=7 {
+    for round in 0..=11 {
         let mut clock = |i: usize, f: &dyn Fn() -> usize| {
             let t = Instant::now();
             std::hint::black_box(f());
@@ -212,6 +214,9 @@ fn training_set(paths: &[std::path::PathBuf], net: &sdvsearch::model::EmbeddingN
         clock(2, &infer);
         clock(3, &mm);
     }
+    // The step against the inference of its own round: the host's speed drifts between
+    // rounds, less within one.
+    let ratio = median(times[1].iter().zip(&times[2]).map(|(s, i)| s / i).collect());
     let [d, s, inf, mm_s] = times.map(median);
     let parts = parts.into_inner();
     let part = |i: usize| median(parts[1..].iter().map(|p| p[i]).collect());
@@ -230,12 +235,13 @@ fn training_set(paths: &[std::path::PathBuf], net: &sdvsearch::model::EmbeddingN
     println!(
         "the shipped network on that batch of 8 real frames, in the same rounds: inference as the tagger runs it \
          {:.1} ms ({:.1} frames/s, {gflops:.1} GFLOP/s = {:.0} % of matmul at {matmul:.1} GFLOP/s); \
-         the training step {:.2}x that inference (its forward pass keeping the trace {:.1} ms, loss {:.1} ms, \
-         backward {:.1} ms)",
+         the training step {:.1} ms, {:.2}x that inference (median of the rounds' ratios; its forward pass \
+         keeping the trace {:.1} ms, loss {:.1} ms, backward {:.1} ms)",
         inf * 1e3,
         8.0 / inf,
         100.0 * gflops / matmul,
-        s / inf,
+        s * 1e3,
+        ratio,
         part(0) * 1e3,
         part(1) * 1e3,
         part(2) * 1e3,
