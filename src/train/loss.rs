@@ -121,6 +121,8 @@ struct Terms {
     w_sum: Vec<f32>,
     /// Per attribute and frame.
     w_tile: Vec<f32>,
+    /// The tile column of each pixel column.
+    tile_col: Vec<u32>,
 }
 
 impl Terms {
@@ -136,26 +138,40 @@ impl Terms {
         self.cols.div_ceil(self.tile)
     }
 
-    /// The tile of pixel `p` of a frame.
-    fn tile_of(&self, p: usize) -> usize {
-        (p / self.cols / self.tile) * self.tiles_across() + (p % self.cols) / self.tile
-    }
-
-    /// Per tile of frame `j` of attribute `k`: `sum relu(x) - sum t`.
+    /// Per tile of frame `j` of attribute `k`: `sum relu(x) - sum t`, the pixels added in
+    /// order.
     fn tile_errors(&self, x: &[f32], k: usize, j: usize) -> Vec<f32> {
         let rows = self.pixels / self.cols;
-        let mut err = vec![0f32; rows.div_ceil(self.tile) * self.tiles_across()];
+        let across = self.tiles_across();
+        let mut err = vec![0f32; rows.div_ceil(self.tile) * across];
         let at = (k * self.b + j) * self.pixels;
-        for p in 0..self.pixels {
-            err[self.tile_of(p)] += x[at + p].max(0.0) - self.targets[at + p];
+        for (r, (xs, ts)) in x[at..at + self.pixels]
+            .chunks(self.cols)
+            .zip(self.targets[at..at + self.pixels].chunks(self.cols))
+            .enumerate()
+        {
+            let row = &mut err[(r / self.tile) * across..][..across];
+            for ((&v, &t), &tc) in xs.iter().zip(ts).zip(&self.tile_col) {
+                row[tc as usize] += v.max(0.0) - t;
+            }
         }
         err
     }
 
-    fn attribute(&self, x: &[f32], k: usize) -> f32 {
-        let n = self.b * self.pixels;
+    /// Every attribute's term, each its frames' terms added in frame order (the frames
+    /// computed in parallel).
+    fn per_attribute(&self, x: &[f32]) -> Vec<f32> {
+        let frames: Vec<f32> =
+            (0..self.na * self.b).into_par_iter().map(|f| self.frame(x, f / self.b, f % self.b)).collect();
+        frames.chunks(self.b.max(1)).map(|f| f.iter().sum()).collect()
+    }
+
+    /// The term of frame `j` of attribute `k`: its pixels', then its scene sum's and its
+    /// tiles'.
+    fn frame(&self, x: &[f32], k: usize, j: usize) -> f32 {
         let mut total = 0f32;
-        let range = k * n..(k + 1) * n;
+        let at = (k * self.b + j) * self.pixels;
+        let range = at..at + self.pixels;
         let beta = self.beta[k];
         for (((&v, &t), &wb), &wl) in x[range.clone()]
             .iter()
@@ -172,61 +188,63 @@ impl Terms {
                 total += wl * (q * q / (2.0 * beta) + (d - q));
             }
         }
-        for j in 0..self.b {
-            let w = self.w_sum[k * self.b + j];
-            if w != 0.0 {
-                let (xs, ts) = self.sums(x, k, j);
-                let d = (xs - ts).abs();
+        let w = self.w_sum[k * self.b + j];
+        if w != 0.0 {
+            let (xs, ts) = self.sums(x, k, j);
+            let d = (xs - ts).abs();
+            let q = d.min(1.0);
+            total += w * (q * q / 2.0 + (d - q));
+        }
+        let w = self.w_tile[k * self.b + j];
+        if w != 0.0 {
+            for e in self.tile_errors(x, k, j) {
+                let d = e.abs();
                 let q = d.min(1.0);
                 total += w * (q * q / 2.0 + (d - q));
-            }
-            let w = self.w_tile[k * self.b + j];
-            if w != 0.0 {
-                for e in self.tile_errors(x, k, j) {
-                    let d = e.abs();
-                    let q = d.min(1.0);
-                    total += w * (q * q / 2.0 + (d - q));
-                }
             }
         }
         total
     }
 
-    /// d(attribute k's term)/dx, times `g`, into `dx` (attribute k's values).
-    fn attribute_grad(&self, x: &[f32], k: usize, g: f32, dx: &mut [f32]) {
-        let n = self.b * self.pixels;
-        for j in 0..self.b {
-            let w = self.w_sum[k * self.b + j];
-            let sum_grad = if w != 0.0 {
-                let (xs, ts) = self.sums(x, k, j);
-                w * smooth_l1_grad(xs - ts, 1.0)
-            } else {
-                0.0
-            };
-            let w = self.w_tile[k * self.b + j];
-            let tile_grad: Vec<f32> = if w != 0.0 {
-                self.tile_errors(x, k, j).into_iter().map(|e| w * smooth_l1_grad(e, 1.0)).collect()
-            } else {
-                Vec::new()
-            };
-            for p in 0..self.pixels {
-                let local = j * self.pixels + p;
-                let i = k * n + local;
+    /// d(frame j of attribute k's term)/dx, times `g`, into `dx` (that frame's values).
+    fn frame_grad(&self, x: &[f32], k: usize, j: usize, g: f32, dx: &mut [f32]) {
+        let w = self.w_sum[k * self.b + j];
+        let sum_grad = if w != 0.0 {
+            let (xs, ts) = self.sums(x, k, j);
+            w * smooth_l1_grad(xs - ts, 1.0)
+        } else {
+            0.0
+        };
+        let w = self.w_tile[k * self.b + j];
+        let tile_grad: Vec<f32> = if w != 0.0 {
+            self.tile_errors(x, k, j).into_iter().map(|e| w * smooth_l1_grad(e, 1.0)).collect()
+        } else {
+            Vec::new()
+        };
+        let across = self.tiles_across();
+        let at = (k * self.b + j) * self.pixels;
+        let beta = self.beta[k];
+        for (r, d) in dx.chunks_mut(self.cols).enumerate() {
+            let row = at + r * self.cols;
+            let tiles =
+                if tile_grad.is_empty() { &[][..] } else { &tile_grad[(r / self.tile) * across..][..across] };
+            for (c, d) in d.iter_mut().enumerate() {
+                let i = row + c;
                 let (v, t) = (x[i], self.targets[i]);
-                let mut d = 0.0;
+                let mut grad = 0.0;
                 if self.w_bce[i] != 0.0 {
-                    d += self.w_bce[i] * (1.0 / (1.0 + (-v).exp()) - t);
+                    grad += self.w_bce[i] * (1.0 / (1.0 + (-v).exp()) - t);
                 }
                 if self.w_l1[i] != 0.0 {
-                    d += self.w_l1[i] * smooth_l1_grad(v - t, self.beta[k]);
+                    grad += self.w_l1[i] * smooth_l1_grad(v - t, beta);
                 }
                 if v > 0.0 {
-                    d += sum_grad;
-                    if !tile_grad.is_empty() {
-                        d += tile_grad[self.tile_of(p)];
+                    grad += sum_grad;
+                    if !tiles.is_empty() {
+                        grad += tiles[self.tile_col[c] as usize];
                     }
                 }
-                dx[local] = g * d;
+                *d = g * grad;
             }
         }
     }
@@ -243,7 +261,7 @@ impl candle_core::CustomOp1 for Terms {
         layout: &candle_core::Layout,
     ) -> Result<(candle_core::CpuStorage, candle_core::Shape)> {
         let x = values(storage, layout, self.na * self.b * self.pixels)?;
-        let out: Vec<f32> = (0..self.na).into_par_iter().map(|k| self.attribute(x, k)).collect();
+        let out = self.per_attribute(x);
         Ok((candle_core::CpuStorage::F32(out), candle_core::Shape::from(self.na)))
     }
 
@@ -256,7 +274,9 @@ impl candle_core::CustomOp1 for Terms {
         };
         let x = values(cpu, layout, self.na * n)?;
         let mut dx = vec![0f32; self.na * n];
-        dx.par_chunks_mut(n).enumerate().for_each(|(k, d)| self.attribute_grad(x, k, g[k], d));
+        dx.par_chunks_mut(self.pixels.max(1))
+            .enumerate()
+            .for_each(|(f, d)| self.frame_grad(x, f / self.b, f % self.b, g[f / self.b], d));
         drop(storage);
         Ok(Some(Tensor::from_vec(dx, arg.dims(), arg.device())?))
     }
@@ -337,9 +357,11 @@ pub fn loss_and_grad(
 ) -> Result<(LossParts, Tensor)> {
     let (terms, group, x) = prepare(v, targets, masks, attributes, cfg)?;
     let n = terms.b * terms.pixels;
-    let values: Vec<f32> = (0..terms.na).into_par_iter().map(|k| terms.attribute(&x, k)).collect();
+    let values = terms.per_attribute(&x);
     let mut dx = vec![0f32; terms.na * n];
-    dx.par_chunks_mut(n.max(1)).enumerate().for_each(|(k, d)| terms.attribute_grad(&x, k, 1.0, d));
+    dx.par_chunks_mut(terms.pixels.max(1))
+        .enumerate()
+        .for_each(|(f, d)| terms.frame_grad(&x, f / terms.b, f % terms.b, 1.0, d));
     Ok((parts(&values, &group), Tensor::from_vec(dx, v.dims(), v.device())?))
 }
 
@@ -454,7 +476,8 @@ fn prepare(
         })
         .collect();
     let (w_sum, w_tile): (Vec<f32>, Vec<f32>) = frame_weights.into_iter().unzip();
-    let terms = Terms { na, b, pixels, cols: w, tile, targets, w_bce, w_l1, beta, w_sum, w_tile };
+    let tile_col = (0..w).map(|c| (c / tile) as u32).collect();
+    let terms = Terms { na, b, pixels, cols: w, tile, targets, w_bce, w_l1, beta, w_sum, w_tile, tile_col };
     Ok((terms, group, logits))
 }
 
@@ -591,7 +614,20 @@ mod tests {
         let theirs = (((bce + l1).unwrap() + sum_l1).unwrap() + tile_l1).unwrap();
 
         let ours = x
-            .apply_op1(Terms { na, b, pixels, cols, tile, targets, w_bce, w_l1, beta, w_sum, w_tile })
+            .apply_op1(Terms {
+                na,
+                b,
+                pixels,
+                cols,
+                tile,
+                targets,
+                w_bce,
+                w_l1,
+                beta,
+                w_sum,
+                w_tile,
+                tile_col: (0..cols).map(|c| (c / tile) as u32).collect(),
+            })
             .unwrap();
         let diff = |a: &Tensor, b: &Tensor| -> f32 {
             (a - b).unwrap().abs().unwrap().flatten_all().unwrap().max(0).unwrap().to_scalar().unwrap()
