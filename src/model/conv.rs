@@ -215,6 +215,9 @@ impl Geo {
 
     /// Adds a band's column-matrix gradient (`kk x T`) onto the input gradient.
     fn scatter(&self, gcols: &[f32], band: (usize, usize, usize), gx: SyncPtr) {
+        if self.s == 2 {
+            return self.scatter_s2(gcols, band, gx);
+        }
         let (b, y0, y1) = band;
         let t = (y1 - y0) * self.wo;
         let plane = self.h * self.w;
@@ -234,6 +237,64 @@ impl Geo {
                         for ox in lo..hi {
                             line[ox * self.s + kx - self.p] += from[ox];
                         }
+                    }
+                }
+            }
+        }
+    }
+}
+
+impl Geo {
+    /// [`Geo::scatter`] at stride 2. A tap's row of the column matrix lands on every other
+    /// column of an input row (`2 ox + kx - p`), so it is added into that row's even or odd
+    /// phase, contiguously, in a buffer of the band's input rows; then each row's two
+    /// phases are interleaved into the input gradient once per channel, where adding
+    /// every tap at a stride of two took nine strided passes.
+    fn scatter_s2(&self, gcols: &[f32], band: (usize, usize, usize), gx: SyncPtr) {
+        let (b, y0, y1) = band;
+        let t = (y1 - y0) * self.wo;
+        let plane = self.h * self.w;
+        let half = self.w.div_ceil(2);
+        // The input rows this band's taps reach.
+        let iy_lo = (2 * y0).saturating_sub(self.p);
+        let iy_hi = (2 * (y1 - 1) + self.k).saturating_sub(self.p).min(self.h);
+        let rows = iy_hi.saturating_sub(iy_lo);
+        let mut phases = vec![0f32; rows * 2 * half];
+        for c in 0..self.c {
+            phases.fill(0.0);
+            for ky in 0..self.k {
+                for kx in 0..self.k {
+                    let src = &gcols[((c * self.k + ky) * self.k + kx) * t..][..t];
+                    let (lo, hi) = self.valid_cols(kx);
+                    if lo == hi {
+                        continue;
+                    }
+                    // Output column lo reads input column 2 lo + kx - p (inside the row).
+                    let first = 2 * lo + kx - self.p;
+                    let (q, j0) = (first % 2, first / 2);
+                    for (i, oy) in (y0..y1).enumerate() {
+                        let Some(iy) = self.input_row(oy, ky) else { continue };
+                        let dst = &mut phases[((iy - iy_lo) * 2 + q) * half + j0..][..hi - lo];
+                        for (d, &v) in dst.iter_mut().zip(&src[i * self.wo + lo..][..hi - lo]) {
+                            *d += v;
+                        }
+                    }
+                }
+            }
+            // SAFETY: bands scattered concurrently touch disjoint input rows (see
+            // `backward`); these are this band's rows of plane (c, b).
+            let dst = unsafe {
+                std::slice::from_raw_parts_mut(
+                    gx.get().add((c * self.b + b) * plane + iy_lo * self.w),
+                    rows * self.w,
+                )
+            };
+            for (line, ph) in dst.chunks_exact_mut(self.w).zip(phases.chunks_exact(2 * half)) {
+                let (even, odd) = ph.split_at(half);
+                for ((pair, &e), &o) in line.chunks_mut(2).zip(even).zip(odd) {
+                    pair[0] += e;
+                    if let Some(v) = pair.get_mut(1) {
+                        *v += o;
                     }
                 }
             }
