@@ -208,19 +208,33 @@ impl Terms {
 
     /// d(frame j of attribute k's term)/dx, times `g`, into `dx` (that frame's values).
     fn frame_grad(&self, x: &[f32], k: usize, j: usize, g: f32, dx: &mut [f32]) {
+        self.frame_and_grad::<false>(x, k, j, g, dx);
+    }
+
+    /// [`Terms::frame_grad`], and with `VALUE` the frame's term as well (what
+    /// [`Terms::frame`] computes, in one pass over the frame instead of two; the
+    /// cross-entropy's exponential is shared by its value and its gradient).
+    fn frame_and_grad<const VALUE: bool>(
+        &self,
+        x: &[f32],
+        k: usize,
+        j: usize,
+        g: f32,
+        dx: &mut [f32],
+    ) -> f32 {
+        let mut total = 0f32;
         let w = self.w_sum[k * self.b + j];
-        let sum_grad = if w != 0.0 {
+        let (sum_grad, sum_term) = if w != 0.0 {
             let (xs, ts) = self.sums(x, k, j);
-            w * smooth_l1_grad(xs - ts, 1.0)
+            let d = (xs - ts).abs();
+            let q = d.min(1.0);
+            (w * smooth_l1_grad(xs - ts, 1.0), w * (q * q / 2.0 + (d - q)))
         } else {
-            0.0
+            (0.0, 0.0)
         };
         let w = self.w_tile[k * self.b + j];
-        let tile_grad: Vec<f32> = if w != 0.0 {
-            self.tile_errors(x, k, j).into_iter().map(|e| w * smooth_l1_grad(e, 1.0)).collect()
-        } else {
-            Vec::new()
-        };
+        let errors = if w != 0.0 { self.tile_errors(x, k, j) } else { Vec::new() };
+        let tile_grad: Vec<f32> = errors.iter().map(|&e| w * smooth_l1_grad(e, 1.0)).collect();
         let across = self.tiles_across();
         let at = (k * self.b + j) * self.pixels;
         let beta = self.beta[k];
@@ -231,12 +245,25 @@ impl Terms {
             for (c, d) in d.iter_mut().enumerate() {
                 let i = row + c;
                 let (v, t) = (x[i], self.targets[i]);
+                let (wb, wl) = (self.w_bce[i], self.w_l1[i]);
                 let mut grad = 0.0;
-                if self.w_bce[i] != 0.0 {
-                    grad += self.w_bce[i] * (1.0 / (1.0 + (-v).exp()) - t);
+                if wb != 0.0 {
+                    // e = exp(-|v|): ln(1 + exp(-|v|)) for the value, and sigmoid(v) is
+                    // 1 / (1 + e) for v >= 0, e / (1 + e) below.
+                    let e = (-v.abs()).exp();
+                    let sigmoid = if v >= 0.0 { 1.0 / (1.0 + e) } else { e / (1.0 + e) };
+                    grad += wb * (sigmoid - t);
+                    if VALUE {
+                        total += wb * (v.max(0.0) - v * t + e.ln_1p());
+                    }
                 }
-                if self.w_l1[i] != 0.0 {
-                    grad += self.w_l1[i] * smooth_l1_grad(v - t, beta);
+                if wl != 0.0 {
+                    grad += wl * smooth_l1_grad(v - t, beta);
+                    if VALUE {
+                        let d = (v - t).abs();
+                        let q = d.min(beta);
+                        total += wl * (q * q / (2.0 * beta) + (d - q));
+                    }
                 }
                 if v > 0.0 {
                     grad += sum_grad;
@@ -247,6 +274,15 @@ impl Terms {
                 *d = g * grad;
             }
         }
+        if VALUE {
+            total += sum_term;
+            for e in errors {
+                let d = e.abs();
+                let q = d.min(1.0);
+                total += w * (q * q / 2.0 + (d - q));
+            }
+        }
+        total
     }
 }
 
@@ -357,11 +393,13 @@ pub fn loss_and_grad(
 ) -> Result<(LossParts, Tensor)> {
     let (terms, group, x) = prepare(v, targets, masks, attributes, cfg)?;
     let n = terms.b * terms.pixels;
-    let values = terms.per_attribute(&x);
     let mut dx = vec![0f32; terms.na * n];
-    dx.par_chunks_mut(terms.pixels.max(1))
+    let frames: Vec<f32> = dx
+        .par_chunks_mut(terms.pixels.max(1))
         .enumerate()
-        .for_each(|(f, d)| terms.frame_grad(&x, f / terms.b, f % terms.b, 1.0, d));
+        .map(|(f, d)| terms.frame_and_grad::<true>(&x, f / terms.b, f % terms.b, 1.0, d))
+        .collect();
+    let values: Vec<f32> = frames.chunks(terms.b.max(1)).map(|f| f.iter().sum()).collect();
     Ok((parts(&values, &group), Tensor::from_vec(dx, v.dims(), v.device())?))
 }
 
