@@ -278,29 +278,40 @@ pub fn train(
             Ok(())
         };
     let end = stop_after.map_or(total, |n| (start + n).min(total));
+    // A step's batch: its attributes, inputs, targets and masks (none for a step with
+    // nothing to train: stage 1 without densities). Which frames depends on the seed and
+    // the step alone.
+    let draw = |step: usize| -> anyhow::Result<Option<Batch>> {
+        let (stage, _, _) = cfg.stage_of(step);
+        let frames = &stage_frames[usize::from(stage - 1)];
+        let attrs: Vec<Attribute> = frames.iter().map(|(a, _)| *a).collect();
+        if attrs.is_empty() {
+            return Ok(None);
+        }
+        let batch = sample_batch(cfg.seed, step, cfg.batch, frames);
+        let (lidar, map) = data.inputs(&batch)?;
+        let (targets, masks) = data.targets(&batch, &attrs)?;
+        Ok(Some(Batch { attrs, lidar, map, targets, masks }))
+    };
+    let mut next = if start < end { draw(start)? } else { None };
     for step in start..end {
         let (stage, in_stage, stage_len) = cfg.stage_of(step);
-        let attrs: Vec<Attribute> = stage_frames[usize::from(stage - 1)].iter().map(|(a, _)| *a).collect();
-        if attrs.is_empty() {
-            continue; // stage 1 without densities
-        }
+        let drawn = next.take();
+        // The next step's batch is drawn on a thread of its own while this step trains:
+        // the network's parallel passes leave the cores idle where they join.
+        let (trained, upcoming) = std::thread::scope(|scope| {
+            let upcoming = (step + 1 < end).then(|| scope.spawn(|| draw(step + 1)));
+            let trained =
+                drawn.map(|b| train_step(net, &mut adam, b, cfg, cfg.learning_rate(in_stage, stage_len)));
+            (trained, upcoming.map(|h| h.join()))
+        });
+        next = match upcoming {
+            Some(Ok(drawn)) => drawn?,
+            Some(Err(_)) => anyhow::bail!("drawing the batch of step {} panicked", step + 2),
+            None => None,
+        };
+        let Some(parts) = trained.transpose()? else { continue };
         let lr = cfg.learning_rate(in_stage, stage_len);
-        let batch = sample_batch(cfg.seed, step, cfg.batch, &stage_frames[usize::from(stage - 1)]);
-        let (lidar, map) = data.inputs(&batch)?;
-        // The network's own backward pass (`model::backprop`), not candle's autograd.
-        let trace = net.forward_traced(Some(&lidar), Some(&map), &attrs)?;
-        let (targets, masks) = data.targets(&batch, &attrs)?;
-        let (parts, grad_v) = loss::loss_and_grad(trace.values(), targets, masks, &attrs, &cfg.loss)?;
-        let grads = trace.backward(net, &grad_v, !cfg.freeze_backbone)?;
-        let mut trainable: Vec<(String, Var)> = Vec::new();
-        for (name, var) in net.params() {
-            let is_row = name.starts_with("attribute.");
-            let row_trained = attrs.iter().any(|&a| crate::model::attribute_param(a) == *name);
-            if (is_row && row_trained) || (!is_row && !cfg.freeze_backbone) {
-                trainable.push((name.clone(), var.clone()));
-            }
-        }
-        adam.step(&trainable, &grads, lr)?;
         recent.push(parts.total);
         if recent.len() > 50 {
             recent.remove(0);
@@ -319,6 +330,40 @@ pub fn train(
         seconds_here: t0.elapsed().as_secs_f64(),
         final_loss: mean(&recent),
     })
+}
+
+/// One step's batch (`run`'s `draw`).
+struct Batch {
+    attrs: Vec<Attribute>,
+    lidar: Tensor,
+    map: Tensor,
+    targets: Vec<f32>,
+    masks: Vec<f32>,
+}
+
+/// One training step on `batch` at learning rate `lr`: the forward pass, the loss, the
+/// network's own backward pass (`model::backprop`, not candle's autograd) and Adam.
+fn train_step(
+    net: &EmbeddingNet,
+    adam: &mut Adam,
+    batch: Batch,
+    cfg: &TrainConfig,
+    lr: f64,
+) -> anyhow::Result<loss::LossParts> {
+    let Batch { attrs, lidar, map, targets, masks } = batch;
+    let trace = net.forward_traced(Some(&lidar), Some(&map), &attrs)?;
+    let (parts, grad_v) = loss::loss_and_grad(trace.values(), targets, masks, &attrs, &cfg.loss)?;
+    let grads = trace.backward(net, &grad_v, !cfg.freeze_backbone)?;
+    let mut trainable: Vec<(String, Var)> = Vec::new();
+    for (name, var) in net.params() {
+        let is_row = name.starts_with("attribute.");
+        let row_trained = attrs.iter().any(|&a| crate::model::attribute_param(a) == *name);
+        if (is_row && row_trained) || (!is_row && !cfg.freeze_backbone) {
+            trainable.push((name.clone(), var.clone()));
+        }
+    }
+    adam.step(&trainable, &grads, lr)?;
+    Ok(parts)
 }
 
 fn mean(x: &[f64]) -> f64 {
