@@ -501,7 +501,7 @@ pub fn fused_header_available() -> bool {
 }
 
 /// The header's full-resolution layers, fused, for inference (`conv::header`; no
-/// backward pass): `parts` are each input's full-resolution features `(C, B, H, W)` with
+/// backward pass; training's forward pass runs [`fused_header_training`]): `parts` are each input's full-resolution features `(C, B, H, W)` with
 /// the weight `(hidden, C)` and bias of its 1x1 part of the first header layer, `coarse`
 /// the coarser stages' summed parts `(hidden, B, H/2, W/2)` and `(hidden, B, H/4, W/4)`,
 /// `embedding` the last layer's weight `(De, hidden)` and bias. The result is what
