@@ -16,8 +16,9 @@
 //!   packed (zstd, what the trainer holds) and unpacked, and drawing a batch of 8 (unpack
 //!   the frames into input tensors, targets and masks) beside a training step on that
 //!   batch (forward, loss, backward), round robin with the shipped network's inference on
-//!   that batch (as the tagger runs it) and a matmul, median of 11 rounds; the step's
-//!   ratio to inference is the median of each round's ratio.
+//!   that batch (as the tagger runs it, and on the training pass's layers) and a matmul,
+//!   median of 11 rounds; the step's ratios to inference are the medians of each round's
+//!   ratio.
 
 use std::time::Instant;
 
@@ -196,11 +197,17 @@ fn training_set(paths: &[std::path::PathBuf], net: &sdvsearch::model::EmbeddingN
     // not, and the convolutions' kernels are chosen by that sparsity.
     let all = net.attributes().to_vec();
     let infer = || net.embed_and_values_f16(Some(&lidar), Some(&map), &all).unwrap().1.elem_count();
+    // And inference on the layers the training pass runs (E formed, no f16, the header one
+    // layer at a time): the step's own forward layers.
+    let infer_layers = || {
+        let e = net.embed(Some(&lidar), Some(&map)).unwrap();
+        net.values(&e, &all).unwrap().elem_count()
+    };
     let dev = candle_core::Device::Cpu;
     let a = candle_core::Tensor::randn(0f32, 1.0, (1024, 1024), &dev).unwrap();
     let b = candle_core::Tensor::randn(0f32, 1.0, (1024, 1024), &dev).unwrap();
     let mm = || a.matmul(&b).unwrap().elem_count();
-    let mut times = [(); 4].map(|_| Vec::new());
+    let mut times = [(); 5].map(|_| Vec::new());
     for round in 0..=11 {
         let mut clock = |i: usize, f: &dyn Fn() -> usize| {
             let t = Instant::now();
@@ -213,11 +220,13 @@ fn training_set(paths: &[std::path::PathBuf], net: &sdvsearch::model::EmbeddingN
         clock(1, &step);
         clock(2, &infer);
         clock(3, &mm);
+        clock(4, &infer_layers);
     }
     // The step against the inference of its own round: the host's speed drifts between
     // rounds, less within one.
     let ratio = median(times[1].iter().zip(&times[2]).map(|(s, i)| s / i).collect());
-    let [d, s, inf, mm_s] = times.map(median);
+    let ratio_layers = median(times[1].iter().zip(&times[4]).map(|(s, i)| s / i).collect());
+    let [d, s, inf, mm_s, inf_layers] = times.map(median);
     let parts = parts.into_inner();
     let part = |i: usize| median(parts[1..].iter().map(|p| p[i]).collect());
     println!(
@@ -245,5 +254,11 @@ fn training_set(paths: &[std::path::PathBuf], net: &sdvsearch::model::EmbeddingN
         part(0) * 1e3,
         part(1) * 1e3,
         part(2) * 1e3,
+    );
+    println!(
+        "  inference on the training pass's layers (E formed, the header a layer at a time) {:.1} ms; \
+         the training step {:.2}x that (median of the rounds' ratios)",
+        inf_layers * 1e3,
+        ratio_layers
     );
 }
