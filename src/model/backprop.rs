@@ -8,9 +8,12 @@
 //!   same ops as [`EmbeddingNet::embed`] on the parameters detached (candle records no
 //!   graph) and keeps each layer's input and output; [`Trace::backward`] runs the ops'
 //!   backward functions, the ones their candle `bwd` runs ([`super::conv::Conv::grads`],
-//!   [`ops::merge_grads`], [`ops::add_up2_coarse_grad`]), in reverse order. A stage's
+//!   [`ops::add_up2_coarse_grad`]; [`ops::merge_grads`] fused with the last layer's in
+//!   [`ops::last_layer_and_merge_grads`]), in reverse order. A stage's
 //!   output is read by two layers (the next stage and its part of the header); its two
-//!   gradients are summed inside the convolution's ReLU pass.
+//!   gradients are summed inside the convolution's ReLU pass. Where the CPU has the fused
+//!   header's kernels, the forward pass runs the header's full-resolution layers in one
+//!   pass ([`ops::fused_header_training`]), as the tagger does.
 //! - Training needs V, not E: with the header's last layer `E = W h + b` (a 1x1
 //!   convolution of the hidden layer h) and `V = A E`, `V = (A W) h + A b`, and every
 //!   gradient of that last step is a product with the `attributes x De` matrix A, which

@@ -217,13 +217,13 @@ fn merge_grad(res: &[f32], grad: &[f32], h: usize, w: usize) -> (Vec<f32>, Vec<f
 }
 
 /// The backward pass of training's last step (`V = (A W) h + A b`, with h [`merge`]'s
-/// output) and of the merge, in one pass over the pixels: given h `(C, B, H, W)` and
-/// dL/dV `(rows, B, H, W)`, returns `dV h^T` `(rows, C)` and, given `(A W)^T` `(C,
-/// rows)`, the merge's three input gradients for h's gradient `(A W)^T dV` (what
-/// [`merge_grads`] returns for it). One by one these write and read h's gradient, 23 MB
-/// per batch of 8 at the `paper` preset, and `gemm` runs `dV h^T` (12 x 64 outputs, a
-/// long inner dimension) on one thread. `dV h^T` is the same to the bit with or without
-/// the merge's gradients.
+/// output) and of the merge: given h `(C, B, H, W)` and dL/dV `(rows, B, H, W)`, returns
+/// `dV h^T` `(rows, C)` and, given `(A W)^T` `(C, rows)`, the merge's three input
+/// gradients for h's gradient `(A W)^T dV` (what [`merge_grads`] returns for it), with h's
+/// gradient never written out. One by one these write and read h's gradient, 23 MB per
+/// batch of 8 at the `paper` preset, and `gemm` runs `dV h^T` (12 x 64 outputs, a long
+/// inner dimension) on one thread; here it runs per image in parallel. `dV h^T` is the
+/// same to the bit with or without the merge's gradients.
 #[allow(clippy::type_complexity)]
 pub fn last_layer_and_merge_grads(
     hidden: &Tensor,
@@ -501,8 +501,9 @@ pub fn fused_header_available() -> bool {
 }
 
 /// The header's full-resolution layers, fused, for inference (`conv::header`; no
-/// backward pass; training's forward pass runs [`fused_header_training`]): `parts` are each input's full-resolution features `(C, B, H, W)` with
-/// the weight `(hidden, C)` and bias of its 1x1 part of the first header layer, `coarse`
+/// backward pass; training's forward pass runs [`fused_header_training`]): `parts` are
+/// each input's full-resolution features `(C, B, H, W)` with the weight `(hidden, C)` and
+/// bias of its 1x1 part of the first header layer, `coarse`
 /// the coarser stages' summed parts `(hidden, B, H/2, W/2)` and `(hidden, B, H/4, W/4)`,
 /// `embedding` the last layer's weight `(De, hidden)` and bias. The result is what
 /// [`conv2d`] of each part, their sum, [`merge`] and the embedding layer compute, E

@@ -293,25 +293,26 @@ pub fn train(
         let (targets, masks) = data.targets(&batch, &attrs)?;
         Ok(Some(Batch { attrs, lidar, map, targets, masks }))
     };
-    let mut next = if start < end { draw(start)? } else { None };
+    // The batch of the step to come; an error drawing it surfaces at that step, after this
+    // one is recorded (and saved, if it is a saving step).
+    let mut next = if start < end { draw(start) } else { Ok(None) };
     for step in start..end {
         let (stage, in_stage, stage_len) = cfg.stage_of(step);
-        let drawn = next.take();
+        let lr = cfg.learning_rate(in_stage, stage_len);
+        let drawn = std::mem::replace(&mut next, Ok(None))?;
         // The next step's batch is drawn on a thread of its own while this step trains:
         // the network's parallel passes leave the cores idle where they join.
         let (trained, upcoming) = std::thread::scope(|scope| {
             let upcoming = (step + 1 < end).then(|| scope.spawn(|| draw(step + 1)));
-            let trained =
-                drawn.map(|b| train_step(net, &mut adam, b, cfg, cfg.learning_rate(in_stage, stage_len)));
+            let trained = drawn.map(|b| train_step(net, &mut adam, b, cfg, lr));
             (trained, upcoming.map(|h| h.join()))
         });
         next = match upcoming {
-            Some(Ok(drawn)) => drawn?,
-            Some(Err(_)) => anyhow::bail!("drawing the batch of step {} panicked", step + 2),
-            None => None,
+            Some(Ok(drawn)) => drawn,
+            Some(Err(_)) => Err(anyhow::anyhow!("drawing the batch of step {} panicked", step + 2)),
+            None => Ok(None),
         };
         let Some(parts) = trained.transpose()? else { continue };
-        let lr = cfg.learning_rate(in_stage, stage_len);
         recent.push(parts.total);
         if recent.len() > 50 {
             recent.remove(0);
@@ -332,7 +333,7 @@ pub fn train(
     })
 }
 
-/// One step's batch (`run`'s `draw`).
+/// One step's batch (`train`'s `draw`).
 struct Batch {
     attrs: Vec<Attribute>,
     lidar: Tensor,
