@@ -263,6 +263,10 @@ fn main() {
         clock(3, &step);
         clock(4, &autograd_step);
     }
+    // The step against the inference of its own round (the host's speed drifts between
+    // rounds, less within one).
+    let per_round = |a: usize, b: usize| median(times[a].iter().zip(&times[b]).map(|(x, y)| x / y).collect());
+    let (ratio_inf, ratio_tag) = (per_round(3, 1), per_round(3, 2));
     let [t_mm, t_inf, t_tag, t_train, t_autograd] = times.map(median);
     let matmul_gflops = 2.0 * 1024f64.powi(3) / t_mm / 1e9;
     println!("in the same rounds: matmul 1024^3 f32 median {:.2} ms, {matmul_gflops:.1} GFLOP/s", t_mm * 1e3);
@@ -281,10 +285,10 @@ fn main() {
         100.0 * gflops_tag / matmul_gflops
     );
     println!(
-        "training step (forward, loss, backward by model::backprop): median {:.1} ms per batch of {batch}, {:.2}x inference, {:.2}x the tagger's",
+        "training step (forward, loss, backward by model::backprop): median {:.1} ms per batch of {batch}, {:.2}x inference, {:.2}x the tagger's (medians of the rounds' ratios)",
         t_train * 1e3,
-        t_train / t_inf,
-        t_train / t_tag
+        ratio_inf,
+        ratio_tag
     );
     println!(
         "  the same step by candle's autograd: median {:.1} ms, {:.2}x inference ({:.0} % longer)",
