@@ -169,41 +169,9 @@ impl Terms {
     /// The term of frame `j` of attribute `k`: its pixels', then its scene sum's and its
     /// tiles'.
     fn frame(&self, x: &[f32], k: usize, j: usize) -> f32 {
-        let mut total = 0f32;
-        let at = (k * self.b + j) * self.pixels;
-        let range = at..at + self.pixels;
-        let beta = self.beta[k];
-        for (((&v, &t), &wb), &wl) in x[range.clone()]
-            .iter()
-            .zip(&self.targets[range.clone()])
-            .zip(&self.w_bce[range.clone()])
-            .zip(&self.w_l1[range])
-        {
-            if wb != 0.0 {
-                total += wb * (v.max(0.0) - v * t + (-v.abs()).exp().ln_1p());
-            }
-            if wl != 0.0 {
-                let d = (v - t).abs();
-                let q = d.min(beta);
-                total += wl * (q * q / (2.0 * beta) + (d - q));
-            }
-        }
-        let w = self.w_sum[k * self.b + j];
-        if w != 0.0 {
-            let (xs, ts) = self.sums(x, k, j);
-            let d = (xs - ts).abs();
-            let q = d.min(1.0);
-            total += w * (q * q / 2.0 + (d - q));
-        }
-        let w = self.w_tile[k * self.b + j];
-        if w != 0.0 {
-            for e in self.tile_errors(x, k, j) {
-                let d = e.abs();
-                let q = d.min(1.0);
-                total += w * (q * q / 2.0 + (d - q));
-            }
-        }
-        total
+        // The fused pass, its gradient dropped (this serves the candle graph of `loss`, not
+        // training), so that the terms are written once.
+        self.frame_and_grad::<true>(x, k, j, 1.0, &mut vec![0f32; self.pixels])
     }
 
     /// d(frame j of attribute k's term)/dx, times `g`, into `dx` (that frame's values).
@@ -211,9 +179,8 @@ impl Terms {
         self.frame_and_grad::<false>(x, k, j, g, dx);
     }
 
-    /// [`Terms::frame_grad`], and with `VALUE` the frame's term as well (what
-    /// [`Terms::frame`] computes, in one pass over the frame instead of two; the
-    /// cross-entropy's exponential is shared by its value and its gradient).
+    /// [`Terms::frame_grad`], and with `VALUE` the frame's term as well, in one pass over
+    /// the frame (the cross-entropy's exponential is shared by its value and its gradient).
     fn frame_and_grad<const VALUE: bool>(
         &self,
         x: &[f32],
