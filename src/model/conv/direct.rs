@@ -129,7 +129,8 @@ fn forward_on(isa: Isa, g: &Geo, x: &[f32], w: &[f32], bias: &[f32], relu: bool)
 
 /// The weight gradient `(C_out, C k k)` of a 3x3 convolution from its input `x` and the
 /// gradient `gz` of its output before the ReLU; `None` where the direct kernel does not
-/// run (other kernel sizes, CPUs without either instruction set).
+/// run (other kernel sizes, CPUs without either instruction set; on 1x1 layers, where each
+/// input value meets one weight, it lost to the GEMM 1.5-2.6x).
 pub(super) fn weight_grad(g: &Geo, x: &[f32], gz: &[f32]) -> Option<Vec<f32>> {
     weight_grad_on(Isa::detect()?, g, x, gz)
 }
@@ -211,7 +212,7 @@ impl Buffer {
 mod x86 {
     use rayon::prelude::*;
 
-    use super::{tasks, Buffer, Geo, Isa, MAX_TAPS, ROWS, WG, WG_ROWS};
+    use super::{tasks, Buffer, Geo, Isa, MAX_TAPS, PAD_LANES, ROWS, WG, WG_ROWS};
     use crate::model::conv::simd::{store_tile, tile_step, Avx2, Avx512, Simd};
     use crate::model::conv::{sum_partials, SyncPtr};
 
@@ -359,44 +360,47 @@ mod x86 {
     }
 
     pub(super) fn weight_grad(isa: Isa, g: &Geo, x: &[f32], gz: &[f32]) -> Vec<f32> {
-        const K: usize = 3;
-        let kk = K * K;
+        let kk = 9;
         let buf = Buffer::new(g, WG_ROWS);
-        let n = g.n();
         let channel = buf.at(g, 1, 0, 0);
+        // The kernel's calls per block of output gradient: (kernel row, the offsets in the
+        // task buffer of the three taps of one input channel it sums against, the
+        // weight-gradient column of each tap).
+        let calls: Vec<(usize, [usize; 3], [usize; 3])> = (0..g.c)
+            .flat_map(|c| {
+                (0..3).map(move |ky| {
+                    // Tap kx of output column ox reads phase kx % s at ox + kx / s.
+                    let taps = std::array::from_fn(|kx| (kx % g.s) * buf.len + kx / g.s + c * channel);
+                    (ky, taps, std::array::from_fn(|kx| c * kk + ky * 3 + kx))
+                })
+            })
+            .collect();
+        // Output columns in whole vectors of the widest set (the block's rows are padded
+        // with zeros).
+        let width = g.wo.div_ceil(PAD_LANES) * PAD_LANES;
         // One partial per task, summed in task order below: the same sums whatever the
         // thread count.
         let partials: Vec<Vec<f32>> = tasks(g, WG_ROWS)
             .into_par_iter()
-            .map_init(Vec::new, |pad: &mut Vec<f32>, (b, oy0)| {
-                pad.resize(g.c * buf.rows * g.s * buf.len, 0.0);
-                buf.fill(g, x, b, oy0, pad);
-                let mut part = vec![0f32; g.c_out * g.c * kk];
-                let rows = oy0..(oy0 + WG_ROWS).min(g.ho);
-                for co in (0..g.c_out).step_by(WG) {
-                    let channels = (g.c_out - co).min(WG);
-                    for c in 0..g.c {
-                        for ky in 0..K {
-                            // Tap kx of output column ox reads phase kx % s at ox + kx / s.
-                            let taps: [usize; K] =
-                                std::array::from_fn(|kx| (kx % g.s) * buf.len + kx / g.s + c * channel);
-                            let at = RowSums {
-                                g,
-                                buf: &buf,
-                                pad,
-                                gz,
-                                n,
-                                b,
-                                rows: rows.clone(),
-                                oy0,
-                                ky,
-                                co,
-                                channels,
-                                taps,
-                            };
-                            // SAFETY: the CPU has `isa`; the reads stay inside `pad` (as in
-                            // the forward kernel) and inside this task's rows of `gz` (the
-                            // last vector of a row masked).
+            .map_init(
+                || (Vec::new(), Vec::new()),
+                |(pad, grad): &mut (Vec<f32>, Vec<f32>), (b, oy0)| {
+                    pad.resize(g.c * buf.rows * g.s * buf.len, 0.0);
+                    buf.fill(g, x, b, oy0, pad);
+                    let rows = (oy0 + WG_ROWS).min(g.ho) - oy0;
+                    // The block of output gradient one call reads, aligned to a cache line.
+                    grad.resize(WG * WG_ROWS * width + PAD_LANES, 0.0);
+                    let align = grad.as_ptr().align_offset(64).min(PAD_LANES);
+                    let mut part = vec![0f32; g.c_out * g.c * kk];
+                    for co in (0..g.c_out).step_by(WG) {
+                        let channels = (g.c_out - co).min(WG);
+                        let block = &mut grad[align..][..WG * rows * width];
+                        copy_block(g, gz, (b, oy0, rows), (co, channels), width, block);
+                        for &(ky, taps, dst) in &calls {
+                            let at = RowSums { g, buf: &buf, pad, grad: block, rows, width, ky, taps };
+                            // SAFETY: the CPU has `isa`; the reads stay inside `pad` (as in the
+                            // forward kernel: `width` is the buffer's padded row) and inside
+                            // `block`.
                             let sums = unsafe {
                                 match isa {
                                     Isa::Avx512 => row_sums_avx512(&at),
@@ -404,34 +408,59 @@ mod x86 {
                                 }
                             };
                             for (j, per_tap) in sums.iter().enumerate().take(channels) {
-                                for (kx, v) in per_tap.iter().enumerate() {
-                                    part[(co + j) * g.c * kk + c * kk + ky * K + kx] = *v;
+                                for (&d, v) in dst.iter().zip(per_tap) {
+                                    part[(co + j) * g.c * kk + d] = *v;
                                 }
                             }
                         }
                     }
-                }
-                part
-            })
+                    part
+                },
+            )
             .collect();
         sum_partials(&partials, g.c * kk)
     }
 
-    /// What one call of `row_sums` sums over: output channels `co..co + channels` (at most
-    /// `WG`), input channel `c` (in `taps`: each tap's offset in `pad`) and kernel row `ky`,
-    /// over this task's `rows` (the first is `oy0`) of image `b`.
+    /// Copies output channels `co..co + channels` of `gz`, rows `oy0..oy0 + rows` of image
+    /// `b` into `block` as `[WG][rows][width]`, zero past the row's end and in the channels
+    /// past `channels`: then every load of the kernel is a whole, aligned vector (the
+    /// network's rows are not whole vectors), and the block (37 kB on the 80 x 140 layers)
+    /// is read from the L1 cache while every input channel and kernel row is summed
+    /// against it.
+    fn copy_block(
+        g: &Geo,
+        gz: &[f32],
+        (b, oy0, rows): (usize, usize, usize),
+        (co, channels): (usize, usize),
+        width: usize,
+        block: &mut [f32],
+    ) {
+        let n = g.n();
+        let valid = g.wo;
+        for (j, plane) in block.chunks_exact_mut(rows * width).enumerate() {
+            for (r, dst) in plane.chunks_exact_mut(width).enumerate() {
+                if j < channels {
+                    let src = &gz[(co + j) * n + (b * g.ho + oy0 + r) * g.wo..][..valid];
+                    dst[..valid].copy_from_slice(src);
+                    dst[valid..].fill(0.0);
+                } else {
+                    dst.fill(0.0);
+                }
+            }
+        }
+    }
+
+    /// What one call of `row_sums` sums over: the `WG` output channels of `grad` (a block
+    /// from `copy_block`, `rows` x `width`) against the three taps of an input channel at
+    /// kernel row `ky` (in `taps`: each tap's offset in `pad`).
     struct RowSums<'a> {
         g: &'a Geo,
         buf: &'a Buffer,
         pad: &'a [f32],
-        gz: &'a [f32],
-        n: usize,
-        b: usize,
-        rows: std::ops::Range<usize>,
-        oy0: usize,
+        grad: &'a [f32],
+        rows: usize,
+        width: usize,
         ky: usize,
-        co: usize,
-        channels: usize,
         taps: [usize; 3],
     }
 
@@ -447,36 +476,20 @@ mod x86 {
 
     /// The sums over the pixels of `at` of the output gradient times the input each of the
     /// three taps `kx` reads. 12 accumulators (with 24 on AVX-512, LLVM spilled some to the
-    /// stack in the pixel loop).
+    /// stack in the pixel loop). The block's width is whole vectors: no partial loads.
     #[inline(always)]
     unsafe fn row_sums<S: Simd>(at: &RowSums<'_>) -> [[f32; 3]; WG] {
-        let RowSums { g, buf, pad, gz, n, b, ref rows, oy0, ky, co, channels, taps } = *at;
+        let RowSums { g, buf, pad, grad, rows, width, ky, taps } = *at;
         let mut acc = [[S::zero(); 3]; WG];
-        let (gzp, padp) = (gz.as_ptr(), pad.as_ptr());
-        let full = g.wo / S::LANES;
-        let tail = g.wo % S::LANES;
-        for oy in rows.clone() {
-            let row = padp.add(buf.at(g, 0, g.s * (oy - oy0) + ky, 0));
+        let (gp0, padp) = (grad.as_ptr(), pad.as_ptr());
+        for r in 0..rows {
+            let row = padp.add(buf.at(g, 0, g.s * r + ky, 0));
             let x = [row.add(taps[0]), row.add(taps[1]), row.add(taps[2])];
-            let out = (b * g.ho + oy) * g.wo;
-            // Channels past `channels` read channel `co` again; their sums are dropped.
-            let gp: [*const f32; WG] =
-                std::array::from_fn(|j| gzp.add((co + if j < channels { j } else { 0 }) * n + out));
-            for v in 0..full {
-                let o = v * S::LANES;
+            let gp: [*const f32; WG] = std::array::from_fn(|j| gp0.add((j * rows + r) * width));
+            for o in (0..width).step_by(S::LANES) {
                 let xs = [S::load(x[0].add(o)), S::load(x[1].add(o)), S::load(x[2].add(o))];
                 for (a, p) in acc.iter_mut().zip(&gp) {
                     let gv = S::load(p.add(o));
-                    for (av, xv) in a.iter_mut().zip(&xs) {
-                        *av = S::fmadd(gv, *xv, *av);
-                    }
-                }
-            }
-            if tail > 0 {
-                let o = full * S::LANES;
-                let xs = [S::load(x[0].add(o)), S::load(x[1].add(o)), S::load(x[2].add(o))];
-                for (a, p) in acc.iter_mut().zip(&gp) {
-                    let gv = S::load_first(p.add(o), tail);
                     for (av, xv) in a.iter_mut().zip(&xs) {
                         *av = S::fmadd(gv, *xv, *av);
                     }
@@ -509,10 +522,16 @@ mod tests {
             eprintln!("skipped: this CPU has neither AVX-512F nor AVX2 + FMA");
             return;
         }
-        for (i, &(c, b, h, w, c_out, k, s)) in
-            [(5, 2, 9, 37, 6, 3, 1), (3, 1, 11, 50, 13, 3, 2), (4, 2, 7, 33, 5, 1, 1), (2, 1, 6, 70, 9, 3, 2)]
-                .iter()
-                .enumerate()
+        for (i, &(c, b, h, w, c_out, k, s)) in [
+            (5, 2, 9, 37, 6, 3, 1),
+            (3, 1, 11, 50, 13, 3, 2),
+            (4, 2, 7, 33, 5, 1, 1),
+            (2, 1, 6, 70, 9, 3, 2),
+            // Weight-gradient tasks of 16, 16 and 5 rows per image.
+            (3, 2, 37, 21, 5, 3, 1),
+        ]
+        .iter()
+        .enumerate()
         {
             let g = Geo::new(&[c, b, h, w], c_out, k, s).unwrap();
             let x = values(c * b * h * w, 1.0, 3 * i as u32);

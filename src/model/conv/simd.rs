@@ -13,9 +13,6 @@ pub(super) trait Simd {
     unsafe fn zero() -> Self::V;
     unsafe fn splat(x: f32) -> Self::V;
     unsafe fn load(p: *const f32) -> Self::V;
-    /// The first `n` (less than `LANES`) floats at `p`, zeros after them; reads only
-    /// those `n`.
-    unsafe fn load_first(p: *const f32, n: usize) -> Self::V;
     unsafe fn store(p: *mut f32, v: Self::V);
     /// Writes the first `n` (less than `LANES`) lanes of `v` at `p`, and nothing after.
     unsafe fn store_first(p: *mut f32, v: Self::V, n: usize);
@@ -42,10 +39,6 @@ impl Simd for Avx512 {
     #[inline(always)]
     unsafe fn load(p: *const f32) -> __m512 {
         _mm512_loadu_ps(p)
-    }
-    #[inline(always)]
-    unsafe fn load_first(p: *const f32, n: usize) -> __m512 {
-        _mm512_maskz_loadu_ps(((1u32 << n) - 1) as __mmask16, p)
     }
     #[inline(always)]
     unsafe fn store(p: *mut f32, v: __m512) {
@@ -93,10 +86,6 @@ impl Simd for Avx2 {
     #[inline(always)]
     unsafe fn load(p: *const f32) -> __m256 {
         _mm256_loadu_ps(p)
-    }
-    #[inline(always)]
-    unsafe fn load_first(p: *const f32, n: usize) -> __m256 {
-        _mm256_maskload_ps(p, Avx2::first(n))
     }
     #[inline(always)]
     unsafe fn store(p: *mut f32, v: __m256) {
