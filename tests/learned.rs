@@ -201,6 +201,21 @@ fn training_from_a_frames_file_matches_training_from_its_logs() {
     let err = String::from_utf8_lossy(&o.stderr);
     assert!(err.contains("cut.frames") && err.contains("truncated at byte"), "{err}");
     assert!(!dir.path().join("d").join("model.safetensors").exists());
+    // Beside an intact one, the damaged file is skipped and reported, and training goes on
+    // with the rest: the same frames, so the same weights as from the intact file alone.
+    let e = dir.path().join("e");
+    let o = run(&["train", "--preset", "small", "--logs", s(&cut), s(&frames), "--out", s(&e)]
+        .into_iter()
+        .chain(schedule)
+        .collect::<Vec<_>>());
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(o.status.success(), "{err}");
+    assert!(
+        err.lines().any(|l| l.starts_with("skipped: ") && l.contains("cut.frames: truncated at byte")),
+        "{err}"
+    );
+    assert_eq!(count(&err), count(&from_frames), "{err}");
+    assert_eq!(weights(&e), weights(&b));
 }
 
 #[test]

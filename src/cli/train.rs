@@ -190,7 +190,13 @@ pub fn run(args: TrainArgs) -> Result<Outcome> {
     );
     let data = training_set(&paths, &frames_files, &raster, &net.config.raster, &args)?;
     for (p, why) in &data.skipped {
-        eprintln!("skipped: {}: {why}", p.display());
+        // A reader's error names its file already.
+        let p = p.display().to_string();
+        if why.starts_with(&p) {
+            eprintln!("skipped: {why}");
+        } else {
+            eprintln!("skipped: {p}: {why}");
+        }
     }
     if data.samples.is_empty() {
         bail!("no usable training frames");
@@ -346,8 +352,16 @@ fn training_set(
     } else {
         rasterize_logs(logs, raster, args.frame_stride, min_points)?
     };
+    // A damaged frames file is skipped and reported, as a damaged log is; one made on
+    // another grid or ground truth is the command's mistake and stops it.
     for path in frames_files {
-        let header = crate::train::frames::read_header(path)?;
+        let header = match crate::train::frames::read_header(path) {
+            Ok(header) => header,
+            Err(e) => {
+                eprintln!("skipped: {e:#}");
+                continue;
+            }
+        };
         if header.raster != *raster {
             bail!(
                 "{}: rasterized at the `{}` preset, which is not this network's grid (`{preset}`)",
@@ -364,8 +378,18 @@ fn training_set(
         }
         let bar = ProgressBar::new_spinner();
         bar.set_message(format!("loading {}", path.display()));
-        let (more, header) = crate::train::frames::load(path, &mut || bar.inc(1))?;
+        let loaded = crate::train::frames::load(path, &mut || bar.inc(1));
         bar.finish_and_clear();
+        let (more, header) = match loaded {
+            Ok(loaded) => loaded,
+            Err(e) => {
+                eprintln!(
+                    "skipped: {e:#} (the whole file, {} logs; `sdvsearch rasterize` writes it again)",
+                    header.logs.len() - header.skipped.len()
+                );
+                continue;
+            }
+        };
         eprintln!(
             "{}: {} frames from {} logs (every {} frames)",
             path.display(),
