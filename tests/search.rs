@@ -319,6 +319,13 @@ fn bad_logs_are_reported_and_skipped() {
     assert_eq!(o.status.code(), Some(2), "{stdout}\n{stderr}");
     assert!(stdout.contains("6 added") && stdout.contains("2 failed"), "{stdout}");
     assert!(stderr.contains("truncated.mcap") && stderr.contains("garbage.mcap"), "{stderr}");
+    // One line per bad log, naming it once, then where and what is wrong.
+    let lines: Vec<&str> = stderr.lines().filter(|l| l.starts_with("skipped: ")).collect();
+    assert_eq!(lines.len(), 2, "{stderr}");
+    for l in &lines {
+        assert_eq!(l.matches(".mcap").count(), 1, "{l}");
+    }
+    assert!(lines.iter().any(|l| l.contains("truncated.mcap: at byte")), "{stderr}");
     assert!(!stderr.contains("panicked"), "{stderr}");
     assert_eq!(stats(&index)["logs"], 6);
     // Searching the index still works.

@@ -59,7 +59,7 @@ pub fn run(args: CalibrateArgs) -> Result<Outcome> {
         calibrate(&logs, ckpts, args.frame_stride, args.truth.min_lidar_points, command, &|_| bar.inc(1))?;
     bar.finish_and_clear();
     for (p, why) in &skipped {
-        eprintln!("skipped: {}: {why}", p.display());
+        eprintln!("{}", super::skipped_line(p, why));
     }
     if calibrations.first().is_none_or(|c| c.logs == 0) {
         bail!("no usable calibration log");

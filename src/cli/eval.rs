@@ -99,7 +99,7 @@ pub fn run(args: EvalArgs) -> Result<Outcome> {
         evaluate(&logs, &refs, &medians, args.frame_stride, args.truth.min_lidar_points, &|_| bar.inc(1))?;
     bar.finish_and_clear();
     for (p, why) in &ev.skipped {
-        eprintln!("skipped: {}: {why}", p.display());
+        eprintln!("{}", super::skipped_line(p, why));
     }
     if ev.logs == 0 {
         bail!("no log could be evaluated");

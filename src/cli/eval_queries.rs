@@ -55,7 +55,7 @@ pub fn run(args: EvalQueriesArgs) -> Result<Outcome> {
     let opts = SpanOptions { min_score: args.min_score, max_gap_ms: args.gap };
     let report = eval_queries(&searcher, &args.logs, &queries, opts, args.truth.min_lidar_points)?;
     for (path, why) in &report.skipped {
-        eprintln!("skipped: {}: {}", path.display(), why.replace('\n', " "));
+        eprintln!("{}", super::skipped_line(path, why));
     }
     if args.json {
         println!("{}", serde_json::to_string_pretty(&report)?);

@@ -154,7 +154,7 @@ fn run_retag(args: RetagArgs) -> Result<Outcome> {
     let tau = tagger.vehicle_threshold();
     let report = index::retag::retag(&args.index, &ckpt.meta.backbone_id, &rows, tau, args.commit_every)?;
     for (path, why) in &report.failed {
-        eprintln!("skipped: {}: {why}", path.display());
+        eprintln!("{}", super::skipped_line(path, why));
     }
     if let Some((_, theirs)) = report.other_vehicle_threshold.first() {
         eprintln!(
@@ -216,7 +216,7 @@ fn run_build(args: BuildArgs, rebuild: bool) -> Result<Outcome> {
 
 fn print_report(dir: &Path, r: &BuildReport) {
     for (path, why) in &r.failed {
-        eprintln!("skipped: {}: {}", path.display(), why.replace('\n', " "));
+        eprintln!("{}", super::skipped_line(path, why));
     }
     println!(
         "{}: {} logs scanned: {} added, {} replaced, {} unchanged, {} removed, {} failed; {} timesteps \

@@ -117,6 +117,16 @@ pub fn main() -> ExitCode {
     }
 }
 
+/// The line that reports an input a batch job skipped: its path, then why, on one line.
+/// Readers' errors name their file already; the path is not repeated.
+pub(crate) fn skipped_line(path: &std::path::Path, why: &str) -> String {
+    let (path, why) = (path.display().to_string(), why.replace('\n', " "));
+    match why.strip_prefix(&path) {
+        Some(rest) if rest.starts_with(':') => format!("skipped: {path}{rest}"),
+        _ => format!("skipped: {path}: {why}"),
+    }
+}
+
 /// An error and its causes on one line, outermost first.
 pub(crate) fn one_line(e: &anyhow::Error) -> String {
     let mut parts: Vec<String> = Vec::new();

@@ -40,7 +40,7 @@ pub fn run(args: RasterizeArgs) -> Result<Outcome> {
     }
     let data = super::train::rasterize_logs(&paths, &raster, args.frame_stride, args.truth.min_lidar_points)?;
     for (p, why) in &data.skipped {
-        eprintln!("skipped: {}: {why}", p.display());
+        eprintln!("{}", super::skipped_line(p, why));
     }
     if data.samples.is_empty() {
         bail!("no usable training frames in {} logs", paths.len());

@@ -190,13 +190,7 @@ pub fn run(args: TrainArgs) -> Result<Outcome> {
     );
     let data = training_set(&paths, &frames_files, &raster, &net.config.raster, &args)?;
     for (p, why) in &data.skipped {
-        // A reader's error names its file already.
-        let p = p.display().to_string();
-        if why.starts_with(&p) {
-            eprintln!("skipped: {why}");
-        } else {
-            eprintln!("skipped: {p}: {why}");
-        }
+        eprintln!("{}", super::skipped_line(p, why));
     }
     if data.samples.is_empty() {
         bail!("no usable training frames");
