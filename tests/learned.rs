@@ -203,13 +203,14 @@ fn training_from_a_frames_file_matches_training_from_its_logs() {
     assert!(!dir.path().join("d").join("model.safetensors").exists());
     // Beside an intact one, the damaged file is skipped and reported, and training goes on
     // with the rest: the same frames, so the same weights as from the intact file alone.
+    // Exit code 2, as for every batch job that skipped an input, once the rest is done.
     let e = dir.path().join("e");
     let o = run(&["train", "--preset", "small", "--logs", s(&cut), s(&frames), "--out", s(&e)]
         .into_iter()
         .chain(schedule)
         .collect::<Vec<_>>());
     let err = String::from_utf8_lossy(&o.stderr);
-    assert!(o.status.success(), "{err}");
+    assert_eq!(o.status.code(), Some(2), "{err}");
     assert!(
         err.lines().any(|l| l.starts_with("skipped: ") && l.contains("cut.frames: truncated at byte")),
         "{err}"

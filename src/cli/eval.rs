@@ -419,5 +419,6 @@ pub fn run(args: EvalArgs) -> Result<Outcome> {
         }
         None => print!("{md}"),
     }
-    Ok(Outcome::Success)
+    // Like every batch command: exit code 2 when a log was skipped (reported above).
+    Ok(if ev.skipped.is_empty() { Outcome::Success } else { Outcome::PartialFailure })
 }

@@ -188,7 +188,7 @@ pub fn run(args: TrainArgs) -> Result<Outcome> {
             format!(", {} frames files", frames_files.len())
         }
     );
-    let data = training_set(&paths, &frames_files, &raster, &net.config.raster, &args)?;
+    let (data, skipped_here) = training_set(&paths, &frames_files, &raster, &net.config.raster, &args)?;
     for (p, why) in &data.skipped {
         eprintln!("{}", super::skipped_line(p, why));
     }
@@ -281,7 +281,9 @@ pub fn run(args: TrainArgs) -> Result<Outcome> {
         summary.final_loss,
         args.out.display()
     );
-    Ok(Outcome::Success)
+    // Like every batch command: exit code 2 when an input was skipped (reported above), once
+    // the rest is done. Logs a frames file left out when it was made were reported then.
+    Ok(if skipped_here == 0 { Outcome::Success } else { Outcome::PartialFailure })
 }
 
 /// The MCAP logs and the frames files that `--logs` names, each list sorted within a
@@ -332,20 +334,22 @@ pub(crate) fn rasterize_logs(
 }
 
 /// Rasterizes the logs and loads the frames files (which must have been rasterized on the
-/// network's grid, with the same ground truth), in that order.
+/// network's grid, with the same ground truth), in that order; and how many of the logs and
+/// frames files were skipped.
 fn training_set(
     logs: &[PathBuf],
     frames_files: &[PathBuf],
     raster: &crate::raster::RasterConfig,
     preset: &str,
     args: &TrainArgs,
-) -> Result<Dataset> {
+) -> Result<(Dataset, usize)> {
     let min_points = args.truth.min_lidar_points;
     let mut data = if logs.is_empty() {
         Dataset { raster: raster.clone(), logs: Vec::new(), samples: Vec::new(), skipped: Vec::new() }
     } else {
         rasterize_logs(logs, raster, args.frame_stride, min_points)?
     };
+    let mut skipped = data.skipped.len();
     // A damaged frames file is skipped and reported, as a damaged log is; one made on
     // another grid or ground truth is the command's mistake and stops it.
     for path in frames_files {
@@ -353,6 +357,7 @@ fn training_set(
             Ok(header) => header,
             Err(e) => {
                 eprintln!("skipped: {e:#}");
+                skipped += 1;
                 continue;
             }
         };
@@ -381,6 +386,7 @@ fn training_set(
                     "skipped: {e:#} (the whole file, {} logs; `sdvsearch rasterize` writes it again)",
                     header.logs.len() - header.skipped.len()
                 );
+                skipped += 1;
                 continue;
             }
         };
@@ -393,7 +399,7 @@ fn training_set(
         );
         data.append(more);
     }
-    Ok(data)
+    Ok((data, skipped))
 }
 
 /// `--revive-dead`: the dead channels on 64 frames spread over the training set.
