@@ -436,13 +436,12 @@ mod x86 {
         block: &mut [f32],
     ) {
         let n = g.n();
-        let valid = g.wo;
         for (j, plane) in block.chunks_exact_mut(rows * width).enumerate() {
             for (r, dst) in plane.chunks_exact_mut(width).enumerate() {
                 if j < channels {
-                    let src = &gz[(co + j) * n + (b * g.ho + oy0 + r) * g.wo..][..valid];
-                    dst[..valid].copy_from_slice(src);
-                    dst[valid..].fill(0.0);
+                    let src = &gz[(co + j) * n + (b * g.ho + oy0 + r) * g.wo..][..g.wo];
+                    dst[..g.wo].copy_from_slice(src);
+                    dst[g.wo..].fill(0.0);
                 } else {
                     dst.fill(0.0);
                 }
