@@ -484,7 +484,7 @@ fn backward(
     op: Conv,
     input_grad: bool,
 ) -> (Option<Vec<f32>>, Vec<f32>, Vec<f32>) {
-    let (n, kk) = (g.n(), g.kk());
+    let n = g.n();
     // Per output channel, while its plane is in the cache: the sum of the output
     // gradients, through the ReLU (the output is zero exactly where it was clipped), and
     // the bias gradient; without a ReLU a single output gradient is used as it is.
@@ -534,6 +534,18 @@ fn backward(
             return (Some(gx), gw, gb);
         }
     }
+    // A strided layer's from its output gradient where that is sparse (ReLU layers' are
+    // as sparse as their outputs), else the GEMM and a scatter.
+    if g.s != 1 && op.path != Path::Gemm && sparse::pays(g, gz, sparse::Pass::InputGrad) {
+        return (Some(sparse::input_grad(g, w, gz)), gw, gb);
+    }
+    (Some(dense_input_grad(g, w, gz, &bands)), gw, gb)
+}
+
+/// The input gradient by the GEMM: at stride 1 of a 1x1 layer straight into the input's
+/// layout, else into a column matrix per band, scattered onto the input pixels.
+fn dense_input_grad(g: &Geo, w: &[f32], gz: &[f32], bands: &[(usize, usize, usize)]) -> Vec<f32> {
+    let (n, kk) = (g.n(), g.kk());
     let mut gx = vec![0f32; g.c * g.b * g.h * g.w];
     let gxp = SyncPtr(gx.as_mut_ptr());
     if g.direct() {
@@ -595,7 +607,7 @@ fn backward(
             );
         }
     }
-    (Some(gx), gw, gb)
+    gx
 }
 
 /// The weight gradient by the banded GEMM: per band `gz_band @ cols^T`, one partial per

@@ -1,7 +1,8 @@
 //! Convolution of a sparse input: the forward pass and the weight gradient computed from
 //! the input's non-zero values alone, for the network's LiDAR occupancy (about 3 % of its
 //! cells are set in the simulated fleet's logs), and the sparse activations and gradients of
-//! a trained network ([`max_density`] decides).
+//! a trained network ([`max_density`] decides); and a strided layer's input gradient from
+//! the non-zero values of its output gradient alone (the transposed geometry).
 //!
 //! A dense kernel multiplies every input value by every weight that reads it; here each
 //! non-zero value `v` at `(c, iy, ix)` adds `v` times the weights of each tap that reads it
@@ -27,6 +28,9 @@ use super::{sum_partials, Geo};
 pub(super) enum Pass {
     Forward,
     WeightGrad,
+    /// The input gradient of a strided layer from its sparse output gradient (a stride-1
+    /// layer's is a forward pass: [`super::transposed`]).
+    InputGrad,
 }
 
 /// The largest fraction of non-zero input values at which the sparse kernel of `pass` runs
@@ -48,9 +52,14 @@ pub(super) fn max_density(k: usize, c_out: usize, pass: Pass) -> f64 {
     let per_channel = match pass {
         Pass::Forward => 640.0,
         Pass::WeightGrad => 320.0,
+        Pass::InputGrad => INPUT_GRAD_PER_CHANNEL,
     };
     (c_out as f64 / per_channel).min(0.25)
 }
+
+/// The input gradient's break-even, in non-zero output-gradient values per input channel
+/// (see [`max_density`]).
+const INPUT_GRAD_PER_CHANNEL: f64 = 320.0;
 
 /// Output rows per task.
 const ROWS: usize = 8;
@@ -99,7 +108,10 @@ fn nonzeros(x: &[f32]) -> usize {
 /// turn down.
 pub(super) fn pays(g: &Geo, x: &[f32], pass: Pass) -> bool {
     const SAMPLE: usize = 4096;
-    let max = max_density(g.k, g.c_out, pass);
+    // A value updates the accumulators of the pass's outputs: the layer's output channels,
+    // or for the input gradient its input channels.
+    let lanes = if pass == Pass::InputGrad { g.c } else { g.c_out };
+    let max = max_density(g.k, lanes, pass);
     if max <= 0.0 {
         return false;
     }
@@ -146,6 +158,25 @@ impl Hits {
         Hits { at, entries }
     }
 
+    /// The transposed map, for the input gradient: for output-gradient index `i`, every
+    /// `(tap, input index u)` with `u = s i + tap - p`, `u < inputs` (`g` is the layer's
+    /// own geometry).
+    fn transposed(outputs: usize, inputs: usize, g: &Geo) -> Hits {
+        let mut at = Vec::with_capacity(outputs + 1);
+        let mut entries = Vec::new();
+        for i in 0..outputs {
+            at.push(entries.len());
+            for tap in 0..g.k {
+                let Some(u) = (g.s * i + tap).checked_sub(g.p) else { continue };
+                if u < inputs {
+                    entries.push((tap, u));
+                }
+            }
+        }
+        at.push(entries.len());
+        Hits { at, entries }
+    }
+
     fn of(&self, i: usize) -> &[(usize, usize)] {
         &self.entries[self.at[i]..self.at[i + 1]]
     }
@@ -162,12 +193,17 @@ fn visit<const AVX2: bool>(
     x: &[f32],
     b: usize,
     rows: std::ops::Range<usize>,
+    transposed: bool,
     mut f: impl FnMut(usize, usize, f32, usize),
 ) {
     let plane = g.h * g.w;
-    // Output row oy reads input rows s oy - p .. s oy - p + k.
-    let iy_lo = (g.s * rows.start).saturating_sub(g.p);
-    let iy_hi = (g.s * (rows.end - 1) + g.k).saturating_sub(g.p).min(g.h);
+    let (iy_lo, iy_hi) = if transposed {
+        // Input row iy of the transposed map lands on rows s iy - p .. s iy - p + k.
+        ((rows.start + g.p).saturating_sub(g.k - 1).div_ceil(g.s), ((rows.end - 1 + g.p) / g.s + 1).min(g.h))
+    } else {
+        // Output row oy reads input rows s oy - p .. s oy - p + k.
+        ((g.s * rows.start).saturating_sub(g.p), (g.s * (rows.end - 1) + g.k).saturating_sub(g.p).min(g.h))
+    };
     let mut here = [(0usize, 0usize); 3];
     for c in 0..g.c {
         let src = &x[(c * g.b + b) * plane..][..plane];
@@ -209,6 +245,8 @@ struct Task<'a> {
     relu: bool,
     /// Accumulators per output pixel.
     cp: usize,
+    /// `g` and `hits` are a layer's transposed geometry ([`input_grad`]).
+    transposed: bool,
 }
 
 impl Task<'_> {
@@ -272,7 +310,7 @@ impl Task<'_> {
         let rows = oy0..(oy0 + ROWS).min(g.ho);
         let pixels = rows.len() * g.wo;
         let mut acc = first.repeat(pixels);
-        visit::<FMA>(g, self.hits, self.x, b, rows, |c, tap, v, at| {
+        visit::<FMA>(g, self.hits, self.x, b, rows, self.transposed, |c, tap, v, at| {
             let wr = &wt[(c * kk + tap) * cp..][..cp];
             for (a, &w) in acc[at * cp..][..cp].iter_mut().zip(wr) {
                 *a = if FMA { v.mul_add(w, *a) } else { *a + v * w };
@@ -344,7 +382,7 @@ impl Task<'_> {
                     }
                 }
             }
-            visit::<FMA>(g, self.hits, self.x, b, rows, |c, tap, v, at| {
+            visit::<FMA>(g, self.hits, self.x, b, rows, self.transposed, |c, tap, v, at| {
                 let gr = &gl[at * cp..][..cp];
                 for (d, &gv) in part[(c * kk + tap) * cp..][..cp].iter_mut().zip(gr) {
                     *d = if FMA { v.mul_add(gv, *d) } else { *d + v * gv };
@@ -357,7 +395,7 @@ impl Task<'_> {
 
 /// `relu(conv(x, w) + b)` (or without the ReLU), `(C_out, B, H', W')`.
 pub(super) fn forward(g: &Geo, x: &[f32], w: &[f32], bias: &[f32], relu: bool) -> Vec<f32> {
-    let (kk, cp, n) = (g.k * g.k, g.c_out.next_multiple_of(CHUNK), g.n());
+    let (kk, cp) = (g.k * g.k, g.c_out.next_multiple_of(CHUNK));
     // Weights as [input channel][tap][cp output channels], zero past C_out.
     let mut wt = vec![0f32; g.c * kk * cp];
     for co in 0..g.c_out {
@@ -367,11 +405,41 @@ pub(super) fn forward(g: &Geo, x: &[f32], w: &[f32], bias: &[f32], relu: bool) -
     }
     let mut first = vec![0f32; cp];
     first[..g.c_out].copy_from_slice(&bias[..g.c_out]);
-    let tasks = tasks(g);
     let hits = (&Hits::new(g.h, g.ho, g), &Hits::new(g.w, g.wo, g));
-    let task = Task { g, hits, x, relu, cp };
+    run(&Task { g, hits, x, relu, cp, transposed: false }, &wt, &first)
+}
+
+/// The input gradient `(C, B, H, W)` of a 3x3 layer at any stride from its output
+/// gradient `gz` before the ReLU, sparse: each non-zero `gz[o, i, j]` adds its value times
+/// `w[o, :, ky, kx]` onto input pixel `(s i + ky - p, s j + kx - p)` for every tap that
+/// lands inside the image. That is the forward pass's scheme on the transposed geometry
+/// (`gz` the input, with `C_out` channels on `H' x W'`; the input gradient the output), so
+/// it shares its tasks and its order of summation. For the strided layers, whose dense
+/// input gradient is a GEMM into a column matrix and a scatter of it.
+pub(super) fn input_grad(g: &Geo, w: &[f32], gz: &[f32]) -> Vec<f32> {
+    let (kk, cp) = (g.k * g.k, g.c.next_multiple_of(CHUNK));
+    let gt = Geo { c: g.c_out, h: g.ho, w: g.wo, ho: g.h, wo: g.w, c_out: g.c, ..*g };
+    // Weights as [output channel][tap][cp input channels], zero past C.
+    let mut wt = vec![0f32; g.c_out * kk * cp];
+    for (o, wo) in w.chunks_exact(g.c * kk).enumerate() {
+        for (c, wc) in wo.chunks_exact(kk).enumerate() {
+            for (tap, &v) in wc.iter().enumerate() {
+                wt[(o * kk + tap) * cp + c] = v;
+            }
+        }
+    }
+    let hits = (&Hits::transposed(g.ho, g.h, g), &Hits::transposed(g.wo, g.w, g));
+    run(&Task { g: &gt, hits, x: gz, relu: false, cp, transposed: true }, &wt, &vec![0f32; cp])
+}
+
+/// Every task of a forward pass (or a transposed one) and their outputs gathered into the
+/// network's channel-major layout.
+fn run(task: &Task, wt: &[f32], first: &[f32]) -> Vec<f32> {
+    let g = task.g;
+    let n = g.n();
+    let tasks = tasks(g);
     // Each task's outputs, channel-major over its rows: `C_out x rows W'`.
-    let outs: Vec<Vec<f32>> = tasks.par_iter().map(|&(b, oy0)| task.forward(&wt, &first, b, oy0)).collect();
+    let outs: Vec<Vec<f32>> = tasks.par_iter().map(|&(b, oy0)| task.forward(wt, first, b, oy0)).collect();
     let mut y: Vec<f32> = Vec::with_capacity(g.c_out * n);
     y.spare_capacity_mut()[..g.c_out * n].par_chunks_mut(n.max(1)).enumerate().for_each(|(co, plane)| {
         for (&(b, oy0), out) in tasks.iter().zip(&outs) {
@@ -392,7 +460,7 @@ pub(super) fn forward(g: &Geo, x: &[f32], w: &[f32], bias: &[f32], relu: bool) -
 pub(super) fn weight_grad(g: &Geo, x: &[f32], gz: &[f32]) -> Vec<f32> {
     let (kk, cp) = (g.k * g.k, g.c_out.next_multiple_of(CHUNK));
     let hits = (&Hits::new(g.h, g.ho, g), &Hits::new(g.w, g.wo, g));
-    let task = Task { g, hits, x, relu: false, cp };
+    let task = Task { g, hits, x, relu: false, cp, transposed: false };
     // Consecutive blocks of rows share a partial: at most `WEIGHT_GRAD_PARTIALS` of
     // them to zero and sum (a partial of a 128-channel layer is 590 kB).
     let blocks = tasks(g);
@@ -411,8 +479,8 @@ pub(super) fn weight_grad(g: &Geo, x: &[f32], gz: &[f32]) -> Vec<f32> {
 #[cfg(test)]
 mod tests {
     use super::super::test_support::{close, values as sparse_values};
-    use super::super::{forward as conv_forward, gemm_weight_grad, Geo, Path};
-    use super::{forward, max_density, pays, weight_grad, Pass};
+    use super::super::{dense_input_grad, forward as conv_forward, gemm_weight_grad, Geo, Path};
+    use super::{forward, input_grad, max_density, pays, weight_grad, Pass};
 
     /// The sparse kernels against the banded GEMM, forward and weight gradient, for 3x3
     /// kernels at strides 1 and 2 and 1x1 kernels, on shapes with partial tasks and
@@ -454,6 +522,20 @@ mod tests {
                 &gemm_weight_grad(&g, &x, &gz, &g.bands()),
                 &format!("{what}: weight gradient"),
             );
+            // The input gradient from a sparse output gradient, non-zero at every border
+            // too: at stride 2 the last input row and column are read by one tap only, or
+            // (for an even size) by none.
+            let mut gz = sparse_values(c_out * g.n(), 0.1, 4 * i as u32 + 3);
+            for p in gz.chunks_mut(g.ho * g.wo) {
+                for at in [0, g.wo - 1, (g.ho - 1) * g.wo, g.ho * g.wo - 1] {
+                    p[at] = -0.5;
+                }
+            }
+            close(
+                &input_grad(&g, &wt, &gz),
+                &dense_input_grad(&g, &wt, &gz, &g.bands()),
+                &format!("{what}: input gradient"),
+            );
         }
     }
 
@@ -472,7 +554,7 @@ mod tests {
         let first = sparse_values(32, 1.0, 11);
         let gz = sparse_values(32 * g.n(), 1.0, 12);
         let hits = (&Hits::new(g.h, g.ho, &g), &Hits::new(g.w, g.wo, &g));
-        let task = Task { g: &g, hits, x: &x, relu: true, cp: 32 };
+        let task = Task { g: &g, hits, x: &x, relu: true, cp: 32, transposed: false };
         let blocks = super::tasks(&g);
         for &(b, oy0) in &blocks {
             // SAFETY: the CPU has AVX-512F, AVX2 and FMA (`Task::wide`).
@@ -515,5 +597,12 @@ mod tests {
         assert!(pays(&wide, &sparse_values(64 * 2 * 40 * 70, 0.15, 6), Forward));
         let one = Geo::new(&[64, 2, 40, 70], 128, 1, 1).unwrap();
         assert!(!pays(&one, &vec![0f32; 64 * 2 * 40 * 70], Forward));
+        // The input gradient's break-even grows with the input channels, which it updates:
+        // 1/10 for the 32 of the second LiDAR stage's strided layer.
+        let down = Geo::new(&[32, 2, 80, 140], 64, 3, 2).unwrap();
+        let gz_len = 64 * down.n();
+        assert_eq!(max_density(3, 32, Pass::InputGrad), 0.1);
+        assert!(pays(&down, &sparse_values(gz_len, 0.06, 7), Pass::InputGrad));
+        assert!(!pays(&down, &sparse_values(gz_len, 0.2, 8), Pass::InputGrad));
     }
 }
