@@ -489,6 +489,10 @@ fn backward(
     // gradients, through the ReLU (the output is zero exactly where it was clipped), and
     // the bias gradient; without a ReLU a single output gradient is used as it is.
     let (gz, gb): (std::borrow::Cow<[f32]>, Vec<f32>) = match gys {
+        [gy] if !op.relu && input_grad && g.direct() => {
+            let (gx, gw, gb) = pointwise_backward(g, x, w, gy);
+            return (Some(gx), gw, gb);
+        }
         [gy] if !op.relu => {
             (std::borrow::Cow::Borrowed(*gy), gy.par_chunks(n.max(1)).map(lane_sum).collect())
         }
@@ -540,6 +544,82 @@ fn backward(
         return (Some(sparse::input_grad(g, w, gz)), gw, gb);
     }
     (Some(dense_input_grad(g, w, gz, &bands)), gw, gb)
+}
+
+/// Output pixels per band of [`pointwise_backward`]: a band's output gradient, input and
+/// input gradient (64, 32 and 32 channels of the header's full-resolution parts: 448 kB)
+/// stay in the L2 cache between its products.
+const POINTWISE_BAND_PIXELS: usize = 1024;
+
+/// A 1x1 layer's input, weight and bias gradients (without a ReLU) in one pass over its
+/// output gradient `gz`: per band of rows, the band's `gz` is read from memory once and its
+/// three products (`W^T gz` into the input gradient, `gz x^T` and `gz 1` into the band's
+/// partials) run while it is in the cache. One by one, each product streamed the whole
+/// `gz` (23 MB per batch of 8 for the header's full-resolution parts, which two backbones
+/// read) through memory. The partials are summed in band order, whatever the thread count.
+fn pointwise_backward(g: &Geo, x: &[f32], w: &[f32], gz: &[f32]) -> (Vec<f32>, Vec<f32>, Vec<f32>) {
+    let (n, plane) = (g.n(), g.h * g.w);
+    let rows = (POINTWISE_BAND_PIXELS / g.wo.max(1)).clamp(1, g.ho.max(1));
+    let bands: Vec<(usize, usize, usize)> = (0..g.b)
+        .flat_map(|b| (0..g.ho).step_by(rows).map(move |y0| (b, y0, (y0 + rows).min(g.ho))))
+        .collect();
+    let mut gx: Vec<f32> = Vec::with_capacity(g.c * n);
+    let gxp = SyncPtr(gx.as_mut_ptr());
+    let partials: Vec<(Vec<f32>, Vec<f32>)> = bands
+        .par_iter()
+        .map(|&(b, y0, y1)| {
+            let (t, off) = ((y1 - y0) * g.wo, b * plane + y0 * g.w);
+            let mut gw = vec![0f32; g.c_out * g.c];
+            let gb: Vec<f32> = (0..g.c_out).map(|co| lane_sum(&gz[co * n + off..][..t])).collect();
+            // SAFETY: live slices of the stated sizes; each band writes its own pixels of
+            // every channel of `gx` (not added to: `accumulate` is false).
+            unsafe {
+                // gw (c_out x c) = gz_band (c_out x t) @ x_band^T (t x c)
+                matmul(
+                    g.c_out,
+                    g.c,
+                    t,
+                    gw.as_mut_ptr(),
+                    g.c,
+                    1,
+                    false,
+                    gz.as_ptr().add(off),
+                    n,
+                    1,
+                    x.as_ptr().add(off),
+                    1,
+                    n,
+                );
+                // gx_band (c x t) = W^T (c x c_out) @ gz_band (c_out x t)
+                matmul(
+                    g.c,
+                    t,
+                    g.c_out,
+                    gxp.get().add(off),
+                    n,
+                    1,
+                    false,
+                    w.as_ptr(),
+                    1,
+                    g.c,
+                    gz.as_ptr().add(off),
+                    n,
+                    1,
+                );
+            }
+            (gw, gb)
+        })
+        .collect();
+    // SAFETY: the bands cover every pixel of every image, and each wrote every channel's
+    // values of its pixels.
+    unsafe { gx.set_len(g.c * n) };
+    let mut gw = vec![0f32; g.c_out * g.c];
+    let mut gb = vec![0f32; g.c_out];
+    for (pw, pb) in &partials {
+        gw.iter_mut().zip(pw).for_each(|(d, s)| *d += s);
+        gb.iter_mut().zip(pb).for_each(|(d, s)| *d += s);
+    }
+    (gx, gw, gb)
 }
 
 /// The input gradient by the GEMM: at stride 1 of a 1x1 layer straight into the input's

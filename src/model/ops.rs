@@ -680,6 +680,9 @@ mod tests {
             (9, 1, 6, 40, 13, 1, 1),
             (4, 2, 19, 71, 11, 3, 2),
             (3, 2, 5, 70, 7, 3, 1),
+            // 1x1 without the ReLU (the header's parts), over several bands of rows of
+            // `conv::pointwise_backward`, the last one partial.
+            (5, 2, 47, 50, 7, 1, 1),
         ]
         .iter()
         .enumerate()
