@@ -268,35 +268,49 @@ impl Dataset {
         let lc = r.lidar_channels();
         let mc = crate::raster::MapChannel::ALL.len();
         let b = batch.len();
+        // Each frame's planes decompressed, the frames in parallel.
+        let frames: Vec<(Vec<u8>, Vec<u8>)> = batch
+            .par_iter()
+            .map(|&i| {
+                let s = &self.samples[i];
+                let (bits, bytes) = (unpacked(&s.lidar)?, unpacked(&s.map)?);
+                if bits.len() * 8 < lc * plane || bytes.len() < mc * plane {
+                    return Err(candle_core::Error::Msg(format!(
+                        "training frame {i} was rasterized on another grid ({} LiDAR bits, {} map bytes; {} and {} expected)",
+                        bits.len() * 8,
+                        bytes.len(),
+                        lc * plane,
+                        mc * plane
+                    )));
+                }
+                Ok((bits, bytes))
+            })
+            .collect::<CandleResult<_>>()?;
+        // Then every (channel, frame) plane of the `(C, B, H, W)` tensors, in parallel.
         let mut lidar = vec![0f32; lc * b * plane];
-        let mut map = vec![0f32; mc * b * plane];
-        for (j, &i) in batch.iter().enumerate() {
-            let s = &self.samples[i];
-            let (bits, bytes) = (unpacked(&s.lidar)?, unpacked(&s.map)?);
-            if bits.len() * 8 < lc * plane || bytes.len() < mc * plane {
-                return Err(candle_core::Error::Msg(format!(
-                    "training frame {i} was rasterized on another grid ({} LiDAR bits, {} map bytes; {} and {} expected)",
-                    bits.len() * 8,
-                    bytes.len(),
-                    lc * plane,
-                    mc * plane
-                )));
-            }
-            for c in 0..lc {
-                let dst = &mut lidar[(c * b + j) * plane..][..plane];
-                for (p, d) in dst.iter_mut().enumerate() {
-                    if get_bit(&bits, c * plane + p) {
-                        *d = 1.0;
+        lidar.par_chunks_mut(plane.max(1)).enumerate().for_each(|(cj, dst)| {
+            let (c, bits) = (cj / b, &frames[cj % b].0);
+            let first = c * plane;
+            if first.is_multiple_of(8) {
+                // A byte of bits at a time (bit k of byte i is value 8 i + k).
+                for (d, &byte) in dst.chunks_mut(8).zip(&bits[first / 8..]) {
+                    for (k, d) in d.iter_mut().enumerate() {
+                        *d = f32::from(byte >> k & 1);
                     }
                 }
-            }
-            for c in 0..mc {
-                let dst = &mut map[(c * b + j) * plane..][..plane];
-                for (d, q) in dst.iter_mut().zip(&bytes[c * plane..][..plane]) {
-                    *d = dequantize_map(*q);
+            } else {
+                for (p, d) in dst.iter_mut().enumerate() {
+                    *d = f32::from(u8::from(get_bit(bits, first + p)));
                 }
             }
-        }
+        });
+        let mut map = vec![0f32; mc * b * plane];
+        map.par_chunks_mut(plane.max(1)).enumerate().for_each(|(cj, dst)| {
+            let (c, bytes) = (cj / b, &frames[cj % b].1);
+            for (d, &q) in dst.iter_mut().zip(&bytes[c * plane..][..plane]) {
+                *d = dequantize_map(q);
+            }
+        });
         let dims = (r.input.rows, r.input.cols);
         Ok((
             Tensor::from_vec(lidar, (lc, b, dims.0, dims.1), &Device::Cpu)?,
@@ -368,6 +382,7 @@ impl Dataset {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::labels::BevGrid;
 
     #[test]
     fn packed_planes_unpack_to_their_bytes_and_foreign_bytes_are_an_error() {
@@ -384,6 +399,62 @@ mod tests {
         assert!(foreign.unpack().is_err());
         let short = Packed { len: bits.len() + 1, bytes: p.bytes.clone() };
         assert!(short.unpack().is_err());
+    }
+
+    /// A batch's input tensors hold each frame's bits and map bytes, on a plane whose
+    /// channels start on byte boundaries (the presets) and on one whose do not.
+    #[test]
+    fn a_batch_unpacks_every_frames_planes_into_place() {
+        for (ahead, right) in [(24.0, 12.0), (23.0, 11.0)] {
+            let mut raster = RasterConfig::small();
+            raster.input = BevGrid::new(1.0, ahead, 16.0, 12.0, right);
+            let plane = raster.input.rows * raster.input.cols;
+            let (lc, mc) = (raster.lidar_channels(), crate::raster::MapChannel::ALL.len());
+            let frame = |seed: usize| {
+                let mut bits = vec![0u8; (lc * plane).div_ceil(8)];
+                (0..lc * plane)
+                    .filter(|i| (i * 7 + seed).is_multiple_of(5))
+                    .for_each(|i| set_bit(&mut bits, i));
+                let bytes: Vec<u8> = (0..mc * plane).map(|i| ((i * 31 + seed) % 256) as u8).collect();
+                (bits, bytes)
+            };
+            let samples = (0..3)
+                .map(|seed| {
+                    let (bits, bytes) = frame(seed);
+                    Sample {
+                        log: 0,
+                        time: 0,
+                        lidar: Packed::pack(&bits),
+                        map: Packed::pack(&bytes),
+                        targets: Vec::new(),
+                        mask: Packed::pack(&[]),
+                        positives: 0,
+                    }
+                })
+                .collect();
+            let data = Dataset { raster, logs: vec![PathBuf::from("a.mcap")], samples, skipped: Vec::new() };
+            let batch = [2, 0, 2, 1];
+            let (lidar, map) = data.inputs(&batch).unwrap();
+            let (lidar, map) = (
+                lidar.flatten_all().unwrap().to_vec1::<f32>().unwrap(),
+                map.flatten_all().unwrap().to_vec1::<f32>().unwrap(),
+            );
+            let b = batch.len();
+            for (j, &seed) in batch.iter().enumerate() {
+                let (bits, bytes) = frame(seed);
+                for c in 0..lc {
+                    for p in 0..plane {
+                        let want = if get_bit(&bits, c * plane + p) { 1.0 } else { 0.0 };
+                        assert_eq!(lidar[(c * b + j) * plane + p], want, "{plane}: lidar {c} {j} {p}");
+                    }
+                }
+                for c in 0..mc {
+                    for p in 0..plane {
+                        assert_eq!(map[(c * b + j) * plane + p], dequantize_map(bytes[c * plane + p]));
+                    }
+                }
+            }
+        }
     }
 
     #[test]
