@@ -268,9 +268,10 @@ impl Dataset {
         let lc = r.lidar_channels();
         let mc = crate::raster::MapChannel::ALL.len();
         let b = batch.len();
-        // Each frame's planes decompressed, the frames in parallel.
+        // Sequential: `sdvsearch train` draws the next batch on a thread of its own while
+        // a step runs, in the cores' idle time where the step's parallel passes join.
         let frames: Vec<(Vec<u8>, Vec<u8>)> = batch
-            .par_iter()
+            .iter()
             .map(|&i| {
                 let s = &self.samples[i];
                 let (bits, bytes) = (unpacked(&s.lidar)?, unpacked(&s.map)?);
@@ -286,9 +287,9 @@ impl Dataset {
                 Ok((bits, bytes))
             })
             .collect::<CandleResult<_>>()?;
-        // Then every (channel, frame) plane of the `(C, B, H, W)` tensors, in parallel.
+        // Then every (channel, frame) plane of the `(C, B, H, W)` tensors.
         let mut lidar = vec![0f32; lc * b * plane];
-        lidar.par_chunks_mut(plane.max(1)).enumerate().for_each(|(cj, dst)| {
+        lidar.chunks_mut(plane.max(1)).enumerate().for_each(|(cj, dst)| {
             let (c, bits) = (cj / b, &frames[cj % b].0);
             let first = c * plane;
             if first.is_multiple_of(8) {
@@ -305,7 +306,7 @@ impl Dataset {
             }
         });
         let mut map = vec![0f32; mc * b * plane];
-        map.par_chunks_mut(plane.max(1)).enumerate().for_each(|(cj, dst)| {
+        map.chunks_mut(plane.max(1)).enumerate().for_each(|(cj, dst)| {
             let (c, bytes) = (cj / b, &frames[cj % b].1);
             for (d, &q) in dst.iter_mut().zip(&bytes[c * plane..][..plane]) {
                 *d = dequantize_map(q);
