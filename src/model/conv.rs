@@ -547,9 +547,12 @@ fn backward(
 }
 
 /// Output pixels per band of [`pointwise_backward`]: a band's output gradient, input and
-/// input gradient (64, 32 and 32 channels of the header's full-resolution parts: 448 kB)
-/// stay in the L2 cache between its products.
-const POINTWISE_BAND_PIXELS: usize = 1024;
+/// input gradient (64, 32 and 32 channels of the header's full-resolution parts: 2 MB,
+/// the L2 cache of a core of the development host) stay in the cache between its
+/// products. Measured inside training steps on real frames, both orders of the two paths
+/// alternating, the header parts' backward passes took 15.0-17.8 ms per step with bands of
+/// 4,096 pixels, 16.7-18.7 with 1,024 and 21.3-23.5 one product at a time.
+const POINTWISE_BAND_PIXELS: usize = 4096;
 
 /// A 1x1 layer's input, weight and bias gradients (without a ReLU) in one pass over its
 /// output gradient `gz`: per band of rows, the band's `gz` is read from memory once and its

@@ -682,7 +682,7 @@ mod tests {
             (3, 2, 5, 70, 7, 3, 1),
             // 1x1 without the ReLU (the header's parts), over several bands of rows of
             // `conv::pointwise_backward`, the last one partial.
-            (5, 2, 47, 50, 7, 1, 1),
+            (3, 2, 90, 50, 5, 1, 1),
         ]
         .iter()
         .enumerate()
