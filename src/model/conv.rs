@@ -566,7 +566,9 @@ fn pointwise_backward(g: &Geo, x: &[f32], w: &[f32], gz: &[f32]) -> (Vec<f32>, V
     let bands: Vec<(usize, usize, usize)> = (0..g.b)
         .flat_map(|b| (0..g.ho).step_by(rows).map(move |y0| (b, y0, (y0 + rows).min(g.ho))))
         .collect();
-    let mut gx: Vec<f32> = Vec::with_capacity(g.c * n);
+    // Zeroed, though every value is written: `gemm` is not documented never to read its
+    // destination when told not to accumulate.
+    let mut gx = vec![0f32; g.c * n];
     let gxp = SyncPtr(gx.as_mut_ptr());
     let partials: Vec<(Vec<f32>, Vec<f32>)> = bands
         .par_iter()
@@ -575,7 +577,7 @@ fn pointwise_backward(g: &Geo, x: &[f32], w: &[f32], gz: &[f32]) -> (Vec<f32>, V
             let mut gw = vec![0f32; g.c_out * g.c];
             let gb: Vec<f32> = (0..g.c_out).map(|co| lane_sum(&gz[co * n + off..][..t])).collect();
             // SAFETY: live slices of the stated sizes; each band writes its own pixels of
-            // every channel of `gx` (not added to: `accumulate` is false).
+            // every channel of `gx`.
             unsafe {
                 // gw (c_out x c) = gz_band (c_out x t) @ x_band^T (t x c)
                 matmul(
@@ -613,9 +615,6 @@ fn pointwise_backward(g: &Geo, x: &[f32], w: &[f32], gz: &[f32]) -> (Vec<f32>, V
             (gw, gb)
         })
         .collect();
-    // SAFETY: the bands cover every pixel of every image, and each wrote every channel's
-    // values of its pixels.
-    unsafe { gx.set_len(g.c * n) };
     let mut gw = vec![0f32; g.c_out * g.c];
     let mut gb = vec![0f32; g.c_out];
     for (pw, pb) in &partials {
