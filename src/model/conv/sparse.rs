@@ -143,35 +143,27 @@ struct Hits {
 
 impl Hits {
     fn new(inputs: usize, outputs: usize, g: &Geo) -> Hits {
-        let mut at = Vec::with_capacity(inputs + 1);
-        let mut entries = Vec::new();
-        for i in 0..inputs {
-            at.push(entries.len());
-            for tap in 0..g.k {
-                let Some(t) = (i + g.p).checked_sub(tap) else { continue };
-                if t % g.s == 0 && t / g.s < outputs {
-                    entries.push((tap, t / g.s));
-                }
-            }
-        }
-        at.push(entries.len());
-        Hits { at, entries }
+        Hits::build(inputs, g.k, |i, tap| {
+            let t = (i + g.p).checked_sub(tap)?;
+            (t % g.s == 0 && t / g.s < outputs).then_some(t / g.s)
+        })
     }
 
     /// The transposed map, for the input gradient: for output-gradient index `i`, every
     /// `(tap, input index u)` with `u = s i + tap - p`, `u < inputs` (`g` is the layer's
     /// own geometry).
     fn transposed(outputs: usize, inputs: usize, g: &Geo) -> Hits {
-        let mut at = Vec::with_capacity(outputs + 1);
+        Hits::build(outputs, g.k, |i, tap| (g.s * i + tap).checked_sub(g.p).filter(|&u| u < inputs))
+    }
+
+    /// The entries `(tap, target(i, tap))` of every index `i < n` and tap `< k` that has
+    /// a target.
+    fn build(n: usize, k: usize, target: impl Fn(usize, usize) -> Option<usize>) -> Hits {
+        let mut at = Vec::with_capacity(n + 1);
         let mut entries = Vec::new();
-        for i in 0..outputs {
+        for i in 0..n {
             at.push(entries.len());
-            for tap in 0..g.k {
-                let Some(u) = (g.s * i + tap).checked_sub(g.p) else { continue };
-                if u < inputs {
-                    entries.push((tap, u));
-                }
-            }
+            entries.extend((0..k).filter_map(|tap| Some((tap, target(i, tap)?))));
         }
         at.push(entries.len());
         Hits { at, entries }
