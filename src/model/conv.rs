@@ -570,7 +570,7 @@ fn pointwise_backward(g: &Geo, x: &[f32], w: &[f32], gz: &[f32]) -> (Vec<f32>, V
     // destination when told not to accumulate.
     let mut gx = vec![0f32; g.c * n];
     let gxp = SyncPtr(gx.as_mut_ptr());
-    let partials: Vec<(Vec<f32>, Vec<f32>)> = bands
+    let (gws, gbs): (Vec<Vec<f32>>, Vec<Vec<f32>>) = bands
         .par_iter()
         .map(|&(b, y0, y1)| {
             let (t, off) = ((y1 - y0) * g.wo, b * plane + y0 * g.w);
@@ -614,14 +614,8 @@ fn pointwise_backward(g: &Geo, x: &[f32], w: &[f32], gz: &[f32]) -> (Vec<f32>, V
             }
             (gw, gb)
         })
-        .collect();
-    let mut gw = vec![0f32; g.c_out * g.c];
-    let mut gb = vec![0f32; g.c_out];
-    for (pw, pb) in &partials {
-        gw.iter_mut().zip(pw).for_each(|(d, s)| *d += s);
-        gb.iter_mut().zip(pb).for_each(|(d, s)| *d += s);
-    }
-    (gx, gw, gb)
+        .unzip();
+    (gx, sum_partials(&gws, g.c), sum_partials(&gbs, 1))
 }
 
 /// The input gradient by the GEMM: at stride 1 of a 1x1 layer straight into the input's

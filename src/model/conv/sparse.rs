@@ -34,7 +34,8 @@ pub(super) enum Pass {
 }
 
 /// The largest fraction of non-zero input values at which the sparse kernel of `pass` runs
-/// on a 3x3 convolution with `c_out` output channels (none on a 1x1 one).
+/// on a 3x3 convolution with `c_out` output channels (for the input gradient, the layer's
+/// input channels, which it updates; none on a 1x1 layer).
 ///
 /// A non-zero value costs one accumulator update of `C_out` lanes per tap that reads it,
 /// against a dense kernel's `C_out` products per value per tap at several times the rate,
@@ -42,9 +43,11 @@ pub(super) enum Pass {
 /// shipped network on real frames (both kernels on the same call, best of two), the
 /// forward pass broke even near 1/8 non-zero at 64 channels and near 1/5 at 128, and lost
 /// 3x at 16 channels and 15 %; the weight gradient broke even near 1/8 at 32 channels,
-/// won 1.5x at 1/4 at 128 and 2.5x at 1/10 at 64. A 1x1 layer does one update per value:
-/// the sparse forward pass was 1.4-2.3x slower than the dense one on every 1x1 layer, at
-/// 3-6 % non-zero.
+/// won 1.5x at 1/4 at 128 and 2.5x at 1/10 at 64; a strided layer's input gradient
+/// (against the GEMM and scatter; its lanes are the input channels) broke even near 1/10
+/// at 32 input channels and 1/8 at 16, and won 1.4-1.9x at 6-14 % on 64 and 128. A 1x1
+/// layer does one update per value: the sparse forward pass was 1.4-2.3x slower than the
+/// dense one on every 1x1 layer, at 3-6 % non-zero.
 pub(super) fn max_density(k: usize, c_out: usize, pass: Pass) -> f64 {
     if k != 3 {
         return 0.0;
