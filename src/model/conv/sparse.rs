@@ -477,9 +477,10 @@ mod tests {
     use super::super::{dense_input_grad, forward as conv_forward, gemm_weight_grad, Geo, Path};
     use super::{forward, input_grad, max_density, pays, weight_grad, Pass};
 
-    /// The sparse kernels against the banded GEMM, forward and weight gradient, for 3x3
-    /// kernels at strides 1 and 2 and 1x1 kernels, on shapes with partial tasks and
-    /// partial accumulator vectors, and on inputs with non-zeros at every border.
+    /// The sparse kernels against the banded GEMM, forward, weight gradient and input
+    /// gradient, for 3x3 kernels at strides 1 and 2 and 1x1 kernels, on shapes with
+    /// partial tasks and partial accumulator vectors, and on inputs (and output gradients)
+    /// with non-zeros at every border.
     #[test]
     fn sparse_kernels_match_the_gemm() {
         for (i, &(c, b, h, w, c_out, k, s)) in [
