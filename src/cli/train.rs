@@ -51,6 +51,18 @@ pub struct TrainArgs {
     /// field from there.
     #[arg(long, requires = "init")]
     add_stage: bool,
+    /// With --init: widen the LiDAR backbone's stages to these channel counts
+    /// (comma-separated, one per stage, each at least the checkpoint's). The new channels
+    /// start fresh and are read through zero weights, so the network starts out computing
+    /// what CKPT computes (`EmbeddingNet::widen`).
+    #[arg(long, value_delimiter = ',', value_name = "WIDTHS", requires = "init")]
+    lidar_widths: Vec<usize>,
+    /// With --init: widen the map backbone's stages, as --lidar-widths does.
+    #[arg(long, value_delimiter = ',', value_name = "WIDTHS", requires = "init")]
+    map_widths: Vec<usize>,
+    /// With --init: widen the header's hidden layer, as --lidar-widths does.
+    #[arg(long, value_name = "CHANNELS", requires = "init")]
+    header_width: Option<usize>,
     /// With --init: re-initialise the channels of the backbones' convolutions that are
     /// never positive on 64 training frames (dead ReLUs, which nothing trains), with the
     /// weights that read them zero, so the network starts out computing what CKPT does.
@@ -129,6 +141,19 @@ pub fn run(args: TrainArgs) -> Result<Outcome> {
                     added.len(),
                     added.iter().map(|n| net.params()[n].elem_count()).sum::<usize>()
                 );
+            }
+            if !args.lidar_widths.is_empty() || !args.map_widths.is_empty() || args.header_width.is_some() {
+                let c = net.config.clone();
+                let pick = |w: &Vec<usize>, old: Vec<usize>| if w.is_empty() { old } else { w.clone() };
+                let (lidar, map) =
+                    (pick(&args.lidar_widths, c.lidar_widths), pick(&args.map_widths, c.map_widths));
+                let params = net.num_params();
+                let changed =
+                    net.widen(&lidar, &map, args.header_width.unwrap_or(c.header_width), args.seed)?;
+                for (layer, (o0, i0), (o1, i1)) in &changed {
+                    eprintln!("widened {layer} from {i0} -> {o0} to {i1} -> {o1} channels");
+                }
+                eprintln!("widened the network from {params} to {} parameters", net.num_params());
             }
             let attributes = if args.attributes.is_empty() {
                 net.attributes().to_vec()

@@ -616,6 +616,68 @@ impl EmbeddingNet {
         Ok(added)
     }
 
+    /// Widens the backbones' stages and the header's hidden layer to `lidar`, `map` and
+    /// `header` channels (each at least what it is, the same number of stages), so that
+    /// the network still computes exactly what it did (up to float summation order):
+    /// every old weight is kept, the old channels read the new ones through zero weights,
+    /// and each new channel gets He-normal weights from `seed` (over all of its inputs)
+    /// and a zero bias. Nothing reads a new channel yet, but the weights that would read
+    /// it get a gradient (its ReLU output is not zero), so training grows it from there
+    /// (`sdvsearch train --init CKPT --lidar-widths ...`). Returns, per layer that
+    /// changed, its old and new `(c_out, c_in)`.
+    pub fn widen(
+        &mut self,
+        lidar: &[usize],
+        map: &[usize],
+        header: usize,
+        seed: u64,
+    ) -> anyhow::Result<Vec<(String, (usize, usize), (usize, usize))>> {
+        let old = &self.config;
+        let narrower =
+            |new: &[usize], old: &[usize]| new.len() != old.len() || new.iter().zip(old).any(|(n, o)| n < o);
+        if narrower(lidar, &old.lidar_widths) || narrower(map, &old.map_widths) || header < old.header_width {
+            anyhow::bail!(
+                "cannot widen a network of LiDAR widths {:?}, map widths {:?} and header width {} to {lidar:?}, {map:?} and {header}: \
+                 every width must be at least the old one, with the same number of stages",
+                old.lidar_widths,
+                old.map_widths,
+                old.header_width
+            );
+        }
+        let config = ModelConfig {
+            lidar_widths: lidar.to_vec(),
+            map_widths: map.to_vec(),
+            header_width: header,
+            ..old.clone()
+        };
+        let raster = config.validate()?;
+        let layers = layers(&config, &raster);
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed ^ 0x71de);
+        let mut changed = Vec::new();
+        for (l, was) in layers.iter().zip(&self.layers) {
+            debug_assert_eq!(l.name, was.name, "widening keeps the layers and their order");
+            if (l.c_out, l.c_in) == (was.c_out, was.c_in) {
+                continue;
+            }
+            let (k2, old_row) = (l.kernel * l.kernel, was.c_in * l.kernel * l.kernel);
+            let row = l.c_in * k2;
+            let old_w = self.params[&format!("{}.weight", l.name)].flatten_all()?.to_vec1::<f32>()?;
+            let mut w = he_normal(&mut rng, l)?.flatten_all()?.to_vec1::<f32>()?;
+            for o in 0..was.c_out {
+                w[o * row..o * row + old_row].copy_from_slice(&old_w[o * old_row..(o + 1) * old_row]);
+                w[o * row + old_row..(o + 1) * row].iter_mut().for_each(|v| *v = 0.0);
+            }
+            let mut b = vec![0f32; l.c_out];
+            b[..was.c_out].copy_from_slice(&self.params[&format!("{}.bias", l.name)].to_vec1::<f32>()?);
+            self.params.insert(format!("{}.weight", l.name), Var::from_vec(w, (l.c_out, row), &Device::Cpu)?);
+            self.params.insert(format!("{}.bias", l.name), Var::from_vec(b, l.c_out, &Device::Cpu)?);
+            changed.push((l.name.clone(), (was.c_out, was.c_in), (l.c_out, l.c_in)));
+        }
+        self.config = config;
+        self.layers = layers;
+        Ok(changed)
+    }
+
     /// Per ReLU layer (the backbones' 3x3 convolutions), the largest output of each
     /// channel on this batch: a channel whose largest output is 0 is dead there (its ReLU
     /// never lets anything through, so nothing trains its weights).
@@ -882,6 +944,46 @@ mod tests {
         assert!(g.abs().unwrap().sum_all().unwrap().to_scalar::<f32>().unwrap() > 0.0);
         let bad = ModelConfig { map_widths: vec![4, 8, 8], ..ModelConfig::small() };
         assert!(matches!(bad.validate(), Err(ConfigError::Stages { lidar: 4, map: 3 })));
+    }
+
+    #[test]
+    fn a_widened_network_starts_out_computing_what_it_did() {
+        let mut net =
+            EmbeddingNet::new(ModelConfig::small(), &[Attribute::Parked, Attribute::Speed], 5).unwrap();
+        let r = net.raster.clone();
+        let lidar =
+            super::ops::tests_support::random(&[r.lidar_channels(), 2, r.input.rows, r.input.cols], 1);
+        let map = super::ops::tests_support::random(&[15, 2, r.input.rows, r.input.cols], 2);
+        let embed = |net: &EmbeddingNet| -> Vec<f32> {
+            net.embed(Some(&lidar), Some(&map)).unwrap().flatten_all().unwrap().to_vec1().unwrap()
+        };
+        let before = embed(&net);
+        let (params, macs) = (net.num_params(), net.macs_per_frame());
+        let changed = net.widen(&[16, 24, 16, 16], &[4, 8, 8, 8], 32, 3).unwrap();
+        let names: Vec<&str> = changed.iter().map(|(n, _, _)| n.as_str()).collect();
+        assert!(names.contains(&"lidar.stage0.down") && names.contains(&"lidar.stage2.down"));
+        assert!(names.contains(&"map.header0") && names.contains(&"header.embedding"));
+        assert!(!names.contains(&"map.stage0.conv") && !names.contains(&"lidar.stage3.conv"));
+        assert_eq!(net.config.lidar_widths, vec![16, 24, 16, 16]);
+        assert!(net.num_params() > params && net.macs_per_frame() > macs);
+        let after = embed(&net);
+        assert_eq!(before.len(), after.len());
+        for (i, (x, y)) in before.iter().zip(&after).enumerate() {
+            assert!((x - y).abs() <= 1e-5 * (1.0 + x.abs()), "element {i}: {x} against {y}");
+        }
+        // The new channels are live: what reads them gets a gradient.
+        let e = net.embed(Some(&lidar), Some(&map)).unwrap();
+        let grads = e.sqr().unwrap().sum_all().unwrap().backward().unwrap();
+        let g: Vec<Vec<f32>> =
+            grads.get(net.params()["lidar.stage1.down.weight"].as_tensor()).unwrap().to_vec2().unwrap();
+        assert!(g[0][8 * 9..].iter().any(|v| *v != 0.0), "old channel 0 reading the new inputs 8..16");
+        let g: Vec<Vec<f32>> =
+            grads.get(net.params()["header.embedding.weight"].as_tensor()).unwrap().to_vec2().unwrap();
+        assert!(g[0][16..].iter().any(|v| *v != 0.0), "E reading the new hidden channels");
+        // Narrowing, or a different number of stages, is refused.
+        assert!(net.widen(&[8, 24, 16, 16], &[4, 8, 8, 8], 32, 3).is_err());
+        assert!(net.widen(&[16, 24, 16], &[4, 8, 8], 32, 3).is_err());
+        assert!(net.widen(&[16, 24, 16, 16], &[4, 8, 8, 8], 16, 3).is_err());
     }
 
     /// Kills two channels (weights 0, bias -1), then revives them: the network computes
