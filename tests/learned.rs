@@ -126,6 +126,27 @@ fn training_is_deterministic_resumes_exactly_and_continual_learning_keeps_the_ol
     assert_ne!(ci.meta.backbone_id, ca.meta.backbone_id, "the backbone trained on");
     assert_eq!(ci.meta.training.from.as_deref(), Some(s(&a)));
 
+    // --init with wider stages: the network grows, its other widths kept.
+    let w = dir.path().join("w");
+    let log = ok(&["train", "--logs", s(&fleet().join("train")), "--out", s(&w), "--init", s(&a)]
+        .into_iter()
+        .chain(["--batch", "2", "--stage1-steps", "0", "--stage2-steps", "2", "--warmup-steps", "1"])
+        .chain(["--frame-stride", "3", "--lidar-widths", "16,16,24,24"])
+        .collect::<Vec<_>>());
+    assert!(log.contains("widened lidar.stage0.down from 6 -> 8 to 6 -> 16 channels"), "{log}");
+    let cw = Checkpoint::load(&w).unwrap();
+    assert_eq!(cw.net.config.lidar_widths, vec![16, 16, 24, 24]);
+    assert_eq!(cw.net.config.map_widths, ca.net.config.map_widths);
+    assert!(cw.net.num_params() > ca.net.num_params());
+    // Narrower than the checkpoint is refused, naming both.
+    let o = run(&["train", "--logs", s(&fleet().join("train")), "--out", s(&dir.path().join("n"))]
+        .into_iter()
+        .chain(["--init", s(&a), "--lidar-widths", "4,16,16,16"])
+        .collect::<Vec<_>>());
+    assert_eq!(o.status.code(), Some(2));
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(err.contains("cannot widen") && err.contains("[8, 16, 16, 16]"), "{err}");
+
     // Bad inputs.
     let o = run(&[
         "train",

@@ -51,17 +51,17 @@ pub struct TrainArgs {
     /// field from there.
     #[arg(long, requires = "init")]
     add_stage: bool,
-    /// With --init: widen the LiDAR backbone's stages to these channel counts
-    /// (comma-separated, one per stage, each at least the checkpoint's). The new channels
-    /// start fresh and are read through zero weights, so the network starts out computing
-    /// what CKPT computes (`EmbeddingNet::widen`).
-    #[arg(long, value_delimiter = ',', value_name = "WIDTHS", requires = "init")]
+    /// The LiDAR backbone's channels per stage (comma-separated; default: the preset's).
+    /// With --init, each at least the checkpoint's: the network is widened, the new
+    /// channels fresh and read through zero weights, so it starts out computing what CKPT
+    /// computes (`EmbeddingNet::widen`).
+    #[arg(long, value_delimiter = ',', value_name = "WIDTHS", conflicts_with = "from")]
     lidar_widths: Vec<usize>,
-    /// With --init: widen the map backbone's stages, as --lidar-widths does.
-    #[arg(long, value_delimiter = ',', value_name = "WIDTHS", requires = "init")]
+    /// The map backbone's channels per stage, as --lidar-widths.
+    #[arg(long, value_delimiter = ',', value_name = "WIDTHS", conflicts_with = "from")]
     map_widths: Vec<usize>,
-    /// With --init: widen the header's hidden layer, as --lidar-widths does.
-    #[arg(long, value_name = "CHANNELS", requires = "init")]
+    /// Channels of the header's hidden layer, as --lidar-widths.
+    #[arg(long, value_name = "CHANNELS", conflicts_with = "from")]
     header_width: Option<usize>,
     /// With --init: re-initialise the channels of the backbones' convolutions that are
     /// never positive on 64 training frames (dead ReLUs, which nothing trains), with the
@@ -190,6 +190,13 @@ pub fn run(args: TrainArgs) -> Result<Outcome> {
             if let Some(d) = args.embedding_dim {
                 cfg.embedding_dim = d;
             }
+            if !args.lidar_widths.is_empty() {
+                cfg.lidar_widths = args.lidar_widths.clone();
+            }
+            if !args.map_widths.is_empty() {
+                cfg.map_widths = args.map_widths.clone();
+            }
+            cfg.header_width = args.header_width.unwrap_or(cfg.header_width);
             let attributes = if args.attributes.is_empty() {
                 Attribute::ALL.iter().copied().filter(|a| a.is_original()).collect()
             } else {

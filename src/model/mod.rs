@@ -75,6 +75,8 @@ pub enum ConfigError {
     GridNotDivisible { rows: usize, cols: usize },
     #[error("the backbones have {lidar} and {map} stages: they need the same number, {MIN_STAGES} to {MAX_STAGES}")]
     Stages { lidar: usize, map: usize },
+    #[error("every layer needs at least one channel: {0} is 0")]
+    ZeroWidth(&'static str),
 }
 
 impl ModelConfig {
@@ -128,6 +130,18 @@ impl ModelConfig {
         let (lidar, map) = (self.lidar_widths.len(), self.map_widths.len());
         if lidar != map || !(MIN_STAGES..=MAX_STAGES).contains(&lidar) {
             return Err(ConfigError::Stages { lidar, map });
+        }
+        if self.lidar_widths.contains(&0) {
+            return Err(ConfigError::ZeroWidth("a LiDAR stage's width"));
+        }
+        if self.map_widths.contains(&0) {
+            return Err(ConfigError::ZeroWidth("a map stage's width"));
+        }
+        if self.header_width == 0 {
+            return Err(ConfigError::ZeroWidth("the header's width"));
+        }
+        if self.embedding_dim == 0 {
+            return Err(ConfigError::ZeroWidth("the embedding size De"));
         }
         let r = self.raster_config()?;
         if r.output.rows % 4 != 0 || r.output.cols % 4 != 0 {
@@ -944,6 +958,8 @@ mod tests {
         assert!(g.abs().unwrap().sum_all().unwrap().to_scalar::<f32>().unwrap() > 0.0);
         let bad = ModelConfig { map_widths: vec![4, 8, 8], ..ModelConfig::small() };
         assert!(matches!(bad.validate(), Err(ConfigError::Stages { lidar: 4, map: 3 })));
+        let zero = ModelConfig { map_widths: vec![4, 0, 8, 8], ..ModelConfig::small() };
+        assert!(matches!(zero.validate(), Err(ConfigError::ZeroWidth(_))));
     }
 
     #[test]
