@@ -62,7 +62,8 @@ enum Command {
     /// Rasterize training logs once into a frames file (which `train --logs` takes).
     Rasterize(rasterize::RasterizeArgs),
     /// Train the universal embedding network (or add attributes to a trained one).
-    Train(train::TrainArgs),
+    /// Boxed: its options are the most of any command.
+    Train(Box<train::TrainArgs>),
     /// The learned tagger's scene-tagging quality on held-out logs (markdown).
     Eval(eval::EvalArgs),
     /// Choose the decision thresholds of a checkpoint's discrete tags, and where its
@@ -101,7 +102,7 @@ pub fn main() -> ExitCode {
         Some(Command::Render(args)) => render::run_render(args),
         Some(Command::Export(args)) => render::run_export(args),
         Some(Command::Rasterize(args)) => rasterize::run(args),
-        Some(Command::Train(args)) => train::run(args),
+        Some(Command::Train(args)) => train::run(*args),
         Some(Command::Eval(args)) => eval::run(args),
         Some(Command::Calibrate(args)) => calibrate::run(args),
         None => search::run(cli.search),

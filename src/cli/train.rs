@@ -150,8 +150,9 @@ pub fn run(args: TrainArgs) -> Result<Outcome> {
                 let params = net.num_params();
                 let changed =
                     net.widen(&lidar, &map, args.header_width.unwrap_or(c.header_width), args.seed)?;
-                for (layer, (o0, i0), (o1, i1)) in &changed {
-                    eprintln!("widened {layer} from {i0} -> {o0} to {i1} -> {o1} channels");
+                for w in &changed {
+                    let ((i0, o0), (i1, o1)) = (w.before, w.after);
+                    eprintln!("widened {} from {i0} -> {o0} to {i1} -> {o1} channels", w.layer);
                 }
                 eprintln!("widened the network from {params} to {} parameters", net.num_params());
             }

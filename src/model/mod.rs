@@ -166,6 +166,14 @@ impl ModelConfig {
     }
 }
 
+/// A layer [`EmbeddingNet::widen`] changed: its `(c_in, c_out)` before and after.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct Widened {
+    pub layer: String,
+    pub before: (usize, usize),
+    pub after: (usize, usize),
+}
+
 /// One convolution of the network: its parameter names, shape and stride.
 #[derive(Clone, Debug, PartialEq, Eq)]
 pub struct Layer {
@@ -637,15 +645,15 @@ impl EmbeddingNet {
     /// and each new channel gets He-normal weights from `seed` (over all of its inputs)
     /// and a zero bias. Nothing reads a new channel yet, but the weights that would read
     /// it get a gradient (its ReLU output is not zero), so training grows it from there
-    /// (`sdvsearch train --init CKPT --lidar-widths ...`). Returns, per layer that
-    /// changed, its old and new `(c_out, c_in)`.
+    /// (`sdvsearch train --init CKPT --lidar-widths ...`). Returns the layers that
+    /// changed.
     pub fn widen(
         &mut self,
         lidar: &[usize],
         map: &[usize],
         header: usize,
         seed: u64,
-    ) -> anyhow::Result<Vec<(String, (usize, usize), (usize, usize))>> {
+    ) -> anyhow::Result<Vec<Widened>> {
         let old = &self.config;
         let narrower =
             |new: &[usize], old: &[usize]| new.len() != old.len() || new.iter().zip(old).any(|(n, o)| n < o);
@@ -685,7 +693,11 @@ impl EmbeddingNet {
             b[..was.c_out].copy_from_slice(&self.params[&format!("{}.bias", l.name)].to_vec1::<f32>()?);
             self.params.insert(format!("{}.weight", l.name), Var::from_vec(w, (l.c_out, row), &Device::Cpu)?);
             self.params.insert(format!("{}.bias", l.name), Var::from_vec(b, l.c_out, &Device::Cpu)?);
-            changed.push((l.name.clone(), (was.c_out, was.c_in), (l.c_out, l.c_in)));
+            changed.push(Widened {
+                layer: l.name.clone(),
+                before: (was.c_in, was.c_out),
+                after: (l.c_in, l.c_out),
+            });
         }
         self.config = config;
         self.layers = layers;
@@ -976,7 +988,7 @@ mod tests {
         let before = embed(&net);
         let (params, macs) = (net.num_params(), net.macs_per_frame());
         let changed = net.widen(&[16, 24, 16, 16], &[4, 8, 8, 8], 32, 3).unwrap();
-        let names: Vec<&str> = changed.iter().map(|(n, _, _)| n.as_str()).collect();
+        let names: Vec<&str> = changed.iter().map(|w| w.layer.as_str()).collect();
         assert!(names.contains(&"lidar.stage0.down") && names.contains(&"lidar.stage2.down"));
         assert!(names.contains(&"map.header0") && names.contains(&"header.embedding"));
         assert!(!names.contains(&"map.stage0.conv") && !names.contains(&"lidar.stage3.conv"));
