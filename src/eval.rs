@@ -14,13 +14,15 @@ use std::path::PathBuf;
 use anyhow::{Context, Result};
 use serde::Serialize;
 
+use crate::geom::{Point, Pose2};
 use crate::labels::{Attribute, AttributeKind, BevGrid};
 use crate::log::read::{read_log, ReadOptions};
-use crate::log::Log;
+use crate::log::{HdMap, Log};
 use crate::model::{AttributeCalibration, Calibration, Checkpoint};
 use crate::pool::{pool_log, rule, vehicle_cell_threshold, Column, FrameScores, Rule};
 use crate::query::Region;
 use crate::raster::RasterConfig;
+use crate::regions::for_cells_in_polygon;
 use crate::tagger::sigmoid;
 use crate::tagger::{LearnedTagger, TaggedFrame, Tagger, TrackTagger};
 use crate::train::dataset::training_times;
@@ -191,6 +193,80 @@ fn add_speed_by_truth(out: &mut [SpeedBand; 6], pred: &[FrameScores], truth: &[F
     }
 }
 
+/// Where a timestep's intersections lie against the edge of the grid
+/// ([`Evaluation::map_tags_by_edge`]). The map tags count an intersection's arms, and the
+/// network sees the map on its grid only: an intersection that the grid's edge cuts, or
+/// that lies close to it, shows some of its arms.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize)]
+pub enum EdgeBand {
+    /// No intersection has a cell on the grid.
+    NoIntersection,
+    /// Every intersection with a cell on the grid lies [`NEAR_EDGE_M`] or more inside it.
+    Inside,
+    /// Every one lies inside the grid, and one of them closer than [`NEAR_EDGE_M`] to its
+    /// edge.
+    NearEdge,
+    /// One of them reaches past the grid's edge.
+    Cut,
+}
+
+/// How close to the grid's edge an intersection counts as [`EdgeBand::NearEdge`]: about
+/// the length of an arm's approach that shows which road it is.
+pub const NEAR_EDGE_M: f64 = 10.0;
+
+impl EdgeBand {
+    pub const ALL: [EdgeBand; 4] =
+        [EdgeBand::NoIntersection, EdgeBand::Inside, EdgeBand::NearEdge, EdgeBand::Cut];
+
+    pub fn index(self) -> usize {
+        self as usize
+    }
+}
+
+/// The band of an SDV at `sdv` (map frame): by the intersection polygon with a cell centre
+/// on `grid` whose vertex comes closest to (or furthest past) the grid's edge.
+pub fn edge_band(grid: &BevGrid, sdv: Pose2, map: Option<&HdMap>) -> EdgeBand {
+    let Some(map) = map else { return EdgeBand::NoIntersection };
+    let to_local = sdv.inverse_transform();
+    let (ahead, right) = (grid.ahead_m(), grid.right_m());
+    // Signed distance of an SDV-frame point inside the grid's edge (negative outside).
+    let inside = |p: Point| (p.x + grid.behind_m).min(ahead - p.x).min(grid.left_m - p.y).min(p.y + right);
+    let mut nearest: Option<f64> = None;
+    for ix in map.intersections.values() {
+        let mut on_grid = false;
+        for_cells_in_polygon(grid, sdv, &ix.polygon, |_, _| on_grid = true);
+        if !on_grid {
+            continue;
+        }
+        let d = ix.polygon.iter().map(|&p| inside(to_local(p))).fold(f64::INFINITY, f64::min);
+        nearest = Some(nearest.map_or(d, |n: f64| n.min(d)));
+    }
+    match nearest {
+        None => EdgeBand::NoIntersection,
+        Some(d) if d < 0.0 => EdgeBand::Cut,
+        Some(d) if d < NEAR_EDGE_M => EdgeBand::NearEdge,
+        Some(_) => EdgeBand::Inside,
+    }
+}
+
+/// The map tags, in the order of [`Evaluation::map_tags_by_edge`]'s scores.
+pub const MAP_TAGS: [Attribute; 2] = [Attribute::ThreeWay, Attribute::FourWay];
+
+/// Adds one log's timesteps to the map tags' scores in `full`, by the band of each.
+fn add_map_tags_by_edge(
+    out: &mut [[Score; 2]; 4],
+    bands: &[EdgeBand],
+    pred: &[FrameScores],
+    truth: &[FrameScores],
+) {
+    for ((p, t), b) in pred.iter().zip(truth).zip(bands) {
+        for (k, a) in MAP_TAGS.into_iter().enumerate() {
+            let col = Column::Score(a, Region::Full);
+            out[b.index()][k].add(AttributeKind::Discrete, p.get(col), t.get(col));
+        }
+    }
+}
+
 /// A log ready to score.
 struct Scored {
     log: Log,
@@ -240,6 +316,12 @@ pub struct Evaluation {
     /// Speed in `full` by band of the ground truth's speed ([`SPEED_BANDS_MPS`]), by model
     /// label (models with the attribute).
     pub speed_by_truth: BTreeMap<String, [SpeedBand; 6]>,
+    /// Scored timesteps per [`EdgeBand`] (in [`EdgeBand::ALL`] order)...
+    pub frames_by_edge: [u64; 4],
+    /// ...and the map tags' scores in `full` ([`MAP_TAGS`]) per band, by model label
+    /// (models with both tags).
+    #[serde(skip)]
+    pub map_tags_by_edge: BTreeMap<String, [[Score; 2]; 4]>,
 }
 
 /// Evaluates every model on `logs` at every `stride`-th frame with a full sweep history.
@@ -267,6 +349,9 @@ pub fn evaluate(
             };
         add_bands(&mut ev.truth_vehicles_by_range, &vehicles_by_range(&raster.output, &truth_grids));
         let gt = pool_truth(&log, &raster, &truth_grids);
+        let bands: Vec<EdgeBand> =
+            truth_grids.iter().map(|f| edge_band(&raster.output, f.sdv, log.map.as_ref())).collect();
+        bands.iter().for_each(|b| ev.frames_by_edge[b.index()] += 1);
         for (label, tagger) in models {
             let frames =
                 tagger.tag_at(&log, &times).with_context(|| format!("{}: model {label}", path.display()))?;
@@ -277,6 +362,14 @@ pub fn evaluate(
             let pred = pool_log(&raster.output, &frames, log.map.as_ref(), tagger.vehicle_threshold());
             if tagger.checkpoint.net.attributes().contains(&Attribute::Speed) {
                 add_speed_by_truth(ev.speed_by_truth.entry(label.clone()).or_default(), &pred, &gt);
+            }
+            if MAP_TAGS.iter().all(|a| tagger.checkpoint.net.attributes().contains(a)) {
+                add_map_tags_by_edge(
+                    ev.map_tags_by_edge.entry(label.clone()).or_default(),
+                    &bands,
+                    &pred,
+                    &gt,
+                );
             }
             accumulate(
                 ev.models.entry(label.clone()).or_default(),
@@ -676,6 +769,44 @@ mod tests {
         };
         let bands = vehicles_by_range(&g, &[frame.clone(), frame]);
         assert_eq!(bands, [2.0, 1.0, 0.5, 0.0, 4.0]);
+    }
+
+    /// An intersection well inside the grid, near its edge, across it, and off it.
+    #[test]
+    fn timesteps_are_banded_by_the_intersection_nearest_the_grid_edge() {
+        use crate::geom::Point;
+        use crate::log::map::Intersection;
+        let g = BevGrid::paper_output();
+        let square = |id: u64, cx: f64, cy: f64| Intersection {
+            id,
+            polygon: [(-10.0, -10.0), (10.0, -10.0), (10.0, 10.0), (-10.0, 10.0)]
+                .iter()
+                .map(|&(x, y)| Point::new(cx + x, cy + y))
+                .collect(),
+            arm_count: 4,
+            has_traffic_light: false,
+            lane_segment_ids: vec![],
+        };
+        let band = |squares: &[(f64, f64)], sdv: Pose2| {
+            let mut map = HdMap::new("test");
+            for (i, &(x, y)) in squares.iter().enumerate() {
+                map.intersections.insert(i as u64, square(i as u64, x, y));
+            }
+            edge_band(&g, sdv, Some(&map))
+        };
+        let origin = Pose2 { x: 0.0, y: 0.0, yaw: 0.0 };
+        // The grid reaches 70 m ahead and behind, 40 m to either side.
+        assert_eq!(band(&[(30.0, 0.0)], origin), EdgeBand::Inside);
+        assert_eq!(band(&[(55.0, 0.0)], origin), EdgeBand::NearEdge);
+        assert_eq!(band(&[(0.0, -35.0)], origin), EdgeBand::Cut);
+        assert_eq!(band(&[(30.0, 0.0), (-70.0, 0.0)], origin), EdgeBand::Cut);
+        assert_eq!(band(&[(500.0, 0.0)], origin), EdgeBand::NoIntersection);
+        assert_eq!(edge_band(&g, origin, None), EdgeBand::NoIntersection);
+        // In the SDV's frame: 55 m to the north is 55 m ahead of an SDV heading north, and
+        // past the left edge (40 m) of one heading east.
+        let north = Pose2 { yaw: std::f64::consts::FRAC_PI_2, ..origin };
+        assert_eq!(band(&[(0.0, 55.0)], north), EdgeBand::NearEdge);
+        assert_eq!(band(&[(0.0, 55.0)], origin), EdgeBand::NoIntersection);
     }
 
     #[test]

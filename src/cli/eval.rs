@@ -9,7 +9,10 @@ use clap::Args;
 use indicatif::{ProgressBar, ProgressStyle};
 
 use super::Outcome;
-use crate::eval::{evaluate, misses, region_table, rows_table, training_medians, Table, TABLE_ATTRIBUTES};
+use crate::eval::{
+    evaluate, misses, region_table, rows_table, training_medians, EdgeBand, Table, NEAR_EDGE_M,
+    TABLE_ATTRIBUTES,
+};
 use crate::index::build::find_logs;
 use crate::labels::{Attribute, AttributeKind};
 use crate::model::Checkpoint;
@@ -270,6 +273,36 @@ pub fn run(args: EvalArgs) -> Result<Outcome> {
             let n = s.n as f64;
             let (t, m) = (s.truth_sum / n, s.model_sum / n);
             writeln!(md, "| {range} | {} | {t:.2} | {m:.2} | {:+.2} | {:.2} |", s.n, m - t, s.l1_sum / n)?;
+        }
+        writeln!(md)?;
+    }
+    if let Some(bands) = ev.map_tags_by_edge.get("model") {
+        writeln!(md, "## Map tags by where the intersections lie (region `full`)\n")?;
+        writeln!(
+            md,
+            "The map tags count an intersection's arms, and the network sees the map on its grid only. The \
+             scored timesteps split by the intersection that comes closest to the grid's edge: every \
+             intersection on the grid {near:.0} m or more inside it, one closer, one reaching past it (its arms \
+             there out of view). F1 in `full`, with the false positives and false negatives.\n",
+            near = NEAR_EDGE_M
+        )?;
+        writeln!(
+            md,
+            "| intersections on the grid | timesteps | three_way F1 | false pos. / neg. | four_way F1 | false pos. / neg. |\n|---|---:|---:|---:|---:|---:|"
+        )?;
+        for band in EdgeBand::ALL {
+            let what = match band {
+                EdgeBand::NoIntersection => "none",
+                EdgeBand::Inside => "all inside",
+                EdgeBand::NearEdge => "one near the edge",
+                EdgeBand::Cut => "one cut by the edge",
+            };
+            write!(md, "| {what} | {} |", ev.frames_by_edge[band.index()])?;
+            for s in &bands[band.index()] {
+                let f1 = s.value(AttributeKind::Discrete).map_or("-".to_string(), |v| format!("{v:.1}"));
+                write!(md, " {f1} | {} / {} |", s.fp, s.fn_)?;
+            }
+            writeln!(md)?;
         }
         writeln!(md)?;
     }
