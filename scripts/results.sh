@@ -81,6 +81,10 @@ rm -rf "$learned" "$track"
     grep -m1 'held-out logs' "$more"
     echo
     awk '/^## Scene tagging, by region/{on=1; getline; next} /^## /{on=0} on' "$more"
+    echo "Its map tags by where the intersections lie (the table \"Map tags by where the intersections lie\" above):"
+    echo
+    awk '/^## Map tags by where the intersections lie/{on=1; next} /^## /{on=0} on && /^\|/' "$more"
+    echo
     echo "## Retrieval: the saved queries on the held-out split"
     echo
     echo "Balanced accuracy of each saved query's hits (log level and timestamp level) against the same"
