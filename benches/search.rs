@@ -22,11 +22,14 @@ use std::time::Instant;
 
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
-use rand_distr::{Distribution, Normal, Poisson};
+use rand_distr::{Distribution, Poisson};
 use sdvsearch::index::{index_stats, write_scored, IndexedLog, ScoredLog, SearchOptions, Searcher};
 use sdvsearch::labels::Attribute;
+use sdvsearch::places::{region_bit, Place, PlaceKind};
 use sdvsearch::pool::{Column, FrameScores};
-use sdvsearch::query::eval::{score_frames, spans, HitSpan, LogSeries, SpanOptions};
+use sdvsearch::query::eval::{
+    score_frames_brute_force, spans, HitSpan, LogSeries, PlaceRows, PlaceSource, SpanOptions,
+};
 use sdvsearch::query::{Plan, Region};
 
 const LOGS: usize = 4_000;
@@ -39,11 +42,17 @@ const REPS: usize = 200;
 /// Where the index goes when set (kept after the run).
 const DIR_ENV: &str = "SDVSEARCH_BENCH_DIR";
 
-const QUERIES: [(&str, &str); 3] = [
-    ("AND with region", "braking_for AND four_way IN front"),
+const QUERIES: [(&str, &str); 6] = [
+    ("per place: gridlock", "(blocked_by AND four_way) IN front"),
+    ("per place: turn at a 3-way", "(right_turn AND three_way) IN front"),
+    ("per place: AND NOT", "(stopped AND NOT parked) IN front"),
+    ("one attribute", "braking_for IN front"),
     ("THEN WITHIN", "braking IN front THEN stopped IN front WITHIN 5s"),
     ("FOR", "blocked_by IN front FOR 2s"),
 ];
+
+/// Vehicles in view that carry no episode: a log's background traffic.
+const BACKGROUND_VEHICLES: usize = 10;
 
 /// The fixed regions relative to the SDV (the map regions depend on the map).
 const FIXED: [Region; 3] = [Region::Front, Region::Behind, Region::Around];
@@ -97,12 +106,21 @@ impl Site {
     }
 }
 
-/// One log's columns, column-major while generating: `v[slot][frame]`.
+/// One log's columns, column-major while generating: `v[slot][frame]`, and its places.
 struct Gen {
     rng: ChaCha8Rng,
     v: Vec<Vec<f32>>,
     in_intersection: Vec<bool>,
     in_crosswalk: Vec<bool>,
+    /// The site's kind at each frame (three_way, four_way), if an intersection.
+    kind: Vec<Option<Attribute>>,
+    /// Per frame: (vehicle id, place).
+    places: Vec<Vec<(usize, Place)>>,
+    vehicles: usize,
+}
+
+fn region_bits(regions: &[Region]) -> u8 {
+    regions.iter().fold(0, |b, &r| b | region_bit(r))
 }
 
 impl Gen {
@@ -151,6 +169,7 @@ impl Gen {
                 let intersection = s.kind.is_some();
                 self.in_intersection[t] = intersection;
                 self.in_crosswalk[t] = s.crosswalk;
+                self.kind[t] = s.kind;
                 let mut regions = vec![Region::Full];
                 regions.extend(FIXED.iter().zip(phase).filter(|(_, on)| *on).map(|(r, _)| *r));
                 if intersection {
@@ -158,6 +177,24 @@ impl Gen {
                 }
                 if s.crosswalk {
                     regions.push(Region::Crosswalk);
+                }
+                if let Some(kind) = s.kind {
+                    let mut values = vec![0.0; Attribute::COUNT];
+                    values[kind.index()] = 1.0;
+                    let place = Place {
+                        kind: PlaceKind::Intersection,
+                        track_id: None,
+                        regions: region_bits(&regions),
+                        values,
+                        x_m: 10.0,
+                        y_m: 0.0,
+                        map_x_m: 0.0,
+                        map_y_m: 0.0,
+                        length_m: 20.0,
+                        width_m: 20.0,
+                        yaw: 0.0,
+                    };
+                    self.places[t].push((usize::MAX, place));
                 }
                 for &r in &regions {
                     if let Some(kind) = s.kind {
@@ -172,22 +209,95 @@ impl Gen {
         }
     }
 
-    /// One episode of a vehicle attribute: 1.0 in `full` and the chosen regions (the map
-    /// regions only where the map has them).
-    fn paint_episode(&mut self, attr: Attribute, frames: std::ops::Range<usize>, regions: [bool; 5]) {
+    /// One episode of a vehicle attribute at vehicle `id`: 1.0 at its place, which lies in
+    /// `full` and the chosen regions (the map regions only where the map has them; inside
+    /// an intersection it takes the intersection's kind). The columns follow from the
+    /// places ([`Gen::pool_places`]).
+    fn paint_episode(&mut self, id: usize, attr: Attribute, frames: std::ops::Range<usize>, regions: [bool; 5]) {
         for t in frames {
-            self.set(Column::Score(attr, Region::Full), t, 1.0);
-            for (r, on) in FIXED.iter().zip(regions) {
-                if on {
-                    self.set(Column::Score(attr, *r), t, 1.0);
-                }
-            }
+            let mut rs = vec![Region::Full];
+            rs.extend(FIXED.iter().zip(regions).filter(|(_, on)| *on).map(|(r, _)| *r));
             if regions[3] && self.in_intersection[t] {
-                self.set(Column::Score(attr, Region::Intersection), t, 1.0);
+                rs.push(Region::Intersection);
             }
             if regions[4] && self.in_crosswalk[t] {
-                self.set(Column::Score(attr, Region::Crosswalk), t, 1.0);
+                rs.push(Region::Crosswalk);
             }
+            let kind = if regions[3] { self.kind[t] } else { None };
+            let p = self.place(t, id, region_bits(&rs));
+            p.values[attr.index()] = 1.0;
+            if let Some(k) = kind {
+                p.values[k.index()] = 1.0;
+            }
+        }
+    }
+
+    /// Vehicle `id`'s place at frame `t`, made with `regions` if it is not there yet.
+    fn place(&mut self, t: usize, id: usize, regions: u8) -> &mut Place {
+        let at = match self.places[t].iter().position(|(v, _)| *v == id) {
+            Some(i) => i,
+            None => {
+                let place = Place {
+                    kind: PlaceKind::Vehicle,
+                    track_id: Some(format!("veh{id}")),
+                    regions,
+                    values: vec![0.0; Attribute::COUNT],
+                    x_m: self.rng.gen_range(-40.0..40.0),
+                    y_m: self.rng.gen_range(-10.0..10.0),
+                    map_x_m: 0.0,
+                    map_y_m: 0.0,
+                    length_m: 4.5,
+                    width_m: 1.8,
+                    yaw: 0.0,
+                };
+                self.places[t].push((id, place));
+                self.places[t].len() - 1
+            }
+        };
+        &mut self.places[t][at].1
+    }
+
+    /// Background traffic: vehicles keeping their lane at a cruising speed, each in a
+    /// fixed set of regions for the whole log.
+    fn paint_background(&mut self) {
+        for _ in 0..BACKGROUND_VEHICLES {
+            let id = self.vehicles;
+            self.vehicles += 1;
+            let regions = self.regions([0.4, 0.4, 0.3]);
+            let start = self.rng.gen_range(0..STEPS / 2);
+            let end = self.rng.gen_range(start + 1..=STEPS);
+            self.paint_episode(id, Attribute::KeepingLane, start..end, regions);
+        }
+    }
+
+    /// Each vehicle's speed (0 where stopped or parked), and the columns pooled from the
+    /// places as `pool` pools them: a vehicle tag is the maximum over the vehicles in the
+    /// region; a map tag also the maximum over the places there.
+    fn pool_places(&mut self) {
+        let speeds: Vec<f32> = (0..self.vehicles).map(|_| self.rng.gen_range(3.0..16.0)).collect();
+        for t in 0..STEPS {
+            let mut places = std::mem::take(&mut self.places[t]);
+            for (id, p) in &mut places {
+                if p.kind == PlaceKind::Vehicle {
+                    let still = p.value(Attribute::Stopped) > 0.0 || p.value(Attribute::Parked) > 0.0;
+                    p.values[Attribute::Speed.index()] = if still { 0.0 } else { speeds[*id] };
+                }
+            }
+            for (_, p) in &places {
+                for &a in Attribute::ALL.iter().filter(|&&a| sdvsearch::places::is_spatial(a)) {
+                    if p.kind != PlaceKind::Vehicle && !sdvsearch::places::is_map_tag(a) {
+                        continue;
+                    }
+                    for &r in Region::ALL {
+                        if p.in_region(r) {
+                            let c = Column::Score(a, r);
+                            let v = self.get(c, t).max(p.value(a));
+                            self.set(c, t, v);
+                        }
+                    }
+                }
+            }
+            self.places[t] = places;
         }
     }
 
@@ -201,29 +311,34 @@ impl Gen {
         ]
     }
 
-    /// Vehicle attributes, with the usual companions: braking_for comes with braking,
-    /// blocked_by with stopped, and braking is often followed by stopping in the same place.
+    /// Vehicle attributes, each episode a vehicle of its own, with the usual companions at
+    /// the same vehicle: braking_for comes with braking, blocked_by and parked with stopped,
+    /// and braking is often followed by stopping.
     fn paint_vehicles(&mut self) {
         for prof in &VEHICLE {
             for _ in 0..self.poisson(prof.mean) {
+                let id = self.vehicles;
+                self.vehicles += 1;
                 let len = self.rng.gen_range(prof.frames.0..=prof.frames.1);
                 let start = self.rng.gen_range(0..STEPS);
                 let end = (start + len).min(STEPS);
                 let regions = self.regions(prof.regions);
-                self.paint_episode(prof.attr, start..end, regions);
+                self.paint_episode(id, prof.attr, start..end, regions);
                 let mut braking = prof.attr == Attribute::Braking;
                 match prof.attr {
                     Attribute::BrakingFor => {
-                        self.paint_episode(Attribute::Braking, start..end, regions);
+                        self.paint_episode(id, Attribute::Braking, start..end, regions);
                         braking = true;
                     }
-                    Attribute::BlockedBy => self.paint_episode(Attribute::Stopped, start..end, regions),
+                    Attribute::BlockedBy | Attribute::Parked => {
+                        self.paint_episode(id, Attribute::Stopped, start..end, regions)
+                    }
                     _ => {}
                 }
                 if braking && self.rng.gen_bool(0.4) {
                     let s = (end + self.rng.gen_range(0..30)).min(STEPS);
                     let e = (s + self.rng.gen_range(10..=60)).min(STEPS);
-                    self.paint_episode(Attribute::Stopped, s..e, regions);
+                    self.paint_episode(id, Attribute::Stopped, s..e, regions);
                 }
             }
         }
@@ -293,33 +408,6 @@ impl Gen {
                 }
             }
         }
-        // Speed: an AR(1) process per region around a cruising speed, smoothed, where a
-        // vehicle is; full is the fastest.
-        let noise = Normal::new(0.0, 0.3).unwrap();
-        for &r in &[Region::Front, Region::Behind, Region::Around, Region::Intersection, Region::Crosswalk] {
-            let cruise = self.rng.gen_range(4.0..14.0f32);
-            let mut v = cruise;
-            for t in 0..STEPS {
-                v = (v + 0.05 * (cruise - v) + noise.sample(&mut self.rng)).clamp(0.3, 25.0);
-                let x = if self.get(Column::Score(Attribute::VehicleDensity, r), t) >= 1.0 { v } else { 0.0 };
-                self.set(Column::Score(Attribute::Speed, r), t, x);
-            }
-        }
-        for t in 0..STEPS {
-            let fastest =
-                [Region::Front, Region::Behind, Region::Around, Region::Intersection, Region::Crosswalk]
-                    .iter()
-                    .map(|&r| self.get(Column::Score(Attribute::Speed, r), t))
-                    .fold(0.0, f32::max);
-            let full = if fastest > 0.0 {
-                fastest
-            } else if self.get(Column::Score(Attribute::VehicleDensity, Region::Full), t) >= 1.0 {
-                8.0
-            } else {
-                0.0
-            };
-            self.set(Column::Score(Attribute::Speed, Region::Full), t, full);
-        }
     }
 }
 
@@ -332,10 +420,15 @@ fn generate(i: usize) -> ScoredLog {
         v: vec![vec![0.0; STEPS]; Column::COUNT],
         in_intersection: vec![false; STEPS],
         in_crosswalk: vec![false; STEPS],
+        kind: vec![None; STEPS],
+        places: vec![Vec::new(); STEPS],
+        vehicles: 0,
     };
     let sites = g.sites();
     g.paint_sites(&sites);
     g.paint_vehicles();
+    g.paint_background();
+    g.pool_places();
     g.paint_densities();
 
     let start_ns = 1_700_000_000_000_000_000 + i as u64 * 3_600_000_000_000;
@@ -343,6 +436,8 @@ fn generate(i: usize) -> ScoredLog {
         .map(|t| FrameScores {
             time: start_ns + t as u64 * FRAME_NS,
             values: g.v.iter().map(|col| col[t]).collect(),
+            places: g.places[t].iter().map(|(_, p)| p.clone()).collect(),
+            sdv: Default::default(),
         })
         .collect();
     let key = format!("/bench/log-{i:06}.mcap");
@@ -359,37 +454,86 @@ fn generate(i: usize) -> ScoredLog {
         frame_ms: FRAME_NS / 1_000_000,
         duration_ms: STEPS as u64 * FRAME_NS / 1_000_000,
         tagger: "track".to_string(),
+        tracks: Vec::new(),
     };
     ScoredLog { meta, frames }
 }
 
-/// The kept columns of one log: `cols[k][frame]` for `columns[k]`.
-fn keep(log: &ScoredLog, columns: &[Column]) -> Vec<Vec<f32>> {
-    columns.iter().map(|c| log.frames.iter().map(|f| f.get(*c)).collect()).collect()
+/// What brute force keeps of one log: `cols[k][frame]` for `columns[k]`, and each frame's
+/// places with the values of `attributes`.
+struct Kept {
+    cols: Vec<Vec<f32>>,
+    places: Vec<PlaceRows>,
+}
+
+fn keep(log: &ScoredLog, columns: &[Column], attributes: &[Attribute]) -> Kept {
+    Kept {
+        cols: columns.iter().map(|c| log.frames.iter().map(|f| f.get(*c)).collect()).collect(),
+        places: log
+            .frames
+            .iter()
+            .map(|f| {
+                let mut rows = PlaceRows::default();
+                for p in &f.places {
+                    rows.push(p, attributes);
+                }
+                rows
+            })
+            .collect(),
+    }
+}
+
+/// Kept places as a [`PlaceSource`]: the attributes asked for, picked out of the kept ones.
+struct KeptPlaces<'a> {
+    frames: &'a [PlaceRows],
+    kept: &'a [Attribute],
+}
+
+impl PlaceSource for KeptPlaces<'_> {
+    fn places(&self, i: usize, attributes: &[Attribute], out: &mut PlaceRows) {
+        out.clear();
+        let rows = &self.frames[i];
+        let picks: Vec<usize> =
+            attributes.iter().map(|a| self.kept.iter().position(|k| k == a).expect("kept")).collect();
+        out.kinds.extend_from_slice(&rows.kinds);
+        out.regions.extend_from_slice(&rows.regions);
+        let width = self.kept.len();
+        for p in 0..rows.len() {
+            out.values.extend(picks.iter().map(|&k| rows.values[p * width + k]));
+        }
+    }
 }
 
 /// The series of a plan, from the kept columns of every log.
-fn series_for(plan: &Plan, union: &[Column], kept: &[Vec<Vec<f32>>]) -> Vec<LogSeries> {
+fn series_for(plan: &Plan, union: &[Column], kept: &[Kept]) -> Vec<LogSeries> {
     let times_ms: Vec<u64> = (0..STEPS as u64).map(|t| t * FRAME_NS / 1_000_000).collect();
     kept.iter()
-        .map(|cols| {
+        .map(|k| {
             LogSeries::whole(
                 times_ms.clone(),
                 FRAME_NS / 1_000_000,
                 plan.columns
                     .iter()
-                    .map(|c| cols[union.iter().position(|u| u == c).expect("in the union")].clone())
+                    .map(|c| k.cols[union.iter().position(|u| u == c).expect("in the union")].clone())
                     .collect(),
             )
         })
         .collect()
 }
 
-/// Every log evaluated, hits ranked like the index ranks them.
-fn brute_force(plan: &Plan, logs: &[LogSeries], opts: SpanOptions) -> Vec<(usize, HitSpan)> {
+/// Every log evaluated, every frame's places read (no bound, no candidate filter), hits
+/// ranked like the index ranks them.
+fn brute_force(
+    plan: &Plan,
+    logs: &[LogSeries],
+    kept: &[Kept],
+    attributes: &[Attribute],
+    opts: SpanOptions,
+) -> Vec<(usize, HitSpan)> {
     let mut hits = Vec::new();
     for (i, s) in logs.iter().enumerate() {
-        let scores = score_frames(plan, s, opts.min_score);
+        let places = KeptPlaces { frames: &kept[i].places, kept: attributes };
+        let scores = score_frames_brute_force(plan, s, &places, opts.min_score);
         hits.extend(spans(&scores, s, opts).into_iter().map(|span| (i, span)));
     }
     hits.sort_by(|(la, a), (lb, b)| {
@@ -426,6 +570,12 @@ fn main() {
             union.push(*c);
         }
     }
+    let mut place_union: Vec<Attribute> = Vec::new();
+    for a in plans.iter().flat_map(|p| p.place_attributes.iter()) {
+        if !place_union.contains(a) {
+            place_union.push(*a);
+        }
+    }
 
     let temp;
     let dir: PathBuf = match std::env::var_os(DIR_ENV) {
@@ -447,14 +597,14 @@ fn main() {
 
     // 1. Build.
     let mut gen_s = 0.0;
-    let mut kept: Vec<Vec<Vec<f32>>> = Vec::with_capacity(LOGS);
+    let mut kept: Vec<Kept> = Vec::with_capacity(LOGS);
     if reuse {
         println!(
             "{DIR_ENV}: an index is already there; reusing it (build not timed), regenerating the scores"
         );
         for i in 0..LOGS {
             let t = Instant::now();
-            kept.push(keep(&generate(i), &union));
+            kept.push(keep(&generate(i), &union, &place_union));
             gen_s += t.elapsed().as_secs_f64();
         }
         println!("generating the scores: {gen_s:.2} s");
@@ -462,7 +612,7 @@ fn main() {
         let logs = (0..LOGS).map(|i| {
             let t = Instant::now();
             let log = generate(i);
-            kept.push(keep(&log, &union));
+            kept.push(keep(&log, &union, &place_union));
             gen_s += t.elapsed().as_secs_f64();
             log
         });
@@ -479,7 +629,7 @@ fn main() {
     }
     let st = index_stats(&dir).unwrap();
     println!(
-        "index: {} logs, {} timesteps, {:.2} h, {} segments; disk {:.1} MB = {:.2} bytes/timestep; score columns {:.1} MB = {:.2} bytes/timestep (other fast fields {:.1} MB, terms+postings {:.1} MB, store {:.1} MB)",
+        "index: {} logs, {} timesteps, {:.2} h, {} segments; disk {:.1} MB = {:.2} bytes/timestep; score columns {:.1} MB = {:.2} bytes/timestep; places {:.1} MB = {:.2} bytes/timestep ({:.1} places per timestep, {:.2} bytes per place; other fast fields {:.1} MB, terms+postings {:.1} MB, store {:.1} MB)",
         st.logs,
         st.timesteps,
         st.hours,
@@ -488,14 +638,18 @@ fn main() {
         st.disk_bytes_per_timestep,
         st.score_bytes as f64 / 1e6,
         st.score_bytes_per_timestep,
+        st.place_bytes as f64 / 1e6,
+        st.place_bytes_per_timestep,
+        st.places_per_timestep,
+        st.place_bytes as f64 / st.places.max(1) as f64,
         st.other_fast_bytes as f64 / 1e6,
         st.terms_bytes as f64 / 1e6,
         st.store_bytes as f64 / 1e6
     );
     println!("generated data (share of timesteps above 0 / of logs with some):");
     for (k, c) in union.iter().enumerate() {
-        let frames = kept.iter().flat_map(|cols| cols[k].iter()).filter(|&&x| x > 0.0).count();
-        let logs = kept.iter().filter(|cols| cols[k].iter().any(|&x| x > 0.0)).count();
+        let frames = kept.iter().flat_map(|kp| kp.cols[k].iter()).filter(|&&x| x > 0.0).count();
+        let logs = kept.iter().filter(|kp| kp.cols[k].iter().any(|&x| x > 0.0)).count();
         println!(
             "  {:<24} {:5.1} % of timesteps, {:5.1} % of logs",
             sdvsearch::query::plan::column_name(*c),
@@ -505,8 +659,10 @@ fn main() {
     }
 
     // 2 and 3. Queries: the index and brute force, interleaved.
+    let places_per_frame =
+        kept.iter().flat_map(|k| k.places.iter()).map(PlaceRows::len).sum::<usize>() as f64 / (LOGS * STEPS) as f64;
+    println!("places: {places_per_frame:.1} per timestep");
     let series: Vec<Vec<LogSeries>> = plans.iter().map(|p| series_for(p, &union, &kept)).collect();
-    drop(kept);
     let searcher = Searcher::open(&dir).unwrap();
     let opts = SearchOptions::default();
     let mut index_ms = vec![Vec::with_capacity(REPS); plans.len()];
@@ -520,7 +676,7 @@ fn main() {
                 if which == 0 {
                     black_box(searcher.search(plan, &opts).unwrap());
                 } else {
-                    black_box(brute_force(plan, &series[q], opts.spans));
+                    black_box(brute_force(plan, &series[q], &kept, &place_union, opts.spans));
                 }
                 let ms = t.elapsed().as_secs_f64() * 1e3;
                 if rep >= WARMUP {
@@ -538,7 +694,7 @@ fn main() {
     for (q, plan) in plans.iter().enumerate() {
         let (name, text) = QUERIES[q];
         let result = searcher.search(plan, &opts).unwrap();
-        let brute = brute_force(plan, &series[q], opts.spans);
+        let brute = brute_force(plan, &series[q], &kept, &place_union, opts.spans);
         // The same hits? Index hits name logs by reference; map them to log numbers.
         let mut keys = std::collections::HashMap::new();
         let mut from_index: Vec<(usize, usize, usize, u64, u64, f32)> = result

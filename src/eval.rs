@@ -391,7 +391,7 @@ pub fn evaluate(
                         };
                     }
                 }
-                FrameScores { time: f.time, values }
+                FrameScores { time: f.time, values, places: Vec::new(), sdv: Default::default() }
             })
             .collect();
         accumulate(&mut ev.statistics, Attribute::ALL, &stats, &gt);
@@ -766,6 +766,7 @@ mod tests {
             time: 0,
             sdv: Default::default(),
             grids: AttributeGrids { attributes: vec![Attribute::VehicleDensity], grids: vec![grid] },
+            footprints: None,
         };
         let bands = vehicles_by_range(&g, &[frame.clone(), frame]);
         assert_eq!(bands, [2.0, 1.0, 0.5, 0.0, 4.0]);
@@ -815,7 +816,7 @@ mod tests {
             let mut values = vec![0f32; Column::COUNT];
             values[Column::Score(Attribute::VehicleDensity, Region::Full).slot()] = vehicles;
             values[Column::Score(Attribute::Speed, Region::Full).slot()] = speed;
-            FrameScores { time: 0, values }
+            FrameScores { time: 0, values, places: Vec::new(), sdv: Default::default() }
         };
         // (truth vehicles, truth speed, model speed): a slow scene called fast, a fast one
         // called slow, a band edge, and a timestep without half a vehicle (not scored).
@@ -871,7 +872,7 @@ mod tests {
         let frame = |time, parked: f32| {
             let mut values = vec![0.0; Column::COUNT];
             values[Column::Score(Attribute::Parked, Region::Full).slot()] = parked;
-            FrameScores { time, values }
+            FrameScores { time, values, places: Vec::new(), sdv: Default::default() }
         };
         let mut table = Table::new();
         // Three logs: the tag is on at one timestep of the first, at none of the others.

@@ -16,6 +16,7 @@ pub mod inspect;
 pub mod labels;
 pub mod log;
 pub mod model;
+pub mod places;
 pub mod pool;
 pub mod query;
 pub mod raster;

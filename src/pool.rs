@@ -1,16 +1,19 @@
 //! Pooling V over regions: one score per (timestep, attribute, region), as the paper does.
 //!
 //! - densities: `sum` over the region, a (fractional) count of actors;
-//! - map tags (`three_way`, `four_way`): `max` over the region;
+//! - map tags (`three_way`, `four_way`): `max` over the region's cells and the places that
+//!   touch it (an upper bound of every place's value there);
 //! - vehicle tags (actions, interactions, speed, the causal set): they are only defined
-//!   where vehicles are, so they pool through the paper's compositional tag: `max` over the
-//!   region of `1[vehicle density >= τ] · V`, so that "braking IN front" means a braking
-//!   vehicle in front. τ is the tagger's ([`crate::tagger::Tagger::vehicle_threshold`]):
+//!   where vehicles are, so they pool over the frame's vehicles ([`crate::places`]): `max`
+//!   over the vehicles that touch the region of each vehicle's value (for a blob of cells
+//!   with `vehicle density >= τ`, the maximum of `V` over the blob), so that "braking IN
+//!   front" means a braking vehicle in front. τ is the tagger's ([`crate::tagger::Tagger::vehicle_threshold`]):
 //!   for ground truth [`vehicle_cell_threshold`], a quarter of the density a typical car
 //!   puts on one cell it covers; a learned tagger's calibration may set it lower, since a
 //!   network's density is smoother than a box's. Pure: no IO.
 
 use crate::labels::{Attribute, AttributeGrids, AttributeGroup, AttributeKind, BevGrid, Pooling};
+use crate::places::{Place, PlaceKind};
 use crate::query::Region;
 use crate::regions::Mask;
 use rayon::prelude::*;
@@ -58,20 +61,24 @@ impl PooledFrame {
     }
 }
 
-/// Pools one frame's grids over the given region masks (same shape as the grids); a
-/// vehicle is present on a cell where the vehicle density is at least `tau`.
-pub fn pool_frame(grids: &AttributeGrids, masks: &[(Region, Mask)], tau: f32) -> PooledFrame {
-    let vehicles = grids.get(Attribute::VehicleDensity);
-    // Each region's cells, and those of them where a vehicle is, once for every attribute.
+/// Pools one frame's grids over the given region masks (same shape as the grids) and the
+/// frame's places ([`crate::places::frame_places`]): densities sum over the region's
+/// cells; a vehicle tag is the maximum over the vehicles that touch the region (a vehicle
+/// is there where the vehicle density is at least the tagger's threshold τ); a map tag is
+/// the maximum over the region's cells and the places that touch it, so that it bounds
+/// every place's value there.
+pub fn pool_frame(grids: &AttributeGrids, masks: &[(Region, Mask)], places: &[Place]) -> PooledFrame {
+    // Each region's cells, once for every attribute.
     let cells: Vec<Vec<usize>> = masks
         .iter()
         .map(|(_, mask)| mask.data.iter().enumerate().filter(|(_, m)| **m).map(|(i, _)| i).collect())
         .collect();
-    let vehicle_cells: Vec<Vec<usize>> = match vehicles {
-        Some(veh) => {
-            cells.iter().map(|c| c.iter().copied().filter(|&i| veh.data[i] >= tau).collect()).collect()
-        }
-        None => cells.clone(),
+    let over_places = |attribute: Attribute, region: Region, vehicles_only: bool| {
+        places
+            .iter()
+            .filter(|p| p.in_region(region) && (!vehicles_only || p.kind == PlaceKind::Vehicle))
+            .map(|p| p.value(attribute))
+            .fold(0.0, f32::max)
     };
     let scores = grids
         .attributes
@@ -79,11 +86,17 @@ pub fn pool_frame(grids: &AttributeGrids, masks: &[(Region, Mask)], tau: f32) ->
         .zip(&grids.grids)
         .map(|(&attribute, values)| {
             let v = &values.data;
-            (0..masks.len())
-                .map(|r| match rule(attribute) {
+            masks
+                .iter()
+                .enumerate()
+                .map(|(r, (region, _))| match rule(attribute) {
                     Rule::Sum => cells[r].iter().map(|&i| f64::from(v[i])).sum::<f64>() as f32,
-                    Rule::Max => cells[r].iter().map(|&i| v[i]).fold(0.0, f32::max),
-                    Rule::MaxWhereVehicle => vehicle_cells[r].iter().map(|&i| v[i]).fold(0.0, f32::max),
+                    Rule::Max => cells[r]
+                        .iter()
+                        .map(|&i| v[i])
+                        .fold(0.0, f32::max)
+                        .max(over_places(attribute, *region, false)),
+                    Rule::MaxWhereVehicle => over_places(attribute, *region, true),
                 })
                 .collect()
         })
@@ -93,6 +106,20 @@ pub fn pool_frame(grids: &AttributeGrids, masks: &[(Region, Mask)], tau: f32) ->
         regions: masks.iter().map(|(r, _)| *r).collect(),
         scores,
     }
+}
+
+/// The places and pooled scores of one tagged frame.
+pub fn pool_tagged_frame(
+    grid: &BevGrid,
+    frame: &crate::tagger::TaggedFrame,
+    map: Option<&crate::log::HdMap>,
+    tau: f32,
+) -> (Vec<Place>, PooledFrame) {
+    let masks = crate::regions::all_region_masks(grid, frame.sdv, map);
+    let places =
+        crate::places::frame_places(grid, frame.sdv, &frame.grids, &masks, tau, frame.footprints.as_deref());
+    let pooled = pool_frame(&frame.grids, &masks, &places);
+    (places, pooled)
 }
 
 /// The map regions whose presence is recorded per frame (see [`Column::Presence`]).
@@ -148,6 +175,10 @@ pub struct FrameScores {
     pub time: crate::log::Nanos,
     /// Indexed by [`Column::slot`]; attributes the tagger does not produce are 0.
     pub values: Vec<f32>,
+    /// The frame's places ([`crate::places`]), where compositions are evaluated.
+    pub places: Vec<crate::places::Place>,
+    /// The SDV's pose in the map frame.
+    pub sdv: crate::geom::Pose2,
 }
 
 impl FrameScores {
@@ -162,7 +193,7 @@ fn overlaps(a: &Mask, b: &Mask) -> bool {
 }
 
 /// Pools every tagged frame of a log over the standard regions: the per-timestep columns
-/// the index stores. `tau` is the tagger's vehicle threshold
+/// the index stores, and each frame's places. `tau` is the tagger's vehicle threshold
 /// ([`crate::tagger::Tagger::vehicle_threshold`]).
 pub fn pool_log(
     grid: &BevGrid,
@@ -174,7 +205,15 @@ pub fn pool_log(
         .par_iter()
         .map(|frame| {
             let masks = crate::regions::all_region_masks(grid, frame.sdv, map);
-            let pooled = pool_frame(&frame.grids, &masks, tau);
+            let places = crate::places::frame_places(
+                grid,
+                frame.sdv,
+                &frame.grids,
+                &masks,
+                tau,
+                frame.footprints.as_deref(),
+            );
+            let pooled = pool_frame(&frame.grids, &masks, &places);
             let mut values = vec![0.0; Column::COUNT];
             for (a, &attribute) in pooled.attributes.iter().enumerate() {
                 for (r, &region) in pooled.regions.iter().enumerate() {
@@ -188,7 +227,7 @@ pub fn pool_log(
                         f32::from(u8::from(overlaps(map_mask, mask)));
                 }
             }
-            FrameScores { time: frame.time, values }
+            FrameScores { time: frame.time, values, places, sdv: frame.sdv }
         })
         .collect()
 }
@@ -212,15 +251,21 @@ mod tests {
 
     #[test]
     fn vehicle_tags_are_read_where_the_density_reaches_the_threshold() {
+        let grid = BevGrid::new(1.0, 2.0, 2.0, 1.0, 0.0); // 1 row x 4 cols
+        assert_eq!((grid.rows, grid.cols), (1, 4));
         let all = Mask { rows: 1, cols: 4, data: vec![true; 4] };
         let left = Mask { rows: 1, cols: 4, data: vec![true, true, false, false] };
         let masks = [(Region::Full, all), (Region::Front, left)];
         // A faint vehicle on cell 1 (0.02) says stopped 0.9; a clear one on cell 2 says 0.3.
         let grids = frame([0.0, 0.02, 0.2, 0.0], [0.1, 0.9, 0.3, 0.95]);
-        let at = |tau: f32, a: Attribute, r: Region| pool_frame(&grids, &masks, tau).get(a, r).unwrap();
+        let at = |tau: f32, a: Attribute, r: Region| {
+            let places = crate::places::frame_places(&grid, Default::default(), &grids, &masks, tau, None);
+            pool_frame(&grids, &masks, &places).get(a, r).unwrap()
+        };
         assert_eq!(at(0.05, Attribute::Stopped, Region::Full), 0.3);
         assert_eq!(at(0.05, Attribute::Stopped, Region::Front), 0.0);
         assert_eq!(at(0.01, Attribute::Stopped, Region::Full), 0.9);
+        // At the lower threshold cells 1 and 2 are one vehicle, which touches `front`.
         assert_eq!(at(0.01, Attribute::Stopped, Region::Front), 0.9);
         // Densities sum and map tags take the maximum whatever the threshold.
         for tau in [0.01, 0.05] {

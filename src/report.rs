@@ -16,7 +16,6 @@ use crate::index::search::IndexedLog;
 use crate::index::{Hit, Searcher};
 use crate::labels::Attribute;
 use crate::log::read::{read_log, ReadOptions};
-use crate::query::eval::score_frames;
 use crate::query::eval::HitSpan;
 use crate::query::Plan;
 use crate::render::{moment_at, render_png, HEAT_COLOURS};
@@ -69,8 +68,7 @@ pub fn report_hits(
 ) -> Result<Vec<ReportHit>> {
     let mut out = Vec::with_capacity(hits.len());
     for (rank, hit) in hits.iter().enumerate() {
-        let series = searcher.series(hit.log, plan)?;
-        let scores = score_frames(plan, &series, min_score);
+        let (series, scores) = searcher.scores(hit.log, plan, min_score)?;
         out.push(ReportHit {
             rank: rank + 1,
             log: searcher.log(hit.log)?,

@@ -19,7 +19,7 @@ use crate::index::build::find_logs;
 use crate::index::{SearchOptions, Searcher};
 use crate::log::read::read_log;
 use crate::pool::{pool_log, FrameScores};
-use crate::query::eval::{median_frame_ms, score_frames, spans, LogSeries, SpanOptions};
+use crate::query::eval::{median_frame_ms, score_frames, spans, LogSeries, MemoryPlaces, SpanOptions};
 use crate::query::Plan;
 use crate::tagger::{Tagger, TrackTagger};
 
@@ -63,6 +63,20 @@ pub struct QueryEval {
     pub timestamps: Confusion,
     pub log_balanced_accuracy: Option<f64>,
     pub timestamp_balanced_accuracy: Option<f64>,
+    /// The same query under the semantics of pooling every operand first
+    /// ([`Plan::compile_pooled`]), on the index, scored against the per-place ground truth:
+    /// how many of its hits are false.
+    pub pooled: PooledHits,
+}
+
+/// Hits of the pooled semantics on the index, and those of them the per-place ground truth
+/// does not have.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize)]
+pub struct PooledHits {
+    pub hit_logs: u64,
+    pub false_logs: u64,
+    pub hit_timestamps: u64,
+    pub false_timestamps: u64,
 }
 
 #[derive(Clone, Debug, Serialize)]
@@ -106,11 +120,12 @@ fn truth_series(t: &TruthLog, plan: &Plan) -> LogSeries {
     )
 }
 
-/// Evaluates `queries` (name, plan) over the logs under `logs_dir` against the index.
+/// Evaluates `queries` (name, plan, the plan under pooled semantics) over the logs under
+/// `logs_dir` against the index.
 pub fn eval_queries(
     searcher: &Searcher,
     logs_dir: &Path,
-    queries: &[(String, Plan)],
+    queries: &[(String, Plan, Plan)],
     opts: SpanOptions,
     min_lidar_points: usize,
 ) -> Result<EvalReport> {
@@ -142,21 +157,28 @@ pub fn eval_queries(
     let wanted: BTreeSet<&str> = truths.iter().map(|t| t.key.as_str()).collect();
 
     let mut out = Vec::new();
-    for (name, plan) in queries {
-        let result = searcher.search(plan, &SearchOptions { spans: opts })?;
+    for (name, plan, pooled_plan) in queries {
         // Predicted frames per log.
-        let mut predicted: BTreeMap<&str, Vec<(usize, usize)>> = BTreeMap::new();
-        for hit in &result.hits {
-            let key = key_of.get(&hit.log).context("a hit in a log without a log document")?;
-            if wanted.contains(key.as_str()) {
-                predicted.entry(key.as_str()).or_default().push((hit.span.first, hit.span.end));
+        let predict = |plan: &Plan| -> Result<BTreeMap<&str, Vec<(usize, usize)>>> {
+            let result = searcher.search(plan, &SearchOptions { spans: opts })?;
+            let mut predicted: BTreeMap<&str, Vec<(usize, usize)>> = BTreeMap::new();
+            for hit in &result.hits {
+                let key = key_of.get(&hit.log).context("a hit in a log without a log document")?;
+                if let Some(k) = wanted.get(key.as_str()) {
+                    predicted.entry(k).or_default().push((hit.span.first, hit.span.end));
+                }
             }
-        }
+            Ok(predicted)
+        };
+        let predicted = predict(plan)?;
+        let old = predict(pooled_plan)?;
+        let mut pooled = PooledHits::default();
         let mut logs = Confusion::default();
         let mut stamps = Confusion::default();
         for t in &truths {
             let series = truth_series(t, plan);
-            let truth_spans = spans(&score_frames(plan, &series, opts.min_score), &series, opts);
+            let places = MemoryPlaces(t.frames.iter().map(|f| f.places.as_slice()).collect());
+            let truth_spans = spans(&score_frames(plan, &series, &places, opts.min_score), &series, opts);
             let n = series.len();
             let mut truth = vec![false; n];
             for s in &truth_spans {
@@ -171,6 +193,18 @@ pub fn eval_queries(
             for (x, y) in truth.iter().zip(&pred) {
                 stamps.add(*x, *y);
             }
+            let mut old_pred = vec![false; n];
+            for &(a, b) in old.get(t.key.as_str()).into_iter().flatten() {
+                old_pred[a.min(n)..b.min(n)].fill(true);
+            }
+            if old_pred.iter().any(|&x| x) {
+                pooled.hit_logs += 1;
+                pooled.false_logs += u64::from(truth_spans.is_empty());
+            }
+            for (x, y) in truth.iter().zip(&old_pred) {
+                pooled.hit_timestamps += u64::from(*y);
+                pooled.false_timestamps += u64::from(*y && !*x);
+            }
         }
         out.push(QueryEval {
             name: name.clone(),
@@ -179,6 +213,7 @@ pub fn eval_queries(
             timestamp_balanced_accuracy: stamps.balanced_accuracy(),
             logs,
             timestamps: stamps,
+            pooled,
         });
     }
     Ok(EvalReport {

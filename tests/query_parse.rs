@@ -57,16 +57,20 @@ const CANONICAL: &[(&str, &str)] = &[
     // Region as an operand.
     ("intersection", "intersection"),
     ("NOT crosswalk", "(NOT crosswalk)"),
-    ("braking_for AND intersection", "(braking_for > 0.5 IN intersection)"),
-    ("intersection AND braking_for", "(braking_for > 0.5 IN intersection)"),
-    ("braking AND intersection AND stopped", "((braking > 0.5 AND stopped > 0.5) IN intersection)"),
-    ("braking AND front AND intersection", "((braking > 0.5 IN front) IN intersection)"),
+    ("braking_for AND intersection", "(braking_for > 0.5 AND intersection)"),
+    ("intersection AND braking_for", "(intersection AND braking_for > 0.5)"),
+    ("braking AND intersection AND stopped", "((braking > 0.5 AND intersection) AND stopped > 0.5)"),
+    ("braking AND front AND intersection", "((braking > 0.5 AND front) AND intersection)"),
     ("braking OR intersection", "(braking > 0.5 OR intersection)"),
     ("front AND intersection", "(front AND intersection)"),
     ("intersection IN front", "(intersection IN front)"),
     ("intersection THEN braking", "(intersection THEN braking > 0.5)"),
     ("junction", "intersection"),
-    ("(braking AND crosswalk) OR stopped", "((braking > 0.5 IN crosswalk) OR stopped > 0.5)"),
+    ("(braking AND crosswalk) OR stopped", "((braking > 0.5 AND crosswalk) OR stopped > 0.5)"),
+    // Whole-frame co-occurrence.
+    ("stopped WHILE braking", "(stopped > 0.5 WHILE braking > 0.5)"),
+    ("stopped WHILE braking THEN parked", "((stopped > 0.5 WHILE braking > 0.5) THEN parked > 0.5)"),
+    ("stopped AND braking while parked", "((stopped > 0.5 AND braking > 0.5) WHILE parked > 0.5)"),
     // Temporal operators.
     ("braking FOR 2s", "(braking > 0.5 FOR 2s)"),
     ("braking for 500ms", "(braking > 0.5 FOR 500ms)"),
@@ -436,13 +440,15 @@ fn render_underlines_the_span() {
 }
 
 #[test]
-fn region_rewrite_leaves_a_note() {
-    let q = parse("braking_for AND intersection").unwrap();
-    assert_eq!(q.notes.len(), 1);
-    assert_eq!(q.notes[0].span, Span::new(16, 28));
-    assert!(q.notes[0].message.contains("`X AND intersection` is read as `X IN intersection`"));
-    assert!(q.notes[0].render("braking_for AND intersection").contains("^^^^^^^^^^^^"));
-    assert!(parse("braking IN intersection").unwrap().notes.is_empty());
+fn a_density_joined_per_place_leaves_a_note() {
+    let q = parse("stopped AND vehicle_density >= 5").unwrap();
+    assert_eq!(q.notes.len(), 1, "{:?}", q.notes);
+    assert_eq!(q.notes[0].span, Span::new(12, 32));
+    assert!(q.notes[0].message.contains("WHILE"), "{}", q.notes[0].message);
+    assert!(q.notes[0].render("stopped AND vehicle_density >= 5").contains("^^^^^^^^^^^^"));
+    // Regions are composed per place, with no rewrite and no note.
+    assert!(parse("braking_for AND intersection").unwrap().notes.is_empty());
+    assert!(parse("stopped WHILE vehicle_density >= 5").unwrap().notes.is_empty());
 }
 
 #[test]

@@ -161,6 +161,59 @@ fn check_perfect(o: &Output) -> u64 {
     total
 }
 
+/// Compositions hold at one vehicle: every hit frame of the track tagger's index has a
+/// vehicle that satisfies every conjunct, and every frame where one clearly does is a hit,
+/// by `tests/scripts/check_places.py`, which reads the logs with the Python `mcap`
+/// packages and applies the tags and the map itself.
+#[test]
+fn compositions_hold_at_one_vehicle_by_an_independent_check() {
+    let index = fleet_index();
+    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/scripts/check_places.py");
+    let work = tempfile::tempdir().unwrap();
+    let specs = [
+        ("(blocked_by AND four_way) IN front", r#"{"tags": ["blocked_by"], "map": "four_way", "region": "front"}"#),
+        ("blocked_by AND 4-way IN front", r#"{"tags": ["blocked_by"], "map": "four_way", "region": "front"}"#),
+        ("(stopped AND four_way) IN front", r#"{"tags": ["stopped"], "map": "four_way", "region": "front"}"#),
+        ("(stopped AND NOT parked) IN front", r#"{"tags": ["stopped"], "not_tags": ["parked"], "region": "front"}"#),
+        ("stopped AND braking", r#"{"tags": ["stopped", "braking"], "region": "full"}"#),
+        ("braking_for AND intersection", r#"{"tags": ["braking_for"], "in_intersection": true, "region": "full"}"#),
+        ("(keeping_lane AND intersection) IN behind", r#"{"tags": ["keeping_lane"], "in_intersection": true, "region": "behind"}"#),
+    ];
+    let (mut hit_frames, mut clear) = (0, 0);
+    for (i, (query, spec)) in specs.iter().enumerate() {
+        let o = run(&[query, "--index", s(index), "--json", "--gap", "0", "--limit", "100000"]);
+        let (stdout, stderr) = text(&o);
+        assert!(o.status.code() == Some(0) || o.status.code() == Some(1), "{query}: {stdout}\n{stderr}");
+        let hits = work.path().join(format!("hits{i}.jsonl"));
+        let spec_path = work.path().join(format!("spec{i}.json"));
+        fs::write(&hits, &stdout).unwrap();
+        fs::write(&spec_path, spec).unwrap();
+        for log in logs_of(fleet()) {
+            let o = Command::new("python3").arg(&script).arg(&log).arg(&hits).arg(&spec_path).output().unwrap();
+            let (out, err) = text(&o);
+            assert!(o.status.success(), "{out}\n{err}");
+            let r: serde_json::Value = serde_json::from_str(&out).unwrap();
+            assert_eq!(r["unsupported"].as_array().unwrap().len(), 0, "{query} in {}: hit frames with no single vehicle: {r}", log.display());
+            assert_eq!(r["missed"].as_array().unwrap().len(), 0, "{query} in {}: frames with such a vehicle that are no hit: {r}", log.display());
+            hit_frames += r["hit_frames"].as_u64().unwrap();
+            clear += r["clear"].as_u64().unwrap();
+        }
+        // Every hit names its place: a vehicle with a track, in front where asked.
+        for line in stdout.lines() {
+            let h: serde_json::Value = serde_json::from_str(line).unwrap();
+            let place = &h["place"];
+            assert_eq!(place["kind"], "vehicle", "{query}: {h}");
+            assert!(place["track_id"].is_string(), "{query}: {h}");
+            assert!(place["score"].as_f64().unwrap() >= 0.5, "{query}: {h}");
+            if query.contains("IN front") {
+                assert!(place["regions"].as_array().unwrap().iter().any(|r| r == "front"), "{query}: {h}");
+            }
+        }
+    }
+    // The check means something only if the fleet has such moments.
+    assert!(hit_frames > 50 && clear > 20, "{hit_frames} hit frames, {clear} clear frames");
+}
+
 #[test]
 fn search_prints_ranked_spans_and_exit_codes_follow_the_outcome() {
     let index = fleet_index();

@@ -6,9 +6,8 @@ use sdvsearch::geom::Point;
 use sdvsearch::labels::Attribute;
 use sdvsearch::log::map::Intersection;
 use sdvsearch::log::{ActorClass, ActorFrame, ActorState, HdMap, Log};
-use sdvsearch::pool::pool_frame;
+use sdvsearch::pool::pool_tagged_frame;
 use sdvsearch::query::Region;
-use sdvsearch::regions::all_region_masks;
 use sdvsearch::tagger::{Tagger, TrackTagger};
 
 fn vehicle(id: &str, x: f64, y: f64, vx: f64, is_sdv: bool) -> ActorState {
@@ -66,7 +65,7 @@ fn pooled_scores_match_the_scene() {
     let grid = tagger.grid();
     let at = |i: usize| {
         let f = &frames[i];
-        pool_frame(&f.grids, &all_region_masks(&grid, f.sdv, log.map.as_ref()), tagger.vehicle_threshold())
+        pool_tagged_frame(&grid, f, log.map.as_ref(), tagger.vehicle_threshold()).1
     };
     let mid = at(20); // t = 2 s: braking hard at 6 m/s, 33 m ahead
     let s = |a: Attribute, r: Region| mid.get(a, r).unwrap();
@@ -127,7 +126,7 @@ fn the_observed_ground_truth_leaves_out_actors_without_returns() {
     let grid = all.grid();
     let pooled_in = |log: &Log, t: &TrackTagger| {
         let f = &t.tag(log).unwrap()[20];
-        pool_frame(&f.grids, &all_region_masks(&grid, f.sdv, log.map.as_ref()), t.vehicle_threshold())
+        pool_tagged_frame(&grid, f, log.map.as_ref(), t.vehicle_threshold()).1
     };
     let (a, o) = (pooled_in(&log, &all), pooled_in(&log, &observed));
     let s = |p: &sdvsearch::pool::PooledFrame, a: Attribute, r: Region| p.get(a, r).unwrap();

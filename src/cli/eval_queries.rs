@@ -43,10 +43,10 @@ pub fn run(args: EvalQueriesArgs) -> Result<Outcome> {
     for e in &bad {
         eprintln!("skipped: {e}");
     }
-    let queries: Vec<(String, Plan)> = saved
+    let queries: Vec<(String, Plan, Plan)> = saved
         .iter()
         .filter(|q| args.only.is_empty() || args.only.contains(&q.name))
-        .map(|q| (q.name.clone(), Plan::compile(&q.query)))
+        .map(|q| (q.name.clone(), Plan::compile(&q.query), Plan::compile_pooled(&q.query)))
         .collect();
     if queries.is_empty() {
         bail!("no saved queries to evaluate in {}", args.queries.display());
@@ -70,7 +70,14 @@ pub fn run(args: EvalQueriesArgs) -> Result<Outcome> {
             crate::labels::observed::describe(args.truth.min_lidar_points)
         );
         let fmt = |v: Option<f64>| v.map_or("n/a".to_string(), |v| format!("{v:.3}"));
-        let rows: Vec<[String; 5]> = report
+        let share = |part: u64, all: u64| {
+            if all == 0 {
+                "-".to_string()
+            } else {
+                format!("{part}/{all} ({:.0} %)", 100.0 * part as f64 / all as f64)
+            }
+        };
+        let rows: Vec<[String; 7]> = report
             .queries
             .iter()
             .map(|q| {
@@ -80,10 +87,27 @@ pub fn run(args: EvalQueriesArgs) -> Result<Outcome> {
                     fmt(q.timestamp_balanced_accuracy),
                     format!("{}/{}", q.logs.tp + q.logs.fn_, report.logs),
                     format!("{}/{}", q.timestamps.tp + q.timestamps.fn_, report.timestamps),
+                    share(q.pooled.false_logs, q.pooled.hit_logs),
+                    share(q.pooled.false_timestamps, q.pooled.hit_timestamps),
                 ]
             })
             .collect();
-        print_table(&["query", "log BA", "timestamp BA", "positive logs", "positive timestamps"], &rows);
+        print_table(
+            &[
+                "query",
+                "log BA",
+                "timestamp BA",
+                "positive logs",
+                "positive timestamps",
+                "pooled: false hit logs",
+                "pooled: false hit timestamps",
+            ],
+            &rows,
+        );
+        println!(
+            "(pooled: the same query with every operand pooled over its region before composing, on this \
+             index, against the per-place ground truth)"
+        );
     }
     Ok(if report.skipped.is_empty() && bad.is_empty() { Outcome::Success } else { Outcome::PartialFailure })
 }

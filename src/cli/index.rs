@@ -265,5 +265,12 @@ fn run_stats(args: StatsArgs) -> Result<Outcome> {
         s.terms_bytes as f64 / 1e6,
         s.store_bytes as f64 / 1e6
     );
+    println!(
+        "            places {:.1} B per timestep ({:.1} MB; {:.1} places per timestep, {:.1} B per place)",
+        s.place_bytes_per_timestep,
+        s.place_bytes as f64 / 1e6,
+        s.places_per_timestep,
+        s.place_bytes as f64 / s.places.max(1) as f64
+    );
     Ok(Outcome::Success)
 }

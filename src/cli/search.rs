@@ -156,6 +156,10 @@ pub fn run(args: SearchArgs) -> Result<Outcome> {
             for (label, depth, values) in searcher.trace(best.log, &plan, args.min_score)? {
                 println!("  {:indent$}{:.3}  {label}", "", values[frame], indent = depth * 2);
             }
+            match searcher.locate(best.log, frame, &plan, args.min_score)? {
+                Some(p) => println!("where:    {}\n          {}", place_text(&p), place_detail(&p.place)),
+                None => println!("where:    no single place (the query holds for the frame as a whole)"),
+            }
         }
         println!();
     }
@@ -164,6 +168,7 @@ pub fn run(args: SearchArgs) -> Result<Outcome> {
         for (rank, hit) in shown.iter().enumerate() {
             let log = searcher.log(hit.log)?;
             let why = searcher.why(hit.log, hit.span.best, &plan, args.min_score)?;
+            let place = searcher.locate(hit.log, hit.span.best, &plan, args.min_score)?;
             let obj = json!({
                 "rank": rank + 1,
                 "log_id": log.log_id,
@@ -178,6 +183,7 @@ pub fn run(args: SearchArgs) -> Result<Outcome> {
                 "log_spans": hit.log_spans,
                 "query": plan.query,
                 "why": why.iter().map(|(l, v)| json!({"operand": l, "score": v})).collect::<Vec<_>>(),
+                "place": place.as_ref().map(place_json),
             });
             println!("{obj}");
         }
@@ -194,24 +200,29 @@ pub fn run(args: SearchArgs) -> Result<Outcome> {
             plan.query
         );
         if !shown.is_empty() {
-            let rows: Vec<[String; 6]> = shown
+            let rows: Vec<[String; 7]> = shown
                 .iter()
                 .enumerate()
                 .map(|(rank, hit)| {
                     let log = searcher.log(hit.log)?;
                     let why = searcher.why(hit.log, hit.span.best, &plan, args.min_score)?;
                     let why: Vec<String> = why.iter().map(|(l, v)| format!("{l}: {v:.2}")).collect();
+                    let place = searcher.locate(hit.log, hit.span.best, &plan, args.min_score)?;
                     Ok([
                         format!("{}", rank + 1),
                         log.log_id,
                         log.split,
                         format!("{:.1}-{:.1}", hit.span.start_ms as f64 / 1e3, hit.span.end_ms as f64 / 1e3),
                         format!("{:.2}", hit.span.score),
+                        place.as_ref().map_or_else(|| "-".to_string(), place_text),
                         why.join(", "),
                     ])
                 })
                 .collect::<Result<_>>()?;
-            print_table(&["#", "log", "split", "span (s)", "score", "why (at the best frame)"], &rows);
+            print_table(
+                &["#", "log", "split", "span (s)", "score", "where (SDV frame, best frame)", "why (at the best frame)"],
+                &rows,
+            );
             if result.hits.len() > shown.len() {
                 println!("... {} more (--limit)", result.hits.len() - shown.len());
             }
@@ -297,4 +308,46 @@ pub(crate) fn print_table<const N: usize>(header: &[&str; N], rows: &[[String; N
     for row in rows {
         line(row.iter().map(String::as_str).collect());
     }
+}
+
+/// Where a hit holds, in one short cell: `vehicle veh12 +23.1 m ahead, 1.5 m right`.
+fn place_text(p: &crate::index::search::HitPlace) -> String {
+    let who = match (&p.place.track_id, p.place.kind) {
+        (Some(t), _) => format!("vehicle {t}"),
+        (None, kind) => kind.name().to_string(),
+    };
+    let along = if p.place.x_m >= 0.0 { "ahead" } else { "behind" };
+    let side = if p.place.y_m >= 0.0 { "left" } else { "right" };
+    format!("{who} {:.1} m {along}, {:.1} m {side} ({:.2})", p.place.x_m.abs(), p.place.y_m.abs(), p.score)
+}
+
+/// The place in both frames, its extent and its regions.
+fn place_detail(p: &crate::places::Place) -> String {
+    let regions: Vec<&str> =
+        crate::query::Region::ALL.iter().filter(|&&r| p.in_region(r)).map(|r| r.name()).collect();
+    format!(
+        "SDV frame ({:.1}, {:.1}) m, map frame ({:.1}, {:.1}) m, {:.1} x {:.1} m, in {}",
+        p.x_m,
+        p.y_m,
+        p.map_x_m,
+        p.map_y_m,
+        p.length_m,
+        p.width_m,
+        regions.join(", ")
+    )
+}
+
+fn place_json(p: &crate::index::search::HitPlace) -> serde_json::Value {
+    let regions: Vec<&str> =
+        crate::query::Region::ALL.iter().filter(|&&r| p.place.in_region(r)).map(|r| r.name()).collect();
+    json!({
+        "kind": p.place.kind.name(),
+        "track_id": p.place.track_id,
+        "composition": p.what,
+        "score": p.score,
+        "sdv_frame": {"x_m": p.place.x_m, "y_m": p.place.y_m},
+        "map_frame": {"x_m": p.place.map_x_m, "y_m": p.place.map_y_m},
+        "extent": {"length_m": p.place.length_m, "width_m": p.place.width_m, "yaw_rad": p.place.yaw},
+        "regions": regions,
+    })
 }

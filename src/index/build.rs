@@ -9,7 +9,7 @@
 //!   commit and the next `index build` does the rest.
 //! - A log that cannot be read or tagged is reported and skipped.
 
-use std::collections::{BTreeMap, BTreeSet};
+use std::collections::{BTreeMap, BTreeSet, HashMap};
 use std::fs;
 use std::path::{Path, PathBuf};
 use std::sync::mpsc;
@@ -428,6 +428,7 @@ fn tag_log(
         frame_ms,
         duration_ms: times_ms.last().copied().unwrap_or(0) + frame_ms,
         tagger: tagger_name.to_string(),
+        tracks: Vec::new(),
     };
     Ok((log_operations(fields, &meta, &times_ms, &scores)?, scores.len() as u64))
 }
@@ -441,6 +442,18 @@ pub(crate) fn log_operations(
     scores: &[FrameScores],
 ) -> Result<Vec<UserOperation>> {
     let columns = Column::all();
+    // The log's track ids, in order of first appearance: places refer to them by position.
+    let mut meta = meta.clone();
+    let mut track_of: HashMap<&str, u64> = HashMap::new();
+    meta.tracks.clear();
+    for p in scores.iter().flat_map(|f| &f.places) {
+        if let Some(t) = p.track_id.as_deref() {
+            if !track_of.contains_key(t) {
+                track_of.insert(t, meta.tracks.len() as u64 + 1);
+                meta.tracks.push(t.to_string());
+            }
+        }
+    }
     let mut ops = Vec::with_capacity(scores.len() + 2);
     ops.push(UserOperation::Delete(Term::from_field_text(fields.log_key, &meta.key)));
     let mut head = TantivyDocument::default();
@@ -450,10 +463,14 @@ pub(crate) fn log_operations(
     // On the log document, `t_ms` is the frame period (what the last frame lasts).
     head.add_u64(fields.t_ms, meta.frame_ms);
     head.add_u64(fields.n_steps, scores.len() as u64);
-    head.add_text(fields.meta, serde_json::to_string(meta)?);
+    head.add_text(fields.meta, serde_json::to_string(&meta)?);
+    // Every document has every single-valued column, so that each column is dense.
     for &f in &fields.columns {
         head.add_u64(f, 0);
     }
+    head.add_i64(fields.sdv_x_cm, 0);
+    head.add_i64(fields.sdv_y_cm, 0);
+    head.add_u64(fields.sdv_yaw_mdeg, 0);
     ops.push(UserOperation::Add(head));
     for (k, (frame, &t)) in scores.iter().zip(times_ms).enumerate() {
         let mut doc = TantivyDocument::default();
@@ -466,6 +483,20 @@ pub(crate) fn log_operations(
             doc.add_u64(f, q);
             if q > 0 {
                 doc.add_text(fields.present, schema::present_term(*c));
+            }
+        }
+        let cm = |v: f64| if v.is_finite() { (v * 100.0).round().clamp(-9e15, 9e15) as i64 } else { 0 };
+        doc.add_i64(fields.sdv_x_cm, cm(frame.sdv.x));
+        doc.add_i64(fields.sdv_y_cm, cm(frame.sdv.y));
+        let yaw = frame.sdv.yaw.to_degrees().rem_euclid(360.0);
+        doc.add_u64(fields.sdv_yaw_mdeg, if yaw.is_finite() { (yaw * 1000.0).round() as u64 % 360_000 } else { 0 });
+        for p in &frame.places {
+            doc.add_u64(fields.place_geom, schema::pack_geom(p));
+            doc.add_u64(fields.place_track, p.track_id.as_deref().map_or(0, |t| track_of[t]));
+            for (&a, f) in crate::labels::Attribute::ALL.iter().zip(&fields.place_values) {
+                if let Some(f) = f {
+                    doc.add_u64(*f, schema::quantize(Column::Score(a, crate::query::Region::Full), p.value(a)));
+                }
             }
         }
         ops.push(UserOperation::Add(doc));

@@ -20,7 +20,7 @@ use tantivy::IndexWriter;
 use super::build::{embeddings_path, log_operations};
 use super::{DirLock, Manifest, Searcher};
 use crate::labels::Attribute;
-use crate::pool::{Column, FrameScores};
+use crate::pool::Column;
 use crate::query::Region;
 use crate::tagger::stored::LogEmbeddings;
 
@@ -124,30 +124,44 @@ pub fn retag(
                 continue;
             }
         };
-        let mut series = searcher.all_columns(log)?;
+        let mut frames = searcher.frame_scores(log)?;
+        let times_ms: Vec<u64> = frames.iter().map(|f| (f.time - meta.start_ns) / 1_000_000).collect();
         report.read_s += t0.elapsed().as_secs_f64();
         let t0 = Instant::now();
+        let mut failed = None;
         for RetagAttribute { attribute, row, logit_offset } in attributes {
-            let pooled = stored
+            let scored = stored
                 .pool_attribute(*attribute, row, *logit_offset)
+                .and_then(|pooled| Ok((pooled, stored.place_values(*attribute, row, *logit_offset)?)))
                 .map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
-            for (r, &region) in Region::ALL.iter().enumerate() {
-                let column = &mut series.values[Column::Score(*attribute, region).slot()];
-                for (k, frame) in pooled.iter().enumerate() {
-                    column[k] = frame[r];
+            let (pooled, places) = scored;
+            for (k, (frame, (pooled, place_values))) in frames.iter_mut().zip(pooled.iter().zip(&places)).enumerate() {
+                for (r, &region) in Region::ALL.iter().enumerate() {
+                    frame.values[Column::Score(*attribute, region).slot()] = pooled[r];
+                }
+                if place_values.len() != frame.places.len() {
+                    failed = Some(format!(
+                        "{}: timestep {k} has {} places in the stored embeddings and {} in the index",
+                        path.display(),
+                        place_values.len(),
+                        frame.places.len()
+                    ));
+                    break;
+                }
+                for (p, &v) in frame.places.iter_mut().zip(place_values) {
+                    p.values[attribute.index()] = v;
                 }
             }
         }
-        let n = series.times_ms.len();
-        let scores: Vec<FrameScores> = (0..n)
-            .map(|k| FrameScores {
-                time: meta.start_ns + series.times_ms[k] * 1_000_000,
-                values: series.values.iter().map(|col| col[k]).collect(),
-            })
-            .collect();
+        if let Some(why) = failed {
+            report.failed.push((meta.path.clone(), why));
+            continue;
+        }
+        let n = frames.len();
+        let scores = frames;
         report.score_s += t0.elapsed().as_secs_f64();
         let t0 = Instant::now();
-        writer.run(log_operations(&fields, &meta, &series.times_ms, &scores)?)?;
+        writer.run(log_operations(&fields, &meta, &times_ms, &scores)?)?;
         since_commit += 1;
         if since_commit >= commit_every.max(1) {
             writer.commit().with_context(|| format!("{}: commit failed", dir.display()))?;

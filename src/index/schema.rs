@@ -10,6 +10,14 @@
 //!   column of [`crate::pool::Column`], quantized, as fast fields, plus a `present` term
 //!   per column that is above 0 (the candidate filter of a query).
 //!
+//! - each step document also holds the timestep's **places** ([`crate::places`]) as
+//!   multi-valued fast fields, one value per place in the same order in each: `pl_geom`
+//!   (kind, regions, position and extent in the SDV frame, packed by [`pack_geom`]),
+//!   `pl_track` (1 + the track's position in the log document's track list, 0 for none)
+//!   and `pl_<attribute>` for every per-place attribute, quantized as its columns are;
+//!   and the SDV's pose (`sdv_x_cm`, `sdv_y_cm`, `sdv_yaw_mdeg`), which places a place in
+//!   the map frame.
+//!
 //! A log's documents are added in one batch, log document first, so they are contiguous in
 //! one segment: the log document of step document `d` is `d - row(d)`.
 
@@ -18,12 +26,12 @@ use tantivy::schema::{
     Field, IndexRecordOption, NumericOptions, Schema, TextFieldIndexing, TextOptions, STORED,
 };
 
-use crate::labels::AttributeKind;
+use crate::labels::{Attribute, AttributeKind};
 use crate::pool::Column;
 
 /// Bump on any change to fields, quantization or document layout; an index built with
 /// another version is refused with a hint to rebuild.
-pub const SCHEMA_VERSION: u32 = 1;
+pub const SCHEMA_VERSION: u32 = 2;
 
 /// Field names.
 pub const LOG_KEY: &str = "log_key";
@@ -33,6 +41,11 @@ pub const T_MS: &str = "t_ms";
 pub const N_STEPS: &str = "n_steps";
 pub const META: &str = "meta";
 pub const PRESENT: &str = "present";
+pub const SDV_X_CM: &str = "sdv_x_cm";
+pub const SDV_Y_CM: &str = "sdv_y_cm";
+pub const SDV_YAW_MDEG: &str = "sdv_yaw_mdeg";
+pub const PLACE_GEOM: &str = "pl_geom";
+pub const PLACE_TRACK: &str = "pl_track";
 /// The `kind` of log documents.
 pub const KIND_LOG: &str = "log";
 
@@ -48,6 +61,60 @@ pub struct Fields {
     pub present: Field,
     /// By [`Column::slot`].
     pub columns: Vec<Field>,
+    pub sdv_x_cm: Field,
+    pub sdv_y_cm: Field,
+    pub sdv_yaw_mdeg: Field,
+    pub place_geom: Field,
+    pub place_track: Field,
+    /// By [`Attribute::index`]; `None` for the attributes that are not per place.
+    pub place_values: Vec<Option<Field>>,
+}
+
+/// The fast-field name of an attribute's per-place values: `pl_stopped`.
+pub fn place_field_name(a: Attribute) -> String {
+    format!("pl_{}", a.name())
+}
+
+/// A place's kind, regions, centre and extent in one value (see [`unpack_geom`]):
+/// bits 0-5 the regions ([`crate::places::Place::regions`]), bit 6 the kind, then the
+/// centre's x and y in the SDV frame (decimetres + 2048, 12 bits each), the extent along
+/// and across (decimetres, 10 bits each) and the heading relative to the SDV (whole
+/// degrees, 9 bits).
+pub fn pack_geom(p: &crate::places::Place) -> u64 {
+    let dm = |v: f64, bias: f64, max: f64| ((v * 10.0).round() + bias).clamp(0.0, max) as u64;
+    let yaw = p.yaw.to_degrees().rem_euclid(360.0).round() as u64 % 360;
+    u64::from(p.regions & 0x3f)
+        | (p.kind.code() << 6)
+        | (dm(p.x_m, 2048.0, 4095.0) << 7)
+        | (dm(p.y_m, 2048.0, 4095.0) << 19)
+        | (dm(p.length_m, 0.0, 1023.0) << 31)
+        | (dm(p.width_m, 0.0, 1023.0) << 41)
+        | (yaw << 51)
+}
+
+/// What [`pack_geom`] packed.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Geom {
+    pub regions: u8,
+    pub kind: crate::places::PlaceKind,
+    pub x_m: f64,
+    pub y_m: f64,
+    pub length_m: f64,
+    pub width_m: f64,
+    pub yaw: f64,
+}
+
+pub fn unpack_geom(g: u64) -> Geom {
+    let bits = |shift: u32, n: u32| (g >> shift) & ((1 << n) - 1);
+    Geom {
+        regions: bits(0, 6) as u8,
+        kind: crate::places::PlaceKind::from_code(bits(6, 1)).unwrap_or(crate::places::PlaceKind::Vehicle),
+        x_m: (bits(7, 12) as f64 - 2048.0) / 10.0,
+        y_m: (bits(19, 12) as f64 - 2048.0) / 10.0,
+        length_m: bits(31, 10) as f64 / 10.0,
+        width_m: bits(41, 10) as f64 / 10.0,
+        yaw: (bits(51, 9) as f64).to_radians(),
+    }
 }
 
 /// The fast-field name of a column: `s_braking_front`, `p_intersection_front`.
@@ -129,15 +196,51 @@ pub fn build() -> (Schema, Fields) {
     let meta = b.add_text_field(META, STORED);
     let present = b.add_text_field(PRESENT, raw_indexed());
     let columns = Column::all().into_iter().map(|c| b.add_u64_field(&field_name(c), fast_u64())).collect();
+    let fast_i64 = || NumericOptions::default().set_fast();
+    let sdv_x_cm = b.add_i64_field(SDV_X_CM, fast_i64());
+    let sdv_y_cm = b.add_i64_field(SDV_Y_CM, fast_i64());
+    let sdv_yaw_mdeg = b.add_u64_field(SDV_YAW_MDEG, fast_u64());
+    let place_geom = b.add_u64_field(PLACE_GEOM, fast_u64());
+    let place_track = b.add_u64_field(PLACE_TRACK, fast_u64());
+    let place_values = Attribute::ALL
+        .iter()
+        .map(|&a| crate::places::is_spatial(a).then(|| b.add_u64_field(&place_field_name(a), fast_u64())))
+        .collect();
     let schema = b.build();
-    (schema, Fields { log_key, kind, row, t_ms, n_steps, meta, present, columns })
+    let fields = Fields {
+        log_key,
+        kind,
+        row,
+        t_ms,
+        n_steps,
+        meta,
+        present,
+        columns,
+        sdv_x_cm,
+        sdv_y_cm,
+        sdv_yaw_mdeg,
+        place_geom,
+        place_track,
+        place_values,
+    };
+    (schema, fields)
 }
 
 /// The fields of an opened index's schema, checked against [`build`].
 pub fn fields(schema: &Schema) -> Result<Fields, String> {
     let get = |name: &str| schema.get_field(name).map_err(|_| format!("the index has no field `{name}`"));
     let columns = Column::all().into_iter().map(|c| get(&field_name(c))).collect::<Result<_, _>>()?;
+    let place_values = Attribute::ALL
+        .iter()
+        .map(|&a| crate::places::is_spatial(a).then(|| get(&place_field_name(a))).transpose())
+        .collect::<Result<_, _>>()?;
     Ok(Fields {
+        sdv_x_cm: get(SDV_X_CM)?,
+        sdv_y_cm: get(SDV_Y_CM)?,
+        sdv_yaw_mdeg: get(SDV_YAW_MDEG)?,
+        place_geom: get(PLACE_GEOM)?,
+        place_track: get(PLACE_TRACK)?,
+        place_values,
         log_key: get(LOG_KEY)?,
         kind: get(KIND)?,
         row: get(ROW)?,
@@ -173,6 +276,26 @@ pub fn quickwit_index_config() -> serde_json::Value {
     ];
     for c in Column::all() {
         fields.push(fast(field_name(c), format!("{} in steps of {}", present_term(c), step(c))));
+    }
+    let fast_i = |name: &str, description: &str| {
+        json!({"name": name, "type": "i64", "stored": false, "indexed": false, "fast": true,
+               "description": description})
+    };
+    let fast_array = |name: String, description: String| {
+        json!({"name": name, "type": "array<u64>", "stored": false, "indexed": false, "fast": true,
+               "description": description})
+    };
+    fields.push(fast_i(SDV_X_CM, "the SDV's x in the map frame, centimetres"));
+    fields.push(fast_i(SDV_Y_CM, "the SDV's y in the map frame, centimetres"));
+    fields.push(fast(SDV_YAW_MDEG.into(), "the SDV's heading in the map frame, millidegrees in [0, 360000)".into()));
+    fields.push(fast_array(
+        PLACE_GEOM.into(),
+        "per place: regions, kind, centre and extent in the SDV frame (packed)".into(),
+    ));
+    fields.push(fast_array(PLACE_TRACK.into(), "per place: 1 + the track's position in the log's track list".into()));
+    for &a in Attribute::ALL.iter().filter(|&&a| crate::places::is_spatial(a)) {
+        let c = Column::Score(a, crate::query::Region::Full);
+        fields.push(fast_array(place_field_name(a), format!("per place: {a} in steps of {}", step(c))));
     }
     json!({
         "version": "0.8",

@@ -21,8 +21,10 @@ use tantivy::{DocAddress, DocId, DocSet, SegmentReader, TantivyDocument, Term, T
 use super::schema::{self, Fields};
 use super::{open_generation, Manifest};
 use crate::pool::Column;
+use crate::labels::Attribute;
 use crate::query::eval::{
-    runs_on_support_frames, score_frames, spans, trace_frames, HitSpan, LogSeries, SpanOptions,
+    locate, runs_on_support_frames, score_and_hold, score_frames, spans_held, trace_frames, HitSpan, LogSeries,
+    PlaceRows, PlaceSource, SpanOptions,
 };
 use crate::query::{Plan, Support};
 
@@ -43,6 +45,10 @@ pub struct IndexedLog {
     pub frame_ms: u64,
     pub duration_ms: u64,
     pub tagger: String,
+    /// The track ids of the log's places, in order of first appearance (a place's
+    /// `pl_track` is 1 + a position in this list).
+    #[serde(default)]
+    pub tracks: Vec<String>,
 }
 
 /// A log in an opened index: its segment and its log document.
@@ -55,6 +61,16 @@ pub struct LogRef {
 #[derive(Clone, Debug, Default)]
 pub struct SearchOptions {
     pub spans: SpanOptions,
+}
+
+/// Where a hit's composition holds at its best frame.
+#[derive(Clone, Debug, PartialEq)]
+pub struct HitPlace {
+    pub place: crate::places::Place,
+    /// The composition's value at the place.
+    pub score: f32,
+    /// The composition (its label).
+    pub what: String,
 }
 
 /// One hit: a span of one log.
@@ -178,9 +194,9 @@ impl Searcher {
         let support = plan.support();
         let mut hits = Vec::new();
         let mut frames_evaluated = 0u64;
-        let mut add = |log: LogRef, series: &LogSeries, hits: &mut Vec<Hit>| {
-            let scores = score_frames(plan, series, opts.spans.min_score);
-            let found = spans(&scores, series, opts.spans);
+        let mut add = |log: LogRef, series: &LogSeries, places: &dyn PlaceSource, hits: &mut Vec<Hit>| {
+            let (scores, held) = score_and_hold(plan, series, places, opts.spans.min_score);
+            let found = spans_held(&scores, Some(&held), series, opts.spans);
             let log_score = found.iter().map(|s| s.score).fold(0.0, f32::max);
             let n = found.len();
             hits.extend(found.into_iter().map(|span| Hit { log, span, log_score, log_spans: n }));
@@ -190,25 +206,53 @@ impl Searcher {
             && support.is_frame_level()
             && support != Support::All
         {
-            self.scan_frames(&*self.frame_query(&support), plan, |log, series| add(log, series, &mut hits))?
+            self.scan_frames(&*self.frame_query(&support), plan, |log, series, places| {
+                add(log, series, places, &mut hits)
+            })?
         } else {
             let candidates = self.logs_matching(&support)?;
             let mut reader = ColumnReader::default();
             for &log in &candidates {
                 let series = reader.read(self, log, &plan.columns)?;
-                add(log, &series, &mut hits);
+        reader.open_places(self.searcher.segment_reader(log.segment), &plan.place_attributes)?;
+                let places = reader.places(&series, log, &plan.place_attributes);
+                add(log, &series, &places, &mut hits);
             }
             candidates.len() as u64
         };
-        hits.sort_by(|a, b| {
+        self.rank(&mut hits)?;
+        Ok(SearchResult { hits, logs_in_index: self.num_logs()?, logs_evaluated, frames_evaluated, support })
+    }
+
+    /// Ranks hits by score, then duration (longer first), then log key and start: the
+    /// order does not depend on how the index was built (segments, `--jobs`). Keys are read
+    /// only for hits that tie on score and duration.
+    fn rank(&self, hits: &mut [Hit]) -> Result<()> {
+        let primary = |a: &Hit, b: &Hit| {
             b.span
                 .score
                 .total_cmp(&a.span.score)
                 .then((b.span.end_ms - b.span.start_ms).cmp(&(a.span.end_ms - a.span.start_ms)))
-                .then(a.log.cmp(&b.log))
-                .then(a.span.start_ms.cmp(&b.span.start_ms))
-        });
-        Ok(SearchResult { hits, logs_in_index: self.num_logs()?, logs_evaluated, frames_evaluated, support })
+        };
+        hits.sort_by(|a, b| primary(a, b).then(a.log.cmp(&b.log)).then(a.span.start_ms.cmp(&b.span.start_ms)));
+        let mut keys: std::collections::HashMap<LogRef, String> = std::collections::HashMap::new();
+        let mut i = 0;
+        while i < hits.len() {
+            let mut j = i + 1;
+            while j < hits.len() && primary(&hits[i], &hits[j]).is_eq() {
+                j += 1;
+            }
+            if j - i > 1 {
+                for h in &hits[i..j] {
+                    if !keys.contains_key(&h.log) {
+                        keys.insert(h.log, self.log(h.log)?.key);
+                    }
+                }
+                hits[i..j].sort_by(|a, b| keys[&a.log].cmp(&keys[&b.log]).then(a.span.start_ms.cmp(&b.span.start_ms)));
+            }
+            i = j;
+        }
+        Ok(())
     }
 
     /// Walks every frame matching `query`, and hands each log's matching frames (as a
@@ -217,7 +261,7 @@ impl Searcher {
         &self,
         query: &dyn Query,
         plan: &Plan,
-        mut each: impl FnMut(LogRef, &LogSeries),
+        mut each: impl FnMut(LogRef, &LogSeries, &dyn PlaceSource),
     ) -> Result<u64> {
         let weight = query.weight(EnableScoring::disabled_from_searcher(&self.searcher))?;
         let mut logs = 0u64;
@@ -226,6 +270,7 @@ impl Searcher {
         for (ord, seg) in self.searcher.segment_readers().iter().enumerate() {
             let ord = ord as u32;
             reader.open(seg, ord, &plan.columns)?;
+            reader.open_places(seg, &plan.place_attributes)?;
             let row = seg.fast_fields().u64(schema::ROW)?;
             let alive = seg.alive_bitset();
             let mut scorer = weight.scorer(seg, 1.0)?;
@@ -245,7 +290,8 @@ impl Searcher {
                     if let Some(h) = head {
                         if alive.is_none_or(|a| a.is_alive(h)) {
                             let series = reader.read_frames(h, &docs, &row, plan);
-                            each(LogRef { segment: ord, doc: h }, &series);
+                            let places = reader.frame_places(&docs, &plan.place_attributes);
+                            each(LogRef { segment: ord, doc: h }, &series, &places);
                             logs += 1;
                         }
                     }
@@ -267,9 +313,43 @@ impl Searcher {
         ColumnReader::default().read(self, log, &plan.columns)
     }
 
+    /// The plan's columns over one log and its score at every frame.
+    pub fn scores(&self, log: LogRef, plan: &Plan, min_score: f32) -> Result<(LogSeries, Vec<f32>)> {
+        let mut reader = ColumnReader::default();
+        let series = reader.read(self, log, &plan.columns)?;
+        reader.open_places(self.searcher.segment_reader(log.segment), &plan.place_attributes)?;
+        let places = reader.places(&series, log, &plan.place_attributes);
+        let scores = score_frames(plan, &series, &places, min_score);
+        Ok((series, scores))
+    }
+
     /// Every node's scores over one log, for `--explain`.
     pub fn trace(&self, log: LogRef, plan: &Plan, min_score: f32) -> Result<Vec<(String, usize, Vec<f32>)>> {
-        Ok(trace_frames(plan, &self.series(log, plan)?, min_score))
+        let mut reader = ColumnReader::default();
+        let series = reader.read(self, log, &plan.columns)?;
+        reader.open_places(self.searcher.segment_reader(log.segment), &plan.place_attributes)?;
+        let places = reader.places(&series, log, &plan.place_attributes);
+        Ok(trace_frames(plan, &series, &places, min_score))
+    }
+
+    /// Where the plan holds at one frame of a log: the place, read back whole, and the
+    /// composition's value there (None when no per-place part of the plan holds).
+    pub fn locate(&self, log: LogRef, frame: usize, plan: &Plan, min_score: f32) -> Result<Option<HitPlace>> {
+        let mut reader = ColumnReader::default();
+        let series = reader.read(self, log, &plan.columns)?;
+        reader.open_places(self.searcher.segment_reader(log.segment), &plan.place_attributes)?;
+        if frame >= series.len() {
+            bail!("frame {frame} out of range ({} timesteps)", series.len());
+        }
+        let places = reader.places(&series, log, &plan.place_attributes);
+        let Some(found) = locate(plan, &series, &places, frame, min_score) else { return Ok(None) };
+        let meta = self.log(log)?;
+        let doc = log.doc + 1 + frame as DocId;
+        let all = reader.read_places(self.searcher.segment_reader(log.segment), doc, &meta)?;
+        let Some(place) = all.into_iter().nth(found.place) else {
+            bail!("index corrupt: place {} of timestep {frame} missing", found.place)
+        };
+        Ok(Some(HitPlace { place, score: found.score, what: found.what }))
     }
 
     /// The plan's leaves (attribute tests, regions) and their scores at one frame of a log:
@@ -277,7 +357,7 @@ impl Searcher {
     pub fn why(&self, log: LogRef, frame: usize, plan: &Plan, min_score: f32) -> Result<Vec<(String, f32)>> {
         fn leaves(node: &crate::query::plan::Node, out: &mut Vec<String>) {
             let children = node.children();
-            if children.is_empty() {
+            if children.is_empty() || matches!(node, crate::query::plan::Node::Places(_)) {
                 out.push(node.describe());
             }
             for c in children {
@@ -299,6 +379,27 @@ impl Searcher {
     /// timesteps' times: what `index retag` rewrites.
     pub fn all_columns(&self, log: LogRef) -> Result<LogSeries> {
         ColumnReader::default().read(self, log, &Column::all())
+    }
+
+    /// Every timestep of one log as the build wrote it: columns (dequantized), places and
+    /// the SDV's pose; what `index retag` rewrites.
+    pub fn frame_scores(&self, log: LogRef) -> Result<Vec<crate::pool::FrameScores>> {
+        let meta = self.log(log)?;
+        let series = self.all_columns(log)?;
+        let seg = self.searcher.segment_reader(log.segment);
+        let reader = ColumnReader::default();
+        (0..series.len())
+            .map(|k| {
+                let doc = log.doc + 1 + k as DocId;
+                let places = reader.read_places(seg, doc, &meta)?;
+                Ok(crate::pool::FrameScores {
+                    time: meta.start_ns + series.times_ms[k] * 1_000_000,
+                    values: series.values.iter().map(|col| col[k]).collect(),
+                    places,
+                    sdv: read_sdv(seg, doc)?,
+                })
+            })
+            .collect()
     }
 
     pub fn num_logs(&self) -> Result<u64> {
@@ -396,6 +497,49 @@ struct ColumnReader {
     n_steps: Option<FastColumn<u64>>,
     columns: Vec<FastColumn<u64>>,
     buf: Vec<u64>,
+    /// The place columns of the attributes last asked for, and the geometry column.
+    place_attributes: Vec<Attribute>,
+    place_columns: Vec<FastColumn<u64>>,
+    place_geom: Option<FastColumn<u64>>,
+}
+
+/// The places of a series' frames, read from the index's place columns on demand.
+pub struct IndexPlaces<'a> {
+    docs: Vec<DocId>,
+    geom: Option<&'a FastColumn<u64>>,
+    columns: &'a [FastColumn<u64>],
+    attributes: &'a [Attribute],
+}
+
+impl PlaceSource for IndexPlaces<'_> {
+    fn places(&self, i: usize, attributes: &[Attribute], out: &mut PlaceRows) {
+        out.clear();
+        let (Some(geom), Some(&doc)) = (self.geom, self.docs.get(i)) else { return };
+        let rows = geom.index.value_row_ids(doc);
+        let n = (rows.end - rows.start) as usize;
+        let mut buf = vec![0u64; n];
+        geom.values.get_range(u64::from(rows.start), &mut buf);
+        for &g in &buf {
+            let g = schema::unpack_geom(g);
+            out.kinds.push(g.kind);
+            out.regions.push(g.regions);
+        }
+        out.values.resize(n * attributes.len(), 0.0);
+        for (k, a) in attributes.iter().enumerate() {
+            let Some(j) = self.attributes.iter().position(|x| x == a) else { continue };
+            let col = &self.columns[j];
+            let r = col.index.value_row_ids(doc);
+            if (r.end - r.start) as usize != n {
+                // A column short of places (a corrupt segment): its values read as 0.
+                continue;
+            }
+            col.values.get_range(u64::from(r.start), &mut buf);
+            let c = Column::Score(*a, crate::query::Region::Full);
+            for (p, &q) in buf.iter().enumerate() {
+                out.values[p * attributes.len() + k] = schema::dequantize(c, q);
+            }
+        }
+    }
 }
 
 impl ColumnReader {
@@ -408,8 +552,92 @@ impl ColumnReader {
         self.n_steps = Some(ff.u64(schema::N_STEPS)?);
         self.columns =
             columns.iter().map(|&c| ff.u64(&schema::field_name(c))).collect::<tantivy::Result<_>>()?;
+        self.place_geom = Some(ff.u64(schema::PLACE_GEOM)?);
+        self.place_columns.clear();
+        self.place_attributes.clear();
         self.segment = Some(ord);
         Ok(())
+    }
+
+    /// Opens the place columns of `attributes` (in the segment opened last).
+    fn open_places(&mut self, seg: &SegmentReader, attributes: &[Attribute]) -> Result<()> {
+        if self.place_attributes == attributes {
+            return Ok(());
+        }
+        let ff = seg.fast_fields();
+        self.place_columns = attributes
+            .iter()
+            .map(|&a| ff.u64(&schema::place_field_name(a)))
+            .collect::<tantivy::Result<_>>()?;
+        self.place_attributes = attributes.to_vec();
+        Ok(())
+    }
+
+    /// The places of a whole log's series (read by [`ColumnReader::read`]).
+    fn places(&self, series: &LogSeries, log: LogRef, _attributes: &[Attribute]) -> IndexPlaces<'_> {
+        let first = log.doc + 1;
+        IndexPlaces {
+            docs: (0..series.len() as DocId).map(|i| first + i).collect(),
+            geom: self.place_geom.as_ref(),
+            columns: &self.place_columns,
+            attributes: &self.place_attributes,
+        }
+    }
+
+    /// The places of some step documents.
+    fn frame_places(&self, docs: &[DocId], _attributes: &[Attribute]) -> IndexPlaces<'_> {
+        IndexPlaces {
+            docs: docs.to_vec(),
+            geom: self.place_geom.as_ref(),
+            columns: &self.place_columns,
+            attributes: &self.place_attributes,
+        }
+    }
+
+    /// Every place of one step document, whole (every per-place attribute), in the
+    /// map frame through the step's SDV pose.
+    fn read_places(&self, seg: &SegmentReader, doc: DocId, meta: &IndexedLog) -> Result<Vec<crate::places::Place>> {
+        let ff = seg.fast_fields();
+        let geom = ff.u64(schema::PLACE_GEOM)?;
+        let track = ff.u64(schema::PLACE_TRACK)?;
+        let sdv = read_sdv(seg, doc)?;
+        let geoms: Vec<u64> = geom.values_for_doc(doc).collect();
+        let tracks: Vec<u64> = track.values_for_doc(doc).collect();
+        let mut values = vec![vec![0f32; Attribute::COUNT]; geoms.len()];
+        for &a in Attribute::ALL.iter().filter(|&&a| crate::places::is_spatial(a)) {
+            let col = ff.u64(&schema::place_field_name(a))?;
+            let c = Column::Score(a, crate::query::Region::Full);
+            for (p, q) in col.values_for_doc(doc).enumerate().take(geoms.len()) {
+                values[p][a.index()] = schema::dequantize(c, q);
+            }
+        }
+        Ok(geoms
+            .iter()
+            .zip(values)
+            .enumerate()
+            .map(|(p, (&g, values))| {
+                let g = schema::unpack_geom(g);
+                let map = sdv.apply(crate::geom::Point::new(g.x_m, g.y_m));
+                let track_id = tracks
+                    .get(p)
+                    .and_then(|&t| t.checked_sub(1))
+                    .and_then(|t| meta.tracks.get(t as usize))
+                    .cloned();
+                crate::places::Place {
+                    kind: g.kind,
+                    track_id,
+                    regions: g.regions,
+                    values,
+                    x_m: g.x_m,
+                    y_m: g.y_m,
+                    map_x_m: map.x,
+                    map_y_m: map.y,
+                    length_m: g.length_m,
+                    width_m: g.width_m,
+                    yaw: g.yaw,
+                }
+            })
+            .collect())
     }
 
     fn read(&mut self, s: &Searcher, log: LogRef, columns: &[Column]) -> Result<LogSeries> {
@@ -462,4 +690,13 @@ impl ColumnReader {
         }
         series
     }
+}
+
+/// The SDV's pose stored on a step document.
+fn read_sdv(seg: &SegmentReader, doc: DocId) -> Result<crate::geom::Pose2> {
+    let ff = seg.fast_fields();
+    let x = ff.i64(schema::SDV_X_CM)?.first(doc).unwrap_or(0) as f64 / 100.0;
+    let y = ff.i64(schema::SDV_Y_CM)?.first(doc).unwrap_or(0) as f64 / 100.0;
+    let yaw = (ff.u64(schema::SDV_YAW_MDEG)?.first(doc).unwrap_or(0) as f64 / 1000.0).to_radians();
+    Ok(crate::geom::Pose2 { x, y, yaw })
 }

@@ -27,6 +27,11 @@ pub struct IndexStats {
     pub disk_bytes: u64,
     /// Fast-field bytes of the attribute x region score columns (and presence columns).
     pub score_bytes: u64,
+    /// Fast-field bytes of the places (`pl_*`: geometry, track, per-place values) and the
+    /// SDV's pose (`sdv_*`), what per-place composition reads.
+    pub place_bytes: u64,
+    /// Places stored (every timestep's).
+    pub places: u64,
     /// Other fast fields (row, t_ms, n_steps).
     pub other_fast_bytes: u64,
     /// Term dictionaries and postings (log keys, `present` terms).
@@ -34,6 +39,8 @@ pub struct IndexStats {
     /// Stored log documents.
     pub store_bytes: u64,
     pub score_bytes_per_timestep: f64,
+    pub place_bytes_per_timestep: f64,
+    pub places_per_timestep: f64,
     pub disk_bytes_per_timestep: f64,
 }
 
@@ -77,6 +84,8 @@ pub fn index_stats(dir: &Path) -> Result<IndexStats> {
             let name = f.field_name();
             if name.starts_with("s_") || name.starts_with("p_") {
                 st.score_bytes += bytes;
+            } else if name.starts_with("pl_") || name.starts_with("sdv_") {
+                st.place_bytes += bytes;
             } else {
                 st.other_fast_bytes += bytes;
             }
@@ -84,8 +93,18 @@ pub fn index_stats(dir: &Path) -> Result<IndexStats> {
         st.terms_bytes += seg.termdict().total().get_bytes() + seg.postings().total().get_bytes();
         st.store_bytes += seg.store().total().get_bytes();
     }
+    for seg in searcher.segment_readers() {
+        let geom = seg.fast_fields().u64(super::schema::PLACE_GEOM)?;
+        let alive = seg.alive_bitset();
+        st.places += (0..seg.max_doc())
+            .filter(|&d| alive.is_none_or(|a| a.is_alive(d)))
+            .map(|d| u64::from(geom.index.value_row_ids(d).len() as u32))
+            .sum::<u64>();
+    }
     let steps = st.timesteps.max(1) as f64;
     st.score_bytes_per_timestep = st.score_bytes as f64 / steps;
+    st.place_bytes_per_timestep = st.place_bytes as f64 / steps;
+    st.places_per_timestep = st.places as f64 / steps;
     st.disk_bytes_per_timestep = st.disk_bytes as f64 / steps;
     Ok(st)
 }

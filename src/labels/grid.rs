@@ -301,6 +301,47 @@ fn cover(poly: &SmallPoly, rows: usize, cols: usize, mut f: impl FnMut(usize, f6
     }
 }
 
+/// The cells an actor's box covers on the grid, with the area of each it covers (in
+/// cells), into `cells`; returns the box's area in cells and the cell of its centre. A box
+/// of no area covers its centre cell (area 0).
+pub fn actor_cells(
+    bev: &BevGrid,
+    sdv: Pose2,
+    actor: &ActorState,
+    cells: &mut Vec<(usize, f64)>,
+) -> (f64, Option<usize>) {
+    let res = bev.resolution_m;
+    let centre = sdv.inverse_apply(Point::new(actor.x, actor.y));
+    let (len, wid) = (actor.size[0].max(0.0), actor.size[1].max(0.0));
+    let (s, c) = (actor.yaw - sdv.yaw).sin_cos();
+    let mut corners = [(0.0, 0.0); 4];
+    for (i, (dl, dw)) in [(0.5, 0.5), (-0.5, 0.5), (-0.5, -0.5), (0.5, -0.5)].into_iter().enumerate() {
+        let p = Point::new(centre.x + c * dl * len - s * dw * wid, centre.y + s * dl * len + c * dw * wid);
+        corners[i] = bev.to_grid_coords(p);
+    }
+    let box_area = len * wid / (res * res);
+    let centre_cell = bev.cell_at(centre).map(|(r, c)| r * bev.cols + c);
+    cells.clear();
+    if box_area > 1e-9 {
+        cover(&SmallPoly::new(&corners), bev.rows, bev.cols, |i, a| cells.push((i, a)));
+    } else if let Some(i) = centre_cell {
+        cells.push((i, 0.0));
+    }
+    (box_area, centre_cell)
+}
+
+/// The cells where an actor's tags (other than densities) are painted: those its box
+/// covers at least half of, and its centre cell. Sorted, without duplicates.
+pub fn actor_footprint(bev: &BevGrid, sdv: Pose2, actor: &ActorState) -> Vec<u32> {
+    let mut cells = Vec::new();
+    let (_, centre) = actor_cells(bev, sdv, actor, &mut cells);
+    let mut out: Vec<u32> = cells.iter().filter(|(_, a)| *a >= 0.5).map(|&(i, _)| i as u32).collect();
+    out.extend(centre.map(|i| i as u32));
+    out.sort_unstable();
+    out.dedup();
+    out
+}
+
 /// Rasterises one frame's tags in the SDV frame (see the module docs for the values).
 ///
 /// `tags` is matched to `actors` by track id (fast when in the same order, as
@@ -323,7 +364,6 @@ pub fn rasterize_frame(
     } else {
         tags.actors.iter().enumerate().rev().map(|(i, t)| (t.track_id.as_str(), i)).collect()
     };
-    let res = bev.resolution_m;
     let mut cells: Vec<(usize, f64)> = Vec::new();
     for (ai, actor) in actors.iter().enumerate() {
         let ti = if by_id.is_empty() { Some(ai) } else { by_id.get(actor.track_id.as_str()).copied() };
@@ -338,23 +378,7 @@ pub fn rasterize_frame(
         if values.is_empty() {
             continue;
         }
-        let centre = sdv.inverse_apply(Point::new(actor.x, actor.y));
-        let (len, wid) = (actor.size[0].max(0.0), actor.size[1].max(0.0));
-        let (s, c) = (actor.yaw - sdv.yaw).sin_cos();
-        let mut corners = [(0.0, 0.0); 4];
-        for (i, (dl, dw)) in [(0.5, 0.5), (-0.5, 0.5), (-0.5, -0.5), (0.5, -0.5)].into_iter().enumerate() {
-            let p =
-                Point::new(centre.x + c * dl * len - s * dw * wid, centre.y + s * dl * len + c * dw * wid);
-            corners[i] = bev.to_grid_coords(p);
-        }
-        let box_area = len * wid / (res * res);
-        let centre_cell = bev.cell_at(centre).map(|(r, c)| r * bev.cols + c);
-        cells.clear();
-        if box_area > 1e-9 {
-            cover(&SmallPoly::new(&corners), bev.rows, bev.cols, |i, a| cells.push((i, a)));
-        } else if let Some(i) = centre_cell {
-            cells.push((i, 0.0));
-        }
+        let (box_area, centre_cell) = actor_cells(bev, sdv, actor, &mut cells);
         for (gi, v) in values {
             let grid = &mut grids[gi].data;
             if attributes[gi].kind() == AttributeKind::Density {

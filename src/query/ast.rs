@@ -130,8 +130,12 @@ pub enum ExprKind {
     /// A bare region name: the region is present (non-empty) in the frame.
     RegionPresent(Region),
     Not(Box<Expr>),
+    /// Per place: both hold at the same place (vehicle or intersection) of the frame.
     And(Box<Expr>, Box<Expr>),
+    /// Per place: either holds at the place.
     Or(Box<Expr>, Box<Expr>),
+    /// `lhs WHILE rhs`: both hold in the same frame, each at a place of its own.
+    While(Box<Expr>, Box<Expr>),
     /// `expr IN region`.
     In(Box<Expr>, RegionRef),
     /// `expr FOR duration`: holds for at least that long.
@@ -157,7 +161,7 @@ impl Expr {
         1 + match &self.kind {
             ExprKind::Attr { .. } | ExprKind::RegionPresent(_) => 0,
             ExprKind::Not(e) | ExprKind::In(e, _) | ExprKind::For(e, _) => e.node_count(),
-            ExprKind::And(a, b) | ExprKind::Or(a, b) | ExprKind::During(a, b) => {
+            ExprKind::And(a, b) | ExprKind::Or(a, b) | ExprKind::While(a, b) | ExprKind::During(a, b) => {
                 a.node_count() + b.node_count()
             }
             ExprKind::Seq { lhs, rhs, .. } => lhs.node_count() + rhs.node_count(),
@@ -183,6 +187,7 @@ impl fmt::Display for Expr {
                 write!(f, "({lhs} {} {rhs} WITHIN {d})", op.keyword())
             }
             ExprKind::During(a, b) => write!(f, "({a} DURING {b})"),
+            ExprKind::While(a, b) => write!(f, "({a} WHILE {b})"),
         }
     }
 }

@@ -1,9 +1,10 @@
-//! Semantic check: fills in default thresholds, validates comparisons, and rewrites
-//! region operands of `AND` into `IN` scoping.
+//! Semantic check: fills in default thresholds and validates comparisons. A bare region
+//! stays an operand of its own (`braking_for AND intersection`: a vehicle braking for
+//! another at a place inside an intersection), composed per place like any other.
 
 use super::error::{column, ErrorKind, QueryError};
 use super::{
-    CmpOp, Comparison, Expr, ExprKind, Note, RegionRef, Span, DEFAULT_DENSITY_COUNT, DEFAULT_PROBABILITY,
+    CmpOp, Comparison, Expr, ExprKind, Note, Span, DEFAULT_DENSITY_COUNT, DEFAULT_PROBABILITY,
 };
 use crate::labels::{Attribute, AttributeKind};
 
@@ -28,62 +29,39 @@ pub fn check(expr: Expr, src: &str, notes: &mut Vec<Note>) -> Result<Expr, Query
         ExprKind::During(a, b) => {
             ExprKind::During(Box::new(check(*a, src, notes)?), Box::new(check(*b, src, notes)?))
         }
-        and @ ExprKind::And(..) => return check_and(Expr::new(and, span), src, notes),
+        ExprKind::And(a, b) => {
+            let (a, b) = (check(*a, src, notes)?, check(*b, src, notes)?);
+            for (x, other) in [(&a, &b), (&b, &a)] {
+                if let Some(attr) = density_test(x) {
+                    if !matches!(density_test(other), Some(_)) {
+                        notes.push(Note {
+                            span: x.span,
+                            message: format!(
+                                "`{attr}` at column {} is a count over its region, not a property of one place: \
+                                 the other side of this AND is composed per place and `{attr}` holds for the \
+                                 whole frame (write `WHILE` to say so)",
+                                column(src, x.span.start)
+                            ),
+                        });
+                    }
+                }
+            }
+            ExprKind::And(Box::new(a), Box::new(b))
+        }
+        ExprKind::While(a, b) => {
+            ExprKind::While(Box::new(check(*a, src, notes)?), Box::new(check(*b, src, notes)?))
+        }
     };
     Ok(Expr::new(kind, span))
 }
 
-/// Flattens an `AND` chain; when some conjuncts are bare regions and others are not,
-/// the others are joined with `AND` (in their order) and scoped to each region with `IN`.
-fn check_and(expr: Expr, src: &str, notes: &mut Vec<Note>) -> Result<Expr, QueryError> {
-    let span = expr.span;
-    let mut conjuncts = Vec::new();
-    flatten_and(expr, &mut conjuncts);
-    let mut regions = Vec::new();
-    let mut others = Vec::new();
-    for c in conjuncts {
-        match c.kind {
-            ExprKind::RegionPresent(region) => regions.push(RegionRef { region, span: c.span }),
-            _ => others.push(check(c, src, notes)?),
-        }
-    }
-    if others.is_empty() {
-        // Only regions: all of them are present; nothing to scope.
-        let mut it = regions.into_iter().map(|r| Expr::new(ExprKind::RegionPresent(r.region), r.span));
-        let first = it.next().expect("an AND has two operands");
-        return Ok(it.fold(first, |a, b| {
-            let s = a.span.to(b.span);
-            Expr::new(ExprKind::And(Box::new(a), Box::new(b)), s)
-        }));
-    }
-    let mut it = others.into_iter();
-    let first = it.next().expect("non-empty");
-    let mut e = it.fold(first, |a, b| {
-        let s = a.span.to(b.span);
-        Expr::new(ExprKind::And(Box::new(a), Box::new(b)), s)
-    });
-    for r in regions {
-        notes.push(Note {
-            span: r.span,
-            message: format!(
-                "the region `{0}` at column {1} is an operand of AND, so it scopes the other operands: \
-                 `X AND {0}` is read as `X IN {0}`",
-                r.region,
-                column(src, r.span.start)
-            ),
-        });
-        e = Expr::new(ExprKind::In(Box::new(e), r), span);
-    }
-    Ok(e)
-}
-
-fn flatten_and(expr: Expr, out: &mut Vec<Expr>) {
-    match expr.kind {
-        ExprKind::And(a, b) => {
-            flatten_and(*a, out);
-            flatten_and(*b, out);
-        }
-        kind => out.push(Expr::new(kind, expr.span)),
+/// The density attribute an expression tests, when it is a bare density test (possibly
+/// scoped).
+fn density_test(e: &Expr) -> Option<Attribute> {
+    match &e.kind {
+        ExprKind::Attr { attr, .. } if attr.kind() == AttributeKind::Density => Some(*attr),
+        ExprKind::In(inner, _) => density_test(inner),
+        _ => None,
     }
 }
 

@@ -3,8 +3,72 @@
 //! from a log (the reference of `eval-queries`, the brute-force baseline of the bench).
 //! Pure; the meaning of every operator is in `GRAMMAR.md`.
 
-use super::plan::{test_score, Node, Plan};
+use super::plan::{test_score, Node, Plan, PlaceExpr, PlacesNode};
 use super::SeqOp;
+use crate::labels::Attribute;
+use crate::places::{is_map_tag, Place, PlaceKind};
+
+/// The places of one frame, with the values of the attributes a plan reads at places
+/// ([`Plan::place_attributes`]).
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct PlaceRows {
+    pub kinds: Vec<PlaceKind>,
+    pub regions: Vec<u8>,
+    /// Row-major: place `p`'s value of `attributes[k]` at `p * attributes.len() + k`.
+    pub values: Vec<f32>,
+}
+
+impl PlaceRows {
+    pub fn len(&self) -> usize {
+        self.kinds.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.kinds.is_empty()
+    }
+
+    pub fn clear(&mut self) {
+        self.kinds.clear();
+        self.regions.clear();
+        self.values.clear();
+    }
+
+    /// Appends one place.
+    pub fn push(&mut self, place: &Place, attributes: &[Attribute]) {
+        self.kinds.push(place.kind);
+        self.regions.push(place.regions);
+        self.values.extend(attributes.iter().map(|&a| place.value(a)));
+    }
+}
+
+/// Where a plan reads the places of a series' frames: the index's place columns, or
+/// places pooled straight from a log.
+pub trait PlaceSource {
+    /// The places of frame `i` of the series, with the values of `attributes`, into `out`
+    /// (cleared first).
+    fn places(&self, i: usize, attributes: &[Attribute], out: &mut PlaceRows);
+}
+
+/// A series without places (every per-place composition is 0).
+pub struct NoPlaces;
+
+impl PlaceSource for NoPlaces {
+    fn places(&self, _: usize, _: &[Attribute], out: &mut PlaceRows) {
+        out.clear();
+    }
+}
+
+/// Places held in memory, one list per frame of the series.
+pub struct MemoryPlaces<'a>(pub Vec<&'a [Place]>);
+
+impl PlaceSource for MemoryPlaces<'_> {
+    fn places(&self, i: usize, attributes: &[Attribute], out: &mut PlaceRows) {
+        out.clear();
+        for p in self.0.get(i).copied().unwrap_or(&[]) {
+            out.push(p, attributes);
+        }
+    }
+}
 
 /// One log's frames as the plan needs them: every frame of the log, or (for plans that
 /// look at each frame alone) only the frames the index says can match.
@@ -87,82 +151,268 @@ pub struct HitSpan {
     pub best: usize,
 }
 
-/// Scores every frame of `series` (the plan's root).
-pub fn score_frames(plan: &Plan, series: &LogSeries, min_score: f32) -> Vec<f32> {
-    eval(&plan.root, series, min_score, &mut None)
+/// Scores every frame of `series` (the plan's root), reading places from `places`.
+pub fn score_frames(plan: &Plan, series: &LogSeries, places: &dyn PlaceSource, min_score: f32) -> Vec<f32> {
+    score_and_hold(plan, series, places, min_score).0
 }
 
-/// Every node's per-frame scores, in pre-order (the root first): for `--explain`.
-pub fn trace_frames(plan: &Plan, series: &LogSeries, min_score: f32) -> Vec<(String, usize, Vec<f32>)> {
-    let mut trace = Some(Vec::new());
-    eval(&plan.root, series, min_score, &mut trace);
-    let mut out = trace.expect("set");
+/// [`score_frames`] reading the places of every frame, whatever the pooled columns say:
+/// the brute-force baseline of the benches (the same scores).
+pub fn score_frames_brute_force(
+    plan: &Plan,
+    series: &LogSeries,
+    places: &dyn PlaceSource,
+    min_score: f32,
+) -> Vec<f32> {
+    let mut ctx = Ctx { plan, s: series, places, theta: min_score, mode: Mode::BruteForce, trace: None, order: 0 };
+    ctx.eval(&plan.root, 0)
+}
+
+/// [`score_frames`], and on which frames the query actually holds: the frames a span's
+/// best moment is chosen from (for `a THEN b`, a frame of the `a` or the `b` episode, not
+/// of the gap between them).
+pub fn score_and_hold(
+    plan: &Plan,
+    series: &LogSeries,
+    places: &dyn PlaceSource,
+    min_score: f32,
+) -> (Vec<f32>, Vec<bool>) {
+    let mut ctx = Ctx { plan, s: series, places, theta: min_score, mode: Mode::Bounded, trace: None, order: 0 };
+    ctx.eval_held(&plan.root, 0)
+}
+
+/// Every node's per-frame scores, in pre-order (the root first): for `--explain`. Per-place
+/// nodes are evaluated exactly on every frame.
+pub fn trace_frames(
+    plan: &Plan,
+    series: &LogSeries,
+    places: &dyn PlaceSource,
+    min_score: f32,
+) -> Vec<(String, usize, Vec<f32>)> {
+    let mut ctx = Ctx { plan, s: series, places, theta: min_score, mode: Mode::Exact, trace: Some(Vec::new()), order: 0 };
+    ctx.eval(&plan.root, 0);
+    let mut out = ctx.trace.expect("set");
     // eval pushes in post-order; the root is last. Re-order by recorded pre-order index.
     out.sort_by_key(|(_, order, _, _)| *order);
     out.into_iter().map(|(label, _, depth, v)| (label, depth, v)).collect()
 }
 
-type Trace = Option<Vec<(String, usize, usize, Vec<f32>)>>;
-
-fn eval(node: &Node, s: &LogSeries, theta: f32, trace: &mut Trace) -> Vec<f32> {
-    let mut counter = 0;
-    eval_at(node, s, theta, trace, 0, &mut counter)
+/// Where a composition holds at one frame: the place (its position in the frame's places)
+/// where the first per-place node of the plan that holds there (in the order the query
+/// reads, outside `NOT`) takes its maximum, and that value.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Located {
+    pub place: usize,
+    pub score: f32,
+    /// The composition's label.
+    pub what: String,
 }
 
-fn eval_at(
-    node: &Node,
-    s: &LogSeries,
-    theta: f32,
-    trace: &mut Trace,
-    depth: usize,
-    order: &mut usize,
-) -> Vec<f32> {
-    let my_order = *order;
-    *order += 1;
-    let n = s.len();
-    let sub = |child: &Node, trace: &mut Trace, order: &mut usize| {
-        eval_at(child, s, theta, trace, depth + 1, order)
-    };
-    let out = match node {
-        Node::Test { attr, op, threshold, columns, .. } => (0..n)
-            .map(|i| {
-                let v = columns.iter().map(|&c| s.values[c][i]).fold(f32::INFINITY, f32::min);
-                test_score(*attr, *op, *threshold, v)
-            })
-            .collect(),
-        Node::Present { columns, .. } => (0..n)
-            .map(|i| columns.iter().map(|&c| s.values[c][i]).fold(1.0f32, f32::min).clamp(0.0, 1.0))
-            .collect(),
-        Node::Not(a) => sub(a, trace, order).into_iter().map(|x| 1.0 - x).collect(),
-        Node::And(a, b) => {
-            let (x, y) = (sub(a, trace, order), sub(b, trace, order));
-            x.iter().zip(&y).map(|(p, q)| p * q).collect()
+/// The place where the plan holds at frame `i` of the series (None when no per-place
+/// node holds there: a query of densities only, or a `NOT`).
+pub fn locate(plan: &Plan, series: &LogSeries, places: &dyn PlaceSource, i: usize, min_score: f32) -> Option<Located> {
+    fn walk<'a>(n: &'a Node, out: &mut Vec<&'a PlacesNode>) {
+        match n {
+            Node::Not(_) => {}
+            Node::Places(p) => out.push(p),
+            other => other.children().into_iter().for_each(|c| walk(c, out)),
         }
-        Node::Or(a, b) => {
-            let (x, y) = (sub(a, trace, order), sub(b, trace, order));
-            x.iter().zip(&y).map(|(p, q)| p + q - p * q).collect()
-        }
-        Node::For(a, ms) => {
-            let x = sub(a, trace, order);
-            for_op(&x, s, theta, *ms)
-        }
-        Node::Seq { op, lhs, rhs, within_ms } => {
-            let (x, y) = (sub(lhs, trace, order), sub(rhs, trace, order));
-            match op {
-                SeqOp::Then => then_op(&x, &y, s, theta, *within_ms),
-                SeqOp::Before => window_op(&x, &y, s, theta, *within_ms, true),
-                SeqOp::After => window_op(&x, &y, s, theta, *within_ms, false),
+    }
+    let mut nodes = Vec::new();
+    walk(&plan.root, &mut nodes);
+    let mut ctx = Ctx { plan, s: series, places, theta: min_score, mode: Mode::Exact, trace: None, order: 0 };
+    let mut rows = PlaceRows::default();
+    let mut best: Option<Located> = None;
+    for p in nodes {
+        let factors: Vec<Vec<f32>> = p.factors.iter().map(|f| ctx.eval(f, 0)).collect();
+        places.places(i, &plan.place_attributes, &mut rows);
+        let top = (0..rows.len())
+            .map(|k| (k, place_value(&p.expr, &rows, k, plan.place_attributes.len(), &factors, i)))
+            .fold(None, |acc: Option<(usize, f32)>, (k, v)| match acc {
+                Some((_, b)) if b >= v => acc,
+                _ => Some((k, v)),
+            });
+        if let Some((k, v)) = top {
+            let here = Located { place: k, score: v.clamp(0.0, 1.0), what: p.label.clone() };
+            if v >= min_score {
+                return Some(here);
+            }
+            if v > 0.0 && best.as_ref().is_none_or(|b| b.score < v) {
+                best = Some(here);
             }
         }
-        Node::During(a, b) => {
-            let (x, y) = (sub(a, trace, order), sub(b, trace, order));
-            during_op(&x, &y, s, theta)
-        }
-    };
-    if let Some(t) = trace {
-        t.push((node.describe(), my_order, depth, out.clone()));
     }
-    out
+    best
+}
+
+type Trace = Option<Vec<(String, usize, usize, Vec<f32>)>>;
+
+/// Where per-place nodes read places.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+enum Mode {
+    /// Only where the bound allows a hit (searches).
+    Bounded,
+    /// Wherever the bound is above 0, so that every frame's value is exact (`--explain`).
+    Exact,
+    /// On every frame, bounds unused (the benches' baseline).
+    BruteForce,
+}
+
+/// One evaluation: the series, its places, the minimum score and (for `--explain`) the
+/// trace of every node's values.
+struct Ctx<'a> {
+    plan: &'a Plan,
+    s: &'a LogSeries,
+    places: &'a dyn PlaceSource,
+    theta: f32,
+    mode: Mode,
+    trace: Trace,
+    order: usize,
+}
+
+/// A per-place composition at place `k` of `rows` (frame `i`).
+fn place_value(e: &PlaceExpr, rows: &PlaceRows, k: usize, width: usize, factors: &[Vec<f32>], i: usize) -> f32 {
+    match e {
+        PlaceExpr::Test { attr, slot, op, threshold, regions } => {
+            let vehicle_only = !is_map_tag(*attr);
+            if rows.regions[k] & regions != *regions || (vehicle_only && rows.kinds[k] != PlaceKind::Vehicle) {
+                return 0.0;
+            }
+            test_score(*attr, *op, *threshold, rows.values[k * width + slot])
+        }
+        PlaceExpr::Region(bits) => f32::from(u8::from(rows.regions[k] & bits == *bits)),
+        PlaceExpr::Not(x) => 1.0 - place_value(x, rows, k, width, factors, i),
+        PlaceExpr::And(x, y) => {
+            let a = place_value(x, rows, k, width, factors, i);
+            if a == 0.0 {
+                return 0.0;
+            }
+            a * place_value(y, rows, k, width, factors, i)
+        }
+        PlaceExpr::Or(x, y) => {
+            let (a, b) = (place_value(x, rows, k, width, factors, i), place_value(y, rows, k, width, factors, i));
+            a + b - a * b
+        }
+        PlaceExpr::Frame(f) => factors[*f][i],
+    }
+}
+
+impl Ctx<'_> {
+    fn eval(&mut self, node: &Node, depth: usize) -> Vec<f32> {
+        self.eval_held(node, depth).0
+    }
+
+    /// A node's scores and where it actually holds: at or above the minimum score, and for
+    /// `THEN` only on the frames of the two episodes it joins (not the gap between them).
+    fn eval_held(&mut self, node: &Node, depth: usize) -> (Vec<f32>, Vec<bool>) {
+        let my_order = self.order;
+        self.order += 1;
+        let n = self.s.len();
+        let (s, theta) = (self.s, self.theta);
+        let at_least = |v: &[f32]| -> Vec<bool> { v.iter().map(|&x| x >= theta).collect() };
+        let (out, held) = match node {
+            Node::Test { attr, op, threshold, columns, .. } => {
+                let v: Vec<f32> = (0..n)
+                    .map(|i| {
+                        let v = columns.iter().map(|&c| s.values[c][i]).fold(f32::INFINITY, f32::min);
+                        test_score(*attr, *op, *threshold, v)
+                    })
+                    .collect();
+                let h = at_least(&v);
+                (v, h)
+            }
+            Node::Present { columns, .. } => {
+                let v: Vec<f32> = (0..n)
+                    .map(|i| columns.iter().map(|&c| s.values[c][i]).fold(1.0f32, f32::min).clamp(0.0, 1.0))
+                    .collect();
+                let h = at_least(&v);
+                (v, h)
+            }
+            Node::Not(a) => {
+                let v: Vec<f32> = self.eval(a, depth + 1).into_iter().map(|x| 1.0 - x).collect();
+                let h = at_least(&v);
+                (v, h)
+            }
+            Node::And(a, b) => {
+                let ((x, hx), (y, hy)) = (self.eval_held(a, depth + 1), self.eval_held(b, depth + 1));
+                let v: Vec<f32> = x.iter().zip(&y).map(|(p, q)| p * q).collect();
+                let h = (0..n).map(|i| v[i] >= theta && hx[i] && hy[i]).collect();
+                (v, h)
+            }
+            Node::Or(a, b) => {
+                let (x, y) = (self.eval(a, depth + 1), self.eval(b, depth + 1));
+                let v: Vec<f32> = x.iter().zip(&y).map(|(p, q)| p + q - p * q).collect();
+                let h = at_least(&v);
+                (v, h)
+            }
+            Node::For(a, ms) => {
+                let (x, hx) = self.eval_held(a, depth + 1);
+                let v = for_op(&x, s, theta, *ms);
+                let h = (0..n).map(|i| v[i] >= theta && hx[i]).collect();
+                (v, h)
+            }
+            Node::Seq { op, lhs, rhs, within_ms } => {
+                let ((x, hx), (y, hy)) = (self.eval_held(lhs, depth + 1), self.eval_held(rhs, depth + 1));
+                let v = match op {
+                    SeqOp::Then => then_op(&x, &y, s, theta, *within_ms),
+                    SeqOp::Before => window_op(&x, &y, s, theta, *within_ms, true),
+                    SeqOp::After => window_op(&x, &y, s, theta, *within_ms, false),
+                };
+                let h = match op {
+                    SeqOp::Then => (0..n).map(|i| v[i] >= theta && (hx[i] || hy[i])).collect(),
+                    _ => (0..n).map(|i| v[i] >= theta && hx[i]).collect(),
+                };
+                (v, h)
+            }
+            Node::During(a, b) => {
+                let ((x, hx), y) = (self.eval_held(a, depth + 1), self.eval(b, depth + 1));
+                let v = during_op(&x, &y, s, theta);
+                let h = (0..n).map(|i| v[i] >= theta && hx[i]).collect();
+                (v, h)
+            }
+            Node::Places(p) => {
+                let v = self.places_node(p, depth);
+                let h = at_least(&v);
+                (v, h)
+            }
+        };
+        if let Some(t) = &mut self.trace {
+            t.push((node.describe(), my_order, depth, out.clone()));
+        }
+        (out, held)
+    }
+
+    /// The maximum over each frame's places, read only where the bound allows it to matter.
+    fn places_node(&mut self, p: &PlacesNode, depth: usize) -> Vec<f32> {
+        let n = self.s.len();
+        let factors: Vec<Vec<f32>> = p.factors.iter().map(|f| self.eval(f, depth + 1)).collect();
+        let bound = p.bound.as_ref().filter(|_| self.mode != Mode::BruteForce).map(|b| {
+            let trace = self.trace.take();
+            let v = self.eval(b, depth + 1);
+            self.trace = trace;
+            v
+        });
+        let width = self.plan.place_attributes.len();
+        let mut rows = PlaceRows::default();
+        (0..n)
+            .map(|i| {
+                let b = bound.as_ref().map_or(1.0, |b| b[i]);
+                if b <= 0.0 {
+                    return 0.0;
+                }
+                if self.mode == Mode::Bounded && p.cut_at_min_score && b < self.theta {
+                    // Below the minimum score whatever the places say; the operators above
+                    // keep it below (see `PlacesNode::cut_at_min_score`).
+                    return b;
+                }
+                self.places.places(i, &self.plan.place_attributes, &mut rows);
+                (0..rows.len())
+                    .map(|k| place_value(&p.expr, &rows, k, width, &factors, i))
+                    .fold(0.0f32, f32::max)
+                    .clamp(0.0, 1.0)
+            })
+            .collect()
+    }
 }
 
 /// Maximal runs `[first, end)` of consecutive frames of the log where `x >= theta` (in a
@@ -280,15 +530,24 @@ fn during_op(x: &[f32], y: &[f32], s: &LogSeries, theta: f32) -> Vec<f32> {
 /// The hit spans of one log from its frame scores: frames at or above `min_score`, a new
 /// span starting when more than `max_gap_ms` passed since the last hit frame ended.
 pub fn spans(scores: &[f32], series: &LogSeries, opts: SpanOptions) -> Vec<HitSpan> {
+    spans_held(scores, None, series, opts)
+}
+
+/// [`spans`], with each span's best moment taken among the frames where the query holds
+/// (`held`, from [`score_and_hold`]) when it has any.
+pub fn spans_held(scores: &[f32], held: Option<&[bool]>, series: &LogSeries, opts: SpanOptions) -> Vec<HitSpan> {
     let mut out: Vec<HitSpan> = Vec::new();
-    // The open span's hit frames: (frame in the log, score).
-    let mut hits: Vec<(usize, f32)> = Vec::new();
+    // The open span's hit frames: (frame in the log, score, whether the query holds there).
+    let mut hits: Vec<(usize, f32, bool)> = Vec::new();
     // Score: the mean of the hit frames; best frame: the middle one of those with the top
-    // score (a plateau of 1.0 shows its middle, not its first frame).
-    let close = |span: &mut HitSpan, hits: &[(usize, f32)]| {
+    // score (a plateau of 1.0 shows its middle, not its first frame), among the frames
+    // where the query holds.
+    let close = |span: &mut HitSpan, hits: &[(usize, f32, bool)]| {
         span.score = hits.iter().map(|h| h.1).sum::<f32>() / hits.len() as f32;
-        let top = hits.iter().map(|h| h.1).fold(f32::MIN, f32::max);
-        let at_top: Vec<usize> = hits.iter().filter(|h| h.1 >= top).map(|h| h.0).collect();
+        let any_held = hits.iter().any(|h| h.2);
+        let candidates: Vec<&(usize, f32, bool)> = hits.iter().filter(|h| h.2 || !any_held).collect();
+        let top = candidates.iter().map(|h| h.1).fold(f32::MIN, f32::max);
+        let at_top: Vec<usize> = candidates.iter().filter(|h| h.1 >= top).map(|h| h.0).collect();
         span.best = at_top[at_top.len() / 2];
     };
     for (i, &v) in scores.iter().enumerate() {
@@ -316,7 +575,7 @@ pub fn spans(scores: &[f32], series: &LogSeries, opts: SpanOptions) -> Vec<HitSp
                 });
             }
         }
-        hits.push((frame, v));
+        hits.push((frame, v, held.is_none_or(|h| h[i])));
     }
     if let Some(span) = out.last_mut() {
         close(span, &hits);
@@ -332,6 +591,7 @@ pub fn spans(scores: &[f32], series: &LogSeries, opts: SpanOptions) -> Vec<HitSp
 /// `NOT a` run through frames outside it.
 pub fn runs_on_support_frames(plan: &Plan) -> bool {
     fn pointwise(n: &Node) -> bool {
+        // Per-place nodes look at their own frame only (their factors are checked below).
         !matches!(n, Node::For(..) | Node::Seq { .. } | Node::During(..))
             && n.children().into_iter().all(pointwise)
     }
@@ -364,22 +624,89 @@ mod tests {
     fn run(q: &str, data: &[(&str, &[f32])]) -> Vec<f32> {
         let plan = Plan::compile(&parse(q).unwrap());
         let s = series(&plan, data);
-        score_frames(&plan, &s, 0.5)
+        score_frames(&plan, &s, &NoPlaces, 0.5)
+    }
+
+    /// A vehicle place with the given values, in `full` and `front`.
+    fn vehicle(values: &[(Attribute, f32)], front: bool) -> Place {
+        let mut v = vec![0.0; Attribute::COUNT];
+        for &(a, x) in values {
+            v[a.index()] = x;
+        }
+        let mut regions = crate::places::region_bit(crate::query::Region::Full);
+        if front {
+            regions |= crate::places::region_bit(crate::query::Region::Front);
+        }
+        Place {
+            kind: PlaceKind::Vehicle,
+            track_id: None,
+            regions,
+            values: v,
+            x_m: 0.0,
+            y_m: 0.0,
+            map_x_m: 0.0,
+            map_y_m: 0.0,
+            length_m: 4.5,
+            width_m: 1.8,
+            yaw: 0.0,
+        }
+    }
+
+    /// Scores of `q` over frames whose places are `frames`, with the pooled columns made
+    /// from the places (a vehicle tag's column: the maximum over the vehicles in the region).
+    fn run_places(q: &str, frames: &[Vec<Place>]) -> Vec<f32> {
+        let plan = Plan::compile(&parse(q).unwrap());
+        let values = plan
+            .columns
+            .iter()
+            .map(|c| match *c {
+                crate::pool::Column::Score(a, r) => frames
+                    .iter()
+                    .map(|ps| ps.iter().filter(|p| p.in_region(r)).map(|p| p.value(a)).fold(0.0, f32::max))
+                    .collect(),
+                crate::pool::Column::Presence(..) => vec![1.0; frames.len()],
+            })
+            .collect();
+        let s = LogSeries::whole((0..frames.len() as u64).map(|i| i * 100).collect(), 100, values);
+        let places = MemoryPlaces(frames.iter().map(Vec::as_slice).collect());
+        let bounded = score_frames(&plan, &s, &places, 0.5);
+        // The bounds only skip work: reading every frame's places gives the same scores
+        // wherever a frame can be a hit.
+        let brute = score_frames_brute_force(&plan, &s, &places, 0.5);
+        for (b, x) in bounded.iter().zip(&brute) {
+            assert!((b >= &0.5) == (x >= &0.5) && (b < &0.5 || (b - x).abs() < 1e-6), "{q}: {bounded:?} {brute:?}");
+        }
+        bounded
     }
 
     #[test]
-    fn boolean_operators_compose_as_the_paper_says() {
-        let a: &[f32] = &[0.0, 0.6, 0.9, 1.0];
-        let b: &[f32] = &[1.0, 0.6, 0.0, 0.8];
-        let and = run("braking AND stopped", &[("braking@", a), ("stopped@", b)]);
-        assert_eq!(and, vec![0.0, 0.36, 0.0, 0.8]);
-        let or = run("braking OR stopped", &[("braking@", a), ("stopped@", b)]);
-        let expected: Vec<f32> = a.iter().zip(b).map(|(x, y)| x + y - x * y).collect();
-        assert_eq!(or, expected);
-        let not = run("NOT braking", &[("braking@", a)]);
-        // Values at or below the 0.5 threshold score 0, so NOT gives 1.
-        let expected = [1.0, 0.4, 0.1, 0.0];
-        assert!(not.iter().zip(expected).all(|(x, y)| (x - y).abs() < 1e-6), "{not:?}");
+    fn and_or_not_compose_per_place_and_while_per_frame() {
+        use Attribute::{Braking, Parked, Stopped};
+        let frames = vec![
+            // Frame 0: one vehicle stopped, another braking.
+            vec![vehicle(&[(Stopped, 0.9)], true), vehicle(&[(Braking, 0.8)], true)],
+            // Frame 1: one vehicle stopped and braking.
+            vec![vehicle(&[(Stopped, 0.9), (Braking, 0.8)], true)],
+            // Frame 2: a parked (and stopped) vehicle in front, a stopped one behind.
+            vec![vehicle(&[(Stopped, 1.0), (Parked, 1.0)], true), vehicle(&[(Stopped, 1.0)], false)],
+            // Frame 3: traffic in front: stopped, not parked.
+            vec![vehicle(&[(Stopped, 1.0)], true)],
+        ];
+        let close = |a: &[f32], b: &[f32]| a.iter().zip(b).all(|(x, y)| (x - y).abs() < 1e-6);
+        let and = run_places("stopped AND braking", &frames);
+        assert!(close(&and, &[0.0, 0.72, 0.0, 0.0]), "{and:?}");
+        let while_ = run_places("stopped WHILE braking", &frames);
+        assert!(close(&while_, &[0.72, 0.72, 0.0, 0.0]), "{while_:?}");
+        let or = run_places("stopped OR braking", &frames);
+        assert!(close(&or, &[0.9, 0.98, 1.0, 1.0]), "{or:?}");
+        let traffic = run_places("(stopped AND NOT parked) IN front", &frames);
+        assert!(close(&traffic, &[0.9, 0.9, 0.0, 1.0]), "{traffic:?}");
+        // Alone, NOT is "no such vehicle": no stopped vehicle in front.
+        let none = run_places("NOT stopped IN front", &frames);
+        assert!(close(&none, &[0.1, 0.1, 0.0, 0.0]), "{none:?}");
+        // IN anywhere in the AND scopes the one place.
+        let a = run_places("stopped AND braking IN front", &frames);
+        assert_eq!(a, and);
     }
 
     #[test]
@@ -426,7 +753,7 @@ mod tests {
     fn spans_merge_small_gaps_and_score_by_the_mean_of_hit_frames() {
         let plan = Plan::compile(&parse("braking").unwrap());
         let s = series(&plan, &[("braking@", &[1.0, 1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.8, 0.6])]);
-        let scores = score_frames(&plan, &s, 0.5);
+        let scores = score_frames(&plan, &s, &NoPlaces, 0.5);
         let hits = spans(&scores, &s, SpanOptions { min_score: 0.5, max_gap_ms: 500 });
         assert_eq!(hits.len(), 2, "{hits:?}");
         assert_eq!((hits[0].start_ms, hits[0].end_ms), (0, 200));
@@ -445,7 +772,7 @@ mod tests {
             frames: keep.iter().map(|&i| i as u32).collect(),
             values: s.values.iter().map(|v| keep.iter().map(|&i| v[i]).collect()).collect(),
         };
-        let sub_scores = score_frames(&plan, &subset, 0.5);
+        let sub_scores = score_frames(&plan, &subset, &NoPlaces, 0.5);
         for gap in [500, 600] {
             let opts = SpanOptions { min_score: 0.5, max_gap_ms: gap };
             assert_eq!(spans(&sub_scores, &subset, opts), spans(&scores, &s, opts));

@@ -15,6 +15,7 @@ pub(crate) enum Keyword {
     After,
     Within,
     During,
+    While,
 }
 
 impl Keyword {
@@ -30,6 +31,7 @@ impl Keyword {
             "after" => Keyword::After,
             "within" => Keyword::Within,
             "during" => Keyword::During,
+            "while" => Keyword::While,
             _ => return None,
         })
     }

@@ -118,7 +118,7 @@ impl Parser<'_> {
     }
 
     fn seq_expr(&mut self) -> Result<Expr, QueryError> {
-        let mut lhs = self.and_expr()?;
+        let mut lhs = self.while_expr()?;
         loop {
             let op = match self.peek().kind {
                 TokKind::Kw(Keyword::Then) => Some(SeqOp::Then),
@@ -128,7 +128,7 @@ impl Parser<'_> {
                 _ => return Ok(lhs),
             };
             self.bump();
-            let rhs = self.and_expr()?;
+            let rhs = self.while_expr()?;
             let mut span = lhs.span.to(rhs.span);
             let (lhs_box, rhs_box) = (Box::new(lhs), Box::new(rhs));
             lhs = match op {
@@ -156,6 +156,17 @@ impl Parser<'_> {
                 }
             };
         }
+    }
+
+    /// `a WHILE b`: both hold in the same frame, each at its own place.
+    fn while_expr(&mut self) -> Result<Expr, QueryError> {
+        let mut lhs = self.and_expr()?;
+        while self.eat_kw(Keyword::While).is_some() {
+            let rhs = self.and_expr()?;
+            let span = lhs.span.to(rhs.span);
+            lhs = Expr::new(ExprKind::While(Box::new(lhs), Box::new(rhs)), span);
+        }
+        Ok(lhs)
     }
 
     fn and_expr(&mut self) -> Result<Expr, QueryError> {

@@ -17,6 +17,9 @@ pub struct Plan {
     pub root: Node,
     /// The distinct columns the plan reads; leaves refer to them by position.
     pub columns: Vec<Column>,
+    /// The distinct attributes the plan reads at places; [`PlaceExpr::Test`] refers to
+    /// them by position.
+    pub place_attributes: Vec<Attribute>,
 }
 
 /// What a node computes per frame, as a score in `[0, 1]`.
@@ -47,6 +50,49 @@ pub enum Node {
         within_ms: Option<u64>,
     },
     During(Box<Node>, Box<Node>),
+    /// A composition evaluated at every place of the frame ([`crate::places`]), pooled by
+    /// the maximum over the places: `GRAMMAR.md`, "Places".
+    Places(Box<PlacesNode>),
+}
+
+/// A per-place composition and what bounds it from the pooled columns.
+#[derive(Clone, Debug, PartialEq)]
+pub struct PlacesNode {
+    pub label: String,
+    pub expr: PlaceExpr,
+    /// The frame-level values the composition multiplies by (densities and other
+    /// whole-frame operands of its `AND`s); [`PlaceExpr::Frame`] refers to them.
+    pub factors: Vec<Node>,
+    /// An upper bound of the pooled value from the pooled columns (the maximum over
+    /// places of a product is at most the product of the maxima); None: no bound (1).
+    pub bound: Option<Box<Node>>,
+    /// True when only the frames whose bound reaches the minimum score need the exact
+    /// value: every operator above the node keeps frames below the minimum score below
+    /// it (`AND`, `FOR` and the temporal operators; not `NOT` or `OR`).
+    pub cut_at_min_score: bool,
+}
+
+/// A composition at one place.
+#[derive(Clone, Debug, PartialEq)]
+pub enum PlaceExpr {
+    /// An attribute's value at the place, tested; 0 unless the place lies in every region
+    /// of `regions` (bits of [`crate::places::region_bit`]) and, for a vehicle tag, is a
+    /// vehicle.
+    Test {
+        attr: Attribute,
+        /// Position in [`Plan::place_attributes`].
+        slot: usize,
+        op: CmpOp,
+        threshold: f64,
+        regions: u8,
+    },
+    /// 1 when the place lies in every region of `regions`.
+    Region(u8),
+    Not(Box<PlaceExpr>),
+    And(Box<PlaceExpr>, Box<PlaceExpr>),
+    Or(Box<PlaceExpr>, Box<PlaceExpr>),
+    /// A frame-level value ([`PlacesNode::factors`]), the same at every place.
+    Frame(usize),
 }
 
 /// Where the root can score above 0, as far as the index's terms can tell. A `Term`
@@ -140,9 +186,23 @@ pub fn column_name(c: Column) -> String {
 impl Plan {
     /// Compiles a checked query.
     pub fn compile(query: &Query) -> Plan {
-        let mut columns = Vec::new();
-        let root = compile(&query.expr, &[], &mut columns);
-        Plan { query: query.to_string(), root, columns }
+        Plan::compile_with(query, false)
+    }
+
+    /// Compiles a query with the semantics sdvsearch had before composition per place:
+    /// every operand pooled over its region first, then combined (and a bare region in an
+    /// `AND` scoping the other operands). For `eval-queries`' count of the hits that reading
+    /// gets wrong; not for searching.
+    pub fn compile_pooled(query: &Query) -> Plan {
+        Plan::compile_with(query, true)
+    }
+
+    fn compile_with(query: &Query, pooled: bool) -> Plan {
+        let mut c = Compiler { columns: Vec::new(), place_attributes: Vec::new(), pooled };
+        let compiled = c.compile(&query.expr, &[]);
+        let mut root = c.to_frame(compiled);
+        mark_cuts(&mut root, true);
+        Plan { query: query.to_string(), root, columns: c.columns, place_attributes: c.place_attributes }
     }
 
     /// Where the root can be above 0.
@@ -160,6 +220,7 @@ impl Plan {
                 Column::Presence(..) => None,
             })
             .collect();
+        out.extend(self.place_attributes.iter().copied());
         out.sort();
         out.dedup();
         out
@@ -185,50 +246,278 @@ fn push_scope(scope: &[Region], region: Region) -> Vec<Region> {
     out
 }
 
-fn compile(expr: &Expr, scope: &[Region], columns: &mut Vec<Column>) -> Node {
-    let b = |e: &Expr, columns: &mut Vec<Column>| Box::new(compile(e, scope, columns));
-    match &expr.kind {
-        ExprKind::Attr { attr, cmp } => {
-            let cmp = cmp.expect("a checked query has every comparison");
-            let regions = if scope.is_empty() { vec![Region::Full] } else { scope.to_vec() };
-            let cols = regions.iter().map(|&r| intern(columns, Column::Score(*attr, r))).collect();
-            let mut label = format!("{attr} {} {}", cmp.op.symbol(), cmp.value);
-            if !scope.is_empty() {
-                // Innermost scope first, as the query reads: `x IN crosswalk IN front`.
-                let names: Vec<&str> = scope.iter().rev().map(|r| r.name()).collect();
-                label = format!("{label} IN {}", names.join(" IN "));
-            }
-            Node::Test { label, attr: *attr, op: cmp.op, threshold: cmp.value, columns: cols }
+/// A compiled subexpression: a value per frame, or a composition per place.
+enum Compiled {
+    Frame(Node),
+    /// Per place. `anchored`: true when some test or region holds at the place (not only
+    /// negations), so that the composition says something about that place; `regions_only`:
+    /// only region operands, which the frame-level presence columns answer.
+    Spatial { expr: PlaceExpr, factors: Vec<Node>, bound: Option<Node>, label: String, regions_only: bool },
+    /// `NOT x` of a per-place `x`: per place when composed with an anchored operand, else
+    /// `1 - x` pooled (no place satisfies `x`).
+    Negated(Box<Compiled>),
+}
+
+struct Compiler {
+    columns: Vec<Column>,
+    place_attributes: Vec<Attribute>,
+    /// Pool every operand first ([`Plan::compile_pooled`]).
+    pooled: bool,
+}
+
+/// The operands of an `AND` chain, however parenthesised.
+fn conjuncts<'a>(e: &'a Expr, out: &mut Vec<&'a Expr>) {
+    match &e.kind {
+        ExprKind::And(a, b) => {
+            conjuncts(a, out);
+            conjuncts(b, out);
         }
-        ExprKind::RegionPresent(region) => {
-            let mut all = vec![*region];
-            for &r in scope {
-                if !all.contains(&r) {
-                    all.push(r);
+        _ => out.push(e),
+    }
+}
+
+/// The product of two optional bounds (None: 1).
+fn and_bound(a: Option<Node>, b: Option<Node>) -> Option<Node> {
+    match (a, b) {
+        (Some(a), Some(b)) => Some(Node::And(Box::new(a), Box::new(b))),
+        (a, None) => a,
+        (None, b) => b,
+    }
+}
+
+/// Shifts a composition's references to frame factors by `by` (when its factors are
+/// appended after another's).
+fn shift_frames(e: PlaceExpr, by: usize) -> PlaceExpr {
+    match e {
+        PlaceExpr::Frame(i) => PlaceExpr::Frame(i + by),
+        PlaceExpr::Not(x) => PlaceExpr::Not(Box::new(shift_frames(*x, by))),
+        PlaceExpr::And(x, y) => PlaceExpr::And(Box::new(shift_frames(*x, by)), Box::new(shift_frames(*y, by))),
+        PlaceExpr::Or(x, y) => PlaceExpr::Or(Box::new(shift_frames(*x, by)), Box::new(shift_frames(*y, by))),
+        other => other,
+    }
+}
+
+impl Compiler {
+    fn col(&mut self, c: Column) -> usize {
+        intern(&mut self.columns, c)
+    }
+
+    fn place_slot(&mut self, a: Attribute) -> usize {
+        match self.place_attributes.iter().position(|&x| x == a) {
+            Some(i) => i,
+            None => {
+                self.place_attributes.push(a);
+                self.place_attributes.len() - 1
+            }
+        }
+    }
+
+    /// A subexpression as a per-place composition: its expression, frame factors, bound
+    /// and label.
+    fn as_place(&mut self, c: Compiled) -> (PlaceExpr, Vec<Node>, Option<Node>, String) {
+        match c {
+            Compiled::Spatial { expr, factors, bound, label, .. } => (expr, factors, bound, label),
+            Compiled::Negated(x) => {
+                let (e, f, _, label) = self.as_place(*x);
+                (PlaceExpr::Not(Box::new(e)), f, None, format!("NOT {label}"))
+            }
+            Compiled::Frame(n) => {
+                let label = n.describe();
+                (PlaceExpr::Frame(0), vec![n.clone()], Some(n), label)
+            }
+        }
+    }
+
+    fn is_anchored(c: &Compiled) -> bool {
+        matches!(c, Compiled::Spatial { .. })
+    }
+
+    /// Two compositions joined per place by `op`.
+    fn join(&mut self, a: Compiled, b: Compiled, and: bool) -> Compiled {
+        let regions_only = matches!(a, Compiled::Spatial { regions_only: true, .. })
+            && matches!(b, Compiled::Spatial { regions_only: true, .. });
+        let (ea, mut fa, ba, la) = self.as_place(a);
+        let (eb, fb, bb, lb) = self.as_place(b);
+        let eb = shift_frames(eb, fa.len());
+        fa.extend(fb);
+        let (expr, bound, label) = if and {
+            (PlaceExpr::And(Box::new(ea), Box::new(eb)), and_bound(ba, bb), format!("({la} AND {lb})"))
+        } else {
+            let bound = match (ba, bb) {
+                (Some(x), Some(y)) => Some(Node::Or(Box::new(x), Box::new(y))),
+                _ => None,
+            };
+            (PlaceExpr::Or(Box::new(ea), Box::new(eb)), bound, format!("({la} OR {lb})"))
+        };
+        Compiled::Spatial { expr, factors: fa, bound, label, regions_only }
+    }
+
+    /// A frame-level value: a per-place composition pooled over the frame's places.
+    fn to_frame(&mut self, c: Compiled) -> Node {
+        match c {
+            Compiled::Frame(n) => n,
+            Compiled::Negated(x) => Node::Not(Box::new(self.to_frame(*x))),
+            // Regions alone: the presence columns (the `front` region always has cells, even
+            // where it has no place).
+            Compiled::Spatial { regions_only: true, bound, .. } => {
+                bound.unwrap_or(Node::Present { label: "full".into(), columns: vec![] })
+            }
+            // One `>` test alone: its pooled column is its frame value (vehicle tags pool over
+            // the vehicles, map tags over the cells), no places to read.
+            Compiled::Spatial { expr: PlaceExpr::Test { .. }, bound: Some(test), .. } => test,
+            Compiled::Spatial { expr, factors, bound, label, .. } => Node::Places(Box::new(PlacesNode {
+                label,
+                expr,
+                factors,
+                bound: bound.map(Box::new),
+                cut_at_min_score: false,
+            })),
+        }
+    }
+
+    fn frame(&mut self, e: &Expr, scope: &[Region]) -> Box<Node> {
+        let c = self.compile(e, scope);
+        Box::new(self.to_frame(c))
+    }
+
+    fn compile(&mut self, expr: &Expr, scope: &[Region]) -> Compiled {
+        match &expr.kind {
+            ExprKind::Attr { attr, cmp } => {
+                let cmp = cmp.expect("a checked query has every comparison");
+                let regions = if scope.is_empty() { vec![Region::Full] } else { scope.to_vec() };
+                let cols = regions.iter().map(|&r| self.col(Column::Score(*attr, r))).collect();
+                let mut label = format!("{attr} {} {}", cmp.op.symbol(), cmp.value);
+                if !scope.is_empty() {
+                    // Innermost scope first, as the query reads: `x IN crosswalk IN front`.
+                    let names: Vec<&str> = scope.iter().rev().map(|r| r.name()).collect();
+                    label = format!("{label} IN {}", names.join(" IN "));
+                }
+                let test = Node::Test { label: label.clone(), attr: *attr, op: cmp.op, threshold: cmp.value, columns: cols };
+                if !crate::places::is_spatial(*attr) || self.pooled {
+                    return Compiled::Frame(test);
+                }
+                let slot = self.place_slot(*attr);
+                let bits = scope.iter().fold(0u8, |b, &r| b | crate::places::region_bit(r));
+                // The pooled maximum bounds a `>` test; nothing pooled bounds a `<` test.
+                let bound = (!passes_at_zero(cmp.op, cmp.value)).then_some(test);
+                Compiled::Spatial {
+                    expr: PlaceExpr::Test { attr: *attr, slot, op: cmp.op, threshold: cmp.value, regions: bits },
+                    factors: vec![],
+                    bound,
+                    label,
+                    regions_only: false,
                 }
             }
-            let mut cols = Vec::new();
-            for &m in all.iter().filter(|r| MAP_REGIONS.contains(r)) {
-                for &s in &all {
-                    cols.push(intern(columns, Column::Presence(m, s)));
+            ExprKind::RegionPresent(region) => {
+                let mut all = vec![*region];
+                for &r in scope {
+                    if !all.contains(&r) {
+                        all.push(r);
+                    }
+                }
+                let mut cols = Vec::new();
+                for &m in all.iter().filter(|r| MAP_REGIONS.contains(r)) {
+                    for &s in &all {
+                        cols.push(self.col(Column::Presence(m, s)));
+                    }
+                }
+                cols.dedup();
+                let names: Vec<&str> = all.iter().map(|r| r.name()).collect();
+                let label = names.join(" IN ");
+                let bits = all.iter().fold(0u8, |b, &r| b | crate::places::region_bit(r));
+                if self.pooled {
+                    return Compiled::Frame(Node::Present { label, columns: cols });
+                }
+                Compiled::Spatial {
+                    expr: PlaceExpr::Region(bits),
+                    factors: vec![],
+                    bound: Some(Node::Present { label: label.clone(), columns: cols }),
+                    label,
+                    regions_only: true,
                 }
             }
-            cols.dedup();
-            let names: Vec<&str> = all.iter().map(|r| r.name()).collect();
-            Node::Present { label: names.join(" IN "), columns: cols }
+            ExprKind::Not(e) => match self.compile(e, scope) {
+                Compiled::Frame(n) => Compiled::Frame(Node::Not(Box::new(n))),
+                Compiled::Negated(x) => *x,
+                spatial => Compiled::Negated(Box::new(spatial)),
+            },
+            ExprKind::And(..) if self.pooled => {
+                // The old rewrite: bare regions among the conjuncts scope the others.
+                let mut all = Vec::new();
+                conjuncts(expr, &mut all);
+                let (regions, others): (Vec<&Expr>, Vec<&Expr>) =
+                    all.into_iter().partition(|e| matches!(e.kind, ExprKind::RegionPresent(_)));
+                let mut scope = scope.to_vec();
+                if !others.is_empty() {
+                    for r in &regions {
+                        if let ExprKind::RegionPresent(r) = r.kind {
+                            scope = push_scope(&scope, r);
+                        }
+                    }
+                }
+                let parts: Vec<&Expr> = if others.is_empty() { regions } else { others };
+                let mut nodes = parts.into_iter().map(|e| self.compile(e, &scope)).collect::<Vec<_>>().into_iter();
+                let first = nodes.next().expect("an AND has operands");
+                let first = self.to_frame(first);
+                let node = nodes.fold(first, |acc, n| {
+                    let n = self.to_frame(n);
+                    Node::And(Box::new(acc), Box::new(n))
+                });
+                Compiled::Frame(node)
+            }
+            ExprKind::And(x, y) => {
+                let (a, b) = (self.compile(x, scope), self.compile(y, scope));
+                if Self::is_anchored(&a) || Self::is_anchored(&b) {
+                    self.join(a, b, true)
+                } else {
+                    let (a, b) = (self.to_frame(a), self.to_frame(b));
+                    Compiled::Frame(Node::And(Box::new(a), Box::new(b)))
+                }
+            }
+            ExprKind::Or(x, y) => {
+                let (a, b) = (self.compile(x, scope), self.compile(y, scope));
+                if Self::is_anchored(&a) && Self::is_anchored(&b) {
+                    self.join(a, b, false)
+                } else {
+                    let (a, b) = (self.to_frame(a), self.to_frame(b));
+                    Compiled::Frame(Node::Or(Box::new(a), Box::new(b)))
+                }
+            }
+            ExprKind::While(x, y) => Compiled::Frame(Node::And(self.frame(x, scope), self.frame(y, scope))),
+            ExprKind::In(e, r) => self.compile(e, &push_scope(scope, r.region)),
+            ExprKind::For(e, d) => Compiled::Frame(Node::For(self.frame(e, scope), d.millis)),
+            ExprKind::Seq { op, lhs, rhs, within } => Compiled::Frame(Node::Seq {
+                op: *op,
+                lhs: self.frame(lhs, scope),
+                rhs: self.frame(rhs, scope),
+                within_ms: within.map(|d| d.millis),
+            }),
+            ExprKind::During(x, y) => Compiled::Frame(Node::During(self.frame(x, scope), self.frame(y, scope))),
         }
-        ExprKind::Not(e) => Node::Not(b(e, columns)),
-        ExprKind::And(x, y) => Node::And(b(x, columns), b(y, columns)),
-        ExprKind::Or(x, y) => Node::Or(b(x, columns), b(y, columns)),
-        ExprKind::In(e, r) => compile(e, &push_scope(scope, r.region), columns),
-        ExprKind::For(e, d) => Node::For(b(e, columns), d.millis),
-        ExprKind::Seq { op, lhs, rhs, within } => Node::Seq {
-            op: *op,
-            lhs: b(lhs, columns),
-            rhs: b(rhs, columns),
-            within_ms: within.map(|d| d.millis),
-        },
-        ExprKind::During(x, y) => Node::During(b(x, columns), b(y, columns)),
+    }
+}
+
+/// Marks the per-place nodes whose exact value is needed only where their bound reaches
+/// the minimum score: those under `AND`, `FOR` and the temporal operators alone, which
+/// keep a frame below the minimum score below it.
+fn mark_cuts(node: &mut Node, safe: bool) {
+    match node {
+        Node::Places(p) => p.cut_at_min_score = safe,
+        Node::And(a, b) | Node::During(a, b) => {
+            mark_cuts(a, safe);
+            mark_cuts(b, safe);
+        }
+        Node::Seq { lhs, rhs, .. } => {
+            mark_cuts(lhs, safe);
+            mark_cuts(rhs, safe);
+        }
+        Node::For(a, _) => mark_cuts(a, safe),
+        Node::Not(a) => mark_cuts(a, false),
+        Node::Or(a, b) => {
+            mark_cuts(a, false);
+            mark_cuts(b, false);
+        }
+        Node::Test { .. } | Node::Present { .. } => {}
     }
 }
 
@@ -272,6 +561,10 @@ fn support(node: &Node, columns: &[Column]) -> Support {
             Support::logs_and(vec![support(lhs, columns), support(rhs, columns)])
         }
         Node::Seq { lhs, rhs, .. } => Support::logs_and(vec![support(lhs, columns), support(rhs, columns)]),
+        Node::Places(p) => match &p.bound {
+            Some(b) => support(b, columns),
+            None => Support::All,
+        },
     }
 }
 
@@ -304,6 +597,7 @@ impl Node {
                 None => op.keyword().to_string(),
             },
             Node::During(..) => "DURING".to_string(),
+            Node::Places(p) => format!("{} at one place", p.label),
         }
     }
 
@@ -314,6 +608,7 @@ impl Node {
             Node::Not(a) | Node::For(a, _) => vec![a],
             Node::And(a, b) | Node::Or(a, b) | Node::During(a, b) => vec![a, b],
             Node::Seq { lhs, rhs, .. } => vec![lhs, rhs],
+            Node::Places(p) => p.factors.iter().collect(),
         }
     }
 }

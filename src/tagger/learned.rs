@@ -224,7 +224,7 @@ impl LearnedTagger {
                             tau,
                         )
                     });
-                    (TaggedFrame { time: times[j], sdv, grids }, kept)
+                    (TaggedFrame { time: times[j], sdv, grids, footprints: None }, kept)
                 })
                 .collect()
         };

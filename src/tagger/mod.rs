@@ -24,6 +24,9 @@ pub struct TaggedFrame {
     /// The SDV's pose in the map frame.
     pub sdv: Pose2,
     pub grids: AttributeGrids,
+    /// The tracked vehicles behind the grids, for a tagger with tracks: the places of
+    /// [`crate::places`]. None: the places are blobs of the vehicle density.
+    pub footprints: Option<Vec<crate::places::Footprint>>,
 }
 
 #[derive(Debug, thiserror::Error)]

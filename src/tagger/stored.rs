@@ -289,6 +289,7 @@ impl LogEmbeddings {
             _ => VEHICLE,
         };
         let discrete = attribute.kind() == AttributeKind::Discrete;
+        let (rows, cols) = (self.rows, self.cols);
         Ok(self
             .frames
             .par_iter()
@@ -296,18 +297,93 @@ impl LogEmbeddings {
                 // The frame's E in f32 at once (vectorized where the CPU converts f16).
                 e.resize(f.values.len(), 0f32);
                 f.values.convert_to_f32_slice(e);
+                let mut value = vec![0f32; rows * cols];
+                let mut bits = vec![0u8; rows * cols];
                 let mut out = [0f32; 6];
-                for (i, &fl) in f.flags.iter().enumerate() {
-                    if fl & flag == 0 {
+                for (i, (&p, &fl)) in f.pixels.iter().zip(&f.flags).enumerate() {
+                    let raw: f32 = e[i * de..][..de].iter().zip(a).map(|(e, w)| e * w).sum();
+                    let v = if discrete { sigmoid(raw - logit_offset) } else { raw };
+                    if let (Some(x), Some(b)) = (value.get_mut(p as usize), bits.get_mut(p as usize)) {
+                        *x = v;
+                        *b = fl;
+                    }
+                    // Map tags: every stored pixel of an intersection in the region.
+                    if flag == INTERSECTION && fl & INTERSECTION != 0 {
+                        for (r, o) in out.iter_mut().enumerate() {
+                            if fl & (1 << r) != 0 {
+                                *o = o.max(v);
+                            }
+                        }
+                    }
+                }
+                // Vehicle tags over the vehicles (blobs) that touch each region, map tags
+                // also over every place that does, as `pool` does.
+                let mut places = |set: &[bool]| {
+                    for cells in crate::places::blobs(rows, cols, set) {
+                        let top = cells.iter().map(|&c| value[c as usize]).fold(0.0, f32::max);
+                        let touched = cells.iter().fold(0u8, |b, &c| b | bits[c as usize]);
+                        for (r, o) in out.iter_mut().enumerate() {
+                            if touched & (1 << r) != 0 {
+                                *o = o.max(top);
+                            }
+                        }
+                    }
+                };
+                let vehicle: Vec<bool> = bits.iter().map(|b| b & VEHICLE != 0).collect();
+                places(&vehicle);
+                if flag == INTERSECTION {
+                    let intersection: Vec<bool> = bits.iter().map(|b| b & INTERSECTION != 0).collect();
+                    places(&intersection);
+                }
+                out
+            })
+            .collect())
+    }
+}
+
+impl LogEmbeddings {
+    /// An attribute's value at every place of every frame ([`crate::places`]: the vehicle
+    /// blobs, then the intersection blobs, as [`crate::places::frame_places`] orders them
+    /// for a tagger without tracks), from its embedding `a` and calibration offset. A
+    /// vehicle tag is 0 at intersections; a map tag is the maximum over the place.
+    pub fn place_values(&self, attribute: Attribute, a: &[f32], logit_offset: f32) -> Result<Vec<Vec<f32>>, StoredError> {
+        let de = self.embedding_dim;
+        if a.len() != de {
+            return Err(StoredError(format!("the attribute embedding has {} values, E has {de}", a.len())));
+        }
+        if rule(attribute) == Rule::Sum {
+            return Err(StoredError(format!("`{attribute}` is not evaluated per place")));
+        }
+        let map_tag = attribute.group() == AttributeGroup::Map;
+        let discrete = attribute.kind() == AttributeKind::Discrete;
+        let (rows, cols) = (self.rows, self.cols);
+        Ok(self
+            .frames
+            .par_iter()
+            .map_init(Vec::new, |e, f| {
+                e.resize(f.values.len(), 0f32);
+                f.values.convert_to_f32_slice(e);
+                // Each stored pixel's value, and the pixels of each kind of place.
+                let mut value = vec![0f32; rows * cols];
+                let mut vehicle = vec![false; rows * cols];
+                let mut intersection = vec![false; rows * cols];
+                for (i, (&p, &fl)) in f.pixels.iter().zip(&f.flags).enumerate() {
+                    let p = p as usize;
+                    if p >= value.len() {
                         continue;
                     }
                     let raw: f32 = e[i * de..][..de].iter().zip(a).map(|(e, w)| e * w).sum();
-                    let v = if discrete { sigmoid(raw - logit_offset) } else { raw };
-                    for (r, o) in out.iter_mut().enumerate() {
-                        if fl & (1 << r) != 0 {
-                            *o = o.max(v);
-                        }
-                    }
+                    value[p] = if discrete { sigmoid(raw - logit_offset) } else { raw };
+                    vehicle[p] = fl & VEHICLE != 0;
+                    intersection[p] = fl & INTERSECTION != 0;
+                }
+                let max = |cells: &[u32]| cells.iter().map(|&c| value[c as usize]).fold(0.0, f32::max);
+                let mut out = Vec::new();
+                for cells in crate::places::blobs(rows, cols, &vehicle) {
+                    out.push(max(&cells));
+                }
+                for cells in crate::places::blobs(rows, cols, &intersection) {
+                    out.push(if map_tag { max(&cells) } else { 0.0 });
                 }
                 out
             })
@@ -412,10 +488,26 @@ mod tests {
         // Calibrated: the offset comes off the logit before the sigmoid.
         let c = e.pool_attribute(Attribute::Stopped, &[1.0, 1.0], -2.0).unwrap();
         assert!((c[0][0] - sigmoid(1.0)).abs() < 1e-6);
-        // A map tag: only the intersection pixel (region 0).
+        // A map tag: the intersection pixel (region 0) and the places touching each region
+        // (the vehicle, in regions 0 and 1).
         let m = e.pool_attribute(Attribute::FourWay, &[1.0, 1.0], 0.0).unwrap();
         assert!((m[0][0] - sigmoid(4.5)).abs() < 1e-6);
-        assert_eq!(m[0][1], 0.0);
+        assert!((m[0][1] - sigmoid(-1.0)).abs() < 1e-6);
+        assert_eq!(m[0][2], 0.0);
         assert!(e.pool_attribute(Attribute::Stopped, &[1.0], 0.0).is_err());
+    }
+
+    #[test]
+    fn place_values_follow_the_places_of_the_build() {
+        let e = sample();
+        // One vehicle (pixel 3), then one intersection (pixel 7).
+        let v = e.place_values(Attribute::Stopped, &[1.0, 1.0], 0.0).unwrap();
+        assert_eq!(v.len(), 2);
+        assert_eq!(v[0].len(), 2);
+        assert!((v[0][0] - sigmoid(-1.0)).abs() < 1e-6);
+        assert_eq!(v[0][1], 0.0, "no vehicle tag at an intersection");
+        let m = e.place_values(Attribute::FourWay, &[1.0, 1.0], 0.0).unwrap();
+        assert!((m[0][0] - sigmoid(-1.0)).abs() < 1e-6 && (m[0][1] - sigmoid(4.5)).abs() < 1e-6);
+        assert!(e.place_values(Attribute::VehicleDensity, &[1.0, 1.0], 0.0).is_err());
     }
 }

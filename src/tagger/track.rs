@@ -2,7 +2,12 @@
 
 use super::{TagError, TaggedFrame, Tagger};
 use crate::labels::{label_log, observed_frame, rasterize_frame, sdv_pose, Attribute, BevGrid, LabelConfig};
-use crate::log::Log;
+use std::collections::HashMap;
+
+use crate::geom::{Point, Pose2};
+use crate::labels::grid::actor_footprint;
+use crate::log::{ActorState, ActorTags, Log, TagFrame};
+use crate::places::Footprint;
 
 /// Tags from `/ground_truth/actors` (or any tracks in that form). The log's own
 /// `/ground_truth/tags` are used when they cover every actor frame; otherwise the tags are
@@ -105,8 +110,37 @@ impl TrackTagger {
                 &frame.actors
             };
             let grids = rasterize_frame(&self.grid, sdv, actors, tag, log.map.as_ref(), Attribute::ALL);
-            out.push(TaggedFrame { time: frame.time, sdv, grids });
+            let footprints = Some(footprints(&self.grid, sdv, actors, tag));
+            out.push(TaggedFrame { time: frame.time, sdv, grids, footprints });
         }
         Ok(out)
     }
+}
+
+/// The vehicles of one frame as places: each actor with a vehicle density tag, its box's
+/// painted cells and its tags (as [`rasterize_frame`] paints them).
+fn footprints(grid: &BevGrid, sdv: Pose2, actors: &[ActorState], tags: &TagFrame) -> Vec<Footprint> {
+    let by_id: HashMap<&str, &ActorTags> = tags.actors.iter().map(|t| (t.track_id.as_str(), t)).collect();
+    actors
+        .iter()
+        .filter_map(|actor| {
+            let t = by_id.get(actor.track_id.as_str())?;
+            if t.tags.get(Attribute::VehicleDensity.name()).is_none_or(|&d| d <= 0.0) {
+                return None;
+            }
+            let values = Attribute::ALL
+                .iter()
+                .map(|a| t.tags.get(a.name()).copied().filter(|v| v.is_finite()).unwrap_or(0.0))
+                .collect();
+            Some(Footprint {
+                track_id: actor.track_id.clone(),
+                cells: actor_footprint(grid, sdv, actor),
+                centre: sdv.inverse_apply(Point::new(actor.x, actor.y)),
+                length_m: actor.size[0],
+                width_m: actor.size[1],
+                yaw: crate::geom::wrap_angle(actor.yaw - sdv.yaw),
+                values,
+            })
+        })
+        .collect()
 }
