@@ -93,11 +93,12 @@ def in_intersection(pt, margin, arms=None):
 
 
 def in_region(p, region, margin):
+    """Inside the region by at least `margin` metres (a negative margin: within -margin)."""
     x, y = p
     if region == "front":
-        return -margin <= x <= 40 + margin and abs(y) <= 10 + margin if margin < 0 else margin <= x <= 40 - margin and abs(y) <= 10 - margin
+        return margin <= x <= 40 - margin and abs(y) <= 10 - margin
     if region == "behind":
-        return -40 - margin <= x <= margin and abs(y) <= 10 + margin if margin < 0 else -40 + margin <= x <= -margin and abs(y) <= 10 - margin
+        return -40 + margin <= x <= -margin and abs(y) <= 10 - margin
     if region == "around":
         return math.hypot(x, y) <= 20 - margin
     return True
