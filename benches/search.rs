@@ -213,7 +213,13 @@ impl Gen {
     /// `full` and the chosen regions (the map regions only where the map has them; inside
     /// an intersection it takes the intersection's kind). The columns follow from the
     /// places ([`Gen::pool_places`]).
-    fn paint_episode(&mut self, id: usize, attr: Attribute, frames: std::ops::Range<usize>, regions: [bool; 5]) {
+    fn paint_episode(
+        &mut self,
+        id: usize,
+        attr: Attribute,
+        frames: std::ops::Range<usize>,
+        regions: [bool; 5],
+    ) {
         for t in frames {
             let mut rs = vec![Region::Full];
             rs.extend(FIXED.iter().zip(regions).filter(|(_, on)| *on).map(|(r, _)| *r));
@@ -659,8 +665,9 @@ fn main() {
     }
 
     // 2 and 3. Queries: the index and brute force, interleaved.
-    let places_per_frame =
-        kept.iter().flat_map(|k| k.places.iter()).map(PlaceRows::len).sum::<usize>() as f64 / (LOGS * STEPS) as f64;
+    let places_per_frame = kept.iter().flat_map(|k| k.places.iter()).map(PlaceRows::len).sum::<usize>()
+        as f64
+        / (LOGS * STEPS) as f64;
     println!("places: {places_per_frame:.1} per timestep");
     let series: Vec<Vec<LogSeries>> = plans.iter().map(|p| series_for(p, &union, &kept)).collect();
     let searcher = Searcher::open(&dir).unwrap();

@@ -20,6 +20,8 @@ pub fn tag_topic(attr: Attribute) -> String {
 
 /// The topic of the hit annotations.
 pub const HITS_TOPIC: &str = "/sdvsearch/hits";
+/// The topic of the hit's places (`foxglove.SceneUpdate`, map frame).
+pub const HIT_PLACES_TOPIC: &str = "/sdvsearch/hit_place";
 
 #[derive(Clone, Debug, Default)]
 pub struct ExportOptions {
@@ -29,6 +31,9 @@ pub struct ExportOptions {
     pub tags: Vec<Attribute>,
     /// A line to annotate the span with (the query and its score).
     pub note: Option<String>,
+    /// Where the hit holds at each of its frames (time, box), drawn on
+    /// [`HIT_PLACES_TOPIC`].
+    pub places: Vec<(Nanos, crate::log::write::HighlightBox)>,
 }
 
 /// What an export wrote.
@@ -39,6 +44,8 @@ pub struct ExportReport {
     pub sweeps: usize,
     pub frames: usize,
     pub grids: usize,
+    /// Frames with the hit's place drawn.
+    pub places: usize,
     pub bytes: u64,
 }
 
@@ -85,6 +92,7 @@ pub fn export(
             .map(|(i, f)| (f.timestamp_ns, 3, i)),
     );
     events.extend(tagged.iter().enumerate().filter(|(_, f)| inside(f.time)).map(|(i, f)| (f.time, 4, i)));
+    events.extend(opts.places.iter().enumerate().filter(|(_, p)| inside(p.0)).map(|(i, p)| (p.0, 5, i)));
     events.sort_unstable();
     if let Some(note) = &opts.note {
         w.write_note(HITS_TOPIC, a, &format!("hit starts: {note}"))?;
@@ -101,6 +109,11 @@ pub fn export(
                 report.frames += 1;
             }
             3 => w.write_tags(&log.tags[i])?,
+            5 => {
+                let (t, b) = &opts.places[i];
+                w.write_highlight(HIT_PLACES_TOPIC, *t, std::slice::from_ref(b))?;
+                report.places += 1;
+            }
             _ => {
                 let frame = &tagged[i];
                 for (attr, values) in frame.grids.attributes.iter().zip(&frame.grids.grids) {

@@ -196,10 +196,17 @@ pub fn frame_places(
     match footprints {
         Some(tracks) => {
             for f in tracks.iter().filter(|f| !f.cells.is_empty()) {
-                let mut values: Vec<f32> = Attribute::ALL
-                    .iter()
-                    .map(|&a| if is_spatial(a) { f.values.get(a.index()).copied().unwrap_or(0.0) } else { 0.0 })
-                    .collect();
+                let mut values: Vec<f32> =
+                    Attribute::ALL
+                        .iter()
+                        .map(|&a| {
+                            if is_spatial(a) {
+                                f.values.get(a.index()).copied().unwrap_or(0.0)
+                            } else {
+                                0.0
+                            }
+                        })
+                        .collect();
                 map_values(&f.cells, &mut values);
                 make(PlaceKind::Vehicle, &f.cells, values, Some(f));
             }

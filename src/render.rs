@@ -51,6 +51,35 @@ pub struct Moment<'a> {
     pub heat: Vec<(Attribute, &'a Grid)>,
     /// A line of context under the title (a query, a span).
     pub caption: Option<String>,
+    /// Where a search hit holds: outlined, with its label.
+    pub highlight: Option<Highlight>,
+}
+
+/// A place to outline, in the SDV frame (x forward, y left).
+#[derive(Clone, Debug, PartialEq)]
+pub struct Highlight {
+    pub x_m: f64,
+    pub y_m: f64,
+    pub length_m: f64,
+    pub width_m: f64,
+    /// Heading relative to the SDV's, radians.
+    pub yaw: f64,
+    pub label: String,
+}
+
+impl Highlight {
+    /// The outline of a hit's place, labelled with its track (or kind) and score.
+    pub fn of_place(p: &crate::places::Place, score: f32) -> Highlight {
+        let who = p.track_id.clone().unwrap_or_else(|| p.kind.name().to_string());
+        Highlight {
+            x_m: p.x_m,
+            y_m: p.y_m,
+            length_m: p.length_m,
+            width_m: p.width_m,
+            yaw: p.yaw,
+            label: format!("{who} {score:.2}"),
+        }
+    }
 }
 
 /// The moment of `log` nearest `at` (ns since the epoch): the tagged frame, the actor frame
@@ -101,6 +130,7 @@ pub fn moment_at<'a>(
         heat: frame
             .map_or(Vec::new(), |f| heat.iter().filter_map(|&a| f.grids.get(a).map(|g| (a, g))).collect()),
         caption: None,
+        highlight: None,
     })
 }
 
@@ -231,6 +261,22 @@ pub fn render(m: &Moment, size: u32) -> Result<Pixmap, RenderError> {
         let nose = to_px(pose.apply(Point::new(hl, 0.0)));
         let centre = to_px(pose.apply(Point::new(hl * 0.4, 0.0)));
         stroke_line(&mut pm, [centre, nose].into_iter(), colour, 1.5, None);
+    }
+
+    // The hit's place: a thick outline a metre outside it, and its label.
+    if let Some(h) = &m.highlight {
+        let pose = Pose2 { x: h.x_m, y: h.y_m, yaw: h.yaw };
+        let (hl, hw) = (h.length_m / 2.0 + 1.0, h.width_m / 2.0 + 1.0);
+        let mut ring: Vec<(f32, f32)> = [(hl, hw), (hl, -hw), (-hl, -hw), (-hl, hw), (hl, hw)]
+            .iter()
+            .map(|&(x, y)| view.px(pose.apply(Point::new(x, y))))
+            .collect();
+        let colour = [0, 170, 255, 255];
+        stroke_line(&mut pm, ring.iter().copied(), [255, 255, 255, 255], 5.0, None);
+        stroke_line(&mut pm, ring.drain(..), colour, 3.0, None);
+        let (lx, ly) = view.px(pose.apply(Point::new(hl, hw)));
+        let label_size = (size as f32 / 45.0).max(11.0);
+        text(&mut pm, &font, lx + 4.0, (ly - label_size - 2.0).max(0.0), label_size, colour, &h.label);
     }
 
     // The SDV's regions.
@@ -546,6 +592,14 @@ mod tests {
             grid,
             heat: vec![(Attribute::Braking, &heat)],
             caption: Some("braking IN front".into()),
+            highlight: Some(Highlight {
+                x_m: -30.0,
+                y_m: 0.0,
+                length_m: 4.5,
+                width_m: 1.8,
+                yaw: 0.0,
+                label: "veh7 0.93".into(),
+            }),
         };
         let pm = render(&m, 700).unwrap();
         let view = View { scale: 700.0 / 140.0, view_w: 400.0, height: 700.0, grid };
@@ -558,6 +612,10 @@ mod tests {
             .filter(|&(x, y)| pm.pixel(x, y).unwrap().red() < 80)
             .count();
         assert!(dark > 50, "no title text ({dark} dark pixels)");
+        // The highlight's outline: its edge a metre ahead of the place's front, in blue.
+        let (x, y) = view.px(Point::new(-30.0 + 2.25 + 1.0, 0.0));
+        let px = pm.pixel(x as u32, y as u32).unwrap();
+        assert!(px.blue() > 200 && px.red() < 80, "no outline: {px:?}");
         assert!(render(&m, 10).is_err());
     }
 }

@@ -18,8 +18,43 @@ use crate::labels::Attribute;
 use crate::log::read::{read_log, ReadOptions};
 use crate::query::eval::HitSpan;
 use crate::query::Plan;
-use crate::render::{moment_at, render_png, HEAT_COLOURS};
-use crate::tagger::TrackTagger;
+use crate::render::{moment_at, render_png, Highlight, HEAT_COLOURS};
+use crate::tagger::{LearnedTagger, TaggedFrame, TrackTagger};
+
+/// The tag values of the tagger that built an index (`tagger`, with backbone `model` for
+/// the learned one) at the frames of `log` nearest `times`, for pictures that show what
+/// the index holds: the learned tagger's V (from `checkpoint`, or the built-in one, whose
+/// backbone must be the index's), the track tagger's for a track index.
+pub fn index_tagger_at(
+    tagger: &str,
+    model: Option<&str>,
+    checkpoint: Option<&Path>,
+    log: &crate::log::Log,
+    times: &[u64],
+) -> Result<Vec<TaggedFrame>> {
+    let frames = match tagger {
+        "learned" => {
+            let ckpt = crate::model::Checkpoint::load_or_default(checkpoint)?;
+            if let Some(m) = model {
+                if ckpt.meta.backbone_id != m {
+                    anyhow::bail!(
+                        "the index was tagged by the learned tagger with backbone {m}, the checkpoint{} has \
+                         backbone {}: pass the index's checkpoint (--checkpoint) to draw its values",
+                        checkpoint.map(|p| format!(" {}", p.display())).unwrap_or_else(|| " built in".into()),
+                        ckpt.meta.backbone_id
+                    );
+                }
+            }
+            LearnedTagger::new(ckpt).tag_at(log, times)?
+        }
+        other => {
+            let min_lidar_points =
+                if other == "track-observed" { crate::labels::observed::DEFAULT_MIN_POINTS } else { 0 };
+            TrackTagger { min_lidar_points, ..TrackTagger::default() }.tag_at(log, times)?
+        }
+    };
+    Ok(frames)
+}
 
 /// One hit as the report shows it.
 #[derive(Clone, Debug)]
@@ -33,6 +68,8 @@ pub struct ReportHit {
     pub timeline: Vec<(f64, f32)>,
     /// The leaves' scores at the best frame.
     pub why: Vec<(String, f32)>,
+    /// Where the query holds at the best frame.
+    pub place: Option<crate::index::search::HitPlace>,
 }
 
 #[derive(Clone, Debug)]
@@ -47,6 +84,9 @@ pub struct ReportInput {
     pub thumb_size: u32,
     /// The search's minimum score (drawn on the timelines).
     pub min_score: f32,
+    /// The tagger that built the index and its backbone (the heat maps are its values).
+    pub tagger: String,
+    pub model: Option<String>,
 }
 
 /// What was written.
@@ -76,6 +116,7 @@ pub fn report_hits(
             best_s: series.times_ms[hit.span.best] as f64 / 1e3,
             timeline: series.times_ms.iter().zip(&scores).map(|(&t, &v)| (t as f64 / 1e3, v)).collect(),
             why: searcher.why(hit.log, hit.span.best, plan, min_score)?,
+            place: searcher.locate(hit.log, hit.span.best, plan, min_score)?,
         });
     }
     Ok(out)
@@ -94,19 +135,21 @@ pub fn write_report(dir: &Path, input: &ReportInput, on_thumb: &(dyn Fn() + Sync
         .into_par_iter()
         .map(|(path, hits)| {
             let made = (|| -> Result<(crate::log::Log, Vec<crate::tagger::TaggedFrame>)> {
-                // Decode only the sweeps near the moments to draw.
+                // Decode only the sweeps near the moments to draw (and the learned tagger's
+                // history of sweeps before them).
+                let before = if input.tagger == "learned" { 2_500_000_000 } else { 200_000_000 };
                 let windows = hits
                     .iter()
                     .map(|h| {
                         let at = h.log.start_ns + (h.best_s * 1e9).round() as u64;
-                        (at.saturating_sub(200_000_000), at + 200_000_000)
+                        (at.saturating_sub(before), at + 200_000_000)
                     })
                     .collect();
                 let log =
                     read_log(path, &ReadOptions { lidar_windows: Some(windows), ..ReadOptions::default() })?;
                 let times: Vec<u64> =
                     hits.iter().map(|h| h.log.start_ns + (h.best_s * 1e9).round() as u64).collect();
-                let tagged = TrackTagger::default().tag_at(&log, &times)?;
+                let tagged = index_tagger_at(&input.tagger, input.model.as_deref(), None, &log, &times)?;
                 Ok((log, tagged))
             })();
             match made {
@@ -119,12 +162,14 @@ pub fn write_report(dir: &Path, input: &ReportInput, on_thumb: &(dyn Fn() + Sync
                             let mut m =
                                 moment_at(&log, &tagged, at, &input.heat).context("no frame to render")?;
                             m.caption = Some(format!(
-                                "{} | span {:.1}-{:.1} s | score {:.2}",
+                                "{} | span {:.1}-{:.1} s | score {:.2} | {} tagger",
                                 input.canonical,
                                 h.span.start_ms as f64 / 1e3,
                                 h.span.end_ms as f64 / 1e3,
-                                h.span.score
+                                h.span.score,
+                                input.tagger
                             ));
+                            m.highlight = h.place.as_ref().map(|p| Highlight::of_place(&p.place, p.score));
                             let png = render_png(&m, input.thumb_size)?;
                             fs::write(thumbs.join(thumb_name(h.rank)), png)?;
                             Ok(())
@@ -273,16 +318,36 @@ window.addEventListener('load', function () {{
     for h in &input.hits {
         let path = h.log.path.display().to_string();
         let tags: String = input.heat.iter().map(|a| format!(" --tag {}", a.name())).collect();
-        let render_cmd =
-            format!("sdvsearch render {} --at {:.1}{tags} --out hit-{}.png", sh(&path), h.best_s, h.rank);
+        let index = sh(&input.index.display().to_string());
+        let query = sh(&input.canonical);
+        let render_cmd = format!(
+            "sdvsearch render {} --at {:.1}{tags} --index {index} --query {query} --out hit-{}.png",
+            sh(&path),
+            h.best_s,
+            h.rank
+        );
         let export_cmd = format!(
-            "sdvsearch export {} --span {:.1}-{:.1}{tags} --note {} --out hit-{}.mcap",
+            "sdvsearch export {} --span {:.1}-{:.1}{tags} --index {index} --query {query} --note {query} --out hit-{}.mcap",
             sh(&path),
             h.span.start_ms as f64 / 1e3,
             h.span.end_ms as f64 / 1e3,
-            sh(&input.canonical),
             h.rank
         );
+        let place = match &h.place {
+            Some(p) => format!(
+                "{} {} at ({:.1}, {:.1}) m in the SDV frame, ({:.1}, {:.1}) m in the map frame, {:.1} x {:.1} m, score {:.2}",
+                p.place.kind.name(),
+                esc(p.place.track_id.as_deref().unwrap_or("")),
+                p.place.x_m,
+                p.place.y_m,
+                p.place.map_x_m,
+                p.place.map_y_m,
+                p.place.length_m,
+                p.place.width_m,
+                p.score
+            ),
+            None => "the frame as a whole (no single place)".to_string(),
+        };
         let image = if ok.contains(&h.rank) {
             format!(r#"<img src="thumbs/{}" alt="hit {} at {:.1} s">"#, thumb_name(h.rank), h.rank, h.best_s)
         } else {
@@ -297,6 +362,7 @@ window.addEventListener('load', function () {{
 <tr><td>span</td><td>{a:.1}-{b:.1} s (best moment {best:.1} s)</td></tr>
 <tr><td>score</td><td>{score:.3} (log score {ls:.3})</td></tr>
 <tr><td>why</td><td>{why}</td></tr>
+<tr><td>where</td><td>{place}</td></tr>
 <tr><td>network</td><td>{net}</td></tr>
 <tr><td>file</td><td><code>{path}</code></td></tr>
 </table>

@@ -171,13 +171,28 @@ fn compositions_hold_at_one_vehicle_by_an_independent_check() {
     let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/scripts/check_places.py");
     let work = tempfile::tempdir().unwrap();
     let specs = [
-        ("(blocked_by AND four_way) IN front", r#"{"tags": ["blocked_by"], "map": "four_way", "region": "front"}"#),
-        ("blocked_by AND 4-way IN front", r#"{"tags": ["blocked_by"], "map": "four_way", "region": "front"}"#),
+        (
+            "(blocked_by AND four_way) IN front",
+            r#"{"tags": ["blocked_by"], "map": "four_way", "region": "front"}"#,
+        ),
+        (
+            "blocked_by AND 4-way IN front",
+            r#"{"tags": ["blocked_by"], "map": "four_way", "region": "front"}"#,
+        ),
         ("(stopped AND four_way) IN front", r#"{"tags": ["stopped"], "map": "four_way", "region": "front"}"#),
-        ("(stopped AND NOT parked) IN front", r#"{"tags": ["stopped"], "not_tags": ["parked"], "region": "front"}"#),
+        (
+            "(stopped AND NOT parked) IN front",
+            r#"{"tags": ["stopped"], "not_tags": ["parked"], "region": "front"}"#,
+        ),
         ("stopped AND braking", r#"{"tags": ["stopped", "braking"], "region": "full"}"#),
-        ("braking_for AND intersection", r#"{"tags": ["braking_for"], "in_intersection": true, "region": "full"}"#),
-        ("(keeping_lane AND intersection) IN behind", r#"{"tags": ["keeping_lane"], "in_intersection": true, "region": "behind"}"#),
+        (
+            "braking_for AND intersection",
+            r#"{"tags": ["braking_for"], "in_intersection": true, "region": "full"}"#,
+        ),
+        (
+            "(keeping_lane AND intersection) IN behind",
+            r#"{"tags": ["keeping_lane"], "in_intersection": true, "region": "behind"}"#,
+        ),
     ];
     let (mut hit_frames, mut clear) = (0, 0);
     for (i, (query, spec)) in specs.iter().enumerate() {
@@ -189,12 +204,23 @@ fn compositions_hold_at_one_vehicle_by_an_independent_check() {
         fs::write(&hits, &stdout).unwrap();
         fs::write(&spec_path, spec).unwrap();
         for log in logs_of(fleet()) {
-            let o = Command::new("python3").arg(&script).arg(&log).arg(&hits).arg(&spec_path).output().unwrap();
+            let o =
+                Command::new("python3").arg(&script).arg(&log).arg(&hits).arg(&spec_path).output().unwrap();
             let (out, err) = text(&o);
             assert!(o.status.success(), "{out}\n{err}");
             let r: serde_json::Value = serde_json::from_str(&out).unwrap();
-            assert_eq!(r["unsupported"].as_array().unwrap().len(), 0, "{query} in {}: hit frames with no single vehicle: {r}", log.display());
-            assert_eq!(r["missed"].as_array().unwrap().len(), 0, "{query} in {}: frames with such a vehicle that are no hit: {r}", log.display());
+            assert_eq!(
+                r["unsupported"].as_array().unwrap().len(),
+                0,
+                "{query} in {}: hit frames with no single vehicle: {r}",
+                log.display()
+            );
+            assert_eq!(
+                r["missed"].as_array().unwrap().len(),
+                0,
+                "{query} in {}: frames with such a vehicle that are no hit: {r}",
+                log.display()
+            );
             hit_frames += r["hit_frames"].as_u64().unwrap();
             clear += r["clear"].as_u64().unwrap();
         }

@@ -9,10 +9,13 @@ use clap::Args;
 use super::search::parse_millis;
 use super::Outcome;
 use crate::export::{export, ExportOptions};
+use crate::index::search::LogRef;
+use crate::index::Searcher;
 use crate::labels::Attribute;
 use crate::log::read::{read_log, ReadOptions};
 use crate::log::Log;
-use crate::render::{moment_at, render_png};
+use crate::query::{parse, Plan};
+use crate::render::{moment_at, render_png, Highlight};
 use crate::tagger::{TaggedFrame, Tagger, TrackTagger};
 
 #[derive(Args, Debug)]
@@ -40,6 +43,16 @@ pub struct RenderArgs {
     /// Render a log that has no HD map (without one, the picture has no roads).
     #[arg(long)]
     allow_no_map: bool,
+    /// Draw the values of the tagger that built this index (the learned tagger's V for a
+    /// learned index) instead of the track tagger's ground truth.
+    #[arg(long, value_name = "DIR")]
+    index: Option<PathBuf>,
+    /// With --index: outline where this query holds (a vehicle or an intersection).
+    #[arg(long, requires = "index", value_name = "QUERY")]
+    query: Option<String>,
+    /// With a learned --index: its checkpoint (default: the built-in one).
+    #[arg(long, requires = "index", value_name = "DIR")]
+    checkpoint: Option<PathBuf>,
 }
 
 #[derive(Args, Debug)]
@@ -60,6 +73,16 @@ pub struct ExportArgs {
     out: PathBuf,
     #[arg(long)]
     lidar_topic: Option<String>,
+    /// Draw the values of the tagger that built this index (the learned tagger's V for a
+    /// learned index) instead of the track tagger's ground truth.
+    #[arg(long, value_name = "DIR")]
+    index: Option<PathBuf>,
+    /// With --index: outline where this query holds (a vehicle or an intersection).
+    #[arg(long, requires = "index", value_name = "QUERY")]
+    query: Option<String>,
+    /// With a learned --index: its checkpoint (default: the built-in one).
+    #[arg(long, requires = "index", value_name = "DIR")]
+    checkpoint: Option<PathBuf>,
 }
 
 pub(crate) fn parse_attribute(s: &str) -> Result<Attribute, String> {
@@ -112,6 +135,45 @@ fn load(
     Ok((log, tagged))
 }
 
+/// The index, its plan for `query` and the log's place in it, for `--index`/`--query`.
+struct Indexed {
+    searcher: Searcher,
+    plan: Option<Plan>,
+    log: Option<LogRef>,
+}
+
+fn open_index(index: &Path, query: Option<&str>, log_path: &Path) -> Result<Indexed> {
+    let searcher = Searcher::open(index)?;
+    let plan = match query {
+        Some(q) => Some(Plan::compile(&parse(q).map_err(|e| anyhow::anyhow!("{}", e.render(q).trim_end()))?)),
+        None => None,
+    };
+    let key = std::fs::canonicalize(log_path)
+        .with_context(|| format!("{}: cannot resolve", log_path.display()))?
+        .to_string_lossy()
+        .into_owned();
+    let log = searcher.find_log(&key)?;
+    if plan.is_some() && log.is_none() {
+        bail!(
+            "{}: the log is not in the index at {} (index it with `sdvsearch index build`)",
+            log_path.display(),
+            index.display()
+        );
+    }
+    Ok(Indexed { searcher, plan, log })
+}
+
+/// The tag values of the index's tagger at `times`.
+fn index_frames(
+    ix: &Indexed,
+    checkpoint: Option<&Path>,
+    log: &Log,
+    times: &[u64],
+) -> Result<Vec<TaggedFrame>> {
+    let m = ix.searcher.manifest();
+    crate::report::index_tagger_at(&m.tagger, m.model.as_deref(), checkpoint, log, times)
+}
+
 /// The log's first frame time and its duration in seconds.
 fn log_seconds(log: &Log) -> (u64, f64) {
     let (start, end) = log.time_range().unwrap_or((log.meta.start_time, log.meta.start_time));
@@ -122,7 +184,15 @@ pub fn run_render(args: RenderArgs) -> Result<Outcome> {
     let read = ReadOptions { lidar_topic: args.lidar_topic.clone(), ..ReadOptions::default() };
     let at = args.at;
     let when = move |log: &Log| vec![log_seconds(log).0 + at * 1_000_000];
-    let (log, tagged) = load(&args.log, read, !args.tags.is_empty(), Some(&when))?;
+    let indexed = match &args.index {
+        Some(dir) => Some(open_index(dir, args.query.as_deref(), &args.log)?),
+        None => None,
+    };
+    let (log, mut tagged) = load(&args.log, read, !args.tags.is_empty() && indexed.is_none(), Some(&when))?;
+    if let Some(ix) = &indexed {
+        tagged = index_frames(ix, args.checkpoint.as_deref(), &log, &when(&log))
+            .with_context(|| format!("{}: cannot tag", args.log.display()))?;
+    }
     if log.map.is_none() && !args.allow_no_map {
         bail!(
             "{}: the log has no HD map (no `hd_map.json` attachment); pass --allow-no-map to render it without one",
@@ -138,6 +208,36 @@ pub fn run_render(args: RenderArgs) -> Result<Outcome> {
         bail!("{}: no tagged frame to render", args.log.display());
     };
     moment.caption = args.caption.clone();
+    if let Some(ix) = &indexed {
+        if let (Some(plan), Some(logref)) = (&ix.plan, ix.log) {
+            let series = ix.searcher.series(logref, plan)?;
+            let want = args.at;
+            let frame = (0..series.len()).min_by_key(|&i| series.times_ms[i].abs_diff(want));
+            if let Some(f) = frame {
+                let found = ix.searcher.locate_frames(
+                    logref,
+                    f..f + 1,
+                    plan,
+                    crate::query::eval::DEFAULT_MIN_SCORE,
+                )?;
+                match found.first() {
+                    Some((_, p)) => moment.highlight = Some(Highlight::of_place(&p.place, p.score)),
+                    None => eprintln!(
+                        "note: `{}` does not hold at one place at {:.1} s",
+                        plan.query,
+                        series.times_ms[f] as f64 / 1e3
+                    ),
+                }
+            }
+        }
+        if moment.caption.is_none() {
+            moment.caption = Some(format!(
+                "{}{} tagger's values",
+                ix.plan.as_ref().map(|p| format!("{} | ", p.query)).unwrap_or_default(),
+                ix.searcher.manifest().tagger
+            ));
+        }
+    }
     let stem = args.log.file_stem().map_or(String::new(), |s| s.to_string_lossy().into_owned());
     if moment.log_id.is_empty() {
         moment.log_id = &stem;
@@ -154,12 +254,61 @@ pub fn run_render(args: RenderArgs) -> Result<Outcome> {
 
 pub fn run_export(args: ExportArgs) -> Result<Outcome> {
     let read = ReadOptions { lidar_topic: args.lidar_topic.clone(), ..ReadOptions::default() };
-    let (log, tagged) = load(&args.log, read, !args.tags.is_empty(), None)?;
-    let opts = ExportOptions { span: args.span, tags: args.tags.clone(), note: args.note.clone() };
+    let indexed = match &args.index {
+        Some(dir) => Some(open_index(dir, args.query.as_deref(), &args.log)?),
+        None => None,
+    };
+    let (log, mut tagged) = load(&args.log, read, !args.tags.is_empty() && indexed.is_none(), None)?;
+    let mut places = Vec::new();
+    if let Some(ix) = &indexed {
+        let (start, _) = log_seconds(&log);
+        let (a, b) = args.span.map_or((0, u64::MAX), |(a, b)| ((a * 1e3) as u64, (b * 1e3).ceil() as u64));
+        let times: Vec<u64> = log
+            .actors
+            .iter()
+            .map(|f| f.time)
+            .chain(log.sweeps.iter().map(|s| s.time))
+            .filter(|&t| (a..=b).contains(&((t - start) / 1_000_000)))
+            .collect();
+        tagged = index_frames(ix, args.checkpoint.as_deref(), &log, &times)
+            .with_context(|| format!("{}: cannot tag", args.log.display()))?;
+        if let (Some(plan), Some(logref)) = (&ix.plan, ix.log) {
+            let meta = ix.searcher.log(logref)?;
+            let series = ix.searcher.series(logref, plan)?;
+            let frames = (0..series.len()).filter(|&i| (a..=b).contains(&series.times_ms[i]));
+            let (lo, hi) = frames.fold((usize::MAX, 0), |(lo, hi), i| (lo.min(i), hi.max(i + 1)));
+            for (f, p) in ix.searcher.locate_frames(
+                logref,
+                lo.min(hi)..hi,
+                plan,
+                crate::query::eval::DEFAULT_MIN_SCORE,
+            )? {
+                let id = p.place.track_id.clone().unwrap_or_else(|| format!("{}-{f}", p.place.kind.name()));
+                places.push((
+                    meta.start_ns + series.times_ms[f] * 1_000_000,
+                    crate::log::write::HighlightBox {
+                        id,
+                        x: p.place.map_x_m,
+                        y: p.place.map_y_m,
+                        yaw: p.sdv.yaw + p.place.yaw,
+                        length_m: p.place.length_m,
+                        width_m: p.place.width_m,
+                        metadata: vec![
+                            ("query".into(), plan.query.clone()),
+                            ("holds".into(), p.what.clone()),
+                            ("score".into(), format!("{:.3}", p.score)),
+                            ("kind".into(), p.place.kind.name().into()),
+                        ],
+                    },
+                ));
+            }
+        }
+    }
+    let opts = ExportOptions { span: args.span, tags: args.tags.clone(), note: args.note.clone(), places };
     let report = export(&log, &tagged, &TrackTagger::default().grid(), &args.out, &opts)
         .with_context(|| format!("{}: cannot export", args.log.display()))?;
     println!(
-        "{}: {:.1}-{:.1} s of {} ({} sweeps, {} actor frames, {} tag grids, {:.1} MB)",
+        "{}: {:.1}-{:.1} s of {} ({} sweeps, {} actor frames, {} tag grids, {} hit places, {:.1} MB)",
         args.out.display(),
         (report.start_ns - log_seconds(&log).0) as f64 / 1e9,
         (report.end_ns - log_seconds(&log).0) as f64 / 1e9,
@@ -167,6 +316,7 @@ pub fn run_export(args: ExportArgs) -> Result<Outcome> {
         report.sweeps,
         report.frames,
         report.grids,
+        report.places,
         report.bytes as f64 / 1e6
     );
     Ok(Outcome::Success)

@@ -220,7 +220,15 @@ pub fn run(args: SearchArgs) -> Result<Outcome> {
                 })
                 .collect::<Result<_>>()?;
             print_table(
-                &["#", "log", "split", "span (s)", "score", "where (SDV frame, best frame)", "why (at the best frame)"],
+                &[
+                    "#",
+                    "log",
+                    "split",
+                    "span (s)",
+                    "score",
+                    "where (SDV frame, best frame)",
+                    "why (at the best frame)",
+                ],
                 &rows,
             );
             if result.hits.len() > shown.len() {
@@ -259,6 +267,8 @@ fn write_report(
         heat: plan.attributes().into_iter().take(6).collect(),
         thumb_size: args.thumb_size,
         min_score: args.min_score,
+        tagger: searcher.manifest().tagger.clone(),
+        model: searcher.manifest().model.clone(),
     };
     let bar = indicatif::ProgressBar::new(shown.len() as u64);
     bar.set_style(

@@ -489,13 +489,19 @@ pub(crate) fn log_operations(
         doc.add_i64(fields.sdv_x_cm, cm(frame.sdv.x));
         doc.add_i64(fields.sdv_y_cm, cm(frame.sdv.y));
         let yaw = frame.sdv.yaw.to_degrees().rem_euclid(360.0);
-        doc.add_u64(fields.sdv_yaw_mdeg, if yaw.is_finite() { (yaw * 1000.0).round() as u64 % 360_000 } else { 0 });
+        doc.add_u64(
+            fields.sdv_yaw_mdeg,
+            if yaw.is_finite() { (yaw * 1000.0).round() as u64 % 360_000 } else { 0 },
+        );
         for p in &frame.places {
             doc.add_u64(fields.place_geom, schema::pack_geom(p));
             doc.add_u64(fields.place_track, p.track_id.as_deref().map_or(0, |t| track_of[t]));
             for (&a, f) in crate::labels::Attribute::ALL.iter().zip(&fields.place_values) {
                 if let Some(f) = f {
-                    doc.add_u64(*f, schema::quantize(Column::Score(a, crate::query::Region::Full), p.value(a)));
+                    doc.add_u64(
+                        *f,
+                        schema::quantize(Column::Score(a, crate::query::Region::Full), p.value(a)),
+                    );
                 }
             }
         }

@@ -135,7 +135,9 @@ pub fn retag(
                 .and_then(|pooled| Ok((pooled, stored.place_values(*attribute, row, *logit_offset)?)))
                 .map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
             let (pooled, places) = scored;
-            for (k, (frame, (pooled, place_values))) in frames.iter_mut().zip(pooled.iter().zip(&places)).enumerate() {
+            for (k, (frame, (pooled, place_values))) in
+                frames.iter_mut().zip(pooled.iter().zip(&places)).enumerate()
+            {
                 for (r, &region) in Region::ALL.iter().enumerate() {
                     frame.values[Column::Score(*attribute, region).slot()] = pooled[r];
                 }

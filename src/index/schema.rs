@@ -287,12 +287,18 @@ pub fn quickwit_index_config() -> serde_json::Value {
     };
     fields.push(fast_i(SDV_X_CM, "the SDV's x in the map frame, centimetres"));
     fields.push(fast_i(SDV_Y_CM, "the SDV's y in the map frame, centimetres"));
-    fields.push(fast(SDV_YAW_MDEG.into(), "the SDV's heading in the map frame, millidegrees in [0, 360000)".into()));
+    fields.push(fast(
+        SDV_YAW_MDEG.into(),
+        "the SDV's heading in the map frame, millidegrees in [0, 360000)".into(),
+    ));
     fields.push(fast_array(
         PLACE_GEOM.into(),
         "per place: regions, kind, centre and extent in the SDV frame (packed)".into(),
     ));
-    fields.push(fast_array(PLACE_TRACK.into(), "per place: 1 + the track's position in the log's track list".into()));
+    fields.push(fast_array(
+        PLACE_TRACK.into(),
+        "per place: 1 + the track's position in the log's track list".into(),
+    ));
     for &a in Attribute::ALL.iter().filter(|&&a| crate::places::is_spatial(a)) {
         let c = Column::Score(a, crate::query::Region::Full);
         fields.push(fast_array(place_field_name(a), format!("per place: {a} in steps of {}", step(c))));

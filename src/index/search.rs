@@ -20,11 +20,11 @@ use tantivy::{DocAddress, DocId, DocSet, SegmentReader, TantivyDocument, Term, T
 
 use super::schema::{self, Fields};
 use super::{open_generation, Manifest};
-use crate::pool::Column;
 use crate::labels::Attribute;
+use crate::pool::Column;
 use crate::query::eval::{
-    locate, runs_on_support_frames, score_and_hold, score_frames, spans_held, trace_frames, HitSpan, LogSeries,
-    PlaceRows, PlaceSource, SpanOptions,
+    locate, runs_on_support_frames, score_and_hold, score_frames, spans_held, trace_frames, HitSpan,
+    LogSeries, PlaceRows, PlaceSource, SpanOptions,
 };
 use crate::query::{Plan, Support};
 
@@ -71,6 +71,9 @@ pub struct HitPlace {
     pub score: f32,
     /// The composition (its label).
     pub what: String,
+    /// The SDV's pose at the frame (map frame): the place's heading in the map frame is
+    /// `sdv.yaw + place.yaw`.
+    pub sdv: crate::geom::Pose2,
 }
 
 /// One hit: a span of one log.
@@ -178,6 +181,46 @@ impl Searcher {
         serde_json::from_str(meta).context("a log document with unreadable metadata")
     }
 
+    /// The log indexed under `key` (its canonical path), if any.
+    pub fn find_log(&self, key: &str) -> Result<Option<LogRef>> {
+        let q = TermQuery::new(Term::from_field_text(self.fields.log_key, key), IndexRecordOption::Basic);
+        let mut found = None;
+        for log in self.scan(&q)? {
+            found = Some(log);
+        }
+        Ok(found)
+    }
+
+    /// Where the plan holds at every frame of a log in `frames` (frame, place), for
+    /// pictures and exports of a hit.
+    pub fn locate_frames(
+        &self,
+        log: LogRef,
+        frames: std::ops::Range<usize>,
+        plan: &Plan,
+        min_score: f32,
+    ) -> Result<Vec<(usize, HitPlace)>> {
+        let mut reader = ColumnReader::default();
+        let series = reader.read(self, log, &plan.columns)?;
+        reader.open_places(self.searcher.segment_reader(log.segment), &plan.place_attributes)?;
+        let places = reader.places(&series, log, &plan.place_attributes);
+        let meta = self.log(log)?;
+        let mut out = Vec::new();
+        for frame in frames.start.min(series.len())..frames.end.min(series.len()) {
+            let Some(found) = locate(plan, &series, &places, frame, min_score) else { continue };
+            if found.score < min_score {
+                continue;
+            }
+            let doc = log.doc + 1 + frame as DocId;
+            let all = reader.read_places(self.searcher.segment_reader(log.segment), doc, &meta)?;
+            if let Some(place) = all.into_iter().nth(found.place) {
+                let sdv = read_sdv(self.searcher.segment_reader(log.segment), doc)?;
+                out.push((frame, HitPlace { place, score: found.score, what: found.what, sdv }));
+            }
+        }
+        Ok(out)
+    }
+
     /// Every log in the index, in (segment, document) order.
     pub fn log_refs(&self) -> Result<Vec<LogRef>> {
         Ok(self.logs_matching(&Support::All)?.into_iter().collect())
@@ -202,24 +245,22 @@ impl Searcher {
             hits.extend(found.into_iter().map(|span| Hit { log, span, log_score, log_spans: n }));
             frames_evaluated += series.len() as u64;
         };
-        let logs_evaluated = if runs_on_support_frames(plan)
-            && support.is_frame_level()
-            && support != Support::All
-        {
-            self.scan_frames(&*self.frame_query(&support), plan, |log, series, places| {
-                add(log, series, places, &mut hits)
-            })?
-        } else {
-            let candidates = self.logs_matching(&support)?;
-            let mut reader = ColumnReader::default();
-            for &log in &candidates {
-                let series = reader.read(self, log, &plan.columns)?;
-        reader.open_places(self.searcher.segment_reader(log.segment), &plan.place_attributes)?;
-                let places = reader.places(&series, log, &plan.place_attributes);
-                add(log, &series, &places, &mut hits);
-            }
-            candidates.len() as u64
-        };
+        let logs_evaluated =
+            if runs_on_support_frames(plan) && support.is_frame_level() && support != Support::All {
+                self.scan_frames(&*self.frame_query(&support), plan, |log, series, places| {
+                    add(log, series, places, &mut hits)
+                })?
+            } else {
+                let candidates = self.logs_matching(&support)?;
+                let mut reader = ColumnReader::default();
+                for &log in &candidates {
+                    let series = reader.read(self, log, &plan.columns)?;
+                    reader.open_places(self.searcher.segment_reader(log.segment), &plan.place_attributes)?;
+                    let places = reader.places(&series, log, &plan.place_attributes);
+                    add(log, &series, &places, &mut hits);
+                }
+                candidates.len() as u64
+            };
         self.rank(&mut hits)?;
         Ok(SearchResult { hits, logs_in_index: self.num_logs()?, logs_evaluated, frames_evaluated, support })
     }
@@ -234,7 +275,9 @@ impl Searcher {
                 .total_cmp(&a.span.score)
                 .then((b.span.end_ms - b.span.start_ms).cmp(&(a.span.end_ms - a.span.start_ms)))
         };
-        hits.sort_by(|a, b| primary(a, b).then(a.log.cmp(&b.log)).then(a.span.start_ms.cmp(&b.span.start_ms)));
+        hits.sort_by(|a, b| {
+            primary(a, b).then(a.log.cmp(&b.log)).then(a.span.start_ms.cmp(&b.span.start_ms))
+        });
         let mut keys: std::collections::HashMap<LogRef, String> = std::collections::HashMap::new();
         let mut i = 0;
         while i < hits.len() {
@@ -248,7 +291,9 @@ impl Searcher {
                         keys.insert(h.log, self.log(h.log)?.key);
                     }
                 }
-                hits[i..j].sort_by(|a, b| keys[&a.log].cmp(&keys[&b.log]).then(a.span.start_ms.cmp(&b.span.start_ms)));
+                hits[i..j].sort_by(|a, b| {
+                    keys[&a.log].cmp(&keys[&b.log]).then(a.span.start_ms.cmp(&b.span.start_ms))
+                });
             }
             i = j;
         }
@@ -349,7 +394,8 @@ impl Searcher {
         let Some(place) = all.into_iter().nth(found.place) else {
             bail!("index corrupt: place {} of timestep {frame} missing", found.place)
         };
-        Ok(Some(HitPlace { place, score: found.score, what: found.what }))
+        let sdv = read_sdv(self.searcher.segment_reader(log.segment), doc)?;
+        Ok(Some(HitPlace { place, score: found.score, what: found.what, sdv }))
     }
 
     /// The plan's leaves (attribute tests, regions) and their scores at one frame of a log:
@@ -596,7 +642,12 @@ impl ColumnReader {
 
     /// Every place of one step document, whole (every per-place attribute), in the
     /// map frame through the step's SDV pose.
-    fn read_places(&self, seg: &SegmentReader, doc: DocId, meta: &IndexedLog) -> Result<Vec<crate::places::Place>> {
+    fn read_places(
+        &self,
+        seg: &SegmentReader,
+        doc: DocId,
+        meta: &IndexedLog,
+    ) -> Result<Vec<crate::places::Place>> {
         let ff = seg.fast_fields();
         let geom = ff.u64(schema::PLACE_GEOM)?;
         let track = ff.u64(schema::PLACE_TRACK)?;

@@ -75,6 +75,21 @@ struct Channels {
     extra: BTreeMap<String, u16>,
     grid_schema: Option<u16>,
     log_schema: Option<u16>,
+    scene_schema: u16,
+}
+
+/// A highlighted place (a search hit's vehicle or intersection), for
+/// [`LogWriter::write_highlight`]: a box in the map frame with its id and annotations.
+#[derive(Clone, Debug, PartialEq)]
+pub struct HighlightBox {
+    pub id: String,
+    pub x: f64,
+    pub y: f64,
+    pub yaw: f64,
+    pub length_m: f64,
+    pub width_m: f64,
+    /// Shown in Foxglove's entity metadata: what holds there and its score.
+    pub metadata: Vec<(String, String)>,
 }
 
 /// One float per cell of a grid, for [`LogWriter::write_grid`]: `values` is row-major with
@@ -167,6 +182,7 @@ impl LogWriter {
             extra: BTreeMap::new(),
             grid_schema: None,
             log_schema: None,
+            scene_schema: scene,
         };
 
         writer.write_metadata(&mcap::records::Metadata {
@@ -300,6 +316,63 @@ impl LogWriter {
         self.buf.clear();
         msg.encode(&mut self.buf)?;
         self.put(self.channels.actors, frame.time)
+    }
+
+    /// A `foxglove.SceneUpdate` on `topic` with one translucent box per highlight (in the
+    /// map frame), replacing the previous message's.
+    pub fn write_highlight(&mut self, topic: &str, time: Nanos, boxes: &[HighlightBox]) -> Result<()> {
+        let channel = match self.channels.extra.get(topic) {
+            Some(&c) => c,
+            None => {
+                let c = self.writer.add_channel(
+                    self.channels.scene_schema,
+                    topic,
+                    "protobuf",
+                    &BTreeMap::new(),
+                )?;
+                self.channels.extra.insert(topic.to_string(), c);
+                c
+            }
+        };
+        let ts = Some(timestamp(time));
+        let entities = boxes
+            .iter()
+            .map(|b| {
+                let pose = Pose3::from_xyz_yaw(b.x, b.y, 0.0, b.yaw);
+                fg::SceneEntity {
+                    timestamp: ts,
+                    frame_id: MAP_FRAME.to_string(),
+                    id: b.id.clone(),
+                    lifetime: None,
+                    frame_locked: false,
+                    metadata: b
+                        .metadata
+                        .iter()
+                        .map(|(k, v)| fg::KeyValuePair { key: k.clone(), value: v.clone() })
+                        .collect(),
+                    cubes: vec![fg::CubePrimitive {
+                        pose: Some(fg::Pose {
+                            position: Some(vector3(pose.translation)),
+                            orientation: Some(quaternion(pose.rotation)),
+                        }),
+                        size: Some(vector3([b.length_m + 1.0, b.width_m + 1.0, 3.0])),
+                        color: Some(fg::Color { r: 0.0, g: 0.67, b: 1.0, a: 0.35 }),
+                    }],
+                    ..Default::default()
+                }
+            })
+            .collect();
+        let msg = fg::SceneUpdate {
+            deletions: vec![fg::SceneEntityDeletion {
+                timestamp: ts,
+                r#type: fg::scene_entity_deletion::Type::All as i32,
+                id: String::new(),
+            }],
+            entities,
+        };
+        self.buf.clear();
+        msg.encode(&mut self.buf)?;
+        self.put(channel, time)
     }
 
     /// `/ground_truth/tags`: JSON per the schema in [`TAGS_JSON_SCHEMA`].

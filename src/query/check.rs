@@ -3,9 +3,7 @@
 //! another at a place inside an intersection), composed per place like any other.
 
 use super::error::{column, ErrorKind, QueryError};
-use super::{
-    CmpOp, Comparison, Expr, ExprKind, Note, Span, DEFAULT_DENSITY_COUNT, DEFAULT_PROBABILITY,
-};
+use super::{CmpOp, Comparison, Expr, ExprKind, Note, Span, DEFAULT_DENSITY_COUNT, DEFAULT_PROBABILITY};
 use crate::labels::{Attribute, AttributeKind};
 
 /// Checks and normalises `expr`; `src` is the query text (for columns in messages).

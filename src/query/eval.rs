@@ -3,7 +3,7 @@
 //! from a log (the reference of `eval-queries`, the brute-force baseline of the bench).
 //! Pure; the meaning of every operator is in `GRAMMAR.md`.
 
-use super::plan::{test_score, Node, Plan, PlaceExpr, PlacesNode};
+use super::plan::{test_score, Node, PlaceExpr, PlacesNode, Plan};
 use super::SeqOp;
 use crate::labels::Attribute;
 use crate::places::{is_map_tag, Place, PlaceKind};
@@ -164,7 +164,8 @@ pub fn score_frames_brute_force(
     places: &dyn PlaceSource,
     min_score: f32,
 ) -> Vec<f32> {
-    let mut ctx = Ctx { plan, s: series, places, theta: min_score, mode: Mode::BruteForce, trace: None, order: 0 };
+    let mut ctx =
+        Ctx { plan, s: series, places, theta: min_score, mode: Mode::BruteForce, trace: None, order: 0 };
     ctx.eval(&plan.root, 0)
 }
 
@@ -177,7 +178,8 @@ pub fn score_and_hold(
     places: &dyn PlaceSource,
     min_score: f32,
 ) -> (Vec<f32>, Vec<bool>) {
-    let mut ctx = Ctx { plan, s: series, places, theta: min_score, mode: Mode::Bounded, trace: None, order: 0 };
+    let mut ctx =
+        Ctx { plan, s: series, places, theta: min_score, mode: Mode::Bounded, trace: None, order: 0 };
     ctx.eval_held(&plan.root, 0)
 }
 
@@ -189,7 +191,15 @@ pub fn trace_frames(
     places: &dyn PlaceSource,
     min_score: f32,
 ) -> Vec<(String, usize, Vec<f32>)> {
-    let mut ctx = Ctx { plan, s: series, places, theta: min_score, mode: Mode::Exact, trace: Some(Vec::new()), order: 0 };
+    let mut ctx = Ctx {
+        plan,
+        s: series,
+        places,
+        theta: min_score,
+        mode: Mode::Exact,
+        trace: Some(Vec::new()),
+        order: 0,
+    };
     ctx.eval(&plan.root, 0);
     let mut out = ctx.trace.expect("set");
     // eval pushes in post-order; the root is last. Re-order by recorded pre-order index.
@@ -210,7 +220,13 @@ pub struct Located {
 
 /// The place where the plan holds at frame `i` of the series (None when no per-place
 /// node holds there: a query of densities only, or a `NOT`).
-pub fn locate(plan: &Plan, series: &LogSeries, places: &dyn PlaceSource, i: usize, min_score: f32) -> Option<Located> {
+pub fn locate(
+    plan: &Plan,
+    series: &LogSeries,
+    places: &dyn PlaceSource,
+    i: usize,
+    min_score: f32,
+) -> Option<Located> {
     fn walk<'a>(n: &'a Node, out: &mut Vec<&'a PlacesNode>) {
         match n {
             Node::Not(_) => {}
@@ -271,11 +287,19 @@ struct Ctx<'a> {
 }
 
 /// A per-place composition at place `k` of `rows` (frame `i`).
-fn place_value(e: &PlaceExpr, rows: &PlaceRows, k: usize, width: usize, factors: &[Vec<f32>], i: usize) -> f32 {
+fn place_value(
+    e: &PlaceExpr,
+    rows: &PlaceRows,
+    k: usize,
+    width: usize,
+    factors: &[Vec<f32>],
+    i: usize,
+) -> f32 {
     match e {
         PlaceExpr::Test { attr, slot, op, threshold, regions } => {
             let vehicle_only = !is_map_tag(*attr);
-            if rows.regions[k] & regions != *regions || (vehicle_only && rows.kinds[k] != PlaceKind::Vehicle) {
+            if rows.regions[k] & regions != *regions || (vehicle_only && rows.kinds[k] != PlaceKind::Vehicle)
+            {
                 return 0.0;
             }
             test_score(*attr, *op, *threshold, rows.values[k * width + slot])
@@ -290,7 +314,8 @@ fn place_value(e: &PlaceExpr, rows: &PlaceRows, k: usize, width: usize, factors:
             a * place_value(y, rows, k, width, factors, i)
         }
         PlaceExpr::Or(x, y) => {
-            let (a, b) = (place_value(x, rows, k, width, factors, i), place_value(y, rows, k, width, factors, i));
+            let (a, b) =
+                (place_value(x, rows, k, width, factors, i), place_value(y, rows, k, width, factors, i));
             a + b - a * b
         }
         PlaceExpr::Frame(f) => factors[*f][i],
@@ -392,6 +417,9 @@ impl Ctx<'_> {
             self.trace = trace;
             v
         });
+        if p.bound_is_exact && self.mode != Mode::BruteForce {
+            return bound.unwrap_or_else(|| vec![0.0; n]);
+        }
         let width = self.plan.place_attributes.len();
         let mut rows = PlaceRows::default();
         (0..n)
@@ -535,7 +563,12 @@ pub fn spans(scores: &[f32], series: &LogSeries, opts: SpanOptions) -> Vec<HitSp
 
 /// [`spans`], with each span's best moment taken among the frames where the query holds
 /// (`held`, from [`score_and_hold`]) when it has any.
-pub fn spans_held(scores: &[f32], held: Option<&[bool]>, series: &LogSeries, opts: SpanOptions) -> Vec<HitSpan> {
+pub fn spans_held(
+    scores: &[f32],
+    held: Option<&[bool]>,
+    series: &LogSeries,
+    opts: SpanOptions,
+) -> Vec<HitSpan> {
     let mut out: Vec<HitSpan> = Vec::new();
     // The open span's hit frames: (frame in the log, score, whether the query holds there).
     let mut hits: Vec<(usize, f32, bool)> = Vec::new();
@@ -674,7 +707,10 @@ mod tests {
         // wherever a frame can be a hit.
         let brute = score_frames_brute_force(&plan, &s, &places, 0.5);
         for (b, x) in bounded.iter().zip(&brute) {
-            assert!((b >= &0.5) == (x >= &0.5) && (b < &0.5 || (b - x).abs() < 1e-6), "{q}: {bounded:?} {brute:?}");
+            assert!(
+                (b >= &0.5) == (x >= &0.5) && (b < &0.5 || (b - x).abs() < 1e-6),
+                "{q}: {bounded:?} {brute:?}"
+            );
         }
         bounded
     }

@@ -70,6 +70,10 @@ pub struct PlacesNode {
     /// value: every operator above the node keeps frames below the minimum score below
     /// it (`AND`, `FOR` and the temporal operators; not `NOT` or `OR`).
     pub cut_at_min_score: bool,
+    /// The bound is the exact frame value (one `>` test alone: its pooled column is the
+    /// maximum over the places), so no place is read to score; places are still read to
+    /// say where a hit is.
+    pub bound_is_exact: bool,
 }
 
 /// A composition at one place.
@@ -252,7 +256,13 @@ enum Compiled {
     /// Per place. `anchored`: true when some test or region holds at the place (not only
     /// negations), so that the composition says something about that place; `regions_only`:
     /// only region operands, which the frame-level presence columns answer.
-    Spatial { expr: PlaceExpr, factors: Vec<Node>, bound: Option<Node>, label: String, regions_only: bool },
+    Spatial {
+        expr: PlaceExpr,
+        factors: Vec<Node>,
+        bound: Option<Node>,
+        label: String,
+        regions_only: bool,
+    },
     /// `NOT x` of a per-place `x`: per place when composed with an anchored operand, else
     /// `1 - x` pooled (no place satisfies `x`).
     Negated(Box<Compiled>),
@@ -291,7 +301,9 @@ fn shift_frames(e: PlaceExpr, by: usize) -> PlaceExpr {
     match e {
         PlaceExpr::Frame(i) => PlaceExpr::Frame(i + by),
         PlaceExpr::Not(x) => PlaceExpr::Not(Box::new(shift_frames(*x, by))),
-        PlaceExpr::And(x, y) => PlaceExpr::And(Box::new(shift_frames(*x, by)), Box::new(shift_frames(*y, by))),
+        PlaceExpr::And(x, y) => {
+            PlaceExpr::And(Box::new(shift_frames(*x, by)), Box::new(shift_frames(*y, by)))
+        }
         PlaceExpr::Or(x, y) => PlaceExpr::Or(Box::new(shift_frames(*x, by)), Box::new(shift_frames(*y, by))),
         other => other,
     }
@@ -362,16 +374,19 @@ impl Compiler {
             Compiled::Spatial { regions_only: true, bound, .. } => {
                 bound.unwrap_or(Node::Present { label: "full".into(), columns: vec![] })
             }
-            // One `>` test alone: its pooled column is its frame value (vehicle tags pool over
-            // the vehicles, map tags over the cells), no places to read.
-            Compiled::Spatial { expr: PlaceExpr::Test { .. }, bound: Some(test), .. } => test,
-            Compiled::Spatial { expr, factors, bound, label, .. } => Node::Places(Box::new(PlacesNode {
-                label,
-                expr,
-                factors,
-                bound: bound.map(Box::new),
-                cut_at_min_score: false,
-            })),
+            Compiled::Spatial { expr, factors, bound, label, .. } => {
+                // One `>` test alone: its pooled column is its frame value (vehicle tags pool
+                // over the vehicles, map tags over the cells).
+                let bound_is_exact = matches!(expr, PlaceExpr::Test { .. }) && bound.is_some();
+                Node::Places(Box::new(PlacesNode {
+                    label: if bound_is_exact { label } else { format!("{label} at one place") },
+                    expr,
+                    factors,
+                    bound: bound.map(Box::new),
+                    cut_at_min_score: false,
+                    bound_is_exact,
+                }))
+            }
         }
     }
 
@@ -392,7 +407,13 @@ impl Compiler {
                     let names: Vec<&str> = scope.iter().rev().map(|r| r.name()).collect();
                     label = format!("{label} IN {}", names.join(" IN "));
                 }
-                let test = Node::Test { label: label.clone(), attr: *attr, op: cmp.op, threshold: cmp.value, columns: cols };
+                let test = Node::Test {
+                    label: label.clone(),
+                    attr: *attr,
+                    op: cmp.op,
+                    threshold: cmp.value,
+                    columns: cols,
+                };
                 if !crate::places::is_spatial(*attr) || self.pooled {
                     return Compiled::Frame(test);
                 }
@@ -401,7 +422,13 @@ impl Compiler {
                 // The pooled maximum bounds a `>` test; nothing pooled bounds a `<` test.
                 let bound = (!passes_at_zero(cmp.op, cmp.value)).then_some(test);
                 Compiled::Spatial {
-                    expr: PlaceExpr::Test { attr: *attr, slot, op: cmp.op, threshold: cmp.value, regions: bits },
+                    expr: PlaceExpr::Test {
+                        attr: *attr,
+                        slot,
+                        op: cmp.op,
+                        threshold: cmp.value,
+                        regions: bits,
+                    },
                     factors: vec![],
                     bound,
                     label,
@@ -456,7 +483,8 @@ impl Compiler {
                     }
                 }
                 let parts: Vec<&Expr> = if others.is_empty() { regions } else { others };
-                let mut nodes = parts.into_iter().map(|e| self.compile(e, &scope)).collect::<Vec<_>>().into_iter();
+                let mut nodes =
+                    parts.into_iter().map(|e| self.compile(e, &scope)).collect::<Vec<_>>().into_iter();
                 let first = nodes.next().expect("an AND has operands");
                 let first = self.to_frame(first);
                 let node = nodes.fold(first, |acc, n| {
@@ -492,7 +520,9 @@ impl Compiler {
                 rhs: self.frame(rhs, scope),
                 within_ms: within.map(|d| d.millis),
             }),
-            ExprKind::During(x, y) => Compiled::Frame(Node::During(self.frame(x, scope), self.frame(y, scope))),
+            ExprKind::During(x, y) => {
+                Compiled::Frame(Node::During(self.frame(x, scope), self.frame(y, scope)))
+            }
         }
     }
 }
@@ -597,7 +627,7 @@ impl Node {
                 None => op.keyword().to_string(),
             },
             Node::During(..) => "DURING".to_string(),
-            Node::Places(p) => format!("{} at one place", p.label),
+            Node::Places(p) => p.label.clone(),
         }
     }
 

@@ -346,7 +346,12 @@ impl LogEmbeddings {
     /// blobs, then the intersection blobs, as [`crate::places::frame_places`] orders them
     /// for a tagger without tracks), from its embedding `a` and calibration offset. A
     /// vehicle tag is 0 at intersections; a map tag is the maximum over the place.
-    pub fn place_values(&self, attribute: Attribute, a: &[f32], logit_offset: f32) -> Result<Vec<Vec<f32>>, StoredError> {
+    pub fn place_values(
+        &self,
+        attribute: Attribute,
+        a: &[f32],
+        logit_offset: f32,
+    ) -> Result<Vec<Vec<f32>>, StoredError> {
         let de = self.embedding_dim;
         if a.len() != de {
             return Err(StoredError(format!("the attribute embedding has {} values, E has {de}", a.len())));
