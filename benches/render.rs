@@ -90,6 +90,8 @@ fn main() {
             heat: plan.attributes(),
             thumb_size: 720,
             min_score: 0.5,
+            tagger: searcher.manifest().tagger.clone(),
+            model: searcher.manifest().model.clone(),
         };
         let written = write_report(&out, &input, &|| {}).unwrap();
         times.push(t.elapsed().as_secs_f64());

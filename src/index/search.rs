@@ -287,8 +287,8 @@ impl Searcher {
             }
             if j - i > 1 {
                 for h in &hits[i..j] {
-                    if !keys.contains_key(&h.log) {
-                        keys.insert(h.log, self.log(h.log)?.key);
+                    if let std::collections::hash_map::Entry::Vacant(e) = keys.entry(h.log) {
+                        e.insert(self.log(h.log)?.key);
                     }
                 }
                 hits[i..j].sort_by(|a, b| {

@@ -31,7 +31,7 @@ pub fn check(expr: Expr, src: &str, notes: &mut Vec<Note>) -> Result<Expr, Query
             let (a, b) = (check(*a, src, notes)?, check(*b, src, notes)?);
             for (x, other) in [(&a, &b), (&b, &a)] {
                 if let Some(attr) = density_test(x) {
-                    if !matches!(density_test(other), Some(_)) {
+                    if density_test(other).is_none() {
                         notes.push(Note {
                             span: x.span,
                             message: format!(

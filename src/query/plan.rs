@@ -204,7 +204,7 @@ impl Plan {
     fn compile_with(query: &Query, pooled: bool) -> Plan {
         let mut c = Compiler { columns: Vec::new(), place_attributes: Vec::new(), pooled };
         let compiled = c.compile(&query.expr, &[]);
-        let mut root = c.to_frame(compiled);
+        let mut root = c.pooled_frame(compiled);
         mark_cuts(&mut root, true);
         Plan { query: query.to_string(), root, columns: c.columns, place_attributes: c.place_attributes }
     }
@@ -365,10 +365,10 @@ impl Compiler {
     }
 
     /// A frame-level value: a per-place composition pooled over the frame's places.
-    fn to_frame(&mut self, c: Compiled) -> Node {
+    fn pooled_frame(&mut self, c: Compiled) -> Node {
         match c {
             Compiled::Frame(n) => n,
-            Compiled::Negated(x) => Node::Not(Box::new(self.to_frame(*x))),
+            Compiled::Negated(x) => Node::Not(Box::new(self.pooled_frame(*x))),
             // Regions alone: the presence columns (the `front` region always has cells, even
             // where it has no place).
             Compiled::Spatial { regions_only: true, bound, .. } => {
@@ -392,7 +392,7 @@ impl Compiler {
 
     fn frame(&mut self, e: &Expr, scope: &[Region]) -> Box<Node> {
         let c = self.compile(e, scope);
-        Box::new(self.to_frame(c))
+        Box::new(self.pooled_frame(c))
     }
 
     fn compile(&mut self, expr: &Expr, scope: &[Region]) -> Compiled {
@@ -486,9 +486,9 @@ impl Compiler {
                 let mut nodes =
                     parts.into_iter().map(|e| self.compile(e, &scope)).collect::<Vec<_>>().into_iter();
                 let first = nodes.next().expect("an AND has operands");
-                let first = self.to_frame(first);
+                let first = self.pooled_frame(first);
                 let node = nodes.fold(first, |acc, n| {
-                    let n = self.to_frame(n);
+                    let n = self.pooled_frame(n);
                     Node::And(Box::new(acc), Box::new(n))
                 });
                 Compiled::Frame(node)
@@ -498,7 +498,7 @@ impl Compiler {
                 if Self::is_anchored(&a) || Self::is_anchored(&b) {
                     self.join(a, b, true)
                 } else {
-                    let (a, b) = (self.to_frame(a), self.to_frame(b));
+                    let (a, b) = (self.pooled_frame(a), self.pooled_frame(b));
                     Compiled::Frame(Node::And(Box::new(a), Box::new(b)))
                 }
             }
@@ -507,7 +507,7 @@ impl Compiler {
                 if Self::is_anchored(&a) && Self::is_anchored(&b) {
                     self.join(a, b, false)
                 } else {
-                    let (a, b) = (self.to_frame(a), self.to_frame(b));
+                    let (a, b) = (self.pooled_frame(a), self.pooled_frame(b));
                     Compiled::Frame(Node::Or(Box::new(a), Box::new(b)))
                 }
             }
