@@ -37,8 +37,8 @@ const STEPS: usize = 250;
 const FRAME_NS: u64 = 100_000_000;
 const SEED: u64 = 0x5d5e_a2c4_2020;
 const COMMIT_EVERY: usize = 200;
-const WARMUP: usize = 10;
-const REPS: usize = 200;
+const WARMUP: usize = 5;
+const REPS: usize = 100;
 /// Where the index goes when set (kept after the run).
 const DIR_ENV: &str = "SDVSEARCH_BENCH_DIR";
 

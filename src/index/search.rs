@@ -245,11 +245,35 @@ impl Searcher {
             hits.extend(found.into_iter().map(|span| Hit { log, span, log_score, log_spans: n }));
             frames_evaluated += series.len() as u64;
         };
+        let sparse = plan.sparse_frames().filter(|s| s.is_frame_level() && *s != Support::All);
+        let mut sparse_frames = 0u64;
         let logs_evaluated =
             if runs_on_support_frames(plan) && support.is_frame_level() && support != Support::All {
                 self.scan_frames(&*self.frame_query(&support), plan, |log, series, places| {
                     add(log, series, places, &mut hits)
                 })?
+            } else if let Some(frames) = sparse {
+                // Temporal operators on operands that are 0 outside their terms: the frames
+                // of the terms alone say which logs have a hit (Plan::sparse_frames); only
+                // those logs are read whole, for their exact spans.
+                let mut with_hits = Vec::new();
+                self.scan_frames(&*self.frame_query(&frames), plan, |log, series, places| {
+                    sparse_frames += series.len() as u64;
+                    if score_frames(plan, series, places, opts.spans.min_score)
+                        .iter()
+                        .any(|&v| v >= opts.spans.min_score)
+                    {
+                        with_hits.push(log);
+                    }
+                })?;
+                let mut reader = ColumnReader::default();
+                for &log in &with_hits {
+                    let series = reader.read(self, log, &plan.columns)?;
+                    reader.open_places(self.searcher.segment_reader(log.segment), &plan.place_attributes)?;
+                    let places = reader.places(&series, log, &plan.place_attributes);
+                    add(log, &series, &places, &mut hits);
+                }
+                with_hits.len() as u64
             } else {
                 let candidates = self.logs_matching(&support)?;
                 let mut reader = ColumnReader::default();
@@ -262,6 +286,7 @@ impl Searcher {
                 candidates.len() as u64
             };
         self.rank(&mut hits)?;
+        let frames_evaluated = frames_evaluated + sparse_frames;
         Ok(SearchResult { hits, logs_in_index: self.num_logs()?, logs_evaluated, frames_evaluated, support })
     }
 
@@ -555,17 +580,24 @@ pub struct IndexPlaces<'a> {
     geom: Option<&'a FastColumn<u64>>,
     columns: &'a [FastColumn<u64>],
     attributes: &'a [Attribute],
+    buf: std::cell::RefCell<Vec<u64>>,
 }
 
 impl PlaceSource for IndexPlaces<'_> {
     fn places(&self, i: usize, attributes: &[Attribute], out: &mut PlaceRows) {
         out.clear();
         let (Some(geom), Some(&doc)) = (self.geom, self.docs.get(i)) else { return };
+        // Every place field has one value per place, so their values of a document share
+        // one row range (checked against each column's length when opened).
         let rows = geom.index.value_row_ids(doc);
         let n = (rows.end - rows.start) as usize;
-        let mut buf = vec![0u64; n];
+        if n == 0 {
+            return;
+        }
+        let mut buf = self.buf.borrow_mut();
+        buf.resize(n, 0);
         geom.values.get_range(u64::from(rows.start), &mut buf);
-        for &g in &buf {
+        for &g in buf.iter() {
             let g = schema::unpack_geom(g);
             out.kinds.push(g.kind);
             out.regions.push(g.regions);
@@ -574,12 +606,11 @@ impl PlaceSource for IndexPlaces<'_> {
         for (k, a) in attributes.iter().enumerate() {
             let Some(j) = self.attributes.iter().position(|x| x == a) else { continue };
             let col = &self.columns[j];
-            let r = col.index.value_row_ids(doc);
-            if (r.end - r.start) as usize != n {
+            if col.values.num_vals() < rows.end {
                 // A column short of places (a corrupt segment): its values read as 0.
                 continue;
             }
-            col.values.get_range(u64::from(r.start), &mut buf);
+            col.values.get_range(u64::from(rows.start), &mut buf);
             let c = Column::Score(*a, crate::query::Region::Full);
             for (p, &q) in buf.iter().enumerate() {
                 out.values[p * attributes.len() + k] = schema::dequantize(c, q);
@@ -627,6 +658,7 @@ impl ColumnReader {
             geom: self.place_geom.as_ref(),
             columns: &self.place_columns,
             attributes: &self.place_attributes,
+            buf: Default::default(),
         }
     }
 
@@ -637,6 +669,7 @@ impl ColumnReader {
             geom: self.place_geom.as_ref(),
             columns: &self.place_columns,
             attributes: &self.place_attributes,
+            buf: Default::default(),
         }
     }
 

@@ -411,15 +411,30 @@ impl Ctx<'_> {
     fn places_node(&mut self, p: &PlacesNode, depth: usize) -> Vec<f32> {
         let n = self.s.len();
         let factors: Vec<Vec<f32>> = p.factors.iter().map(|f| self.eval(f, depth + 1)).collect();
-        let bound = p.bound.as_ref().filter(|_| self.mode != Mode::BruteForce).map(|b| {
+        // Brute force reads places wherever a place can matter: everywhere but where the
+        // pooled column is itself the answer (one test alone).
+        let bound = p.bound.as_ref().filter(|_| self.mode != Mode::BruteForce || p.bound_is_exact).map(|b| {
             let trace = self.trace.take();
             let v = self.eval(b, depth + 1);
             self.trace = trace;
             v
         });
-        if p.bound_is_exact && self.mode != Mode::BruteForce {
+        if p.bound_is_exact {
             return bound.unwrap_or_else(|| vec![0.0; n]);
         }
+        let absent: Vec<Vec<f32>> = if self.mode == Mode::BruteForce {
+            Vec::new()
+        } else {
+            p.absent
+                .iter()
+                .map(|b| {
+                    let trace = self.trace.take();
+                    let v = self.eval(b, depth + 1);
+                    self.trace = trace;
+                    v
+                })
+                .collect()
+        };
         let width = self.plan.place_attributes.len();
         let mut rows = PlaceRows::default();
         (0..n)
@@ -432,6 +447,10 @@ impl Ctx<'_> {
                     // Below the minimum score whatever the places say; the operators above
                     // keep it below (see `PlacesNode::cut_at_min_score`).
                     return b;
+                }
+                if !absent.is_empty() && absent.iter().all(|a| a[i] <= 0.0) {
+                    // No place has any negated operand: the negations are 1 everywhere.
+                    return b.clamp(0.0, 1.0);
                 }
                 self.places.places(i, &self.plan.place_attributes, &mut rows);
                 (0..rows.len())

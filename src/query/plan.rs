@@ -74,6 +74,10 @@ pub struct PlacesNode {
     /// maximum over the places), so no place is read to score; places are still read to
     /// say where a hit is.
     pub bound_is_exact: bool,
+    /// For `x AND NOT y AND ...` with one `>` test `x` (and frame factors): bounds of the
+    /// negated operands. On a frame where every one is 0, no place has any of them, every
+    /// negation is 1 and the bound is the exact value: no place is read.
+    pub absent: Vec<Node>,
 }
 
 /// A composition at one place.
@@ -212,6 +216,57 @@ impl Plan {
     /// Where the root can be above 0.
     pub fn support(&self) -> Support {
         support(&self.root, &self.columns)
+    }
+
+    /// For a plan with temporal operators: the frames outside which every operand is 0, as
+    /// one frame-level support (the union of the operands' supports), when evaluating only
+    /// those frames tells exactly which logs have a hit. That holds when no operand can be
+    /// above 0 outside its terms (no `NOT`, no test that passes at 0, no fixed region) and
+    /// no temporal operator reads another's output (`THEN`'s value fills the gap between
+    /// its episodes, which the frames of the operands do not have). None otherwise.
+    pub fn sparse_frames(&self) -> Option<Support> {
+        fn temporal(n: &Node) -> bool {
+            matches!(n, Node::For(..) | Node::Seq { .. } | Node::During(..))
+        }
+        fn leaves(n: &Node, columns: &[Column], under_temporal: bool, out: &mut Vec<Support>) -> bool {
+            match n {
+                Node::Not(_) => false,
+                Node::Test { .. } | Node::Present { .. } => {
+                    let s = support(n, columns);
+                    if s == Support::All {
+                        return false;
+                    }
+                    out.push(s);
+                    true
+                }
+                Node::Places(p) => match &p.bound {
+                    Some(b) if p.factors.is_empty() => {
+                        let s = support(b, columns);
+                        if s == Support::All || !s.is_frame_level() {
+                            return false;
+                        }
+                        out.push(s);
+                        true
+                    }
+                    _ => false,
+                },
+                other => {
+                    let t = temporal(other);
+                    if t && under_temporal {
+                        return false;
+                    }
+                    other.children().into_iter().all(|c| leaves(c, columns, under_temporal || t, out))
+                }
+            }
+        }
+        if !temporal(&self.root) && !self.root.children().iter().any(|c| temporal(c)) {
+            return None;
+        }
+        let mut parts = Vec::new();
+        if !leaves(&self.root, &self.columns, false, &mut parts) {
+            return None;
+        }
+        Some(Support::or(parts))
     }
 
     /// The attributes the plan reads.
@@ -364,6 +419,76 @@ impl Compiler {
         Compiled::Spatial { expr, factors: fa, bound, label, regions_only }
     }
 
+    /// An upper bound, from the pooled columns, of a composition's value at any place.
+    fn place_bound(&mut self, e: &PlaceExpr) -> Option<Node> {
+        match e {
+            PlaceExpr::Test { attr, op, threshold, regions, .. } => {
+                if passes_at_zero(*op, *threshold) {
+                    return None;
+                }
+                let mut scope: Vec<Region> = Region::ALL
+                    .iter()
+                    .copied()
+                    .filter(|&r| regions & crate::places::region_bit(r) != 0)
+                    .collect();
+                if scope.is_empty() {
+                    scope.push(Region::Full);
+                }
+                let columns = scope.iter().map(|&r| self.col(Column::Score(*attr, r))).collect();
+                Some(Node::Test {
+                    label: format!("{attr}"),
+                    attr: *attr,
+                    op: *op,
+                    threshold: *threshold,
+                    columns,
+                })
+            }
+            PlaceExpr::And(x, y) => {
+                let (a, b) = (self.place_bound(x), self.place_bound(y));
+                and_bound(a, b)
+            }
+            PlaceExpr::Or(x, y) => match (self.place_bound(x), self.place_bound(y)) {
+                (Some(a), Some(b)) => Some(Node::Or(Box::new(a), Box::new(b))),
+                _ => None,
+            },
+            PlaceExpr::Region(_) | PlaceExpr::Not(_) | PlaceExpr::Frame(_) => None,
+        }
+    }
+
+    /// [`PlacesNode::absent`]: the bounds of the negated conjuncts of `x AND NOT y AND ...`
+    /// when its other conjuncts are one test and frame factors; empty otherwise.
+    fn absent_bounds(&mut self, e: &PlaceExpr) -> Vec<Node> {
+        fn conjuncts<'a>(e: &'a PlaceExpr, out: &mut Vec<&'a PlaceExpr>) {
+            match e {
+                PlaceExpr::And(x, y) => {
+                    conjuncts(x, out);
+                    conjuncts(y, out);
+                }
+                other => out.push(other),
+            }
+        }
+        let mut parts = Vec::new();
+        conjuncts(e, &mut parts);
+        let tests = parts.iter().filter(|p| matches!(p, PlaceExpr::Test { .. })).count();
+        let others = parts
+            .iter()
+            .filter(|p| !matches!(p, PlaceExpr::Test { .. } | PlaceExpr::Not(_) | PlaceExpr::Frame(_)))
+            .count();
+        if tests != 1 || others != 0 {
+            return Vec::new();
+        }
+        let mut out = Vec::new();
+        for p in parts {
+            if let PlaceExpr::Not(inner) = p {
+                match self.place_bound(inner) {
+                    Some(b) => out.push(b),
+                    None => return Vec::new(),
+                }
+            }
+        }
+        out
+    }
+
     /// A frame-level value: a per-place composition pooled over the frame's places.
     fn pooled_frame(&mut self, c: Compiled) -> Node {
         match c {
@@ -378,6 +503,7 @@ impl Compiler {
                 // One `>` test alone: its pooled column is its frame value (vehicle tags pool
                 // over the vehicles, map tags over the cells).
                 let bound_is_exact = matches!(expr, PlaceExpr::Test { .. }) && bound.is_some();
+                let absent = if bound.is_some() { self.absent_bounds(&expr) } else { Vec::new() };
                 Node::Places(Box::new(PlacesNode {
                     label: if bound_is_exact { label } else { format!("{label} at one place") },
                     expr,
@@ -385,6 +511,7 @@ impl Compiler {
                     bound: bound.map(Box::new),
                     cut_at_min_score: false,
                     bound_is_exact,
+                    absent,
                 }))
             }
         }
