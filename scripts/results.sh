@@ -90,7 +90,11 @@ rm -rf "$learned" "$track"
     echo "Balanced accuracy of each saved query's hits (log level and timestamp level) against the same"
     echo "query evaluated on the ground truth of the actors the LiDAR saw (docs/ATTRIBUTES.md, \"Observed"
     echo "actors\"), with the learned tagger and with the track tagger on those actors' tracks (the upper"
-    echo "bound). Produced by \`scripts/results.sh\`:"
+    echo "bound). Compositions are evaluated per place (GRAMMAR.md, \"Places\"), on the index and on the"
+    echo "ground truth alike. The last two columns run the same query with every operand pooled over its"
+    echo "region before composing (how sdvsearch read queries before per-place composition) on the same"
+    echo "index, and count its hit logs and hit timestamps that the per-place ground truth does not have."
+    echo "Produced by \`scripts/results.sh\`:"
     echo
     echo '```'
     echo "sdvsearch index build --logs ${TEST[*]} --index $learned"

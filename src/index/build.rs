@@ -464,6 +464,7 @@ pub(crate) fn log_operations(
     head.add_u64(fields.t_ms, meta.frame_ms);
     head.add_u64(fields.n_steps, scores.len() as u64);
     head.add_text(fields.meta, serde_json::to_string(&meta)?);
+    head.add_u64(fields.key_hash, schema::key_hash(&meta.key));
     // Every document has every single-valued column, so that each column is dense.
     for &f in &fields.columns {
         head.add_u64(f, 0);

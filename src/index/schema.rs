@@ -45,6 +45,14 @@ pub const SDV_X_CM: &str = "sdv_x_cm";
 pub const SDV_Y_CM: &str = "sdv_y_cm";
 pub const SDV_YAW_MDEG: &str = "sdv_yaw_mdeg";
 pub const PLACE_GEOM: &str = "pl_geom";
+/// On log documents only: [`key_hash`] of the log's key, the tie-break of the ranking.
+pub const KEY_HASH: &str = "key_hash";
+
+/// A stable 64-bit hash of a log's key (FNV-1a): hits that tie on score and duration are
+/// ranked by it, the same whatever the build's segments or jobs.
+pub fn key_hash(key: &str) -> u64 {
+    key.bytes().fold(0xcbf2_9ce4_8422_2325, |h, b| (h ^ u64::from(b)).wrapping_mul(0x0100_0000_01b3))
+}
 pub const PLACE_TRACK: &str = "pl_track";
 /// The `kind` of log documents.
 pub const KIND_LOG: &str = "log";
@@ -66,6 +74,7 @@ pub struct Fields {
     pub sdv_yaw_mdeg: Field,
     pub place_geom: Field,
     pub place_track: Field,
+    pub key_hash: Field,
     /// By [`Attribute::index`]; `None` for the attributes that are not per place.
     pub place_values: Vec<Option<Field>>,
 }
@@ -202,6 +211,7 @@ pub fn build() -> (Schema, Fields) {
     let sdv_yaw_mdeg = b.add_u64_field(SDV_YAW_MDEG, fast_u64());
     let place_geom = b.add_u64_field(PLACE_GEOM, fast_u64());
     let place_track = b.add_u64_field(PLACE_TRACK, fast_u64());
+    let key_hash = b.add_u64_field(KEY_HASH, fast_u64());
     let place_values = Attribute::ALL
         .iter()
         .map(|&a| crate::places::is_spatial(a).then(|| b.add_u64_field(&place_field_name(a), fast_u64())))
@@ -221,6 +231,7 @@ pub fn build() -> (Schema, Fields) {
         sdv_yaw_mdeg,
         place_geom,
         place_track,
+        key_hash,
         place_values,
     };
     (schema, fields)
@@ -240,6 +251,7 @@ pub fn fields(schema: &Schema) -> Result<Fields, String> {
         sdv_yaw_mdeg: get(SDV_YAW_MDEG)?,
         place_geom: get(PLACE_GEOM)?,
         place_track: get(PLACE_TRACK)?,
+        key_hash: get(KEY_HASH)?,
         place_values,
         log_key: get(LOG_KEY)?,
         kind: get(KIND)?,

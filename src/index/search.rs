@@ -290,9 +290,8 @@ impl Searcher {
         Ok(SearchResult { hits, logs_in_index: self.num_logs()?, logs_evaluated, frames_evaluated, support })
     }
 
-    /// Ranks hits by score, then duration (longer first), then log key and start: the
-    /// order does not depend on how the index was built (segments, `--jobs`). Keys are read
-    /// only for hits that tie on score and duration.
+    /// Ranks hits by score, then duration (longer first), then a hash of the log's key and
+    /// start: the order does not depend on how the index was built (segments, `--jobs`).
     fn rank(&self, hits: &mut [Hit]) -> Result<()> {
         let primary = |a: &Hit, b: &Hit| {
             b.span
@@ -303,7 +302,10 @@ impl Searcher {
         hits.sort_by(|a, b| {
             primary(a, b).then(a.log.cmp(&b.log)).then(a.span.start_ms.cmp(&b.span.start_ms))
         });
-        let mut keys: std::collections::HashMap<LogRef, String> = std::collections::HashMap::new();
+        // The tie-break: a hash of each log's key (a fast field of its log document), then,
+        // for two logs whose hashes collide, the keys themselves.
+        let mut columns: std::collections::HashMap<u32, FastColumn<u64>> = std::collections::HashMap::new();
+        let mut hashes: std::collections::HashMap<LogRef, u64> = std::collections::HashMap::new();
         let mut i = 0;
         while i < hits.len() {
             let mut j = i + 1;
@@ -312,13 +314,38 @@ impl Searcher {
             }
             if j - i > 1 {
                 for h in &hits[i..j] {
-                    if let std::collections::hash_map::Entry::Vacant(e) = keys.entry(h.log) {
-                        e.insert(self.log(h.log)?.key);
+                    if hashes.contains_key(&h.log) {
+                        continue;
                     }
+                    let col = match columns.entry(h.log.segment) {
+                        std::collections::hash_map::Entry::Occupied(e) => e.into_mut(),
+                        std::collections::hash_map::Entry::Vacant(e) => {
+                            let seg = self.searcher.segment_reader(h.log.segment);
+                            e.insert(seg.fast_fields().u64(schema::KEY_HASH)?)
+                        }
+                    };
+                    hashes.insert(h.log, col.first(h.log.doc).unwrap_or(0));
                 }
-                hits[i..j].sort_by(|a, b| {
-                    keys[&a.log].cmp(&keys[&b.log]).then(a.span.start_ms.cmp(&b.span.start_ms))
+                let group = &mut hits[i..j];
+                group.sort_by(|a, b| {
+                    hashes[&a.log].cmp(&hashes[&b.log]).then(a.span.start_ms.cmp(&b.span.start_ms))
                 });
+                let collide =
+                    group.windows(2).any(|w| w[0].log != w[1].log && hashes[&w[0].log] == hashes[&w[1].log]);
+                if collide {
+                    let mut keys = std::collections::HashMap::new();
+                    for h in group.iter() {
+                        if let std::collections::hash_map::Entry::Vacant(e) = keys.entry(h.log) {
+                            e.insert(self.log(h.log)?.key);
+                        }
+                    }
+                    group.sort_by(|a, b| {
+                        hashes[&a.log]
+                            .cmp(&hashes[&b.log])
+                            .then_with(|| keys[&a.log].cmp(&keys[&b.log]))
+                            .then(a.span.start_ms.cmp(&b.span.start_ms))
+                    });
+                }
             }
             i = j;
         }

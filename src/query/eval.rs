@@ -762,6 +762,18 @@ mod tests {
         // IN anywhere in the AND scopes the one place.
         let a = run_places("stopped AND braking IN front", &frames);
         assert_eq!(a, and);
+        // De Morgan's laws, per place.
+        for (x, y) in [
+            ("NOT (stopped AND braking)", "NOT stopped OR NOT braking"),
+            ("NOT (stopped OR braking)", "NOT stopped AND NOT braking"),
+            ("NOT (stopped AND NOT parked)", "NOT stopped OR parked"),
+        ] {
+            let (a, b) = (run_places(x, &frames), run_places(y, &frames));
+            assert!(close(&a, &b), "{x}: {a:?}, {y}: {b:?}");
+        }
+        // A vehicle stopped and braking exists only in frame 1; "no such vehicle" elsewhere.
+        let no_both = run_places("NOT (stopped AND braking)", &frames);
+        assert!(close(&no_both, &[1.0, 0.28, 1.0, 1.0]), "{no_both:?}");
     }
 
     #[test]

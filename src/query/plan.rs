@@ -622,17 +622,32 @@ impl Compiler {
             }
             ExprKind::And(x, y) => {
                 let (a, b) = (self.compile(x, scope), self.compile(y, scope));
-                if Self::is_anchored(&a) || Self::is_anchored(&b) {
-                    self.join(a, b, true)
-                } else {
-                    let (a, b) = (self.pooled_frame(a), self.pooled_frame(b));
-                    Compiled::Frame(Node::And(Box::new(a), Box::new(b)))
+                match (a, b) {
+                    (a, b) if Self::is_anchored(&a) || Self::is_anchored(&b) => self.join(a, b, true),
+                    // NOT a AND NOT b = NOT (a OR b), per place.
+                    (Compiled::Negated(x), Compiled::Negated(y)) => {
+                        Compiled::Negated(Box::new(self.join(*x, *y, false)))
+                    }
+                    (a, b) => {
+                        let (a, b) = (self.pooled_frame(a), self.pooled_frame(b));
+                        Compiled::Frame(Node::And(Box::new(a), Box::new(b)))
+                    }
                 }
             }
             ExprKind::Or(x, y) => {
                 let (a, b) = (self.compile(x, scope), self.compile(y, scope));
+                let per_place = |c: &Compiled| !matches!(c, Compiled::Frame(_));
                 if Self::is_anchored(&a) && Self::is_anchored(&b) {
                     self.join(a, b, false)
+                } else if per_place(&a) && per_place(&b) {
+                    // A negation in an OR of per-place operands: NOT a OR b = NOT (a AND NOT b),
+                    // per place (so that De Morgan's laws hold).
+                    let negate = |c: Compiled| match c {
+                        Compiled::Negated(x) => *x,
+                        other => Compiled::Negated(Box::new(other)),
+                    };
+                    let (a, b) = (negate(a), negate(b));
+                    Compiled::Negated(Box::new(self.join(a, b, true)))
                 } else {
                     let (a, b) = (self.pooled_frame(a), self.pooled_frame(b));
                     Compiled::Frame(Node::Or(Box::new(a), Box::new(b)))
@@ -822,6 +837,46 @@ mod tests {
                 Support::Term(Column::Presence(Region::Crosswalk, Region::Front))
             ])
         );
+    }
+
+    #[test]
+    fn compositions_are_typed_per_place_or_per_frame() {
+        let is_places = |q: &str| matches!(plan(q).root, Node::Places(_));
+        // Per place: compositions of vehicle and map tags and regions.
+        assert!(is_places("blocked_by AND 4-way IN front"));
+        assert!(is_places("(stopped AND NOT parked) IN front"));
+        assert!(is_places("braking_for AND intersection"));
+        assert!(is_places("stopped AND vehicle_density >= 2"));
+        // Per frame: WHILE, a NOT alone, densities, regions alone.
+        assert!(matches!(plan("stopped WHILE braking").root, Node::And(..)));
+        assert!(matches!(plan("NOT stopped IN front").root, Node::Not(_)));
+        assert!(matches!(plan("vehicle_density >= 2 IN intersection").root, Node::Test { .. }));
+        assert!(matches!(plan("crosswalk IN front").root, Node::Present { .. }));
+        // `A AND NOT B` knows when B is absent everywhere; the pooled reading has no places.
+        match plan("(stopped AND NOT parked) IN front").root {
+            Node::Places(p) => assert_eq!(p.absent.len(), 1),
+            other => panic!("{other:?}"),
+        }
+        let pooled = Plan::compile_pooled(&parse("blocked_by AND 4-way IN front").unwrap());
+        assert!(pooled.place_attributes.is_empty());
+        assert!(matches!(pooled.root, Node::And(..)));
+    }
+
+    #[test]
+    fn temporal_plans_on_positive_operands_run_on_their_frames_first() {
+        let s = plan("braking IN front THEN stopped IN front WITHIN 5s").sparse_frames();
+        assert_eq!(
+            s,
+            Some(Support::Or(vec![
+                Support::Term(Column::Score(Attribute::Braking, Region::Front)),
+                Support::Term(Column::Score(Attribute::Stopped, Region::Front)),
+            ]))
+        );
+        assert!(plan("blocked_by IN front FOR 2s").sparse_frames().is_some());
+        // Not: a negation (above 0 off its terms), a pointwise plan, THEN over THEN.
+        assert_eq!(plan("NOT braking THEN stopped").sparse_frames(), None);
+        assert_eq!(plan("braking AND stopped").sparse_frames(), None);
+        assert_eq!(plan("(braking THEN stopped) THEN parked").sparse_frames(), None);
     }
 
     #[test]
