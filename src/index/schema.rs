@@ -311,6 +311,10 @@ pub fn quickwit_index_config() -> serde_json::Value {
         PLACE_TRACK.into(),
         "per place: 1 + the track's position in the log's track list".into(),
     ));
+    fields.push(fast(
+        KEY_HASH.into(),
+        "on the log document: a hash of the log's key (the ranking's tie-break)".into(),
+    ));
     for &a in Attribute::ALL.iter().filter(|&&a| crate::places::is_spatial(a)) {
         let c = Column::Score(a, crate::query::Region::Full);
         fields.push(fast_array(place_field_name(a), format!("per place: {a} in steps of {}", step(c))));
