@@ -495,6 +495,7 @@ pub(crate) fn log_operations(
             if yaw.is_finite() { (yaw * 1000.0).round() as u64 % 360_000 } else { 0 },
         );
         for p in &frame.places {
+            doc.add_u64(fields.place_where, schema::pack_where(p));
             doc.add_u64(fields.place_geom, schema::pack_geom(p));
             doc.add_u64(fields.place_track, p.track_id.as_deref().map_or(0, |t| track_of[t]));
             for (&a, f) in crate::labels::Attribute::ALL.iter().zip(&fields.place_values) {

@@ -11,8 +11,9 @@
 //!   per column that is above 0 (the candidate filter of a query).
 //!
 //! - each step document also holds the timestep's **places** ([`crate::places`]) as
-//!   multi-valued fast fields, one value per place in the same order in each: `pl_geom`
-//!   (kind, regions, position and extent in the SDV frame, packed by [`pack_geom`]),
+//!   multi-valued fast fields, one value per place in the same order in each: `pl_where`
+//!   (its kind and the regions it touches, [`pack_where`]: what queries read), `pl_geom`
+//!   (position and extent in the SDV frame, [`pack_geom`]),
 //!   `pl_track` (1 + the track's position in the log document's track list, 0 for none)
 //!   and `pl_<attribute>` for every per-place attribute, quantized as its columns are;
 //!   and the SDV's pose (`sdv_x_cm`, `sdv_y_cm`, `sdv_yaw_mdeg`), which places a place in
@@ -45,6 +46,7 @@ pub const SDV_X_CM: &str = "sdv_x_cm";
 pub const SDV_Y_CM: &str = "sdv_y_cm";
 pub const SDV_YAW_MDEG: &str = "sdv_yaw_mdeg";
 pub const PLACE_GEOM: &str = "pl_geom";
+pub const PLACE_WHERE: &str = "pl_where";
 /// On log documents only: [`key_hash`] of the log's key, the tie-break of the ranking.
 pub const KEY_HASH: &str = "key_hash";
 
@@ -73,6 +75,7 @@ pub struct Fields {
     pub sdv_y_cm: Field,
     pub sdv_yaw_mdeg: Field,
     pub place_geom: Field,
+    pub place_where: Field,
     pub place_track: Field,
     pub key_hash: Field,
     /// By [`Attribute::index`]; `None` for the attributes that are not per place.
@@ -84,24 +87,26 @@ pub fn place_field_name(a: Attribute) -> String {
     format!("pl_{}", a.name())
 }
 
-/// A place's kind, regions, centre and extent in one value (see [`unpack_geom`]):
-/// bits 0-5 the regions ([`crate::places::Place::regions`]), bit 6 the kind, then the
-/// centre's x and y in the SDV frame (decimetres + 2048, 12 bits each), the extent along
-/// and across (decimetres, 10 bits each) and the heading relative to the SDV (whole
-/// degrees, 9 bits).
+/// What queries read of a place (`pl_where`): bits 0-5 the regions it touches
+/// ([`crate::places::Place::regions`]), bit 6 its kind.
+pub fn pack_where(p: &crate::places::Place) -> u64 {
+    u64::from(p.regions & 0x3f) | (p.kind.code() << 6)
+}
+
+/// A place's centre and extent in one value (`pl_geom`, see [`unpack_geom`]): the centre's
+/// x and y in the SDV frame (decimetres + 2048, 12 bits each), the extent along and across
+/// (decimetres, 10 bits each) and the heading relative to the SDV (whole degrees, 9 bits).
 pub fn pack_geom(p: &crate::places::Place) -> u64 {
     let dm = |v: f64, bias: f64, max: f64| ((v * 10.0).round() + bias).clamp(0.0, max) as u64;
     let yaw = p.yaw.to_degrees().rem_euclid(360.0).round() as u64 % 360;
-    u64::from(p.regions & 0x3f)
-        | (p.kind.code() << 6)
-        | (dm(p.x_m, 2048.0, 4095.0) << 7)
-        | (dm(p.y_m, 2048.0, 4095.0) << 19)
-        | (dm(p.length_m, 0.0, 1023.0) << 31)
-        | (dm(p.width_m, 0.0, 1023.0) << 41)
-        | (yaw << 51)
+    dm(p.x_m, 2048.0, 4095.0)
+        | (dm(p.y_m, 2048.0, 4095.0) << 12)
+        | (dm(p.length_m, 0.0, 1023.0) << 24)
+        | (dm(p.width_m, 0.0, 1023.0) << 34)
+        | (yaw << 44)
 }
 
-/// What [`pack_geom`] packed.
+/// What [`pack_where`] and [`pack_geom`] packed.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct Geom {
     pub regions: u8,
@@ -113,16 +118,25 @@ pub struct Geom {
     pub yaw: f64,
 }
 
-pub fn unpack_geom(g: u64) -> Geom {
-    let bits = |shift: u32, n: u32| (g >> shift) & ((1 << n) - 1);
+/// The regions and kind of a `pl_where` value.
+pub fn unpack_where(w: u64) -> (u8, crate::places::PlaceKind) {
+    (
+        (w & 0x3f) as u8,
+        crate::places::PlaceKind::from_code((w >> 6) & 1).unwrap_or(crate::places::PlaceKind::Vehicle),
+    )
+}
+
+pub fn unpack_geom(geom: u64, where_: u64) -> Geom {
+    let bits = |shift: u32, n: u32| (geom >> shift) & ((1 << n) - 1);
+    let (regions, kind) = unpack_where(where_);
     Geom {
-        regions: bits(0, 6) as u8,
-        kind: crate::places::PlaceKind::from_code(bits(6, 1)).unwrap_or(crate::places::PlaceKind::Vehicle),
-        x_m: (bits(7, 12) as f64 - 2048.0) / 10.0,
-        y_m: (bits(19, 12) as f64 - 2048.0) / 10.0,
-        length_m: bits(31, 10) as f64 / 10.0,
-        width_m: bits(41, 10) as f64 / 10.0,
-        yaw: (bits(51, 9) as f64).to_radians(),
+        regions,
+        kind,
+        x_m: (bits(0, 12) as f64 - 2048.0) / 10.0,
+        y_m: (bits(12, 12) as f64 - 2048.0) / 10.0,
+        length_m: bits(24, 10) as f64 / 10.0,
+        width_m: bits(34, 10) as f64 / 10.0,
+        yaw: (bits(44, 9) as f64).to_radians(),
     }
 }
 
@@ -209,6 +223,7 @@ pub fn build() -> (Schema, Fields) {
     let sdv_x_cm = b.add_i64_field(SDV_X_CM, fast_i64());
     let sdv_y_cm = b.add_i64_field(SDV_Y_CM, fast_i64());
     let sdv_yaw_mdeg = b.add_u64_field(SDV_YAW_MDEG, fast_u64());
+    let place_where = b.add_u64_field(PLACE_WHERE, fast_u64());
     let place_geom = b.add_u64_field(PLACE_GEOM, fast_u64());
     let place_track = b.add_u64_field(PLACE_TRACK, fast_u64());
     let key_hash = b.add_u64_field(KEY_HASH, fast_u64());
@@ -230,6 +245,7 @@ pub fn build() -> (Schema, Fields) {
         sdv_y_cm,
         sdv_yaw_mdeg,
         place_geom,
+        place_where,
         place_track,
         key_hash,
         place_values,
@@ -250,6 +266,7 @@ pub fn fields(schema: &Schema) -> Result<Fields, String> {
         sdv_y_cm: get(SDV_Y_CM)?,
         sdv_yaw_mdeg: get(SDV_YAW_MDEG)?,
         place_geom: get(PLACE_GEOM)?,
+        place_where: get(PLACE_WHERE)?,
         place_track: get(PLACE_TRACK)?,
         key_hash: get(KEY_HASH)?,
         place_values,
@@ -304,8 +321,12 @@ pub fn quickwit_index_config() -> serde_json::Value {
         "the SDV's heading in the map frame, millidegrees in [0, 360000)".into(),
     ));
     fields.push(fast_array(
+        PLACE_WHERE.into(),
+        "per place: the regions it touches and its kind (packed)".into(),
+    ));
+    fields.push(fast_array(
         PLACE_GEOM.into(),
-        "per place: regions, kind, centre and extent in the SDV frame (packed)".into(),
+        "per place: centre and extent in the SDV frame, heading (packed)".into(),
     ));
     fields.push(fast_array(
         PLACE_TRACK.into(),

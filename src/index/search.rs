@@ -595,16 +595,17 @@ struct ColumnReader {
     n_steps: Option<FastColumn<u64>>,
     columns: Vec<FastColumn<u64>>,
     buf: Vec<u64>,
-    /// The place columns of the attributes last asked for, and the geometry column.
+    /// The place columns of the attributes last asked for, and `pl_where`.
     place_attributes: Vec<Attribute>,
     place_columns: Vec<FastColumn<u64>>,
-    place_geom: Option<FastColumn<u64>>,
+    place_where: Option<FastColumn<u64>>,
 }
 
 /// The places of a series' frames, read from the index's place columns on demand.
 pub struct IndexPlaces<'a> {
     docs: Vec<DocId>,
-    geom: Option<&'a FastColumn<u64>>,
+    /// `pl_where`: each place's regions and kind.
+    where_: Option<&'a FastColumn<u64>>,
     columns: &'a [FastColumn<u64>],
     attributes: &'a [Attribute],
     buf: std::cell::RefCell<Vec<u64>>,
@@ -613,25 +614,33 @@ pub struct IndexPlaces<'a> {
 impl PlaceSource for IndexPlaces<'_> {
     fn places(&self, i: usize, attributes: &[Attribute], out: &mut PlaceRows) {
         out.clear();
-        let (Some(geom), Some(&doc)) = (self.geom, self.docs.get(i)) else { return };
+        let (Some(where_), Some(&doc)) = (self.where_, self.docs.get(i)) else { return };
         // Every place field has one value per place, so their values of a document share
         // one row range (checked against each column's length when opened).
-        let rows = geom.index.value_row_ids(doc);
+        let rows = where_.index.value_row_ids(doc);
         let n = (rows.end - rows.start) as usize;
         if n == 0 {
             return;
         }
         let mut buf = self.buf.borrow_mut();
         buf.resize(n, 0);
-        geom.values.get_range(u64::from(rows.start), &mut buf);
-        for &g in buf.iter() {
-            let g = schema::unpack_geom(g);
-            out.kinds.push(g.kind);
-            out.regions.push(g.regions);
+        where_.values.get_range(u64::from(rows.start), &mut buf);
+        for &w in buf.iter() {
+            let (regions, kind) = schema::unpack_where(w);
+            out.kinds.push(kind);
+            out.regions.push(regions);
         }
         out.values.resize(n * attributes.len(), 0.0);
+        let same = attributes == self.attributes;
         for (k, a) in attributes.iter().enumerate() {
-            let Some(j) = self.attributes.iter().position(|x| x == a) else { continue };
+            let j = if same {
+                k
+            } else {
+                match self.attributes.iter().position(|x| x == a) {
+                    Some(j) => j,
+                    None => continue,
+                }
+            };
             let col = &self.columns[j];
             if col.values.num_vals() < rows.end {
                 // A column short of places (a corrupt segment): its values read as 0.
@@ -656,7 +665,7 @@ impl ColumnReader {
         self.n_steps = Some(ff.u64(schema::N_STEPS)?);
         self.columns =
             columns.iter().map(|&c| ff.u64(&schema::field_name(c))).collect::<tantivy::Result<_>>()?;
-        self.place_geom = Some(ff.u64(schema::PLACE_GEOM)?);
+        self.place_where = Some(ff.u64(schema::PLACE_WHERE)?);
         self.place_columns.clear();
         self.place_attributes.clear();
         self.segment = Some(ord);
@@ -682,7 +691,7 @@ impl ColumnReader {
         let first = log.doc + 1;
         IndexPlaces {
             docs: (0..series.len() as DocId).map(|i| first + i).collect(),
-            geom: self.place_geom.as_ref(),
+            where_: self.place_where.as_ref(),
             columns: &self.place_columns,
             attributes: &self.place_attributes,
             buf: Default::default(),
@@ -693,7 +702,7 @@ impl ColumnReader {
     fn frame_places(&self, docs: &[DocId], _attributes: &[Attribute]) -> IndexPlaces<'_> {
         IndexPlaces {
             docs: docs.to_vec(),
-            geom: self.place_geom.as_ref(),
+            where_: self.place_where.as_ref(),
             columns: &self.place_columns,
             attributes: &self.place_attributes,
             buf: Default::default(),
@@ -710,9 +719,11 @@ impl ColumnReader {
     ) -> Result<Vec<crate::places::Place>> {
         let ff = seg.fast_fields();
         let geom = ff.u64(schema::PLACE_GEOM)?;
+        let where_ = ff.u64(schema::PLACE_WHERE)?;
         let track = ff.u64(schema::PLACE_TRACK)?;
         let sdv = read_sdv(seg, doc)?;
         let geoms: Vec<u64> = geom.values_for_doc(doc).collect();
+        let wheres: Vec<u64> = where_.values_for_doc(doc).collect();
         let tracks: Vec<u64> = track.values_for_doc(doc).collect();
         let mut values = vec![vec![0f32; Attribute::COUNT]; geoms.len()];
         for &a in Attribute::ALL.iter().filter(|&&a| crate::places::is_spatial(a)) {
@@ -727,7 +738,7 @@ impl ColumnReader {
             .zip(values)
             .enumerate()
             .map(|(p, (&g, values))| {
-                let g = schema::unpack_geom(g);
+                let g = schema::unpack_geom(g, wheres.get(p).copied().unwrap_or(0));
                 let map = sdv.apply(crate::geom::Point::new(g.x_m, g.y_m));
                 let track_id = tracks
                     .get(p)

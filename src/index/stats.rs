@@ -94,7 +94,7 @@ pub fn index_stats(dir: &Path) -> Result<IndexStats> {
         st.store_bytes += seg.store().total().get_bytes();
     }
     for seg in searcher.segment_readers() {
-        let geom = seg.fast_fields().u64(super::schema::PLACE_GEOM)?;
+        let geom = seg.fast_fields().u64(super::schema::PLACE_WHERE)?;
         let alive = seg.alive_bitset();
         st.places += (0..seg.max_doc())
             .filter(|&d| alive.is_none_or(|a| a.is_alive(d)))
