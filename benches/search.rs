@@ -276,9 +276,9 @@ impl Gen {
         }
     }
 
-    /// Each vehicle's speed (0 where stopped or parked), and the columns pooled from the
-    /// places as `pool` pools them: a vehicle tag is the maximum over the vehicles in the
-    /// region; a map tag also the maximum over the places there.
+    /// Each vehicle's speed (0 where stopped or parked), and the vehicle tags' columns
+    /// pooled from the places as `pool` pools them: the maximum over the vehicles in the
+    /// region (map tags come from the sites, [`Gen::paint_sites`]).
     fn pool_places(&mut self) {
         let speeds: Vec<f32> = (0..self.vehicles).map(|_| self.rng.gen_range(3.0..16.0)).collect();
         for t in 0..STEPS {
@@ -291,7 +291,7 @@ impl Gen {
             }
             for (_, p) in &places {
                 for &a in Attribute::ALL.iter().filter(|&&a| sdvsearch::places::is_spatial(a)) {
-                    if p.kind != PlaceKind::Vehicle && !sdvsearch::places::is_map_tag(a) {
+                    if p.kind != PlaceKind::Vehicle || sdvsearch::places::is_map_tag(a) {
                         continue;
                     }
                     for &r in Region::ALL {

@@ -1,8 +1,8 @@
 //! Pooling V over regions: one score per (timestep, attribute, region), as the paper does.
 //!
 //! - densities: `sum` over the region, a (fractional) count of actors;
-//! - map tags (`three_way`, `four_way`): `max` over the region's cells and the places that
-//!   touch it (an upper bound of every place's value there);
+//! - map tags (`three_way`, `four_way`): `max` over the region's cells (in `full`, an
+//!   upper bound of every place's value);
 //! - vehicle tags (actions, interactions, speed, the causal set): they are only defined
 //!   where vehicles are, so they pool over the frame's vehicles ([`crate::places`]): `max`
 //!   over the vehicles that touch the region of each vehicle's value (for a blob of cells
@@ -65,18 +65,17 @@ impl PooledFrame {
 /// frame's places ([`crate::places::frame_places`]): densities sum over the region's
 /// cells; a vehicle tag is the maximum over the vehicles that touch the region (a vehicle
 /// is there where the vehicle density is at least the tagger's threshold τ); a map tag is
-/// the maximum over the region's cells and the places that touch it, so that it bounds
-/// every place's value there.
+/// the maximum over the region's cells.
 pub fn pool_frame(grids: &AttributeGrids, masks: &[(Region, Mask)], places: &[Place]) -> PooledFrame {
     // Each region's cells, once for every attribute.
     let cells: Vec<Vec<usize>> = masks
         .iter()
         .map(|(_, mask)| mask.data.iter().enumerate().filter(|(_, m)| **m).map(|(i, _)| i).collect())
         .collect();
-    let over_places = |attribute: Attribute, region: Region, vehicles_only: bool| {
+    let over_places = |attribute: Attribute, region: Region| {
         places
             .iter()
-            .filter(|p| p.in_region(region) && (!vehicles_only || p.kind == PlaceKind::Vehicle))
+            .filter(|p| p.in_region(region) && p.kind == PlaceKind::Vehicle)
             .map(|p| p.value(attribute))
             .fold(0.0, f32::max)
     };
@@ -91,12 +90,8 @@ pub fn pool_frame(grids: &AttributeGrids, masks: &[(Region, Mask)], places: &[Pl
                 .enumerate()
                 .map(|(r, (region, _))| match rule(attribute) {
                     Rule::Sum => cells[r].iter().map(|&i| f64::from(v[i])).sum::<f64>() as f32,
-                    Rule::Max => cells[r]
-                        .iter()
-                        .map(|&i| v[i])
-                        .fold(0.0, f32::max)
-                        .max(over_places(attribute, *region, false)),
-                    Rule::MaxWhereVehicle => over_places(attribute, *region, true),
+                    Rule::Max => cells[r].iter().map(|&i| v[i]).fold(0.0, f32::max),
+                    Rule::MaxWhereVehicle => over_places(attribute, *region),
                 })
                 .collect()
         })

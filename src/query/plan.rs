@@ -210,6 +210,7 @@ impl Plan {
         let compiled = c.compile(&query.expr, &[]);
         let mut root = c.pooled_frame(compiled);
         mark_cuts(&mut root, true);
+        prune_columns(&mut root, &mut c.columns);
         Plan { query: query.to_string(), root, columns: c.columns, place_attributes: c.place_attributes }
     }
 
@@ -419,6 +420,18 @@ impl Compiler {
         Compiled::Spatial { expr, factors: fa, bound, label, regions_only }
     }
 
+    /// A test on the pooled columns of `attr` over every region of `regions` (bits; none:
+    /// `full`), the minimum of them.
+    fn column_test(&mut self, attr: Attribute, op: CmpOp, threshold: f64, regions: u8) -> Node {
+        let mut scope: Vec<Region> =
+            Region::ALL.iter().copied().filter(|&r| regions & crate::places::region_bit(r) != 0).collect();
+        if scope.is_empty() {
+            scope.push(Region::Full);
+        }
+        let columns = scope.iter().map(|&r| self.col(Column::Score(attr, r))).collect();
+        Node::Test { label: format!("{attr} {} {threshold}", op.symbol()), attr, op, threshold, columns }
+    }
+
     /// An upper bound, from the pooled columns, of a composition's value at any place.
     fn place_bound(&mut self, e: &PlaceExpr) -> Option<Node> {
         match e {
@@ -453,6 +466,40 @@ impl Compiler {
             },
             PlaceExpr::Region(_) | PlaceExpr::Not(_) | PlaceExpr::Frame(_) => None,
         }
+    }
+
+    /// The bound of an `AND` chain of per-place conjuncts, each vehicle test on the columns
+    /// of every region the chain asks the place to lie in (None when no conjunct bounds it).
+    fn chain_bound(&mut self, e: &PlaceExpr, factors: &[Node]) -> Option<Node> {
+        fn conjuncts<'a>(e: &'a PlaceExpr, out: &mut Vec<&'a PlaceExpr>) {
+            match e {
+                PlaceExpr::And(x, y) => {
+                    conjuncts(x, out);
+                    conjuncts(y, out);
+                }
+                other => out.push(other),
+            }
+        }
+        let mut parts = Vec::new();
+        conjuncts(e, &mut parts);
+        let required = parts.iter().fold(0u8, |b, p| match p {
+            PlaceExpr::Test { regions, .. } | PlaceExpr::Region(regions) => b | regions,
+            _ => b,
+        });
+        let mut bound = None;
+        for p in parts {
+            let b = match p {
+                PlaceExpr::Test { attr, op, threshold, .. } if !passes_at_zero(*op, *threshold) => {
+                    let bits = if crate::places::is_map_tag(*attr) { 0 } else { required };
+                    Some(self.column_test(*attr, *op, *threshold, bits))
+                }
+                PlaceExpr::Frame(k) => factors.get(*k).cloned(),
+                PlaceExpr::Or(..) => self.place_bound(p),
+                _ => None,
+            };
+            bound = and_bound(bound, b);
+        }
+        bound
     }
 
     /// [`PlacesNode::absent`]: the bounds of the negated conjuncts of `x AND NOT y AND ...`
@@ -499,10 +546,24 @@ impl Compiler {
             Compiled::Spatial { regions_only: true, bound, .. } => {
                 bound.unwrap_or(Node::Present { label: "full".into(), columns: vec![] })
             }
-            Compiled::Spatial { expr, factors, bound, label, .. } => {
-                // One `>` test alone: its pooled column is its frame value (vehicle tags pool
-                // over the vehicles, map tags over the cells).
+            Compiled::Spatial { expr, factors, mut bound, label, .. } => {
+                // One `>` test alone: its pooled column over its scope is its frame value
+                // (vehicle tags pool over the vehicles touching the region, map tags over its
+                // cells: per cell, as the paper pools).
                 let bound_is_exact = matches!(expr, PlaceExpr::Test { .. }) && bound.is_some();
+                if let (true, PlaceExpr::Test { attr, op, threshold, regions, .. }) = (bound_is_exact, &expr)
+                {
+                    let mut test = self.column_test(*attr, *op, *threshold, *regions);
+                    if let Node::Test { label: l, .. } = &mut test {
+                        l.clone_from(&label);
+                    }
+                    bound = Some(test);
+                }
+                if !bound_is_exact {
+                    // The place must lie in every region any conjunct asks for: tighter
+                    // bounds (and candidate terms) for the vehicle tests.
+                    bound = self.chain_bound(&expr, &factors).or(bound);
+                }
                 let absent = if bound.is_some() { self.absent_bounds(&expr) } else { Vec::new() };
                 Node::Places(Box::new(PlacesNode {
                     label: if bound_is_exact { label } else { format!("{label} at one place") },
@@ -527,7 +588,13 @@ impl Compiler {
             ExprKind::Attr { attr, cmp } => {
                 let cmp = cmp.expect("a checked query has every comparison");
                 let regions = if scope.is_empty() { vec![Region::Full] } else { scope.to_vec() };
-                let cols = regions.iter().map(|&r| self.col(Column::Score(*attr, r))).collect();
+                let map_place = crate::places::is_map_tag(*attr) && !self.pooled;
+                // A map tag composed per place reads its columns over `full` (below).
+                let cols = if map_place {
+                    Vec::new()
+                } else {
+                    regions.iter().map(|&r| self.col(Column::Score(*attr, r))).collect()
+                };
                 let mut label = format!("{attr} {} {}", cmp.op.symbol(), cmp.value);
                 if !scope.is_empty() {
                     // Innermost scope first, as the query reads: `x IN crosswalk IN front`.
@@ -546,8 +613,15 @@ impl Compiler {
                 }
                 let slot = self.place_slot(*attr);
                 let bits = scope.iter().fold(0u8, |b, &r| b | crate::places::region_bit(r));
-                // The pooled maximum bounds a `>` test; nothing pooled bounds a `<` test.
-                let bound = (!passes_at_zero(cmp.op, cmp.value)).then_some(test);
+                // The pooled maximum bounds a `>` test (for a map tag, over `full`: a place
+                // may reach beyond the region's cells); nothing pooled bounds a `<` test.
+                let bound = if passes_at_zero(cmp.op, cmp.value) {
+                    None
+                } else if crate::places::is_map_tag(*attr) {
+                    Some(self.column_test(*attr, cmp.op, cmp.value, 0))
+                } else {
+                    Some(test)
+                };
                 Compiled::Spatial {
                     expr: PlaceExpr::Test {
                         attr: *attr,
@@ -667,6 +741,46 @@ impl Compiler {
             }
         }
     }
+}
+
+/// Drops the columns no node reads (compiling interns some before it knows which bound it
+/// keeps) and renumbers the nodes' references.
+fn prune_columns(root: &mut Node, columns: &mut Vec<Column>) {
+    fn visit(n: &mut Node, f: &mut dyn FnMut(&mut usize)) {
+        match n {
+            Node::Test { columns, .. } | Node::Present { columns, .. } => {
+                columns.iter_mut().for_each(|c| f(c))
+            }
+            Node::Places(p) => {
+                if let Some(b) = &mut p.bound {
+                    visit(b, f);
+                }
+                p.factors.iter_mut().for_each(|x| visit(x, f));
+                p.absent.iter_mut().for_each(|x| visit(x, f));
+            }
+            Node::Not(a) | Node::For(a, _) => visit(a, f),
+            Node::And(a, b) | Node::Or(a, b) | Node::During(a, b) => {
+                visit(a, f);
+                visit(b, f);
+            }
+            Node::Seq { lhs, rhs, .. } => {
+                visit(lhs, f);
+                visit(rhs, f);
+            }
+        }
+    }
+    let mut used = vec![false; columns.len()];
+    visit(root, &mut |c| used[*c] = true);
+    let mut map = vec![usize::MAX; columns.len()];
+    let mut kept = Vec::new();
+    for (i, c) in columns.iter().enumerate() {
+        if used[i] {
+            map[i] = kept.len();
+            kept.push(*c);
+        }
+    }
+    visit(root, &mut |c| *c = map[*c]);
+    *columns = kept;
 }
 
 /// Marks the per-place nodes whose exact value is needed only where their bound reaches
@@ -796,12 +910,14 @@ mod tests {
 
     #[test]
     fn leaves_read_one_column_per_scope() {
+        // Per place: the one place is in front, so braking_for is bounded by its column in
+        // front; a map tag by its column in `full` (a place may reach beyond the cells).
         let p = plan("braking_for AND 4-way IN front");
         assert_eq!(
             p.columns,
             vec![
-                Column::Score(Attribute::BrakingFor, Region::Full),
-                Column::Score(Attribute::FourWay, Region::Front)
+                Column::Score(Attribute::FourWay, Region::Full),
+                Column::Score(Attribute::BrakingFor, Region::Front)
             ]
         );
         let p = plan("(braking IN front) IN intersection");
@@ -820,8 +936,8 @@ mod tests {
         assert_eq!(
             p.support(),
             Support::And(vec![
-                Support::Term(Column::Score(Attribute::BrakingFor, Region::Full)),
-                Support::Term(Column::Score(Attribute::FourWay, Region::Front))
+                Support::Term(Column::Score(Attribute::BrakingFor, Region::Front)),
+                Support::Term(Column::Score(Attribute::FourWay, Region::Full))
             ])
         );
         assert_eq!(plan("NOT braking").support(), Support::All);

@@ -316,8 +316,8 @@ impl LogEmbeddings {
                         }
                     }
                 }
-                // Vehicle tags over the vehicles (blobs) that touch each region, map tags
-                // also over every place that does, as `pool` does.
+                // Vehicle tags over the vehicles (blobs) that touch each region, as `pool`
+                // does; map tags over the region's intersection pixels (above).
                 let mut places = |set: &[bool]| {
                     for cells in crate::places::blobs(rows, cols, set) {
                         let top = cells.iter().map(|&c| value[c as usize]).fold(0.0, f32::max);
@@ -329,11 +329,9 @@ impl LogEmbeddings {
                         }
                     }
                 };
-                let vehicle: Vec<bool> = bits.iter().map(|b| b & VEHICLE != 0).collect();
-                places(&vehicle);
-                if flag == INTERSECTION {
-                    let intersection: Vec<bool> = bits.iter().map(|b| b & INTERSECTION != 0).collect();
-                    places(&intersection);
+                if flag == VEHICLE {
+                    let vehicle: Vec<bool> = bits.iter().map(|b| b & VEHICLE != 0).collect();
+                    places(&vehicle);
                 }
                 out
             })
@@ -493,12 +491,10 @@ mod tests {
         // Calibrated: the offset comes off the logit before the sigmoid.
         let c = e.pool_attribute(Attribute::Stopped, &[1.0, 1.0], -2.0).unwrap();
         assert!((c[0][0] - sigmoid(1.0)).abs() < 1e-6);
-        // A map tag: the intersection pixel (region 0) and the places touching each region
-        // (the vehicle, in regions 0 and 1).
+        // A map tag: only the intersection pixel (region 0).
         let m = e.pool_attribute(Attribute::FourWay, &[1.0, 1.0], 0.0).unwrap();
         assert!((m[0][0] - sigmoid(4.5)).abs() < 1e-6);
-        assert!((m[0][1] - sigmoid(-1.0)).abs() < 1e-6);
-        assert_eq!(m[0][2], 0.0);
+        assert_eq!(m[0][1], 0.0);
         assert!(e.pool_attribute(Attribute::Stopped, &[1.0], 0.0).is_err());
     }
 
