@@ -174,6 +174,84 @@ fn export_writes_a_span_with_grid_topics_that_an_independent_reader_decodes() {
     assert!(text(&o).1.contains("outside the log"), "{:?}", text(&o));
 }
 
+/// A hit's place: its vehicle outlined in `render --index --query`, a `SceneUpdate` entity
+/// at its position in `export --index --query`, and a `where` row in the report.
+#[test]
+fn a_hit_is_outlined_exported_and_reported_at_its_vehicle() {
+    let (_, index) = fleet();
+    let query = "keeping_lane IN front";
+    let o = run(&[query, "--index", s(index), "--json", "--limit", "1"]);
+    assert_eq!(o.status.code(), Some(0), "{:?}", text(&o));
+    let hit: serde_json::Value = serde_json::from_str(text(&o).0.lines().next().unwrap()).unwrap();
+    let place = &hit["place"];
+    let track = place["track_id"].as_str().expect("a tracked vehicle").to_string();
+    let (x, y) = (place["sdv_frame"]["x_m"].as_f64().unwrap(), place["sdv_frame"]["y_m"].as_f64().unwrap());
+    let (mx, my) = (place["map_frame"]["x_m"].as_f64().unwrap(), place["map_frame"]["y_m"].as_f64().unwrap());
+    let best = hit["best_s"].as_f64().unwrap();
+    let log = PathBuf::from(hit["path"].as_str().unwrap());
+    assert!((0.0..=40.0).contains(&x) && y.abs() <= 11.0, "{hit}");
+
+    // The picture: the outline's blue around the vehicle, none without --query.
+    let out = index.parent().unwrap().join("outlined.png");
+    let at = format!("{best:.1}");
+    let blue_near = |query: Option<&str>| {
+        let mut args =
+            vec!["render", s(&log), "--at", &at, "--index", s(index), "--out", s(&out), "--size", "700"];
+        if let Some(q) = query {
+            args.extend(["--query", q]);
+        }
+        let o = run(&args);
+        assert!(o.status.success(), "{:?}", text(&o));
+        let pm = tiny_skia::Pixmap::decode_png(&fs::read(&out).unwrap()).unwrap();
+        let scale = 700.0 / 140.0;
+        let (cx, cy) = ((40.0 - y) * scale, (70.0 - x) * scale);
+        let r = 5.0 * scale;
+        let mut n = 0;
+        for py in ((cy - r).max(0.0) as u32)..((cy + r).min(699.0) as u32) {
+            for px in ((cx - r).max(0.0) as u32)..((cx + r).min(399.0) as u32) {
+                let p = pm.pixel(px, py).unwrap();
+                if p.blue() > 200 && p.red() < 60 && (120..230).contains(&p.green()) {
+                    n += 1;
+                }
+            }
+        }
+        n
+    };
+    let with = blue_near(Some(query));
+    assert!(with > 30, "no outline around the vehicle ({with} blue pixels)");
+    assert_eq!(blue_near(None), 0);
+
+    // The export: the place as a SceneUpdate entity on /sdvsearch/hit_place, in the map frame.
+    let mcap = index.parent().unwrap().join("hit.mcap");
+    let span =
+        format!("{:.1}-{:.1}", hit["start_s"].as_f64().unwrap(), hit["end_s"].as_f64().unwrap().min(9.5));
+    let o =
+        run(&["export", s(&log), "--span", &span, "--index", s(index), "--query", query, "--out", s(&mcap)]);
+    assert!(o.status.success(), "{:?}", text(&o));
+    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/scripts/check_with_python_mcap.py");
+    let py = Command::new("python3").arg(&script).arg(&mcap).output().expect("python3 runs");
+    assert!(py.status.success(), "{}", String::from_utf8_lossy(&py.stderr));
+    let v: serde_json::Value = serde_json::from_slice(&py.stdout).unwrap();
+    let hp = &v["hit_place"];
+    assert_eq!(hp["schema"], "foxglove.SceneUpdate", "{v}");
+    let entities = hp["entities"].as_array().unwrap();
+    assert!(!entities.is_empty());
+    let at_best = entities.iter().find(|e| {
+        e["id"] == track.as_str()
+            && (e["x"].as_f64().unwrap() - mx).hypot(e["y"].as_f64().unwrap() - my) < 1.0
+    });
+    assert!(at_best.is_some(), "no entity of {track} at ({mx:.1}, {my:.1}): {entities:?}");
+    assert_eq!(entities[0]["frame_id"], "map");
+    assert_eq!(entities[0]["metadata"]["query"], "(keeping_lane > 0.5 IN front)");
+
+    // The report: a `where` row naming the vehicle.
+    let dir = index.parent().unwrap().join("report-where");
+    let o = run(&[query, "--index", s(index), "--limit", "1", "--report", s(&dir), "--thumb-size", "400"]);
+    assert_eq!(o.status.code(), Some(0), "{:?}", text(&o));
+    let html = fs::read_to_string(dir.join("index.html")).unwrap();
+    assert!(html.contains("<td>where</td>") && html.contains(&track), "no place in the report");
+}
+
 #[test]
 fn report_page_loads_in_headless_chromium_with_every_thumbnail() {
     let (_, index) = fleet();

@@ -56,6 +56,13 @@ with open(path, "rb") as f:
             import struct
             values = struct.unpack("<%df" % (len(decoded.data) // 4), decoded.data)
             g["max"] = max(g["max"], max(values) if values else 0.0)
+        if channel.topic == "/sdvsearch/hit_place":
+            hp = out.setdefault("hit_place", {"schema": schema.name, "count": 0, "entities": []})
+            hp["count"] += 1
+            for e in decoded.entities:
+                hp["entities"].append({"id": e.id, "frame_id": e.frame_id, "log_time": message.log_time,
+                                       "x": e.cubes[0].pose.position.x, "y": e.cubes[0].pose.position.y,
+                                       "metadata": {kv.key: kv.value for kv in e.metadata}})
         if schema.name == "foxglove.Log":
             out.setdefault("notes", []).append({"topic": channel.topic, "log_time": message.log_time, "message": decoded.message})
     for a in reader.iter_attachments():
