@@ -43,6 +43,13 @@ pub struct RenderArgs {
     /// Render a log that has no HD map (without one, the picture has no roads).
     #[arg(long)]
     allow_no_map: bool,
+    #[command(flatten)]
+    indexed: IndexedArgs,
+}
+
+/// What `render` and `export` take from an index: its tagger's values and a query's places.
+#[derive(Args, Debug)]
+pub struct IndexedArgs {
     /// Draw the values of the tagger that built this index (the learned tagger's V for a
     /// learned index) instead of the track tagger's ground truth.
     #[arg(long, value_name = "DIR")]
@@ -73,16 +80,8 @@ pub struct ExportArgs {
     out: PathBuf,
     #[arg(long)]
     lidar_topic: Option<String>,
-    /// Draw the values of the tagger that built this index (the learned tagger's V for a
-    /// learned index) instead of the track tagger's ground truth.
-    #[arg(long, value_name = "DIR")]
-    index: Option<PathBuf>,
-    /// With --index: outline where this query holds (a vehicle or an intersection).
-    #[arg(long, requires = "index", value_name = "QUERY")]
-    query: Option<String>,
-    /// With a learned --index: its checkpoint (default: the built-in one).
-    #[arg(long, requires = "index", value_name = "DIR")]
-    checkpoint: Option<PathBuf>,
+    #[command(flatten)]
+    indexed: IndexedArgs,
 }
 
 pub(crate) fn parse_attribute(s: &str) -> Result<Attribute, String> {
@@ -184,13 +183,13 @@ pub fn run_render(args: RenderArgs) -> Result<Outcome> {
     let read = ReadOptions { lidar_topic: args.lidar_topic.clone(), ..ReadOptions::default() };
     let at = args.at;
     let when = move |log: &Log| vec![log_seconds(log).0 + at * 1_000_000];
-    let indexed = match &args.index {
-        Some(dir) => Some(open_index(dir, args.query.as_deref(), &args.log)?),
+    let indexed = match &args.indexed.index {
+        Some(dir) => Some(open_index(dir, args.indexed.query.as_deref(), &args.log)?),
         None => None,
     };
     let (log, mut tagged) = load(&args.log, read, !args.tags.is_empty() && indexed.is_none(), Some(&when))?;
     if let Some(ix) = &indexed {
-        tagged = index_frames(ix, args.checkpoint.as_deref(), &log, &when(&log))
+        tagged = index_frames(ix, args.indexed.checkpoint.as_deref(), &log, &when(&log))
             .with_context(|| format!("{}: cannot tag", args.log.display()))?;
     }
     if log.map.is_none() && !args.allow_no_map {
@@ -254,8 +253,8 @@ pub fn run_render(args: RenderArgs) -> Result<Outcome> {
 
 pub fn run_export(args: ExportArgs) -> Result<Outcome> {
     let read = ReadOptions { lidar_topic: args.lidar_topic.clone(), ..ReadOptions::default() };
-    let indexed = match &args.index {
-        Some(dir) => Some(open_index(dir, args.query.as_deref(), &args.log)?),
+    let indexed = match &args.indexed.index {
+        Some(dir) => Some(open_index(dir, args.indexed.query.as_deref(), &args.log)?),
         None => None,
     };
     let (log, mut tagged) = load(&args.log, read, !args.tags.is_empty() && indexed.is_none(), None)?;
@@ -270,7 +269,7 @@ pub fn run_export(args: ExportArgs) -> Result<Outcome> {
             .chain(log.sweeps.iter().map(|s| s.time))
             .filter(|&t| (a..=b).contains(&((t - start) / 1_000_000)))
             .collect();
-        tagged = index_frames(ix, args.checkpoint.as_deref(), &log, &times)
+        tagged = index_frames(ix, args.indexed.checkpoint.as_deref(), &log, &times)
             .with_context(|| format!("{}: cannot tag", args.log.display()))?;
         if let (Some(plan), Some(logref)) = (&ix.plan, ix.log) {
             let meta = ix.searcher.log(logref)?;

@@ -305,17 +305,7 @@ impl LogWriter {
                 }
             })
             .collect();
-        let msg = fg::SceneUpdate {
-            deletions: vec![fg::SceneEntityDeletion {
-                timestamp: ts,
-                r#type: fg::scene_entity_deletion::Type::All as i32,
-                id: String::new(),
-            }],
-            entities,
-        };
-        self.buf.clear();
-        msg.encode(&mut self.buf)?;
-        self.put(self.channels.actors, frame.time)
+        self.put_scene(self.channels.actors, frame.time, entities)
     }
 
     /// A `foxglove.SceneUpdate` on `topic` with one translucent box per highlight (in the
@@ -362,9 +352,14 @@ impl LogWriter {
                 }
             })
             .collect();
+        self.put_scene(channel, time, entities)
+    }
+
+    /// A `SceneUpdate` of `entities` that replaces the channel's previous one.
+    fn put_scene(&mut self, channel: u16, time: Nanos, entities: Vec<fg::SceneEntity>) -> Result<()> {
         let msg = fg::SceneUpdate {
             deletions: vec![fg::SceneEntityDeletion {
-                timestamp: ts,
+                timestamp: Some(timestamp(time)),
                 r#type: fg::scene_entity_deletion::Type::All as i32,
                 id: String::new(),
             }],

@@ -331,6 +331,22 @@ struct Compiler {
     pooled: bool,
 }
 
+/// The conjuncts of a per-place `AND` chain, however parenthesised.
+fn place_conjuncts(e: &PlaceExpr) -> Vec<&PlaceExpr> {
+    fn walk<'a>(e: &'a PlaceExpr, out: &mut Vec<&'a PlaceExpr>) {
+        match e {
+            PlaceExpr::And(x, y) => {
+                walk(x, out);
+                walk(y, out);
+            }
+            other => out.push(other),
+        }
+    }
+    let mut out = Vec::new();
+    walk(e, &mut out);
+    out
+}
+
 /// The operands of an `AND` chain, however parenthesised.
 fn conjuncts<'a>(e: &'a Expr, out: &mut Vec<&'a Expr>) {
     match &e.kind {
@@ -471,17 +487,7 @@ impl Compiler {
     /// The bound of an `AND` chain of per-place conjuncts, each vehicle test on the columns
     /// of every region the chain asks the place to lie in (None when no conjunct bounds it).
     fn chain_bound(&mut self, e: &PlaceExpr, factors: &[Node]) -> Option<Node> {
-        fn conjuncts<'a>(e: &'a PlaceExpr, out: &mut Vec<&'a PlaceExpr>) {
-            match e {
-                PlaceExpr::And(x, y) => {
-                    conjuncts(x, out);
-                    conjuncts(y, out);
-                }
-                other => out.push(other),
-            }
-        }
-        let mut parts = Vec::new();
-        conjuncts(e, &mut parts);
+        let parts = place_conjuncts(e);
         let required = parts.iter().fold(0u8, |b, p| match p {
             PlaceExpr::Test { regions, .. } | PlaceExpr::Region(regions) => b | regions,
             _ => b,
@@ -505,17 +511,7 @@ impl Compiler {
     /// [`PlacesNode::absent`]: the bounds of the negated conjuncts of `x AND NOT y AND ...`
     /// when its other conjuncts are one test and frame factors; empty otherwise.
     fn absent_bounds(&mut self, e: &PlaceExpr) -> Vec<Node> {
-        fn conjuncts<'a>(e: &'a PlaceExpr, out: &mut Vec<&'a PlaceExpr>) {
-            match e {
-                PlaceExpr::And(x, y) => {
-                    conjuncts(x, out);
-                    conjuncts(y, out);
-                }
-                other => out.push(other),
-            }
-        }
-        let mut parts = Vec::new();
-        conjuncts(e, &mut parts);
+        let parts = place_conjuncts(e);
         let tests = parts.iter().filter(|p| matches!(p, PlaceExpr::Test { .. })).count();
         let others = parts
             .iter()

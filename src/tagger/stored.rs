@@ -294,15 +294,11 @@ impl LogEmbeddings {
             .frames
             .par_iter()
             .map_init(Vec::new, |e, f| {
-                // The frame's E in f32 at once (vectorized where the CPU converts f16).
-                e.resize(f.values.len(), 0f32);
-                f.values.convert_to_f32_slice(e);
+                let scored = scores(f, e, de, a, logit_offset, discrete);
                 let mut value = vec![0f32; rows * cols];
                 let mut bits = vec![0u8; rows * cols];
                 let mut out = [0f32; 6];
-                for (i, (&p, &fl)) in f.pixels.iter().zip(&f.flags).enumerate() {
-                    let raw: f32 = e[i * de..][..de].iter().zip(a).map(|(e, w)| e * w).sum();
-                    let v = if discrete { sigmoid(raw - logit_offset) } else { raw };
+                for ((&p, &fl), &v) in f.pixels.iter().zip(&f.flags).zip(&scored) {
                     if let (Some(x), Some(b)) = (value.get_mut(p as usize), bits.get_mut(p as usize)) {
                         *x = v;
                         *b = fl;
@@ -364,19 +360,17 @@ impl LogEmbeddings {
             .frames
             .par_iter()
             .map_init(Vec::new, |e, f| {
-                e.resize(f.values.len(), 0f32);
-                f.values.convert_to_f32_slice(e);
+                let scored = scores(f, e, de, a, logit_offset, discrete);
                 // Each stored pixel's value, and the pixels of each kind of place.
                 let mut value = vec![0f32; rows * cols];
                 let mut vehicle = vec![false; rows * cols];
                 let mut intersection = vec![false; rows * cols];
-                for (i, (&p, &fl)) in f.pixels.iter().zip(&f.flags).enumerate() {
+                for ((&p, &fl), &v) in f.pixels.iter().zip(&f.flags).zip(&scored) {
                     let p = p as usize;
                     if p >= value.len() {
                         continue;
                     }
-                    let raw: f32 = e[i * de..][..de].iter().zip(a).map(|(e, w)| e * w).sum();
-                    value[p] = if discrete { sigmoid(raw - logit_offset) } else { raw };
+                    value[p] = v;
                     vehicle[p] = fl & VEHICLE != 0;
                     intersection[p] = fl & INTERSECTION != 0;
                 }
@@ -392,6 +386,31 @@ impl LogEmbeddings {
             })
             .collect())
     }
+}
+
+/// The attribute's value at each stored pixel of a frame: `sigmoid(E . a - offset)` for a
+/// discrete attribute, `E . a` otherwise. `e` is scratch for the frame's E in f32, converted
+/// at once (vectorized where the CPU converts f16).
+fn scores(
+    f: &FrameEmbeddings,
+    e: &mut Vec<f32>,
+    de: usize,
+    a: &[f32],
+    logit_offset: f32,
+    discrete: bool,
+) -> Vec<f32> {
+    e.resize(f.values.len(), 0f32);
+    f.values.convert_to_f32_slice(e);
+    (0..f.pixels.len())
+        .map(|i| {
+            let raw: f32 = e[i * de..][..de].iter().zip(a).map(|(e, w)| e * w).sum();
+            if discrete {
+                sigmoid(raw - logit_offset)
+            } else {
+                raw
+            }
+        })
+        .collect()
 }
 
 /// Little-endian u16s into `out` (as many as it holds), in a loop LLVM turns into vector
