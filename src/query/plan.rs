@@ -745,7 +745,7 @@ fn prune_columns(root: &mut Node, columns: &mut Vec<Column>) {
     fn visit(n: &mut Node, f: &mut dyn FnMut(&mut usize)) {
         match n {
             Node::Test { columns, .. } | Node::Present { columns, .. } => {
-                columns.iter_mut().for_each(|c| f(c))
+                columns.iter_mut().for_each(&mut *f)
             }
             Node::Places(p) => {
                 if let Some(b) = &mut p.bound {
