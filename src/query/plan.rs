@@ -501,6 +501,15 @@ impl Compiler {
                 }
                 PlaceExpr::Frame(k) => factors.get(*k).cloned(),
                 PlaceExpr::Or(..) => self.place_bound(p),
+                // A place in a map region: that region is in view.
+                PlaceExpr::Region(bits) => {
+                    let columns: Vec<usize> = MAP_REGIONS
+                        .iter()
+                        .filter(|&&m| bits & crate::places::region_bit(m) != 0)
+                        .map(|&m| self.col(Column::Presence(m, Region::Full)))
+                        .collect();
+                    (!columns.is_empty()).then(|| Node::Present { label: "in view".into(), columns })
+                }
                 _ => None,
             };
             bound = and_bound(bound, b);
@@ -969,6 +978,11 @@ mod tests {
             Node::Places(p) => assert_eq!(p.absent.len(), 1),
             other => panic!("{other:?}"),
         }
+        // A map region in the AND: candidates only where it is in view.
+        assert_eq!(
+            plan("(vehicle_density < 5) AND intersection").support(),
+            Support::Term(Column::Presence(Region::Intersection, Region::Full))
+        );
         let pooled = Plan::compile_pooled(&parse("blocked_by AND 4-way IN front").unwrap());
         assert!(pooled.place_attributes.is_empty());
         assert!(matches!(pooled.root, Node::And(..)));
