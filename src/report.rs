@@ -19,7 +19,7 @@ use crate::log::read::{read_log, ReadOptions};
 use crate::query::eval::HitSpan;
 use crate::query::Plan;
 use crate::render::{moment_at, render_png, Highlight, HEAT_COLOURS};
-use crate::tagger::{LearnedTagger, TaggedFrame, TrackTagger};
+use crate::tagger::{LearnedTagger, TaggedFrame, Tagger, TrackTagger};
 
 /// The tag values of the tagger that built an index (`tagger`, with backbone `model` for
 /// the learned one) at the frames of `log` nearest `times`, for pictures that show what
@@ -45,7 +45,26 @@ pub fn index_tagger_at(
                     );
                 }
             }
-            LearnedTagger::new(ckpt).tag_at(log, times)?
+            let tagger = LearnedTagger::new(ckpt);
+            let tau = tagger.vehicle_threshold();
+            let mut frames = tagger.tag_at(log, times)?;
+            // Vehicle tags hold only where the tagger sees a vehicle (GRAMMAR.md, "Places"):
+            // draw them there, as the index reads them.
+            for f in &mut frames {
+                let Some(density) = f.grids.get(crate::labels::Attribute::VehicleDensity).cloned() else {
+                    continue;
+                };
+                for (a, g) in f.grids.attributes.iter().zip(f.grids.grids.iter_mut()) {
+                    if crate::pool::rule(*a) == crate::pool::Rule::MaxWhereVehicle {
+                        for (v, d) in g.data.iter_mut().zip(&density.data) {
+                            if *d < tau {
+                                *v = 0.0;
+                            }
+                        }
+                    }
+                }
+            }
+            frames
         }
         other => {
             let min_lidar_points =
@@ -335,9 +354,9 @@ window.addEventListener('load', function () {{
         );
         let place = match &h.place {
             Some(p) => format!(
-                "{} {} at ({:.1}, {:.1}) m in the SDV frame, ({:.1}, {:.1}) m in the map frame, {:.1} x {:.1} m, score {:.2}",
+                "{}{} at ({:.1}, {:.1}) m in the SDV frame, ({:.1}, {:.1}) m in the map frame, {:.1} x {:.1} m, score {:.2}",
                 p.place.kind.name(),
-                esc(p.place.track_id.as_deref().unwrap_or("")),
+                p.place.track_id.as_deref().map(|t| format!(" {}", esc(t))).unwrap_or_default(),
                 p.place.x_m,
                 p.place.y_m,
                 p.place.map_x_m,
