@@ -7,7 +7,7 @@
 #
 # DATA (default out/results) holds the fleet: DATA/{grid,random,spider}/{train,val,test} and
 # DATA/more/{grid,random,spider}/{train,val,test}, simulated here if missing with the seeds
-# the shipped checkpoint was trained on (since session 18 it was also trained on frames files
+# the shipped checkpoint was trained on (it was also trained on frames files
 # made by scripts/frames-fleet.sh, whose logs are not kept: docs/RESULTS.md, steps 11-13; nothing
 # below reads them). CKPTS (default assets/models) holds the comparison
 # checkpoints (map-only, lidar-only, full-at-1500, full, separate); the main model is the
@@ -28,7 +28,7 @@ for net in grid random spider; do
     [ -d "$DATA/$net" ] || "$BIN" sim --network "$net" --logs "$n" --out "$DATA/$net" --seed "$seed"
     seed=$((seed + 1))
 done
-# A larger training fleet (session 17): traffic of its own (seeds 51, 52, 53) on 24 networks
+# A larger training fleet: traffic of its own (seeds 51, 52, 53) on 24 networks
 # per kind. Its train and val splits are training logs; its test split (variants v4, v9,
 # v14, v19, three of them on no other split) is never trained on.
 seed=51

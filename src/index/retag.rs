@@ -131,13 +131,10 @@ pub fn retag(
         let mut failed = None;
         for RetagAttribute { attribute, row, logit_offset } in attributes {
             let scored = stored
-                .pool_attribute(*attribute, row, *logit_offset)
-                .and_then(|pooled| Ok((pooled, stored.place_values(*attribute, row, *logit_offset)?)))
+                .score_attribute(*attribute, row, *logit_offset)
                 .map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
-            let (pooled, places) = scored;
-            for (k, (frame, (pooled, place_values))) in
-                frames.iter_mut().zip(pooled.iter().zip(&places)).enumerate()
-            {
+            for (k, (frame, scored)) in frames.iter_mut().zip(&scored).enumerate() {
+                let (pooled, place_values) = (&scored.pooled, &scored.places);
                 for (r, &region) in Region::ALL.iter().enumerate() {
                     frame.values[Column::Score(*attribute, region).slot()] = pooled[r];
                 }

@@ -201,10 +201,10 @@ impl Searcher {
         min_score: f32,
     ) -> Result<Vec<(usize, HitPlace)>> {
         let mut reader = ColumnReader::default();
-        let series = reader.read(self, log, &plan.columns)?;
-        reader.open_places(self.searcher.segment_reader(log.segment), &plan.place_attributes)?;
-        let places = reader.places(&series, log, &plan.place_attributes);
+        let series = reader.read_plan(self, log, plan)?;
+        let places = reader.places(&series, log);
         let meta = self.log(log)?;
+        let stored = StoredPlaces::open(self.searcher.segment_reader(log.segment))?;
         let mut out = Vec::new();
         for frame in frames.start.min(series.len())..frames.end.min(series.len()) {
             let Some(found) = locate(plan, &series, &places, frame, min_score) else { continue };
@@ -212,11 +212,10 @@ impl Searcher {
                 continue;
             }
             let doc = log.doc + 1 + frame as DocId;
-            let all = reader.read_places(self.searcher.segment_reader(log.segment), doc, &meta)?;
-            if let Some(place) = all.into_iter().nth(found.place) {
-                let sdv = read_sdv(self.searcher.segment_reader(log.segment), doc)?;
-                out.push((frame, HitPlace { place, score: found.score, what: found.what, sdv }));
-            }
+            let Some(place) = stored.read(doc, &meta).into_iter().nth(found.place) else {
+                bail!("index corrupt: place {} of timestep {frame} missing", found.place)
+            };
+            out.push((frame, HitPlace { place, score: found.score, what: found.what, sdv: stored.sdv(doc) }));
         }
         Ok(out)
     }
@@ -239,7 +238,7 @@ impl Searcher {
         let mut frames_evaluated = 0u64;
         let mut add = |log: LogRef, series: &LogSeries, places: &dyn PlaceSource, hits: &mut Vec<Hit>| {
             let (scores, held) = score_and_hold(plan, series, places, opts.spans.min_score);
-            let found = spans_held(&scores, Some(&held), series, opts.spans);
+            let found = spans_held(&scores, held.as_deref(), series, opts.spans);
             let log_score = found.iter().map(|s| s.score).fold(0.0, f32::max);
             let n = found.len();
             hits.extend(found.into_iter().map(|span| Hit { log, span, log_score, log_spans: n }));
@@ -268,9 +267,8 @@ impl Searcher {
                 })?;
                 let mut reader = ColumnReader::default();
                 for &log in &with_hits {
-                    let series = reader.read(self, log, &plan.columns)?;
-                    reader.open_places(self.searcher.segment_reader(log.segment), &plan.place_attributes)?;
-                    let places = reader.places(&series, log, &plan.place_attributes);
+                    let series = reader.read_plan(self, log, plan)?;
+                    let places = reader.places(&series, log);
                     add(log, &series, &places, &mut hits);
                 }
                 with_hits.len() as u64
@@ -278,9 +276,8 @@ impl Searcher {
                 let candidates = self.logs_matching(&support)?;
                 let mut reader = ColumnReader::default();
                 for &log in &candidates {
-                    let series = reader.read(self, log, &plan.columns)?;
-                    reader.open_places(self.searcher.segment_reader(log.segment), &plan.place_attributes)?;
-                    let places = reader.places(&series, log, &plan.place_attributes);
+                    let series = reader.read_plan(self, log, plan)?;
+                    let places = reader.places(&series, log);
                     add(log, &series, &places, &mut hits);
                 }
                 candidates.len() as u64
@@ -387,7 +384,7 @@ impl Searcher {
                     if let Some(h) = head {
                         if alive.is_none_or(|a| a.is_alive(h)) {
                             let series = reader.read_frames(h, &docs, &row, plan);
-                            let places = reader.frame_places(&docs, &plan.place_attributes);
+                            let places = reader.frame_places(&docs);
                             each(LogRef { segment: ord, doc: h }, &series, &places);
                             logs += 1;
                         }
@@ -413,9 +410,8 @@ impl Searcher {
     /// The plan's columns over one log and its score at every frame.
     pub fn scores(&self, log: LogRef, plan: &Plan, min_score: f32) -> Result<(LogSeries, Vec<f32>)> {
         let mut reader = ColumnReader::default();
-        let series = reader.read(self, log, &plan.columns)?;
-        reader.open_places(self.searcher.segment_reader(log.segment), &plan.place_attributes)?;
-        let places = reader.places(&series, log, &plan.place_attributes);
+        let series = reader.read_plan(self, log, plan)?;
+        let places = reader.places(&series, log);
         let scores = score_frames(plan, &series, &places, min_score);
         Ok((series, scores))
     }
@@ -423,31 +419,15 @@ impl Searcher {
     /// Every node's scores over one log, for `--explain`.
     pub fn trace(&self, log: LogRef, plan: &Plan, min_score: f32) -> Result<Vec<(String, usize, Vec<f32>)>> {
         let mut reader = ColumnReader::default();
-        let series = reader.read(self, log, &plan.columns)?;
-        reader.open_places(self.searcher.segment_reader(log.segment), &plan.place_attributes)?;
-        let places = reader.places(&series, log, &plan.place_attributes);
+        let series = reader.read_plan(self, log, plan)?;
+        let places = reader.places(&series, log);
         Ok(trace_frames(plan, &series, &places, min_score))
     }
 
     /// Where the plan holds at one frame of a log: the place, read back whole, and the
-    /// composition's value there (None when no per-place part of the plan holds).
+    /// composition's value there (None when no per-place part of the plan holds there).
     pub fn locate(&self, log: LogRef, frame: usize, plan: &Plan, min_score: f32) -> Result<Option<HitPlace>> {
-        let mut reader = ColumnReader::default();
-        let series = reader.read(self, log, &plan.columns)?;
-        reader.open_places(self.searcher.segment_reader(log.segment), &plan.place_attributes)?;
-        if frame >= series.len() {
-            bail!("frame {frame} out of range ({} timesteps)", series.len());
-        }
-        let places = reader.places(&series, log, &plan.place_attributes);
-        let Some(found) = locate(plan, &series, &places, frame, min_score) else { return Ok(None) };
-        let meta = self.log(log)?;
-        let doc = log.doc + 1 + frame as DocId;
-        let all = reader.read_places(self.searcher.segment_reader(log.segment), doc, &meta)?;
-        let Some(place) = all.into_iter().nth(found.place) else {
-            bail!("index corrupt: place {} of timestep {frame} missing", found.place)
-        };
-        let sdv = read_sdv(self.searcher.segment_reader(log.segment), doc)?;
-        Ok(Some(HitPlace { place, score: found.score, what: found.what, sdv }))
+        Ok(self.locate_frames(log, frame..frame + 1, plan, min_score)?.pop().map(|(_, p)| p))
     }
 
     /// The plan's leaves (attribute tests, regions) and their scores at one frame of a log:
@@ -484,20 +464,18 @@ impl Searcher {
     pub fn frame_scores(&self, log: LogRef) -> Result<Vec<crate::pool::FrameScores>> {
         let meta = self.log(log)?;
         let series = self.all_columns(log)?;
-        let seg = self.searcher.segment_reader(log.segment);
-        let reader = ColumnReader::default();
-        (0..series.len())
+        let stored = StoredPlaces::open(self.searcher.segment_reader(log.segment))?;
+        Ok((0..series.len())
             .map(|k| {
                 let doc = log.doc + 1 + k as DocId;
-                let places = reader.read_places(seg, doc, &meta)?;
-                Ok(crate::pool::FrameScores {
+                crate::pool::FrameScores {
                     time: meta.start_ns + series.times_ms[k] * 1_000_000,
                     values: series.values.iter().map(|col| col[k]).collect(),
-                    places,
-                    sdv: read_sdv(seg, doc)?,
-                })
+                    places: stored.read(doc, &meta),
+                    sdv: stored.sdv(doc),
+                }
             })
-            .collect()
+            .collect())
     }
 
     pub fn num_logs(&self) -> Result<u64> {
@@ -687,7 +665,7 @@ impl ColumnReader {
     }
 
     /// The places of a whole log's series (read by [`ColumnReader::read`]).
-    fn places(&self, series: &LogSeries, log: LogRef, _attributes: &[Attribute]) -> IndexPlaces<'_> {
+    fn places(&self, series: &LogSeries, log: LogRef) -> IndexPlaces<'_> {
         let first = log.doc + 1;
         IndexPlaces {
             docs: (0..series.len() as DocId).map(|i| first + i).collect(),
@@ -699,7 +677,7 @@ impl ColumnReader {
     }
 
     /// The places of some step documents.
-    fn frame_places(&self, docs: &[DocId], _attributes: &[Attribute]) -> IndexPlaces<'_> {
+    fn frame_places(&self, docs: &[DocId]) -> IndexPlaces<'_> {
         IndexPlaces {
             docs: docs.to_vec(),
             where_: self.place_where.as_ref(),
@@ -709,57 +687,12 @@ impl ColumnReader {
         }
     }
 
-    /// Every place of one step document, whole (every per-place attribute), in the
-    /// map frame through the step's SDV pose.
-    fn read_places(
-        &self,
-        seg: &SegmentReader,
-        doc: DocId,
-        meta: &IndexedLog,
-    ) -> Result<Vec<crate::places::Place>> {
-        let ff = seg.fast_fields();
-        let geom = ff.u64(schema::PLACE_GEOM)?;
-        let where_ = ff.u64(schema::PLACE_WHERE)?;
-        let track = ff.u64(schema::PLACE_TRACK)?;
-        let sdv = read_sdv(seg, doc)?;
-        let geoms: Vec<u64> = geom.values_for_doc(doc).collect();
-        let wheres: Vec<u64> = where_.values_for_doc(doc).collect();
-        let tracks: Vec<u64> = track.values_for_doc(doc).collect();
-        let mut values = vec![vec![0f32; Attribute::COUNT]; geoms.len()];
-        for &a in Attribute::ALL.iter().filter(|&&a| crate::places::is_spatial(a)) {
-            let col = ff.u64(&schema::place_field_name(a))?;
-            let c = Column::Score(a, crate::query::Region::Full);
-            for (p, q) in col.values_for_doc(doc).enumerate().take(geoms.len()) {
-                values[p][a.index()] = schema::dequantize(c, q);
-            }
-        }
-        Ok(geoms
-            .iter()
-            .zip(values)
-            .enumerate()
-            .map(|(p, (&g, values))| {
-                let g = schema::unpack_geom(g, wheres.get(p).copied().unwrap_or(0));
-                let map = sdv.apply(crate::geom::Point::new(g.x_m, g.y_m));
-                let track_id = tracks
-                    .get(p)
-                    .and_then(|&t| t.checked_sub(1))
-                    .and_then(|t| meta.tracks.get(t as usize))
-                    .cloned();
-                crate::places::Place {
-                    kind: g.kind,
-                    track_id,
-                    regions: g.regions,
-                    values,
-                    x_m: g.x_m,
-                    y_m: g.y_m,
-                    map_x_m: map.x,
-                    map_y_m: map.y,
-                    length_m: g.length_m,
-                    width_m: g.width_m,
-                    yaw: g.yaw,
-                }
-            })
-            .collect())
+    /// Reads the plan's columns over one log and opens its place columns: the series and
+    /// what [`ColumnReader::places`] reads places from.
+    fn read_plan(&mut self, s: &Searcher, log: LogRef, plan: &Plan) -> Result<LogSeries> {
+        let series = self.read(s, log, &plan.columns)?;
+        self.open_places(s.searcher.segment_reader(log.segment), &plan.place_attributes)?;
+        Ok(series)
     }
 
     fn read(&mut self, s: &Searcher, log: LogRef, columns: &[Column]) -> Result<LogSeries> {
@@ -814,11 +747,86 @@ impl ColumnReader {
     }
 }
 
-/// The SDV's pose stored on a step document.
-fn read_sdv(seg: &SegmentReader, doc: DocId) -> Result<crate::geom::Pose2> {
-    let ff = seg.fast_fields();
-    let x = ff.i64(schema::SDV_X_CM)?.first(doc).unwrap_or(0) as f64 / 100.0;
-    let y = ff.i64(schema::SDV_Y_CM)?.first(doc).unwrap_or(0) as f64 / 100.0;
-    let yaw = (ff.u64(schema::SDV_YAW_MDEG)?.first(doc).unwrap_or(0) as f64 / 1000.0).to_radians();
-    Ok(crate::geom::Pose2 { x, y, yaw })
+/// Every place field and the SDV's pose of one segment, opened once, to read places back
+/// whole (hits' places, `index retag`).
+struct StoredPlaces {
+    geom: FastColumn<u64>,
+    where_: FastColumn<u64>,
+    track: FastColumn<u64>,
+    /// The per-place attributes' columns.
+    values: Vec<(Attribute, FastColumn<u64>)>,
+    sdv_x: FastColumn<i64>,
+    sdv_y: FastColumn<i64>,
+    sdv_yaw: FastColumn<u64>,
+}
+
+impl StoredPlaces {
+    fn open(seg: &SegmentReader) -> Result<StoredPlaces> {
+        let ff = seg.fast_fields();
+        let values = Attribute::ALL
+            .iter()
+            .filter(|&&a| crate::places::is_spatial(a))
+            .map(|&a| Ok((a, ff.u64(&schema::place_field_name(a))?)))
+            .collect::<tantivy::Result<_>>()?;
+        Ok(StoredPlaces {
+            geom: ff.u64(schema::PLACE_GEOM)?,
+            where_: ff.u64(schema::PLACE_WHERE)?,
+            track: ff.u64(schema::PLACE_TRACK)?,
+            values,
+            sdv_x: ff.i64(schema::SDV_X_CM)?,
+            sdv_y: ff.i64(schema::SDV_Y_CM)?,
+            sdv_yaw: ff.u64(schema::SDV_YAW_MDEG)?,
+        })
+    }
+
+    /// The SDV's pose on a step document.
+    fn sdv(&self, doc: DocId) -> crate::geom::Pose2 {
+        let x = self.sdv_x.first(doc).unwrap_or(0) as f64 / 100.0;
+        let y = self.sdv_y.first(doc).unwrap_or(0) as f64 / 100.0;
+        let yaw = (self.sdv_yaw.first(doc).unwrap_or(0) as f64 / 1000.0).to_radians();
+        crate::geom::Pose2 { x, y, yaw }
+    }
+
+    /// Every place of one step document, whole (every per-place attribute), placed in the
+    /// map frame through the step's SDV pose.
+    fn read(&self, doc: DocId, meta: &IndexedLog) -> Vec<crate::places::Place> {
+        let sdv = self.sdv(doc);
+        let geoms: Vec<u64> = self.geom.values_for_doc(doc).collect();
+        let wheres: Vec<u64> = self.where_.values_for_doc(doc).collect();
+        let tracks: Vec<u64> = self.track.values_for_doc(doc).collect();
+        let mut values = vec![vec![0f32; Attribute::COUNT]; geoms.len()];
+        for (a, col) in &self.values {
+            let c = Column::Score(*a, crate::query::Region::Full);
+            for (p, q) in col.values_for_doc(doc).enumerate().take(geoms.len()) {
+                values[p][a.index()] = schema::dequantize(c, q);
+            }
+        }
+        geoms
+            .iter()
+            .zip(values)
+            .enumerate()
+            .map(|(p, (&g, values))| {
+                let g = schema::unpack_geom(g, wheres.get(p).copied().unwrap_or(0));
+                let map = sdv.apply(crate::geom::Point::new(g.x_m, g.y_m));
+                let track_id = tracks
+                    .get(p)
+                    .and_then(|&t| t.checked_sub(1))
+                    .and_then(|t| meta.tracks.get(t as usize))
+                    .cloned();
+                crate::places::Place {
+                    kind: g.kind,
+                    track_id,
+                    regions: g.regions,
+                    values,
+                    x_m: g.x_m,
+                    y_m: g.y_m,
+                    map_x_m: map.x,
+                    map_y_m: map.y,
+                    length_m: g.length_m,
+                    width_m: g.width_m,
+                    yaw: g.yaw,
+                }
+            })
+            .collect()
+    }
 }

@@ -164,23 +164,34 @@ pub fn score_frames_brute_force(
     places: &dyn PlaceSource,
     min_score: f32,
 ) -> Vec<f32> {
-    let mut ctx =
-        Ctx { plan, s: series, places, theta: min_score, mode: Mode::BruteForce, trace: None, order: 0 };
+    let mut ctx = Ctx {
+        plan,
+        s: series,
+        places,
+        theta: min_score,
+        mode: Mode::BruteForce,
+        hold: false,
+        trace: None,
+        order: 0,
+    };
     ctx.eval(&plan.root, 0)
 }
 
-/// [`score_frames`], and on which frames the query actually holds: the frames a span's
-/// best moment is chosen from (for `a THEN b`, a frame of the `a` or the `b` episode, not
-/// of the gap between them).
+/// [`score_frames`], and, for a plan with `THEN`, on which frames the query actually
+/// holds: the frames a span's best moment is chosen from (a frame of the `a` or the `b`
+/// episode, not of the gap between them). Without `THEN` that is where the score reaches
+/// the minimum, and None is returned.
 pub fn score_and_hold(
     plan: &Plan,
     series: &LogSeries,
     places: &dyn PlaceSource,
     min_score: f32,
-) -> (Vec<f32>, Vec<bool>) {
+) -> (Vec<f32>, Option<Vec<bool>>) {
+    let hold = plan.has_then();
     let mut ctx =
-        Ctx { plan, s: series, places, theta: min_score, mode: Mode::Bounded, trace: None, order: 0 };
-    ctx.eval_held(&plan.root, 0)
+        Ctx { plan, s: series, places, theta: min_score, mode: Mode::Bounded, hold, trace: None, order: 0 };
+    let (scores, held) = ctx.eval_held(&plan.root, 0);
+    (scores, hold.then_some(held))
 }
 
 /// Every node's per-frame scores, in pre-order (the root first): for `--explain`. Per-place
@@ -197,6 +208,7 @@ pub fn trace_frames(
         places,
         theta: min_score,
         mode: Mode::Exact,
+        hold: false,
         trace: Some(Vec::new()),
         order: 0,
     };
@@ -236,12 +248,21 @@ pub fn locate(
     }
     let mut nodes = Vec::new();
     walk(&plan.root, &mut nodes);
-    let mut ctx = Ctx { plan, s: series, places, theta: min_score, mode: Mode::Exact, trace: None, order: 0 };
+    let mut ctx = Ctx {
+        plan,
+        s: series,
+        places,
+        theta: min_score,
+        mode: Mode::Exact,
+        hold: false,
+        trace: None,
+        order: 0,
+    };
     let mut rows = PlaceRows::default();
+    places.places(i, &plan.place_attributes, &mut rows);
     let mut best: Option<Located> = None;
     for p in nodes {
         let factors: Vec<Vec<f32>> = p.factors.iter().map(|f| ctx.eval(f, 0)).collect();
-        places.places(i, &plan.place_attributes, &mut rows);
         let top = (0..rows.len())
             .map(|k| (k, place_value(&p.expr, &rows, k, plan.place_attributes.len(), &factors, i)))
             .fold(None, |acc: Option<(usize, f32)>, (k, v)| match acc {
@@ -282,6 +303,8 @@ struct Ctx<'a> {
     places: &'a dyn PlaceSource,
     theta: f32,
     mode: Mode,
+    /// Compute where each node holds ([`score_and_hold`]).
+    hold: bool,
     trace: Trace,
     order: usize,
 }
@@ -334,7 +357,23 @@ impl Ctx<'_> {
         self.order += 1;
         let n = self.s.len();
         let (s, theta) = (self.s, self.theta);
-        let at_least = |v: &[f32]| -> Vec<bool> { v.iter().map(|&x| x >= theta).collect() };
+        // Where each node holds is needed only to pick the best moments of `THEN` spans
+        // (elsewhere it is where the root reaches the minimum score); skipped otherwise.
+        let keep = self.hold;
+        let at_least = |v: &[f32]| -> Vec<bool> {
+            if keep {
+                v.iter().map(|&x| x >= theta).collect()
+            } else {
+                Vec::new()
+            }
+        };
+        let held = |f: &dyn Fn(usize) -> bool| -> Vec<bool> {
+            if keep {
+                (0..n).map(f).collect()
+            } else {
+                Vec::new()
+            }
+        };
         let (out, held) = match node {
             Node::Test { attr, op, threshold, columns, .. } => {
                 let v: Vec<f32> = (0..n)
@@ -361,7 +400,7 @@ impl Ctx<'_> {
             Node::And(a, b) => {
                 let ((x, hx), (y, hy)) = (self.eval_held(a, depth + 1), self.eval_held(b, depth + 1));
                 let v: Vec<f32> = x.iter().zip(&y).map(|(p, q)| p * q).collect();
-                let h = (0..n).map(|i| v[i] >= theta && hx[i] && hy[i]).collect();
+                let h = held(&|i| v[i] >= theta && hx[i] && hy[i]);
                 (v, h)
             }
             Node::Or(a, b) => {
@@ -373,7 +412,7 @@ impl Ctx<'_> {
             Node::For(a, ms) => {
                 let (x, hx) = self.eval_held(a, depth + 1);
                 let v = for_op(&x, s, theta, *ms);
-                let h = (0..n).map(|i| v[i] >= theta && hx[i]).collect();
+                let h = held(&|i| v[i] >= theta && hx[i]);
                 (v, h)
             }
             Node::Seq { op, lhs, rhs, within_ms } => {
@@ -384,15 +423,15 @@ impl Ctx<'_> {
                     SeqOp::After => window_op(&x, &y, s, theta, *within_ms, false),
                 };
                 let h = match op {
-                    SeqOp::Then => (0..n).map(|i| v[i] >= theta && (hx[i] || hy[i])).collect(),
-                    _ => (0..n).map(|i| v[i] >= theta && hx[i]).collect(),
+                    SeqOp::Then => held(&|i| v[i] >= theta && (hx[i] || hy[i])),
+                    _ => held(&|i| v[i] >= theta && hx[i]),
                 };
                 (v, h)
             }
             Node::During(a, b) => {
                 let ((x, hx), y) = (self.eval_held(a, depth + 1), self.eval(b, depth + 1));
                 let v = during_op(&x, &y, s, theta);
-                let h = (0..n).map(|i| v[i] >= theta && hx[i]).collect();
+                let h = held(&|i| v[i] >= theta && hx[i]);
                 (v, h)
             }
             Node::Places(p) => {
@@ -798,6 +837,22 @@ mod tests {
         // b before a does not count.
         let rev = run("stopped THEN braking", &[("braking@", a), ("stopped@", b)]);
         assert!(rev.iter().all(|&v| v == 0.0));
+    }
+
+    #[test]
+    fn a_then_span_is_shown_at_a_frame_where_a_side_holds() {
+        let plan = Plan::compile(&parse("braking THEN stopped").unwrap());
+        let a: &[f32] = &[0.9, 0.9, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0];
+        let b: &[f32] = &[0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0];
+        let s = series(&plan, &[("braking@", a), ("stopped@", b)]);
+        let (scores, held) = score_and_hold(&plan, &s, &NoPlaces, 0.5);
+        let found = spans_held(&scores, held.as_deref(), &s, SpanOptions::default());
+        assert_eq!(found.len(), 1);
+        assert_eq!((found[0].first, found[0].end), (0, 8));
+        // The plateau's middle (frame 4) is in the gap; the best moment is an episode frame.
+        assert!([0, 1, 7].contains(&found[0].best), "{:?}", found[0]);
+        // A plan without THEN needs no such frames.
+        assert!(score_and_hold(&Plan::compile(&parse("braking").unwrap()), &s, &NoPlaces, 0.5).1.is_none());
     }
 
     #[test]

@@ -219,6 +219,14 @@ impl Plan {
         support(&self.root, &self.columns)
     }
 
+    /// Whether the plan has a `THEN` (whose spans cover frames where neither side holds).
+    pub fn has_then(&self) -> bool {
+        fn walk(n: &Node) -> bool {
+            matches!(n, Node::Seq { op: SeqOp::Then, .. }) || n.children().into_iter().any(walk)
+        }
+        walk(&self.root)
+    }
+
     /// For a plan with temporal operators: the frames outside which every operand is 0, as
     /// one frame-level support (the union of the operands' supports), when evaluating only
     /// those frames tells exactly which logs have a hit. That holds when no operand can be

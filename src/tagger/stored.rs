@@ -274,84 +274,40 @@ impl LogEmbeddings {
         a: &[f32],
         logit_offset: f32,
     ) -> Result<Vec<[f32; 6]>, StoredError> {
-        let de = self.embedding_dim;
-        if a.len() != de {
-            return Err(StoredError(format!("the attribute embedding has {} values, E has {de}", a.len())));
-        }
-        let flag = match (rule(attribute), attribute.group()) {
-            (Rule::Sum, _) => {
-                return Err(StoredError(format!(
-                    "`{attribute}` is sum-pooled over every pixel; stored embeddings keep E only where \
-                     vehicle and map tags are pooled, so retag it with `index rebuild`"
-                )))
-            }
-            (_, AttributeGroup::Map) => INTERSECTION,
-            _ => VEHICLE,
-        };
-        let discrete = attribute.kind() == AttributeKind::Discrete;
-        let (rows, cols) = (self.rows, self.cols);
-        Ok(self
-            .frames
-            .par_iter()
-            .map_init(Vec::new, |e, f| {
-                let scored = scores(f, e, de, a, logit_offset, discrete);
-                let mut value = vec![0f32; rows * cols];
-                let mut bits = vec![0u8; rows * cols];
-                let mut out = [0f32; 6];
-                for ((&p, &fl), &v) in f.pixels.iter().zip(&f.flags).zip(&scored) {
-                    if let (Some(x), Some(b)) = (value.get_mut(p as usize), bits.get_mut(p as usize)) {
-                        *x = v;
-                        *b = fl;
-                    }
-                    // Map tags: every stored pixel of an intersection in the region.
-                    if flag == INTERSECTION && fl & INTERSECTION != 0 {
-                        for (r, o) in out.iter_mut().enumerate() {
-                            if fl & (1 << r) != 0 {
-                                *o = o.max(v);
-                            }
-                        }
-                    }
-                }
-                // Vehicle tags over the vehicles (blobs) that touch each region, as `pool`
-                // does; map tags over the region's intersection pixels (above).
-                let mut places = |set: &[bool]| {
-                    for cells in crate::places::blobs(rows, cols, set) {
-                        let top = cells.iter().map(|&c| value[c as usize]).fold(0.0, f32::max);
-                        let touched = cells.iter().fold(0u8, |b, &c| b | bits[c as usize]);
-                        for (r, o) in out.iter_mut().enumerate() {
-                            if touched & (1 << r) != 0 {
-                                *o = o.max(top);
-                            }
-                        }
-                    }
-                };
-                if flag == VEHICLE {
-                    let vehicle: Vec<bool> = bits.iter().map(|b| b & VEHICLE != 0).collect();
-                    places(&vehicle);
-                }
-                out
-            })
-            .collect())
+        Ok(self.score_attribute(attribute, a, logit_offset)?.into_iter().map(|f| f.pooled).collect())
     }
-}
 
-impl LogEmbeddings {
     /// An attribute's value at every place of every frame ([`crate::places`]: the vehicle
     /// blobs, then the intersection blobs, as [`crate::places::frame_places`] orders them
-    /// for a tagger without tracks), from its embedding `a` and calibration offset. A
-    /// vehicle tag is 0 at intersections; a map tag is the maximum over the place.
+    /// for a tagger without tracks).
     pub fn place_values(
         &self,
         attribute: Attribute,
         a: &[f32],
         logit_offset: f32,
     ) -> Result<Vec<Vec<f32>>, StoredError> {
+        Ok(self.score_attribute(attribute, a, logit_offset)?.into_iter().map(|f| f.places).collect())
+    }
+
+    /// Both in one pass over the embeddings, per frame: the pooled scores (vehicle tags over
+    /// the vehicles touching each region, as `pool` does; map tags over the region's
+    /// intersection pixels) and the value at each place (a vehicle tag is 0 at
+    /// intersections; a map tag the maximum over the place).
+    pub fn score_attribute(
+        &self,
+        attribute: Attribute,
+        a: &[f32],
+        logit_offset: f32,
+    ) -> Result<Vec<ScoredFrame>, StoredError> {
         let de = self.embedding_dim;
         if a.len() != de {
             return Err(StoredError(format!("the attribute embedding has {} values, E has {de}", a.len())));
         }
         if rule(attribute) == Rule::Sum {
-            return Err(StoredError(format!("`{attribute}` is not evaluated per place")));
+            return Err(StoredError(format!(
+                "`{attribute}` is sum-pooled over every pixel; stored embeddings keep E only where \
+                 vehicle and map tags are pooled, so retag it with `index rebuild`"
+            )));
         }
         let map_tag = attribute.group() == AttributeGroup::Map;
         let discrete = attribute.kind() == AttributeKind::Discrete;
@@ -361,31 +317,58 @@ impl LogEmbeddings {
             .par_iter()
             .map_init(Vec::new, |e, f| {
                 let scored = scores(f, e, de, a, logit_offset, discrete);
-                // Each stored pixel's value, and the pixels of each kind of place.
+                // Each stored pixel's value and flags.
                 let mut value = vec![0f32; rows * cols];
-                let mut vehicle = vec![false; rows * cols];
-                let mut intersection = vec![false; rows * cols];
+                let mut bits = vec![0u8; rows * cols];
+                let mut pooled = [0f32; 6];
                 for ((&p, &fl), &v) in f.pixels.iter().zip(&f.flags).zip(&scored) {
-                    let p = p as usize;
-                    if p >= value.len() {
-                        continue;
+                    if let (Some(x), Some(b)) = (value.get_mut(p as usize), bits.get_mut(p as usize)) {
+                        *x = v;
+                        *b = fl;
                     }
-                    value[p] = v;
-                    vehicle[p] = fl & VEHICLE != 0;
-                    intersection[p] = fl & INTERSECTION != 0;
+                    if map_tag && fl & INTERSECTION != 0 {
+                        for (r, o) in pooled.iter_mut().enumerate() {
+                            if fl & (1 << r) != 0 {
+                                *o = o.max(v);
+                            }
+                        }
+                    }
                 }
-                let max = |cells: &[u32]| cells.iter().map(|&c| value[c as usize]).fold(0.0, f32::max);
-                let mut out = Vec::new();
+                let mut places = Vec::new();
+                let vehicle: Vec<bool> = bits.iter().map(|b| b & VEHICLE != 0).collect();
                 for cells in crate::places::blobs(rows, cols, &vehicle) {
-                    out.push(max(&cells));
+                    let top = cells.iter().map(|&c| value[c as usize]).fold(0.0, f32::max);
+                    places.push(top);
+                    if !map_tag {
+                        let touched = cells.iter().fold(0u8, |b, &c| b | bits[c as usize]);
+                        for (r, o) in pooled.iter_mut().enumerate() {
+                            if touched & (1 << r) != 0 {
+                                *o = o.max(top);
+                            }
+                        }
+                    }
                 }
+                let intersection: Vec<bool> = bits.iter().map(|b| b & INTERSECTION != 0).collect();
                 for cells in crate::places::blobs(rows, cols, &intersection) {
-                    out.push(if map_tag { max(&cells) } else { 0.0 });
+                    places.push(if map_tag {
+                        cells.iter().map(|&c| value[c as usize]).fold(0.0, f32::max)
+                    } else {
+                        0.0
+                    });
                 }
-                out
+                ScoredFrame { pooled, places }
             })
             .collect())
     }
+}
+
+/// One frame of [`LogEmbeddings::score_attribute`].
+#[derive(Clone, Debug, PartialEq)]
+pub struct ScoredFrame {
+    /// The pooled score per region (`Region::ALL` order).
+    pub pooled: [f32; 6],
+    /// The value at each place.
+    pub places: Vec<f32>,
 }
 
 /// The attribute's value at each stored pixel of a frame: `sigmoid(E . a - offset)` for a

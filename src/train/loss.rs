@@ -22,7 +22,7 @@
 //!   the same way, so a network trained on it (with the per-pixel term, whose gradient at
 //!   a cell is ~50x smaller) got the scene's total right and put the vehicles in the wrong
 //!   places, under-counting by 30 % within 20 m of the SDV and over-counting beyond 50 m
-//!   (session 15, docs/RESULTS-discussion.md). The tiles count where the regions do.
+//!   (docs/RESULTS-discussion.md). The tiles count where the regions do.
 //!
 //! Each term is averaged over its frames and attributes and weighted by [`LossConfig`].
 //! The weights of hard negative mining are chosen from the logits' current values and
