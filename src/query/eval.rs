@@ -164,16 +164,7 @@ pub fn score_frames_brute_force(
     places: &dyn PlaceSource,
     min_score: f32,
 ) -> Vec<f32> {
-    let mut ctx = Ctx {
-        plan,
-        s: series,
-        places,
-        theta: min_score,
-        mode: Mode::BruteForce,
-        hold: false,
-        trace: None,
-        order: 0,
-    };
+    let mut ctx = Ctx::new(plan, series, places, min_score, Mode::BruteForce);
     ctx.eval(&plan.root, 0)
 }
 
@@ -188,8 +179,7 @@ pub fn score_and_hold(
     min_score: f32,
 ) -> (Vec<f32>, Option<Vec<bool>>) {
     let hold = plan.has_then();
-    let mut ctx =
-        Ctx { plan, s: series, places, theta: min_score, mode: Mode::Bounded, hold, trace: None, order: 0 };
+    let mut ctx = Ctx { hold, ..Ctx::new(plan, series, places, min_score, Mode::Bounded) };
     let (scores, held) = ctx.eval_held(&plan.root, 0);
     (scores, hold.then_some(held))
 }
@@ -203,14 +193,9 @@ pub fn trace_frames(
     min_score: f32,
 ) -> Vec<(String, usize, Vec<f32>)> {
     let mut ctx = Ctx {
-        plan,
-        s: series,
-        places,
-        theta: min_score,
-        mode: Mode::Exact,
-        hold: false,
         trace: Some(Vec::new()),
-        order: 0,
+        hold: false,
+        ..Ctx::new(plan, series, places, min_score, Mode::Exact)
     };
     ctx.eval(&plan.root, 0);
     let mut out = ctx.trace.expect("set");
@@ -248,16 +233,7 @@ pub fn locate(
     }
     let mut nodes = Vec::new();
     walk(&plan.root, &mut nodes);
-    let mut ctx = Ctx {
-        plan,
-        s: series,
-        places,
-        theta: min_score,
-        mode: Mode::Exact,
-        hold: false,
-        trace: None,
-        order: 0,
-    };
+    let mut ctx = Ctx::new(plan, series, places, min_score, Mode::Exact);
     let mut rows = PlaceRows::default();
     places.places(i, &plan.place_attributes, &mut rows);
     let mut best: Option<Located> = None;
@@ -345,7 +321,11 @@ fn place_value(
     }
 }
 
-impl Ctx<'_> {
+impl<'a> Ctx<'a> {
+    fn new(plan: &'a Plan, s: &'a LogSeries, places: &'a dyn PlaceSource, theta: f32, mode: Mode) -> Ctx<'a> {
+        Ctx { plan, s, places, theta, mode, hold: false, trace: None, order: 0 }
+    }
+
     fn eval(&mut self, node: &Node, depth: usize) -> Vec<f32> {
         self.eval_held(node, depth).0
     }
