@@ -252,6 +252,32 @@ pub fn polyline_length(line: &[Point]) -> f64 {
     line.windows(2).map(|w| w[0].dist(w[1])).sum()
 }
 
+/// The part of segment `a`-`b` inside the rectangle `x` x `y` (each `(min, max)`), as the
+/// range `(t0, t1)` of the segment's parameter (0 at `a`, 1 at `b`); `None` when it misses
+/// the rectangle or a coordinate is not finite (Liang-Barsky).
+pub fn clip_segment(a: Point, b: Point, x: (f64, f64), y: (f64, f64)) -> Option<(f64, f64)> {
+    if ![a.x, a.y, b.x, b.y].iter().all(|v| v.is_finite()) {
+        return None;
+    }
+    let (dx, dy) = (b.x - a.x, b.y - a.y);
+    let (mut t0, mut t1) = (0.0f64, 1.0f64);
+    for (p, q) in [(-dx, a.x - x.0), (dx, x.1 - a.x), (-dy, a.y - y.0), (dy, y.1 - a.y)] {
+        if p == 0.0 {
+            if q < 0.0 {
+                return None;
+            }
+        } else {
+            let t = q / p;
+            if p < 0.0 {
+                t0 = t0.max(t);
+            } else {
+                t1 = t1.min(t);
+            }
+        }
+    }
+    (t0 <= t1).then_some((t0, t1))
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -312,5 +338,19 @@ mod tests {
         assert_eq!(pr.arc_length, 1.0);
         assert_eq!(pr.lateral, 1.0);
         assert_eq!(wrap_angle(3.0 * std::f64::consts::PI), std::f64::consts::PI);
+    }
+
+    #[test]
+    fn clip_segment_keeps_the_inside_part() {
+        let (x, y) = ((0.0, 10.0), (0.0, 10.0));
+        let p = |x, y| Point::new(x, y);
+        assert_eq!(clip_segment(p(-10.0, 5.0), p(20.0, 5.0), x, y), Some((1.0 / 3.0, 2.0 / 3.0)));
+        assert_eq!(clip_segment(p(1.0, 1.0), p(2.0, 2.0), x, y), Some((0.0, 1.0)));
+        assert_eq!(clip_segment(p(-5.0, -5.0), p(-1.0, 20.0), x, y), None);
+        assert_eq!(clip_segment(p(11.0, 0.0), p(11.0, 10.0), x, y), None);
+        assert_eq!(clip_segment(p(5.0, 5.0), p(f64::NAN, 5.0), x, y), None);
+        let (t0, t1) = clip_segment(p(5.0, 5.0), p(1e12, -1e12), x, y).unwrap();
+        assert_eq!(t0, 0.0);
+        assert!(t1 > 0.0 && t1 < 1e-10, "{t1}");
     }
 }

@@ -289,8 +289,10 @@ pub fn rasterize_lidar_into(log: &Log, t: Nanos, cfg: &RasterConfig, planes: &mu
     planes[written * cfg.z_bins..].iter_mut().for_each(|p| p.fill(0.0));
 }
 
-/// Marks the cells a polyline passes through (sampled every quarter cell). Segments whose
-/// bounding box misses the grid are skipped: none of their samples could land on it.
+/// Marks the cells a polyline passes through (sampled every quarter cell). Each segment is
+/// clipped to the grid first, so only the samples that can land on it are visited (a map
+/// vertex a million kilometres away costs what a local one does); the samples are those
+/// of the whole segment, so clipping changes no cell.
 fn for_cells_on_line(g: &BevGrid, sdv: Pose2, line: &[Point], mut f: impl FnMut(usize, usize)) {
     let to_local = sdv.inverse_transform();
     let (x0, x1) = (-g.behind_m, g.cols as f64 * g.resolution_m - g.behind_m);
@@ -298,12 +300,20 @@ fn for_cells_on_line(g: &BevGrid, sdv: Pose2, line: &[Point], mut f: impl FnMut(
     let step = g.resolution_m / 4.0;
     for w in line.windows(2) {
         let (a, b) = (to_local(w[0]), to_local(w[1]));
-        if a.x.max(b.x) < x0 || a.x.min(b.x) > x1 || a.y.max(b.y) < y0 || a.y.min(b.y) > y1 {
+        let Some((t0, t1)) = crate::geom::clip_segment(a, b, (x0, x1), (y0, y1)) else {
+            continue;
+        };
+        let n = (a.dist(b) / step).ceil().max(1.0);
+        if !n.is_finite() {
             continue;
         }
-        let n = ((a.dist(b) / step).ceil() as usize).max(1);
-        for i in 0..=n {
-            let f_ = i as f64 / n as f64;
+        // Samples i / n of the segment for i in 0..=n; those in [t0, t1] (widened by one
+        // sample each way against rounding) are the ones inside the grid.
+        let first = ((t0 * n).floor() - 1.0).max(0.0) as u64;
+        let last = ((t1 * n).ceil() + 1.0).min(n) as u64;
+        let n_int = n as u64;
+        for i in first..=last {
+            let f_ = i as f64 / n_int as f64;
             let p = Point::new(a.x + (b.x - a.x) * f_, a.y + (b.y - a.y) * f_);
             if let Some((r, c)) = g.cell_at(p) {
                 f(r, c);

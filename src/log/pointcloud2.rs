@@ -26,6 +26,23 @@ pub enum CloudError {
     Utf8,
     #[error("protobuf: {0}")]
     Protobuf(String),
+    /// The decoded points would not fit in what the caller allows (see [`decode_pointcloud2_within`]).
+    #[error("{0}")]
+    OverBudget(String),
+}
+
+/// Asked, before a cloud's points are allocated, for room for this many bytes of decoded
+/// sweep; an `Err` refuses the cloud with that message.
+pub type Room<'a> = &'a dyn Fn(u64) -> Result<(), String>;
+
+/// Room for anything.
+fn unlimited(_: u64) -> Result<(), String> {
+    Ok(())
+}
+
+/// What one decoded point takes in a [`Sweep`].
+fn decoded_point_bytes(intensity: bool) -> u64 {
+    (std::mem::size_of::<[f32; 3]>() + if intensity { std::mem::size_of::<f32>() } else { 0 }) as u64
 }
 
 /// Numeric types shared by the two formats (ROS `PointField` datatype numbering).
@@ -232,6 +249,12 @@ impl<'a> Cdr<'a> {
 
 /// Decodes a ROS 2 `sensor_msgs/msg/PointCloud2` message in CDR.
 pub fn decode_pointcloud2(message: &[u8], log_time: u64) -> Result<Sweep, CloudError> {
+    decode_pointcloud2_within(message, log_time, &unlimited)
+}
+
+/// [`decode_pointcloud2`], asking `room` for the decoded size before allocating it (the
+/// point count is checked against the data's bytes first).
+pub fn decode_pointcloud2_within(message: &[u8], log_time: u64, room: Room<'_>) -> Result<Sweep, CloudError> {
     let mut c = Cdr::new(message)?;
     let _sec = c.u32("header.stamp.sec")?;
     let _nsec = c.u32("header.stamp.nanosec")?;
@@ -255,11 +278,22 @@ pub fn decode_pointcloud2(message: &[u8], log_time: u64) -> Result<Sweep, CloudE
     let layout = PointLayout::from_fields(fields.into_iter(), point_step, big_endian)?;
     let points = u64::from(height) * u64::from(width);
     check_data(data.len(), points, point_step)?;
+    room(points.saturating_mul(decoded_point_bytes(layout.intensity.is_some())))
+        .map_err(CloudError::OverBudget)?;
     Ok(layout.decode(data, points as usize, log_time))
 }
 
 /// Decodes a `foxglove.PointCloud` message (protobuf), reading its field list.
 pub fn decode_foxglove_pointcloud(message: &[u8], log_time: u64) -> Result<Sweep, CloudError> {
+    decode_foxglove_pointcloud_within(message, log_time, &unlimited)
+}
+
+/// [`decode_foxglove_pointcloud`], asking `room` for the decoded size before allocating it.
+pub fn decode_foxglove_pointcloud_within(
+    message: &[u8],
+    log_time: u64,
+    room: Room<'_>,
+) -> Result<Sweep, CloudError> {
     use prost::Message;
     let cloud =
         foxglove::messages::PointCloud::decode(message).map_err(|e| CloudError::Protobuf(e.to_string()))?;
@@ -272,6 +306,8 @@ pub fn decode_foxglove_pointcloud(message: &[u8], log_time: u64) -> Result<Sweep
         return Err(CloudError::FieldOutOfPoint { name: "x".into(), offset: 0, stride: 0 });
     }
     let points = (cloud.data.len() / cloud.point_stride as usize) as u64;
+    room(points.saturating_mul(decoded_point_bytes(layout.intensity.is_some())))
+        .map_err(CloudError::OverBudget)?;
     let time = cloud.timestamp.map_or(log_time, |t| u64::from(t.sec()) * 1_000_000_000 + u64::from(t.nsec()));
     Ok(layout.decode(&cloud.data, points as usize, time))
 }

@@ -21,7 +21,7 @@ use std::fmt;
 use std::fs::File;
 use std::io::Read;
 use std::path::{Path, PathBuf};
-use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicU64, AtomicUsize, Ordering};
 use std::sync::mpsc;
 
 use foxglove::messages as fg;
@@ -29,7 +29,7 @@ use mcap::records::Record;
 use mcap::sans_io::linear_reader::{LinearReadEvent, LinearReader, LinearReaderOptions};
 use prost::Message as _;
 
-use super::pointcloud2::{decode_foxglove_pointcloud, decode_pointcloud2};
+use super::pointcloud2::{decode_foxglove_pointcloud_within, decode_pointcloud2_within};
 use super::schema::*;
 use super::{ActorClass, ActorFrame, ActorState, EgoPose, HdMap, Log, Nanos, Sweep, TagFrame};
 use crate::geom::Pose3;
@@ -52,6 +52,8 @@ pub struct ReadOptions {
     /// Decode only the sweeps whose log time lies in one of these inclusive windows (ns);
     /// `None` decodes every sweep. For jobs that look at a few moments of a log.
     pub lidar_windows: Option<Vec<(Nanos, Nanos)>>,
+    /// How far the log may expand in memory against its file size.
+    pub expansion: ExpansionLimits,
 }
 
 impl Default for ReadOptions {
@@ -61,6 +63,7 @@ impl Default for ReadOptions {
             lidar_topic: None,
             record_length_limit: DEFAULT_RECORD_LENGTH_LIMIT,
             lidar_windows: None,
+            expansion: ExpansionLimits::default(),
         }
     }
 }
@@ -148,6 +151,8 @@ struct State<'a> {
     clouds: Vec<Cloud>,
     /// Point clouds met so far: the next one's index in file order.
     cloud_count: usize,
+    /// The bytes of point-cloud messages copied out of their chunks may still take.
+    cloud_bytes: Budget,
 }
 
 /// A point-cloud message, copied out of its chunk.
@@ -162,11 +167,23 @@ struct Cloud {
 }
 
 impl Cloud {
-    fn decode(&self) -> Result<Sweep, String> {
+    /// Decodes the cloud, spending its decoded size from `budget` first.
+    fn decode(&self, budget: &Budget) -> Result<Sweep, String> {
+        let room = |bytes: u64| {
+            if budget.spend(bytes) {
+                Ok(())
+            } else {
+                Err(format!(
+                    "the point clouds decode to more than {} bytes, over {}x the file's size (do the clouds \
+                     declare more points than a sensor records?); set {EXPANSION_ENV}=N to allow N times more",
+                    budget.total, budget.factor
+                ))
+            }
+        };
         let sweep = if self.ros2 {
-            decode_pointcloud2(&self.data, self.log_time)
+            decode_pointcloud2_within(&self.data, self.log_time, &room)
         } else {
-            decode_foxglove_pointcloud(&self.data, self.log_time)
+            decode_foxglove_pointcloud_within(&self.data, self.log_time, &room)
         };
         sweep.map_err(|e| format!("{}: {e}", self.context))
     }
@@ -175,21 +192,110 @@ impl Cloud {
 /// A decoded point cloud: its index, the reader's position after its record, the sweep.
 type Decoded = (usize, u64, Result<Sweep, String>);
 
+/// What one log may expand to in memory, against the file's size, so that a small hostile
+/// file (chunks of compressed zeros, point clouds that declare more points than they carry)
+/// is refused before it makes the reader allocate gigabytes.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct ExpansionLimits {
+    /// Decompressed chunk bytes per compressed byte, at most, for chunks over
+    /// [`SMALL_CHUNK`]. Real sensor data compresses 1.5-10:1; compressed zeros, 1000s:1.
+    pub chunk_ratio: u64,
+    /// Point-cloud bytes (the messages copied out of their chunks, and the decoded sweeps,
+    /// each counted on its own) per byte of the file, at most, plus [`EXPANSION_FLOOR`].
+    pub cloud_factor: u64,
+}
+
+/// A chunk of at most this many bytes uncompressed passes any ratio check.
+pub const SMALL_CHUNK: u64 = 1 << 20;
+/// Every log may decode this many point-cloud bytes whatever its size.
+pub const EXPANSION_FLOOR: u64 = 64 << 20;
+/// The environment variable that scales [`ExpansionLimits`] for data that compresses
+/// unusually well (`SDVSEARCH_EXPANSION=4` allows four times the defaults).
+pub const EXPANSION_ENV: &str = "SDVSEARCH_EXPANSION";
+
+impl Default for ExpansionLimits {
+    fn default() -> Self {
+        let scale = std::env::var(EXPANSION_ENV).ok().and_then(|v| v.parse::<u64>().ok()).unwrap_or(1).max(1);
+        ExpansionLimits { chunk_ratio: 100 * scale, cloud_factor: 8 * scale }
+    }
+}
+
+impl ExpansionLimits {
+    fn cloud_budget(&self, file_size: u64) -> u64 {
+        file_size.saturating_mul(self.cloud_factor).saturating_add(EXPANSION_FLOOR)
+    }
+
+    fn chunk_budget(&self, file_size: u64) -> u64 {
+        file_size.saturating_mul(self.chunk_ratio).saturating_add(EXPANSION_FLOOR)
+    }
+}
+
+/// A count of bytes that may still be spent, shared by the decoding threads.
+struct Budget {
+    left: AtomicU64,
+    total: u64,
+    /// Bytes per byte of the file, as set in [`ExpansionLimits`] (for messages).
+    factor: u64,
+}
+
+impl Budget {
+    fn new(total: u64, factor: u64) -> Budget {
+        Budget { left: AtomicU64::new(total), total, factor }
+    }
+
+    /// Spends `n` bytes; `false` (and nothing spent) when fewer are left.
+    fn spend(&self, n: u64) -> bool {
+        self.left.fetch_update(Ordering::AcqRel, Ordering::Acquire, |left| left.checked_sub(n)).is_ok()
+    }
+}
+
+/// Point-cloud bytes copied out and waiting for (or in) decoding, at most.
+const MAX_CLOUD_BYTES_IN_FLIGHT: usize = 128 << 20;
+
 /// Reads a whole log. See the module docs for what it accepts.
 pub fn read_log(path: &Path, options: &ReadOptions) -> Result<Log, LogError> {
     read_log_detailed(path, options).map(|r| r.log)
 }
 
+/// Opens a log for reading: only a regular file (opening a FIFO or a device would block
+/// or read without end).
+fn open_regular(path: &Path) -> Result<(File, u64), String> {
+    let meta = std::fs::metadata(path).map_err(|e| format!("cannot open: {e}"))?;
+    if !meta.is_file() {
+        return Err(format!("not a regular file ({}): logs are read only from files", file_kind(&meta)));
+    }
+    let file = File::open(path).map_err(|e| format!("cannot open: {e}"))?;
+    Ok((file, meta.len()))
+}
+
+/// What kind of file system entry `meta` describes, in words.
+pub fn file_kind(meta: &std::fs::Metadata) -> &'static str {
+    use std::os::unix::fs::FileTypeExt;
+    let t = meta.file_type();
+    if t.is_dir() {
+        "a directory"
+    } else if t.is_fifo() {
+        "a FIFO"
+    } else if t.is_socket() {
+        "a socket"
+    } else if t.is_block_device() || t.is_char_device() {
+        "a device"
+    } else {
+        "not a file"
+    }
+}
+
 /// Reads a whole log and reports per-topic figures.
 pub fn read_log_detailed(path: &Path, options: &ReadOptions) -> Result<ReadLog, LogError> {
     let err = |offset: Option<u64>, what: String| LogError { path: path.to_path_buf(), offset, what };
-    let mut file = File::open(path).map_err(|e| err(None, format!("cannot open: {e}")))?;
-    let file_size = file.metadata().map(|m| m.len()).unwrap_or(0);
+    let (mut file, file_size) = open_regular(path).map_err(|what| err(None, what))?;
 
+    // Chunks come out whole (compressed) so that their declared sizes are checked before
+    // anything is decompressed; see `Chunks`.
     let mut reader = LinearReader::new_with_options(
         LinearReaderOptions::default()
             .with_record_length_limit(options.record_length_limit)
-            .with_validate_chunk_crcs(true),
+            .with_emit_chunks(true),
     );
     let mut state = State {
         options,
@@ -200,14 +306,53 @@ pub fn read_log_detailed(path: &Path, options: &ReadOptions) -> Result<ReadLog, 
         saw_meta: false,
         clouds: Vec::new(),
         cloud_count: 0,
+        cloud_bytes: Budget::new(options.expansion.cloud_budget(file_size), options.expansion.cloud_factor),
     };
+    let mut chunks = Chunks {
+        limit: options.record_length_limit as u64,
+        ratio: options.expansion.chunk_ratio,
+        budget: Budget::new(options.expansion.chunk_budget(file_size), options.expansion.chunk_ratio),
+        buf: Vec::new(),
+    };
+    let decoded_bytes =
+        Budget::new(options.expansion.cloud_budget(file_size), options.expansion.cloud_factor);
     let (tx, rx) = mpsc::channel::<Decoded>();
     let in_flight = AtomicUsize::new(0);
+    let in_flight_bytes = AtomicUsize::new(0);
     // Set by a cloud that failed to decode: nothing later in the file can be reported
     // first, so the reader stops.
     let failed = AtomicBool::new(false);
     let read = rayon::scope(|scope| -> Result<(), LogError> {
         let mut fed: u64 = 0;
+        // Hands the clouds the last record held to the decoding threads.
+        let dispatch = |state: &mut State<'_>, at: u64| {
+            for cloud in state.clouds.drain(..) {
+                let (failed, decoded_bytes) = (&failed, &decoded_bytes);
+                let decode = move |cloud: Cloud, tx: &mpsc::Sender<Decoded>| {
+                    let sweep = cloud.decode(decoded_bytes);
+                    if sweep.is_err() {
+                        failed.store(true, Ordering::Release);
+                    }
+                    let _ = tx.send((cloud.index, at, sweep));
+                };
+                let bytes = cloud.data.len();
+                if in_flight.load(Ordering::Acquire) >= MAX_CLOUDS_IN_FLIGHT
+                    || in_flight_bytes.load(Ordering::Acquire) + bytes > MAX_CLOUD_BYTES_IN_FLIGHT
+                {
+                    // Decoding is behind: this one here, rather than a further copy.
+                    decode(cloud, &tx);
+                    continue;
+                }
+                in_flight.fetch_add(1, Ordering::AcqRel);
+                in_flight_bytes.fetch_add(bytes, Ordering::AcqRel);
+                let (tx, in_flight, in_flight_bytes) = (tx.clone(), &in_flight, &in_flight_bytes);
+                scope.spawn(move |_| {
+                    decode(cloud, &tx);
+                    in_flight.fetch_sub(1, Ordering::AcqRel);
+                    in_flight_bytes.fetch_sub(bytes, Ordering::AcqRel);
+                });
+            }
+        };
         while let Some(event) = reader.next_event() {
             if failed.load(Ordering::Acquire) {
                 break;
@@ -223,27 +368,19 @@ pub fn read_log_detailed(path: &Path, options: &ReadOptions) -> Result<ReadLog, 
                 LinearReadEvent::Record { data, opcode } => {
                     let record = mcap::parse_record(opcode, data)
                         .map_err(|e| err(Some(fed), format!("bad record (opcode {opcode:#04x}): {e}")))?;
-                    state.handle(record).map_err(|what| err(Some(fed), what))?;
-                    for cloud in state.clouds.drain(..) {
-                        let (at, failed) = (fed, &failed);
-                        let decode = move |cloud: Cloud, tx: &mpsc::Sender<Decoded>| {
-                            let sweep = cloud.decode();
-                            if sweep.is_err() {
-                                failed.store(true, Ordering::Release);
-                            }
-                            let _ = tx.send((cloud.index, at, sweep));
-                        };
-                        if in_flight.load(Ordering::Acquire) >= MAX_CLOUDS_IN_FLIGHT {
-                            // Decoding is behind: this one here, rather than a further copy.
-                            decode(cloud, &tx);
-                            continue;
+                    if let Record::Chunk { header, data } = record {
+                        let records = chunks.open(&header, &data).map_err(|what| err(Some(fed), what))?;
+                        for inner in ChunkRecords::new(records) {
+                            let (opcode, body) = inner.map_err(|what| err(Some(fed), what))?;
+                            let record = mcap::parse_record(opcode, body).map_err(|e| {
+                                err(Some(fed), format!("bad record (opcode {opcode:#04x}) in a chunk: {e}"))
+                            })?;
+                            state.handle(record).map_err(|what| err(Some(fed), what))?;
+                            dispatch(&mut state, fed);
                         }
-                        in_flight.fetch_add(1, Ordering::AcqRel);
-                        let (tx, in_flight) = (tx.clone(), &in_flight);
-                        scope.spawn(move |_| {
-                            decode(cloud, &tx);
-                            in_flight.fetch_sub(1, Ordering::AcqRel);
-                        });
+                    } else {
+                        state.handle(record).map_err(|what| err(Some(fed), what))?;
+                        dispatch(&mut state, fed);
                     }
                 }
             }
@@ -270,6 +407,132 @@ pub fn read_log_detailed(path: &Path, options: &ReadOptions) -> Result<ReadLog, 
         file_size,
         lidar_topic,
     })
+}
+
+/// Decompresses chunks after checking what they declare: the uncompressed size against
+/// the record length limit, the compression ratio, and the bytes decompressed so far
+/// against the file's budget. Each check runs before any byte is decompressed.
+struct Chunks {
+    limit: u64,
+    ratio: u64,
+    budget: Budget,
+    /// The last chunk's records, decompressed (reused between chunks).
+    buf: Vec<u8>,
+}
+
+impl Chunks {
+    fn open<'a>(
+        &'a mut self,
+        header: &mcap::records::ChunkHeader,
+        data: &'a [u8],
+    ) -> Result<&'a [u8], String> {
+        let size = header.uncompressed_size;
+        let packed = data.len() as u64;
+        if size > self.limit {
+            return Err(format!(
+                "a chunk declares {size} bytes uncompressed, over the limit of {} bytes per chunk",
+                self.limit
+            ));
+        }
+        if size > SMALL_CHUNK && size > packed.saturating_mul(self.ratio) {
+            return Err(format!(
+                "a chunk declares {size} bytes uncompressed from {packed} compressed, a ratio over {}:1 that \
+                 real sensor data does not reach (a decompression bomb?); set {EXPANSION_ENV}=N to allow N \
+                 times more",
+                self.ratio
+            ));
+        }
+        if !self.budget.spend(size) {
+            return Err(format!(
+                "the chunks so far decompress to more than {} bytes, over {}x the file's size; set \
+                 {EXPANSION_ENV}=N to allow N times more",
+                self.budget.total, self.budget.factor
+            ));
+        }
+        let size = size as usize;
+        let records: &[u8] = match header.compression.as_str() {
+            "" => data,
+            "zstd" => {
+                self.buf.clear();
+                self.buf.reserve(size);
+                let mut d = zstd::bulk::Decompressor::new().map_err(|e| format!("zstd: {e}"))?;
+                d.decompress_to_buffer(data, &mut self.buf).map_err(|e| {
+                    format!("a zstd chunk does not decompress to its declared {size} bytes: {e}")
+                })?;
+                &self.buf
+            }
+            "lz4" => {
+                self.buf.clear();
+                self.buf.reserve(size);
+                let decoder = lz4::Decoder::new(data).map_err(|e| format!("an lz4 chunk: {e}"))?;
+                decoder
+                    .take(size as u64 + 1)
+                    .read_to_end(&mut self.buf)
+                    .map_err(|e| format!("an lz4 chunk does not decompress: {e}"))?;
+                &self.buf
+            }
+            other => {
+                return Err(format!("a chunk is compressed with `{other}`, which sdvsearch does not read"))
+            }
+        };
+        if records.len() != size {
+            return Err(format!(
+                "a chunk declares {size} bytes uncompressed but holds {} (corrupt chunk)",
+                records.len()
+            ));
+        }
+        if header.uncompressed_crc != 0 {
+            let crc = crc32fast::hash(records);
+            if crc != header.uncompressed_crc {
+                return Err(format!(
+                    "corrupt MCAP: chunk CRC mismatch (saved {:#010x}, computed {crc:#010x})",
+                    header.uncompressed_crc
+                ));
+            }
+        }
+        Ok(records)
+    }
+}
+
+/// The records of a decompressed chunk: opcode, then a little-endian u64 length, then the
+/// body.
+struct ChunkRecords<'a> {
+    rest: &'a [u8],
+}
+
+impl<'a> ChunkRecords<'a> {
+    fn new(records: &'a [u8]) -> Self {
+        ChunkRecords { rest: records }
+    }
+}
+
+impl<'a> Iterator for ChunkRecords<'a> {
+    type Item = Result<(u8, &'a [u8]), String>;
+
+    fn next(&mut self) -> Option<Self::Item> {
+        if self.rest.is_empty() {
+            return None;
+        }
+        let Some((head, body)) = self.rest.split_at_checked(9) else {
+            self.rest = &[];
+            return Some(Err("corrupt chunk: it ends inside a record header".to_string()));
+        };
+        let opcode = head[0];
+        let len = u64::from_le_bytes(head[1..9].try_into().expect("8 bytes"));
+        match usize::try_from(len).ok().and_then(|len| body.split_at_checked(len)) {
+            Some((record, rest)) => {
+                self.rest = rest;
+                Some(Ok((opcode, record)))
+            }
+            None => {
+                self.rest = &[];
+                Some(Err(format!(
+                    "corrupt chunk: a record (opcode {opcode:#04x}) declares {len} bytes, {} are left",
+                    body.len()
+                )))
+            }
+        }
+    }
 }
 
 fn describe_mcap_error(e: &mcap::McapError, file_size: u64) -> String {
@@ -385,6 +648,13 @@ impl State<'_> {
                     || self.options.lidar_windows.as_ref().is_some_and(|w| !wanted(w))
                 {
                     return Ok(());
+                }
+                if !self.cloud_bytes.spend(data.len() as u64) {
+                    return Err(format!(
+                        "the point-cloud messages hold more than {} bytes, over {}x the file's size (chunks \
+                         that expand this much are not sensor data); set {EXPANSION_ENV}=N to allow N times more",
+                        self.cloud_bytes.total, self.cloud_bytes.factor
+                    ));
                 }
                 self.clouds.push(Cloud {
                     index: self.cloud_count,
