@@ -6,6 +6,7 @@ mod eval;
 mod eval_queries;
 mod index;
 mod inspect;
+mod panics;
 mod queries;
 mod rasterize;
 mod render;
@@ -92,7 +93,7 @@ pub fn main() -> ExitCode {
             return ExitCode::from(code);
         }
     };
-    let result = match cli.command {
+    let result = panics::catching(move || match cli.command {
         Some(Command::Sim(args)) => sim::run(args),
         Some(Command::Inspect(args)) => inspect::run_inspect(args),
         Some(Command::Stats(args)) => inspect::run_stats(args),
@@ -106,7 +107,7 @@ pub fn main() -> ExitCode {
         Some(Command::Eval(args)) => eval::run(args),
         Some(Command::Calibrate(args)) => calibrate::run(args),
         None => search::run(cli.search),
-    };
+    });
     match result {
         Ok(Outcome::Success) => ExitCode::SUCCESS,
         Ok(Outcome::NoHits) => ExitCode::from(1),

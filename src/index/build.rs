@@ -98,8 +98,9 @@ pub fn build(
     opts: &BuildOptions,
     progress: &dyn BuildProgress,
 ) -> Result<BuildReport> {
+    let roots = canonical_roots(&opts.logs)?;
     let _lock = DirLock::acquire(dir)?;
-    let manifest = match Manifest::read(dir)? {
+    let mut manifest = match Manifest::read(dir)? {
         Some(m) => {
             if m.tagger != tagger.name() || m.model != tagger.model_id() {
                 bail!(
@@ -114,19 +115,27 @@ pub fn build(
                     tagger.name()
                 );
             }
+            // Writing into a damaged generation would bury the damage under new commits.
+            super::verify_generation(dir, &m)?;
             m
         }
         None => {
-            remove_stale_generations(dir, None);
-            let m = new_manifest(tagger, 1);
+            remove_stale_generations(dir, &[]);
+            let mut m = new_manifest(tagger, 1);
             create_generation(dir, &m)?;
+            // Published before the first log: each commit of a killed first build is kept
+            // (the next build skips what it holds).
+            m.roots = roots.clone();
+            m.write(dir)?;
             m
         }
     };
-    remove_stale_generations(dir, Some(&manifest.generation));
-    let roots = canonical_roots(&opts.logs)?;
+    let rebuilding = manifest.rebuilding.as_ref().map(|r| r.generation.as_str());
+    remove_stale_generations(
+        dir,
+        &[manifest.generation.as_str()].into_iter().chain(rebuilding).collect::<Vec<_>>(),
+    );
     let report = build_into(dir, &manifest, tagger, &roots, opts, progress)?;
-    let mut manifest = manifest;
     for r in roots {
         if !manifest.roots.contains(&r) {
             manifest.roots.push(r);
@@ -137,7 +146,9 @@ pub fn build(
 }
 
 /// Builds a new generation from scratch from `opts.logs` (or, when empty, the
-/// directories the index was built from) and swaps it in only when it is complete.
+/// directories the index was built from) and swaps it in only when it is complete. The
+/// manifest records the generation being built, so a rebuild that is killed or fails is
+/// resumed from its last commit by the next one with the same tagger and directories.
 pub fn rebuild(
     dir: &Path,
     tagger: &dyn Tagger,
@@ -145,6 +156,7 @@ pub fn rebuild(
     progress: &dyn BuildProgress,
 ) -> Result<BuildReport> {
     let _lock = DirLock::acquire(dir)?;
+    // An unreadable manifest is what a rebuild repairs: start from nothing.
     let old = Manifest::read(dir).ok().flatten();
     let roots = if opts.logs.is_empty() {
         match &old {
@@ -154,16 +166,50 @@ pub fn rebuild(
     } else {
         canonical_roots(&opts.logs)?
     };
-    let next = old.as_ref().and_then(|m| generation_number(&m.generation)).unwrap_or(0) + 1;
-    remove_stale_generations(dir, old.as_ref().map(|m| m.generation.as_str()));
-    let mut manifest = new_manifest(tagger, next);
-    create_generation(dir, &manifest)?;
+    let Some(mut old) = old else {
+        // Nothing to keep searchable meanwhile: a first build.
+        remove_stale_generations(dir, &[]);
+        let mut manifest = new_manifest(tagger, 1);
+        create_generation(dir, &manifest)?;
+        manifest.roots = roots.clone();
+        manifest.write(dir)?;
+        return build_into(dir, &manifest, tagger, &roots, opts, progress);
+    };
+    let resumable = |r: &&super::Rebuilding| {
+        r.tagger == tagger.name()
+            && r.model == tagger.model_id()
+            && r.roots == roots
+            && r.generation != old.generation
+            && dir.join(&r.generation).join("meta.json").is_file()
+    };
+    let generation = match old.rebuilding.as_ref().filter(resumable) {
+        Some(r) => r.generation.clone(),
+        None => {
+            let newest = [Some(&old.generation), old.rebuilding.as_ref().map(|r| &r.generation)]
+                .into_iter()
+                .flatten()
+                .filter_map(|g| generation_number(g))
+                .max()
+                .unwrap_or(0);
+            remove_stale_generations(dir, &[old.generation.as_str()]);
+            let generation = generation_name(newest + 1);
+            create_generation(dir, &new_manifest(tagger, newest + 1))?;
+            generation
+        }
+    };
+    remove_stale_generations(dir, &[old.generation.as_str(), generation.as_str()]);
+    old.rebuilding = Some(super::Rebuilding {
+        generation: generation.clone(),
+        tagger: tagger.name().to_string(),
+        model: tagger.model_id(),
+        roots: roots.clone(),
+    });
+    old.write(dir)?;
+    let mut manifest = new_manifest(tagger, generation_number(&generation).expect("a generation name"));
     let report = build_into(dir, &manifest, tagger, &roots, opts, progress)?;
     manifest.roots = roots;
     manifest.write(dir)?;
-    if let Some(old) = old {
-        let _ = fs::remove_dir_all(dir.join(old.generation));
-    }
+    let _ = fs::remove_dir_all(dir.join(&old.generation));
     Ok(report)
 }
 
@@ -185,6 +231,7 @@ fn new_manifest(tagger: &dyn Tagger, generation: u64) -> Manifest {
         attributes: tagger.attributes().iter().map(|a| a.name().to_string()).collect(),
         model: tagger.model_id(),
         roots: Vec::new(),
+        rebuilding: None,
     }
 }
 
@@ -203,7 +250,8 @@ fn canonical_roots(logs: &[PathBuf]) -> Result<Vec<PathBuf>> {
 /// [`crate::inspect::find_logs`] finds them: hidden files and directories (the
 /// simulator's `.partial` files and `.work` directory) are skipped.
 pub fn find_logs(root: &Path) -> Result<Vec<PathBuf>> {
-    if root.is_file() {
+    // Anything but a directory is one log (a FIFO or a device is refused when it is read).
+    if !root.is_dir() {
         return Ok(vec![root.to_path_buf()]);
     }
     crate::inspect::find_logs(root).with_context(|| format!("{}: cannot list", root.display()))
@@ -541,6 +589,7 @@ pub fn write_scored(
         attributes: attributes.iter().map(|a| a.name().to_string()).collect(),
         model: None,
         roots: Vec::new(),
+        rebuilding: None,
     };
     create_generation(dir, &manifest)?;
     let (index, fields) = super::open_generation(dir, &manifest)?;

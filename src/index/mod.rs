@@ -56,6 +56,20 @@ pub struct Manifest {
     pub model: Option<String>,
     /// The log directories the index was built from (what `index rebuild` rescans).
     pub roots: Vec<PathBuf>,
+    /// An `index rebuild` that has not finished: the next one with the same tagger, model
+    /// and log directories goes on from its last commit instead of starting over.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub rebuilding: Option<Rebuilding>,
+}
+
+/// A generation being rebuilt (see [`Manifest::rebuilding`]).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Rebuilding {
+    pub generation: String,
+    pub tagger: String,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub model: Option<String>,
+    pub roots: Vec<PathBuf>,
 }
 
 impl Manifest {
@@ -86,6 +100,18 @@ impl Manifest {
                 dir.display()
             );
         }
+        // A generation is a directory of this index, never a path elsewhere: a manifest
+        // edited to `../other/gen-000001` must not make a build write into another index.
+        for generation in std::iter::once(&m.generation).chain(m.rebuilding.as_ref().map(|r| &r.generation)) {
+            if !is_generation_name(generation) {
+                bail!(
+                    "{}: names generation `{generation}`, which is not a generation of this index \
+                     (gen-NNNNNN); the manifest is corrupt: run `sdvsearch index rebuild --index {}`",
+                    path.display(),
+                    dir.display()
+                );
+            }
+        }
         Ok(Some(m))
     }
 
@@ -111,6 +137,11 @@ fn generation_name(n: u64) -> String {
 
 fn generation_number(name: &str) -> Option<u64> {
     name.strip_prefix("gen-")?.parse().ok()
+}
+
+/// Whether `name` is exactly what [`generation_name`] writes.
+fn is_generation_name(name: &str) -> bool {
+    generation_number(name).is_some_and(|n| generation_name(n) == name)
 }
 
 /// The exclusive writer lock of an index directory, held while alive.
@@ -143,18 +174,164 @@ impl DirLock {
 
 /// Removes generation directories the manifest does not name (left by a killed
 /// rebuild or an interrupted swap). Call with the lock held.
-fn remove_stale_generations(dir: &Path, current: Option<&str>) {
+fn remove_stale_generations(dir: &Path, keep: &[&str]) {
     let Ok(entries) = fs::read_dir(dir) else { return };
     for e in entries.flatten() {
         let name = e.file_name().to_string_lossy().into_owned();
-        if generation_number(&name).is_some() && Some(name.as_str()) != current {
+        if generation_number(&name).is_some() && !keep.contains(&name.as_str()) {
             let _ = fs::remove_dir_all(e.path());
         }
     }
 }
 
+/// A generation's files where they cannot be written (a read-only file system, a
+/// snapshot, another user's index). Tantivy's reader takes `.tantivy-meta.lock` so that a
+/// writer's garbage collection cannot delete segment files while they are opened; it
+/// cannot create that file here, and where nothing can be written no writer can collect
+/// either, so the lock is granted without a file. Everything else goes to the directory.
+#[derive(Clone, Debug)]
+struct ReadOnlyDirectory(tantivy::directory::MmapDirectory);
+
+impl tantivy::Directory for ReadOnlyDirectory {
+    fn get_file_handle(
+        &self,
+        path: &Path,
+    ) -> Result<std::sync::Arc<dyn tantivy::directory::FileHandle>, tantivy::directory::error::OpenReadError>
+    {
+        self.0.get_file_handle(path)
+    }
+
+    fn delete(&self, path: &Path) -> Result<(), tantivy::directory::error::DeleteError> {
+        self.0.delete(path)
+    }
+
+    fn exists(&self, path: &Path) -> Result<bool, tantivy::directory::error::OpenReadError> {
+        self.0.exists(path)
+    }
+
+    fn open_write(
+        &self,
+        path: &Path,
+    ) -> Result<tantivy::directory::WritePtr, tantivy::directory::error::OpenWriteError> {
+        self.0.open_write(path)
+    }
+
+    fn atomic_read(&self, path: &Path) -> Result<Vec<u8>, tantivy::directory::error::OpenReadError> {
+        self.0.atomic_read(path)
+    }
+
+    fn atomic_write(&self, path: &Path, data: &[u8]) -> std::io::Result<()> {
+        self.0.atomic_write(path, data)
+    }
+
+    fn sync_directory(&self) -> std::io::Result<()> {
+        Ok(())
+    }
+
+    fn acquire_lock(
+        &self,
+        _lock: &tantivy::directory::Lock,
+    ) -> Result<tantivy::directory::DirectoryLock, tantivy::directory::error::LockError> {
+        Ok(tantivy::directory::DirectoryLock::from(Box::new(())))
+    }
+
+    fn watch(
+        &self,
+        callback: tantivy::directory::WatchCallback,
+    ) -> tantivy::Result<tantivy::directory::WatchHandle> {
+        self.0.watch(callback)
+    }
+}
+
+/// Opens a generation for reading, at its last commit. Where the reader's lock file
+/// cannot be created (a read-only index), the generation is opened without it.
+fn open_reader(dir: &Path, manifest: &Manifest) -> Result<(tantivy::IndexReader, schema::Fields)> {
+    let reader = |index: &tantivy::Index| {
+        index.reader_builder().reload_policy(tantivy::ReloadPolicy::Manual).try_into()
+    };
+    let (index, fields) = open_generation(dir, manifest)?;
+    match reader(&index) {
+        Ok(r) => Ok((r, fields)),
+        Err(tantivy::TantivyError::LockFailure(tantivy::directory::error::LockError::IoError(_), _)) => {
+            let gen = dir.join(&manifest.generation);
+            let mmap = tantivy::directory::MmapDirectory::open(&gen)
+                .with_context(|| format!("{}: cannot open the index generation", gen.display()))?;
+            let index = tantivy::Index::open(ReadOnlyDirectory(mmap))
+                .with_context(|| format!("{}: cannot open the index generation", gen.display()))?;
+            let r = reader(&index).with_context(|| format!("{}: cannot read the index", dir.display()))?;
+            Ok((r, fields))
+        }
+        Err(e) => Err(e).with_context(|| format!("{}: cannot read the index", dir.display())),
+    }
+}
+
+/// The index directories this process has opened, for [`diagnose`].
+static OPENED: std::sync::Mutex<Vec<PathBuf>> = std::sync::Mutex::new(Vec::new());
+
+/// Checks the current generation of the index at `dir`: every file's checksum, and that
+/// each segment's document count (in `meta.json`) agrees with its columns. Tantivy trusts
+/// its files, so damage that these checks find would otherwise show as a panic or as
+/// wrong scores. The error names the damaged file.
+pub fn verify(dir: &Path) -> Result<()> {
+    let Some(manifest) = Manifest::read(dir)? else {
+        bail!("no index at {}", dir.display());
+    };
+    verify_generation(dir, &manifest)
+}
+
+fn verify_generation(dir: &Path, manifest: &Manifest) -> Result<()> {
+    let gen = dir.join(&manifest.generation);
+    let fix = format!("the index is corrupt: run `sdvsearch index rebuild --index {}`", dir.display());
+    let (index, _) = open_generation(dir, manifest)?;
+    let damaged =
+        index.validate_checksum().with_context(|| format!("{}: cannot check the index", gen.display()))?;
+    if let Some(first) = damaged.iter().min() {
+        bail!("{}: checksum mismatch ({} damaged files); {fix}", gen.join(first).display(), damaged.len());
+    }
+    for segment in index.searchable_segments().with_context(|| format!("{}: {fix}", gen.display()))? {
+        let id = segment.id().uuid_string();
+        let reader = tantivy::SegmentReader::open(&segment)
+            .with_context(|| format!("{}: segment {id} does not open; {fix}", gen.display()))?;
+        let rows = reader
+            .fast_fields()
+            .u64(schema::ROW)
+            .with_context(|| {
+                format!("{}: segment {id} has no `{}` column; {fix}", gen.display(), schema::ROW)
+            })?
+            .num_docs();
+        if rows != reader.max_doc() {
+            bail!(
+                "{}: segment {id} is said to hold {} documents, its columns hold {rows}; {fix}",
+                gen.join("meta.json").display(),
+                reader.max_doc()
+            );
+        }
+    }
+    Ok(())
+}
+
+/// After a panic: what [`verify`] finds wrong with an index this process opened, if
+/// anything (the likely cause of a panic inside tantivy).
+pub fn diagnose() -> Option<anyhow::Error> {
+    let dirs = OPENED.lock().map(|d| d.clone()).unwrap_or_default();
+    dirs.iter().find_map(|dir| match std::panic::catch_unwind(|| verify(dir)) {
+        Ok(Ok(())) => None,
+        Ok(Err(e)) => Some(e),
+        Err(_) => Some(anyhow::anyhow!(
+            "{}: the index is corrupt (checking it fails): run `sdvsearch index rebuild --index {}`",
+            dir.display(),
+            dir.display()
+        )),
+    })
+}
+
 /// Opens the tantivy index of a generation.
 fn open_generation(dir: &Path, manifest: &Manifest) -> Result<(tantivy::Index, schema::Fields)> {
+    if let Ok(mut opened) = OPENED.lock() {
+        if !opened.iter().any(|d| d == dir) {
+            opened.push(dir.to_path_buf());
+        }
+    }
     let gen = dir.join(&manifest.generation);
     let index = tantivy::Index::open_in_dir(&gen)
         .with_context(|| format!("{}: cannot open the index generation", gen.display()))?;

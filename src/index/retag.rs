@@ -74,6 +74,7 @@ pub fn retag(
             dir.display()
         );
     }
+    super::verify_generation(dir, &manifest)?;
     let searcher = Searcher::open(dir)?;
     let (index, fields) = super::open_generation(dir, &manifest)?;
     let mut writer: IndexWriter = index

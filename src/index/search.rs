@@ -19,7 +19,7 @@ use tantivy::schema::{IndexRecordOption, Value};
 use tantivy::{DocAddress, DocId, DocSet, SegmentReader, TantivyDocument, Term, TERMINATED};
 
 use super::schema::{self, Fields};
-use super::{open_generation, Manifest};
+use super::{open_reader, Manifest};
 use crate::labels::Attribute;
 use crate::pool::Column;
 use crate::query::eval::{
@@ -121,13 +121,8 @@ impl Searcher {
                     dir.display()
                 );
             };
-            match open_generation(dir, &manifest) {
-                Ok((index, fields)) => {
-                    let reader = index
-                        .reader_builder()
-                        .reload_policy(tantivy::ReloadPolicy::Manual)
-                        .try_into()
-                        .with_context(|| format!("{}: cannot read the index", dir.display()))?;
+            match open_reader(dir, &manifest) {
+                Ok((reader, fields)) => {
                     return Ok(Searcher {
                         dir: dir.to_path_buf(),
                         manifest,

@@ -56,7 +56,9 @@ fn dir_size(p: &Path) -> u64 {
         .sum()
 }
 
+/// The index's figures, after [`super::verify`]ing its files.
 pub fn index_stats(dir: &Path) -> Result<IndexStats> {
+    super::verify(dir)?;
     let s = Searcher::open(dir)?;
     let m = s.manifest().clone();
     let searcher = s.tantivy();
