@@ -31,8 +31,8 @@ pub struct RenderArgs {
     /// The PNG to write (default: LOG-STEM-at-TIME.png in the current directory).
     #[arg(long)]
     out: Option<PathBuf>,
-    /// Picture width and height in pixels.
-    #[arg(long, default_value_t = 1000)]
+    /// Picture width and height in pixels (64 to 8192).
+    #[arg(long, default_value_t = 1000, value_parser = parse_picture_size, value_name = "PX")]
     size: u32,
     /// A line of context under the title.
     #[arg(long)]
@@ -89,6 +89,33 @@ pub(crate) fn parse_attribute(s: &str) -> Result<Attribute, String> {
         Some(n) => format!("unknown attribute `{s}`; did you mean `{n}`?"),
         None => format!("unknown attribute `{s}` (see `docs/ATTRIBUTES.md`)"),
     })
+}
+
+/// A picture's width and height in pixels: from 64 (a legible thumbnail) to 8192.
+pub(crate) fn parse_picture_size(s: &str) -> Result<u32, String> {
+    match s.parse::<u32>() {
+        Ok(px) if (64..=8192).contains(&px) => Ok(px),
+        _ => Err(format!("`{s}` is not a picture size: give 64 to 8192 pixels")),
+    }
+}
+
+/// Fails when `out` is one of `inputs` (the same file by another name included): a
+/// command never writes over what it reads.
+pub(crate) fn refuse_overwriting(out: &Path, inputs: &[&Path]) -> Result<()> {
+    use std::os::unix::fs::MetadataExt;
+    let Ok(out_meta) = std::fs::metadata(out) else { return Ok(()) };
+    for input in inputs {
+        if let Ok(m) = std::fs::metadata(input) {
+            if m.dev() == out_meta.dev() && m.ino() == out_meta.ino() {
+                bail!(
+                    "{}: is the input {}; give --out another path (sdvsearch never writes over its input)",
+                    out.display(),
+                    input.display()
+                );
+            }
+        }
+    }
+    Ok(())
 }
 
 fn parse_span(s: &str) -> Result<(f64, f64), String> {
@@ -180,6 +207,11 @@ fn log_seconds(log: &Log) -> (u64, f64) {
 }
 
 pub fn run_render(args: RenderArgs) -> Result<Outcome> {
+    let out = args.out.clone().unwrap_or_else(|| {
+        let stem = args.log.file_stem().map_or("log".into(), |s| s.to_string_lossy().into_owned());
+        PathBuf::from(format!("{stem}-at-{:.1}s.png", args.at as f64 / 1e3))
+    });
+    refuse_overwriting(&out, &[&args.log])?;
     let read = ReadOptions { lidar_topic: args.lidar_topic.clone(), ..ReadOptions::default() };
     let at = args.at;
     let when = move |log: &Log| vec![log_seconds(log).0 + at * 1_000_000];
@@ -242,16 +274,13 @@ pub fn run_render(args: RenderArgs) -> Result<Outcome> {
         moment.log_id = &stem;
     }
     let png = render_png(&moment, args.size)?;
-    let out = args.out.clone().unwrap_or_else(|| {
-        let stem = args.log.file_stem().map_or("log".into(), |s| s.to_string_lossy().into_owned());
-        PathBuf::from(format!("{stem}-at-{at_s:.1}s.png"))
-    });
     std::fs::write(&out, png).with_context(|| format!("{}: cannot write", out.display()))?;
     println!("{}: {} at {:.1} s", out.display(), log.meta.log_id, moment.time_s);
     Ok(Outcome::Success)
 }
 
 pub fn run_export(args: ExportArgs) -> Result<Outcome> {
+    refuse_overwriting(&args.out, &[&args.log])?;
     let read = ReadOptions { lidar_topic: args.lidar_topic.clone(), ..ReadOptions::default() };
     let indexed = match &args.indexed.index {
         Some(dir) => Some(open_index(dir, args.indexed.query.as_deref(), &args.log)?),

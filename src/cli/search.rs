@@ -46,8 +46,8 @@ pub struct SearchArgs {
     /// commands) into this directory.
     #[arg(long, value_name = "DIR")]
     pub report: Option<PathBuf>,
-    /// Thumbnail size in pixels, for --report.
-    #[arg(long, default_value_t = 720, value_name = "PX")]
+    /// Thumbnail size in pixels, for --report (64 to 8192).
+    #[arg(long, default_value_t = 720, value_name = "PX", value_parser = super::render::parse_picture_size)]
     pub thumb_size: u32,
 }
 

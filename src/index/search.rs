@@ -731,7 +731,7 @@ impl ColumnReader {
             let t = t_ms.values.get_val(d);
             series.times_ms.push(t);
             series.ends_ms.push(if r < n { t_ms.values.get_val(d + 1) } else { t + frame_ms });
-            series.frames.push(r as u32 - 1);
+            series.frames.push((r as u32).saturating_sub(1));
         }
         self.buf.resize(docs.len(), 0);
         for (col, &c) in self.columns.iter().zip(&plan.columns) {
