@@ -178,6 +178,23 @@ fn amplifying_logs_are_refused_in_bounded_memory() {
 }
 
 #[test]
+fn many_frames_in_a_small_file_are_indexed_in_bounded_memory() {
+    let dir = tempfile::tempdir().unwrap();
+    let log = dir.path().join("logs/many.mcap");
+    std::fs::create_dir_all(log.parent().unwrap()).unwrap();
+    // 20,000 frames (33 minutes) of one-point sweeps and one actor: about 2 MB on disk, and
+    // a grid of every attribute per frame (about 0.7 MB each) for the tagger.
+    python(&[s(&script("hostile_logs.py")), "many-frames", s(&fleet_logs()[0]), s(&log), "20000"]);
+    assert!(std::fs::metadata(&log).unwrap().len() < 10 << 20);
+    let index = dir.path().join("index");
+    let args = ["index", "build", "--logs", s(&log), "--index", s(&index), "--tagger", "track"];
+    let f = run_bounded(&args, 3 * GIB / 2, Duration::from_secs(300));
+    assert_eq!(f.code, Some(0), "{}{}", f.stdout, f.stderr);
+    assert!(f.stdout.contains("20000 timesteps"), "{}", f.stdout);
+    assert!(f.peak_rss < GIB, "peak memory {} MB", f.peak_rss >> 20);
+}
+
+#[test]
 fn a_map_vertex_a_million_kilometres_away_costs_nothing() {
     let dir = tempfile::tempdir().unwrap();
     let far = dir.path().join("logs/far.mcap");

@@ -64,11 +64,11 @@ struct BuildArgs {
     #[arg(long)]
     keep_embeddings: bool,
     /// Logs tagged in parallel (default: one per core).
-    #[arg(long, short = 'j')]
-    jobs: Option<usize>,
+    #[arg(long, short = 'j', value_parser = clap::value_parser!(u16).range(1..), value_name = "N")]
+    jobs: Option<u16>,
     /// Commit after this many logs (a killed build loses at most these).
-    #[arg(long, default_value_t = 16)]
-    commit_every: usize,
+    #[arg(long, default_value_t = 16, value_parser = clap::value_parser!(u32).range(1..), value_name = "N")]
+    commit_every: u32,
 }
 
 #[derive(Args, Debug)]
@@ -135,8 +135,8 @@ struct RetagArgs {
     #[arg(long, env = "SDVSEARCH_INDEX", default_value = crate::index::DEFAULT_DIR)]
     index: PathBuf,
     /// Commit after this many logs.
-    #[arg(long, default_value_t = 64)]
-    commit_every: usize,
+    #[arg(long, default_value_t = 64, value_parser = clap::value_parser!(u32).range(1..), value_name = "N")]
+    commit_every: u32,
 }
 
 fn run_retag(args: RetagArgs) -> Result<Outcome> {
@@ -152,7 +152,8 @@ fn run_retag(args: RetagArgs) -> Result<Outcome> {
         rows.push(index::retag::RetagAttribute { attribute: a, row, logit_offset: ckpt.net.logit_offset(a) });
     }
     let tau = tagger.vehicle_threshold();
-    let report = index::retag::retag(&args.index, &ckpt.meta.backbone_id, &rows, tau, args.commit_every)?;
+    let report =
+        index::retag::retag(&args.index, &ckpt.meta.backbone_id, &rows, tau, args.commit_every as usize)?;
     for (path, why) in &report.failed {
         eprintln!("{}", super::skipped_line(path, why));
     }
@@ -185,11 +186,11 @@ fn run_build(args: BuildArgs, rebuild: bool) -> Result<Outcome> {
     }
     let mut opts = BuildOptions {
         logs: args.logs.clone(),
-        commit_every: args.commit_every.max(1),
+        commit_every: args.commit_every as usize,
         ..Default::default()
     };
     if let Some(j) = args.jobs {
-        opts.jobs = j.max(1);
+        opts.jobs = usize::from(j);
     }
     opts.keep_embeddings = args.keep_embeddings;
     let tagger = tagger(args.tagger, args.checkpoint.as_deref())?;

@@ -440,26 +440,23 @@ fn tag_log(
     keep: Option<&Path>,
 ) -> Result<(Vec<UserOperation>, u64)> {
     let log = read_log(path, &tagger.read_options())?;
-    let frames = match keep {
-        Some(index_dir) => {
-            let (frames, bytes) = tagger.tag_keeping_embeddings(&log)?;
-            if let Some(bytes) = bytes {
-                let emb_dir = index_dir.join(EMBEDDINGS_DIR);
-                fs::create_dir_all(&emb_dir)
-                    .with_context(|| format!("{}: cannot create", emb_dir.display()))?;
-                let target = embeddings_path(index_dir, &key);
-                let tmp = target.with_extension("partial");
-                fs::write(&tmp, &bytes).with_context(|| format!("{}: cannot write", tmp.display()))?;
-                fs::rename(&tmp, &target).with_context(|| format!("{}: cannot write", target.display()))?;
-            }
-            frames
-        }
-        None => tagger.tag(&log)?,
-    };
-    if frames.is_empty() {
+    // Each batch of frames is pooled as it comes: the grids of a whole log are never held.
+    let (grid, tau) = (tagger.grid(), tagger.vehicle_threshold());
+    let mut scores: Vec<FrameScores> = Vec::new();
+    let stored = tagger.tag_batches(&log, keep.is_some(), &mut |frames| {
+        scores.extend(pool_log(&grid, &frames, log.map.as_ref(), tau));
+    })?;
+    if let (Some(index_dir), Some(bytes)) = (keep, stored) {
+        let emb_dir = index_dir.join(EMBEDDINGS_DIR);
+        fs::create_dir_all(&emb_dir).with_context(|| format!("{}: cannot create", emb_dir.display()))?;
+        let target = embeddings_path(index_dir, &key);
+        let tmp = target.with_extension("partial");
+        fs::write(&tmp, &bytes).with_context(|| format!("{}: cannot write", tmp.display()))?;
+        fs::rename(&tmp, &target).with_context(|| format!("{}: cannot write", target.display()))?;
+    }
+    if scores.is_empty() {
         bail!("{}: no timesteps to index (no tagged frames)", path.display());
     }
-    let scores = pool_log(&tagger.grid(), &frames, log.map.as_ref(), tagger.vehicle_threshold());
     let start = scores[0].time;
     let times_ms: Vec<u64> = scores.iter().map(|f| f.time.saturating_sub(start) / 1_000_000).collect();
     let frame_ms = crate::query::eval::median_frame_ms(&times_ms);

@@ -87,6 +87,19 @@ impl LearnedTagger {
         times: &[Nanos],
         keep: bool,
     ) -> Result<(Vec<TaggedFrame>, Option<LogEmbeddings>), TagError> {
+        let mut frames = Vec::with_capacity(times.len());
+        let stored = self.run_batches(log, times, keep, &mut |mut f| frames.append(&mut f))?;
+        Ok((frames, stored))
+    }
+
+    /// [`LearnedTagger::run`], handing each batch's frames to `sink` as it is done.
+    fn run_batches(
+        &self,
+        log: &Log,
+        times: &[Nanos],
+        keep: bool,
+        sink: &mut dyn FnMut(Vec<TaggedFrame>),
+    ) -> Result<Option<LogEmbeddings>, TagError> {
         let unusable = |what: String| TagError::Unusable { log_id: log.meta.log_id.clone(), what };
         if log.ego_poses.is_empty() {
             return Err(unusable("the learned tagger needs ego poses (/tf) to compensate the sweeps".into()));
@@ -97,7 +110,6 @@ impl LearnedTagger {
         if self.checkpoint.net.config.use_map && log.map.is_none() {
             return Err(unusable("the learned tagger needs the HD map and the log has none".into()));
         }
-        let mut frames = Vec::with_capacity(times.len());
         let mut stored =
             keep.then(|| LogEmbeddings::new(&self.checkpoint, self.grid(), self.vehicle_threshold()));
         let network = |e: candle_core::Error| unusable(format!("network: {e}"));
@@ -113,13 +125,13 @@ impl LearnedTagger {
                 || chunks.get(i + 1).map(|c| self.rasterize_batch(log, c)),
             );
             next = following;
-            let (mut f, e) = tagged.map_err(network)?;
-            frames.append(&mut f);
+            let (f, e) = tagged.map_err(network)?;
+            sink(f);
             if let (Some(s), Some(e)) = (stored.as_mut(), e) {
                 s.frames.extend(e);
             }
         }
-        Ok((frames, stored))
+        Ok(stored)
     }
 
     /// The network's inputs for these timesteps.
@@ -293,5 +305,15 @@ impl Tagger for LearnedTagger {
     fn tag_keeping_embeddings(&self, log: &Log) -> Result<(Vec<TaggedFrame>, Option<Vec<u8>>), TagError> {
         let (frames, stored) = self.tag_all(log, true)?;
         Ok((frames, stored.map(|s| s.to_bytes())))
+    }
+
+    fn tag_batches(
+        &self,
+        log: &Log,
+        keep_embeddings: bool,
+        sink: &mut dyn FnMut(Vec<TaggedFrame>),
+    ) -> Result<Option<Vec<u8>>, TagError> {
+        let stored = self.run_batches(log, &LearnedTagger::times(log), keep_embeddings, sink)?;
+        Ok(stored.map(|s| s.to_bytes()))
     }
 }

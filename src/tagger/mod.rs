@@ -74,4 +74,23 @@ pub trait Tagger: Send + Sync {
     fn tag_keeping_embeddings(&self, log: &Log) -> Result<(Vec<TaggedFrame>, Option<Vec<u8>>), TagError> {
         Ok((self.tag(log)?, None))
     }
+    /// [`Tagger::tag`] (or [`Tagger::tag_keeping_embeddings`] with `keep_embeddings`),
+    /// handing the frames to `sink` in time order a batch at a time, so that the indexer
+    /// never holds every frame's grids of a long log at once (a grid of every attribute per
+    /// frame is about 1 MB, and a small file can hold many thousands of frames). Returns
+    /// the stored embeddings. The default tags the whole log as one batch.
+    fn tag_batches(
+        &self,
+        log: &Log,
+        keep_embeddings: bool,
+        sink: &mut dyn FnMut(Vec<TaggedFrame>),
+    ) -> Result<Option<Vec<u8>>, TagError> {
+        let (frames, stored) =
+            if keep_embeddings { self.tag_keeping_embeddings(log)? } else { (self.tag(log)?, None) };
+        sink(frames);
+        Ok(stored)
+    }
 }
+
+/// Frames per batch of [`Tagger::tag_batches`] for taggers without a batch of their own.
+pub const FRAMES_PER_BATCH: usize = 64;

@@ -54,6 +54,25 @@ impl Tagger for TrackTagger {
     fn tag(&self, log: &Log) -> Result<Vec<TaggedFrame>, TagError> {
         self.tag_where(log, |_| true)
     }
+
+    fn tag_batches(
+        &self,
+        log: &Log,
+        _keep_embeddings: bool,
+        sink: &mut dyn FnMut(Vec<TaggedFrame>),
+    ) -> Result<Option<Vec<u8>>, TagError> {
+        let mut batch = Vec::with_capacity(super::FRAMES_PER_BATCH);
+        self.tag_each(log, |_| true, &mut |frame| {
+            batch.push(frame);
+            if batch.len() == super::FRAMES_PER_BATCH {
+                sink(std::mem::take(&mut batch));
+            }
+        })?;
+        if !batch.is_empty() {
+            sink(batch);
+        }
+        Ok(None)
+    }
 }
 
 impl TrackTagger {
@@ -70,6 +89,18 @@ impl TrackTagger {
     }
 
     fn tag_where(&self, log: &Log, keep: impl Fn(usize) -> bool) -> Result<Vec<TaggedFrame>, TagError> {
+        let mut out = Vec::new();
+        self.tag_each(log, keep, &mut |frame| out.push(frame))?;
+        Ok(out)
+    }
+
+    /// Tags the actor frames `keep` selects, handing each to `emit` in time order.
+    fn tag_each(
+        &self,
+        log: &Log,
+        keep: impl Fn(usize) -> bool,
+        emit: &mut dyn FnMut(TaggedFrame),
+    ) -> Result<(), TagError> {
         if log.actors.is_empty() {
             return Err(TagError::Unusable {
                 log_id: log.meta.log_id.clone(),
@@ -89,7 +120,6 @@ impl TrackTagger {
             );
             &computed
         };
-        let mut out = Vec::with_capacity(log.actors.len());
         for (i, (frame, tag)) in log.actors.iter().zip(tags).enumerate() {
             if !keep(i) {
                 continue;
@@ -111,9 +141,9 @@ impl TrackTagger {
             };
             let grids = rasterize_frame(&self.grid, sdv, actors, tag, log.map.as_ref(), Attribute::ALL);
             let footprints = Some(footprints(&self.grid, sdv, actors, tag));
-            out.push(TaggedFrame { time: frame.time, sdv, grids, footprints });
+            emit(TaggedFrame { time: frame.time, sdv, grids, footprints });
         }
-        Ok(out)
+        Ok(())
     }
 }
 

@@ -4,6 +4,7 @@ the MCAP specification, so that declared sizes can lie; nothing of sdvsearch's i
 
 usage: hostile_logs.py OUT_DIR [MB]
        hostile_logs.py far-vertex IN.mcap OUT.mcap
+       hostile_logs.py many-frames IN.mcap OUT.mcap FRAMES
 
 MB (default 400) is the size of the zero-filled point clouds. Writes:
   zeros-foxglove.mcap  12 zstd chunks, each one foxglove.PointCloud of MB of zeros with a
@@ -16,6 +17,10 @@ MB (default 400) is the size of the zero-filled point clouds. Writes:
 
 far-vertex copies a log (with the `mcap` package) and moves the first centerline point of
 its map's first lane to (1e12, -1e12).
+
+many-frames writes a valid log with IN's map and metadata and FRAMES frames at 10 Hz, each
+a one-point sweep, a pose, one actor and its tags: a few bytes per frame on disk, a grid of
+every attribute per frame for a tagger.
 """
 import os
 import struct
@@ -201,7 +206,63 @@ def far_vertex(src, dst):
         writer.finish()
 
 
+def many_frames(src, dst, frames):
+    import json
+
+    from foxglove.messages import (
+        CubePrimitive, FrameTransform, FrameTransforms, KeyValuePair, Pose, Quaternion, SceneEntity,
+        SceneUpdate, Timestamp, Vector3,
+    )
+    from mcap.reader import make_reader
+    from mcap.writer import CompressionType, Writer
+
+    with open(src, "rb") as f_in:
+        reader = make_reader(f_in)
+        attachments = list(reader.iter_attachments())
+        meta = next(md for md in reader.iter_metadata() if md.name == "sdvsearch.log")
+        start = int(meta.metadata["start_time"])
+    metadata = dict(meta.metadata, duration=str((frames - 1) * 100_000_000), log_id="many-frames")
+    f32 = PackedElementFieldNumericType.Float32
+    with open(dst, "wb") as f_out:
+        w = Writer(f_out, compression=CompressionType.ZSTD, chunk_size=4 << 20)
+        w.start()
+        ids = {}
+        for topic, cls in [("/lidar", PointCloud), ("/tf", FrameTransforms), ("/ground_truth/actors", SceneUpdate)]:
+            sch = cls.get_schema()
+            ids[topic] = w.register_channel(topic, "protobuf", w.register_schema(sch.name, sch.encoding, sch.data))
+        tags_schema = w.register_schema("sdvsearch.GroundTruthTags", "jsonschema", b'{"type": "object"}')
+        ids["/ground_truth/tags"] = w.register_channel("/ground_truth/tags", "json", tags_schema)
+        for a in attachments:
+            w.add_attachment(a.create_time, a.log_time, a.name, a.media_type, a.data)
+        w.add_metadata("sdvsearch.log", metadata)
+        q = Quaternion(x=0, y=0, z=0, w=1)
+        for i in range(frames):
+            t = start + i * 100_000_000
+            ts = Timestamp(sec=t // 1_000_000_000, nsec=t % 1_000_000_000)
+            cloud = PointCloud(timestamp=ts, frame_id="lidar", point_stride=12, data=struct.pack("<fff", 5.0, 0.0, 0.0),
+                               fields=[PackedElementField(name=c, offset=4 * k, type=f32) for k, c in enumerate("xyz")])
+            w.add_message(ids["/lidar"], t, cloud.encode(), t)
+            tf = FrameTransforms(transforms=[
+                FrameTransform(timestamp=ts, parent_frame_id="map", child_frame_id="ego",
+                               translation=Vector3(x=100.0, y=100.0, z=0.0), rotation=q),
+                FrameTransform(timestamp=ts, parent_frame_id="ego", child_frame_id="lidar",
+                               translation=Vector3(x=1.0, y=0.0, z=1.9), rotation=q)])
+            w.add_message(ids["/tf"], t, tf.encode(), t)
+            actors = SceneUpdate(entities=[SceneEntity(
+                timestamp=ts, frame_id="map", id="veh1",
+                metadata=[KeyValuePair(key="class", value="vehicle"), KeyValuePair(key="is_sdv", value="false")],
+                cubes=[CubePrimitive(pose=Pose(position=Vector3(x=110.0, y=100.0, z=0.8), orientation=q),
+                                     size=Vector3(x=4.5, y=1.8, z=1.5))])])
+            w.add_message(ids["/ground_truth/actors"], t, actors.encode(), t)
+            tags = {"timestamp_ns": t, "actors": [{"track_id": "veh1", "tags": {"stopped": 1.0, "speed": 0.0}}]}
+            w.add_message(ids["/ground_truth/tags"], t, json.dumps(tags).encode(), t)
+        w.finish()
+
+
 def main():
+    if sys.argv[1] == "many-frames":
+        many_frames(sys.argv[2], sys.argv[3], int(sys.argv[4]))
+        return
     if sys.argv[1] == "far-vertex":
         far_vertex(sys.argv[2], sys.argv[3])
         return
