@@ -36,6 +36,17 @@ pub struct ExportOptions {
     pub places: Vec<(Nanos, crate::log::write::HighlightBox)>,
 }
 
+/// Where an export's tag grids come from: the times to draw (sorted) and the tagger that
+/// draws a batch of them, called as the export reaches them, so that a long log's grids
+/// are never all in memory.
+pub struct GridSource<'a> {
+    pub times: Vec<Nanos>,
+    pub tag: Box<dyn FnMut(&[Nanos]) -> Result<Vec<TaggedFrame>> + 'a>,
+}
+
+/// Times tagged per call of [`GridSource::tag`].
+const GRID_BATCH: usize = 128;
+
 /// What an export wrote.
 #[derive(Clone, Debug, Default)]
 pub struct ExportReport {
@@ -49,10 +60,10 @@ pub struct ExportReport {
     pub bytes: u64,
 }
 
-/// Writes the span of `log` (tagged as `tagged` on `grid`) to `out`.
+/// Writes the span of `log` (with the grids of `grids` on `grid`) to `out`.
 pub fn export(
     log: &Log,
-    tagged: &[TaggedFrame],
+    grids: Option<GridSource<'_>>,
     grid: &BevGrid,
     out: &Path,
     opts: &ExportOptions,
@@ -91,7 +102,16 @@ pub fn export(
             .filter(|(_, f)| inside(f.timestamp_ns))
             .map(|(i, f)| (f.timestamp_ns, 3, i)),
     );
-    events.extend(tagged.iter().enumerate().filter(|(_, f)| inside(f.time)).map(|(i, f)| (f.time, 4, i)));
+    let (mut times, mut tag) = match grids {
+        Some(g) => (g.times, Some(g.tag)),
+        None => (Vec::new(), None),
+    };
+    times.sort_unstable();
+    times.dedup();
+    events.extend(times.iter().enumerate().filter(|(_, &t)| inside(t)).map(|(i, &t)| (t, 4, i)));
+    // The batch of tagged frames the next grid events draw from, and where it starts in
+    // `times`.
+    let (mut batch, mut batch_start): (Vec<TaggedFrame>, usize) = (Vec::new(), 0);
     events.extend(opts.places.iter().enumerate().filter(|(_, p)| inside(p.0)).map(|(i, p)| (p.0, 5, i)));
     events.sort_unstable();
     if let Some(note) = &opts.note {
@@ -115,7 +135,15 @@ pub fn export(
                 report.places += 1;
             }
             _ => {
-                let frame = &tagged[i];
+                if batch.is_empty() || i >= batch_start + GRID_BATCH {
+                    let tag = tag.as_mut().expect("grid events come with a tagger");
+                    batch_start = i;
+                    batch = tag(&times[i..(i + GRID_BATCH).min(times.len())])?;
+                }
+                let want = times[i];
+                let Some(frame) = batch.iter().min_by_key(|f| f.time.abs_diff(want)) else {
+                    continue;
+                };
                 for (attr, values) in frame.grids.attributes.iter().zip(&frame.grids.grids) {
                     if !opts.tags.is_empty() && !opts.tags.contains(attr) {
                         continue;

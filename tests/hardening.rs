@@ -191,7 +191,16 @@ fn many_frames_in_a_small_file_are_indexed_in_bounded_memory() {
     let f = run_bounded(&args, 3 * GIB / 2, Duration::from_secs(300));
     assert_eq!(f.code, Some(0), "{}{}", f.stdout, f.stderr);
     assert!(f.stdout.contains("20000 timesteps"), "{}", f.stdout);
-    assert!(f.peak_rss < GIB, "peak memory {} MB", f.peak_rss >> 20);
+    assert!(f.peak_rss < GIB, "index build: peak memory {} MB", f.peak_rss >> 20);
+    let out = dir.path().join("export.mcap");
+    let f = run_bounded(
+        &["export", s(&log), "--out", s(&out), "--tag", "stopped"],
+        3 * GIB / 2,
+        Duration::from_secs(300),
+    );
+    assert_eq!(f.code, Some(0), "{}{}", f.stdout, f.stderr);
+    assert!(f.stdout.contains("20000 tag grids"), "{}", f.stdout);
+    assert!(f.peak_rss < GIB, "export: peak memory {} MB", f.peak_rss >> 20);
 }
 
 #[test]

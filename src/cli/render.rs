@@ -8,7 +8,7 @@ use clap::Args;
 
 use super::search::parse_millis;
 use super::Outcome;
-use crate::export::{export, ExportOptions};
+use crate::export::{export, ExportOptions, GridSource};
 use crate::index::search::LogRef;
 use crate::index::Searcher;
 use crate::labels::Attribute;
@@ -286,7 +286,27 @@ pub fn run_export(args: ExportArgs) -> Result<Outcome> {
         Some(dir) => Some(open_index(dir, args.indexed.query.as_deref(), &args.log)?),
         None => None,
     };
-    let (log, mut tagged) = load(&args.log, read, !args.tags.is_empty() && indexed.is_none(), None)?;
+    let log = read_log(&args.log, &read)?;
+    let track = TrackTagger::default();
+    let mut source = None;
+    if indexed.is_none() {
+        if log.actors.is_empty() {
+            if !args.tags.is_empty() {
+                bail!(
+                    "{}: the log has no actor tracks (/ground_truth/actors) to compute tag values from",
+                    args.log.display()
+                );
+            }
+        } else {
+            let (log, path) = (&log, &args.log);
+            source = Some(GridSource {
+                times: log.actors.iter().map(|f| f.time).collect(),
+                tag: Box::new(move |times| {
+                    track.tag_at(log, times).with_context(|| format!("{}: cannot tag", path.display()))
+                }),
+            });
+        }
+    }
     let mut places = Vec::new();
     if let Some(ix) = &indexed {
         let (start, _) = log_seconds(&log);
@@ -298,8 +318,14 @@ pub fn run_export(args: ExportArgs) -> Result<Outcome> {
             .chain(log.sweeps.iter().map(|s| s.time))
             .filter(|&t| (a..=b).contains(&((t - start) / 1_000_000)))
             .collect();
-        tagged = index_frames(ix, args.indexed.checkpoint.as_deref(), &log, &times)
-            .with_context(|| format!("{}: cannot tag", args.log.display()))?;
+        let (log, path, checkpoint) = (&log, &args.log, args.indexed.checkpoint.as_deref());
+        source = Some(GridSource {
+            times,
+            tag: Box::new(move |times| {
+                index_frames(ix, checkpoint, log, times)
+                    .with_context(|| format!("{}: cannot tag", path.display()))
+            }),
+        });
         if let (Some(plan), Some(logref)) = (&ix.plan, ix.log) {
             let meta = ix.searcher.log(logref)?;
             let series = ix.searcher.series(logref, plan)?;
@@ -333,7 +359,7 @@ pub fn run_export(args: ExportArgs) -> Result<Outcome> {
         }
     }
     let opts = ExportOptions { span: args.span, tags: args.tags.clone(), note: args.note.clone(), places };
-    let report = export(&log, &tagged, &TrackTagger::default().grid(), &args.out, &opts)
+    let report = export(&log, source, &TrackTagger::default().grid(), &args.out, &opts)
         .with_context(|| format!("{}: cannot export", args.log.display()))?;
     println!(
         "{}: {:.1}-{:.1} s of {} ({} sweeps, {} actor frames, {} tag grids, {} hit places, {:.1} MB)",
