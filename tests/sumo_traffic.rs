@@ -274,3 +274,44 @@ fn corrupt_fcd_is_an_error() {
     let err = read_fcd(&dir.path().join("none.xml"), &opts).unwrap_err();
     assert!(matches!(err, FcdError::Io { .. }) && err.to_string().contains("none.xml"), "{err}");
 }
+
+/// SUMO's own race track (`spreewaldring.osm`): most of its lanes are for `vip` only, so
+/// the traffic for its few public roads must not be sized by the whole track, or the SDV
+/// waits behind a full first edge through the whole recording.
+#[test]
+fn a_network_of_mostly_restricted_lanes_records_its_sdv() {
+    let t = tools();
+    let osm = t.sumo_home.join("tools/game/racing/spreewaldring.osm");
+    let dir = tempfile::tempdir().unwrap();
+    let mut cfg = sdvsearch::sim::fleet::FleetConfig::new(osm.to_str().unwrap(), 1, &dir.path().join("out"));
+    cfg.seconds = 3.0;
+    cfg.sensor = sdvsearch::sim::lidar::SensorModel::test_sensor();
+    cfg.jobs = 1;
+    let outcomes = sdvsearch::sim::fleet::simulate_fleet(&cfg, &|_| {}).unwrap();
+    assert_eq!(outcomes.len(), 1);
+    let figures = outcomes[0].result.as_ref().unwrap_or_else(|e| panic!("{e:#}"));
+    assert_eq!(figures.frames, 31);
+}
+
+/// Progress is per log: each log of a SUMO run is reported as soon as it is written, not
+/// when the whole run's logs are (one thread, so the logs are written one after another).
+#[test]
+fn each_log_of_a_run_is_reported_when_written() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("out");
+    let mut cfg = sdvsearch::sim::fleet::FleetConfig::new("grid", 3, &out);
+    cfg.seconds = 2.0;
+    cfg.networks = Some(1);
+    cfg.sdvs_per_run = 3;
+    cfg.jobs = 1;
+    cfg.sensor = sdvsearch::sim::lidar::SensorModel::test_sensor();
+    let seen = std::sync::Mutex::new(Vec::new());
+    let outcomes = sdvsearch::sim::fleet::simulate_fleet(&cfg, &|o| {
+        assert!(o.result.is_ok(), "{:?}", o.result);
+        let written = sdvsearch::inspect::find_logs(&out).unwrap().len();
+        seen.lock().unwrap().push(written);
+    })
+    .unwrap();
+    assert_eq!(outcomes.len(), 3);
+    assert_eq!(*seen.lock().unwrap(), vec![1, 2, 3], "logs written when each was reported");
+}

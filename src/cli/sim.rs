@@ -135,7 +135,8 @@ pub fn run(args: SimArgs) -> Result<Outcome> {
     bar.finish_and_clear();
 
     let ok: Vec<_> = outcomes.iter().filter_map(|o| o.result.as_ref().ok()).collect();
-    let seconds: f64 = ok.iter().map(|f| f.frames as f64 * 0.1).sum();
+    // A fold from +0: an empty f64 `sum` is -0, which prints as "-0".
+    let seconds = ok.iter().map(|f| f.frames as f64 * 0.1).fold(0.0, |a, b| a + b);
     let bytes: u64 = ok.iter().map(|f| f.bytes).sum();
     let wall = started.elapsed().as_secs_f64();
     println!(

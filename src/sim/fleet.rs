@@ -323,6 +323,11 @@ pub fn simulate_batch(
                     f.total_s = sumo_s + t.elapsed().as_secs_f64();
                     f
                 });
+                // A written log is final: report it now (progress moves log by log); a
+                // failed one may be retried by the next run and is reported at the end.
+                if let Ok(f) = &result {
+                    on_done(plan, Ok(f));
+                }
                 Some((i, result))
             })
             .collect();
@@ -341,7 +346,9 @@ pub fn simulate_batch(
         .zip(results)
         .map(|(plan, r)| {
             let r = r.unwrap_or_else(|| Err(anyhow::anyhow!("log {}: not simulated", plan.log_id)));
-            on_done(plan, r.as_ref());
+            if let Err(e) = &r {
+                on_done(plan, Err(e));
+            }
             r
         })
         .collect()

@@ -1253,6 +1253,7 @@ struct EdgeInfo {
 struct NetStats {
     edges: Vec<EdgeInfo>,
     by_id: HashMap<String, usize>,
+    /// Lanes passenger cars may use (the background traffic and the SDV), km.
     vehicle_lane_km: f64,
     sidewalk_km: f64,
     diagonal: f64,
@@ -1269,7 +1270,10 @@ fn net_stats(net: &SumoNet) -> NetStats {
         let kinds: Vec<LaneKind> = e.lanes.iter().map(|l| l.kind()).collect();
         for (l, k) in e.lanes.iter().zip(&kinds) {
             match k {
-                LaneKind::Vehicle => {
+                // Demand is sized by the lanes the traffic can drive on (passenger cars):
+                // lanes for other road vehicles only (a race track's `vip` lanes) carry
+                // none of it, and counting them floods the rest of the network.
+                LaneKind::Vehicle if l.allows("passenger") => {
                     vehicle_m += l.length;
                     speed_len += l.speed * l.length;
                 }
@@ -2118,15 +2122,16 @@ pub fn run_traffic(
                 attempts: attempt as u32 + 1,
             });
         }
-        let _ = writeln!(
+        let seen = match (with_sdv.first(), with_sdv.last()) {
+            (Some(a), Some(b)) => format!("was there only from {a:.1} s to {b:.1} s"),
+            _ => "never entered it (its first edge stayed full, or it left before)".to_string(),
+        };
+        let _ = write!(
             report,
-            "attempt {attempt}: {} of {expected_frames} steps recorded, first SDV in {} (from {:?} to {:?}); no SDV of {} in every step; first route {}",
+            "{}attempt {}: {} of {expected_frames} steps recorded, the SDV {seen}",
+            if attempt == 0 { "" } else { "; " },
+            attempt + 1,
             frames.len(),
-            with_sdv.len(),
-            with_sdv.first(),
-            with_sdv.last(),
-            ids.len(),
-            group[0].join(" ")
         );
         let _ = std::fs::rename(
             workdir.join("sumo-warnings.log"),
@@ -2136,6 +2141,8 @@ pub fn run_traffic(
     let _ = std::fs::write(workdir.join("attempts.txt"), &report);
     Err(SumoError::NoSdvRoute {
         network: net.name.clone(),
-        message: format!("the SDV did not stay in the simulation for the whole recording:\n{report}"),
+        message: format!(
+            "no SDV stayed in the simulation through the recording ({begin_s:.1} s to {end_s:.1} s): {report}"
+        ),
     })
 }
