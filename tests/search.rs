@@ -512,3 +512,32 @@ fn a_search_during_a_build_reads_the_last_commit() {
     assert!(searched > 0);
     assert_eq!(stats(&index)["logs"], 3 + 18);
 }
+
+/// Runs the binary with stdout a pipe whose reader is already closed (`| head` that has
+/// read enough).
+fn run_into_closed_pipe(args: &[&str]) -> Output {
+    let (reader, writer) = std::io::pipe().unwrap();
+    drop(reader);
+    bin().args(args).stdout(writer).stderr(Stdio::piped()).output().unwrap()
+}
+
+/// `sdvsearch QUERY | head -1` and the like: a closed pipe ends the command quietly with
+/// exit code 0, as ripgrep does, never with a panic.
+#[test]
+fn a_closed_stdout_pipe_is_a_quiet_exit() {
+    let index = fleet_index();
+    let cases: Vec<Vec<&str>> = vec![
+        vec!["pedestrian_density IN crosswalk", "--index", s(index)],
+        vec!["pedestrian_density IN crosswalk", "--index", s(index), "--json"],
+        vec!["pedestrian_density IN crosswalk", "--index", s(index), "--explain"],
+        vec!["index", "doc-mapping"],
+        vec!["index", "stats", "--index", s(index)],
+        vec!["queries"],
+    ];
+    for args in cases {
+        let o = run_into_closed_pipe(&args);
+        let stderr = String::from_utf8_lossy(&o.stderr);
+        assert_eq!(o.status.code(), Some(0), "{args:?}: {stderr}");
+        assert!(!stderr.contains("panicked") && !stderr.contains("Broken pipe"), "{args:?}: {stderr}");
+    }
+}

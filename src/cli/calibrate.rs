@@ -65,13 +65,19 @@ pub fn run(args: CalibrateArgs) -> Result<Outcome> {
         bail!("no usable calibration log");
     }
     for (dir, calibration) in args.checkpoint.iter().zip(calibrations) {
-        println!("{}:", dir.display());
-        println!(
+        outln!("{}:", dir.display())?;
+        outln!(
             "  {:<22} {:>9} {:>10} {:>10} {:>10} {:>9} {:>7}",
-            "attribute", "threshold", "F1 at 0.5", "F1 chosen", "F1 all on", "positive", "truth"
-        );
+            "attribute",
+            "threshold",
+            "F1 at 0.5",
+            "F1 chosen",
+            "F1 all on",
+            "positive",
+            "truth"
+        )?;
         for (a, c) in &calibration.attributes {
-            println!(
+            outln!(
                 "  {:<22} {:>9.3} {:>10.1} {:>10.1} {:>10.1} {:>8.1}% {:>6.1}%{}",
                 a.name(),
                 c.threshold,
@@ -81,13 +87,13 @@ pub fn run(args: CalibrateArgs) -> Result<Outcome> {
                 c.positive_pct,
                 c.truth_pct,
                 if c.no_skill() { "  (no better than all on)" } else { "" }
-            );
+            )?;
         }
         if let (Some(tau), Some(grid)) = (calibration.vehicle_threshold, grid) {
-            println!(
+            outln!(
                 "  vehicle threshold {tau:.5} (vehicle density per cell; the ground truth's is {:.5})",
                 crate::pool::vehicle_cell_threshold(&grid)
-            );
+            )?;
         }
         let logs = calibration.logs;
         // Reloaded: the weights are rewritten as they were, model.json with the calibration.
@@ -95,7 +101,7 @@ pub fn run(args: CalibrateArgs) -> Result<Outcome> {
         let training = ckpt.meta.training.clone();
         ckpt.net.calibration = Some(calibration);
         checkpoint::save(&ckpt.net, dir, training)?;
-        println!("  calibrated on {logs} logs; thresholds stored in {}", dir.join("model.json").display());
+        outln!("  calibrated on {logs} logs; thresholds stored in {}", dir.join("model.json").display())?;
     }
     Ok(if skipped.is_empty() { Outcome::Success } else { Outcome::PartialFailure })
 }

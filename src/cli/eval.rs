@@ -450,7 +450,7 @@ pub fn run(args: EvalArgs) -> Result<Outcome> {
             std::fs::write(p, &md)?;
             eprintln!("wrote {}", p.display());
         }
-        None => print!("{md}"),
+        None => out!("{md}")?,
     }
     // Like every batch command: exit code 2 when a log was skipped (reported above).
     Ok(if ev.skipped.is_empty() { Outcome::Success } else { Outcome::PartialFailure })

@@ -58,9 +58,9 @@ pub fn run(args: EvalQueriesArgs) -> Result<Outcome> {
         eprintln!("{}", super::skipped_line(path, why));
     }
     if args.json {
-        println!("{}", serde_json::to_string_pretty(&report)?);
+        outln!("{}", serde_json::to_string_pretty(&report)?)?;
     } else {
-        println!(
+        outln!(
             "{} logs, {} timestamps under {}; index {} (tagger {}); ground truth: {}",
             report.logs,
             report.timestamps,
@@ -68,7 +68,7 @@ pub fn run(args: EvalQueriesArgs) -> Result<Outcome> {
             args.index.display(),
             searcher.manifest().tagger,
             crate::labels::observed::describe(args.truth.min_lidar_points)
-        );
+        )?;
         let fmt = |v: Option<f64>| v.map_or("n/a".to_string(), |v| format!("{v:.3}"));
         let share = |part: u64, all: u64| {
             if all == 0 {
@@ -103,11 +103,11 @@ pub fn run(args: EvalQueriesArgs) -> Result<Outcome> {
                 "pooled: false hit timestamps",
             ],
             &rows,
-        );
-        println!(
+        )?;
+        outln!(
             "(pooled: the same query with every operand pooled over its region before composing, on this \
              index, against the per-place ground truth)"
-        );
+        )?;
     }
     Ok(if report.skipped.is_empty() && bad.is_empty() { Outcome::Success } else { Outcome::PartialFailure })
 }

@@ -88,7 +88,7 @@ pub fn run(args: IndexArgs) -> Result<Outcome> {
         IndexCommand::Retag(a) => run_retag(a),
         IndexCommand::Stats(a) => run_stats(a),
         IndexCommand::DocMapping => {
-            println!("{}", serde_json::to_string_pretty(&index::schema::quickwit_index_config())?);
+            outln!("{}", serde_json::to_string_pretty(&index::schema::quickwit_index_config())?)?;
             Ok(Outcome::Success)
         }
     }
@@ -164,7 +164,7 @@ fn run_retag(args: RetagArgs) -> Result<Outcome> {
             report.other_vehicle_threshold.len()
         );
     }
-    println!(
+    outln!(
         "{}: retagged {} in {} logs ({} timesteps) in {:.2} s (reading {:.2} s, scoring {:.2} s, writing {:.2} s), {} failed",
         args.index.display(),
         args.attributes.iter().map(|a| a.name()).collect::<Vec<_>>().join(", "),
@@ -175,7 +175,7 @@ fn run_retag(args: RetagArgs) -> Result<Outcome> {
         report.score_s,
         report.write_s,
         report.failed.len()
-    );
+    )?;
     Ok(if report.failed.is_empty() { Outcome::Success } else { Outcome::PartialFailure })
 }
 
@@ -210,15 +210,15 @@ fn run_build(args: BuildArgs, rebuild: bool) -> Result<Outcome> {
     };
     progress.0.finish_and_clear();
     let report = report?;
-    print_report(&args.index, &report);
+    print_report(&args.index, &report)?;
     Ok(if report.failed.is_empty() { Outcome::Success } else { Outcome::PartialFailure })
 }
 
-fn print_report(dir: &Path, r: &BuildReport) {
+fn print_report(dir: &Path, r: &BuildReport) -> std::io::Result<()> {
     for (path, why) in &r.failed {
         eprintln!("{}", super::skipped_line(path, why));
     }
-    println!(
+    outln!(
         "{}: {} logs scanned: {} added, {} replaced, {} unchanged, {} removed, {} failed; {} timesteps \
          written in {:.1} s ({} commits)",
         dir.display(),
@@ -231,46 +231,46 @@ fn print_report(dir: &Path, r: &BuildReport) {
         r.steps,
         r.elapsed_s,
         r.commits
-    );
+    )
 }
 
 fn run_stats(args: StatsArgs) -> Result<Outcome> {
     let s = index::index_stats(&args.index)?;
     if args.json {
-        println!("{}", serde_json::to_string_pretty(&s)?);
+        outln!("{}", serde_json::to_string_pretty(&s)?)?;
         return Ok(Outcome::Success);
     }
     let splits: Vec<String> =
         s.splits.iter().map(|(k, v)| format!("{}: {v}", if k.is_empty() { "-" } else { k })).collect();
-    println!(
+    outln!(
         "index       {} ({}, schema v{}, tagger {})",
         args.index.display(),
         s.generation,
         s.schema_version,
         s.tagger
-    );
-    println!("built from  {}", s.roots.join(", "));
-    println!("logs        {} ({}) over {} networks, {:.2} h", s.logs, splits.join(", "), s.networks, s.hours);
-    println!("timesteps   {} in {} segments", s.timesteps, s.segments);
-    println!(
+    )?;
+    outln!("built from  {}", s.roots.join(", "))?;
+    outln!("logs        {} ({}) over {} networks, {:.2} h", s.logs, splits.join(", "), s.networks, s.hours)?;
+    outln!("timesteps   {} in {} segments", s.timesteps, s.segments)?;
+    outln!(
         "size        {:.1} MB on disk, {:.1} B per timestep",
         s.disk_bytes as f64 / 1e6,
         s.disk_bytes_per_timestep
-    );
-    println!(
+    )?;
+    outln!(
         "            scores {:.1} B per timestep ({:.1} MB), other fast fields {:.1} MB, terms {:.1} MB, stored {:.1} MB",
         s.score_bytes_per_timestep,
         s.score_bytes as f64 / 1e6,
         s.other_fast_bytes as f64 / 1e6,
         s.terms_bytes as f64 / 1e6,
         s.store_bytes as f64 / 1e6
-    );
-    println!(
+    )?;
+    outln!(
         "            places {:.1} B per timestep ({:.1} MB; {:.1} places per timestep, {:.1} B per place)",
         s.place_bytes_per_timestep,
         s.place_bytes as f64 / 1e6,
         s.places_per_timestep,
         s.place_bytes as f64 / s.places.max(1) as f64
-    );
+    )?;
     Ok(Outcome::Success)
 }

@@ -41,78 +41,83 @@ pub fn run_inspect(args: InspectArgs) -> Result<Outcome> {
     let read = read_log_detailed(&args.log, &options)?;
     let s = summarize(&args.log, &read);
     if args.json {
-        println!("{}", serde_json::to_string_pretty(&s)?);
+        outln!("{}", serde_json::to_string_pretty(&s)?)?;
         return Ok(Outcome::Success);
     }
-    print_summary(&s);
+    print_summary(&s)?;
     Ok(Outcome::Success)
 }
 
-fn print_summary(s: &LogSummary) {
+fn print_summary(s: &LogSummary) -> std::io::Result<()> {
     let m = &s.meta;
-    println!("log       {}", if m.log_id.is_empty() { "(no id)" } else { &m.log_id });
-    println!("file      {} ({})", s.path.display(), mb(s.file_size));
+    outln!("log       {}", if m.log_id.is_empty() { "(no id)" } else { &m.log_id })?;
+    outln!("file      {} ({})", s.path.display(), mb(s.file_size))?;
     if !m.simulator.is_empty() {
-        println!("source    {} {}, network {}, seed {}", m.simulator, m.simulator_version, m.network, m.seed);
+        outln!("source    {} {}, network {}, seed {}", m.simulator, m.simulator_version, m.network, m.seed)?;
     }
     if !m.split.is_empty() {
-        println!("split     {}", m.split);
+        outln!("split     {}", m.split)?;
     }
-    println!("duration  {:.1} s from {} ns", m.duration as f64 * 1e-9, m.start_time);
-    println!("topics");
+    outln!("duration  {:.1} s from {} ns", m.duration as f64 * 1e-9, m.start_time)?;
+    outln!("topics")?;
     for t in &s.topics {
         let rate = t.rate_hz.map_or("-".to_string(), |r| format!("{r:.1} Hz"));
-        println!(
+        outln!(
             "  {:<22} {:<30} {:>6} msgs  {:>9}  {:>10}",
             t.topic,
             t.schema,
             t.messages,
             rate,
             mb(t.bytes)
-        );
+        )?;
     }
     match &s.lidar_topic {
-        Some(topic) => println!(
+        Some(topic) => outln!(
             "lidar     {topic}: {} sweeps, {:.0} points per sweep, intensity {}",
             s.sweeps,
             s.mean_points_per_sweep,
             if s.has_intensity { "yes" } else { "no" }
-        ),
-        None => println!("lidar     none"),
+        )?,
+        None => outln!("lidar     none")?,
     }
-    println!("poses     {}", s.ego_poses);
+    outln!("poses     {}", s.ego_poses)?;
     match &s.map {
         Some(map) => {
             let arms: Vec<String> =
                 map.intersections_by_arms.iter().map(|(a, n)| format!("{n} {a}-way")).collect();
-            println!(
+            outln!(
                 "map       {} lane segments ({} in intersections), intersections: {} ({} signalised)",
                 map.lane_segments,
                 map.intersection_lanes,
                 if arms.is_empty() { "none".to_string() } else { arms.join(", ") },
                 map.traffic_light_intersections
-            );
-            println!(
+            )?;
+            outln!(
                 "          {} crossings, {} sidewalks, {} traffic lights, {} stop lines, {} buildings",
-                map.pedestrian_crossings, map.sidewalks, map.traffic_lights, map.stop_lines, map.buildings
-            );
+                map.pedestrian_crossings,
+                map.sidewalks,
+                map.traffic_lights,
+                map.stop_lines,
+                map.buildings
+            )?;
         }
-        None => println!("map       none"),
+        None => outln!("map       none")?,
     }
     let tracks: Vec<String> = s.tracks.iter().map(|(c, n)| format!("{n} {c}")).collect();
-    println!("tracks    {}", if tracks.is_empty() { "none".to_string() } else { tracks.join(", ") });
-    println!("tags      {} frames", s.tag_frames);
+    outln!("tracks    {}", if tracks.is_empty() { "none".to_string() } else { tracks.join(", ") })?;
+    outln!("tags      {} frames", s.tag_frames)?;
     if s.tag_frames > 0 {
-        println!("  {:<22} {:>14} {:>14}", "attribute", "frames with +", "actor-frames +");
+        outln!("  {:<22} {:>14} {:>14}", "attribute", "frames with +", "actor-frames +")?;
         for a in Attribute::ALL {
             let f = s.positive_frames.get(a.name()).copied().unwrap_or(0);
             let af = s.positive_actor_frames.get(a.name()).copied().unwrap_or(0);
-            println!("  {:<22} {:>14} {:>14}", a.name(), f, af);
+            outln!("  {:<22} {:>14} {:>14}", a.name(), f, af)?;
         }
     }
     if !s.unknown_tags.is_empty() {
-        println!("unknown tags: {}", s.unknown_tags.iter().cloned().collect::<Vec<_>>().join(", "));
+        outln!("unknown tags: {}", s.unknown_tags.iter().cloned().collect::<Vec<_>>().join(", "))?;
     }
+    Ok(())
 }
 
 pub fn run_stats(args: StatsArgs) -> Result<Outcome> {
@@ -137,35 +142,35 @@ pub fn run_stats(args: StatsArgs) -> Result<Outcome> {
     }
     let splits = split_stats(&summaries);
     if args.json {
-        println!("{}", serde_json::to_string_pretty(&splits)?);
+        outln!("{}", serde_json::to_string_pretty(&splits)?)?;
     } else {
-        println!("{} logs in {} ({} unreadable)", summaries.len(), args.dir.display(), failed);
+        outln!("{} logs in {} ({} unreadable)", summaries.len(), args.dir.display(), failed)?;
         let names: Vec<&String> = splits.keys().collect();
-        print!("{:<22}", "");
+        out!("{:<22}", "")?;
         for n in &names {
-            print!(" {n:>10}");
+            out!(" {n:>10}")?;
         }
-        println!();
+        outln!()?;
         let row = |label: &str, f: &dyn Fn(&crate::inspect::SplitStats) -> String| {
-            print!("{label:<22}");
+            out!("{label:<22}")?;
             for n in &names {
-                print!(" {:>10}", f(&splits[*n]));
+                out!(" {:>10}", f(&splits[*n]))?;
             }
-            println!();
+            outln!()
         };
-        row("logs", &|s| s.logs.to_string());
-        row("hours", &|s| format!("{:.2}", s.seconds / 3600.0));
-        row("frames", &|s| s.tag_frames.to_string());
-        row("networks", &|s| s.networks.len().to_string());
+        row("logs", &|s| s.logs.to_string())?;
+        row("hours", &|s| format!("{:.2}", s.seconds / 3600.0))?;
+        row("frames", &|s| s.tag_frames.to_string())?;
+        row("networks", &|s| s.networks.len().to_string())?;
         for (class, label) in [("vehicle", "vehicle tracks"), ("pedestrian", "pedestrian tracks")] {
-            row(label, &|s| s.tracks.get(class).copied().unwrap_or(0).to_string());
+            row(label, &|s| s.tracks.get(class).copied().unwrap_or(0).to_string())?;
         }
-        println!("positive rate (frames with at least one positive)");
+        outln!("positive rate (frames with at least one positive)")?;
         for a in Attribute::ALL {
-            row(a.name(), &|s| format!("{:.1}%", 100.0 * s.positive_rate(*a)));
+            row(a.name(), &|s| format!("{:.1}%", 100.0 * s.positive_rate(*a)))?;
         }
         for (split, s) in &splits {
-            println!("{split} networks: {}", s.networks.iter().cloned().collect::<Vec<_>>().join(", "));
+            outln!("{split} networks: {}", s.networks.iter().cloned().collect::<Vec<_>>().join(", "))?;
         }
     }
     Ok(if failed > 0 { Outcome::PartialFailure } else { Outcome::Success })

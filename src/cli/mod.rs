@@ -1,6 +1,25 @@
 //! The command line: argument parsing and printing. Each subcommand is a thin layer over
 //! the library; errors come back here and are printed as one line with exit code 2.
 
+/// `println!` that returns the write's error instead of panicking: every line of a
+/// command's output on stdout goes through it, so that a closed pipe (`sdvsearch QUERY |
+/// head -1`) ends the command quietly instead of panicking ([`main`]).
+macro_rules! outln {
+    () => {
+        $crate::cli::write_stdout(format_args!("\n"))
+    };
+    ($($arg:tt)*) => {
+        $crate::cli::write_stdout(format_args!("{}\n", format_args!($($arg)*)))
+    };
+}
+
+/// `print!` that returns the write's error instead of panicking (see `outln!`).
+macro_rules! out {
+    ($($arg:tt)*) => {
+        $crate::cli::write_stdout(format_args!($($arg)*))
+    };
+}
+
 mod calibrate;
 mod eval;
 mod eval_queries;
@@ -111,11 +130,27 @@ pub fn main() -> ExitCode {
         Ok(Outcome::Success) => ExitCode::SUCCESS,
         Ok(Outcome::NoHits) => ExitCode::from(1),
         Ok(Outcome::PartialFailure | Outcome::Failed) => ExitCode::from(2),
+        // A reader that went away (`| head`) is not an error, as with ripgrep: stop quietly.
+        Err(e) if is_broken_pipe(&e) => ExitCode::SUCCESS,
         Err(e) => {
             eprintln!("error: {}", one_line(&e));
             ExitCode::from(2)
         }
     }
+}
+
+/// Writes to stdout (through its lock), returning errors instead of panicking as
+/// `print!` does; what `outln!` and `out!` call.
+pub(crate) fn write_stdout(args: std::fmt::Arguments<'_>) -> std::io::Result<()> {
+    use std::io::Write;
+    std::io::stdout().lock().write_fmt(args)
+}
+
+/// Whether an error comes from writing to a pipe whose reader has closed it.
+fn is_broken_pipe(e: &anyhow::Error) -> bool {
+    e.chain().any(|c| {
+        c.downcast_ref::<std::io::Error>().is_some_and(|io| io.kind() == std::io::ErrorKind::BrokenPipe)
+    })
 }
 
 /// The line that reports an input a batch job skipped: its path, then why, on one line.

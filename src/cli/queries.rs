@@ -19,8 +19,8 @@ pub fn run(args: QueriesArgs) -> Result<Outcome> {
     let (queries, bad) = load_dir(&args.dir)?;
     let width = queries.iter().map(|q| q.name.len()).max().unwrap_or(0);
     for q in &queries {
-        println!("{:<width$}  {}", q.name, q.description);
-        println!("{:<width$}    {}", "", q.text);
+        outln!("{:<width$}  {}", q.name, q.description)?;
+        outln!("{:<width$}    {}", "", q.text)?;
     }
     for e in &bad {
         eprintln!("skipped: {e}");

@@ -47,13 +47,13 @@ pub fn run(args: RasterizeArgs) -> Result<Outcome> {
     }
     let header = FramesHeader::new(&args.preset, &data, args.frame_stride, args.truth.min_lidar_points);
     let bytes = frames::save(&data, &header, &args.out)?;
-    println!(
+    outln!(
         "rasterized {} frames from {} logs into {} ({:.1} MB; {:.1} MB unpacked)",
         data.samples.len(),
         paths.len() - data.skipped.len(),
         args.out.display(),
         bytes as f64 / 1e6,
         data.unpacked_bytes() as f64 / 1e6
-    );
+    )?;
     Ok(if data.skipped.is_empty() { Outcome::Success } else { Outcome::PartialFailure })
 }

@@ -247,7 +247,7 @@ pub fn run_render(args: RenderArgs) -> Result<Outcome> {
         PathBuf::from(format!("{stem}-at-{at_s:.1}s.png"))
     });
     std::fs::write(&out, png).with_context(|| format!("{}: cannot write", out.display()))?;
-    println!("{}: {} at {:.1} s", out.display(), log.meta.log_id, moment.time_s);
+    outln!("{}: {} at {:.1} s", out.display(), log.meta.log_id, moment.time_s)?;
     Ok(Outcome::Success)
 }
 
@@ -306,7 +306,7 @@ pub fn run_export(args: ExportArgs) -> Result<Outcome> {
     let opts = ExportOptions { span: args.span, tags: args.tags.clone(), note: args.note.clone(), places };
     let report = export(&log, &tagged, &TrackTagger::default().grid(), &args.out, &opts)
         .with_context(|| format!("{}: cannot export", args.log.display()))?;
-    println!(
+    outln!(
         "{}: {:.1}-{:.1} s of {} ({} sweeps, {} actor frames, {} tag grids, {} hit places, {:.1} MB)",
         args.out.display(),
         (report.start_ns - log_seconds(&log).0) as f64 / 1e9,
@@ -317,6 +317,6 @@ pub fn run_export(args: ExportArgs) -> Result<Outcome> {
         report.grids,
         report.places,
         report.bytes as f64 / 1e6
-    );
+    )?;
     Ok(Outcome::Success)
 }

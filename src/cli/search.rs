@@ -124,44 +124,44 @@ pub fn run(args: SearchArgs) -> Result<Outcome> {
     logs_with_hits.dedup();
 
     if args.explain {
-        println!("query:    {text}");
+        outln!("query:    {text}")?;
         if let Some(name) = &saved {
-            println!("saved:    {name}");
+            outln!("saved:    {name}")?;
         }
-        println!("canonical: {}", plan.query);
+        outln!("canonical: {}", plan.query)?;
         for note in &query.notes {
-            println!("{}", note.render(&text));
+            outln!("{}", note.render(&text))?;
         }
-        println!("plan:");
-        print_plan(&plan.root, 1);
-        println!("candidates: {} (logs whose frames can score above 0)", result.support);
-        println!(
+        outln!("plan:")?;
+        print_plan(&plan.root, 1)?;
+        outln!("candidates: {} (logs whose frames can score above 0)", result.support)?;
+        outln!(
             "evaluated {} of {} logs, {} frames, in {:.2} ms",
             result.logs_evaluated,
             result.logs_in_index,
             result.frames_evaluated,
             elapsed.as_secs_f64() * 1e3
-        );
+        )?;
         if let Some(best) = result.hits.first() {
             let log = searcher.log(best.log)?;
             let frame = best.span.best;
-            println!(
+            outln!(
                 "best hit: {} at {:.1} s (frame {frame}), span {:.1}-{:.1} s, score {:.3}",
                 log.log_id,
                 searcher.series(best.log, &plan)?.times_ms[frame] as f64 / 1e3,
                 best.span.start_ms as f64 / 1e3,
                 best.span.end_ms as f64 / 1e3,
                 best.span.score
-            );
+            )?;
             for (label, depth, values) in searcher.trace(best.log, &plan, args.min_score)? {
-                println!("  {:indent$}{:.3}  {label}", "", values[frame], indent = depth * 2);
+                outln!("  {:indent$}{:.3}  {label}", "", values[frame], indent = depth * 2)?;
             }
             match searcher.locate(best.log, frame, &plan, args.min_score)? {
-                Some(p) => println!("where:    {}\n          {}", place_text(&p), place_detail(&p.place)),
-                None => println!("where:    no single place (the query holds for the frame as a whole)"),
+                Some(p) => outln!("where:    {}\n          {}", place_text(&p), place_detail(&p.place))?,
+                None => outln!("where:    no single place (the query holds for the frame as a whole)")?,
             }
         }
-        println!();
+        outln!()?;
     }
 
     if args.json {
@@ -185,10 +185,10 @@ pub fn run(args: SearchArgs) -> Result<Outcome> {
                 "why": why.iter().map(|(l, v)| json!({"operand": l, "score": v})).collect::<Vec<_>>(),
                 "place": place.as_ref().map(place_json),
             });
-            println!("{obj}");
+            outln!("{obj}")?;
         }
     } else {
-        println!(
+        outln!(
             "{} hit{} in {} log{} ({} logs indexed, {} evaluated) in {:.1} ms: {}",
             result.hits.len(),
             if result.hits.len() == 1 { "" } else { "s" },
@@ -198,7 +198,7 @@ pub fn run(args: SearchArgs) -> Result<Outcome> {
             result.logs_evaluated,
             elapsed.as_secs_f64() * 1e3,
             plan.query
-        );
+        )?;
         if !shown.is_empty() {
             let rows: Vec<[String; 7]> = shown
                 .iter()
@@ -230,9 +230,9 @@ pub fn run(args: SearchArgs) -> Result<Outcome> {
                     "why (at the best frame)",
                 ],
                 &rows,
-            );
+            )?;
             if result.hits.len() > shown.len() {
-                println!("... {} more (--limit)", result.hits.len() - shown.len());
+                outln!("... {} more (--limit)", result.hits.len() - shown.len())?;
             }
         }
     }
@@ -288,15 +288,16 @@ fn write_report(
     Ok(!out.failed.is_empty())
 }
 
-fn print_plan(node: &crate::query::plan::Node, depth: usize) {
-    println!("{:indent$}{}", "", node.describe(), indent = depth * 2);
+fn print_plan(node: &crate::query::plan::Node, depth: usize) -> std::io::Result<()> {
+    outln!("{:indent$}{}", "", node.describe(), indent = depth * 2)?;
     for c in node.children() {
-        print_plan(c, depth + 1);
+        print_plan(c, depth + 1)?;
     }
+    Ok(())
 }
 
 /// Prints rows under a header, columns padded to their widest cell.
-pub(crate) fn print_table<const N: usize>(header: &[&str; N], rows: &[[String; N]]) {
+pub(crate) fn print_table<const N: usize>(header: &[&str; N], rows: &[[String; N]]) -> std::io::Result<()> {
     let mut width = header.map(|h| h.chars().count());
     for row in rows {
         for (w, cell) in width.iter_mut().zip(row) {
@@ -312,12 +313,13 @@ pub(crate) fn print_table<const N: usize>(header: &[&str; N], rows: &[[String; N
                 s.push_str(&format!("{cell:<w$}  "));
             }
         }
-        println!("{}", s.trim_end());
+        outln!("{}", s.trim_end())
     };
-    line(header.to_vec());
+    line(header.to_vec())?;
     for row in rows {
-        line(row.iter().map(String::as_str).collect());
+        line(row.iter().map(String::as_str).collect())?;
     }
+    Ok(())
 }
 
 /// Where a hit holds, in one short cell: `vehicle veh12 +23.1 m ahead, 1.5 m right`.

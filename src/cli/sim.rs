@@ -139,7 +139,7 @@ pub fn run(args: SimArgs) -> Result<Outcome> {
     let seconds = ok.iter().map(|f| f.frames as f64 * 0.1).fold(0.0, |a, b| a + b);
     let bytes: u64 = ok.iter().map(|f| f.bytes).sum();
     let wall = started.elapsed().as_secs_f64();
-    println!(
+    outln!(
         "{} logs written to {} ({:.0} log-s, {:.1} MB, {:.1} log-s per wall-s on {} jobs)",
         ok.len(),
         args.out.display(),
@@ -147,7 +147,7 @@ pub fn run(args: SimArgs) -> Result<Outcome> {
         bytes as f64 / 1e6,
         seconds / wall,
         cfg.jobs
-    );
+    )?;
     let failed = outcomes.len() - ok.len();
     if failed > 0 {
         eprintln!("{failed} logs failed (listed above)");
