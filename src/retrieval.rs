@@ -42,16 +42,16 @@ impl Confusion {
         }
     }
 
-    /// (TPR + TNR) / 2; with only one class present, the rate of that class.
+    /// (TPR + TNR) / 2; with no negatives, the TPR. None (n/a) without positives: there
+    /// is nothing to retrieve, and a query that finds nothing would score a perfect TNR.
     pub fn balanced_accuracy(&self) -> Option<f64> {
         let pos = self.tp + self.fn_;
         let neg = self.tn + self.fp;
-        let tpr = (pos > 0).then(|| self.tp as f64 / pos as f64);
-        let tnr = (neg > 0).then(|| self.tn as f64 / neg as f64);
-        match (tpr, tnr) {
-            (Some(a), Some(b)) => Some((a + b) / 2.0),
-            (a, b) => a.or(b),
+        if pos == 0 {
+            return None;
         }
+        let tpr = self.tp as f64 / pos as f64;
+        Some(if neg > 0 { (tpr + self.tn as f64 / neg as f64) / 2.0 } else { tpr })
     }
 }
 
@@ -235,7 +235,9 @@ mod tests {
         let c = Confusion { tp: 3, fn_: 1, tn: 8, fp: 2 };
         assert!((c.balanced_accuracy().unwrap() - (0.75 + 0.8) / 2.0).abs() < 1e-12);
         let only_neg = Confusion { tn: 5, fp: 0, ..Default::default() };
-        assert_eq!(only_neg.balanced_accuracy(), Some(1.0));
+        assert_eq!(only_neg.balanced_accuracy(), None, "no positives: n/a, not a perfect 1");
+        let only_pos = Confusion { tp: 3, fn_: 1, ..Default::default() };
+        assert_eq!(only_pos.balanced_accuracy(), Some(0.75));
         assert_eq!(Confusion::default().balanced_accuracy(), None);
     }
 }

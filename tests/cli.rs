@@ -260,3 +260,52 @@ fn sim_takes_a_relative_output_directory() {
     assert!(o.status.success(), "{stdout}\n{stderr}");
     assert_eq!(logs_in(&dir.path().join("out/nested/logs")).len(), 1);
 }
+
+/// Every option of every command says what it does in `--help`, and no help text carries
+/// notes meant for contributors.
+#[test]
+fn every_option_has_a_description() {
+    let commands: &[&[&str]] = &[
+        &[],
+        &["sim"],
+        &["inspect"],
+        &["stats"],
+        &["queries"],
+        &["index", "build"],
+        &["index", "rebuild"],
+        &["index", "retag"],
+        &["index", "stats"],
+        &["index", "doc-mapping"],
+        &["eval-queries"],
+        &["render"],
+        &["export"],
+        &["rasterize"],
+        &["train"],
+        &["eval"],
+        &["calibrate"],
+    ];
+    for cmd in commands {
+        let o = bin().args(*cmd).arg("--help").output().unwrap();
+        let (stdout, stderr) = text(&o);
+        assert!(o.status.success(), "{cmd:?}: {stderr}");
+        assert!(!stdout.contains("Boxed"), "{cmd:?}: {stdout}");
+        let lines: Vec<&str> = stdout.lines().collect();
+        for (i, line) in lines.iter().enumerate() {
+            let t = line.trim_start();
+            let indent = line.len() - t.len();
+            // An option's line (`  -s, --saved <NAME>`).
+            if indent == 0 || indent > 6 || !t.starts_with('-') {
+                continue;
+            }
+            // The description follows on the same line, or on the next lines indented
+            // deeper (clap's long form).
+            let same_line = t.split_once("  ").is_some_and(|(_, rest)| !rest.trim().is_empty());
+            let next = lines.get(i + 1).copied().unwrap_or("");
+            let next_indent = next.len() - next.trim_start().len();
+            assert!(
+                same_line || (!next.trim().is_empty() && next_indent > indent),
+                "{cmd:?}: option without a description: {t}\n{stdout}"
+            );
+        }
+    }
+}

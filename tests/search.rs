@@ -146,11 +146,18 @@ fn check_perfect(o: &Output) -> u64 {
     assert!(queries.len() >= 10, "{queries:?}");
     let mut with_positives = 0;
     for q in queries {
-        for level in ["log_balanced_accuracy", "timestamp_balanced_accuracy"] {
+        let tp = q["timestamps"]["tp"].as_u64().unwrap();
+        for (level, positives) in
+            [("log_balanced_accuracy", "logs"), ("timestamp_balanced_accuracy", "timestamps")]
+        {
+            if q[positives]["tp"].as_u64().unwrap() + q[positives]["fn_"].as_u64().unwrap() == 0 {
+                // Nothing to retrieve: no balanced accuracy (n/a), not a perfect score.
+                assert!(q[level].is_null(), "{}: {level} = {}", q["name"], q[level]);
+                continue;
+            }
             let ba = q[level].as_f64().unwrap();
             assert!(ba > 0.999_999, "{}: {level} = {ba}", q["name"]);
         }
-        let tp = q["timestamps"]["tp"].as_u64().unwrap();
         total += tp;
         if tp > 0 {
             with_positives += 1;

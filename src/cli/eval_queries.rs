@@ -27,8 +27,10 @@ pub struct EvalQueriesArgs {
     /// Only these saved queries (by name).
     #[arg(long = "only", value_name = "NAME")]
     only: Vec<String>,
+    /// A frame is a hit when the query's score is at least this (as for a search).
     #[arg(long, default_value_t = DEFAULT_MIN_SCORE)]
     min_score: f32,
+    /// Merge hit spans separated by at most this long (as for a search).
     #[arg(long, default_value = "500ms", value_parser = parse_millis, value_name = "DURATION")]
     gap: u64,
     #[command(flatten)]

@@ -81,7 +81,7 @@ enum Command {
     /// Rasterize training logs once into a frames file (which `train --logs` takes).
     Rasterize(rasterize::RasterizeArgs),
     /// Train the universal embedding network (or add attributes to a trained one).
-    /// Boxed: its options are the most of any command.
+    // Boxed: its options are the most of any command.
     Train(Box<train::TrainArgs>),
     /// The learned tagger's scene-tagging quality on held-out logs (markdown).
     Eval(eval::EvalArgs),

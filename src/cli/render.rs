@@ -78,6 +78,7 @@ pub struct ExportArgs {
     /// The MCAP file to write.
     #[arg(long)]
     out: PathBuf,
+    /// The point-cloud topic, when not `/lidar` or the only one.
     #[arg(long)]
     lidar_topic: Option<String>,
     #[command(flatten)]

@@ -71,12 +71,17 @@ pub struct TrainArgs {
     /// Attributes to add to --from's checkpoint, comma-separated.
     #[arg(long, value_delimiter = ',', value_parser = super::render::parse_attribute, requires = "from")]
     add: Vec<Attribute>,
+    /// Seed of the initial weights and of the batches (the same seed, the same weights).
     #[arg(long, default_value_t = 1)]
     seed: u64,
+    /// Frames per training step.
     #[arg(long, default_value_t = 8)]
     batch: usize,
+    /// Peak learning rate (Adam), reached after the warm-up and decayed by a cosine.
     #[arg(long, default_value_t = 2e-3)]
     lr: f64,
+    /// Steps of linear learning-rate warm-up at the start of each stage (at most a quarter
+    /// of the stage).
     #[arg(long, default_value_t = 100)]
     warmup_steps: usize,
     /// Stage 1 (densities only) steps.
