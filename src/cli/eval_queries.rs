@@ -11,7 +11,6 @@ use crate::index::Searcher;
 use crate::query::eval::{SpanOptions, DEFAULT_MIN_SCORE};
 use crate::query::Plan;
 use crate::retrieval::eval_queries;
-use crate::saved_queries::load_dir;
 
 #[derive(Args, Debug)]
 pub struct EvalQueriesArgs {
@@ -21,9 +20,8 @@ pub struct EvalQueriesArgs {
     /// The index directory.
     #[arg(long, env = "SDVSEARCH_INDEX", default_value = crate::index::DEFAULT_DIR)]
     index: PathBuf,
-    /// Directory of saved queries.
-    #[arg(long, env = "SDVSEARCH_QUERIES", default_value = "queries")]
-    queries: PathBuf,
+    #[command(flatten)]
+    queries: super::queries::QueriesDir,
     /// Only these saved queries (by name).
     #[arg(long = "only", value_name = "NAME")]
     only: Vec<String>,
@@ -41,17 +39,14 @@ pub struct EvalQueriesArgs {
 }
 
 pub fn run(args: EvalQueriesArgs) -> Result<Outcome> {
-    let (saved, bad) = load_dir(&args.queries)?;
-    for e in &bad {
-        eprintln!("skipped: {e}");
-    }
+    let (saved, bad) = args.queries.load(&args.index)?;
     let queries: Vec<(String, Plan, Plan)> = saved
         .iter()
         .filter(|q| args.only.is_empty() || args.only.contains(&q.name))
         .map(|q| (q.name.clone(), Plan::compile(&q.query), Plan::compile_pooled(&q.query)))
         .collect();
     if queries.is_empty() {
-        bail!("no saved queries to evaluate in {}", args.queries.display());
+        bail!("no saved queries to evaluate in {}", args.queries.describe(&args.index));
     }
     let searcher = Searcher::open(&args.index)?;
     let opts = SpanOptions { min_score: args.min_score, max_gap_ms: args.gap };
@@ -111,5 +106,5 @@ pub fn run(args: EvalQueriesArgs) -> Result<Outcome> {
              index, against the per-place ground truth)"
         )?;
     }
-    Ok(if report.skipped.is_empty() && bad.is_empty() { Outcome::Success } else { Outcome::PartialFailure })
+    Ok(if report.skipped.is_empty() && !bad { Outcome::Success } else { Outcome::PartialFailure })
 }

@@ -12,21 +12,21 @@ use crate::index::search::LogRef;
 use crate::index::{SearchOptions, Searcher};
 use crate::query::eval::{SpanOptions, DEFAULT_MAX_GAP_MS, DEFAULT_MIN_SCORE};
 use crate::query::{parse, Plan};
-use crate::saved_queries::{find, load_dir};
+use crate::saved_queries::{find, load_file};
 
 #[derive(Args, Debug)]
 pub struct SearchArgs {
     /// The query, e.g. "braking_for AND intersection" (the language is in GRAMMAR.md).
     pub query: Option<String>,
-    /// Run a saved query (from --queries) by name or unique name prefix.
+    /// Run a saved query by name or unique name prefix (see --queries), or from a file
+    /// (a path ending in .toml).
     #[arg(long, short = 's', conflicts_with = "query", value_name = "NAME")]
     pub saved: Option<String>,
     /// The index directory.
     #[arg(long, env = "SDVSEARCH_INDEX", default_value = crate::index::DEFAULT_DIR)]
     pub index: PathBuf,
-    /// Directory of saved queries.
-    #[arg(long, env = "SDVSEARCH_QUERIES", default_value = "queries")]
-    pub queries: PathBuf,
+    #[command(flatten)]
+    pub queries: super::queries::QueriesDir,
     /// Print at most this many hits.
     #[arg(long, short = 'n', default_value_t = 20)]
     pub limit: usize,
@@ -79,15 +79,16 @@ const _: () = assert!(DEFAULT_MAX_GAP_MS == 500, "keep the --gap default in step
 /// The query text and, for saved queries, its name.
 fn query_text(args: &SearchArgs) -> Result<(String, Option<String>)> {
     if let Some(name) = &args.saved {
-        let (queries, bad) = load_dir(&args.queries)?;
-        for e in &bad {
-            eprintln!("warning: skipped saved query: {e}");
+        if name.ends_with(".toml") {
+            let q = load_file(std::path::Path::new(name))?;
+            return Ok((q.text, Some(q.name)));
         }
+        let (queries, _) = args.queries.load(&args.index)?;
         let Some(q) = find(&queries, name) else {
             let names: Vec<&str> = queries.iter().map(|q| q.name.as_str()).collect();
             bail!(
                 "no saved query `{name}` in {} (or the prefix matches several); saved queries: {}",
-                args.queries.display(),
+                args.queries.describe(&args.index),
                 names.join(", ")
             );
         };
