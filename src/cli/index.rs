@@ -211,6 +211,25 @@ fn run_build(args: BuildArgs, rebuild: bool) -> Result<Outcome> {
     progress.0.finish_and_clear();
     let report = report?;
     print_report(&args.index, &report)?;
+    if args.keep_embeddings && !rebuild && report.unchanged > 0 {
+        // A build tags only new and changed logs, so only those keep embeddings: say so
+        // rather than leave `index retag` to find out.
+        let searcher = index::Searcher::open(&args.index)?;
+        let mut without = 0;
+        for log in searcher.log_refs()? {
+            let key = searcher.log(log)?.key;
+            if !index::build::embeddings_path(&args.index, &key).is_file() {
+                without += 1;
+            }
+        }
+        if without > 0 {
+            eprintln!(
+                "note: {without} unchanged logs were not tagged, so their embeddings were not kept (only \
+                 the logs a build tags keep theirs); `sdvsearch index rebuild --keep-embeddings` keeps every \
+                 log's"
+            );
+        }
+    }
     Ok(if report.failed.is_empty() { Outcome::Success } else { Outcome::PartialFailure })
 }
 

@@ -87,7 +87,15 @@ pub fn retag(
         let path = embeddings_path(dir, &meta.key);
         let stored = fs::read(&path)
             .map_err(|e| {
-                anyhow::anyhow!("{}: {e} (was the index built with --keep-embeddings?)", path.display())
+                let why = if e.kind() == std::io::ErrorKind::NotFound {
+                    "no stored embeddings for this log: `index build --keep-embeddings` keeps them only for \
+                     the logs it tags (new or changed ones); `index rebuild --keep-embeddings` keeps every \
+                     log's"
+                        .to_string()
+                } else {
+                    e.to_string()
+                };
+                anyhow::anyhow!("{}: {why}", path.display())
             })
             .and_then(|b| {
                 LogEmbeddings::from_bytes(&b).map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))
