@@ -313,7 +313,13 @@ const ERRORS: &[ErrorCase] = &[
         (8, 12),
         None,
     ),
-    ("speed > 10s", ErrorKind::Syntax, "expected a number after `>` at column 9, found `10s`", (8, 11), None),
+    (
+        "speed > 10s",
+        ErrorKind::Syntax,
+        "expected a number after `>` at column 9, found `10s`",
+        (8, 11),
+        Some("compare with a number (`speed > 10`) and add `FOR 10s` to require it for that long"),
+    ),
     (
         "speed > -1",
         ErrorKind::UnexpectedChar,
@@ -385,6 +391,28 @@ const ERRORS: &[ErrorCase] = &[
         "expected an operator or the end of the query at column 9, found `WITHIN`",
         (8, 14),
         None,
+    ),
+    // Intent hints: a duration where a test's value goes, `AT` for `IN`.
+    (
+        "stopped > 5s",
+        ErrorKind::Syntax,
+        "expected a number after `>` at column 11, found `5s`",
+        (10, 12),
+        Some("to require it for that long, write `stopped FOR 5s`"),
+    ),
+    (
+        "braking AT intersection",
+        ErrorKind::Syntax,
+        "expected an operator or the end of the query at column 9, found `AT`",
+        (8, 10),
+        Some("did you mean `IN`? (`AT` is not an operator)"),
+    ),
+    (
+        "(braking at front)",
+        ErrorKind::Syntax,
+        "expected `)` or an operator at column 10, found `at`",
+        (9, 11),
+        Some("did you mean `IN`? (`at` is not an operator)"),
     ),
 ];
 

@@ -38,7 +38,21 @@ pub fn parse_syntax(src: &str) -> Result<Expr, QueryError> {
             t.span,
             format!("unmatched `)` at column {}", p.col(t.span)),
         )),
-        _ => Err(p.expected("an operator or the end of the query", t)),
+        _ => {
+            let err = p.expected("an operator or the end of the query", t);
+            Err(match operator_hint(p.text(t.span)) {
+                Some(help) => err.with_help(help),
+                None => err,
+            })
+        }
+    }
+}
+
+/// The operator a word where one is expected probably meant: `AT` and the like for `IN`.
+fn operator_hint(word: &str) -> Option<String> {
+    match word.to_ascii_lowercase().as_str() {
+        "at" | "inside" | "on" => Some(format!("did you mean `IN`? (`{word}` is not an operator)")),
+        _ => None,
     }
 }
 
@@ -314,7 +328,13 @@ impl Parser<'_> {
                             self.col(close.span)
                         ),
                     )),
-                    _ => Err(self.expected("`)` or an operator", close)),
+                    _ => {
+                        let err = self.expected("`)` or an operator", close);
+                        Err(match operator_hint(self.text(close.span)) {
+                            Some(help) => err.with_help(help),
+                            None => err,
+                        })
+                    }
                 }
             }
             TokKind::Word => {
@@ -334,7 +354,8 @@ impl Parser<'_> {
     }
 
     fn operand(&mut self, t: Token) -> Result<Expr, QueryError> {
-        let name = self.text(t.span);
+        let src = self.src;
+        let name = &src[t.span.start..t.span.end];
         if let Some(attr) = Attribute::parse(name) {
             let cmp_tok = self.peek();
             let TokKind::Cmp(op) = cmp_tok.kind else {
@@ -343,7 +364,17 @@ impl Parser<'_> {
             self.bump();
             let n = self.peek();
             let TokKind::Number(value) = n.kind else {
-                return Err(self.expected(&format!("a number after `{}`", op.symbol()), n));
+                let err = self.expected(&format!("a number after `{}`", op.symbol()), n);
+                if let TokKind::Duration(_) = n.kind {
+                    // `stopped > 5s`: a duration is a test's length, not its value.
+                    let d = self.text(n.span);
+                    return Err(err.with_help(if attr.kind() == crate::labels::AttributeKind::Discrete {
+                        format!("to require it for that long, write `{name} FOR {d}`")
+                    } else {
+                        format!("compare with a number (`{name} {} 10`) and add `FOR {d}` to require it for that long", op.symbol())
+                    }));
+                }
+                return Err(err);
             };
             self.bump();
             if !value.is_finite() {
