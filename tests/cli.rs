@@ -309,3 +309,31 @@ fn every_option_has_a_description() {
         }
     }
 }
+
+/// Query errors that say what was probably meant: a quoted query split into words, a saved
+/// query's name typed as a query; one error with its hint, exit code 2.
+#[test]
+fn query_errors_hint_at_the_intent() {
+    let queries = Path::new(env!("CARGO_MANIFEST_DIR")).join("queries");
+    let cases: &[(&[&str], &str)] = &[
+        (&["braking", "AND", "stopped"], "quote it as one: sdvsearch \"braking AND stopped\""),
+        (&["gridlock"], "`gridlock` is a saved query"),
+        (&["gridlock"], "run it with `sdvsearch --saved gridlock-4way-front`"),
+        (&["stopped > 5s"], "write `stopped FOR 5s`"),
+        (&["braking AT intersection"], "did you mean `IN`?"),
+    ];
+    for (args, needle) in cases {
+        let o = bin()
+            .args(*args)
+            .arg("--queries")
+            .arg(&queries)
+            .args(["--index", "/nonexistent"])
+            .output()
+            .unwrap();
+        let (_, stderr) = text(&o);
+        assert_eq!(o.status.code(), Some(2), "{args:?}: {stderr}");
+        assert!(stderr.contains(needle), "{args:?}: {stderr}");
+        assert_eq!(stderr.lines().filter(|l| l.starts_with("error:")).count(), 1, "{args:?}: {stderr}");
+        assert!(stderr.lines().count() <= 4, "one error, the query underlined, one hint: {stderr}");
+    }
+}

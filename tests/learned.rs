@@ -429,3 +429,62 @@ fn learned_index_keeps_embeddings_and_retag_matches_full_tagging() {
         assert!(n == test_logs && k <= n, "{row}: {test_logs} test logs");
     }
 }
+
+/// `--keep-embeddings` on a build whose logs are unchanged tags nothing and so keeps
+/// nothing: the build says so, and `index retag` says why a log has no embeddings.
+#[test]
+fn keep_embeddings_on_unchanged_logs_says_what_it_kept() {
+    let dir = tempfile::tempdir().unwrap();
+    let index = dir.path().join("index");
+    let logs = fleet().join("train");
+    ok(&["index", "build", "--logs", s(&logs), "--index", s(&index)]);
+    let out = ok(&["index", "build", "--logs", s(&logs), "--index", s(&index), "--keep-embeddings"]);
+    assert!(out.contains("4 unchanged"), "{out}");
+    assert!(
+        out.contains("note: 4 unchanged logs were not tagged, so their embeddings were not kept"),
+        "{out}"
+    );
+    assert!(out.contains("index rebuild --keep-embeddings"), "{out}");
+    let o = run(&["index", "retag", "--index", s(&index), "--attr", "causes_blocked"]);
+    let stderr = String::from_utf8_lossy(&o.stderr);
+    assert_eq!(o.status.code(), Some(2), "{stderr}");
+    assert_eq!(stderr.matches("no stored embeddings for this log").count(), 4, "{stderr}");
+    assert!(!stderr.contains("was the index built with"), "{stderr}");
+    // The rebuild keeps every log's, and the retag then works.
+    let out = ok(&["index", "rebuild", "--index", s(&index), "--keep-embeddings"]);
+    assert!(!out.contains("note:"), "{out}");
+    let out = ok(&["index", "retag", "--index", s(&index), "--attr", "causes_blocked"]);
+    assert!(out.contains("in 4 logs") && out.contains("0 failed"), "{out}");
+}
+
+/// A search without hits on a learned index (fractional scores) says how close the nearest
+/// miss came: a minimum score just below it finds hits, one just above it none.
+#[test]
+fn zero_hits_report_the_nearest_miss() {
+    let dir = tempfile::tempdir().unwrap();
+    let index = dir.path().join("index");
+    ok(&["index", "build", "--logs", s(&fleet().join("train")), "--index", s(&index)]);
+    let query = "(stopped AND NOT parked) IN front";
+    let o = run(&[query, "--index", s(&index), "--min-score", "1"]);
+    let stderr = String::from_utf8_lossy(&o.stderr).into_owned();
+    assert_eq!(o.status.code(), Some(1), "{stderr}");
+    let miss: f32 = stderr
+        .split("the nearest miss scores ")
+        .nth(1)
+        .and_then(|r| r.split_whitespace().next())
+        .unwrap_or_else(|| panic!("no nearest miss in {stderr}"))
+        .parse()
+        .unwrap();
+    assert!(miss > 0.0 && miss < 1.0, "{stderr}");
+    assert!(stderr.contains(" s (") && stderr.contains(".mcap)"), "names the log and time: {stderr}");
+    assert!(
+        stderr.contains("try: --min-score") && stderr.contains("a wider region than `IN front`"),
+        "{stderr}"
+    );
+    let below = format!("{:.3}", miss - 0.0015);
+    let o = run(&[query, "--index", s(&index), "--min-score", &below, "--json"]);
+    assert_eq!(o.status.code(), Some(0), "a hit at {below}: {}", String::from_utf8_lossy(&o.stderr));
+    let above = format!("{:.3}", miss + 0.0015);
+    let o = run(&[query, "--index", s(&index), "--min-score", &above]);
+    assert_eq!(o.status.code(), Some(1), "nothing at {above}: {}", String::from_utf8_lossy(&o.stderr));
+}

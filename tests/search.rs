@@ -259,10 +259,17 @@ fn search_prints_ranked_spans_and_exit_codes_follow_the_outcome() {
     let mut last = f64::INFINITY;
     for (i, h) in hits.iter().enumerate() {
         assert_eq!(h["rank"], i as u64 + 1);
-        let (a, b, best) =
-            (h["start_s"].as_f64().unwrap(), h["end_s"].as_f64().unwrap(), h["best_s"].as_f64().unwrap());
+        // Whole milliseconds from the log's start, and the same moments in absolute time.
+        let ms = |k: &str| h[k].as_u64().unwrap_or_else(|| panic!("{k} is not whole ms: {h}"));
+        let (a, b, best) = (ms("start_ms"), ms("end_ms"), ms("best_ms"));
         assert!(a < b && a <= best && best < b, "{h}");
-        assert!(b <= 12.5, "{h}");
+        assert!(b <= 12_500, "{h}");
+        let ns = |k: &str| h[k].as_u64().unwrap();
+        assert_eq!(ns("best_ns") - ns("start_ns"), (best - a) * 1_000_000, "{h}");
+        assert_eq!(ns("end_ns") - ns("start_ns"), (b - a) * 1_000_000, "{h}");
+        let time = h["best_time"].as_str().unwrap();
+        assert!(time.len() == 24 && time.ends_with('Z') && time.as_bytes()[10] == b'T', "{h}");
+        assert_eq!(&time[20..23], format!("{:03}", ns("best_ns") / 1_000_000 % 1000), "{h}");
         let score = h["score"].as_f64().unwrap();
         assert!(score <= last + 1e-9, "not ranked by score: {h}");
         last = score;
@@ -276,7 +283,7 @@ fn search_prints_ranked_spans_and_exit_codes_follow_the_outcome() {
         by_log
             .entry(h["log_id"].to_string())
             .or_default()
-            .push((h["start_s"].as_f64().unwrap(), h["end_s"].as_f64().unwrap()));
+            .push((h["start_ms"].as_f64().unwrap() / 1e3, h["end_ms"].as_f64().unwrap() / 1e3));
     }
     for spans in by_log.values_mut() {
         spans.sort_by(|a, b| a.0.total_cmp(&b.0));
@@ -293,10 +300,18 @@ fn search_prints_ranked_spans_and_exit_codes_follow_the_outcome() {
         "{stdout}"
     );
 
-    // No hits: exit 1.
+    // No hits: exit 1, and stderr says how close the nearest miss came and what to try.
     let o = run(&["vehicle_density >= 5000", "--index", s(index)]);
     assert_eq!(o.status.code(), Some(1), "{:?}", text(&o));
     assert!(text(&o).0.starts_with("0 hits"));
+    assert!(text(&o).1.contains("no hits: no frame of the"), "{:?}", text(&o));
+    // (The nearest miss itself is tested on a learned index, whose scores are not 0 or 1:
+    // tests/learned.rs.) What to try follows the query: its scopes, its strict thresholds.
+    let o = run(&["braking > 0.99 IN front WHILE vehicle_density >= 5000", "--index", s(index)]);
+    let (_, stderr) = text(&o);
+    assert_eq!(o.status.code(), Some(1), "{stderr}");
+    assert!(stderr.contains("a wider region than `IN front`"), "{stderr}");
+    assert!(stderr.contains("instead of `braking > 0.99`"), "{stderr}");
 
     // Errors: exit 2, with the query underlined and a suggestion.
     let o = run(&["braking AND fourway IN front", "--index", s(index)]);
@@ -547,4 +562,35 @@ fn a_closed_stdout_pipe_is_a_quiet_exit() {
         assert_eq!(o.status.code(), Some(0), "{args:?}: {stderr}");
         assert!(!stderr.contains("panicked") && !stderr.contains("Broken pipe"), "{args:?}: {stderr}");
     }
+}
+
+/// The "why" of a hit shows the value behind a score: the count of a density test, the
+/// speed in m/s of a speed test, not only the test's 1.00.
+#[test]
+fn why_shows_the_values_behind_the_scores() {
+    let index = fleet_index();
+    let o = run(&["vehicle_density >= 2", "--index", s(index), "--json", "--limit", "50"]);
+    let (stdout, stderr) = text(&o);
+    assert_eq!(o.status.code(), Some(0), "{stderr}");
+    for line in stdout.lines() {
+        let h: serde_json::Value = serde_json::from_str(line).unwrap();
+        let why = &h["why"][0];
+        assert_eq!(why["operand"], "vehicle_density >= 2", "{h}");
+        assert_eq!(why["attribute"], "vehicle_density", "{h}");
+        assert!(why["value"].as_f64().unwrap() >= 2.0 - 1e-6, "{h}");
+    }
+    let o = run(&["speed > 5 IN front", "--index", s(index), "--json", "--limit", "50"]);
+    let (stdout, stderr) = text(&o);
+    assert_eq!(o.status.code(), Some(0), "{stderr}");
+    for line in stdout.lines() {
+        let h: serde_json::Value = serde_json::from_str(line).unwrap();
+        let v = h["why"][0]["value"].as_f64().unwrap_or_else(|| panic!("no speed: {h}"));
+        assert!(v > 5.0 && v < 40.0, "{h}");
+    }
+    let o = run(&["speed > 5 IN front", "--index", s(index), "--limit", "1"]);
+    let table = text(&o).0;
+    assert!(table.contains("speed > 5 IN front: 1.00 (") && table.contains(" m/s)"), "{table}");
+    let o = run(&["vehicle_density >= 2 IN front", "--index", s(index), "--explain", "--limit", "1"]);
+    let explain = text(&o).0;
+    assert!(explain.contains("why:      vehicle_density >= 2 IN front: 1.00 ("), "{explain}");
 }

@@ -187,7 +187,7 @@ fn a_hit_is_outlined_exported_and_reported_at_its_vehicle() {
     let track = place["track_id"].as_str().expect("a tracked vehicle").to_string();
     let (x, y) = (place["sdv_frame"]["x_m"].as_f64().unwrap(), place["sdv_frame"]["y_m"].as_f64().unwrap());
     let (mx, my) = (place["map_frame"]["x_m"].as_f64().unwrap(), place["map_frame"]["y_m"].as_f64().unwrap());
-    let best = hit["best_s"].as_f64().unwrap();
+    let best = hit["best_ms"].as_u64().unwrap() as f64 / 1e3;
     let log = PathBuf::from(hit["path"].as_str().unwrap());
     assert!((0.0..=40.0).contains(&x) && y.abs() <= 11.0, "{hit}");
 
@@ -223,8 +223,7 @@ fn a_hit_is_outlined_exported_and_reported_at_its_vehicle() {
 
     // The export: the place as a SceneUpdate entity on /sdvsearch/hit_place, in the map frame.
     let mcap = index.parent().unwrap().join("hit.mcap");
-    let span =
-        format!("{:.1}-{:.1}", hit["start_s"].as_f64().unwrap(), hit["end_s"].as_f64().unwrap().min(9.5));
+    let span = format!("{:.1}-{:.1}", ms(&hit["start_ms"]), ms(&hit["end_ms"]).min(9.5));
     let o =
         run(&["export", s(&log), "--span", &span, "--index", s(index), "--query", query, "--out", s(&mcap)]);
     assert!(o.status.success(), "{:?}", text(&o));
@@ -321,4 +320,9 @@ fn report_page_loads_in_headless_chromium_with_every_thumbnail() {
     assert!(o.status.success() || shot.exists(), "{}", String::from_utf8_lossy(&o.stderr));
     let bytes = fs::read(&shot).expect("a screenshot");
     assert_eq!(png_size(&bytes), (1200, 1600));
+}
+
+/// A JSON time in ms as seconds.
+fn ms(v: &serde_json::Value) -> f64 {
+    v.as_u64().expect("whole milliseconds") as f64 / 1e3
 }

@@ -16,8 +16,9 @@ use crate::saved_queries::{find, load_file};
 
 #[derive(Args, Debug)]
 pub struct SearchArgs {
-    /// The query, e.g. "braking_for AND intersection" (the language is in GRAMMAR.md).
-    pub query: Option<String>,
+    /// The query, e.g. "braking_for AND intersection" (the language is in GRAMMAR.md),
+    /// quoted as one argument.
+    pub query: Vec<String>,
     /// Run a saved query by name or unique name prefix (see --queries), or from a file
     /// (a path ending in .toml).
     #[arg(long, short = 's', conflicts_with = "query", value_name = "NAME")]
@@ -94,21 +95,43 @@ fn query_text(args: &SearchArgs) -> Result<(String, Option<String>)> {
         };
         return Ok((q.text.clone(), Some(q.name.clone())));
     }
-    match &args.query {
-        Some(q) => Ok((q.clone(), None)),
-        None => bail!(
+    match args.query.as_slice() {
+        [q] => Ok((q.clone(), None)),
+        [] => bail!(
             "no query given: `sdvsearch \"QUERY\"` or `sdvsearch --saved NAME` (see `sdvsearch --help`)"
         ),
+        words => bail!(
+            "the query came as {} arguments; quote it as one: sdvsearch \"{}\"",
+            words.len(),
+            words.join(" ")
+        ),
     }
+}
+
+/// A hint for a query error that the CLI knows more about than the parser: a single word
+/// that names a saved query.
+fn saved_query_hint(args: &SearchArgs, text: &str, e: &crate::query::QueryError) -> Option<String> {
+    let word = text.trim();
+    if e.kind != crate::query::ErrorKind::UnknownName || word.contains(char::is_whitespace) {
+        return None;
+    }
+    let (queries, _) = args.queries.load(&args.index).ok()?;
+    let q = find(&queries, word)?;
+    Some(format!("`{word}` is a saved query ({}): run it with `sdvsearch --saved {}`", q.description, q.name))
 }
 
 pub fn run(args: SearchArgs) -> Result<Outcome> {
     let (text, saved) = query_text(&args)?;
     let query = match parse(&text) {
         Ok(q) => q,
-        Err(e) => {
+        Err(mut e) => {
+            if saved.is_none() {
+                if let Some(hint) = saved_query_hint(&args, &text, &e) {
+                    e.help = Some(hint);
+                }
+            }
             // The rendered error underlines the query; print it whole.
-            eprintln!("{}", e.render(&text));
+            eprint!("{}", e.render(&text));
             return Ok(Outcome::Failed);
         }
     };
@@ -157,6 +180,8 @@ pub fn run(args: SearchArgs) -> Result<Outcome> {
             for (label, depth, values) in searcher.trace(best.log, &plan, args.min_score)? {
                 outln!("  {:indent$}{:.3}  {label}", "", values[frame], indent = depth * 2)?;
             }
+            let why = searcher.why_operands(best.log, frame, &plan, args.min_score)?;
+            outln!("why:      {}", why_text(&why))?;
             match searcher.locate(best.log, frame, &plan, args.min_score)? {
                 Some(p) => outln!("where:    {}\n          {}", place_text(&p), place_detail(&p.place))?,
                 None => outln!("where:    no single place (the query holds for the frame as a whole)")?,
@@ -168,22 +193,30 @@ pub fn run(args: SearchArgs) -> Result<Outcome> {
     if args.json {
         for (rank, hit) in shown.iter().enumerate() {
             let log = searcher.log(hit.log)?;
-            let why = searcher.why(hit.log, hit.span.best, &plan, args.min_score)?;
+            let why = searcher.why_operands(hit.log, hit.span.best, &plan, args.min_score)?;
             let place = searcher.locate(hit.log, hit.span.best, &plan, args.min_score)?;
+            let best_ms = searcher.series(hit.log, &plan)?.times_ms[hit.span.best];
+            // Times from the log's start in whole ms, and absolute (ns since the epoch, and
+            // RFC 3339 in UTC) to find the moment in Foxglove or another tool.
+            let at = |ms: u64| log.start_ns + ms * 1_000_000;
             let obj = json!({
                 "rank": rank + 1,
                 "log_id": log.log_id,
                 "path": log.path,
                 "network": log.network,
                 "split": log.split,
-                "start_s": hit.span.start_ms as f64 / 1e3,
-                "end_s": hit.span.end_ms as f64 / 1e3,
-                "best_s": searcher.series(hit.log, &plan)?.times_ms[hit.span.best] as f64 / 1e3,
+                "start_ms": hit.span.start_ms,
+                "end_ms": hit.span.end_ms,
+                "best_ms": best_ms,
+                "start_ns": at(hit.span.start_ms),
+                "end_ns": at(hit.span.end_ms),
+                "best_ns": at(best_ms),
+                "best_time": rfc3339(at(best_ms)),
                 "score": hit.span.score,
                 "log_score": hit.log_score,
                 "log_spans": hit.log_spans,
                 "query": plan.query,
-                "why": why.iter().map(|(l, v)| json!({"operand": l, "score": v})).collect::<Vec<_>>(),
+                "why": why.iter().map(why_json).collect::<Vec<_>>(),
                 "place": place.as_ref().map(place_json),
             });
             outln!("{obj}")?;
@@ -206,8 +239,7 @@ pub fn run(args: SearchArgs) -> Result<Outcome> {
                 .enumerate()
                 .map(|(rank, hit)| {
                     let log = searcher.log(hit.log)?;
-                    let why = searcher.why(hit.log, hit.span.best, &plan, args.min_score)?;
-                    let why: Vec<String> = why.iter().map(|(l, v)| format!("{l}: {v:.2}")).collect();
+                    let why = searcher.why_operands(hit.log, hit.span.best, &plan, args.min_score)?;
                     let place = searcher.locate(hit.log, hit.span.best, &plan, args.min_score)?;
                     Ok([
                         format!("{}", rank + 1),
@@ -216,7 +248,7 @@ pub fn run(args: SearchArgs) -> Result<Outcome> {
                         format!("{:.1}-{:.1}", hit.span.start_ms as f64 / 1e3, hit.span.end_ms as f64 / 1e3),
                         format!("{:.2}", hit.span.score),
                         place.as_ref().map_or_else(|| "-".to_string(), place_text),
-                        why.join(", "),
+                        why_text(&why),
                     ])
                 })
                 .collect::<Result<_>>()?;
@@ -236,6 +268,9 @@ pub fn run(args: SearchArgs) -> Result<Outcome> {
                 outln!("... {} more (--limit)", result.hits.len() - shown.len())?;
             }
         }
+    }
+    if result.hits.is_empty() {
+        explain_no_hits(&searcher, &result, &query, &plan, args.min_score)?;
     }
     if let Some(dir) = &args.report {
         let failed = write_report(&searcher, &plan, &text, dir, &shown, result.hits.len(), &args)?;
@@ -363,4 +398,140 @@ fn place_json(p: &crate::index::search::HitPlace) -> serde_json::Value {
         "extent": {"length_m": p.place.length_m, "width_m": p.place.width_m, "yaw_rad": p.place.yaw},
         "regions": regions,
     })
+}
+
+/// One operand of the "why": `label: score`, and the value behind it for a density (the
+/// count) or speed (m/s): `vehicle_density > 20: 1.00 (23.0)`.
+fn why_text(why: &[crate::index::search::WhyOperand]) -> String {
+    let parts: Vec<String> = why
+        .iter()
+        .map(|o| match o.value {
+            Some((a, v)) if a.kind() == crate::labels::AttributeKind::Continuous => {
+                format!("{}: {:.2} ({v:.1} m/s)", o.label, o.score)
+            }
+            Some((_, v)) => format!("{}: {:.2} ({v:.1})", o.label, o.score),
+            None => format!("{}: {:.2}", o.label, o.score),
+        })
+        .collect();
+    parts.join(", ")
+}
+
+fn why_json(o: &crate::index::search::WhyOperand) -> serde_json::Value {
+    match o.value {
+        Some((a, v)) => json!({"operand": o.label, "score": o.score, "value": v, "attribute": a.name()}),
+        None => json!({"operand": o.label, "score": o.score}),
+    }
+}
+
+/// A search without hits: how close the nearest miss came, and what to try (stderr).
+fn explain_no_hits(
+    searcher: &Searcher,
+    result: &crate::index::SearchResult,
+    query: &crate::query::Query,
+    plan: &Plan,
+    min_score: f32,
+) -> Result<()> {
+    use crate::query::{CmpOp, ExprKind, Region};
+    let mut tries: Vec<String> = Vec::new();
+    match searcher.nearest_miss(result, plan, min_score)? {
+        Some(m) => {
+            let log = searcher.log(m.log)?;
+            eprintln!(
+                "no hits: the nearest miss scores {:.3} (a hit needs {min_score:.2}), in {} at {:.1} s ({}){}",
+                m.score,
+                log.log_id,
+                m.time_ms as f64 / 1e3,
+                log.path.display(),
+                if m.exhaustive {
+                    String::new()
+                } else {
+                    format!(" (the best of the {} logs that came closest)", result.near.len())
+                }
+            );
+            // Two decimals, rounded down, so that the miss is in.
+            tries.push(format!("--min-score {:.2}", (m.score * 100.0).floor().max(1.0) / 100.0));
+        }
+        None => eprintln!(
+            "no hits: no frame of the {} logs evaluated (of {}) scores above 0",
+            result.logs_evaluated, result.logs_in_index
+        ),
+    }
+    // What else narrows the query: scopes, and thresholds above the calibrated 0.5.
+    fn walk(e: &crate::query::Expr, regions: &mut Vec<Region>, strict: &mut Vec<String>) {
+        match &e.kind {
+            ExprKind::Attr { attr, cmp: Some(c) } => {
+                let discrete = attr.kind() == crate::labels::AttributeKind::Discrete;
+                if discrete && !c.implicit && matches!(c.op, CmpOp::Gt | CmpOp::Ge) && c.value > 0.5 {
+                    strict.push(format!("{attr} {} {}", c.op.symbol(), c.value));
+                }
+            }
+            ExprKind::Attr { .. } | ExprKind::RegionPresent(_) => {}
+            ExprKind::In(x, r) => {
+                if r.region != Region::Full && !regions.contains(&r.region) {
+                    regions.push(r.region);
+                }
+                walk(x, regions, strict);
+            }
+            ExprKind::Not(x) | ExprKind::For(x, _) => walk(x, regions, strict),
+            ExprKind::And(x, y)
+            | ExprKind::Or(x, y)
+            | ExprKind::While(x, y)
+            | ExprKind::During(x, y)
+            | ExprKind::Seq { lhs: x, rhs: y, .. } => {
+                walk(x, regions, strict);
+                walk(y, regions, strict);
+            }
+        }
+    }
+    let (mut regions, mut strict) = (Vec::new(), Vec::new());
+    walk(&query.expr, &mut regions, &mut strict);
+    if !regions.is_empty() {
+        let r: Vec<String> = regions.iter().map(|r| format!("`IN {r}`")).collect();
+        tries.push(format!("a wider region than {}", r.join(", ")));
+    }
+    for s in &strict {
+        tries.push(format!("the calibrated decision threshold instead of `{s}` (the bare name tests > 0.5)"));
+    }
+    if !tries.is_empty() {
+        eprintln!("  try: {}", tries.join("; "));
+    }
+    Ok(())
+}
+
+/// RFC 3339 in UTC, to the millisecond, of ns since the epoch: `2024-05-01T12:00:00.250Z`.
+fn rfc3339(ns: u64) -> String {
+    let secs = (ns / 1_000_000_000) as i64;
+    let ms = (ns / 1_000_000) % 1000;
+    let (days, sod) = (secs.div_euclid(86_400), secs.rem_euclid(86_400));
+    // Days since 1970-01-01 to a civil date, in 400-year eras of 146097 days starting on
+    // 0000-03-01 (so the leap day ends a year).
+    let z = days + 719_468;
+    let era = z.div_euclid(146_097);
+    let doe = z.rem_euclid(146_097);
+    let yoe = (doe - doe / 1460 + doe / 36_524 - doe / 146_096) / 365;
+    let doy = doe - (365 * yoe + yoe / 4 - yoe / 100);
+    let mp = (5 * doy + 2) / 153;
+    let day = doy - (153 * mp + 2) / 5 + 1;
+    let month = if mp < 10 { mp + 3 } else { mp - 9 };
+    let year = yoe + era * 400 + i64::from(month <= 2);
+    format!("{year:04}-{month:02}-{day:02}T{:02}:{:02}:{:02}.{ms:03}Z", sod / 3600, sod % 3600 / 60, sod % 60)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::rfc3339;
+
+    #[test]
+    fn rfc3339_matches_known_dates() {
+        // Checked against `date -u -d @SECONDS`.
+        let cases = [
+            (0, "1970-01-01T00:00:00.000Z"),
+            (1_700_000_000_123_000_000, "2023-11-14T22:13:20.123Z"),
+            (951_782_400_000_000_000, "2000-02-29T00:00:00.000Z"),
+            (4_107_542_399_999_000_000, "2100-02-28T23:59:59.999Z"),
+        ];
+        for (ns, want) in cases {
+            assert_eq!(rfc3339(ns), want, "{ns}");
+        }
+    }
 }

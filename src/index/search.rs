@@ -23,8 +23,8 @@ use super::{open_generation, Manifest};
 use crate::labels::Attribute;
 use crate::pool::Column;
 use crate::query::eval::{
-    locate, runs_on_support_frames, score_and_hold, score_frames, spans_held, trace_frames, HitSpan,
-    LogSeries, PlaceRows, PlaceSource, SpanOptions,
+    locate, runs_on_support_frames, score_and_hold, score_frames, score_frames_exact, spans_held,
+    trace_frames, HitSpan, LogSeries, PlaceRows, PlaceSource, SpanOptions,
 };
 use crate::query::{Plan, Support};
 
@@ -96,6 +96,47 @@ pub struct SearchResult {
     pub logs_evaluated: u64,
     pub frames_evaluated: u64,
     pub support: Support,
+    /// The evaluated logs with the highest frame scores (at most [`NEAR_MISS_LOGS`], best
+    /// first): where [`Searcher::nearest_miss`] looks. Below the minimum score a search's
+    /// scores are upper bounds (the pooled columns'), not exact values.
+    pub near: Vec<(LogRef, f32)>,
+}
+
+/// How many logs a zero-hit search keeps, and at most re-reads, for its nearest miss.
+pub const NEAR_MISS_LOGS: usize = 8;
+
+/// The best frame of a search without hits.
+#[derive(Clone, Debug)]
+pub struct NearMiss {
+    pub log: LogRef,
+    pub frame: usize,
+    /// The frame's time, ms from the log's start.
+    pub time_ms: u64,
+    /// Its exact score (below the minimum score).
+    pub score: f32,
+    /// False when more logs could score higher than the ones re-read (the cap was hit).
+    pub exhaustive: bool,
+}
+
+/// One operand of the "why" of a hit: its label, its score at the frame and, for a density
+/// or speed, the value behind the score (the pooled count; speed in m/s at the hit's place,
+/// or pooled over the scope).
+#[derive(Clone, Debug, PartialEq)]
+pub struct WhyOperand {
+    pub label: String,
+    pub score: f32,
+    pub value: Option<(Attribute, f32)>,
+}
+
+/// Keeps the `NEAR_MISS_LOGS` logs with the highest maxima.
+fn keep_near(near: &mut Vec<(LogRef, f32)>, log: LogRef, scores: &[f32]) {
+    let top = scores.iter().copied().fold(0.0f32, f32::max);
+    if top <= 0.0 {
+        return;
+    }
+    near.push((log, top));
+    near.sort_by(|a, b| b.1.total_cmp(&a.1).then(a.0.cmp(&b.0)));
+    near.truncate(NEAR_MISS_LOGS);
 }
 
 /// An opened index, at its last commit.
@@ -236,8 +277,11 @@ impl Searcher {
         let support = plan.support();
         let mut hits = Vec::new();
         let mut frames_evaluated = 0u64;
+        // The logs that came closest, at no extra cost: their scores are at hand.
+        let near = std::cell::RefCell::new(Vec::new());
         let mut add = |log: LogRef, series: &LogSeries, places: &dyn PlaceSource, hits: &mut Vec<Hit>| {
             let (scores, held) = score_and_hold(plan, series, places, opts.spans.min_score);
+            keep_near(&mut near.borrow_mut(), log, &scores);
             let found = spans_held(&scores, held.as_deref(), series, opts.spans);
             let log_score = found.iter().map(|s| s.score).fold(0.0, f32::max);
             let n = found.len();
@@ -258,11 +302,11 @@ impl Searcher {
                 let mut with_hits = Vec::new();
                 self.scan_frames(&*self.frame_query(&frames), plan, |log, series, places| {
                     sparse_frames += series.len() as u64;
-                    if score_frames(plan, series, places, opts.spans.min_score)
-                        .iter()
-                        .any(|&v| v >= opts.spans.min_score)
-                    {
+                    let scores = score_frames(plan, series, places, opts.spans.min_score);
+                    if scores.iter().any(|&v| v >= opts.spans.min_score) {
                         with_hits.push(log);
+                    } else {
+                        keep_near(&mut near.borrow_mut(), log, &scores);
                     }
                 })?;
                 let mut reader = ColumnReader::default();
@@ -284,7 +328,52 @@ impl Searcher {
             };
         self.rank(&mut hits)?;
         let frames_evaluated = frames_evaluated + sparse_frames;
-        Ok(SearchResult { hits, logs_in_index: self.num_logs()?, logs_evaluated, frames_evaluated, support })
+        let near = near.into_inner();
+        Ok(SearchResult {
+            hits,
+            logs_in_index: self.num_logs()?,
+            logs_evaluated,
+            frames_evaluated,
+            support,
+            near,
+        })
+    }
+
+    /// The best frame of a search without hits: the logs of `result.near` are re-read and
+    /// scored exactly, best bound first, until no remaining log's bound can beat the best
+    /// exact score found. Bounded: at most [`NEAR_MISS_LOGS`] logs are read (a search
+    /// evaluates every candidate log anyway; this is a few more), and `exhaustive` says
+    /// whether the answer is the best of every evaluated log. None when no frame of any
+    /// evaluated log scores above 0.
+    pub fn nearest_miss(
+        &self,
+        result: &SearchResult,
+        plan: &Plan,
+        min_score: f32,
+    ) -> Result<Option<NearMiss>> {
+        let mut best: Option<NearMiss> = None;
+        let mut reader = ColumnReader::default();
+        let mut stopped_early = false;
+        for &(log, bound) in &result.near {
+            if best.as_ref().is_some_and(|b| b.score >= bound) {
+                stopped_early = true;
+                break;
+            }
+            let series = reader.read_plan(self, log, plan)?;
+            let places = reader.places(&series, log);
+            let scores = score_frames_exact(plan, &series, &places, min_score);
+            let Some((frame, &score)) =
+                scores.iter().enumerate().filter(|(_, &v)| v < min_score).max_by(|a, b| a.1.total_cmp(b.1))
+            else {
+                continue;
+            };
+            if score > 0.0 && best.as_ref().is_none_or(|b| score > b.score) {
+                best =
+                    Some(NearMiss { log, frame, time_ms: series.times_ms[frame], score, exhaustive: false });
+            }
+        }
+        let capped = result.near.len() == NEAR_MISS_LOGS && !stopped_early;
+        Ok(best.map(|b| NearMiss { exhaustive: !capped, ..b }))
     }
 
     /// Ranks hits by score, then duration (longer first), then a hash of the log's key and
@@ -433,10 +522,46 @@ impl Searcher {
     /// The plan's leaves (attribute tests, regions) and their scores at one frame of a log:
     /// the short "why" of a hit.
     pub fn why(&self, log: LogRef, frame: usize, plan: &Plan, min_score: f32) -> Result<Vec<(String, f32)>> {
-        fn leaves(node: &crate::query::plan::Node, out: &mut Vec<String>) {
+        Ok(self.why_operands(log, frame, plan, min_score)?.into_iter().map(|o| (o.label, o.score)).collect())
+    }
+
+    /// [`Searcher::why`] with the values behind the scores of densities and speed.
+    pub fn why_operands(
+        &self,
+        log: LogRef,
+        frame: usize,
+        plan: &Plan,
+        min_score: f32,
+    ) -> Result<Vec<WhyOperand>> {
+        use crate::labels::AttributeKind;
+        use crate::query::plan::{Node, PlaceExpr};
+        /// The leaves, and for each the value behind its score: `Column` for a frame
+        /// test's pooled column (the minimum over its scopes), `Place` for the speed tested
+        /// at a place.
+        enum Behind {
+            None,
+            Columns(Attribute, Vec<usize>),
+            Place(Attribute),
+        }
+        fn speed_in(e: &PlaceExpr) -> Option<Attribute> {
+            match e {
+                PlaceExpr::Test { attr, .. } if attr.kind() == AttributeKind::Continuous => Some(*attr),
+                PlaceExpr::Not(x) => speed_in(x),
+                PlaceExpr::And(x, y) | PlaceExpr::Or(x, y) => speed_in(x).or_else(|| speed_in(y)),
+                _ => None,
+            }
+        }
+        fn leaves(node: &Node, out: &mut Vec<(String, Behind)>) {
             let children = node.children();
-            if children.is_empty() || matches!(node, crate::query::plan::Node::Places(_)) {
-                out.push(node.describe());
+            match node {
+                Node::Test { attr, columns, .. } if attr.kind() != AttributeKind::Discrete => {
+                    out.push((node.describe(), Behind::Columns(*attr, columns.clone())))
+                }
+                Node::Places(p) => {
+                    out.push((node.describe(), speed_in(&p.expr).map_or(Behind::None, Behind::Place)))
+                }
+                _ if children.is_empty() => out.push((node.describe(), Behind::None)),
+                _ => {}
             }
             for c in children {
                 leaves(c, out);
@@ -444,11 +569,26 @@ impl Searcher {
         }
         let mut labels = Vec::new();
         leaves(&plan.root, &mut labels);
-        let mut out: Vec<(String, f32)> = Vec::new();
-        for (label, _, values) in self.trace(log, plan, min_score)? {
-            if labels.contains(&label) && !out.iter().any(|(l, _)| *l == label) {
-                out.push((label, *values.get(frame).context("frame out of range")?));
+        let mut reader = ColumnReader::default();
+        let series = reader.read_plan(self, log, plan)?;
+        let places = reader.places(&series, log);
+        let trace = trace_frames(plan, &series, &places, min_score);
+        let needs_place = labels.iter().any(|(_, b)| matches!(b, Behind::Place(_)));
+        let place = if needs_place { self.locate(log, frame, plan, min_score)? } else { None };
+        let mut out: Vec<WhyOperand> = Vec::new();
+        for (label, _, values) in trace {
+            let Some((_, behind)) = labels.iter().find(|(l, _)| *l == label) else { continue };
+            if out.iter().any(|o| o.label == label) {
+                continue;
             }
+            let value = match behind {
+                Behind::None => None,
+                Behind::Columns(a, cols) => {
+                    Some((*a, cols.iter().map(|&c| series.values[c][frame]).fold(f32::INFINITY, f32::min)))
+                }
+                Behind::Place(a) => place.as_ref().map(|p| (*a, p.place.values[a.index()])),
+            };
+            out.push(WhyOperand { label, score: *values.get(frame).context("frame out of range")?, value });
         }
         Ok(out)
     }

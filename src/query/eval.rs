@@ -156,6 +156,18 @@ pub fn score_frames(plan: &Plan, series: &LogSeries, places: &dyn PlaceSource, m
     score_and_hold(plan, series, places, min_score).0
 }
 
+/// [`score_frames`] exact on every frame, also below the minimum score (where a search
+/// keeps the pooled bound): what a zero-hit search's nearest miss is measured with.
+pub fn score_frames_exact(
+    plan: &Plan,
+    series: &LogSeries,
+    places: &dyn PlaceSource,
+    min_score: f32,
+) -> Vec<f32> {
+    let mut ctx = Ctx::new(plan, series, places, min_score, Mode::Exact);
+    ctx.eval(&plan.root, 0)
+}
+
 /// [`score_frames`] reading the places of every frame, whatever the pooled columns say:
 /// the brute-force baseline of the benches (the same scores).
 pub fn score_frames_brute_force(

@@ -160,8 +160,8 @@ for line in open(hits_path):
     if os.path.basename(h["path"]) != os.path.basename(log_path):
         continue
     for t in times:
-        s = (t - start) / 1e9
-        if h["start_s"] - 1e-6 <= s < h["end_s"] - 1e-6:
+        ms = (t - start) / 1e6
+        if h["start_ms"] - 1e-3 <= ms < h["end_ms"] - 1e-3:
             hit.add(t)
 
 unsupported = [round((t - start) / 1e9, 3) for t in sorted(hit) if not satisfied(t, True)]
