@@ -11,7 +11,6 @@ use crate::index::Searcher;
 use crate::query::eval::{SpanOptions, DEFAULT_MIN_SCORE};
 use crate::query::Plan;
 use crate::retrieval::eval_queries;
-use crate::saved_queries::load_dir;
 
 #[derive(Args, Debug)]
 pub struct EvalQueriesArgs {
@@ -21,14 +20,15 @@ pub struct EvalQueriesArgs {
     /// The index directory.
     #[arg(long, env = "SDVSEARCH_INDEX", default_value = crate::index::DEFAULT_DIR)]
     index: PathBuf,
-    /// Directory of saved queries.
-    #[arg(long, env = "SDVSEARCH_QUERIES", default_value = "queries")]
-    queries: PathBuf,
+    #[command(flatten)]
+    queries: super::queries::QueriesDir,
     /// Only these saved queries (by name).
     #[arg(long = "only", value_name = "NAME")]
     only: Vec<String>,
+    /// A frame is a hit when the query's score is at least this (as for a search).
     #[arg(long, default_value_t = DEFAULT_MIN_SCORE)]
     min_score: f32,
+    /// Merge hit spans separated by at most this long (as for a search).
     #[arg(long, default_value = "500ms", value_parser = parse_millis, value_name = "DURATION")]
     gap: u64,
     #[command(flatten)]
@@ -39,17 +39,14 @@ pub struct EvalQueriesArgs {
 }
 
 pub fn run(args: EvalQueriesArgs) -> Result<Outcome> {
-    let (saved, bad) = load_dir(&args.queries)?;
-    for e in &bad {
-        eprintln!("skipped: {e}");
-    }
+    let (saved, bad) = args.queries.load(&args.index)?;
     let queries: Vec<(String, Plan, Plan)> = saved
         .iter()
         .filter(|q| args.only.is_empty() || args.only.contains(&q.name))
         .map(|q| (q.name.clone(), Plan::compile(&q.query), Plan::compile_pooled(&q.query)))
         .collect();
     if queries.is_empty() {
-        bail!("no saved queries to evaluate in {}", args.queries.display());
+        bail!("no saved queries to evaluate in {}", args.queries.describe(&args.index));
     }
     let searcher = Searcher::open(&args.index)?;
     let opts = SpanOptions { min_score: args.min_score, max_gap_ms: args.gap };
@@ -58,9 +55,9 @@ pub fn run(args: EvalQueriesArgs) -> Result<Outcome> {
         eprintln!("{}", super::skipped_line(path, why));
     }
     if args.json {
-        println!("{}", serde_json::to_string_pretty(&report)?);
+        outln!("{}", serde_json::to_string_pretty(&report)?)?;
     } else {
-        println!(
+        outln!(
             "{} logs, {} timestamps under {}; index {} (tagger {}); ground truth: {}",
             report.logs,
             report.timestamps,
@@ -68,7 +65,7 @@ pub fn run(args: EvalQueriesArgs) -> Result<Outcome> {
             args.index.display(),
             searcher.manifest().tagger,
             crate::labels::observed::describe(args.truth.min_lidar_points)
-        );
+        )?;
         let fmt = |v: Option<f64>| v.map_or("n/a".to_string(), |v| format!("{v:.3}"));
         let share = |part: u64, all: u64| {
             if all == 0 {
@@ -103,11 +100,11 @@ pub fn run(args: EvalQueriesArgs) -> Result<Outcome> {
                 "pooled: false hit timestamps",
             ],
             &rows,
-        );
-        println!(
+        )?;
+        outln!(
             "(pooled: the same query with every operand pooled over its region before composing, on this \
              index, against the per-place ground truth)"
-        );
+        )?;
     }
-    Ok(if report.skipped.is_empty() && bad.is_empty() { Outcome::Success } else { Outcome::PartialFailure })
+    Ok(if report.skipped.is_empty() && !bad { Outcome::Success } else { Outcome::PartialFailure })
 }

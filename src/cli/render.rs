@@ -78,6 +78,7 @@ pub struct ExportArgs {
     /// The MCAP file to write.
     #[arg(long)]
     out: PathBuf,
+    /// The point-cloud topic, when not `/lidar` or the only one.
     #[arg(long)]
     lidar_topic: Option<String>,
     #[command(flatten)]
@@ -275,7 +276,7 @@ pub fn run_render(args: RenderArgs) -> Result<Outcome> {
     }
     let png = render_png(&moment, args.size)?;
     std::fs::write(&out, png).with_context(|| format!("{}: cannot write", out.display()))?;
-    println!("{}: {} at {:.1} s", out.display(), log.meta.log_id, moment.time_s);
+    outln!("{}: {} at {:.1} s", out.display(), log.meta.log_id, moment.time_s)?;
     Ok(Outcome::Success)
 }
 
@@ -361,7 +362,7 @@ pub fn run_export(args: ExportArgs) -> Result<Outcome> {
     let opts = ExportOptions { span: args.span, tags: args.tags.clone(), note: args.note.clone(), places };
     let report = export(&log, source, &TrackTagger::default().grid(), &args.out, &opts)
         .with_context(|| format!("{}: cannot export", args.log.display()))?;
-    println!(
+    outln!(
         "{}: {:.1}-{:.1} s of {} ({} sweeps, {} actor frames, {} tag grids, {} hit places, {:.1} MB)",
         args.out.display(),
         (report.start_ns - log_seconds(&log).0) as f64 / 1e9,
@@ -372,6 +373,6 @@ pub fn run_export(args: ExportArgs) -> Result<Outcome> {
         report.grids,
         report.places,
         report.bytes as f64 / 1e6
-    );
+    )?;
     Ok(Outcome::Success)
 }

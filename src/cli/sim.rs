@@ -135,10 +135,11 @@ pub fn run(args: SimArgs) -> Result<Outcome> {
     bar.finish_and_clear();
 
     let ok: Vec<_> = outcomes.iter().filter_map(|o| o.result.as_ref().ok()).collect();
-    let seconds: f64 = ok.iter().map(|f| f.frames as f64 * 0.1).sum();
+    // A fold from +0: an empty f64 `sum` is -0, which prints as "-0".
+    let seconds = ok.iter().map(|f| f.frames as f64 * 0.1).fold(0.0, |a, b| a + b);
     let bytes: u64 = ok.iter().map(|f| f.bytes).sum();
     let wall = started.elapsed().as_secs_f64();
-    println!(
+    outln!(
         "{} logs written to {} ({:.0} log-s, {:.1} MB, {:.1} log-s per wall-s on {} jobs)",
         ok.len(),
         args.out.display(),
@@ -146,7 +147,7 @@ pub fn run(args: SimArgs) -> Result<Outcome> {
         bytes as f64 / 1e6,
         seconds / wall,
         cfg.jobs
-    );
+    )?;
     let failed = outcomes.len() - ok.len();
     if failed > 0 {
         eprintln!("{failed} logs failed (listed above)");
