@@ -41,8 +41,11 @@ pub struct ExportOptions {
 /// are never all in memory.
 pub struct GridSource<'a> {
     pub times: Vec<Nanos>,
-    pub tag: Box<dyn FnMut(&[Nanos]) -> Result<Vec<TaggedFrame>> + 'a>,
+    pub tag: TagTimes<'a>,
 }
+
+/// Tags a log at some of its times.
+pub type TagTimes<'a> = Box<dyn FnMut(&[Nanos]) -> Result<Vec<TaggedFrame>> + 'a>;
 
 /// Times tagged per call of [`GridSource::tag`].
 const GRID_BATCH: usize = 128;
