@@ -72,7 +72,7 @@ fn training_is_deterministic_resumes_exactly_and_continual_learning_keeps_the_ol
     assert!(log.contains("trained 6 steps"), "{log}");
     train_small(&b, "4", &[]);
     assert_eq!(weights(&a), weights(&b), "same seed, same weights");
-    // Stopped after 3 steps (as a cut-off session would be), then resumed: the same
+    // Stopped after 3 steps (as an interrupted run would be), then resumed: the same
     // weights as the uninterrupted run.
     let log = train_small(&c, "4", &["--stop-after", "3"]);
     assert!(log.contains("trained 3 steps"), "{log}");
