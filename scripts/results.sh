@@ -42,7 +42,7 @@ done
 # The calibration fleet (`sdvsearch calibrate` chose the shipped thresholds on it): its own
 # seeds, neither training nor test logs (its networks, variants v0-v4, are theirs too: a
 # generated network depends on its kind and variant only). Not read below; simulated so that the checkpoints can
-# be recalibrated with the commands in docs/RESULTS.md.
+# be recalibrated with the commands in docs/RESULTS-discussion.md ("Calibration").
 seed=21
 for net in grid random spider; do
     [ -d "$DATA/cal/$net" ] || "$BIN" sim --network "$net" --logs 8 --out "$DATA/cal/$net" --seed "$seed"
