@@ -2,23 +2,12 @@
 //! `stats` on it, and bad input of every kind.
 
 use std::path::{Path, PathBuf};
-use std::process::{Command, Output};
+use std::process::Output;
 use std::sync::OnceLock;
 
+use crate::util::{bin, run, text};
 use sdvsearch::labels::Attribute;
 use sdvsearch::log::read::{read_log, ReadOptions};
-
-fn bin() -> Command {
-    Command::new(env!("CARGO_BIN_EXE_sdvsearch"))
-}
-
-fn run(args: &[&str]) -> Output {
-    bin().args(args).output().expect("the binary runs")
-}
-
-fn text(o: &Output) -> (String, String) {
-    (String::from_utf8_lossy(&o.stdout).into_owned(), String::from_utf8_lossy(&o.stderr).into_owned())
-}
 
 /// `sdvsearch sim` for the test fleet: 5 logs of 6 s on 5 grid networks, test sensor.
 fn run_sim(out: &Path, extra: &[&str]) -> Output {
@@ -51,7 +40,7 @@ fn run_sim(out: &Path, extra: &[&str]) -> Output {
 fn fleet() -> &'static Path {
     static FLEET: OnceLock<PathBuf> = OnceLock::new();
     FLEET.get_or_init(|| {
-        let dir = tempfile::tempdir().unwrap().keep();
+        let dir = crate::util::scratch("cli-fleet");
         let out = dir.join("fleet");
         let o = run_sim(&out, &[]);
         let (stdout, stderr) = text(&o);

@@ -1,8 +1,7 @@
 //! The fuzz targets of `tests/fuzz_targets/mod.rs` for a fixed number of cases (the long runs are
 //! `cargo bench --bench fuzz`).
 
-mod fuzz_targets;
-use fuzz_targets as fuzz;
+use crate::fuzz_targets as fuzz;
 
 #[test]
 fn the_query_language_never_panics_and_prints_what_it_parses() {

@@ -6,70 +6,11 @@
 use std::io::Read;
 use std::os::unix::process::CommandExt;
 use std::path::{Path, PathBuf};
-use std::process::{Command, Output, Stdio};
-use std::sync::OnceLock;
+use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
+use crate::util::{bin, fleet, python, run, s, script, text};
 use rand::{Rng, SeedableRng};
-
-/// The binary, without `RUST_BACKTRACE` (which asks it to print panics in full).
-fn bin() -> Command {
-    let mut cmd = Command::new(env!("CARGO_BIN_EXE_sdvsearch"));
-    cmd.env_remove("RUST_BACKTRACE");
-    cmd
-}
-
-fn run(args: &[&str]) -> Output {
-    bin().args(args).output().expect("the binary runs")
-}
-
-fn text(o: &Output) -> (String, String) {
-    (String::from_utf8_lossy(&o.stdout).into_owned(), String::from_utf8_lossy(&o.stderr).into_owned())
-}
-
-fn script(name: &str) -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/scripts").join(name)
-}
-
-fn python(args: &[&str]) {
-    let o = Command::new("python3").args(args).output().expect("python3 runs");
-    assert!(o.status.success(), "python3 {args:?} failed:\n{}", String::from_utf8_lossy(&o.stderr));
-}
-
-fn s(p: &Path) -> &str {
-    p.to_str().unwrap()
-}
-
-/// 12 logs of 6 s on 3 grid networks, with the quick test sensor.
-fn fleet() -> &'static Path {
-    static FLEET: OnceLock<PathBuf> = OnceLock::new();
-    FLEET.get_or_init(|| {
-        let dir = tempfile::tempdir().unwrap().keep();
-        let out = dir.join("fleet");
-        let o = run(&[
-            "sim",
-            "--network",
-            "grid",
-            "--logs",
-            "12",
-            "--networks",
-            "3",
-            "--seconds",
-            "6",
-            "--warmup",
-            "60",
-            "--sensor",
-            "test",
-            "--seed",
-            "11",
-            "--out",
-            s(&out),
-        ]);
-        let (stdout, stderr) = text(&o);
-        assert!(o.status.success(), "sim failed:\n{stdout}\n{stderr}");
-        out
-    })
-}
 
 fn fleet_logs() -> Vec<PathBuf> {
     sdvsearch::inspect::find_logs(fleet()).unwrap()

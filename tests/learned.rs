@@ -6,22 +6,14 @@
 
 use std::fs;
 use std::path::{Path, PathBuf};
-use std::process::{Command, Output};
 use std::sync::OnceLock;
 
+use crate::util::{run, s};
 use sdvsearch::index::Searcher;
 use sdvsearch::labels::Attribute;
 use sdvsearch::model::Checkpoint;
 use sdvsearch::pool::Column;
 use sdvsearch::query::Region;
-
-fn run(args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_sdvsearch"))
-        .env_remove("SDVSEARCH_INDEX")
-        .args(args)
-        .output()
-        .expect("the binary runs")
-}
 
 fn ok(args: &[&str]) -> String {
     let o = run(args);
@@ -30,15 +22,11 @@ fn ok(args: &[&str]) -> String {
     format!("{out}{err}")
 }
 
-fn s(p: &Path) -> &str {
-    p.to_str().unwrap()
-}
-
 /// Six logs of 6 s on five grid networks (train 4, val 1, test 1), the quick sensor.
 fn fleet() -> &'static Path {
     static FLEET: OnceLock<PathBuf> = OnceLock::new();
     FLEET.get_or_init(|| {
-        let out = tempfile::tempdir().unwrap().keep().join("fleet");
+        let out = crate::util::scratch("learned-fleet").join("fleet");
         ok(&["sim", "--network", "grid", "--logs", "6", "--networks", "5", "--seconds", "6"]
             .into_iter()
             .chain(["--sensor", "test", "--seed", "5", "--out", s(&out)])

@@ -2,58 +2,12 @@
 //! `index build` (incremental, bad logs, killed builds), searches, saved queries and
 //! `eval-queries` against the fleet's ground truth.
 
+use crate::util::{bin, fleet, run, s, text};
 use std::fs;
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output, Stdio};
 use std::sync::OnceLock;
 use std::time::Duration;
-
-fn bin() -> Command {
-    let mut c = Command::new(env!("CARGO_BIN_EXE_sdvsearch"));
-    c.env_remove("SDVSEARCH_INDEX")
-        .env("SDVSEARCH_QUERIES", Path::new(env!("CARGO_MANIFEST_DIR")).join("queries"));
-    c
-}
-
-fn run(args: &[&str]) -> Output {
-    bin().args(args).output().expect("the binary runs")
-}
-
-fn text(o: &Output) -> (String, String) {
-    (String::from_utf8_lossy(&o.stdout).into_owned(), String::from_utf8_lossy(&o.stderr).into_owned())
-}
-
-fn s(p: &Path) -> &str {
-    p.to_str().unwrap()
-}
-
-/// Six logs of 12 s on three grid networks (two SDVs per network), the quick test sensor.
-fn fleet() -> &'static Path {
-    static FLEET: OnceLock<PathBuf> = OnceLock::new();
-    FLEET.get_or_init(|| {
-        let out = tempfile::tempdir().unwrap().keep().join("fleet");
-        let o = run(&[
-            "sim",
-            "--network",
-            "grid",
-            "--logs",
-            "6",
-            "--networks",
-            "3",
-            "--seconds",
-            "12",
-            "--sensor",
-            "test",
-            "--seed",
-            "11",
-            "--out",
-            s(&out),
-        ]);
-        let (stdout, stderr) = text(&o);
-        assert!(o.status.success(), "sim failed:\n{stdout}\n{stderr}");
-        out
-    })
-}
 
 fn logs_of(dir: &Path) -> Vec<PathBuf> {
     sdvsearch::inspect::find_logs(dir).unwrap()
@@ -61,7 +15,7 @@ fn logs_of(dir: &Path) -> Vec<PathBuf> {
 
 /// A copy of the fleet's logs (optionally `copies` times each) in a fresh directory.
 fn copy_fleet(copies: usize) -> PathBuf {
-    let dir = tempfile::tempdir().unwrap().keep().join("logs");
+    let dir = crate::util::fresh("copy").join("logs");
     fs::create_dir_all(&dir).unwrap();
     for (i, log) in logs_of(fleet()).iter().enumerate() {
         for c in 0..copies {
@@ -100,7 +54,7 @@ fn expected_timesteps(dir: &Path) -> u64 {
 fn fleet_index() -> &'static Path {
     static INDEX: OnceLock<PathBuf> = OnceLock::new();
     INDEX.get_or_init(|| {
-        let index = tempfile::tempdir().unwrap().keep().join("index");
+        let index = crate::util::scratch("fleet-index").join("index");
         let o = build(fleet(), &index, &[]);
         let (stdout, stderr) = text(&o);
         assert!(o.status.success(), "build failed:\n{stdout}\n{stderr}");
@@ -114,7 +68,8 @@ fn fleet_index() -> &'static Path {
 #[test]
 fn eval_queries_with_the_track_tagger_is_perfect() {
     let all = fleet_index();
-    let observed = tempfile::tempdir().unwrap().keep().join("index");
+    let tmp = tempfile::tempdir().unwrap();
+    let observed = tmp.path().join("index");
     let o =
         run(&["index", "build", "--tagger", "track-observed", "--logs", s(fleet()), "--index", s(&observed)]);
     assert!(o.status.success(), "{:?}", text(&o));

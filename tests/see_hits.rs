@@ -2,35 +2,17 @@
 //! `mcap` package as well as our reader) and `--report` pages opened in headless Chromium.
 //! On a small simulated fleet (real SUMO runs).
 
+use crate::util::{run, s, text};
 use std::fs;
 use std::path::{Path, PathBuf};
-use std::process::{Command, Output};
+use std::process::Command;
 use std::sync::OnceLock;
-
-fn bin() -> Command {
-    let mut c = Command::new(env!("CARGO_BIN_EXE_sdvsearch"));
-    c.env_remove("SDVSEARCH_INDEX")
-        .env("SDVSEARCH_QUERIES", Path::new(env!("CARGO_MANIFEST_DIR")).join("queries"));
-    c
-}
-
-fn run(args: &[&str]) -> Output {
-    bin().args(args).output().expect("the binary runs")
-}
-
-fn text(o: &Output) -> (String, String) {
-    (String::from_utf8_lossy(&o.stdout).into_owned(), String::from_utf8_lossy(&o.stderr).into_owned())
-}
-
-fn s(p: &Path) -> &str {
-    p.to_str().unwrap()
-}
 
 /// Two logs of 10 s on one grid network, the quick test sensor, and their index.
 fn fleet() -> &'static (PathBuf, PathBuf) {
     static FLEET: OnceLock<(PathBuf, PathBuf)> = OnceLock::new();
     FLEET.get_or_init(|| {
-        let dir = tempfile::tempdir().unwrap().keep();
+        let dir = crate::util::scratch("see-hits");
         let logs = dir.join("logs");
         let o = run(&[
             "sim",

@@ -517,10 +517,9 @@ mod tests {
     #[test]
     fn every_instruction_set_matches_the_gemm() {
         let isas = Isa::all_present();
-        if isas.is_empty() {
-            eprintln!("skipped: this CPU has neither AVX-512F nor AVX2 + FMA");
-            return;
-        }
+        // Never a silent pass: on a CPU without either, these kernels are not what runs,
+        // and this test says so (skip it there with `--skip every_instruction_set`).
+        assert!(!isas.is_empty(), "this CPU has neither AVX-512F nor AVX2 + FMA: no kernel to test");
         for (i, &(c, b, h, w, c_out, k, s)) in [
             (5, 2, 9, 37, 6, 3, 1),
             (3, 1, 11, 50, 13, 3, 2),

@@ -398,10 +398,9 @@ mod tests {
     #[test]
     fn every_instruction_set_matches_the_loops() {
         let isas = Isa::all_present();
-        if isas.is_empty() {
-            eprintln!("skipped: this CPU has neither AVX-512F nor AVX2 + FMA");
-            return;
-        }
+        // Never a silent pass: on a CPU without either, these kernels are not what runs,
+        // and this test says so (skip it there with `--skip every_instruction_set`).
+        assert!(!isas.is_empty(), "this CPU has neither AVX-512F nor AVX2 + FMA: no kernel to test");
         for (i, &(b, h, w, channels, hidden, de)) in
             [(2, 8, 36, &[5, 3][..], 6, 5), (1, 4, 100, &[7][..], 16, 8), (2, 12, 20, &[4, 9][..], 9, 12)]
                 .iter()
