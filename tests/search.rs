@@ -2,11 +2,10 @@
 //! `index build` (incremental, bad logs, killed builds), searches, saved queries and
 //! `eval-queries` against the fleet's ground truth.
 
-use crate::util::{bin, fleet, run, s, text};
+use crate::util::{bin, fleet, fleet_index, run, s, text};
 use std::fs;
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output, Stdio};
-use std::sync::OnceLock;
 use std::time::Duration;
 
 fn logs_of(dir: &Path) -> Vec<PathBuf> {
@@ -48,19 +47,6 @@ fn expected_timesteps(dir: &Path) -> u64 {
             log.actors.len() as u64
         })
         .sum()
-}
-
-/// One index over the fleet, shared by the read-only tests.
-fn fleet_index() -> &'static Path {
-    static INDEX: OnceLock<PathBuf> = OnceLock::new();
-    INDEX.get_or_init(|| {
-        let index = crate::util::scratch("fleet-index").join("index");
-        let o = build(fleet(), &index, &[]);
-        let (stdout, stderr) = text(&o);
-        assert!(o.status.success(), "build failed:\n{stdout}\n{stderr}");
-        assert!(stdout.contains("6 added"), "{stdout}");
-        index
-    })
 }
 
 /// The track tagger on every actor against the ground truth of every actor, and on the

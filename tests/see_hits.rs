@@ -1,6 +1,6 @@
 //! Seeing hits: `render` pictures, `export` to MCAP for Foxglove (checked with the Python
 //! `mcap` package as well as our reader) and `--report` pages opened in headless Chromium.
-//! On a small simulated fleet (real SUMO runs).
+//! On the shared simulated fleet (real SUMO runs).
 
 use crate::util::{run, s, text};
 use std::fs;
@@ -8,35 +8,10 @@ use std::path::{Path, PathBuf};
 use std::process::Command;
 use std::sync::OnceLock;
 
-/// Two logs of 10 s on one grid network, the quick test sensor, and their index.
+/// The shared fleet and its track index ([`crate::util::fleet`]).
 fn fleet() -> &'static (PathBuf, PathBuf) {
     static FLEET: OnceLock<(PathBuf, PathBuf)> = OnceLock::new();
-    FLEET.get_or_init(|| {
-        let dir = crate::util::scratch("see-hits");
-        let logs = dir.join("logs");
-        let o = run(&[
-            "sim",
-            "--network",
-            "grid",
-            "--logs",
-            "2",
-            "--networks",
-            "1",
-            "--seconds",
-            "10",
-            "--sensor",
-            "test",
-            "--seed",
-            "5",
-            "--out",
-            s(&logs),
-        ]);
-        assert!(o.status.success(), "sim failed: {:?}", text(&o));
-        let index = dir.join("index");
-        let o = run(&["index", "build", "--tagger", "track", "--logs", s(&logs), "--index", s(&index)]);
-        assert!(o.status.success(), "index build failed: {:?}", text(&o));
-        (logs, index)
-    })
+    FLEET.get_or_init(|| (crate::util::fleet().to_path_buf(), crate::util::fleet_index().to_path_buf()))
 }
 
 fn first_log() -> PathBuf {

@@ -83,6 +83,19 @@ pub fn fresh(prefix: &str) -> PathBuf {
     scratch(&format!("{prefix}-{n}"))
 }
 
+/// The track tagger's index of [`fleet`], built once per run (for tests that only read it).
+pub fn fleet_index() -> &'static Path {
+    static INDEX: OnceLock<PathBuf> = OnceLock::new();
+    INDEX.get_or_init(|| {
+        let index = scratch("fleet-index").join("index");
+        let o = run(&["index", "build", "--tagger", "track", "--logs", s(fleet()), "--index", s(&index)]);
+        let (stdout, stderr) = text(&o);
+        assert!(o.status.success(), "build failed:\n{stdout}\n{stderr}");
+        assert!(stdout.contains("6 added"), "{stdout}");
+        index
+    })
+}
+
 /// Six logs of 12 s on three grid networks (two SDVs per network), the quick test sensor:
 /// the fleet of the search and hardening tests, simulated once per run.
 pub fn fleet() -> &'static Path {
