@@ -1,687 +1,144 @@
-//! A fast spinning-LiDAR simulator: casts one sweep of a real sensor's beam pattern into
-//! a scene of buildings (static, from the HD map), oriented boxes (traffic, per sweep) and
-//! the ground plane, and reports what the sensor would: points in the sensor frame in
-//! firing order, with range noise, dropout and a per-material intensity.
-//!
-//! # Geometry and conventions
-//!
-//! The sensor frame is x forward, y left, z up (ROS REP 103, as the Velodyne ROS driver
-//! publishes). The head spins clockwise seen from above, like every Velodyne: column `c`
-//! of `N` looks at the clockwise azimuth `c * 360° / N` measured from the sensor's rear
-//! (-x), i.e. at the counter-clockwise angle `pi - c * 2pi / N` from +x
-//! ([`SensorModel::column_azimuth`]). Column 0 looks backwards, column `N / 4` left,
-//! column `N / 2` forwards. Within a column the points come in laser-id order (the order
-//! of [`SensorModel::elevations_deg`]), and a laser with a rotational offset (the VLP-32C
-//! has them) points at its column's azimuth plus that offset, rounded to whole columns.
-//! A ray that hits nothing within range gives no point, as with real sensors.
-//!
-//! # How it is fast
-//!
-//! When the sensor's z axis is vertical (a yaw-only `map_from_lidar`, the normal case for
-//! a vehicle-mounted sensor on a flat road) every column is a vertical half-plane, so the
-//! work splits into a cheap 2-D part per column and a tiny 1-D part per beam:
-//!
-//! 1. per sweep, every obstacle box and every building wall that faces the sensor within
-//!    `max_range` (found through a grid built once in [`StaticScene::new`]) is binned by
-//!    the azimuth interval it subtends;
-//! 2. per column, the horizontal ray is intersected with the candidates of its bin only,
-//!    giving horizontal-distance intervals `[t_in, t_out]` with a z extent, sorted by `t_in`;
-//! 3. per beam, the elevation turns each interval's z extent into a distance window (the
-//!    3-D slab test) and the nearest hit wins, with an early exit once the next interval
-//!    starts beyond the best hit; the ground is a per-beam constant distance.
-//!
-//! A tilted sensor (any roll or pitch) takes an exact but slower per-ray path.
-//!
-//! # Sensor tables
-//!
-//! * [`SensorModel::vlp32c`]: Velodyne VLP-32C (Ultra Puck). Elevations and azimuth
-//!   offsets per laser id are the "Laser ID / Vertical Angle / Azimuth Offset" table of
-//!   the *VLP-32C User Manual* (Velodyne LiDAR, 63-9325), also in Velodyne's public
-//!   `VLP-32C.xml` / ROS `VLP32C_db.yaml` calibrations. 0.2° azimuth resolution at 600 rpm
-//!   (10 Hz, 1800 columns), range accuracy up to ±3 cm, 4 mm range resolution.
-//! * [`SensorModel::hdl64e`]: Velodyne HDL-64E S2/S3, nominal pattern from the
-//!   *HDL-64E S2/S3 User's Manual*: upper block of 32 lasers from +2° down to -8.33° in 1/3°
-//!   steps, lower block of 32 lasers from -8.83° down to -24.33° in 1/2° steps; 0.1728°
-//!   azimuth resolution at 600 rpm (2083 columns), accuracy < 2 cm. Real units ship with a
-//!   per-unit calibration (`db.xml`) that moves each laser by fractions of a degree and
-//!   adds rotational corrections; this nominal table has none.
-//! * [`SensorModel::vlp16`] / [`SensorModel::test_sensor`]: Velodyne VLP-16, 16 lasers from
-//!   -15° to +15° in 2° steps in the interleaved laser-id order of the *VLP-16 User Manual*
-//!   (63-9243); the test sensor uses that table with only 360 columns (1°).
-//!
-//! Ranges are capped at 100 m by default (the VLP-32C is rated to 200 m, but returns from
-//! dark surfaces at those ranges are rare and they cost time).
+//! The ray caster ([`Caster`]): per sweep, the boxes and facing walls within range are
+//! binned by azimuth; per column the horizontal ray meets its bin's candidates as sorted
+//! spans; per beam the elevation picks the nearest hit (or the ground). A tilted sensor
+//! takes the exact per-ray path.
 
 use std::f64::consts::PI;
 
 use rand::RngCore;
 
-use crate::geom::{point_in_polygon, polygon_area, wrap_angle, Point, Pose3};
+#[cfg(test)]
+use super::output::Surface;
+use super::output::{
+    probability_threshold, EmitParams, Emitter, RayGeom, Returns, Staged, GLASS_DROPOUT, GROUND_REFLECTIVITY,
+};
+use super::scene::{BoxMaterial, Obstacle, StaticScene};
+use super::sensor::SensorModel;
+use crate::geom::{point_in_polygon, wrap_angle, Point, Pose3};
+#[cfg(test)]
 use crate::log::map::{Building, Id};
-use crate::log::{ActorClass, ActorState, HdMap, Nanos, Sweep};
-
-/// A spinning LiDAR's beam pattern and error model.
-#[derive(Clone, Debug, PartialEq)]
-pub struct SensorModel {
-    pub name: String,
-    /// Elevation of each laser in degrees (positive up), in laser-id (reporting) order.
-    pub elevations_deg: Vec<f32>,
-    /// Rotational offset of each laser in degrees, clockwise positive like the rotation,
-    /// same length as `elevations_deg`; empty means all zero. Applied rounded to whole
-    /// columns (exact for the VLP-32C's ±1.4° / ±4.2° at 0.2°).
-    pub azimuth_offsets_deg: Vec<f32>,
-    /// Columns (firings per laser) per revolution.
-    pub azimuth_steps: usize,
-    /// Revolutions per second (the sweep rate).
-    pub rotation_hz: f64,
-    /// Returns closer than this are not reported (the blind zone), metres.
-    pub min_range: f64,
-    /// Nothing beyond this range is reported, metres.
-    pub max_range: f64,
-    /// Standard deviation of the range error along the ray, metres.
-    pub range_noise_std: f64,
-    /// Ranges are reported in multiples of this (0: not quantised), metres.
-    pub range_resolution: f64,
-    /// Probability that a ray which hit something reports nothing. Car windows lose 30 %
-    /// more on top; 0 turns all random loss off.
-    pub dropout: f64,
-}
-
-const VLP32C_ELEVATIONS_DEG: [f32; 32] = [
-    -25.0, -1.0, -1.667, -15.639, -11.31, 0.0, -0.667, -8.843, -7.254, 0.333, -0.333, -6.148, -5.333, 1.333,
-    0.667, -4.0, -4.667, 1.667, 1.0, -3.667, -3.333, 3.333, 2.333, -2.667, -3.0, 7.0, 4.667, -2.333, -2.0,
-    15.0, 10.333, -1.333,
-];
-
-const VLP32C_AZIMUTH_OFFSETS_DEG: [f32; 32] = [
-    1.4, -4.2, 1.4, -1.4, 1.4, -1.4, 4.2, -1.4, 1.4, -4.2, 1.4, -1.4, 4.2, -1.4, 4.2, -1.4, 1.4, -4.2, 1.4,
-    -4.2, 4.2, -1.4, 1.4, -1.4, 1.4, -1.4, 1.4, -4.2, 4.2, -1.4, 1.4, -1.4,
-];
-
-const VLP16_ELEVATIONS_DEG: [f32; 16] =
-    [-15.0, 1.0, -13.0, 3.0, -11.0, 5.0, -9.0, 7.0, -7.0, 9.0, -5.0, 11.0, -3.0, 13.0, -1.0, 15.0];
-
-impl Default for SensorModel {
-    fn default() -> SensorModel {
-        SensorModel::vlp32c()
-    }
-}
-
-impl SensorModel {
-    /// Velodyne VLP-32C at 10 Hz: 32 non-uniform lasers from -25° to +15°, 1800 columns.
-    /// Table from the VLP-32C User Manual (see the module docs).
-    pub fn vlp32c() -> SensorModel {
-        SensorModel {
-            name: "VLP-32C".to_string(),
-            elevations_deg: VLP32C_ELEVATIONS_DEG.to_vec(),
-            azimuth_offsets_deg: VLP32C_AZIMUTH_OFFSETS_DEG.to_vec(),
-            azimuth_steps: 1800,
-            rotation_hz: 10.0,
-            min_range: 1.0,
-            max_range: 100.0,
-            range_noise_std: 0.03,
-            range_resolution: 0.004,
-            dropout: 0.01,
-        }
-    }
-
-    /// Velodyne HDL-64E S2/S3 at 10 Hz, nominal 64-laser pattern (+2° to -24.33°),
-    /// 2083 columns. Table from the HDL-64E user's manual (see the module docs).
-    pub fn hdl64e() -> SensorModel {
-        let upper = (0..32).map(|i| 2.0 - i as f32 / 3.0);
-        let lower = (0..32).map(|i| -8.833 - i as f32 * 0.5);
-        SensorModel {
-            name: "HDL-64E".to_string(),
-            elevations_deg: upper.chain(lower).collect(),
-            azimuth_offsets_deg: Vec::new(),
-            azimuth_steps: 2083,
-            rotation_hz: 10.0,
-            min_range: 1.0,
-            max_range: 100.0,
-            range_noise_std: 0.02,
-            range_resolution: 0.002,
-            dropout: 0.01,
-        }
-    }
-
-    /// Velodyne VLP-16 (Puck) at 10 Hz: 16 lasers from -15° to +15°, 1800 columns.
-    pub fn vlp16() -> SensorModel {
-        SensorModel {
-            name: "VLP-16".to_string(),
-            elevations_deg: VLP16_ELEVATIONS_DEG.to_vec(),
-            azimuth_offsets_deg: Vec::new(),
-            azimuth_steps: 1800,
-            rotation_hz: 10.0,
-            min_range: 1.0,
-            max_range: 100.0,
-            range_noise_std: 0.03,
-            range_resolution: 0.002,
-            dropout: 0.01,
-        }
-    }
-
-    /// A small sensor for fast tests: the VLP-16 pattern with 360 columns (5,760 rays).
-    pub fn test_sensor() -> SensorModel {
-        SensorModel { name: "test-16x360".to_string(), azimuth_steps: 360, ..SensorModel::vlp16() }
-    }
-
-    pub fn beams(&self) -> usize {
-        self.elevations_deg.len()
-    }
-
-    /// Rays fired per sweep (beams x columns).
-    pub fn rays_per_sweep(&self) -> usize {
-        self.beams() * self.azimuth_steps
-    }
-
-    /// Sweep period in nanoseconds.
-    pub fn sweep_period(&self) -> Nanos {
-        (1e9 / self.rotation_hz).round() as Nanos
-    }
-
-    /// The direction column `column` looks at: counter-clockwise from the sensor's +x axis,
-    /// radians in (-pi, pi].
-    pub fn column_azimuth(&self, column: usize) -> f64 {
-        wrap_angle(PI - column as f64 * std::f64::consts::TAU / self.azimuth_steps as f64)
-    }
-
-    /// The column shift of each laser's rotational offset.
-    fn beam_shifts(&self) -> Vec<usize> {
-        let n = self.azimuth_steps as i64;
-        let step_deg = 360.0 / self.azimuth_steps as f64;
-        (0..self.beams())
-            .map(|b| {
-                let off = self.azimuth_offsets_deg.get(b).copied().unwrap_or(0.0) as f64;
-                ((off / step_deg).round() as i64).rem_euclid(n) as usize
-            })
-            .collect()
-    }
-
-    /// Why this model cannot be simulated, if it cannot.
-    pub fn validate(&self) -> Result<(), String> {
-        if self.elevations_deg.is_empty() {
-            return Err(format!("sensor {} has no beams", self.name));
-        }
-        if self.azimuth_steps == 0 {
-            return Err(format!("sensor {} has no columns", self.name));
-        }
-        if !self.azimuth_offsets_deg.is_empty() && self.azimuth_offsets_deg.len() != self.elevations_deg.len()
-        {
-            return Err(format!(
-                "sensor {} has {} azimuth offsets for {} beams",
-                self.name,
-                self.azimuth_offsets_deg.len(),
-                self.elevations_deg.len()
-            ));
-        }
-        if self.elevations_deg.iter().any(|e| !e.is_finite() || e.abs() >= 89.0) {
-            return Err(format!("sensor {} has an elevation outside (-89°, 89°)", self.name));
-        }
-        let ok = self.min_range >= 0.0 && self.max_range > self.min_range && self.max_range.is_finite();
-        if !ok
-            || !(0.0..=1.0).contains(&self.dropout)
-            || self.range_noise_std < 0.0
-            || self.range_resolution < 0.0
-        {
-            return Err(format!("sensor {} has invalid ranges, noise or dropout", self.name));
-        }
-        Ok(())
-    }
-}
-
-/// A dynamic obstacle: an oriented box in the map frame.
-#[derive(Clone, Copy, Debug, Default, PartialEq)]
-pub struct Obstacle {
-    /// Box centre in the map frame, metres.
-    pub center: [f64; 3],
-    /// Heading of the box's length axis, counter-clockwise from +x, radians.
-    pub yaw: f64,
-    /// Length (along `yaw`), width, height in metres.
-    pub size: [f64; 3],
-}
-
-impl Obstacle {
-    /// The box of a ground-truth actor (whose `z` is already the box centre).
-    pub fn from_actor(actor: &ActorState) -> Obstacle {
-        Obstacle { center: [actor.x, actor.y, actor.z], yaw: actor.yaw, size: actor.size }
-    }
-
-    /// What the box is made of, guessed from its size (the intensity model needs it).
-    fn material(&self) -> BoxMaterial {
-        let [l, w, h] = self.size;
-        if l <= 1.3 && w <= 1.3 {
-            BoxMaterial::Pedestrian
-        } else if l <= 2.5 && w <= 1.2 {
-            BoxMaterial::Cyclist
-        } else if h > 2.6 {
-            BoxMaterial::Truck
-        } else {
-            BoxMaterial::Car
-        }
-    }
-}
-
-/// The class an obstacle box's size suggests; `ActorClass` for callers that want it.
-pub fn class_from_size(size: [f64; 3]) -> ActorClass {
-    match (Obstacle { size, ..Obstacle::default() }).material() {
-        BoxMaterial::Pedestrian => ActorClass::Pedestrian,
-        BoxMaterial::Cyclist => ActorClass::Cyclist,
-        BoxMaterial::Car | BoxMaterial::Truck => ActorClass::Vehicle,
-    }
-}
-
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-enum BoxMaterial {
-    Car,
-    Truck,
-    Cyclist,
-    Pedestrian,
-}
-
-impl BoxMaterial {
-    /// Diffuse reflectivity of paint (cars, trucks) or clothing and frames.
-    fn body_reflectivity(self) -> f32 {
-        match self {
-            BoxMaterial::Car => 0.4,
-            BoxMaterial::Truck => 0.45,
-            BoxMaterial::Cyclist => 0.3,
-            BoxMaterial::Pedestrian => 0.25,
-        }
-    }
-}
-
-/// What a returned point lies on.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
-pub enum Surface {
-    Ground,
-    Building,
-    /// Index into the `dynamic` slice given to the cast.
-    Obstacle(u32),
-}
-
-/// One sweep's returns, in firing order (column, then laser id).
-#[derive(Clone, Debug, Default, PartialEq)]
-pub struct Returns {
-    /// x, y, z in metres in the sensor frame.
-    pub points: Vec<[f32; 3]>,
-    /// Intensity in [0, 1] (8-bit steps, like a Velodyne's calibrated reflectivity).
-    pub intensity: Vec<f32>,
-    /// What each point lies on: ground truth for per-actor point counts.
-    pub surface: Vec<Surface>,
-}
-
-impl Returns {
-    pub fn len(&self) -> usize {
-        self.points.len()
-    }
-
-    pub fn is_empty(&self) -> bool {
-        self.points.is_empty()
-    }
-
-    pub fn clear(&mut self) {
-        self.points.clear();
-        self.intensity.clear();
-        self.surface.clear();
-    }
-
-    /// Number of points on each obstacle, indexed like the cast's `dynamic` slice.
-    pub fn points_per_obstacle(&self, obstacles: usize) -> Vec<u32> {
-        let mut counts = vec![0; obstacles];
-        for s in &self.surface {
-            if let Surface::Obstacle(i) = *s {
-                if let Some(c) = counts.get_mut(i as usize) {
-                    *c += 1;
-                }
-            }
-        }
-        counts
-    }
-
-    pub fn into_sweep(self, time: Nanos) -> Sweep {
-        Sweep { time, points: self.points, intensity: Some(self.intensity) }
-    }
-}
-
-/// One wall of a building: a vertical rectangle from the ground to the building's height.
-#[derive(Clone, Copy, Debug)]
-struct Wall {
-    a: [f64; 2],
-    e: [f64; 2],
-    inv_len: f64,
-    /// Outward unit normal.
-    normal: [f64; 2],
-}
-
-#[derive(Clone, Debug)]
-struct SceneBuilding {
-    id: Id,
-    height: f64,
-    reflectivity: f32,
-    walls: std::ops::Range<usize>,
-    polygon: Vec<Point>,
-    lo: [f64; 2],
-    hi: [f64; 2],
-}
-
-/// The static part of the scene, built once per map: building walls behind a grid index.
-#[derive(Clone, Debug, Default)]
-pub struct StaticScene {
-    walls: Vec<Wall>,
-    buildings: Vec<SceneBuilding>,
-    origin: [f64; 2],
-    cell: f64,
-    dims: [usize; 2],
-    /// CSR: the buildings whose bounding box touches each cell.
-    cell_start: Vec<u32>,
-    cell_items: Vec<u32>,
-}
-
-impl StaticScene {
-    /// The map's buildings as extruded polygons standing on the ground.
-    pub fn new(map: &HdMap) -> StaticScene {
-        StaticScene::from_buildings(map.buildings.values())
-    }
-
-    /// A scene with nothing but the ground.
-    pub fn empty() -> StaticScene {
-        StaticScene::default()
-    }
-
-    pub fn from_buildings<'a>(buildings: impl IntoIterator<Item = &'a Building>) -> StaticScene {
-        let mut scene = StaticScene::default();
-        for b in buildings {
-            scene.add_building(b);
-        }
-        scene.build_grid();
-        scene
-    }
-
-    /// Buildings kept (those with a proper polygon and a positive height).
-    pub fn building_count(&self) -> usize {
-        self.buildings.len()
-    }
-
-    pub fn wall_count(&self) -> usize {
-        self.walls.len()
-    }
-
-    /// Map ids of the buildings kept, in scene order.
-    pub fn building_ids(&self) -> impl Iterator<Item = Id> + '_ {
-        self.buildings.iter().map(|b| b.id)
-    }
-
-    fn add_building(&mut self, b: &Building) {
-        if !(b.height > 0.0 && b.height.is_finite()) {
-            return;
-        }
-        let mut poly: Vec<Point> = Vec::with_capacity(b.polygon.len());
-        for p in &b.polygon {
-            if !(p.x.is_finite() && p.y.is_finite()) {
-                return;
-            }
-            if poly.last().is_none_or(|q| q.dist(*p) > 1e-6) {
-                poly.push(Point::new(p.x, p.y));
-            }
-        }
-        while poly.len() > 1 && poly[0].dist(poly[poly.len() - 1]) <= 1e-6 {
-            poly.pop();
-        }
-        if poly.len() < 3 {
-            return;
-        }
-        let area = polygon_area(&poly);
-        if area.abs() < 1e-6 {
-            return;
-        }
-        if area < 0.0 {
-            poly.reverse();
-        }
-        let first = self.walls.len();
-        let n = poly.len();
-        let (mut lo, mut hi) = ([f64::INFINITY; 2], [f64::NEG_INFINITY; 2]);
-        for i in 0..n {
-            let (a, q) = (poly[i], poly[(i + 1) % n]);
-            lo = [lo[0].min(a.x), lo[1].min(a.y)];
-            hi = [hi[0].max(a.x), hi[1].max(a.y)];
-            let e = [q.x - a.x, q.y - a.y];
-            let len = e[0].hypot(e[1]);
-            // Counter-clockwise polygon: the outside is on the right of each edge.
-            self.walls.push(Wall { a: [a.x, a.y], e, inv_len: 1.0 / len, normal: [e[1] / len, -e[0] / len] });
-        }
-        // Facades differ: a stable pseudo-random diffuse reflectivity per building.
-        let h = mix64(b.id ^ 0x9e37_79b9_7f4a_7c15);
-        let reflectivity = 0.15 + 0.2 * ((h >> 40) as f32 / (1u64 << 24) as f32);
-        self.buildings.push(SceneBuilding {
-            id: b.id,
-            height: b.height,
-            reflectivity,
-            walls: first..self.walls.len(),
-            polygon: poly,
-            lo,
-            hi,
-        });
-    }
-
-    fn build_grid(&mut self) {
-        self.cell_start.clear();
-        self.cell_items.clear();
-        if self.buildings.is_empty() {
-            self.dims = [0, 0];
-            return;
-        }
-        let (mut lo, mut hi) = ([f64::INFINITY; 2], [f64::NEG_INFINITY; 2]);
-        for b in &self.buildings {
-            lo = [lo[0].min(b.lo[0]), lo[1].min(b.lo[1])];
-            hi = [hi[0].max(b.hi[0]), hi[1].max(b.hi[1])];
-        }
-        let extent = (hi[0] - lo[0]).max(hi[1] - lo[1]);
-        self.cell = (extent / 1024.0).max(32.0);
-        self.origin = lo;
-        let dims = [((hi[0] - lo[0]) / self.cell) as usize + 1, ((hi[1] - lo[1]) / self.cell) as usize + 1];
-        self.dims = dims;
-        let mut counts = vec![0u32; dims[0] * dims[1] + 1];
-        for pass in 0..2 {
-            for (i, b) in self.buildings.iter().enumerate() {
-                let (x0, y0) = self.cell_of(b.lo);
-                let (x1, y1) = self.cell_of(b.hi);
-                for y in y0..=y1 {
-                    for x in x0..=x1 {
-                        let c = y * dims[0] + x;
-                        if pass == 0 {
-                            counts[c + 1] += 1;
-                        } else {
-                            self.cell_items[counts[c] as usize] = i as u32;
-                            counts[c] += 1;
-                        }
-                    }
-                }
-            }
-            if pass == 0 {
-                for c in 1..counts.len() {
-                    counts[c] += counts[c - 1];
-                }
-                self.cell_start = counts.clone();
-                self.cell_items = vec![0; counts[counts.len() - 1] as usize];
-            }
-        }
-    }
-
-    fn cell_of(&self, p: [f64; 2]) -> (usize, usize) {
-        let fx = ((p[0] - self.origin[0]) / self.cell).floor().max(0.0) as usize;
-        let fy = ((p[1] - self.origin[1]) / self.cell).floor().max(0.0) as usize;
-        (fx.min(self.dims[0] - 1), fy.min(self.dims[1] - 1))
-    }
-}
-
-/// A well-mixed 64-bit hash (splitmix64's finaliser).
-fn mix64(mut z: u64) -> u64 {
-    z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
-    z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
-    z ^ (z >> 31)
-}
+#[cfg(test)]
+use crate::log::HdMap;
 
 /// An obstacle prepared for one sweep, relative to the sensor.
 #[derive(Clone, Copy, Debug)]
-struct SweepBox {
-    cos: f64,
-    sin: f64,
-    half: [f64; 2],
+pub(super) struct SweepBox {
+    pub(super) cos: f64,
+    pub(super) sin: f64,
+    pub(super) half: [f64; 2],
     /// The sensor in the box frame.
-    origin: [f64; 2],
-    dz: [f32; 2],
-    material: BoxMaterial,
-    index: u32,
+    pub(super) origin: [f64; 2],
+    pub(super) dz: [f32; 2],
+    pub(super) material: BoxMaterial,
+    pub(super) index: u32,
 }
 
 /// A building wall prepared for one sweep, relative to the sensor.
 #[derive(Clone, Copy, Debug)]
-struct SweepWall {
-    a: [f64; 2],
-    e: [f64; 2],
-    inv_len: f64,
-    dz: [f32; 2],
-    building: u32,
-    reflectivity: f32,
+pub(super) struct SweepWall {
+    pub(super) a: [f64; 2],
+    pub(super) e: [f64; 2],
+    pub(super) inv_len: f64,
+    pub(super) dz: [f32; 2],
+    pub(super) building: u32,
+    pub(super) reflectivity: f32,
     /// The building's roof is below the sensor, so rays over this wall may hit the roof.
-    roof: bool,
+    pub(super) roof: bool,
 }
 
 /// A candidate's extent along one horizontal ray.
 #[derive(Clone, Copy, Debug)]
-struct Span {
-    t_in: f32,
-    t_out: f32,
+pub(super) struct Span {
+    pub(super) t_in: f32,
+    pub(super) t_out: f32,
     /// z extent relative to the sensor.
-    dz0: f32,
-    dz1: f32,
+    pub(super) dz0: f32,
+    pub(super) dz1: f32,
     /// |cos| of the horizontal angle between the ray and the entered face's normal.
-    cos_h: f32,
+    pub(super) cos_h: f32,
     /// Diffuse reflectivity of the surface (for boxes, of the body).
-    refl: f32,
-    tag: u32,
+    pub(super) refl: f32,
+    pub(super) tag: u32,
 }
 
-const KIND_SHIFT: u32 = 29;
-const INDEX_MASK: u32 = (1 << KIND_SHIFT) - 1;
+pub(super) const KIND_SHIFT: u32 = 29;
+pub(super) const INDEX_MASK: u32 = (1 << KIND_SHIFT) - 1;
 /// Box entered through a face at +-x of its frame (front or back).
-const KIND_BOX_X: u32 = 0;
+pub(super) const KIND_BOX_X: u32 = 0;
 /// Box entered through a side face (+-y).
-const KIND_BOX_Y: u32 = 1;
-const KIND_WALL: u32 = 2;
+pub(super) const KIND_BOX_Y: u32 = 1;
+pub(super) const KIND_WALL: u32 = 2;
 /// Wall of a building whose roof the sensor can see.
-const KIND_ROOF_WALL: u32 = 3;
-const KIND_GROUND: u32 = 4;
-const KIND_NONE: u32 = 5;
-const TAG_GROUND: u32 = KIND_GROUND << KIND_SHIFT;
-const TAG_NONE: u32 = KIND_NONE << KIND_SHIFT;
+pub(super) const KIND_ROOF_WALL: u32 = 3;
+pub(super) const KIND_GROUND: u32 = 4;
+pub(super) const KIND_NONE: u32 = 5;
+pub(super) const TAG_GROUND: u32 = KIND_GROUND << KIND_SHIFT;
+pub(super) const TAG_NONE: u32 = KIND_NONE << KIND_SHIFT;
 
 #[derive(Clone, Copy, Debug)]
-struct Hit {
-    t: f32,
-    tag: u32,
+pub(super) struct Hit {
+    pub(super) t: f32,
+    pub(super) tag: u32,
     /// Entered through a horizontal face (a box top or a roof).
-    top: bool,
-    cos_h: f32,
-    refl: f32,
+    pub(super) top: bool,
+    pub(super) cos_h: f32,
+    pub(super) refl: f32,
 }
 
 #[derive(Clone, Copy, Debug)]
-struct Beam {
-    cos_e: f32,
-    inv_cos_e: f32,
-    sin_e: f32,
-    slope: f32,
-    inv_slope: f32,
-    shift: usize,
+pub(super) struct Beam {
+    pub(super) cos_e: f32,
+    pub(super) inv_cos_e: f32,
+    pub(super) sin_e: f32,
+    pub(super) slope: f32,
+    pub(super) inv_slope: f32,
+    pub(super) shift: usize,
 }
 
 /// Reusable ray caster for one sensor model: holds the sensor's tables and the per-sweep
 /// scratch space, so that casting a sweep allocates only its output.
 #[derive(Clone, Debug)]
 pub struct Caster {
-    sensor: SensorModel,
-    beams: Vec<Beam>,
+    pub(super) sensor: SensorModel,
+    pub(super) beams: Vec<Beam>,
     /// Sensor-frame unit direction of each column (cos, sin).
-    column_dirs: Vec<[f64; 2]>,
-    column_dirs32: Vec<[f32; 2]>,
-    scratch: Scratch,
+    pub(super) column_dirs: Vec<[f64; 2]>,
+    pub(super) column_dirs32: Vec<[f32; 2]>,
+    pub(super) scratch: Scratch,
 }
 
 #[derive(Clone, Debug, Default)]
-struct Scratch {
-    boxes: Vec<SweepBox>,
-    walls: Vec<SweepWall>,
+pub(super) struct Scratch {
+    pub(super) boxes: Vec<SweepBox>,
+    pub(super) walls: Vec<SweepWall>,
     /// (first bin, bin count) of each candidate: boxes, then walls.
-    bin_ranges: Vec<(u32, u32)>,
+    pub(super) bin_ranges: Vec<(u32, u32)>,
     /// Lower bound on the horizontal distance to each candidate.
-    cand_near: Vec<f32>,
-    bin_start: Vec<u32>,
-    bin_items: Vec<u32>,
+    pub(super) cand_near: Vec<f32>,
+    pub(super) bin_start: Vec<u32>,
+    pub(super) bin_items: Vec<u32>,
     /// Fill cursor while binning.
-    span_start: Vec<u32>,
+    pub(super) span_start: Vec<u32>,
     /// Per bin (level path): its range in `spans` and its directions.
-    bins: Vec<BinInfo>,
-    spans: Vec<Span>,
+    pub(super) bins: Vec<BinInfo>,
+    pub(super) spans: Vec<Span>,
     /// Map-frame direction of each bin's centre (tilted path).
-    bin_dirs: Vec<[f64; 2]>,
+    pub(super) bin_dirs: Vec<[f64; 2]>,
     /// Per beam (level path): the distance to search to and what is hit there.
-    limits: Vec<(f32, u32)>,
-    seen: Vec<u32>,
-    epoch: u32,
+    pub(super) limits: Vec<(f32, u32)>,
+    pub(super) seen: Vec<u32>,
+    pub(super) epoch: u32,
 }
 
 /// What the level path needs per azimuth bin.
 #[derive(Clone, Copy, Debug)]
-struct BinInfo {
-    spans: (u32, u32),
+pub(super) struct BinInfo {
+    pub(super) spans: (u32, u32),
     /// Map-frame horizontal direction.
-    u: [f64; 2],
+    pub(super) u: [f64; 2],
     /// Sensor-frame horizontal direction.
-    dir: [f32; 2],
+    pub(super) dir: [f32; 2],
 }
-
-/// Per-sweep constants for turning hits into returns.
-#[derive(Clone, Copy, Debug)]
-struct EmitParams {
-    /// Per-sweep seed of the per-ray random bits.
-    seed: u64,
-    drop_threshold: u64,
-    glass_drop_threshold: u64,
-    /// Ranges are computed in units of the range resolution (metres when not quantised).
-    unit: f32,
-    inv_unit: f32,
-    quantise: bool,
-    /// Range noise in units: `noise_a * (sum of four random bytes) + noise_b`.
-    noise_a: f32,
-    noise_b: f32,
-    min_units: f32,
-    max_units: f32,
-}
-
-/// Turns hits into returns: material, dropout, noise, intensity.
-struct Emitter<'a> {
-    p: EmitParams,
-    boxes: &'a [SweepBox],
-}
-
-/// Per-ray geometry the emitter needs besides the hit.
-#[derive(Clone, Copy, Debug)]
-struct RayGeom {
-    /// Unit direction in the sensor frame.
-    dir: [f32; 3],
-    /// cos and |sin| of the ray's elevation in the map frame.
-    cos_e: f32,
-    sin_e_abs: f32,
-    slope: f32,
-    /// Horizontal map-frame direction.
-    u: [f64; 2],
-}
-
-/// Diffuse reflectivity of road surface (asphalt).
-const GROUND_REFLECTIVITY: f32 = 0.10;
-/// Extra probability that a return from a car window is lost (glass transmits).
-const GLASS_DROPOUT: f64 = 0.3;
 
 impl Caster {
     /// # Panics
@@ -797,7 +254,7 @@ impl Caster {
     }
 
     /// Finds this sweep's candidates and bins them by azimuth.
-    fn prepare(
+    pub(super) fn prepare(
         &mut self,
         s: [f64; 3],
         theta0: f64,
@@ -967,7 +424,7 @@ impl Caster {
 
     /// Level sensor, stage 1: per bin, the spans of its candidates along the bin's
     /// horizontal ray, sorted by entry distance.
-    fn level_spans(&mut self, yaw: f64, height_above_ground: f64) {
+    pub(super) fn level_spans(&mut self, yaw: f64, height_above_ground: f64) {
         let n = self.sensor.azimuth_steps;
         let max_range = self.sensor.max_range as f32;
         let sc = &mut self.scratch;
@@ -1017,7 +474,7 @@ impl Caster {
     }
 
     /// Level sensor, stage 2: per column and beam, the nearest hit among the bin's spans.
-    fn cast_level(&self, s: [f64; 3], params: EmitParams, scene: &StaticScene, out: &mut Returns) {
+    pub(super) fn cast_level(&self, s: [f64; 3], params: EmitParams, scene: &StaticScene, out: &mut Returns) {
         let out = &mut Staged::new(out);
         let n = self.sensor.azimuth_steps;
         let sc = &self.scratch;
@@ -1061,7 +518,7 @@ impl Caster {
 impl Caster {
     /// The exact path for a tilted sensor: every ray is traced on its own against the
     /// candidates of the azimuth bin it falls in.
-    fn cast_general(
+    pub(super) fn cast_general(
         &mut self,
         pose: &Pose3,
         theta0: f64,
@@ -1183,7 +640,7 @@ impl Caster {
 /// horizontal metre), closer than `hit.t`; stops at the first span starting beyond the
 /// best hit so far.
 #[inline(always)]
-fn resolve(
+pub(super) fn resolve(
     spans: &[Span],
     slope: f32,
     inv_slope: f32,
@@ -1216,7 +673,7 @@ fn resolve(
 }
 
 /// Whether the point `t` along the horizontal ray `u` from `sxy` lies on building `b`'s roof.
-fn roof_contains(scene: &StaticScene, b: u32, sxy: [f64; 2], u: [f64; 2], t: f32) -> bool {
+pub(super) fn roof_contains(scene: &StaticScene, b: u32, sxy: [f64; 2], u: [f64; 2], t: f32) -> bool {
     let t = t as f64;
     let p = Point::new(sxy[0] + u[0] * t, sxy[1] + u[1] * t);
     point_in_polygon(p, &scene.buildings[b as usize].polygon)
@@ -1224,7 +681,7 @@ fn roof_contains(scene: &StaticScene, b: u32, sxy: [f64; 2], u: [f64; 2], t: f32
 
 /// The horizontal ray `u` (from the sensor) against an oriented box's footprint.
 #[inline(always)]
-fn box_span(bx: &SweepBox, id: usize, u: [f64; 2]) -> Option<Span> {
+pub(super) fn box_span(bx: &SweepBox, id: usize, u: [f64; 2]) -> Option<Span> {
     let ux = bx.cos * u[0] + bx.sin * u[1];
     let uy = -bx.sin * u[0] + bx.cos * u[1];
     let [ox, oy] = bx.origin;
@@ -1253,7 +710,7 @@ fn box_span(bx: &SweepBox, id: usize, u: [f64; 2]) -> Option<Span> {
 
 /// The horizontal ray `u` (from the sensor) against a wall's footprint segment.
 #[inline(always)]
-fn wall_span(w: &SweepWall, id: usize, u: [f64; 2]) -> Option<Span> {
+pub(super) fn wall_span(w: &SweepWall, id: usize, u: [f64; 2]) -> Option<Span> {
     let [a0, a1] = w.a;
     let [e0, e1] = w.e;
     let denom = u[0] * e1 - u[1] * e0;
@@ -1276,178 +733,6 @@ fn wall_span(w: &SweepWall, id: usize, u: [f64; 2]) -> Option<Span> {
         refl: w.reflectivity,
         tag: (kind << KIND_SHIFT) | id as u32,
     })
-}
-
-/// What a hit surface reflects.
-struct Material {
-    reflectivity: f32,
-    /// cos of the angle of incidence.
-    cos_incidence: f32,
-    /// Retro-reflective (licence plates, lamp reflectors): bright, little angle falloff.
-    retro: bool,
-    glass: bool,
-    surface: Surface,
-}
-
-impl Emitter<'_> {
-    #[inline(always)]
-    fn material(&self, hit: Hit, g: &RayGeom) -> Material {
-        let kind = hit.tag >> KIND_SHIFT;
-        let flat = hit.top | (kind == KIND_GROUND);
-        let mut m = Material {
-            reflectivity: hit.refl,
-            cos_incidence: if flat { g.sin_e_abs } else { g.cos_e * hit.cos_h },
-            retro: false,
-            glass: false,
-            surface: if kind == KIND_GROUND { Surface::Ground } else { Surface::Building },
-        };
-        if kind <= KIND_BOX_Y {
-            self.box_details(hit, g, &mut m);
-        }
-        m
-    }
-
-    /// Vehicles are not uniformly painted: licence plates and lamp reflectors are
-    /// retro-reflective, windows are dark and lose returns.
-    #[inline(never)]
-    fn box_details(&self, hit: Hit, g: &RayGeom, m: &mut Material) {
-        let kind = hit.tag >> KIND_SHIFT;
-        let bx = &self.boxes[(hit.tag & INDEX_MASK) as usize];
-        m.surface = Surface::Obstacle(bx.index);
-        if hit.top || !matches!(bx.material, BoxMaterial::Car | BoxMaterial::Truck) {
-            return;
-        }
-        // Height of the hit above the box's bottom.
-        let z = g.slope * hit.t - bx.dz[0];
-        let height = bx.dz[1] - bx.dz[0];
-        if kind == KIND_BOX_X {
-            // Front or back: licence plate in the middle, lamps at the corners.
-            let uy = -bx.sin * g.u[0] + bx.cos * g.u[1];
-            let y = (bx.origin[1] + uy * hit.t as f64).abs() as f32;
-            let half_w = bx.half[1] as f32;
-            if y <= 0.26 && (0.3..=0.55).contains(&z) {
-                m.retro = true;
-                m.reflectivity = 0.9;
-                return;
-            } else if y >= half_w - 0.3 && (0.6..=0.95).contains(&z) {
-                m.retro = true;
-                m.reflectivity = 0.7;
-                return;
-            }
-        }
-        if bx.material == BoxMaterial::Car && z >= 0.55 * height && z <= 0.9 * height {
-            m.glass = true;
-            m.reflectivity = 0.05;
-        }
-    }
-
-    /// Turns a hit at true range `range` into a return (or none: dropout, blind zone).
-    /// `ray` numbers the ray within the sweep and keys its random bits.
-    #[inline(always)]
-    fn emit(&self, hit: Hit, range: f32, g: &RayGeom, ray: u64, out: &mut Staged<'_>) {
-        let m = if hit.tag == TAG_GROUND {
-            Material {
-                reflectivity: GROUND_REFLECTIVITY,
-                cos_incidence: g.sin_e_abs,
-                retro: false,
-                glass: false,
-                surface: Surface::Ground,
-            }
-        } else {
-            self.material(hit, g)
-        };
-        // SplitMix64 of (seed, ray): 24 bits decide dropout, 8 the speckle, 32 the noise.
-        let bits = mix64(self.p.seed.wrapping_add(ray.wrapping_mul(0x9e37_79b9_7f4a_7c15)));
-        let threshold = if m.glass { self.p.glass_drop_threshold } else { self.p.drop_threshold };
-        if (bits >> 40) < threshold {
-            return;
-        }
-        let mut r = range * self.p.inv_unit + self.p.noise_a * byte_sum(bits as u32) + self.p.noise_b;
-        if self.p.quantise {
-            r = round_small(r);
-        }
-        if !(r >= self.p.min_units && r <= self.p.max_units) {
-            return;
-        }
-        let r = r * self.p.unit;
-        let falloff = if m.retro { 0.8 + 0.2 * m.cos_incidence } else { 0.25 + 0.75 * m.cos_incidence };
-        // Speckle: a factor uniform in [0.85, 1.15).
-        let scale = m.reflectivity * falloff * 255.0;
-        let level = scale * 0.85 + (scale * (0.3 / 256.0)) * ((bits >> 32) & 0xff) as f32;
-        let intensity = round_small(level.clamp(0.0, 255.0)) * (1.0 / 255.0);
-        out.push([r * g.dir[0], r * g.dir[1], r * g.dir[2]], intensity, m.surface);
-    }
-}
-
-/// The sum of the four bytes of `bits`, as a float.
-#[inline(always)]
-fn byte_sum(bits: u32) -> f32 {
-    let pairs = (bits & 0x00ff_00ff) + ((bits >> 8) & 0x00ff_00ff);
-    ((pairs & 0xffff) + (pairs >> 16)) as f32
-}
-
-/// Rounds to the nearest integer (ties to even) for |x| < 2^22, in two additions: cheaper
-/// than `f32::round` (a libm call without SSE4.1) or a saturating `as` conversion.
-#[inline(always)]
-fn round_small(x: f32) -> f32 {
-    const MAGIC: f32 = 12_582_912.0; // 1.5 * 2^23
-    (x + MAGIC) - MAGIC
-}
-
-const STAGE: usize = 256;
-
-/// Returns collected on the stack and appended to the output in blocks (three `push`es per
-/// point cost more than the rest of the ray).
-struct Staged<'a> {
-    points: [[f32; 3]; STAGE],
-    intensity: [f32; STAGE],
-    surface: [Surface; STAGE],
-    n: usize,
-    out: &'a mut Returns,
-}
-
-impl<'a> Staged<'a> {
-    fn new(out: &'a mut Returns) -> Staged<'a> {
-        Staged {
-            points: [[0.0; 3]; STAGE],
-            intensity: [0.0; STAGE],
-            surface: [Surface::Ground; STAGE],
-            n: 0,
-            out,
-        }
-    }
-
-    #[inline(always)]
-    fn push(&mut self, p: [f32; 3], intensity: f32, surface: Surface) {
-        // (The mask proves the index in bounds: n < STAGE always holds here.)
-        let i = self.n & (STAGE - 1);
-        self.points[i] = p;
-        self.intensity[i] = intensity;
-        self.surface[i] = surface;
-        self.n = i + 1;
-        if self.n == STAGE {
-            self.flush();
-        }
-    }
-
-    fn flush(&mut self) {
-        let n = self.n;
-        self.out.points.extend_from_slice(&self.points[..n]);
-        self.out.intensity.extend_from_slice(&self.intensity[..n]);
-        self.out.surface.extend_from_slice(&self.surface[..n]);
-        self.n = 0;
-    }
-}
-
-impl Drop for Staged<'_> {
-    fn drop(&mut self) {
-        self.flush();
-    }
-}
-
-/// `p` as a threshold on 24 uniform bits.
-fn probability_threshold(p: f64) -> u64 {
-    (p.clamp(0.0, 1.0) * (1u64 << 24) as f64).round() as u64
 }
 
 /// Casts one sweep (see [`Caster::cast`]); keep a [`Caster`] to reuse its buffers.
