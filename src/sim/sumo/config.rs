@@ -147,3 +147,42 @@ impl TrafficConfig {
         fnv1a(&bytes) % 2_000_000_000
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn defaults_validate_and_bad_values_are_named() {
+        TrafficConfig::default().validate().unwrap();
+        let bad = |f: fn(&mut TrafficConfig), name: &str| {
+            let mut c = TrafficConfig::default();
+            f(&mut c);
+            let err = c.validate().unwrap_err().to_string();
+            assert!(err.contains(name), "{err}");
+        };
+        bad(|c| c.record_s = 0.0, "record_s");
+        bad(|c| c.step_s = 2.0, "step_s");
+        bad(|c| c.warmup_s = -1.0, "warmup_s");
+        bad(|c| c.vehicle_density_per_km = f64::NAN, "vehicle_density_per_km");
+        bad(|c| c.parked_fraction = 1.5, "parked_fraction");
+        bad(|c| c.double_parking_rate = -0.1, "double_parking_rate");
+        bad(|c| c.sdv_count = 0, "sdv_count");
+        bad(|c| c.sdv_count = 33, "sdv_count");
+        bad(|c| c.vehicle_period_s = Some(0.0), "vehicle_period_s");
+        bad(|c| c.fcd_radius_m = f64::INFINITY, "fcd_radius_m");
+    }
+
+    #[test]
+    fn sub_seeds_are_stable_and_distinct() {
+        let a = TrafficConfig { seed: 7, ..TrafficConfig::default() };
+        let b = TrafficConfig { seed: 8, ..TrafficConfig::default() };
+        assert_eq!(a.sub_seed("parking"), a.clone().sub_seed("parking"));
+        assert_ne!(a.sub_seed("parking"), a.sub_seed("vehicles"));
+        assert_ne!(a.sub_seed("parking"), b.sub_seed("parking"));
+        // SUMO's --seed takes an int: seeds stay below 2e9.
+        for tag in ["sumo", "vehicles", "persons", "sdv0", "blockers1"] {
+            assert!(a.sub_seed(tag) < 2_000_000_000);
+        }
+    }
+}

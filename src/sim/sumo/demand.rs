@@ -320,3 +320,82 @@ pub(super) fn filter_persons(src: &Path, dst: &Path, keep: impl Fn(&str, f64) ->
     out.push_str("</routes>\n");
     write_file(dst, &out)
 }
+
+#[cfg(test)]
+mod tests {
+    use super::super::testing::{attr, elements};
+    use super::*;
+
+    #[test]
+    fn departure_periods_fill_the_lanes_in_time() {
+        // 12 vehicles/km on 5 km of lanes = 60 vehicles over 60 s: one a second.
+        assert_eq!(departure_period(12.0, 5.0, 60.0), Some(1.0));
+        assert_eq!(departure_period(30.0, 2.0, 30.0), Some(0.5));
+        // Never faster than 100 a second; nothing to fill, no traffic.
+        assert_eq!(departure_period(1000.0, 100.0, 10.0), Some(0.01));
+        assert_eq!(departure_period(0.0, 5.0, 60.0), None);
+        assert_eq!(departure_period(12.0, 0.0, 60.0), None);
+        assert_eq!(departure_period(12.0, 5.0, 0.0), None);
+        assert_eq!(fmt_s(1.0 / 3.0), "0.33");
+    }
+
+    #[test]
+    fn vtypes_file_matches_the_types_actors_get() {
+        let cfg = TrafficConfig { sdv_max_speed: 12.345, ..TrafficConfig::default() };
+        let els = elements(&vtypes_xml(&cfg));
+        assert_eq!(els[0].0, "additional");
+        assert_eq!((els[1].0.as_str(), attr(&els[1].1, "id")), ("vTypeDistribution", Some("traffic")));
+        let vtypes: Vec<&Vec<(String, String)>> =
+            els.iter().filter(|e| e.0 == "vType").map(|e| &e.1).collect();
+        let known = vehicle_types();
+        let mut probability = 0.0_f64;
+        for a in &vtypes {
+            let id = attr(a, "id").unwrap();
+            let t = &known[id];
+            let size: Vec<f64> =
+                ["length", "width", "height"].map(|k| attr(a, k).unwrap().parse().unwrap()).into();
+            assert_eq!(size, t.size, "{id}");
+            probability += attr(a, "probability").map_or(0.0, |p| p.parse().unwrap());
+        }
+        assert!((probability - 1.0).abs() < 1e-9, "{probability}");
+        let sdv = vtypes.iter().find(|a| attr(a, "id") == Some(SDV_TYPE)).unwrap();
+        assert_eq!(
+            (attr(sdv, "maxSpeed"), attr(sdv, "sigma"), attr(sdv, "color")),
+            (Some("12.35"), Some("0.1"), Some("1,0,0"))
+        );
+        let bike = vtypes.iter().find(|a| attr(a, "id") == Some("bike")).unwrap();
+        assert_eq!((attr(bike, "vClass"), attr(bike, "probability")), (Some("bicycle"), None));
+        assert_eq!(known["bike"].class, ActorClass::Cyclist);
+        // SUMO's own defaults are known too.
+        for t in ["DEFAULT_VEHTYPE", "DEFAULT_PEDTYPE", "DEFAULT_BIKETYPE"] {
+            assert!(known.contains_key(t), "{t}");
+        }
+    }
+
+    #[test]
+    fn persons_are_kept_by_first_edge_and_departure() {
+        let dir = tempfile::tempdir().unwrap();
+        let (src, dst) = (dir.path().join("all.rou.xml"), dir.path().join("kept.rou.xml"));
+        let persons = r#"<routes>
+    <person id="ped0" depart="1.00">
+        <walk from="near" to="x"/>
+    </person>
+    <person id="ped1" depart="2.00">
+        <walk edges="far y"/>
+    </person>
+    <person id="ped2" depart="90.00">
+        <walk from="near" to="y"/>
+    </person>
+</routes>
+"#;
+        std::fs::write(&src, persons).unwrap();
+        filter_persons(&src, &dst, |edge, t| edge == "near" && t < 50.0).unwrap();
+        let els = elements(&std::fs::read_to_string(&dst).unwrap());
+        let ids: Vec<&str> =
+            els.iter().filter(|e| e.0 == "person").filter_map(|e| attr(&e.1, "id")).collect();
+        assert_eq!(ids, ["ped0"]);
+        assert_eq!(els.iter().filter(|e| e.0 == "walk").count(), 1);
+        std::fs::write(&src, "<routes><person id='p'></walk></routes>").unwrap();
+        filter_persons(&src, &dst, |_, _| true).unwrap_err();
+    }
+}

@@ -422,3 +422,84 @@ fn write_edge(w: &mut XmlWriter, e: &PlainEdge, p: &RoadProfile) -> io::Result<(
     })?;
     Ok(())
 }
+
+#[cfg(test)]
+mod tests {
+    use super::super::testing::{attr, elements};
+    use super::*;
+
+    fn set(roads: &[(&str, &str)]) -> BTreeSet<RoadKey> {
+        roads.iter().map(|(a, b)| road_key(a, b)).collect()
+    }
+
+    #[test]
+    fn roads_are_undirected_and_connectivity_ignores_isolated_nodes() {
+        assert_eq!(road_key("b", "a"), road_key("a", "b"));
+        let nodes: BTreeSet<String> = ["a", "b", "c", "d", "lonely"].map(String::from).into();
+        assert!(connected(&nodes, &set(&[("a", "b"), ("c", "b"), ("c", "d")])));
+        assert!(!connected(&nodes, &set(&[("a", "b"), ("c", "d")])));
+        assert!(connected(&BTreeSet::new(), &BTreeSet::new()));
+    }
+
+    fn profile(lanes: u32, parking_strip: Option<f64>) -> RoadProfile {
+        RoadProfile {
+            lanes,
+            speed: 13.889,
+            priority: 3,
+            lane_width: 3.3,
+            sidewalk_width: 2.5,
+            parking_strip,
+            arterial: true,
+        }
+    }
+
+    #[test]
+    fn plain_files_carry_the_cross_sections() {
+        let nodes = [
+            PlainNode { id: "a&1".into(), x: 0.0, y: 1.234 },
+            PlainNode { id: "b".into(), x: 100.0, y: 0.0 },
+        ];
+        let xml = nodes_xml(&nodes, &[true, false]);
+        let els = elements(&xml);
+        assert_eq!(els[0].0, "nodes");
+        assert_eq!(attr(&els[1].1, "id"), Some("a&1"), "{xml}");
+        assert_eq!((attr(&els[1].1, "y"), attr(&els[1].1, "type")), (Some("1.23"), Some("traffic_light")));
+        assert_eq!(attr(&els[2].1, "type"), Some("priority"));
+        assert!(xml.contains("a&amp;1"), "{xml}");
+
+        let edge = |id: &str, from: &str, to: &str| PlainEdge {
+            id: id.into(),
+            from: from.into(),
+            to: to.into(),
+            shape: (id == "ab").then(|| "0,0 50,5 100,0".to_string()),
+        };
+        let edges =
+            [edge("ab", "a", "b"), edge("ba", "b", "a"), edge("loop", "a", "a"), edge("bc", "b", "c")];
+        let roads = set(&[("a", "b"), ("a", "a")]);
+        let profiles: BTreeMap<RoadKey, RoadProfile> =
+            [(road_key("a", "b"), profile(2, Some(2.4))), (road_key("a", "a"), profile(1, None))].into();
+        let els = elements(&edges_xml(&edges, &roads, &profiles));
+        // The removed road (bc) and the self-loop are left out.
+        let ids: Vec<&str> = els.iter().filter(|e| e.0 == "edge").filter_map(|e| attr(&e.1, "id")).collect();
+        assert_eq!(ids, ["ab", "ba"]);
+        let ab = &els[1].1;
+        assert_eq!(attr(ab, "numLanes"), Some("4"));
+        assert_eq!((attr(ab, "speed"), attr(ab, "priority")), (Some("13.89"), Some("3")));
+        assert_eq!(attr(ab, "shape"), Some("0,0 50,5 100,0"));
+        assert_eq!(attr(&els[6].1, "shape"), None);
+        // Lane 0 the sidewalk, lane 1 the parking strip, then the traffic lanes.
+        let lanes: Vec<(Option<&str>, Option<&str>, Option<&str>, Option<&str>)> = els[2..6]
+            .iter()
+            .map(|(_, a)| (attr(a, "index"), attr(a, "allow"), attr(a, "disallow"), attr(a, "width")))
+            .collect();
+        assert_eq!(
+            lanes,
+            [
+                (Some("0"), Some("pedestrian"), None, Some("2.50")),
+                (Some("1"), None, Some("all"), Some("2.40")),
+                (Some("2"), None, Some("pedestrian"), Some("3.30")),
+                (Some("3"), None, Some("pedestrian"), Some("3.30")),
+            ]
+        );
+    }
+}

@@ -119,3 +119,99 @@ fn xml_document(body: impl FnOnce(&mut XmlWriter) -> io::Result<()>) -> String {
     s.push('\n');
     s
 }
+
+/// Fixtures for the unit tests: a small synthetic network and an XML element lister.
+#[cfg(test)]
+mod testing {
+    use quick_xml::events::Event;
+    use quick_xml::Reader;
+
+    use super::stats::{net_stats, NetStats};
+    use crate::geom::Point;
+    use crate::sim::net::{Attrs, EdgeFunction, SumoEdge, SumoLane, SumoNet};
+
+    /// Every start or empty element of `xml` as (name, attributes), in document order.
+    pub(super) fn elements(xml: &str) -> Vec<(String, Vec<(String, String)>)> {
+        let mut reader = Reader::from_str(xml);
+        let mut out = Vec::new();
+        loop {
+            match reader.read_event().expect("well-formed XML") {
+                Event::Start(e) | Event::Empty(e) => {
+                    let name = String::from_utf8(e.name().as_ref().to_vec()).unwrap();
+                    out.push((name, Attrs::parse(&e).unwrap().0));
+                }
+                Event::Eof => return out,
+                _ => {}
+            }
+        }
+    }
+
+    /// The value of `key` in an element's attributes.
+    pub(super) fn attr<'a>(attrs: &'a [(String, String)], key: &str) -> Option<&'a str> {
+        attrs.iter().find(|(k, _)| k == key).map(|(_, v)| v.as_str())
+    }
+
+    /// A lane from `a` to `b` (straight), allowed to `allow` (None: everything).
+    pub(super) fn lane(
+        edge: &str,
+        index: u32,
+        allow: Option<&str>,
+        a: (f64, f64),
+        b: (f64, f64),
+    ) -> SumoLane {
+        let shape = vec![Point::new(a.0, a.1), Point::new(b.0, b.1)];
+        SumoLane {
+            id: format!("{edge}_{index}"),
+            index,
+            speed: 13.89,
+            length: (b.0 - a.0).hypot(b.1 - a.1),
+            width: if allow == Some("none") { 2.3 } else { 3.2 },
+            allow: allow.filter(|a| *a != "none").map(str::to_string),
+            disallow: (allow == Some("none")).then(|| "all".to_string()),
+            shape,
+        }
+    }
+
+    /// A normal edge `from -> to` along x at height `y`, with the given lanes' permissions
+    /// (lane 0 first; `"none"` for a parking strip).
+    pub(super) fn edge(
+        id: &str,
+        from: &str,
+        to: &str,
+        x: (f64, f64),
+        y: f64,
+        lanes: &[Option<&str>],
+    ) -> SumoEdge {
+        SumoEdge {
+            id: id.to_string(),
+            function: EdgeFunction::Normal,
+            from: from.to_string(),
+            to: to.to_string(),
+            priority: 1,
+            edge_type: String::new(),
+            lanes: lanes
+                .iter()
+                .enumerate()
+                .map(|(i, a)| lane(id, i as u32, *a, (x.0, y - i as f64 * 3.0), (x.1, y - i as f64 * 3.0)))
+                .collect(),
+        }
+    }
+
+    /// A street of three 200 m blocks `a -> b -> c -> d` and back, each direction with a
+    /// sidewalk, a parking strip and two traffic lanes, and a one-lane spur `d -> e`.
+    pub(super) fn street() -> NetStats {
+        let full = [Some("pedestrian"), Some("none"), None, None];
+        let mut edges = Vec::new();
+        for (i, (f, t)) in [("a", "b"), ("b", "c"), ("c", "d")].into_iter().enumerate() {
+            let x = (i as f64 * 200.0, (i + 1) as f64 * 200.0);
+            edges.push(edge(&format!("{f}{t}"), f, t, x, 0.0, &full));
+            edges.push(edge(&format!("{t}{f}"), t, f, (x.1, x.0), 20.0, &full));
+        }
+        edges.push(edge("de", "d", "e", (600.0, 700.0), 0.0, &[Some("pedestrian"), None]));
+        net_stats(&SumoNet { edges, ..SumoNet::default() })
+    }
+
+    pub(super) fn route(edges: &[&str]) -> Vec<String> {
+        edges.iter().map(|e| e.to_string()).collect()
+    }
+}

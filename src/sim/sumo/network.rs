@@ -284,3 +284,46 @@ fn prepare_file(tools: &SumoTools, p: &Path, name: &str, workdir: &Path) -> Resu
     let net_file = scratch.publish(&net_name, workdir)?;
     Ok(PreparedNetwork { name: name.to_string(), net_file, poly_file })
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn specs_parse_and_name() {
+        let cases: [(&str, NetworkSpec, &str); 8] = [
+            ("grid", NetworkSpec::Grid, "grid-v3"),
+            (" Spider ", NetworkSpec::Spider, "spider-v3"),
+            ("rand", NetworkSpec::Random, "random-v3"),
+            ("berlin-drt", NetworkSpec::Named(NamedNetwork::Berlin), "berlin"),
+            ("bs3d", NetworkSpec::Named(NamedNetwork::Braunschweig), "braunschweig"),
+            ("koenigs-wusterhausen", NetworkSpec::Named(NamedNetwork::A10kw), "a10kw"),
+            ("maps/Town.net.xml.gz", NetworkSpec::File("maps/Town.net.xml.gz".into()), "Town"),
+            ("x/City.OSM.xml", NetworkSpec::File("x/City.OSM.xml".into()), "City.OSM.xml"),
+        ];
+        for (text, spec, name) in cases {
+            let parsed: NetworkSpec = text.parse().unwrap();
+            assert_eq!(parsed, spec, "{text}");
+            assert_eq!(parsed.name(3), name, "{text}");
+        }
+        let err = "town.xml".parse::<NetworkSpec>().unwrap_err();
+        assert!(matches!(err, SumoError::Spec { .. }) && err.to_string().contains("town.xml"), "{err}");
+    }
+
+    #[test]
+    fn file_stems_drop_the_network_suffixes() {
+        for (path, stem) in [
+            ("a/b.net.xml", "b"),
+            ("b.net.xml.gz", "b"),
+            ("c.osm", "c"),
+            ("d.osm.xml.gz", "d"),
+            ("e.xml", "e.xml"),
+            ("/", "network"),
+        ] {
+            assert_eq!(file_stem(Path::new(path)), stem, "{path}");
+        }
+        for n in NamedNetwork::ALL {
+            assert_eq!(NetworkSpec::from_str(n.name()).unwrap(), NetworkSpec::Named(n));
+        }
+    }
+}

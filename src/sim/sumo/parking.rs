@@ -277,3 +277,138 @@ pub(super) fn double_parking(
     }
     out
 }
+
+#[cfg(test)]
+mod tests {
+    use super::super::testing::{attr, elements, route, street};
+    use super::*;
+
+    fn cfg(f: impl FnOnce(&mut TrafficConfig)) -> TrafficConfig {
+        let mut c = TrafficConfig { seed: 3, ..TrafficConfig::default() };
+        f(&mut c);
+        c
+    }
+
+    #[test]
+    fn every_free_slot_near_the_route_is_taken_at_fraction_one() {
+        let s = street();
+        let all = cfg(|c| (c.parked_fraction, c.parking_radius_m) = (1.0, 1e4));
+        let parked = parked_vehicles(&s, &route(&["ab"]), &all);
+        // Six 200 m kerbs with a parking strip (the spur has none): slots of 6.5 m from
+        // 8 m to 10 m before the end, (200 - 18) / 6.5 = 28 each.
+        assert_eq!(parked.len(), 6 * 28);
+        for p in &parked {
+            assert_eq!((p.lane_index, p.width), (2, 2.3));
+            assert_eq!(p.lane, format!("{}_2", p.edge));
+            assert!(p.start >= 8.0 && p.end <= 190.0 && p.end > p.start, "{p:?}");
+            // A slot is 6.5 m: every vehicle fits with its margin, none beyond the slot.
+            assert!(p.end - p.start <= 6.5 && p.end - p.start >= 4.5 - 1e-9, "{p:?}");
+            assert!(["compact", "car", "suv", "van"].contains(&p.vtype));
+        }
+        // Deterministic for a seed.
+        assert_eq!(parked, parked_vehicles(&s, &route(&["ab"]), &all));
+        // Only near the route; none at fraction zero.
+        let near = parked_vehicles(
+            &s,
+            &route(&["ab"]),
+            &cfg(|c| (c.parked_fraction, c.parking_radius_m) = (1.0, 30.0)),
+        );
+        // All of ab's and ba's slots; on the next blocks only those within 30 m of the
+        // route's end at x = 200 (bc starts there, cb ends there), none further.
+        let on = |e: &str| near.iter().filter(|p| p.edge == e).collect::<Vec<_>>();
+        assert_eq!((on("ab").len(), on("ba").len()), (28, 28));
+        assert!(!on("bc").is_empty() && on("bc").iter().all(|p| p.start < 30.0), "{near:?}");
+        assert!(!on("cb").is_empty() && on("cb").iter().all(|p| p.end > 200.0 - 30.0 - 6.5), "{near:?}");
+        assert_eq!(on("bc").len() + on("cb").len() + 56, near.len());
+        assert!(parked_vehicles(&s, &route(&["ab"]), &cfg(|c| c.parked_fraction = 0.0)).is_empty());
+        let half = parked_vehicles(
+            &s,
+            &route(&["ab"]),
+            &cfg(|c| (c.parked_fraction, c.parking_radius_m) = (0.5, 1e4)),
+        );
+        assert!((50..118).contains(&half.len()), "{}", half.len());
+    }
+
+    #[test]
+    fn parking_files_pair_areas_and_vehicles() {
+        let s = street();
+        let parked = parked_vehicles(
+            &s,
+            &route(&["ab"]),
+            &cfg(|c| (c.parked_fraction, c.parking_radius_m) = (1.0, 30.0)),
+        );
+        let (add, rou) = parking_xml(&parked);
+        let areas: Vec<_> = elements(&add).into_iter().filter(|e| e.0 == "parkingArea").collect();
+        let vehicles: Vec<_> = elements(&rou).into_iter().filter(|e| e.0 == "vehicle").collect();
+        let stops: Vec<_> = elements(&rou).into_iter().filter(|e| e.0 == "stop").collect();
+        assert_eq!((areas.len(), vehicles.len(), stops.len()), (parked.len(), parked.len(), parked.len()));
+        for (n, ((a, v), st)) in areas.iter().zip(&vehicles).zip(&stops).enumerate() {
+            assert_eq!(attr(&a.1, "id"), Some(format!("pa{n}").as_str()));
+            assert_eq!(attr(&st.1, "parkingArea"), attr(&a.1, "id"));
+            assert_eq!(attr(&v.1, "id"), Some(format!("{PARKED_PREFIX}{n}").as_str()));
+            assert_eq!(
+                (attr(&v.1, "departLane"), attr(&a.1, "lane")),
+                (Some("2"), Some(parked[n].lane.as_str()))
+            );
+        }
+    }
+
+    #[test]
+    fn blockers_stand_on_multi_lane_edges_ahead_of_the_sdv() {
+        let s = street();
+        let r = route(&["ab", "bc", "cd", "de"]);
+        // The SDV departs at 45 s and is recorded from 60 s to 120 s, at about 7 m/s from
+        // 134 m to 550 m along its route: the middle edges bc and cd are the candidates
+        // (not the first, not the last, multi-lane and urban).
+        let c = cfg(|c| (c.sdv_blockers, c.record_s) = (5, 60.0));
+        let vans = blockers(&s, &r, &c, 45.0, 4);
+        assert_eq!(vans.len(), 2, "{vans:?}");
+        let mut on: Vec<&str> = vans.iter().map(|b| b.edges[0].as_str()).collect();
+        on.sort();
+        assert_eq!(on, ["bc", "cd"]);
+        for (i, b) in vans.iter().enumerate() {
+            assert_eq!(b.number, 4 + i);
+            assert_eq!((b.lane_index, b.stop.lane.as_str()), (2, format!("{}_2", b.edges[0]).as_str()));
+            assert!((70.0..140.0).contains(&b.stop.end_pos), "{b:?}");
+            assert!((20.0..40.0).contains(&b.stop.duration), "{b:?}");
+            assert!(b.depart >= 0.0 && b.depart <= c.warmup_s + c.record_s * 0.5, "{b:?}");
+            let i = r.iter().position(|e| *e == b.edges[0]).unwrap();
+            assert_eq!(b.edges, r[i..(i + 3).min(r.len())]);
+        }
+        assert_eq!(blockers(&s, &r, &cfg(|c| (c.sdv_blockers, c.record_s) = (1, 60.0)), 45.0, 0).len(), 1);
+        // A 25 s recording ends at about 307 m: cd (from 400 m) is out of reach.
+        let short = blockers(&s, &r, &cfg(|c| c.sdv_blockers = 5), 45.0, 0);
+        assert_eq!(short.iter().map(|b| b.edges[0].as_str()).collect::<Vec<_>>(), ["bc"]);
+        assert!(blockers(&s, &r, &cfg(|c| c.sdv_blockers = 0), 45.0, 0).is_empty());
+        // A two-edge route has no middle edge.
+        assert!(blockers(&s, &route(&["ab", "bc"]), &c, 45.0, 0).is_empty());
+        let els = elements(&blockers_xml(&vans));
+        assert_eq!(attr(&els[1].1, "id"), Some("blocker4"));
+        assert_eq!(attr(&els[1].1, "type"), Some("van"));
+        assert_eq!(els.iter().filter(|e| e.0 == "stop").count(), 2);
+    }
+
+    #[test]
+    fn double_parking_picks_middle_edges_not_avoided() {
+        let s = street();
+        let v =
+            |id: &str, edges: &[&str]| Routed { attrs: vec![("id".into(), id.into())], edges: route(edges) };
+        let vehicles = [
+            v("veh0", &["ab", "bc", "cd"]),
+            v("veh1", &["ab", "cd"]),
+            v("veh2", &["ba", "de", "cd"]),
+            v("veh3", &["dc", "cb", "ba"]),
+        ];
+        let avoid: BTreeSet<String> = ["cb".to_string()].into();
+        let stops = double_parking(&s, &vehicles, &cfg(|c| c.double_parking_rate = 1.0), &avoid);
+        // veh1 has no middle edge, veh3's is avoided; veh2 stops on the 100 m spur.
+        let mut ids: Vec<&str> = stops.keys().map(String::as_str).collect();
+        ids.sort();
+        assert_eq!(ids, ["veh0", "veh2"]);
+        let st = &stops["veh0"];
+        assert_eq!(st.lane, "bc_2");
+        assert!((20.0..=20.0 + 165.0).contains(&st.end_pos) && (10.0..40.0).contains(&st.duration), "{st:?}");
+        assert_eq!(stops["veh2"].lane, "de_1");
+        assert!(double_parking(&s, &vehicles, &cfg(|c| c.double_parking_rate = 0.0), &avoid).is_empty());
+    }
+}

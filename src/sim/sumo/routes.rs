@@ -328,3 +328,102 @@ impl RouteProximity {
         false
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::super::testing::{attr, elements, route, street};
+    use super::*;
+
+    #[test]
+    fn route_lengths_prefixes_and_uturns() {
+        let s = street();
+        let r = route(&["ab", "bc", "cb", "bc", "cd", "unknown"]);
+        // Unknown edges count nothing.
+        assert!((route_length(&s, &r) - 1000.0).abs() < 1e-9);
+        // bc -> cb and cb -> bc turn back.
+        assert_eq!(count_uturns(&s, &r), 2);
+        assert_eq!(count_uturns(&s, &route(&["ab", "bc", "cd", "de"])), 0);
+        // Edges that start within 250 m of the route's start: ab (0 m), bc (200 m).
+        assert_eq!(route_prefix(&s, &r, 250.0), &r[..2]);
+        assert_eq!(route_prefix(&s, &r, 0.0), &r[..1]);
+        assert_eq!(route_prefix(&s, &r, 1e6), &r[..]);
+    }
+
+    #[test]
+    fn sdv_groups_start_on_distinct_edges() {
+        let c = [
+            route(&["a", "x"]),
+            route(&["a", "y"]),
+            route(&["b", "z"]),
+            vec![],
+            route(&["c"]),
+            route(&["a"]),
+        ];
+        let groups = sdv_groups(&c, 2, 10);
+        let firsts: Vec<Vec<&str>> =
+            groups.iter().map(|g| g.iter().map(|r| r[0].as_str()).collect()).collect();
+        // Best first, at most two per group, never two on one first edge; empty routes dropped.
+        assert_eq!(firsts, [vec!["a", "b"], vec!["a", "c"], vec!["a"]]);
+        assert_eq!(groups[1][0], &c[1]);
+        assert_eq!(sdv_groups(&c, 3, 1).len(), 1);
+        assert_eq!(sdv_groups(&c, 3, 1)[0].len(), 3);
+        assert!(sdv_groups(&[], 2, 3).is_empty());
+        assert_eq!(
+            (sdv_id_of(0), sdv_id_of(1), sdv_id_of(12)),
+            ("sdv".into(), "sdv1".into(), "sdv12".into())
+        );
+    }
+
+    #[test]
+    fn proximity_to_the_route() {
+        let s = street();
+        let near = RouteProximity::new(&s, &route(&["ab"]), 50.0);
+        // The kerb lane of ab runs along y = -6 from x = 0 to 200.
+        assert!(near.within(Point::new(100.0, 10.0), 20.0));
+        assert!(!near.within(Point::new(100.0, 20.0), 20.0));
+        assert!(near.within(Point::new(230.0, -6.0), 31.0));
+        assert!(!near.within(Point::new(400.0, -6.0), 150.0));
+        assert!(!RouteProximity::new(&s, &[], 50.0).within(Point::new(0.0, 0.0), 1e3));
+    }
+
+    #[test]
+    fn route_files_round_trip() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("v.rou.xml");
+        let attrs =
+            |id: &str| vec![("id".to_string(), id.to_string()), ("type".to_string(), "a\"b&<c>".to_string())];
+        let vehicles = [
+            Routed { attrs: attrs("veh0"), edges: route(&["ab", "bc"]) },
+            Routed { attrs: attrs("veh1"), edges: route(&["ba"]) },
+        ];
+        let stops: HashMap<String, InLaneStop> =
+            [("veh1".to_string(), InLaneStop { lane: "ba_2".into(), end_pos: 12.345, duration: 20.06 })]
+                .into();
+        write_routes(&path, &vehicles, &stops).unwrap();
+        let back = read_routes(&path).unwrap();
+        assert_eq!(back.len(), 2);
+        for (a, b) in back.iter().zip(&vehicles) {
+            assert_eq!((&a.attrs, &a.edges, a.id()), (&b.attrs, &b.edges, b.id()));
+        }
+        let els = elements(&std::fs::read_to_string(&path).unwrap());
+        let stop = &els.iter().find(|e| e.0 == "stop").unwrap().1;
+        assert_eq!(
+            [attr(stop, "lane"), attr(stop, "endPos"), attr(stop, "duration"), attr(stop, "parking")],
+            [Some("ba_2"), Some("12.35"), Some("20.1"), Some("false")]
+        );
+    }
+
+    #[test]
+    fn sdv_route_file() {
+        let (r0, r1) = (route(&["ab", "bc"]), route(&["ba"]));
+        let els = elements(&sdv_routes_xml(&[sdv_id_of(0), sdv_id_of(1)], &[&r0, &r1], 45.0));
+        let names: Vec<&str> = els.iter().map(|e| e.0.as_str()).collect();
+        assert_eq!(names, ["routes", "vehicle", "route", "vehicle", "route"]);
+        assert_eq!(
+            [attr(&els[1].1, "id"), attr(&els[1].1, "type"), attr(&els[1].1, "depart")],
+            [Some("sdv"), Some(SDV_TYPE), Some("45.00")]
+        );
+        assert_eq!(attr(&els[2].1, "edges"), Some("ab bc"));
+        assert_eq!((attr(&els[3].1, "id"), attr(&els[4].1, "edges")), (Some("sdv1"), Some("ba")));
+    }
+}

@@ -111,3 +111,51 @@ pub(super) fn net_stats(net: &SumoNet) -> NetStats {
         mean_speed: if vehicle_m > 0.0 { speed_len / vehicle_m } else { 13.89 },
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::super::testing::{edge, street};
+    use super::*;
+
+    #[test]
+    fn edges_know_their_kerb_lane_and_kerb_parking() {
+        let s = street();
+        assert_eq!(s.edges.len(), 7);
+        let ab = &s.edges[s.by_id["ab"]];
+        // Sidewalk, parking strip, two traffic lanes: the kerb lane is index 2 and the
+        // strip beside it is the parking space.
+        assert_eq!((ab.kerb_lane, ab.parking_width), (Some(2), Some(2.3)));
+        assert_eq!(ab.vehicle_lanes, ["ab_2", "ab_3"]);
+        assert!(ab.urban && (ab.length - 200.0).abs() < 1e-9);
+        // Sidewalk then the traffic lane: no parking beside it.
+        let de = &s.edges[s.by_id["de"]];
+        assert_eq!((de.kerb_lane, de.parking_width), (Some(1), None));
+        // Lanes of passenger cars and sidewalks size the demand.
+        assert!((s.vehicle_lane_km - 2.5).abs() < 1e-9, "{}", s.vehicle_lane_km);
+        assert!((s.sidewalk_km - 1.3).abs() < 1e-9, "{}", s.sidewalk_km);
+        assert!((s.mean_speed - 13.89).abs() < 1e-9);
+        assert!((s.diagonal - 600f64.hypot(20.0)).abs() < 1e-9);
+    }
+
+    #[test]
+    fn fast_roads_and_bare_kerbs() {
+        let mut fast = edge("m", "x", "y", (0.0, 100.0), 0.0, &[None, None]);
+        fast.lanes.iter_mut().for_each(|l| l.speed = 27.8);
+        let bus = edge("b", "y", "x", (100.0, 0.0), 10.0, &[Some("bus"), None]);
+        let s = net_stats(&SumoNet {
+            edges: vec![fast, bus],
+            conv_boundary: Some([0.0, 0.0, 30.0, 40.0]),
+            ..SumoNet::default()
+        });
+        // A 100 km/h road is not urban: no kerb parking even at a bare kerb.
+        let m = &s.edges[s.by_id["m"]];
+        assert_eq!((m.kerb_lane, m.parking_width, m.urban), (Some(0), None, false));
+        // A bus lane at the kerb: the kerb lane is the first general lane, nobody parks.
+        let b = &s.edges[s.by_id["b"]];
+        assert_eq!((b.kerb_lane, b.parking_width), (Some(1), None));
+        // The bus lane carries none of the passenger demand; the boundary gives the diagonal.
+        assert!((s.vehicle_lane_km - 0.3).abs() < 1e-9, "{}", s.vehicle_lane_km);
+        assert_eq!(s.diagonal, 50.0);
+        assert!((s.mean_speed - (27.8 * 200.0 + 13.89 * 100.0) / 300.0).abs() < 1e-9);
+    }
+}

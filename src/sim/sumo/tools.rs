@@ -146,3 +146,46 @@ pub(super) fn run(mut cmd: Command, program: &str) -> Result<String> {
     }
     Ok(stderr)
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn command_lines_and_versions() {
+        let mut c = Command::new("/usr/bin/sumo");
+        c.args(["-n", "a.net.xml", "--seed", "3"]);
+        assert_eq!(command_line(&c), "/usr/bin/sumo -n a.net.xml --seed 3");
+        let tools = SumoTools {
+            sumo_home: "/opt/sumo".into(),
+            sumo: "/opt/sumo/bin/sumo".into(),
+            netgenerate: "/opt/sumo/bin/netgenerate".into(),
+            netconvert: "/opt/sumo/bin/netconvert".into(),
+            polyconvert: None,
+            python: "/usr/bin/python3".into(),
+            random_trips: "/opt/sumo/tools/randomTrips.py".into(),
+            version: "Eclipse SUMO sumo 1.28.0".into(),
+        };
+        assert_eq!(tools.version_number(), "1.28.0");
+        let c = tools.random_trips(Path::new("/tmp"));
+        assert_eq!(command_line(&c), "/usr/bin/python3 /opt/sumo/tools/randomTrips.py");
+    }
+
+    #[test]
+    fn a_failing_program_reports_its_command_and_stderr() {
+        let mut c = Command::new("sh");
+        c.args(["-c", "echo oops >&2; exit 3"]);
+        match run(c, "sh") {
+            Err(SumoError::Failed { program, command, stderr, .. }) => {
+                assert_eq!(program, "sh");
+                assert!(command.starts_with("sh -c"), "{command}");
+                assert_eq!(stderr, "oops");
+            }
+            other => panic!("{other:?}"),
+        }
+        let err = run(Command::new("/nonexistent/sumo"), "sumo").unwrap_err();
+        assert!(matches!(err, SumoError::Spawn { .. }) && err.to_string().contains(INSTALL_HINT_START));
+    }
+
+    const INSTALL_HINT_START: &str = "install Eclipse SUMO";
+}
