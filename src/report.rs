@@ -10,6 +10,7 @@ use std::fs;
 use std::path::{Path, PathBuf};
 
 use anyhow::{Context, Result};
+use quick_xml::escape::escape;
 use rayon::prelude::*;
 
 use crate::index::search::IndexedLog;
@@ -221,10 +222,6 @@ fn thumb_name(rank: usize) -> String {
     format!("hit-{rank:04}.png")
 }
 
-fn esc(s: &str) -> String {
-    s.replace('&', "&amp;").replace('<', "&lt;").replace('>', "&gt;").replace('"', "&quot;")
-}
-
 /// Single-quotes a shell argument.
 fn sh(s: &str) -> String {
     if s.chars().all(|c| c.is_ascii_alphanumeric() || "/._-=".contains(c)) {
@@ -312,14 +309,14 @@ window.addEventListener('load', function () {{
 <p>Canonical form <code>{c}</code>; {n} hit{plural} in the index <code>{idx}</code>, the first {shown} shown, best first.</p>
 <pre>sdvsearch {qs} --index {idxs}</pre>
 <p class="legend">Heat maps:"#,
-        q = esc(&input.query),
-        c = esc(&input.canonical),
+        q = escape(&input.query),
+        c = escape(&input.canonical),
         n = input.total_hits,
         plural = if input.total_hits == 1 { "" } else { "s" },
-        idx = esc(&input.index.display().to_string()),
+        idx = escape(&input.index.display().to_string()),
         shown = input.hits.len(),
-        qs = esc(&sh(&input.query)),
-        idxs = esc(&sh(&input.index.display().to_string())),
+        qs = escape(&sh(&input.query)),
+        idxs = escape(&sh(&input.index.display().to_string())),
     );
     for (k, a) in input.heat.iter().enumerate() {
         let c = HEAT_COLOURS[k % HEAT_COLOURS.len()];
@@ -329,7 +326,7 @@ window.addEventListener('load', function () {{
             c[0],
             c[1],
             c[2],
-            esc(a.name())
+            escape(a.name())
         );
     }
     s.push_str("</p>\n");
@@ -356,7 +353,7 @@ window.addEventListener('load', function () {{
             Some(p) => format!(
                 "{}{} at ({:.1}, {:.1}) m in the SDV frame, ({:.1}, {:.1}) m in the map frame, {:.1} x {:.1} m, score {:.2}",
                 p.place.kind.name(),
-                p.place.track_id.as_deref().map(|t| format!(" {}", esc(t))).unwrap_or_default(),
+                p.place.track_id.as_deref().map(|t| format!(" {}", escape(t))).unwrap_or_default(),
                 p.place.x_m,
                 p.place.y_m,
                 p.place.map_x_m,
@@ -372,7 +369,8 @@ window.addEventListener('load', function () {{
         } else {
             r#"<div class="missing">no picture (see the command's output)</div>"#.to_string()
         };
-        let why: Vec<String> = h.why.iter().map(|(l, v)| format!("<code>{}</code> {v:.2}", esc(l))).collect();
+        let why: Vec<String> =
+            h.why.iter().map(|(l, v)| format!("<code>{}</code> {v:.2}", escape(l))).collect();
         let _ = write!(
             s,
             r#"<div class="hit" id="hit-{rank}">{image}<div>
@@ -391,19 +389,19 @@ window.addEventListener('load', function () {{
 </div></div>
 "#,
             rank = h.rank,
-            id = esc(&h.log.log_id),
-            split = esc(&h.log.split),
+            id = escape(&h.log.log_id),
+            split = escape(&h.log.split),
             a = h.span.start_ms as f64 / 1e3,
             b = h.span.end_ms as f64 / 1e3,
             best = h.best_s,
             score = h.span.score,
             ls = h.timeline.iter().map(|p| p.1).fold(0.0, f32::max),
             why = why.join(", "),
-            net = esc(&h.log.network),
-            path = esc(&path),
+            net = escape(&h.log.network),
+            path = escape(&path),
             timeline = timeline(h, min_score),
-            render = esc(&render_cmd),
-            export = esc(&export_cmd),
+            render = escape(&render_cmd),
+            export = escape(&export_cmd),
         );
     }
     s.push_str("</body></html>\n");
