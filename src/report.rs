@@ -313,10 +313,10 @@ window.addEventListener('load', function () {{
         c = escape(&input.canonical),
         n = input.total_hits,
         plural = if input.total_hits == 1 { "" } else { "s" },
-        idx = escape(&input.index.display().to_string()),
+        idx = escape(input.index.display().to_string()),
         shown = input.hits.len(),
-        qs = escape(&sh(&input.query)),
-        idxs = escape(&sh(&input.index.display().to_string())),
+        qs = escape(sh(&input.query)),
+        idxs = escape(sh(&input.index.display().to_string())),
     );
     for (k, a) in input.heat.iter().enumerate() {
         let c = HEAT_COLOURS[k % HEAT_COLOURS.len()];

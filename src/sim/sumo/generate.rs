@@ -488,17 +488,17 @@ mod tests {
         assert_eq!(attr(ab, "shape"), Some("0,0 50,5 100,0"));
         assert_eq!(attr(&els[6].1, "shape"), None);
         // Lane 0 the sidewalk, lane 1 the parking strip, then the traffic lanes.
-        let lanes: Vec<(Option<&str>, Option<&str>, Option<&str>, Option<&str>)> = els[2..6]
+        let lanes: Vec<[Option<&str>; 4]> = els[2..6]
             .iter()
-            .map(|(_, a)| (attr(a, "index"), attr(a, "allow"), attr(a, "disallow"), attr(a, "width")))
+            .map(|(_, a)| [attr(a, "index"), attr(a, "allow"), attr(a, "disallow"), attr(a, "width")])
             .collect();
         assert_eq!(
             lanes,
             [
-                (Some("0"), Some("pedestrian"), None, Some("2.50")),
-                (Some("1"), None, Some("all"), Some("2.40")),
-                (Some("2"), None, Some("pedestrian"), Some("3.30")),
-                (Some("3"), None, Some("pedestrian"), Some("3.30")),
+                [Some("0"), Some("pedestrian"), None, Some("2.50")],
+                [Some("1"), None, Some("all"), Some("2.40")],
+                [Some("2"), None, Some("pedestrian"), Some("3.30")],
+                [Some("3"), None, Some("pedestrian"), Some("3.30")],
             ]
         );
     }
