@@ -2,7 +2,6 @@
 //! in `util`. They run the real binary on real files: SUMO fleets, MCAP logs written by us
 //! and by independent Python tools, real tantivy indexes.
 //!
-//! `tests/sumo_locate.rs` is a binary of its own: it changes the process environment.
 
 mod util;
 
@@ -20,6 +19,7 @@ mod raster;
 mod saved_queries;
 mod search;
 mod see_hits;
+mod sumo_locate;
 mod sumo_network;
 mod sumo_traffic;
 mod track_tagger;

@@ -55,7 +55,7 @@ pub use config::TrafficConfig;
 pub use network::{prepare_network, NamedNetwork, NetworkSpec, PreparedNetwork};
 pub use routes::sdv_id_of;
 pub use run::{run_traffic, TrafficRun};
-pub use tools::SumoTools;
+pub use tools::{SumoSearch, SumoTools};
 
 /// The SUMO release the project is tested with (see `scripts/install-deps.sh`).
 pub const PINNED_SUMO_VERSION: &str = "1.28.0";

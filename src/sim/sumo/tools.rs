@@ -2,6 +2,7 @@
 //! places) and running its programs: a failure becomes an error carrying the command
 //! line and the end of its stderr.
 
+use std::ffi::{OsStr, OsString};
 use std::path::{Path, PathBuf};
 use std::process::{Command, Stdio};
 
@@ -22,9 +23,33 @@ pub struct SumoTools {
     pub version: String,
 }
 
-fn find_on_path(name: &str) -> Option<PathBuf> {
-    let path = std::env::var_os("PATH")?;
-    std::env::split_paths(&path).map(|d| d.join(name)).find(|p| is_executable(p))
+fn find_on_path(path: Option<&OsStr>, name: &str) -> Option<PathBuf> {
+    std::env::split_paths(path?).map(|d| d.join(name)).find(|p| is_executable(p))
+}
+
+/// Where [`SumoTools::locate_in`] looks: the process environment's `PATH`, `SUMO_HOME` and
+/// `PYTHON`, and the usual system locations, each replaceable (the tests look in an empty
+/// world without changing the process environment).
+#[derive(Clone, Debug)]
+pub struct SumoSearch {
+    pub path: Option<OsString>,
+    pub sumo_home: Option<OsString>,
+    pub python: Option<OsString>,
+    pub system_homes: Vec<PathBuf>,
+}
+
+impl SumoSearch {
+    /// This process's environment and the usual system locations.
+    pub fn from_env() -> SumoSearch {
+        SumoSearch {
+            path: std::env::var_os("PATH"),
+            sumo_home: std::env::var_os("SUMO_HOME"),
+            python: std::env::var_os("PYTHON"),
+            system_homes: ["/usr/share/sumo", "/usr/local/share/sumo", "/opt/sumo"]
+                .map(PathBuf::from)
+                .to_vec(),
+        }
+    }
 }
 
 fn is_executable(p: &Path) -> bool {
@@ -40,14 +65,22 @@ impl SumoTools {
     /// Finds SUMO: `$SUMO_HOME`, else the Python `sumo` package (`pip install eclipse-sumo`),
     /// else the usual system locations and the `sumo` on `PATH`.
     pub fn locate() -> std::result::Result<SumoTools, SumoError> {
-        let python = std::env::var_os("PYTHON")
+        SumoTools::locate_in(&SumoSearch::from_env())
+    }
+
+    /// [`SumoTools::locate`] in the places `search` names.
+    pub fn locate_in(search: &SumoSearch) -> std::result::Result<SumoTools, SumoError> {
+        let path = search.path.as_deref();
+        let python = search
+            .python
+            .clone()
             .map(PathBuf::from)
             .filter(|p| is_executable(p))
-            .or_else(|| find_on_path("python3"))
-            .or_else(|| find_on_path("python"))
+            .or_else(|| find_on_path(path, "python3"))
+            .or_else(|| find_on_path(path, "python"))
             .ok_or_else(|| SumoError::NotFound { what: "python3 (needed for randomTrips.py)".into() })?;
         let mut candidates: Vec<PathBuf> = Vec::new();
-        if let Some(h) = std::env::var_os("SUMO_HOME") {
+        if let Some(h) = &search.sumo_home {
             candidates.push(PathBuf::from(h));
         }
         if let Ok(out) = Command::new(&python)
@@ -63,8 +96,8 @@ impl SumoTools {
                 }
             }
         }
-        candidates.extend(["/usr/share/sumo", "/usr/local/share/sumo", "/opt/sumo"].map(PathBuf::from));
-        if let Some(bin) = find_on_path("sumo").and_then(|p| std::fs::canonicalize(p).ok()) {
+        candidates.extend(search.system_homes.iter().cloned());
+        if let Some(bin) = find_on_path(path, "sumo").and_then(|p| std::fs::canonicalize(p).ok()) {
             if let Some(home) = bin.parent().and_then(Path::parent) {
                 candidates.push(home.to_path_buf());
             }
@@ -77,7 +110,7 @@ impl SumoTools {
             if is_executable(&in_home) {
                 return Ok(in_home);
             }
-            find_on_path(name)
+            find_on_path(path, name)
                 .ok_or_else(|| SumoError::NotFound { what: format!("the SUMO program `{name}`") })
         };
         let sumo = binary("sumo")?;
