@@ -226,7 +226,7 @@ fn main() {
     // What `train` runs: the network's own backward pass.
     let step = || {
         let trace = net.forward_traced(Some(&lidar), Some(&map), attrs).unwrap();
-        let (_, grad_v) = sdvsearch::train::loss::loss_and_grad(
+        let (_, grad_v) = sdvsearch::model::loss::loss_and_grad(
             trace.values(),
             targets.clone(),
             masks.clone(),
@@ -241,7 +241,7 @@ fn main() {
         let e = net.embed(Some(&lidar), Some(&map)).unwrap();
         let v = net.values(&e, attrs).unwrap();
         let (loss, _) =
-            sdvsearch::train::loss::loss(&v, targets.clone(), masks.clone(), attrs, &Default::default())
+            sdvsearch::model::loss::loss(&v, targets.clone(), masks.clone(), attrs, &Default::default())
                 .unwrap();
         let grads = loss.backward().unwrap();
         vars.iter().filter(|v| grads.get(v.as_tensor()).is_some()).count()

@@ -168,6 +168,7 @@ fn training_set(paths: &[std::path::PathBuf], net: &sdvsearch::model::EmbeddingN
     let batch: Vec<usize> = (0..8).map(|i| i * n / 8).collect();
     let draw = || {
         let (lidar, map) = data.inputs(&batch).unwrap();
+        let (lidar, map) = (lidar.into_tensor().unwrap(), map.into_tensor().unwrap());
         let (t, m) = data.targets(&batch, &attrs).unwrap();
         (lidar, map, t, m)
     };
@@ -178,7 +179,7 @@ fn training_set(paths: &[std::path::PathBuf], net: &sdvsearch::model::EmbeddingN
         let t = Instant::now();
         let trace = net.forward_traced(Some(&lidar), Some(&map), &attrs).unwrap();
         let t_fwd = t.elapsed().as_secs_f64();
-        let (_, grad) = sdvsearch::train::loss::loss_and_grad(
+        let (_, grad) = sdvsearch::model::loss::loss_and_grad(
             trace.values(),
             targets.clone(),
             masks.clone(),

@@ -15,16 +15,17 @@ use anyhow::{Context, Result};
 use serde::Serialize;
 
 use crate::geom::{Point, Pose2};
+use crate::labels::Region;
+use crate::labels::{rule, vehicle_cell_threshold, Rule, TaggedFrame};
 use crate::labels::{Attribute, AttributeKind, BevGrid};
 use crate::log::read::{read_log, ReadOptions};
 use crate::log::{HdMap, Log};
 use crate::model::{AttributeCalibration, Calibration, Checkpoint};
-use crate::pool::{pool_log, rule, vehicle_cell_threshold, Column, FrameScores, Rule};
-use crate::query::Region;
+use crate::pool::{pool_log, Column, FrameScores};
 use crate::raster::RasterConfig;
 use crate::regions::for_cells_in_polygon;
 use crate::tagger::sigmoid;
-use crate::tagger::{LearnedTagger, TaggedFrame, Tagger, TrackTagger};
+use crate::tagger::{LearnedTagger, Tagger, TrackTagger};
 use crate::train::dataset::training_times;
 
 /// A vehicle counts as in a region when the ground truth's pooled vehicle density there

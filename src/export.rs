@@ -8,10 +8,10 @@ use std::path::Path;
 
 use anyhow::{bail, Result};
 
+use crate::labels::TaggedFrame;
 use crate::labels::{Attribute, BevGrid};
 use crate::log::write::{GridLayer, LogWriter, WriteOptions};
 use crate::log::{Log, Nanos};
-use crate::tagger::TaggedFrame;
 
 /// The topic of an attribute's grid.
 pub fn tag_topic(attr: Attribute) -> String {

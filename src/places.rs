@@ -20,9 +20,7 @@
 //! place lies in it. Pure: no IO.
 
 use crate::geom::{Point, Pose2};
-use crate::labels::{Attribute, AttributeGrids, BevGrid};
-use crate::pool::{rule, Rule};
-use crate::query::Region;
+use crate::labels::{rule, Attribute, AttributeGrids, BevGrid, Footprint, Region, Rule};
 use crate::regions::Mask;
 
 /// What a place is.
@@ -55,24 +53,6 @@ impl PlaceKind {
             _ => None,
         }
     }
-}
-
-/// One tracked vehicle as a tagger with tracks sees it: where its tags are painted, and
-/// the tags themselves.
-#[derive(Clone, Debug, PartialEq)]
-pub struct Footprint {
-    pub track_id: String,
-    /// Cells (row-major indices into the grid) where its tags are painted.
-    pub cells: Vec<u32>,
-    /// Its box centre in the SDV frame, metres.
-    pub centre: Point,
-    /// Its box: length along its heading, width.
-    pub length_m: f64,
-    pub width_m: f64,
-    /// Its heading relative to the SDV's, radians.
-    pub yaw: f64,
-    /// Its tags, by [`Attribute::index`] (0 where it has none).
-    pub values: Vec<f32>,
 }
 
 /// One place at one timestep.

@@ -8,42 +8,19 @@
 //!   over the vehicles that touch the region of each vehicle's value (for a blob of cells
 //!   with `vehicle density >= τ`, the maximum of `V` over the blob), so that "braking IN
 //!   front" means a braking vehicle in front. τ is the tagger's ([`crate::tagger::Tagger::vehicle_threshold`]):
-//!   for ground truth [`vehicle_cell_threshold`], a quarter of the density a typical car
+//!   for ground truth [`crate::labels::vehicle_cell_threshold`], a quarter of the density a typical car
 //!   puts on one cell it covers; a learned tagger's calibration may set it lower, since a
 //!   network's density is smoother than a box's. Pure: no IO.
 
-use crate::labels::{Attribute, AttributeGrids, AttributeGroup, AttributeKind, BevGrid, Pooling};
+use crate::labels::{Attribute, AttributeGrids, BevGrid, Region, TaggedFrame};
 use crate::places::{Place, PlaceKind};
-use crate::query::Region;
 use crate::regions::Mask;
 use rayon::prelude::*;
 
-/// Footprint of a typical car (4.5 m x 1.8 m), for the vehicle-presence threshold.
-pub const TYPICAL_CAR_AREA_M2: f64 = 8.0;
-
-/// τ: vehicle density on a cell above which a vehicle counts as present there. A box's
-/// density is spread so that it sums to 1, so a car puts about cell_area / 8 m² on each
-/// cell it covers; τ is a quarter of that.
-pub fn vehicle_cell_threshold(grid: &BevGrid) -> f32 {
-    (0.25 * grid.resolution_m * grid.resolution_m / TYPICAL_CAR_AREA_M2) as f32
-}
-
-/// How an attribute is pooled.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub enum Rule {
-    Sum,
-    Max,
-    /// `max` of V where a vehicle is present.
-    MaxWhereVehicle,
-}
-
-pub fn rule(attribute: Attribute) -> Rule {
-    match (attribute.kind(), attribute.group(), attribute.pooling()) {
-        (AttributeKind::Density, _, _) | (_, _, Pooling::Sum) => Rule::Sum,
-        (_, AttributeGroup::Map, _) => Rule::Max,
-        _ => Rule::MaxWhereVehicle,
-    }
-}
+/// The pooling rule of an attribute and the vehicle-presence threshold τ are the
+/// catalogue's ([`crate::labels`]); kept here too for the callers that name them as
+/// pooling's.
+pub use crate::labels::{rule, Rule};
 
 /// Scores of one timestep: `scores[a][r]` for attribute `attributes[a]` and region `regions[r]`.
 #[derive(Clone, Debug, PartialEq)]
@@ -106,7 +83,7 @@ pub fn pool_frame(grids: &AttributeGrids, masks: &[(Region, Mask)], places: &[Pl
 /// The places and pooled scores of one tagged frame.
 pub fn pool_tagged_frame(
     grid: &BevGrid,
-    frame: &crate::tagger::TaggedFrame,
+    frame: &TaggedFrame,
     map: Option<&crate::log::HdMap>,
     tau: f32,
 ) -> (Vec<Place>, PooledFrame) {
@@ -192,7 +169,7 @@ fn overlaps(a: &Mask, b: &Mask) -> bool {
 /// ([`crate::tagger::Tagger::vehicle_threshold`]).
 pub fn pool_log(
     grid: &BevGrid,
-    frames: &[crate::tagger::TaggedFrame],
+    frames: &[TaggedFrame],
     map: Option<&crate::log::HdMap>,
     tau: f32,
 ) -> Vec<FrameScores> {

@@ -18,11 +18,11 @@
 use ndarray::Array3;
 
 use crate::geom::{Point, Pose2};
+use crate::labels::TaggedFrame;
 use crate::labels::{Attribute, AttributeGroup, AttributeKind, BevGrid};
 use crate::log::map::TurnDirection;
 use crate::log::{HdMap, Log, Nanos};
 use crate::regions::for_cells_in_polygon;
-use crate::tagger::TaggedFrame;
 
 /// The map layers, in channel order.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -430,7 +430,7 @@ pub fn targets(frame: &TaggedFrame, map: Option<&HdMap>, cfg: &RasterConfig) -> 
     let mut t = Array3::<f32>::zeros((n, g.rows, g.cols));
     let mut m = Array3::<f32>::zeros((n, g.rows, g.cols));
     let vehicles = frame.grids.get(Attribute::VehicleDensity);
-    let tau = crate::pool::vehicle_cell_threshold(&g);
+    let tau = crate::labels::vehicle_cell_threshold(&g);
     let mut intersection = vec![false; g.rows * g.cols];
     if let Some(map) = map {
         for i in map.intersections.values() {
@@ -456,6 +456,55 @@ pub fn targets(frame: &TaggedFrame, map: Option<&HdMap>, cfg: &RasterConfig) -> 
         }
     }
     (t, m)
+}
+
+// The byte quantization of map values, which the training set stores them in
+// (`train::dataset`) and the learned tagger passes its inputs through.
+
+/// Map values are in [-1, 2] (direction cosines and sines, speed limits up to 60 m/s):
+/// `round((v + 1) / 3 * 255)` clamped to a byte (NaN to 0).
+pub(crate) fn quantize_map(v: f32) -> u8 {
+    quantized_byte(v) as u8
+}
+
+/// [`quantize_map`]'s byte as an i32. `f32::round` (half away from zero) is a libm call on
+/// the baseline x86-64 target and was most of the time: rounded by hand instead, the same
+/// bytes, and without branches, through an i32 (x86 converts vectors of floats to i32,
+/// not to u32), so that loops over planes vectorize.
+#[inline(always)]
+fn quantized_byte(v: f32) -> i32 {
+    let q = ((v + 1.0) / 3.0 * 255.0).clamp(0.0, 255.0);
+    let t = q as i32;
+    // Exact: q and its integer part are at most 255. NaN stays NaN through the clamp, casts
+    // to 0 and compares false.
+    t + i32::from(q - t as f32 >= 0.5)
+}
+
+pub(crate) fn dequantize_map(q: u8) -> f32 {
+    DEQUANTIZED[usize::from(q)]
+}
+
+/// `q / 255 * 3 - 1` for every byte, computed at compile time (the same IEEE operations):
+/// a table lookup instead of a division per value.
+const DEQUANTIZED: [f32; 256] = {
+    let mut t = [0f32; 256];
+    let mut q = 0;
+    while q < 256 {
+        t[q] = q as f32 / 255.0 * 3.0 - 1.0;
+        q += 1;
+    }
+    t
+};
+
+/// The map tensor as the network sees it at training time (the training set keeps map
+/// values as these bytes, `train::dataset`): every value passed through the
+/// byte quantization (`dequantize_map(quantize_map(v))`), so that inference matches. In
+/// place, in a loop that vectorizes: the table's formula instead of its lookup, the same
+/// bits (tested).
+pub fn quantize_map_in_place(values: &mut [f32]) {
+    for v in values {
+        *v = quantized_byte(*v) as f32 / 255.0 * 3.0 - 1.0;
+    }
 }
 
 #[cfg(test)]
@@ -580,5 +629,32 @@ mod tests {
         assert!((m[[MapChannel::SpeedLimit.index(), r, c]] - 0.5).abs() < 1e-6);
         let (r2, c2) = g.cell_at(Point::new(10.0, 0.0)).unwrap(); // 10 m ahead = map y 10: off the lane
         assert_eq!(m[[MapChannel::Lanes.index(), r2, c2]], 0.0);
+    }
+
+    #[test]
+    fn the_dequantization_table_is_the_formula() {
+        for q in 0..=255u8 {
+            assert_eq!(dequantize_map(q).to_bits(), (f32::from(q) / 255.0 * 3.0 - 1.0).to_bits(), "{q}");
+        }
+    }
+
+    #[test]
+    fn map_quantization_rounds_like_f32_round() {
+        let reference = |v: f32| (((v + 1.0) / 3.0 * 255.0).round()).clamp(0.0, 255.0) as u8;
+        let mut values: Vec<f32> = (-3000..=9000).map(|i| i as f32 / 2000.0).collect();
+        // Every byte's boundary, and the float on either side of it.
+        for k in 0..=256 {
+            let v = (k as f32 - 0.5) / 255.0 * 3.0 - 1.0;
+            values.extend([v, v.next_down(), v.next_up()]);
+        }
+        values.extend([f32::NAN, f32::INFINITY, f32::NEG_INFINITY, 1e30, -1e30, 0.0, -0.0]);
+        for &v in &values {
+            assert_eq!(quantize_map(v), reference(v), "{v}");
+        }
+        let mut in_place = values.clone();
+        quantize_map_in_place(&mut in_place);
+        for (v, q) in values.iter().zip(&in_place) {
+            assert_eq!(q.to_bits(), dequantize_map(quantize_map(*v)).to_bits(), "{v}");
+        }
     }
 }

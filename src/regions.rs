@@ -6,8 +6,8 @@
 
 use crate::geom::{Point, Pose2};
 use crate::labels::BevGrid;
+use crate::labels::Region;
 use crate::log::HdMap;
-use crate::query::Region;
 
 /// `front`: from the SDV's origin to this far ahead...
 pub const FRONT_LENGTH_M: f64 = 40.0;

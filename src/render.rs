@@ -12,12 +12,12 @@ use tiny_skia::{
 };
 
 use crate::geom::{Point, Pose2};
+use crate::labels::TaggedFrame;
 use crate::labels::{Attribute, AttributeKind, BevGrid, Grid};
 use crate::log::{ActorClass, ActorState, HdMap, Log, Nanos};
 use crate::regions::{
     AROUND_RADIUS_M, BEHIND_HALF_WIDTH_M, BEHIND_LENGTH_M, FRONT_HALF_WIDTH_M, FRONT_LENGTH_M,
 };
-use crate::tagger::TaggedFrame;
 
 static FONT: &[u8] = include_bytes!("../assets/DejaVuSans.ttf");
 

@@ -92,7 +92,7 @@ pub fn run(args: CalibrateArgs) -> Result<Outcome> {
         if let (Some(tau), Some(grid)) = (calibration.vehicle_threshold, grid) {
             outln!(
                 "  vehicle threshold {tau:.5} (vehicle density per cell; the ground truth's is {:.5})",
-                crate::pool::vehicle_cell_threshold(&grid)
+                crate::labels::vehicle_cell_threshold(&grid)
             )?;
         }
         let logs = calibration.logs;

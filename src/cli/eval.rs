@@ -14,9 +14,9 @@ use crate::eval::{
     TABLE_ATTRIBUTES,
 };
 use crate::index::build::find_logs;
+use crate::labels::Region;
 use crate::labels::{Attribute, AttributeKind};
 use crate::model::Checkpoint;
-use crate::query::Region;
 use crate::tagger::LearnedTagger;
 
 #[derive(Args, Debug)]
@@ -353,7 +353,8 @@ pub fn run(args: EvalArgs) -> Result<Outcome> {
     )?;
     writeln!(md, "|---|---:|---:|---:|---:|")?;
     for &a in main_ckpt.net.attributes().iter().filter(|a| {
-        a.kind() == AttributeKind::Discrete && crate::pool::rule(**a) == crate::pool::Rule::MaxWhereVehicle
+        a.kind() == AttributeKind::Discrete
+            && crate::labels::rule(**a) == crate::labels::Rule::MaxWhereVehicle
     }) {
         let mut row = format!("| {} |", a.name());
         for r in [Region::Intersection, Region::Crosswalk] {

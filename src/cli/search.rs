@@ -372,7 +372,7 @@ fn place_text(p: &crate::index::search::HitPlace) -> String {
 /// The place in both frames, its extent and its regions.
 fn place_detail(p: &crate::places::Place) -> String {
     let regions: Vec<&str> =
-        crate::query::Region::ALL.iter().filter(|&&r| p.in_region(r)).map(|r| r.name()).collect();
+        crate::labels::Region::ALL.iter().filter(|&&r| p.in_region(r)).map(|r| r.name()).collect();
     format!(
         "SDV frame ({:.1}, {:.1}) m, map frame ({:.1}, {:.1}) m, {:.1} x {:.1} m, in {}",
         p.x_m,
@@ -387,7 +387,7 @@ fn place_detail(p: &crate::places::Place) -> String {
 
 fn place_json(p: &crate::index::search::HitPlace) -> serde_json::Value {
     let regions: Vec<&str> =
-        crate::query::Region::ALL.iter().filter(|&&r| p.place.in_region(r)).map(|r| r.name()).collect();
+        crate::labels::Region::ALL.iter().filter(|&&r| p.place.in_region(r)).map(|r| r.name()).collect();
     json!({
         "kind": p.place.kind.name(),
         "track_id": p.place.track_id,
@@ -431,7 +431,8 @@ fn explain_no_hits(
     plan: &Plan,
     min_score: f32,
 ) -> Result<()> {
-    use crate::query::{CmpOp, ExprKind, Region};
+    use crate::labels::Region;
+    use crate::query::{CmpOp, ExprKind};
     let mut tries: Vec<String> = Vec::new();
     match searcher.nearest_miss(result, plan, min_score)? {
         Some(m) => {

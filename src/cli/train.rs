@@ -10,8 +10,9 @@ use indicatif::{ProgressBar, ProgressStyle};
 use super::Outcome;
 use crate::index::build::find_logs;
 use crate::labels::Attribute;
+use crate::model::LossConfig;
 use crate::model::{Checkpoint, EmbeddingNet, ModelConfig, TrainingRecord};
-use crate::train::{train, Dataset, LossConfig, TrainConfig};
+use crate::train::{train, Dataset, TrainConfig};
 
 #[derive(Args, Debug)]
 pub struct TrainArgs {
@@ -447,8 +448,8 @@ fn revive_dead(net: &mut EmbeddingNet, data: &Dataset, seed: u64) -> Result<()> 
     let mut maxima: std::collections::BTreeMap<String, Vec<f32>> = Default::default();
     for batch in frames.chunks(8) {
         let (lidar, map) = data.inputs(batch)?;
-        let (lidar, map) = (net.config.use_lidar.then_some(&lidar), net.config.use_map.then_some(&map));
-        for (layer, m) in net.channel_maxima(lidar, map)? {
+        let (lidar, map) = (net.config.use_lidar.then_some(lidar), net.config.use_map.then_some(map));
+        for (layer, m) in net.channel_maxima_of(lidar, map)? {
             let acc = maxima.entry(layer).or_insert_with(|| vec![f32::NEG_INFINITY; m.len()]);
             acc.iter_mut().zip(&m).for_each(|(a, b)| *a = a.max(*b));
         }

@@ -547,7 +547,7 @@ pub(crate) fn log_operations(
                 if let Some(f) = f {
                     doc.add_u64(
                         *f,
-                        schema::quantize(Column::Score(a, crate::query::Region::Full), p.value(a)),
+                        schema::quantize(Column::Score(a, crate::labels::Region::Full), p.value(a)),
                     );
                 }
             }

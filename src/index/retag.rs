@@ -20,8 +20,8 @@ use tantivy::IndexWriter;
 use super::build::{embeddings_path, log_operations};
 use super::{DirLock, Manifest, Searcher};
 use crate::labels::Attribute;
+use crate::labels::Region;
 use crate::pool::Column;
-use crate::query::Region;
 use crate::tagger::stored::LogEmbeddings;
 
 #[derive(Clone, Debug, Default)]

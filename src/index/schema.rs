@@ -337,7 +337,7 @@ pub fn quickwit_index_config() -> serde_json::Value {
         "on the log document: a hash of the log's key (the ranking's tie-break)".into(),
     ));
     for &a in Attribute::ALL.iter().filter(|&&a| crate::places::is_spatial(a)) {
-        let c = Column::Score(a, crate::query::Region::Full);
+        let c = Column::Score(a, crate::labels::Region::Full);
         fields.push(fast_array(place_field_name(a), format!("per place: {a} in steps of {}", step(c))));
     }
     json!({
@@ -356,8 +356,9 @@ pub fn quickwit_index_config() -> serde_json::Value {
 mod tests {
     use super::*;
     use crate::labels::Attribute;
+    use crate::labels::Region;
     use crate::query::plan::compare;
-    use crate::query::{CmpOp, Region};
+    use crate::query::CmpOp;
 
     #[test]
     fn quantization_round_trips_within_half_a_step() {

@@ -760,7 +760,7 @@ impl PlaceSource for IndexPlaces<'_> {
                 continue;
             }
             col.values.get_range(u64::from(rows.start), &mut buf);
-            let c = Column::Score(*a, crate::query::Region::Full);
+            let c = Column::Score(*a, crate::labels::Region::Full);
             for (p, &q) in buf.iter().enumerate() {
                 out.values[p * attributes.len() + k] = schema::dequantize(c, q);
             }
@@ -931,7 +931,7 @@ impl StoredPlaces {
         let tracks: Vec<u64> = self.track.values_for_doc(doc).collect();
         let mut values = vec![vec![0f32; Attribute::COUNT]; geoms.len()];
         for (a, col) in &self.values {
-            let c = Column::Score(*a, crate::query::Region::Full);
+            let c = Column::Score(*a, crate::labels::Region::Full);
             for (p, q) in col.values_for_doc(doc).enumerate().take(geoms.len()) {
                 values[p][a.index()] = schema::dequantize(c, q);
             }

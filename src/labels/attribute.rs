@@ -403,3 +403,22 @@ impl<'de> Deserialize<'de> for Attribute {
         s.parse().map_err(serde::de::Error::custom)
     }
 }
+
+/// How an attribute is pooled.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Rule {
+    Sum,
+    Max,
+    /// `max` of V where a vehicle is present.
+    MaxWhereVehicle,
+}
+
+/// The pooling rule of an attribute ([`crate::pool`]): a sum for densities and summed
+/// tags, the maximum over the region for map tags, else the maximum over the vehicles.
+pub fn rule(attribute: Attribute) -> Rule {
+    match (attribute.kind(), attribute.group(), attribute.pooling()) {
+        (AttributeKind::Density, _, _) | (_, _, Pooling::Sum) => Rule::Sum,
+        (_, AttributeGroup::Map, _) => Rule::Max,
+        _ => Rule::MaxWhereVehicle,
+    }
+}

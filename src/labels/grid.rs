@@ -450,3 +450,13 @@ pub fn rasterize_sdv_frame(
     let sdv = sdv_pose(frame)?;
     Some(rasterize_frame(bev, sdv, &frame.actors, tags, map, attributes))
 }
+
+/// Footprint of a typical car (4.5 m x 1.8 m), for the vehicle-presence threshold.
+pub const TYPICAL_CAR_AREA_M2: f64 = 8.0;
+
+/// τ: vehicle density on a cell above which a vehicle counts as present there. A box's
+/// density is spread so that it sums to 1, so a car puts about cell_area / 8 m² on each
+/// cell it covers; τ is a quarter of that.
+pub fn vehicle_cell_threshold(grid: &BevGrid) -> f32 {
+    (0.25 * grid.resolution_m * grid.resolution_m / TYPICAL_CAR_AREA_M2) as f32
+}

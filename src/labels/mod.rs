@@ -15,10 +15,17 @@ pub mod config;
 pub mod grid;
 mod lanes;
 pub mod observed;
+pub mod region;
 mod rules;
+mod tagged;
 
-pub use attribute::{Attribute, AttributeGroup, AttributeKind, Pooling, UnknownAttribute};
+pub use attribute::{rule, Attribute, AttributeGroup, AttributeKind, Pooling, Rule, UnknownAttribute};
 pub use config::LabelConfig;
-pub use grid::{rasterize_frame, rasterize_sdv_frame, sdv_pose, AttributeGrids, BevGrid, Grid};
+pub use grid::{
+    rasterize_frame, rasterize_sdv_frame, sdv_pose, vehicle_cell_threshold, AttributeGrids, BevGrid, Grid,
+    TYPICAL_CAR_AREA_M2,
+};
 pub use observed::{observed_actors, observed_frame};
+pub use region::Region;
 pub use rules::label_log;
+pub use tagged::{Footprint, TaggedFrame};

@@ -264,8 +264,8 @@ impl Trace {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::model::loss::{loss, loss_and_grad, LossConfig};
     use crate::model::ModelConfig;
-    use crate::train::loss::{loss, loss_and_grad, LossConfig};
     use candle_core::{DType, Device};
 
     fn max_rel_diff(a: &Tensor, b: &Tensor) -> f32 {
@@ -330,7 +330,7 @@ mod tests {
         attrs: &[Attribute],
         fused: bool,
         (v, theirs): (&Tensor, &candle_core::backprop::GradStore),
-        (targets, masks, parts): (&[f32], &[f32], &crate::train::loss::LossParts),
+        (targets, masks, parts): (&[f32], &[f32], &crate::model::loss::LossParts),
     ) {
         let cfg = LossConfig::default();
         let (targets, masks) = (targets.to_vec(), masks.to_vec());

@@ -25,7 +25,9 @@
 pub mod backprop;
 pub mod checkpoint;
 pub mod conv;
+pub mod loss;
 pub mod ops;
+mod train_step;
 
 use std::collections::BTreeMap;
 
@@ -38,6 +40,12 @@ use crate::labels::Attribute;
 use crate::raster::RasterConfig;
 
 pub use checkpoint::{Checkpoint, CheckpointError, TrainingRecord};
+pub use loss::{LossConfig, LossParts};
+pub use train_step::{train_step, Adam, Input, StepBatch, StepSettings};
+
+/// The error of the network's operations (candle's), for the callers outside `model`,
+/// which name no candle type.
+pub type Error = candle_core::Error;
 
 /// Stages per backbone: the header merges the first three exactly ([`ops::merge`]); each
 /// stage past them is added into the one before it ([`ops::add_up2`]).
@@ -260,7 +268,7 @@ pub struct Calibration {
     pub attributes: BTreeMap<Attribute, AttributeCalibration>,
     /// The vehicle density on a cell at which the tagger reads its vehicle tags
     /// ([`crate::tagger::Tagger::vehicle_threshold`]), chosen with the offsets; `None`:
-    /// the ground truth's ([`crate::pool::vehicle_cell_threshold`]).
+    /// the ground truth's ([`crate::labels::vehicle_cell_threshold`]).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub vehicle_threshold: Option<f32>,
 }
@@ -510,6 +518,23 @@ impl EmbeddingNet {
         Ok((e, v))
     }
 
+    /// [`EmbeddingNet::embed_and_values_f16`] on plain inputs, handing E and V (`(De, B, H,
+    /// W)` and `(attributes, B, H, W)`, flattened) to `f`: the learned tagger's network
+    /// call. The inputs are dropped once the network has run.
+    pub fn with_embed_and_values_f16<R>(
+        &self,
+        lidar: Option<Input>,
+        map: Option<Input>,
+        attributes: &[Attribute],
+        f: impl FnOnce(&[f32], &[f32]) -> R,
+    ) -> Result<R> {
+        let lidar = lidar.map(Input::into_tensor).transpose()?;
+        let map = map.map(Input::into_tensor).transpose()?;
+        let (e, v) = self.embed_and_values_f16(lidar.as_ref(), map.as_ref(), attributes)?;
+        drop((lidar, map));
+        ops::with_f32(&e, |e_flat| ops::with_f32(&v, |v_flat| f(e_flat, v_flat)))?
+    }
+
     fn embed_rounded(&self, lidar: Option<&Tensor>, map: Option<&Tensor>, f16: bool) -> Result<Tensor> {
         let inputs = self.inputs(lidar, map)?;
         let mut scales = None;
@@ -725,6 +750,17 @@ impl EmbeddingNet {
             }
         }
         Ok(out)
+    }
+
+    /// [`EmbeddingNet::channel_maxima`] on plain inputs.
+    pub fn channel_maxima_of(
+        &self,
+        lidar: Option<Input>,
+        map: Option<Input>,
+    ) -> Result<BTreeMap<String, Vec<f32>>> {
+        let lidar = lidar.map(Input::into_tensor).transpose()?;
+        let map = map.map(Input::into_tensor).transpose()?;
+        self.channel_maxima(lidar.as_ref(), map.as_ref())
     }
 
     /// Re-initialises the dead channels (largest output <= 0 in `maxima`, from

@@ -716,9 +716,9 @@ mod tests {
         for &(a, x) in values {
             v[a.index()] = x;
         }
-        let mut regions = crate::places::region_bit(crate::query::Region::Full);
+        let mut regions = crate::places::region_bit(crate::labels::Region::Full);
         if front {
-            regions |= crate::places::region_bit(crate::query::Region::Front);
+            regions |= crate::places::region_bit(crate::labels::Region::Front);
         }
         Place {
             kind: PlaceKind::Vehicle,

@@ -13,15 +13,16 @@ pub mod eval;
 mod lexer;
 mod parser;
 pub mod plan;
-mod region;
 
 use std::fmt;
 
+/// The region names are the catalogue's ([`crate::labels::Region`]); the query
+/// language's callers find them here too.
+pub use crate::labels::Region;
 pub use ast::{CmpOp, Comparison, Duration, Expr, ExprKind, RegionRef, SeqOp, Span};
 pub use error::{column, ErrorKind, QueryError};
 pub use parser::parse_syntax;
 pub use plan::{Plan, Support};
-pub use region::Region;
 
 /// Longest accepted query, in bytes.
 pub const MAX_QUERY_BYTES: usize = 4096;

@@ -418,7 +418,7 @@ fn region_list() -> String {
 
 /// The closest attribute or region to an unknown operand name.
 fn suggestion(name: &str) -> Option<String> {
-    use super::region::{edit_distance, normalize};
+    use crate::labels::attribute::{edit_distance, normalize};
     let key = normalize(name);
     let attr = Attribute::nearest(name).map(|a| {
         let d = std::iter::once(a.name())

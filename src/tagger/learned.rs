@@ -11,16 +11,14 @@
 //! them, and the next batch is rasterized while the network runs on this one.
 //! Pure: the checkpoint is loaded by the caller.
 
-use candle_core::{Device, Tensor};
 use rayon::prelude::*;
 
 use super::stored::{FrameEmbeddings, LogEmbeddings};
 use super::{TagError, TaggedFrame, Tagger};
+use crate::labels::Region;
 use crate::labels::{Attribute, AttributeGrids, AttributeGroup, AttributeKind, BevGrid, Grid};
 use crate::log::{Log, Nanos};
-use crate::model::ops::with_f32;
-use crate::model::Checkpoint;
-use crate::query::Region;
+use crate::model::{Checkpoint, Input};
 use crate::raster::{rasterize_lidar_into, rasterize_map_into, MapChannel};
 use crate::regions::{all_region_masks, Mask};
 
@@ -39,8 +37,8 @@ fn frame_planes(buf: &mut [f32], b: usize, plane: usize) -> Vec<Vec<&mut [f32]>>
 struct Batch<'t> {
     times: &'t [Nanos],
     poses: Vec<crate::geom::Pose2>,
-    lidar: Option<Tensor>,
-    map: Option<Tensor>,
+    lidar: Option<Input>,
+    map: Option<Input>,
 }
 
 /// Frames per network call.
@@ -112,14 +110,14 @@ impl LearnedTagger {
         }
         let mut stored =
             keep.then(|| LogEmbeddings::new(&self.checkpoint, self.grid(), self.vehicle_threshold()));
-        let network = |e: candle_core::Error| unusable(format!("network: {e}"));
+        let network = |e: crate::model::Error| unusable(format!("network: {e}"));
         // The next batch is rasterized while the network runs on this one: both share the
         // thread pool, and rasterizing fills the network's idle moments (its small layers
         // and the syncs between layers).
         let chunks: Vec<&[Nanos]> = times.chunks(self.batch.max(1)).collect();
         let mut next = chunks.first().map(|c| self.rasterize_batch(log, c));
         for i in 0..chunks.len() {
-            let batch = next.take().expect("each batch is rasterized before its turn").map_err(network)?;
+            let batch = next.take().expect("each batch is rasterized before its turn");
             let (tagged, following) = rayon::join(
                 || self.tag_batch(log, batch, keep),
                 || chunks.get(i + 1).map(|c| self.rasterize_batch(log, c)),
@@ -135,7 +133,7 @@ impl LearnedTagger {
     }
 
     /// The network's inputs for these timesteps.
-    fn rasterize_batch<'t>(&self, log: &Log, times: &'t [Nanos]) -> candle_core::Result<Batch<'t>> {
+    fn rasterize_batch<'t>(&self, log: &Log, times: &'t [Nanos]) -> Batch<'t> {
         let net = &self.checkpoint.net;
         let r = &net.raster;
         let map = log.map.as_ref();
@@ -161,16 +159,15 @@ impl LearnedTagger {
             if let (true, Some(map)) = (map_c > 0, map) {
                 rasterize_map_into(map, sdv, &r.input, mp);
                 for p in mp.iter_mut() {
-                    crate::train::dataset::quantize_map_in_place(p);
+                    crate::raster::quantize_map_in_place(p);
                 }
             }
         });
         drop(planes);
         let shape = |c| (c, b, r.input.rows, r.input.cols);
-        let lidar =
-            (lidar_c > 0).then(|| Tensor::from_vec(lidar_buf, shape(lidar_c), &Device::Cpu)).transpose()?;
-        let map_t = (map_c > 0).then(|| Tensor::from_vec(map_buf, shape(map_c), &Device::Cpu)).transpose()?;
-        Ok(Batch { times, poses, lidar, map: map_t })
+        let lidar = (lidar_c > 0).then(|| Input::new(lidar_buf, shape(lidar_c)));
+        let map_t = (map_c > 0).then(|| Input::new(map_buf, shape(map_c)));
+        Batch { times, poses, lidar, map: map_t }
     }
 
     /// The network on a rasterized batch, and each frame's grids (and stored embeddings
@@ -180,17 +177,13 @@ impl LearnedTagger {
         log: &Log,
         batch: Batch<'_>,
         keep: bool,
-    ) -> candle_core::Result<(Vec<TaggedFrame>, Option<Vec<FrameEmbeddings>>)> {
+    ) -> Result<(Vec<TaggedFrame>, Option<Vec<FrameEmbeddings>>), crate::model::Error> {
         let net = &self.checkpoint.net;
         let r = &net.raster;
         let map = log.map.as_ref();
         let Batch { times, poses, lidar, map: map_t } = batch;
         let b = times.len();
-        // E at the precision stored embeddings keep, and V = E . a of it for every attribute
-        // and frame (out of the fused header's pass where it runs).
         let attrs = net.attributes();
-        let (e, v) = net.embed_and_values_f16(lidar.as_ref(), map_t.as_ref(), attrs)?;
-        drop((lidar, map_t));
         let offsets: Vec<f32> = attrs.iter().map(|&a| net.logit_offset(a)).collect();
         let g = r.output;
         let pixels = g.rows * g.cols;
@@ -240,7 +233,9 @@ impl LearnedTagger {
                 })
                 .collect()
         };
-        let out = with_f32(&e, |e_flat| with_f32(&v, |v_flat| per_frame(e_flat, v_flat)))??;
+        // E at the precision stored embeddings keep, and V = E . a of it for every attribute
+        // and frame (out of the fused header's pass where it runs).
+        let out = net.with_embed_and_values_f16(lidar, map_t, attrs, per_frame)?;
         let (frames, kept): (Vec<TaggedFrame>, Vec<Option<FrameEmbeddings>>) = out.into_iter().unzip();
         Ok((frames, keep.then(|| kept.into_iter().flatten().collect())))
     }
@@ -291,7 +286,7 @@ impl Tagger for LearnedTagger {
             .calibration
             .as_ref()
             .and_then(|c| c.vehicle_threshold)
-            .unwrap_or_else(|| crate::pool::vehicle_cell_threshold(&self.grid()))
+            .unwrap_or_else(|| crate::labels::vehicle_cell_threshold(&self.grid()))
     }
 
     fn model_id(&self) -> Option<String> {

@@ -12,22 +12,11 @@ mod track;
 pub use learned::{sigmoid, LearnedTagger};
 pub use track::TrackTagger;
 
-use crate::geom::Pose2;
-use crate::labels::{Attribute, AttributeGrids, BevGrid};
+/// What a tagger makes of a timestep; the type lives beside the grids it holds.
+pub use crate::labels::TaggedFrame;
+use crate::labels::{Attribute, BevGrid};
 use crate::log::read::ReadOptions;
-use crate::log::{Log, Nanos};
-
-/// V at one timestep: a grid per attribute, in the SDV's frame at `sdv`.
-#[derive(Clone, Debug)]
-pub struct TaggedFrame {
-    pub time: Nanos,
-    /// The SDV's pose in the map frame.
-    pub sdv: Pose2,
-    pub grids: AttributeGrids,
-    /// The tracked vehicles behind the grids, for a tagger with tracks: the places of
-    /// [`crate::places`]. None: the places are blobs of the vehicle density.
-    pub footprints: Option<Vec<crate::places::Footprint>>,
-}
+use crate::log::Log;
 
 #[derive(Debug, thiserror::Error)]
 pub enum TagError {
@@ -62,10 +51,10 @@ pub trait Tagger: Send + Sync {
         None
     }
     /// The vehicle density on a cell at which pooling counts a vehicle as present there
-    /// and reads the vehicle tags ([`crate::pool`]): [`crate::pool::vehicle_cell_threshold`]
+    /// and reads the vehicle tags ([`crate::pool`]): [`crate::labels::vehicle_cell_threshold`]
     /// for a tagger that draws boxes; a learned tagger's calibration may choose another.
     fn vehicle_threshold(&self) -> f32 {
-        crate::pool::vehicle_cell_threshold(&self.grid())
+        crate::labels::vehicle_cell_threshold(&self.grid())
     }
     /// One frame per timestep of the log, in time order.
     fn tag(&self, log: &Log) -> Result<Vec<TaggedFrame>, TagError>;

@@ -3,7 +3,7 @@
 //! (the paper: embeddings "precomputed and stored for fast on-demand tagging").
 //!
 //! Pooling reads the values of vehicle tags only where a vehicle is (by the tagger's own
-//! vehicle density) and of map tags only inside intersections ([`crate::pool::rule`]). So
+//! vehicle density) and of map tags only inside intersections ([`crate::labels::rule`]). So
 //! a frame keeps E (f16, the precision the tagger itself uses) at those pixels, with a byte
 //! of flags per pixel: which regions contain it, and whether it is a vehicle or an
 //! intersection pixel (a vehicle pixel: the tagger's vehicle density at least its vehicle
@@ -30,11 +30,11 @@ use serde::{Deserialize, Serialize};
 
 use super::learned::sigmoid;
 use crate::cursor::Cursor;
+use crate::labels::Region;
+use crate::labels::{rule, Rule};
 use crate::labels::{Attribute, AttributeGrids, AttributeGroup, AttributeKind, BevGrid};
 use crate::log::Nanos;
 use crate::model::Checkpoint;
-use crate::pool::{rule, Rule};
-use crate::query::Region;
 use crate::regions::Mask;
 
 const MAGIC: &[u8; 4] = b"SDVE";

@@ -6,8 +6,8 @@ use std::collections::HashMap;
 
 use crate::geom::{Point, Pose2};
 use crate::labels::grid::actor_footprint;
+use crate::labels::Footprint;
 use crate::log::{ActorState, ActorTags, Log, TagFrame};
-use crate::places::Footprint;
 
 /// Tags from `/ground_truth/actors` (or any tracks in that form). The log's own
 /// `/ground_truth/tags` are used when they cover every actor frame; otherwise the tags are

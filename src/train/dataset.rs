@@ -7,13 +7,13 @@
 
 use std::path::{Path, PathBuf};
 
-use candle_core::{Device, Result as CandleResult, Tensor};
 use rayon::prelude::*;
 
 use crate::labels::{Attribute, AttributeKind};
 use crate::log::read::{read_log, ReadOptions};
 use crate::log::{Log, Nanos};
-use crate::raster::{rasterize_lidar, rasterize_map, targets, RasterConfig};
+use crate::model::Input;
+use crate::raster::{dequantize_map, quantize_map, rasterize_lidar, rasterize_map, targets, RasterConfig};
 use crate::tagger::TrackTagger;
 
 /// One rasterized training frame.
@@ -70,53 +70,8 @@ impl Packed {
     }
 }
 
-fn unpacked(p: &Packed) -> CandleResult<Vec<u8>> {
-    p.unpack().map_err(|e| candle_core::Error::Msg(format!("a training frame's plane: {e}")))
-}
-
-/// Map values are in [-1, 2] (direction cosines and sines, speed limits up to 60 m/s):
-/// `round((v + 1) / 3 * 255)` clamped to a byte (NaN to 0).
-fn quantize_map(v: f32) -> u8 {
-    quantized_byte(v) as u8
-}
-
-/// [`quantize_map`]'s byte as an i32. `f32::round` (half away from zero) is a libm call on
-/// the baseline x86-64 target and was most of the time: rounded by hand instead, the same
-/// bytes, and without branches, through an i32 (x86 converts vectors of floats to i32,
-/// not to u32), so that loops over planes vectorize.
-#[inline(always)]
-fn quantized_byte(v: f32) -> i32 {
-    let q = ((v + 1.0) / 3.0 * 255.0).clamp(0.0, 255.0);
-    let t = q as i32;
-    // Exact: q and its integer part are at most 255. NaN stays NaN through the clamp, casts
-    // to 0 and compares false.
-    t + i32::from(q - t as f32 >= 0.5)
-}
-
-fn dequantize_map(q: u8) -> f32 {
-    DEQUANTIZED[usize::from(q)]
-}
-
-/// `q / 255 * 3 - 1` for every byte, computed at compile time (the same IEEE operations):
-/// a table lookup instead of a division per value.
-const DEQUANTIZED: [f32; 256] = {
-    let mut t = [0f32; 256];
-    let mut q = 0;
-    while q < 256 {
-        t[q] = q as f32 / 255.0 * 3.0 - 1.0;
-        q += 1;
-    }
-    t
-};
-
-/// The map tensor as the network sees it at training time: every value passed through the
-/// byte quantization (`dequantize_map(quantize_map(v))`), so that inference matches. In
-/// place, in a loop that vectorizes: the table's formula instead of its lookup, the same
-/// bits (tested).
-pub fn quantize_map_in_place(values: &mut [f32]) {
-    for v in values {
-        *v = quantized_byte(*v) as f32 / 255.0 * 3.0 - 1.0;
-    }
+fn unpacked(p: &Packed) -> anyhow::Result<Vec<u8>> {
+    p.unpack().map_err(|e| anyhow::anyhow!("a training frame's plane: {e}"))
 }
 
 fn set_bit(bits: &mut [u8], i: usize) {
@@ -262,7 +217,7 @@ impl Dataset {
     }
 
     /// The inputs of a batch: LiDAR `(channels, B, H, W)` and map `(15, B, H, W)`.
-    pub fn inputs(&self, batch: &[usize]) -> CandleResult<(Tensor, Tensor)> {
+    pub fn inputs(&self, batch: &[usize]) -> anyhow::Result<(Input, Input)> {
         let r = &self.raster;
         let plane = r.input.rows * r.input.cols;
         let lc = r.lidar_channels();
@@ -276,17 +231,17 @@ impl Dataset {
                 let s = &self.samples[i];
                 let (bits, bytes) = (unpacked(&s.lidar)?, unpacked(&s.map)?);
                 if bits.len() * 8 < lc * plane || bytes.len() < mc * plane {
-                    return Err(candle_core::Error::Msg(format!(
+                    return Err(anyhow::anyhow!(
                         "training frame {i} was rasterized on another grid ({} LiDAR bits, {} map bytes; {} and {} expected)",
                         bits.len() * 8,
                         bytes.len(),
                         lc * plane,
                         mc * plane
-                    )));
+                    ));
                 }
                 Ok((bits, bytes))
             })
-            .collect::<CandleResult<_>>()?;
+            .collect::<anyhow::Result<_>>()?;
         // Then every (channel, frame) plane of the `(C, B, H, W)` tensors.
         let mut lidar = vec![0f32; lc * b * plane];
         lidar.chunks_mut(plane.max(1)).enumerate().for_each(|(cj, dst)| {
@@ -313,15 +268,12 @@ impl Dataset {
             }
         });
         let dims = (r.input.rows, r.input.cols);
-        Ok((
-            Tensor::from_vec(lidar, (lc, b, dims.0, dims.1), &Device::Cpu)?,
-            Tensor::from_vec(map, (mc, b, dims.0, dims.1), &Device::Cpu)?,
-        ))
+        Ok((Input::new(lidar, (lc, b, dims.0, dims.1)), Input::new(map, (mc, b, dims.0, dims.1))))
     }
 
     /// Targets and masks of a batch for these attributes: two `(attributes, B, H, W)`
     /// arrays, flattened.
-    pub fn targets(&self, batch: &[usize], attributes: &[Attribute]) -> CandleResult<(Vec<f32>, Vec<f32>)> {
+    pub fn targets(&self, batch: &[usize], attributes: &[Attribute]) -> anyhow::Result<(Vec<f32>, Vec<f32>)> {
         let pixels = self.raster.output.rows * self.raster.output.cols;
         let b = batch.len();
         let mut t = vec![0f32; attributes.len() * b * pixels];
@@ -338,11 +290,11 @@ impl Dataset {
             for (k, a) in attributes.iter().enumerate() {
                 let base = a.index() * pixels;
                 if mask.len() * 8 < base + pixels {
-                    return Err(candle_core::Error::Msg(format!(
+                    return Err(anyhow::anyhow!(
                         "training frame {i} has masks for {} pixels, {} expected",
                         mask.len() * 8,
                         Attribute::ALL.len() * pixels
-                    )));
+                    ));
                 }
                 let dst = &mut m[(k * b + j) * pixels..][..pixels];
                 for (p, d) in dst.iter_mut().enumerate() {
@@ -436,10 +388,7 @@ mod tests {
             let data = Dataset { raster, logs: vec![PathBuf::from("a.mcap")], samples, skipped: Vec::new() };
             let batch = [2, 0, 2, 1];
             let (lidar, map) = data.inputs(&batch).unwrap();
-            let (lidar, map) = (
-                lidar.flatten_all().unwrap().to_vec1::<f32>().unwrap(),
-                map.flatten_all().unwrap().to_vec1::<f32>().unwrap(),
-            );
+            let (lidar, map) = (lidar.values, map.values);
             let b = batch.len();
             for (j, &seed) in batch.iter().enumerate() {
                 let (bits, bytes) = frame(seed);
@@ -455,33 +404,6 @@ mod tests {
                     }
                 }
             }
-        }
-    }
-
-    #[test]
-    fn the_dequantization_table_is_the_formula() {
-        for q in 0..=255u8 {
-            assert_eq!(dequantize_map(q).to_bits(), (f32::from(q) / 255.0 * 3.0 - 1.0).to_bits(), "{q}");
-        }
-    }
-
-    #[test]
-    fn map_quantization_rounds_like_f32_round() {
-        let reference = |v: f32| (((v + 1.0) / 3.0 * 255.0).round()).clamp(0.0, 255.0) as u8;
-        let mut values: Vec<f32> = (-3000..=9000).map(|i| i as f32 / 2000.0).collect();
-        // Every byte's boundary, and the float on either side of it.
-        for k in 0..=256 {
-            let v = (k as f32 - 0.5) / 255.0 * 3.0 - 1.0;
-            values.extend([v, v.next_down(), v.next_up()]);
-        }
-        values.extend([f32::NAN, f32::INFINITY, f32::NEG_INFINITY, 1e30, -1e30, 0.0, -0.0]);
-        for &v in &values {
-            assert_eq!(quantize_map(v), reference(v), "{v}");
-        }
-        let mut in_place = values.clone();
-        quantize_map_in_place(&mut in_place);
-        for (v, q) in values.iter().zip(&in_place) {
-            assert_eq!(q.to_bits(), dequantize_map(quantize_map(*v)).to_bits(), "{v}");
         }
     }
 }

@@ -5,7 +5,8 @@
 //!   the stage on the sampled frames.
 //! - **Two stages**: densities first (the backbone and the density rows of A), then every
 //!   attribute. Each stage has a linear warm-up then a cosine decay of the learning rate.
-//! - **Adam**, implemented here so that its moments are saved with the checkpoint.
+//! - **Adam** ([`crate::model::Adam`]), implemented so that its moments are saved with the
+//!   checkpoint.
 //! - **Resume**: the output directory holds the checkpoint, the optimizer's moments and
 //!   the step; training continues from there and takes exactly the steps an uninterrupted
 //!   run would (the batch of step `s` depends only on the seed and `s`).
@@ -16,22 +17,21 @@
 
 pub mod dataset;
 pub mod frames;
-pub mod loss;
 
-use std::collections::BTreeMap;
 use std::path::Path;
 use std::time::Instant;
 
-use candle_core::{Tensor, Var};
 use rand::seq::SliceRandom;
 use rand::SeedableRng;
 use serde::{Deserialize, Serialize};
 
 pub use dataset::Dataset;
-pub use loss::{LossConfig, LossParts};
 
 use crate::labels::{Attribute, AttributeKind};
-use crate::model::{checkpoint, EmbeddingNet, TrainingRecord};
+use crate::model::{
+    checkpoint, train_step, Adam, EmbeddingNet, LossConfig, LossParts, StepBatch, StepSettings,
+    TrainingRecord,
+};
 
 pub const OPTIMIZER_FILE: &str = "optimizer.safetensors";
 pub const TRAINER_FILE: &str = "trainer.json";
@@ -87,73 +87,6 @@ impl TrainConfig {
             1 => self.attributes.iter().copied().filter(|a| a.kind() == AttributeKind::Density).collect(),
             _ => self.attributes.clone(),
         }
-    }
-}
-
-/// Adam with bias correction; moments by parameter name.
-#[derive(Default)]
-pub struct Adam {
-    pub beta1: f64,
-    pub beta2: f64,
-    pub eps: f64,
-    moments: BTreeMap<String, (Tensor, Tensor, u64)>,
-}
-
-impl Adam {
-    pub fn new() -> Adam {
-        Adam { beta1: 0.9, beta2: 0.999, eps: 1e-8, moments: BTreeMap::new() }
-    }
-
-    pub fn step(
-        &mut self,
-        vars: &[(String, Var)],
-        grads: &BTreeMap<String, Tensor>,
-        lr: f64,
-    ) -> candle_core::Result<()> {
-        for (name, var) in vars {
-            let Some(g) = grads.get(name) else { continue };
-            let (m, v, t) = match self.moments.remove(name) {
-                Some(x) => x,
-                None => (g.zeros_like()?, g.zeros_like()?, 0),
-            };
-            let t = t + 1;
-            let m = ((m * self.beta1)? + (g * (1.0 - self.beta1))?)?;
-            let v = ((v * self.beta2)? + (g.sqr()? * (1.0 - self.beta2))?)?;
-            let mhat = (&m / (1.0 - self.beta1.powi(t as i32)))?;
-            let vhat = (&v / (1.0 - self.beta2.powi(t as i32)))?;
-            let update = (mhat / (vhat.sqrt()? + self.eps)?)?;
-            var.set(&(var.as_tensor() - (update * lr)?)?.detach())?;
-            self.moments.insert(name.clone(), (m.detach(), v.detach(), t));
-        }
-        Ok(())
-    }
-
-    fn save(&self, path: &Path) -> candle_core::Result<()> {
-        let mut tensors = std::collections::HashMap::new();
-        for (name, (m, v, t)) in &self.moments {
-            tensors.insert(format!("m.{name}"), m.clone());
-            tensors.insert(format!("v.{name}"), v.clone());
-            tensors.insert(format!("t.{name}"), Tensor::new(&[*t as f32], m.device())?);
-        }
-        let tmp = path.with_extension("tmp");
-        candle_core::safetensors::save(&tensors, &tmp)?;
-        std::fs::rename(&tmp, path)?;
-        Ok(())
-    }
-
-    fn load(path: &Path) -> candle_core::Result<Adam> {
-        let tensors = candle_core::safetensors::load(path, &candle_core::Device::Cpu)?;
-        let mut adam = Adam::new();
-        for (key, m) in &tensors {
-            let Some(name) = key.strip_prefix("m.") else { continue };
-            let v = tensors.get(&format!("v.{name}"));
-            let t = tensors.get(&format!("t.{name}"));
-            if let (Some(v), Some(t)) = (v, t) {
-                let t = t.to_vec1::<f32>()?[0] as u64;
-                adam.moments.insert(name.to_string(), (m.clone(), v.clone(), t));
-            }
-        }
-        Ok(adam)
     }
 }
 
@@ -281,7 +214,7 @@ pub fn train(
     // A step's batch: its attributes, inputs, targets and masks (none for a step with
     // nothing to train: stage 1 without densities). Which frames depends on the seed and
     // the step alone.
-    let draw = |step: usize| -> anyhow::Result<Option<Batch>> {
+    let draw = |step: usize| -> anyhow::Result<Option<StepBatch>> {
         let (stage, _, _) = cfg.stage_of(step);
         let frames = &stage_frames[usize::from(stage - 1)];
         let attrs: Vec<Attribute> = frames.iter().map(|(a, _)| *a).collect();
@@ -291,7 +224,7 @@ pub fn train(
         let batch = sample_batch(cfg.seed, step, cfg.batch, frames);
         let (lidar, map) = data.inputs(&batch)?;
         let (targets, masks) = data.targets(&batch, &attrs)?;
-        Ok(Some(Batch { attrs, lidar, map, targets, masks }))
+        Ok(Some(StepBatch { attributes: attrs, lidar, map, targets, masks }))
     };
     // The batch of the step to come; an error drawing it surfaces at that step, after this
     // one is recorded (and saved, if it is a saving step).
@@ -304,7 +237,8 @@ pub fn train(
         // the network's parallel passes leave the cores idle where they join.
         let (trained, upcoming) = std::thread::scope(|scope| {
             let upcoming = (step + 1 < end).then(|| scope.spawn(|| draw(step + 1)));
-            let trained = drawn.map(|b| train_step(net, &mut adam, b, cfg, lr));
+            let settings = StepSettings { loss: &cfg.loss, freeze_backbone: cfg.freeze_backbone, lr };
+            let trained = drawn.map(|b| train_step(net, &mut adam, b, settings).map_err(anyhow::Error::from));
             (trained, upcoming.map(|h| h.join()))
         });
         next = match upcoming {
@@ -331,40 +265,6 @@ pub fn train(
         seconds_here: t0.elapsed().as_secs_f64(),
         final_loss: mean(&recent),
     })
-}
-
-/// One step's batch (`train`'s `draw`).
-struct Batch {
-    attrs: Vec<Attribute>,
-    lidar: Tensor,
-    map: Tensor,
-    targets: Vec<f32>,
-    masks: Vec<f32>,
-}
-
-/// One training step on `batch` at learning rate `lr`: the forward pass, the loss, the
-/// network's own backward pass (`model::backprop`, not candle's autograd) and Adam.
-fn train_step(
-    net: &EmbeddingNet,
-    adam: &mut Adam,
-    batch: Batch,
-    cfg: &TrainConfig,
-    lr: f64,
-) -> anyhow::Result<loss::LossParts> {
-    let Batch { attrs, lidar, map, targets, masks } = batch;
-    let trace = net.forward_traced(Some(&lidar), Some(&map), &attrs)?;
-    let (parts, grad_v) = loss::loss_and_grad(trace.values(), targets, masks, &attrs, &cfg.loss)?;
-    let grads = trace.backward(net, &grad_v, !cfg.freeze_backbone)?;
-    let mut trainable: Vec<(String, Var)> = Vec::new();
-    for (name, var) in net.params() {
-        let is_row = name.starts_with("attribute.");
-        let row_trained = attrs.iter().any(|&a| crate::model::attribute_param(a) == *name);
-        if (is_row && row_trained) || (!is_row && !cfg.freeze_backbone) {
-            trainable.push((name.clone(), var.clone()));
-        }
-    }
-    adam.step(&trainable, &grads, lr)?;
-    Ok(parts)
 }
 
 fn mean(x: &[f64]) -> f64 {

@@ -1,6 +1,6 @@
 //! The named regions of the SDV's surroundings that a query can scope to (`IN front`).
 
-pub(crate) use crate::labels::attribute::{edit_distance, normalize};
+use super::attribute::{edit_distance, normalize};
 use std::fmt;
 
 /// A region of the bird's-eye-view grid around the SDV.
