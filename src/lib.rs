@@ -14,6 +14,8 @@ pub mod geom;
 pub mod index;
 pub mod inspect;
 pub mod labels;
+#[cfg(test)]
+mod layers;
 pub mod log;
 pub mod model;
 pub mod places;
