@@ -150,23 +150,11 @@ def write_declared(path, declared):
         f.write(MAGIC + header() + record(0x06, body) + footer() + MAGIC)
 
 
-def write_at_limit(path, chunks=12):
-    # One attachment-free chunk of 512 MiB of zero-length padding records would be legal
-    # MCAP, but zeros are not records: a chunk whose records are one message of 512 MiB.
-    size = 512 * MIB
+def write_blob_chunks(path, chunk_bytes, chunks):
+    """`chunks` zstd chunks of `chunk_bytes` uncompressed each, one zero-filled message in
+    each (zeros alone are not records)."""
     sch = schema(1, "bytes", "", b"")
-    payload = size - 9 - 2 - 4 - 8 - 8
-    chunk = zeros_chunk(message_header(1, 0, payload), payload, 0)
-    with open(path, "wb") as f:
-        f.write(MAGIC + header() + sch + channel(1, 1, "/blob", "binary"))
-        for _ in range(chunks):
-            f.write(chunk)
-        f.write(footer() + MAGIC)
-
-
-def write_many_chunks(path, chunks=20_000):
-    sch = schema(1, "bytes", "", b"")
-    payload = MIB - 9 - 2 - 4 - 8 - 8
+    payload = chunk_bytes - 9 - 2 - 4 - 8 - 8
     chunk = zeros_chunk(message_header(1, 0, payload), payload, 0)
     with open(path, "wb") as f:
         f.write(MAGIC + header() + sch + channel(1, 1, "/blob", "binary"))
@@ -272,8 +260,8 @@ def main():
     write_clouds(os.path.join(out, "zeros-foxglove.mcap"), "foxglove", mb)
     write_clouds(os.path.join(out, "zeros-ros2.mcap"), "ros2", mb)
     write_declared(os.path.join(out, "declared-1gib.mcap"), 1 << 30)
-    write_at_limit(os.path.join(out, "at-limit.mcap"))
-    write_many_chunks(os.path.join(out, "many-chunks.mcap"))
+    write_blob_chunks(os.path.join(out, "at-limit.mcap"), 512 * MIB, 12)
+    write_blob_chunks(os.path.join(out, "many-chunks.mcap"), MIB, 20_000)
 
 
 if __name__ == "__main__":
