@@ -313,6 +313,7 @@ pub fn read_log_detailed(path: &Path, options: &ReadOptions) -> Result<ReadLog, 
         ratio: options.expansion.chunk_ratio,
         budget: Budget::new(options.expansion.chunk_budget(file_size), options.expansion.chunk_ratio),
         buf: Vec::new(),
+        zstd: None,
     };
     let decoded_bytes =
         Budget::new(options.expansion.cloud_budget(file_size), options.expansion.cloud_factor);
@@ -418,6 +419,8 @@ struct Chunks {
     budget: Budget,
     /// The last chunk's records, decompressed (reused between chunks).
     buf: Vec<u8>,
+    /// The zstd context, made at the first zstd chunk and reused for the others.
+    zstd: Option<zstd::bulk::Decompressor<'static>>,
 }
 
 impl Chunks {
@@ -455,7 +458,12 @@ impl Chunks {
             "zstd" => {
                 self.buf.clear();
                 self.buf.reserve(size);
-                let mut d = zstd::bulk::Decompressor::new().map_err(|e| format!("zstd: {e}"))?;
+                let d = match &mut self.zstd {
+                    Some(d) => d,
+                    None => {
+                        self.zstd.insert(zstd::bulk::Decompressor::new().map_err(|e| format!("zstd: {e}"))?)
+                    }
+                };
                 d.decompress_to_buffer(data, &mut self.buf).map_err(|e| {
                     format!("a zstd chunk does not decompress to its declared {size} bytes: {e}")
                 })?;
