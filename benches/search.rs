@@ -460,6 +460,8 @@ fn generate(i: usize) -> ScoredLog {
         frame_ms: FRAME_NS / 1_000_000,
         duration_ms: STEPS as u64 * FRAME_NS / 1_000_000,
         tagger: "track".to_string(),
+        model: None,
+        has_map: true,
         tracks: Vec::new(),
     };
     ScoredLog { meta, frames }

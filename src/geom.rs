@@ -115,6 +115,38 @@ impl Pose3 {
         ]
     }
 
+    /// The same transform with its quaternion scaled to unit length (recorders round
+    /// them); the identity rotation for a zero or non-finite one.
+    pub fn normalized(&self) -> Pose3 {
+        let n = self.rotation.iter().map(|v| v * v).sum::<f64>().sqrt();
+        let rotation =
+            if n.is_finite() && n > 1e-9 { self.rotation.map(|v| v / n) } else { [0.0, 0.0, 0.0, 1.0] };
+        Pose3 { translation: self.translation, rotation }
+    }
+
+    /// The transform a fraction `f` of the way from `self` to `other`: translation
+    /// interpolated linearly, rotation along the shorter great arc (slerp).
+    pub fn interpolate(&self, other: &Pose3, f: f64) -> Pose3 {
+        let lerp = |a: f64, b: f64| a + (b - a) * f;
+        let t = [0, 1, 2].map(|i| lerp(self.translation[i], other.translation[i]));
+        let a = self.rotation;
+        let mut b = other.rotation;
+        let mut dot: f64 = (0..4).map(|i| a[i] * b[i]).sum();
+        if dot < 0.0 {
+            b = b.map(|v| -v);
+            dot = -dot;
+        }
+        let rotation = if dot > 0.9995 {
+            // Nearly the same rotation: the linear blend, normalised, is exact enough.
+            [0, 1, 2, 3].map(|i| lerp(a[i], b[i]))
+        } else {
+            let theta = dot.clamp(-1.0, 1.0).acos();
+            let (wa, wb) = (((1.0 - f) * theta).sin() / theta.sin(), (f * theta).sin() / theta.sin());
+            [0, 1, 2, 3].map(|i| wa * a[i] + wb * b[i])
+        };
+        Pose3 { translation: t, rotation }.normalized()
+    }
+
     pub fn inverse(&self) -> Pose3 {
         let [x, y, z, w] = self.rotation;
         let conj = [-x, -y, -z, w];

@@ -57,6 +57,12 @@ pub struct LogSummary {
     pub mean_points_per_sweep: f64,
     pub has_intensity: bool,
     pub ego_poses: usize,
+    /// The map, SDV and LiDAR frames the poses were resolved in.
+    pub frames: [Option<String>; 3],
+    /// Why the log has no poses or LiDAR mounting, where it lacks them.
+    pub pose_note: Option<String>,
+    /// Sweeps left out: no transform from their frame to the LiDAR's.
+    pub dropped_sweeps: usize,
     pub map: Option<MapSummary>,
     /// Distinct tracks by class.
     pub tracks: BTreeMap<String, usize>,
@@ -142,6 +148,9 @@ pub fn summarize(path: &Path, read: &ReadLog) -> LogSummary {
         },
         has_intensity: log.sweeps.iter().any(|s| s.intensity.is_some()),
         ego_poses: log.ego_poses.len(),
+        frames: [read.frames.0.clone(), read.frames.1.clone(), read.frames.2.clone()],
+        pose_note: log.pose_note.clone(),
+        dropped_sweeps: read.dropped_sweeps,
         map: log.map.as_ref().map(summarize_map),
         tracks: tracks.into_iter().map(|(k, v)| (k, v.len())).collect(),
         tag_frames: log.tags.len(),

@@ -2,11 +2,12 @@
 //! of the last N LiDAR sweeps and of the HD map, in the SDV's frame at one timestep, and
 //! the per-attribute targets with their supervision masks on the output grid.
 //!
-//! - **LiDAR**: the last `sweeps` sweeps, `sweep_stride` apart (the paper: 10 sweeps at
-//!   5 Hz, i.e. every other sweep of a 10 Hz log), each moved into the SDV frame at time
-//!   `t` with the ego poses (ego-motion compensation), voxelized into occupancy with
-//!   `z_bins` height bins; channel `k * z_bins + z` is sweep `k` (0 = newest), height bin
-//!   `z`.
+//! - **LiDAR**: the last `sweeps` sweeps, `sweep_spacing_ns` apart by their timestamps (the
+//!   paper: 10 sweeps at 5 Hz, i.e. every other sweep of a 10 Hz log), each within
+//!   `sweep_tolerance_ns` of its time ([`sweep_history`]; a frame with a gap is not drawn
+//!   from stale sweeps), moved into the SDV frame at time `t` with the ego poses
+//!   (ego-motion compensation), voxelized into occupancy with `z_bins` height bins; channel
+//!   `k * z_bins + z` is sweep `k` (0 = newest), height bin `z`.
 //! - **Map**: one channel per [`MapChannel`] (15), drawn in the SDV frame.
 //! - **Targets**: V's ground truth per attribute on the output grid (from the track
 //!   tagger's rasterization) and where each is supervised: actions, interactions, speed and
@@ -93,8 +94,12 @@ pub struct RasterConfig {
     pub output: BevGrid,
     /// Sweeps per frame (paper: 10).
     pub sweeps: usize,
-    /// Take every `sweep_stride`-th sweep (2 on a 10 Hz log gives the paper's 5 Hz).
-    pub sweep_stride: usize,
+    /// Time between the sweeps of a frame's history, ns (paper: 200 ms, 5 Hz). Chosen by
+    /// time, not by position in the log ([`sweep_history`]).
+    pub sweep_spacing_ns: u64,
+    /// How far from its time a sweep may be and still stand for it, ns (50 ms: half a
+    /// 10 Hz sensor's period, so a neighbouring sweep never stands in for a dropped one).
+    pub sweep_tolerance_ns: u64,
     /// Height bins (paper: 3 of 1 m).
     pub z_bins: usize,
     /// Lowest height, metres in the SDV frame (the ground is near 0).
@@ -110,7 +115,8 @@ impl RasterConfig {
             input: BevGrid::paper(),
             output: BevGrid::paper_output(),
             sweeps: 10,
-            sweep_stride: 2,
+            sweep_spacing_ns: 200_000_000,
+            sweep_tolerance_ns: 50_000_000,
             z_bins: 3,
             z_min: -0.5,
             z_step: 1.0,
@@ -123,7 +129,8 @@ impl RasterConfig {
             input: BevGrid::new(1.0, 24.0, 16.0, 12.0, 12.0),
             output: BevGrid::new(2.0, 24.0, 16.0, 12.0, 12.0),
             sweeps: 2,
-            sweep_stride: 2,
+            sweep_spacing_ns: 200_000_000,
+            sweep_tolerance_ns: 50_000_000,
             z_bins: 3,
             z_min: -0.5,
             z_step: 1.0,
@@ -133,6 +140,82 @@ impl RasterConfig {
     pub fn lidar_channels(&self) -> usize {
         self.sweeps * self.z_bins
     }
+
+    /// How far back a frame's history reaches: the oldest sweep's age.
+    pub fn history_ns(&self) -> u64 {
+        self.sweeps.saturating_sub(1) as u64 * self.sweep_spacing_ns
+    }
+}
+
+/// Why a frame's LiDAR input cannot be made the way the network was trained on it: every
+/// model here is trained on frames with their whole sweep history, so such a frame is
+/// skipped, never filled with whatever sweep is nearest.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub enum HistoryGap {
+    /// No SDV pose at the frame's time (or at a history sweep's).
+    NoPose { at: Nanos },
+    /// No sweep within the tolerance of the frame; `newest` is the last one before it.
+    Stale { frame: Nanos, newest: Option<Nanos> },
+    /// No sweep within the tolerance of where history sweep `k` (0 = newest) should be:
+    /// dropped, or before the log's first sweep.
+    Missing { k: usize, at: Nanos },
+}
+
+impl HistoryGap {
+    /// In words, with times in seconds from `start` (the log's start).
+    pub fn describe(&self, start: Nanos) -> String {
+        let s = |ns: Nanos| ns.saturating_sub(start) as f64 / 1e9;
+        match self {
+            HistoryGap::NoPose { at } => format!("no SDV pose at {:.3} s", s(*at)),
+            HistoryGap::Stale { frame, newest: Some(n) } => {
+                format!("no sweep near {:.3} s; the one before is from {:.3} s", s(*frame), s(*n))
+            }
+            HistoryGap::Stale { frame, newest: None } => format!("no sweep at or before {:.3} s", s(*frame)),
+            HistoryGap::Missing { k, at } => format!("no sweep near {:.3} s (history sweep {k})", s(*at)),
+        }
+    }
+}
+
+/// The sweeps of the frame at `t`, newest first: the sweep nearest `t` (within the
+/// tolerance of it), then one sweep near each `sweep_spacing_ns` step
+/// back, each the sweep nearest its time within the tolerance and older than the one
+/// before. Indices into `log.sweeps`; an `Err` names the first thing missing.
+pub fn sweep_history(log: &Log, t: Nanos, cfg: &RasterConfig) -> Result<Vec<usize>, HistoryGap> {
+    let tol = cfg.sweep_tolerance_ns;
+    log.ego_pose_at(t).ok_or(HistoryGap::NoPose { at: t })?;
+    let sweeps = &log.sweeps;
+    let after = sweeps.partition_point(|s| s.time <= t);
+    // The sweep nearest the frame: a driver may stamp it a few ms after the frame's time.
+    let newest = [after.checked_sub(1), (after < sweeps.len()).then_some(after)]
+        .into_iter()
+        .flatten()
+        .min_by_key(|&j| sweeps[j].time.abs_diff(t))
+        .ok_or(HistoryGap::Stale { frame: t, newest: None })?;
+    let t0 = sweeps[newest].time;
+    if t0.abs_diff(t) > tol {
+        let before = after.checked_sub(1).map(|j| sweeps[j].time);
+        return Err(HistoryGap::Stale { frame: t, newest: before });
+    }
+    let mut out = Vec::with_capacity(cfg.sweeps);
+    out.push(newest);
+    for k in 1..cfg.sweeps {
+        let at = t0.saturating_sub(k as u64 * cfg.sweep_spacing_ns);
+        let below = *out.last().expect("the newest sweep is in");
+        // The candidates: the last sweep at or before `at`, and the first after it.
+        let i = sweeps[..below].partition_point(|s| s.time <= at);
+        let best = [i.checked_sub(1), (i < below).then_some(i)]
+            .into_iter()
+            .flatten()
+            .min_by_key(|&j| sweeps[j].time.abs_diff(at))
+            .filter(|&j| sweeps[j].time.abs_diff(at) <= tol)
+            .ok_or(HistoryGap::Missing { k, at })?;
+        out.push(best);
+    }
+    for &i in &out {
+        let at = sweeps[i].time;
+        log.ego_pose_at(at).ok_or(HistoryGap::NoPose { at })?;
+    }
+    Ok(out)
 }
 
 /// Points per call of [`ToCells::cells`].
@@ -231,9 +314,9 @@ impl ToCells {
     }
 }
 
-/// Occupancy of the last sweeps at or before `t`, in the SDV frame at `t`
-/// (`lidar_channels()` x rows x cols). Sweeps with no pose to compensate them are skipped;
-/// a log with fewer sweeps leaves the older channels empty.
+/// Occupancy of the frame's sweep history ([`sweep_history`]), in the SDV frame at `t`
+/// (`lidar_channels()` x rows x cols); all zeros for a frame without a whole history
+/// (callers that tag check [`sweep_history`] first and skip such frames).
 pub fn rasterize_lidar(log: &Log, t: Nanos, cfg: &RasterConfig) -> Array3<f32> {
     let g = cfg.input;
     let plane = g.rows * g.cols;
@@ -247,46 +330,35 @@ pub fn rasterize_lidar(log: &Log, t: Nanos, cfg: &RasterConfig) -> Array3<f32> {
 pub fn rasterize_lidar_into(log: &Log, t: Nanos, cfg: &RasterConfig, planes: &mut [&mut [f32]]) {
     let plane = cfg.input.rows * cfg.input.cols;
     assert_eq!(planes.len(), cfg.lidar_channels(), "one plane per LiDAR channel");
-    let mut written = 0;
-    if let Some(now) = log.ego_pose_at(t) {
-        let ego_now_inv = now.inverse();
-        // One sweep's channels as bytes: the points land in random order, and a byte per
-        // cell keeps those writes in cache (a quarter of the f32 channels' size).
-        let mut hits = vec![0u8; cfg.z_bins * plane];
-        let mut cells = [0u32; CELL_BLOCK];
-        // The newest sweep at or before t, then every stride-th older one.
-        let newest = log.sweeps.partition_point(|s| s.time <= t);
-        for k in 0..cfg.sweeps {
-            let out = &mut planes[k * cfg.z_bins..][..cfg.z_bins];
-            let Some(i) = newest.checked_sub(1 + k * cfg.sweep_stride.max(1)) else { break };
-            let sweep = &log.sweeps[i];
-            written = k + 1;
-            let Some(then) = log.ego_pose_at(sweep.time) else {
-                out.iter_mut().for_each(|p| p.fill(0.0));
-                continue;
-            };
-            // sensor -> ego(then) -> map -> ego(now), as one matrix for every point.
-            let to_cells =
-                ToCells::new(ego_now_inv.compose(&then.compose(&log.ego_from_lidar)).matrix(), cfg);
-            hits.fill(0);
-            for points in sweep.points.chunks(CELL_BLOCK) {
-                let cells = &mut cells[..points.len()];
-                to_cells.cells(points, cells);
-                for &c in cells.iter() {
-                    if c != OUTSIDE {
-                        hits[c as usize] = 1;
-                    }
-                }
-            }
-            for (p, h) in out.iter_mut().zip(hits.chunks_exact(plane)) {
-                for (o, &h) in p.iter_mut().zip(h) {
-                    *o = f32::from(h);
+    planes.iter_mut().for_each(|p| p.fill(0.0));
+    let (Ok(history), Some(now)) = (sweep_history(log, t, cfg), log.ego_pose_at(t)) else { return };
+    let ego_now_inv = now.inverse();
+    // One sweep's channels as bytes: the points land in random order, and a byte per
+    // cell keeps those writes in cache (a quarter of the f32 channels' size).
+    let mut hits = vec![0u8; cfg.z_bins * plane];
+    let mut cells = [0u32; CELL_BLOCK];
+    for (k, &i) in history.iter().enumerate() {
+        let out = &mut planes[k * cfg.z_bins..][..cfg.z_bins];
+        let sweep = &log.sweeps[i];
+        let then = log.ego_pose_at(sweep.time).expect("sweep_history checked the pose");
+        // sensor -> ego(then) -> map -> ego(now), as one matrix for every point.
+        let to_cells = ToCells::new(ego_now_inv.compose(&then.compose(&log.ego_from_lidar)).matrix(), cfg);
+        hits.fill(0);
+        for points in sweep.points.chunks(CELL_BLOCK) {
+            let cells = &mut cells[..points.len()];
+            to_cells.cells(points, cells);
+            for &c in cells.iter() {
+                if c != OUTSIDE {
+                    hits[c as usize] = 1;
                 }
             }
         }
+        for (p, h) in out.iter_mut().zip(hits.chunks_exact(plane)) {
+            for (o, &h) in p.iter_mut().zip(h) {
+                *o = f32::from(h);
+            }
+        }
     }
-    // Sweeps before the log's first: empty.
-    planes[written * cfg.z_bins..].iter_mut().for_each(|p| p.fill(0.0));
 }
 
 /// Marks the cells a polyline passes through (sampled every quarter cell). Each segment is
@@ -575,6 +647,39 @@ mod tests {
             assert_eq!(cell, expected, "{p:?}");
         }
         assert!(inside > 1_000, "{inside} points inside");
+    }
+
+    #[test]
+    fn history_sweeps_are_chosen_by_time_and_gaps_are_never_filled() {
+        let cfg = RasterConfig::paper();
+        // 10 Hz for 4 s, with the sweeps from 1.2 to 1.5 s dropped, and a few ms of jitter
+        // on the stamps, as real drivers have.
+        let mut log = Log::default();
+        for i in 0..=40u64 {
+            let t = i * 100_000_000;
+            log.ego_poses.push(EgoPose { time: t, map_from_ego: Pose3::default() });
+            if !(12..=15).contains(&i) {
+                log.sweeps.push(Sweep { time: t + (i % 3) * 2_000_000, points: vec![], intensity: None });
+            }
+        }
+        let tenths = |h: Vec<usize>| h.iter().map(|&i| log.sweeps[i].time / 100_000_000).collect::<Vec<_>>();
+        // At 3.4 s: 3.4, 3.2, ..., 1.6 s, every one there.
+        let h = sweep_history(&log, 3_400_000_000, &cfg).unwrap();
+        assert_eq!(tenths(h), vec![34, 32, 30, 28, 26, 24, 22, 20, 18, 16]);
+        // At 3.3 s the oldest would be 1.5 s, which is dropped: never its neighbour instead.
+        assert_eq!(
+            sweep_history(&log, 3_300_000_000, &cfg),
+            Err(HistoryGap::Missing { k: 9, at: 1_500_000_000 })
+        );
+        // Frames inside the gap would reuse the sweep of 1.1 s: refused as stale.
+        assert_eq!(
+            sweep_history(&log, 1_400_000_000, &cfg),
+            Err(HistoryGap::Stale { frame: 1_400_000_000, newest: Some(1_104_000_000) })
+        );
+        // The first 1.8 s have no whole history.
+        assert!(matches!(sweep_history(&log, 1_000_000_000, &cfg), Err(HistoryGap::Missing { .. })));
+        // And such frames rasterize to nothing rather than to stale sweeps.
+        assert_eq!(rasterize_lidar(&log, 1_400_000_000, &cfg).sum(), 0.0);
     }
 
     #[test]

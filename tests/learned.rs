@@ -440,7 +440,7 @@ fn keep_embeddings_on_unchanged_logs_says_what_it_kept() {
     assert!(!stderr.contains("was the index built with"), "{stderr}");
     // The rebuild keeps every log's, and the retag then works.
     let out = ok(&["index", "rebuild", "--index", s(&index), "--keep-embeddings"]);
-    assert!(!out.contains("note:"), "{out}");
+    assert!(!out.contains("embeddings were not kept"), "{out}");
     let out = ok(&["index", "retag", "--index", s(&index), "--attr", "causes_blocked"]);
     assert!(out.contains("in 4 logs") && out.contains("0 failed"), "{out}");
 }

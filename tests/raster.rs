@@ -78,7 +78,10 @@ fn a_simulated_log_rasterizes_at_the_paper_preset() {
     let now = log.ego_pose_at(t).unwrap().inverse();
     let newest = log.sweeps.partition_point(|s| s.time <= t);
     for k in 0..cfg.sweeps {
-        let sweep = &log.sweeps[newest - 1 - k * cfg.sweep_stride];
+        // The sweep `sweep_spacing_ns` before the one before, by time (the simulator's
+        // sweeps are exactly on the 10 Hz clock).
+        let at = log.sweeps[newest - 1].time - k as u64 * cfg.sweep_spacing_ns;
+        let sweep = log.sweeps.iter().find(|s| s.time == at).expect("a sweep on the clock");
         let m = now.compose(&log.ego_pose_at(sweep.time).unwrap().compose(&log.ego_from_lidar));
         for p in &sweep.points {
             let q = m.apply([f64::from(p[0]), f64::from(p[1]), f64::from(p[2])]);

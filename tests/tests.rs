@@ -16,6 +16,7 @@ mod learned;
 mod log_format;
 mod query_parse;
 mod raster;
+mod ros2;
 mod saved_queries;
 mod search;
 mod see_hits;

@@ -29,6 +29,8 @@ pub struct CalibrateArgs {
     frame_stride: usize,
     #[command(flatten)]
     truth: super::GroundTruthArgs,
+    #[command(flatten)]
+    sources: super::sources::SourceArgs,
 }
 
 pub fn run(args: CalibrateArgs) -> Result<Outcome> {
@@ -55,8 +57,15 @@ pub fn run(args: CalibrateArgs) -> Result<Outcome> {
         )?
         .progress_chars("=> "),
     );
-    let (calibrations, skipped) =
-        calibrate(&logs, ckpts, args.frame_stride, args.truth.min_lidar_points, command, &|_| bar.inc(1))?;
+    let (calibrations, skipped) = calibrate(
+        &logs,
+        &args.sources.read_options(),
+        ckpts,
+        args.frame_stride,
+        args.truth.min_lidar_points,
+        command,
+        &|_| bar.inc(1),
+    )?;
     bar.finish_and_clear();
     for (p, why) in &skipped {
         eprintln!("{}", super::skipped_line(p, why));

@@ -46,6 +46,8 @@ pub struct EvalArgs {
     frame_stride: usize,
     #[command(flatten)]
     truth: super::GroundTruthArgs,
+    #[command(flatten)]
+    sources: super::sources::SourceArgs,
     /// Write the markdown report here (default: print it).
     #[arg(long)]
     out: Option<PathBuf>,
@@ -98,8 +100,15 @@ pub fn run(args: EvalArgs) -> Result<Outcome> {
     );
     let refs: Vec<(String, &LearnedTagger)> = models.iter().map(|(l, m)| (l.clone(), m)).collect();
     let t0 = std::time::Instant::now();
-    let ev =
-        evaluate(&logs, &refs, &medians, args.frame_stride, args.truth.min_lidar_points, &|_| bar.inc(1))?;
+    let ev = evaluate(
+        &logs,
+        &args.sources.read_options(),
+        &refs,
+        &medians,
+        args.frame_stride,
+        args.truth.min_lidar_points,
+        &|_| bar.inc(1),
+    )?;
     bar.finish_and_clear();
     for (p, why) in &ev.skipped {
         eprintln!("{}", super::skipped_line(p, why));

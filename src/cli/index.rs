@@ -69,6 +69,8 @@ struct BuildArgs {
     /// Commit after this many logs (a killed build loses at most these).
     #[arg(long, default_value_t = 16, value_parser = clap::value_parser!(u32).range(1..), value_name = "N")]
     commit_every: u32,
+    #[command(flatten)]
+    sources: super::sources::SourceArgs,
 }
 
 #[derive(Args, Debug)]
@@ -111,7 +113,10 @@ impl BuildProgress for Bar {
 
 fn tagger(kind: TaggerKind, checkpoint: Option<&Path>) -> Result<Box<dyn Tagger>> {
     Ok(match kind {
-        TaggerKind::Learned => Box::new(LearnedTagger::new(Checkpoint::load_or_default(checkpoint)?)),
+        TaggerKind::Learned => Box::new(
+            LearnedTagger::new(Checkpoint::load_or_default(checkpoint)?)
+                .with_map_less(Checkpoint::lidar_only_model()?),
+        ),
         TaggerKind::Track | TaggerKind::TrackObserved => {
             if checkpoint.is_some() {
                 bail!("--checkpoint is for the learned tagger");
@@ -193,6 +198,8 @@ fn run_build(args: BuildArgs, rebuild: bool) -> Result<Outcome> {
         opts.jobs = usize::from(j);
     }
     opts.keep_embeddings = args.keep_embeddings;
+    opts.lidar_topic = args.sources.lidar_topic.clone();
+    opts.frames = args.sources.frames();
     let tagger = tagger(args.tagger, args.checkpoint.as_deref())?;
     let bar = ProgressBar::new(0);
     bar.set_style(
@@ -238,6 +245,23 @@ fn print_report(dir: &Path, r: &BuildReport) -> std::io::Result<()> {
     for (path, why) in &r.failed {
         eprintln!("{}", super::skipped_line(path, why));
     }
+    for (path, s) in r.skipped.iter().filter(|(_, s)| s.in_gaps() > 0) {
+        eprintln!(
+            "note: {}: {} timesteps not tagged ({}{})",
+            path.display(),
+            s.in_gaps(),
+            s.first.as_deref().unwrap_or("no reason given"),
+            if s.in_gaps() > 1 { ", and the like" } else { "" }
+        );
+    }
+    let at_start: usize = r.skipped.iter().map(|(_, s)| s.at_start).sum();
+    if at_start > 0 {
+        let logs = r.skipped.iter().filter(|(_, s)| s.at_start > 0).count();
+        eprintln!(
+            "note: the start of each log, before its first whole sweep history, is not tagged ({at_start} \
+             timesteps in {logs} logs)"
+        );
+    }
     outln!(
         "{}: {} logs scanned: {} added, {} replaced, {} unchanged, {} removed, {} failed; {} timesteps \
          written in {:.1} s ({} commits)",
@@ -271,6 +295,16 @@ fn run_stats(args: StatsArgs) -> Result<Outcome> {
     )?;
     outln!("built from  {}", s.roots.join(", "))?;
     outln!("logs        {} ({}) over {} networks, {:.2} h", s.logs, splits.join(", "), s.networks, s.hours)?;
+    if s.models.len() > 1 || s.models.keys().any(|m| m != "-") {
+        let models: Vec<String> = s.models.iter().map(|(m, n)| format!("{m}: {n}")).collect();
+        outln!("models      {} (logs per model)", models.join(", "))?;
+    }
+    if s.logs_without_map > 0 {
+        outln!(
+            "no map      {} logs: map tags (three_way, four_way) and map regions (intersection, crosswalk) absent",
+            s.logs_without_map
+        )?;
+    }
     outln!("timesteps   {} in {} segments", s.timesteps, s.segments)?;
     outln!(
         "size        {:.1} MB on disk, {:.1} B per timestep",

@@ -15,9 +15,8 @@ use crate::log::read::{read_log_detailed, ReadOptions};
 pub struct InspectArgs {
     /// The log (MCAP file).
     log: PathBuf,
-    /// Point-cloud topic, for logs that do not use `/lidar`.
-    #[arg(long)]
-    lidar_topic: Option<String>,
+    #[command(flatten)]
+    sources: super::sources::SourceArgs,
     /// Print the summary as JSON.
     #[arg(long)]
     json: bool,
@@ -37,7 +36,7 @@ fn mb(bytes: u64) -> String {
 }
 
 pub fn run_inspect(args: InspectArgs) -> Result<Outcome> {
-    let options = ReadOptions { lidar_topic: args.lidar_topic.clone(), ..ReadOptions::default() };
+    let options = args.sources.read_options();
     let read = read_log_detailed(&args.log, &options)?;
     let s = summarize(&args.log, &read);
     if args.json {
@@ -80,7 +79,23 @@ fn print_summary(s: &LogSummary) -> std::io::Result<()> {
         )?,
         None => outln!("lidar     none")?,
     }
-    outln!("poses     {}", s.ego_poses)?;
+    let frame = |f: &Option<String>| f.clone().unwrap_or_else(|| "?".into());
+    outln!(
+        "poses     {} ({} in {}, LiDAR in {})",
+        s.ego_poses,
+        frame(&s.frames[1]),
+        frame(&s.frames[0]),
+        frame(&s.frames[2])
+    )?;
+    if let Some(note) = &s.pose_note {
+        outln!("          {note}")?;
+    }
+    if s.dropped_sweeps > 0 {
+        outln!(
+            "          {} sweeps left out: no transform from their frame to the LiDAR's",
+            s.dropped_sweeps
+        )?;
+    }
     match &s.map {
         Some(map) => {
             let arms: Vec<String> =

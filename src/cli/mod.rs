@@ -31,6 +31,7 @@ mod rasterize;
 mod render;
 mod search;
 mod sim;
+mod sources;
 mod train;
 
 use std::process::ExitCode;

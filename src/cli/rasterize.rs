@@ -26,6 +26,8 @@ pub struct RasterizeArgs {
     frame_stride: usize,
     #[command(flatten)]
     truth: super::GroundTruthArgs,
+    #[command(flatten)]
+    sources: super::sources::SourceArgs,
 }
 
 pub fn run(args: RasterizeArgs) -> Result<Outcome> {
@@ -38,7 +40,13 @@ pub fn run(args: RasterizeArgs) -> Result<Outcome> {
     if args.out.extension().is_none_or(|e| e != frames::EXTENSION) {
         bail!("--out {}: a frames file's name ends in .{}", args.out.display(), frames::EXTENSION);
     }
-    let data = super::train::rasterize_logs(&paths, &raster, args.frame_stride, args.truth.min_lidar_points)?;
+    let data = super::train::rasterize_logs(
+        &paths,
+        &args.sources.read_options(),
+        &raster,
+        args.frame_stride,
+        args.truth.min_lidar_points,
+    )?;
     for (p, why) in &data.skipped {
         eprintln!("{}", super::skipped_line(p, why));
     }

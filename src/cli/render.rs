@@ -37,9 +37,8 @@ pub struct RenderArgs {
     /// A line of context under the title.
     #[arg(long)]
     caption: Option<String>,
-    /// The point-cloud topic, when not `/lidar` or the only one.
-    #[arg(long)]
-    lidar_topic: Option<String>,
+    #[command(flatten)]
+    sources: super::sources::SourceArgs,
     /// Render a log that has no HD map (without one, the picture has no roads).
     #[arg(long)]
     allow_no_map: bool,
@@ -78,9 +77,8 @@ pub struct ExportArgs {
     /// The MCAP file to write.
     #[arg(long)]
     out: PathBuf,
-    /// The point-cloud topic, when not `/lidar` or the only one.
-    #[arg(long)]
-    lidar_topic: Option<String>,
+    #[command(flatten)]
+    sources: super::sources::SourceArgs,
     #[command(flatten)]
     indexed: IndexedArgs,
 }
@@ -213,7 +211,7 @@ pub fn run_render(args: RenderArgs) -> Result<Outcome> {
         PathBuf::from(format!("{stem}-at-{:.1}s.png", args.at as f64 / 1e3))
     });
     refuse_overwriting(&out, &[&args.log])?;
-    let read = ReadOptions { lidar_topic: args.lidar_topic.clone(), ..ReadOptions::default() };
+    let read = args.sources.read_options();
     let at = args.at;
     let when = move |log: &Log| vec![log_seconds(log).0 + at * 1_000_000];
     let indexed = match &args.indexed.index {
@@ -282,7 +280,7 @@ pub fn run_render(args: RenderArgs) -> Result<Outcome> {
 
 pub fn run_export(args: ExportArgs) -> Result<Outcome> {
     refuse_overwriting(&args.out, &[&args.log])?;
-    let read = ReadOptions { lidar_topic: args.lidar_topic.clone(), ..ReadOptions::default() };
+    let read = args.sources.read_options();
     let indexed = match &args.indexed.index {
         Some(dir) => Some(open_index(dir, args.indexed.query.as_deref(), &args.log)?),
         None => None,

@@ -147,6 +147,14 @@ pub fn run(args: SearchArgs) -> Result<Outcome> {
     logs_with_hits.sort();
     logs_with_hits.dedup();
 
+    if result.logs_without_map > 0 {
+        eprintln!(
+            "note: {} of {} logs have no HD map and were not searched: the query reads {}",
+            result.logs_without_map,
+            result.logs_in_index,
+            plan.map_needs.join(", ")
+        );
+    }
     if args.explain {
         outln!("query:    {text}")?;
         if let Some(name) = &saved {

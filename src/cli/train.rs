@@ -96,6 +96,8 @@ pub struct TrainArgs {
     frame_stride: usize,
     #[command(flatten)]
     truth: super::GroundTruthArgs,
+    #[command(flatten)]
+    sources: super::sources::SourceArgs,
     /// Save a checkpoint every N steps.
     #[arg(long, default_value_t = 100)]
     save_every: usize,
@@ -356,6 +358,7 @@ pub(crate) fn training_inputs(roots: &[PathBuf]) -> Result<(Vec<PathBuf>, Vec<Pa
 /// [`Dataset::build`] with a progress bar.
 pub(crate) fn rasterize_logs(
     logs: &[PathBuf],
+    read: &crate::log::read::ReadOptions,
     raster: &crate::raster::RasterConfig,
     frame_stride: usize,
     min_lidar_points: usize,
@@ -367,7 +370,7 @@ pub(crate) fn rasterize_logs(
         )?
         .progress_chars("=> "),
     );
-    let data = Dataset::build(logs, raster, frame_stride, min_lidar_points, &|_| bar.inc(1));
+    let data = Dataset::build(logs, read, raster, frame_stride, min_lidar_points, &|_| bar.inc(1));
     bar.finish_and_clear();
     Ok(data)
 }
@@ -386,7 +389,7 @@ fn training_set(
     let mut data = if logs.is_empty() {
         Dataset { raster: raster.clone(), logs: Vec::new(), samples: Vec::new(), skipped: Vec::new() }
     } else {
-        rasterize_logs(logs, raster, args.frame_stride, min_points)?
+        rasterize_logs(logs, &args.sources.read_options(), raster, args.frame_stride, min_points)?
     };
     let mut skipped = data.skipped.len();
     // A damaged frames file is skipped and reported, as a damaged log is; one made on

@@ -20,6 +20,7 @@ pub const VEHICLE_THRESHOLD_SCALES: [f32; 8] = [1.0, 0.5, 0.25, 0.125, 0.0625, 0
 /// that cannot be used are skipped and returned.
 pub fn calibrate(
     logs: &[PathBuf],
+    read: &crate::log::read::ReadOptions,
     checkpoints: Vec<Checkpoint>,
     stride: usize,
     min_lidar_points: usize,
@@ -55,7 +56,8 @@ pub fn calibrate(
     let (mut used, mut frames) = (0, 0);
     for path in logs {
         on_log(path);
-        let Scored { log, times, truth } = match scored_frames(path, &raster, stride, min_lidar_points) {
+        let Scored { log, times, truth } = match scored_frames(path, read, &raster, stride, min_lidar_points)
+        {
             Ok(x) => x,
             Err(why) => {
                 skipped.push((path.clone(), why));

@@ -286,11 +286,12 @@ struct Scored {
 /// A log and its ground truth at the scored timesteps, or why it cannot be scored.
 fn scored_frames(
     path: &std::path::Path,
+    read: &ReadOptions,
     raster: &RasterConfig,
     stride: usize,
     min_lidar_points: usize,
 ) -> std::result::Result<Scored, String> {
-    let log = read_log(path, &ReadOptions::default()).map_err(|e| e.to_string())?;
+    let log = read_log(path, read).map_err(|e| e.to_string())?;
     let times = training_times(&log, raster, stride);
     match truth_frames(&log, raster, &times, min_lidar_points) {
         Ok(truth) if !truth.is_empty() => Ok(Scored { log, times, truth }),
@@ -335,6 +336,7 @@ pub struct Evaluation {
 /// `medians` are the dataset-statistics predictions ([`training_medians`]).
 pub fn evaluate(
     logs: &[PathBuf],
+    read: &ReadOptions,
     models: &[(String, &LearnedTagger)],
     medians: &BTreeMap<(Attribute, Region), f32>,
     stride: usize,
@@ -347,7 +349,7 @@ pub fn evaluate(
     for path in logs {
         on_log(path);
         let Scored { log, times, truth: truth_grids } =
-            match scored_frames(path, &raster, stride, min_lidar_points) {
+            match scored_frames(path, read, &raster, stride, min_lidar_points) {
                 Ok(x) => x,
                 Err(why) => {
                     ev.skipped.push((path.clone(), why));

@@ -26,7 +26,7 @@ use super::search::IndexedLog;
 use super::{
     generation_name, generation_number, remove_stale_generations, DirLock, Manifest, EMBEDDINGS_DIR, FORMAT,
 };
-use crate::log::read::read_log;
+use crate::log::read::{read_log, FrameOptions, ReadOptions};
 use crate::pool::{pool_log, Column, FrameScores};
 use crate::tagger::Tagger;
 
@@ -45,6 +45,10 @@ pub struct BuildOptions {
     /// Keep each log's stored embeddings (`embeddings/` in the index directory) for
     /// `index retag`; only taggers with embeddings have any.
     pub keep_embeddings: bool,
+    /// The point-cloud topic, and the frame names, to read the logs with
+    /// ([`crate::log::read::ReadOptions`]).
+    pub lidar_topic: Option<String>,
+    pub frames: FrameOptions,
 }
 
 impl Default for BuildOptions {
@@ -56,6 +60,8 @@ impl Default for BuildOptions {
             commit_interval: Duration::from_secs(10),
             writer_memory: 64 << 20,
             keep_embeddings: false,
+            lidar_topic: None,
+            frames: FrameOptions::default(),
         }
     }
 }
@@ -84,6 +90,10 @@ pub struct BuildReport {
     pub failed: Vec<(PathBuf, String)>,
     /// Step documents written.
     pub steps: u64,
+    /// Logs with timesteps the tagger left out (frames without their whole sweep
+    /// history), with how many, how many of them at the log's start, and why the first of
+    /// the others was.
+    pub skipped: Vec<(PathBuf, crate::tagger::Skipped)>,
     pub commits: usize,
     /// Seconds spent reading and tagging (summed over workers) and writing (main thread).
     pub tag_s: f64,
@@ -298,7 +308,7 @@ struct Job {
 }
 
 /// What a worker hands the writer for one log.
-type Tagged = (PathBuf, Result<(Vec<UserOperation>, u64, bool)>, f64);
+type Tagged = (PathBuf, Result<(Vec<UserOperation>, u64, crate::tagger::Skipped, bool)>, f64);
 
 fn build_into(
     dir: &Path,
@@ -363,8 +373,13 @@ fn build_into(
                     let Job { path, key, size, mtime_ns, replaces } = job;
                     let t0 = Instant::now();
                     let keep = opts.keep_embeddings.then_some(dir);
-                    let out = tag_log(&path, key, size, mtime_ns, tagger, &tagger_name, &fields, keep)
-                        .map(|(ops, steps)| (ops, steps, replaces));
+                    let read = ReadOptions {
+                        lidar_topic: opts.lidar_topic.clone(),
+                        frames: opts.frames.clone(),
+                        ..tagger.read_options()
+                    };
+                    let out = tag_log(&path, key, size, mtime_ns, tagger, &tagger_name, &fields, keep, &read)
+                        .map(|(ops, steps, skipped)| (ops, steps, skipped, replaces));
                     let _ = tx.send((path, out, t0.elapsed().as_secs_f64()));
                 });
             });
@@ -372,7 +387,10 @@ fn build_into(
         for (path, out, tag_s) in rx {
             report.tag_s += tag_s;
             match out {
-                Ok((ops, steps, replaces)) => {
+                Ok((ops, steps, skipped, replaces)) => {
+                    if skipped.count > 0 {
+                        report.skipped.push((path.clone(), skipped));
+                    }
                     let t0 = Instant::now();
                     writer
                         .run(ops)
@@ -438,10 +456,12 @@ fn tag_log(
     tagger_name: &str,
     fields: &Fields,
     keep: Option<&Path>,
-) -> Result<(Vec<UserOperation>, u64)> {
-    let log = read_log(path, &tagger.read_options())?;
+    read: &ReadOptions,
+) -> Result<(Vec<UserOperation>, u64, crate::tagger::Skipped)> {
+    let log = read_log(path, read)?;
+    let skipped = tagger.skipped(&log);
     // Each batch of frames is pooled as it comes: the grids of a whole log are never held.
-    let (grid, tau) = (tagger.grid(), tagger.vehicle_threshold());
+    let (grid, tau) = (tagger.grid(), tagger.vehicle_threshold_for(&log));
     let mut scores: Vec<FrameScores> = Vec::new();
     let stored = tagger.tag_batches(&log, keep.is_some(), &mut |frames| {
         scores.extend(pool_log(&grid, &frames, log.map.as_ref(), tau));
@@ -455,9 +475,24 @@ fn tag_log(
         fs::rename(&tmp, &target).with_context(|| format!("{}: cannot write", target.display()))?;
     }
     if scores.is_empty() {
-        bail!("{}: no timesteps to index (no tagged frames)", path.display());
+        match &skipped.first {
+            Some(why) => bail!(
+                "{}: no timesteps to index: the tagger skipped all {} ({why}, and the like)",
+                path.display(),
+                skipped.count
+            ),
+            None if skipped.count > 0 => bail!(
+                "{}: no timesteps to index: none of its {} has a whole sweep history (the log is shorter \
+                 than the history the network reads)",
+                path.display(),
+                skipped.count
+            ),
+            None => bail!("{}: no timesteps to index (no tagged frames)", path.display()),
+        }
     }
-    let start = scores[0].time;
+    // Times count from the log's start, not from its first tagged frame, so that indexes
+    // of one log by different taggers (one skipping the first frames) agree on them.
+    let start = log.time_range().map_or(scores[0].time, |(first, _)| first.min(scores[0].time));
     let times_ms: Vec<u64> = scores.iter().map(|f| f.time.saturating_sub(start) / 1_000_000).collect();
     let frame_ms = crate::query::eval::median_frame_ms(&times_ms);
     let meta = IndexedLog {
@@ -473,9 +508,11 @@ fn tag_log(
         frame_ms,
         duration_ms: times_ms.last().copied().unwrap_or(0) + frame_ms,
         tagger: tagger_name.to_string(),
+        model: tagger.model_for(&log),
+        has_map: log.map.is_some(),
         tracks: Vec::new(),
     };
-    Ok((log_operations(fields, &meta, &times_ms, &scores)?, scores.len() as u64))
+    Ok((log_operations(fields, &meta, &times_ms, &scores)?, scores.len() as u64, skipped))
 }
 
 /// The batch for one log: delete whatever the index has under its key, then its log
@@ -510,6 +547,9 @@ pub(crate) fn log_operations(
     head.add_u64(fields.n_steps, scores.len() as u64);
     head.add_text(fields.meta, serde_json::to_string(&meta)?);
     head.add_u64(fields.key_hash, schema::key_hash(&meta.key));
+    if !meta.has_map {
+        head.add_text(fields.present, schema::NO_MAP_TERM);
+    }
     // Every document has every single-valued column, so that each column is dense.
     for &f in &fields.columns {
         head.add_u64(f, 0);

@@ -148,6 +148,10 @@ pub fn field_name(c: Column) -> String {
     }
 }
 
+/// The `present` term of the log document of a log without an HD map (no column is named
+/// so): searches that need the map leave such logs out.
+pub const NO_MAP_TERM: &str = "log:no_map";
+
 /// The `present` term of a column: `braking@front`, `intersection@front?`.
 pub fn present_term(c: Column) -> String {
     crate::query::plan::column_name(c)

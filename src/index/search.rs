@@ -45,10 +45,22 @@ pub struct IndexedLog {
     pub frame_ms: u64,
     pub duration_ms: u64,
     pub tagger: String,
+    /// The model that tagged the log (the learned tagger's backbone hash), where the
+    /// tagger has one.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub model: Option<String>,
+    /// Whether the log has an HD map; without one, map tags and map regions are absent.
+    #[serde(default = "yes")]
+    pub has_map: bool,
     /// The track ids of the log's places, in order of first appearance (a place's
     /// `pl_track` is 1 + a position in this list).
     #[serde(default)]
     pub tracks: Vec<String>,
+}
+
+/// Logs indexed before `has_map` was recorded had maps (every log then needed one).
+fn yes() -> bool {
+    true
 }
 
 /// A log in an opened index: its segment and its log document.
@@ -100,6 +112,9 @@ pub struct SearchResult {
     /// first): where [`Searcher::nearest_miss`] looks. Below the minimum score a search's
     /// scores are upper bounds (the pooled columns'), not exact values.
     pub near: Vec<(LogRef, f32)>,
+    /// Logs left out because they have no HD map and the query reads it
+    /// ([`Plan::map_needs`]).
+    pub logs_without_map: u64,
 }
 
 /// How many logs a zero-hit search keeps, and at most re-reads, for its nearest miss.
@@ -269,12 +284,16 @@ impl Searcher {
     /// each candidate log.
     pub fn search(&self, plan: &Plan, opts: &SearchOptions) -> Result<SearchResult> {
         self.check(plan)?;
+        let without_map = self.logs_without_map(plan)?;
         let support = plan.support();
         let mut hits = Vec::new();
         let mut frames_evaluated = 0u64;
         // The logs that came closest, at no extra cost: their scores are at hand.
         let near = std::cell::RefCell::new(Vec::new());
         let mut add = |log: LogRef, series: &LogSeries, places: &dyn PlaceSource, hits: &mut Vec<Hit>| {
+            if without_map.contains(&log) {
+                return;
+            }
             let (scores, held) = score_and_hold(plan, series, places, opts.spans.min_score);
             keep_near(&mut near.borrow_mut(), log, &scores);
             let found = spans_held(&scores, held.as_deref(), series, opts.spans);
@@ -296,6 +315,9 @@ impl Searcher {
                 // those logs are read whole, for their exact spans.
                 let mut with_hits = Vec::new();
                 self.scan_frames(&*self.frame_query(&frames), plan, |log, series, places| {
+                    if without_map.contains(&log) {
+                        return;
+                    }
                     sparse_frames += series.len() as u64;
                     let scores = score_frames(plan, series, places, opts.spans.min_score);
                     if scores.iter().any(|&v| v >= opts.spans.min_score) {
@@ -312,7 +334,8 @@ impl Searcher {
                 }
                 with_hits.len() as u64
             } else {
-                let candidates = self.logs_matching(&support)?;
+                let mut candidates = self.logs_matching(&support)?;
+                candidates.retain(|l| !without_map.contains(l));
                 let mut reader = ColumnReader::default();
                 for &log in &candidates {
                     let series = reader.read_plan(self, log, plan)?;
@@ -331,7 +354,31 @@ impl Searcher {
             frames_evaluated,
             support,
             near,
+            logs_without_map: without_map.len() as u64,
         })
+    }
+
+    /// The logs without an HD map, where the plan reads the map (else none): they have
+    /// no map tags or map regions to search. An error when no log has a map.
+    fn logs_without_map(&self, plan: &Plan) -> Result<BTreeSet<LogRef>> {
+        if plan.map_needs.is_empty() {
+            return Ok(BTreeSet::new());
+        }
+        let q = TermQuery::new(
+            Term::from_field_text(self.fields.present, schema::NO_MAP_TERM),
+            IndexRecordOption::Basic,
+        );
+        let without = self.scan(&q)?;
+        let all = self.num_logs()?;
+        if !without.is_empty() && without.len() as u64 == all {
+            bail!(
+                "the query needs the HD map ({}), and none of the {all} logs in {} has one (they were tagged \
+                 from LiDAR alone); search them for what LiDAR shows, e.g. `vehicle_density >= 1 IN front`",
+                plan.map_needs.join(", "),
+                self.dir.display()
+            );
+        }
+        Ok(without)
     }
 
     /// The best frame of a search without hits: the logs of `result.near` are re-read and

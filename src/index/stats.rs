@@ -22,6 +22,11 @@ pub struct IndexStats {
     pub segments: usize,
     /// Logs per split (`train`, `val`, `test`, or empty).
     pub splits: BTreeMap<String, u64>,
+    /// Logs per model that tagged them (the learned tagger's backbone hash; `-` for a
+    /// tagger without one).
+    pub models: BTreeMap<String, u64>,
+    /// Logs without an HD map: their map tags and map regions are absent.
+    pub logs_without_map: u64,
     pub networks: usize,
     /// Bytes of the generation directory on disk.
     pub disk_bytes: u64,
@@ -78,6 +83,8 @@ pub fn index_stats(dir: &Path) -> Result<IndexStats> {
     };
     for l in logs.values() {
         *st.splits.entry(l.split.clone()).or_default() += 1;
+        *st.models.entry(l.model.clone().unwrap_or_else(|| "-".into())).or_default() += 1;
+        st.logs_without_map += u64::from(!l.has_map);
     }
     let usage = searcher.space_usage()?;
     for seg in usage.segments() {

@@ -185,6 +185,7 @@ mod tests {
             sweeps: vec![Sweep { time: 100, points, intensity: None }],
             ego_poses: vec![EgoPose { time: 100, map_from_ego: ego }],
             ego_from_lidar: Pose3::from_xyz_yaw(0.0, 0.0, 0.0, 0.0),
+            pose_note: None,
             actors: Vec::new(),
             tags: Vec::new(),
         }

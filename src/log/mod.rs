@@ -4,10 +4,14 @@
 //! format (Foxglove well-known schemas, see `docs/LOG_FORMAT.md`); [`read`] takes both
 //! those and what real fleets record (ROS 2 `sensor_msgs/msg/PointCloud2`).
 
+pub mod cdr;
 pub mod map;
 pub mod pointcloud2;
+pub mod poses;
 pub mod read;
+pub mod ros2;
 pub mod schema;
+pub mod tf;
 pub mod write;
 
 use std::collections::BTreeMap;
@@ -133,6 +137,10 @@ pub struct Log {
     pub ego_poses: Vec<EgoPose>,
     /// The sensor's mounting on the SDV.
     pub ego_from_lidar: Pose3,
+    /// Why the log has no SDV poses or LiDAR mounting, where it lacks them, in words a
+    /// user can act on ("has /points (PointCloud2) and /tf with frames map, base_link; no
+    /// transform from base_link to velodyne: record /tf_static or pass --lidar-frame").
+    pub pose_note: Option<String>,
     pub actors: Vec<ActorFrame>,
     pub tags: Vec<TagFrame>,
 }
@@ -148,23 +156,24 @@ impl Log {
         Some((first, last.max(first)))
     }
 
-    /// The SDV pose at `time`, interpolated between the two nearest poses.
+    /// The SDV pose at `time`, interpolated between the two nearest poses; `None` without
+    /// poses, or further than [`tf::MAX_EXTRAPOLATION_NS`] before the first or after the
+    /// last (a pose is never reused far from when it held).
     pub fn ego_pose_at(&self, time: Nanos) -> Option<Pose3> {
-        let i = self.ego_poses.partition_point(|p| p.time < time);
-        if i < self.ego_poses.len() && self.ego_poses[i].time == time {
-            return Some(self.ego_poses[i].map_from_ego);
+        let poses = &self.ego_poses;
+        let (first, last) = (poses.first()?, poses.last()?);
+        if time <= first.time {
+            return (first.time - time <= tf::MAX_EXTRAPOLATION_NS).then_some(first.map_from_ego);
         }
-        if i == 0 || i == self.ego_poses.len() {
-            let p = self.ego_poses.get(i.min(self.ego_poses.len().checked_sub(1)?))?;
-            return Some(p.map_from_ego);
+        if time >= last.time {
+            return (time - last.time <= tf::MAX_EXTRAPOLATION_NS).then_some(last.map_from_ego);
         }
-        let (a, b) = (&self.ego_poses[i - 1], &self.ego_poses[i]);
+        let i = poses.partition_point(|p| p.time < time);
+        if poses[i].time == time {
+            return Some(poses[i].map_from_ego);
+        }
+        let (a, b) = (&poses[i - 1], &poses[i]);
         let f = (time - a.time) as f64 / (b.time - a.time) as f64;
-        let lerp = |x: f64, y: f64| x + (y - x) * f;
-        let ta = a.map_from_ego.translation;
-        let tb = b.map_from_ego.translation;
-        let ya = a.map_from_ego.yaw();
-        let yb = ya + crate::geom::wrap_angle(b.map_from_ego.yaw() - ya);
-        Some(Pose3::from_xyz_yaw(lerp(ta[0], tb[0]), lerp(ta[1], tb[1]), lerp(ta[2], tb[2]), lerp(ya, yb)))
+        Some(a.map_from_ego.interpolate(&b.map_from_ego, f))
     }
 }

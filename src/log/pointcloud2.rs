@@ -5,15 +5,22 @@
 //! Both decoders produce a [`Sweep`]: x, y, z as f32 and, where the message has an
 //! `intensity` (or `reflectivity`) field, intensity scaled to [0, 1].
 
+use super::cdr::{Cdr, CdrError, CdrWriter};
 use super::Sweep;
+
+/// A decoded point cloud and the frame its points are in (`header.frame_id`, or
+/// `foxglove.PointCloud.frame_id`; empty where the message leaves it unset).
+#[derive(Clone, Debug, PartialEq)]
+pub struct FramedSweep {
+    pub sweep: Sweep,
+    pub frame_id: String,
+}
 
 /// What can be wrong with a point-cloud message. Offsets are within the message.
 #[derive(Debug, thiserror::Error, PartialEq)]
 pub enum CloudError {
-    #[error("message ends at byte {at} while reading {what}")]
-    Truncated { at: usize, what: &'static str },
-    #[error("unknown CDR encapsulation {0:#06x}")]
-    Encapsulation(u16),
+    #[error(transparent)]
+    Cdr(#[from] CdrError),
     #[error("point cloud has no `{0}` field")]
     MissingField(&'static str),
     #[error("field `{name}` has unsupported datatype {datatype}")]
@@ -22,8 +29,6 @@ pub enum CloudError {
     FieldOutOfPoint { name: String, offset: u32, stride: u32 },
     #[error("point data holds {len} bytes, fewer than {points} points of {stride} bytes")]
     ShortData { len: usize, points: u64, stride: u32 },
-    #[error("string is not UTF-8")]
-    Utf8,
     #[error("protobuf: {0}")]
     Protobuf(String),
     /// The decoded points would not fit in what the caller allows (see [`decode_pointcloud2_within`]).
@@ -200,68 +205,27 @@ impl PointLayout {
     }
 }
 
-/// A cursor over CDR data with alignment relative to the start of the payload.
-struct Cdr<'a> {
-    buf: &'a [u8],
-    pos: usize,
-    big_endian: bool,
-}
-
-impl<'a> Cdr<'a> {
-    fn new(message: &'a [u8]) -> Result<Cdr<'a>, CloudError> {
-        if message.len() < 4 {
-            return Err(CloudError::Truncated { at: message.len(), what: "CDR encapsulation header" });
-        }
-        let kind = u16::from_be_bytes([message[0], message[1]]);
-        let big_endian = match kind {
-            0x0000 | 0x0002 => true,  // CDR_BE, PL_CDR_BE
-            0x0001 | 0x0003 => false, // CDR_LE, PL_CDR_LE
-            other => return Err(CloudError::Encapsulation(other)),
-        };
-        Ok(Cdr { buf: &message[4..], pos: 0, big_endian })
-    }
-
-    fn take(&mut self, n: usize, align: usize, what: &'static str) -> Result<&'a [u8], CloudError> {
-        let start = self.pos.next_multiple_of(align);
-        let end = start.checked_add(n).filter(|&e| e <= self.buf.len());
-        let end = end.ok_or(CloudError::Truncated { at: self.buf.len() + 4, what })?;
-        self.pos = end;
-        Ok(&self.buf[start..end])
-    }
-
-    fn u8(&mut self, what: &'static str) -> Result<u8, CloudError> {
-        Ok(self.take(1, 1, what)?[0])
-    }
-
-    fn u32(&mut self, what: &'static str) -> Result<u32, CloudError> {
-        let b: [u8; 4] = self.take(4, 4, what)?.try_into().expect("took 4 bytes");
-        Ok(if self.big_endian { u32::from_be_bytes(b) } else { u32::from_le_bytes(b) })
-    }
-
-    fn string(&mut self, what: &'static str) -> Result<&'a str, CloudError> {
-        let len = self.u32(what)? as usize;
-        let bytes = self.take(len, 1, what)?;
-        // CDR strings carry their terminating NUL in the length.
-        let bytes = bytes.strip_suffix(&[0]).unwrap_or(bytes);
-        std::str::from_utf8(bytes).map_err(|_| CloudError::Utf8)
-    }
-}
-
 /// Decodes a ROS 2 `sensor_msgs/msg/PointCloud2` message in CDR.
 pub fn decode_pointcloud2(message: &[u8], log_time: u64) -> Result<Sweep, CloudError> {
-    decode_pointcloud2_within(message, log_time, &unlimited)
+    decode_pointcloud2_within(message, log_time, &unlimited).map(|c| c.sweep)
 }
 
 /// [`decode_pointcloud2`], asking `room` for the decoded size before allocating it (the
-/// point count is checked against the data's bytes first).
-pub fn decode_pointcloud2_within(message: &[u8], log_time: u64, room: Room<'_>) -> Result<Sweep, CloudError> {
+/// point count is checked against the data's bytes first), and keeping the frame. The
+/// sweep's time is `header.stamp` (when the sensor took it, the time its pose is looked up
+/// at), or the log time where the stamp is unset.
+pub fn decode_pointcloud2_within(
+    message: &[u8],
+    log_time: u64,
+    room: Room<'_>,
+) -> Result<FramedSweep, CloudError> {
     let mut c = Cdr::new(message)?;
-    let _sec = c.u32("header.stamp.sec")?;
-    let _nsec = c.u32("header.stamp.nanosec")?;
-    let _frame = c.string("header.frame_id")?;
+    let time = c.time("header.stamp")?.unwrap_or(log_time);
+    let frame_id = c.string("header.frame_id")?.to_string();
     let height = c.u32("height")?;
     let width = c.u32("width")?;
-    let n_fields = c.u32("fields")?;
+    // A PointField is at least a 5-byte name, an offset, a datatype and a count.
+    let n_fields = c.sequence("fields", 16)?;
     let mut fields = Vec::new();
     for _ in 0..n_fields {
         let name = c.string("field name")?;
@@ -280,20 +244,21 @@ pub fn decode_pointcloud2_within(message: &[u8], log_time: u64, room: Room<'_>) 
     check_data(data.len(), points, point_step)?;
     room(points.saturating_mul(decoded_point_bytes(layout.intensity.is_some())))
         .map_err(CloudError::OverBudget)?;
-    Ok(layout.decode(data, points as usize, log_time))
+    Ok(FramedSweep { sweep: layout.decode(data, points as usize, time), frame_id })
 }
 
 /// Decodes a `foxglove.PointCloud` message (protobuf), reading its field list.
 pub fn decode_foxglove_pointcloud(message: &[u8], log_time: u64) -> Result<Sweep, CloudError> {
-    decode_foxglove_pointcloud_within(message, log_time, &unlimited)
+    decode_foxglove_pointcloud_within(message, log_time, &unlimited).map(|c| c.sweep)
 }
 
-/// [`decode_foxglove_pointcloud`], asking `room` for the decoded size before allocating it.
+/// [`decode_foxglove_pointcloud`], asking `room` for the decoded size before allocating it,
+/// and keeping the frame.
 pub fn decode_foxglove_pointcloud_within(
     message: &[u8],
     log_time: u64,
     room: Room<'_>,
-) -> Result<Sweep, CloudError> {
+) -> Result<FramedSweep, CloudError> {
     use prost::Message;
     let cloud =
         foxglove::messages::PointCloud::decode(message).map_err(|e| CloudError::Protobuf(e.to_string()))?;
@@ -309,7 +274,7 @@ pub fn decode_foxglove_pointcloud_within(
     room(points.saturating_mul(decoded_point_bytes(layout.intensity.is_some())))
         .map_err(CloudError::OverBudget)?;
     let time = cloud.timestamp.map_or(log_time, |t| u64::from(t.sec()) * 1_000_000_000 + u64::from(t.nsec()));
-    Ok(layout.decode(&cloud.data, points as usize, time))
+    Ok(FramedSweep { sweep: layout.decode(&cloud.data, points as usize, time), frame_id: cloud.frame_id })
 }
 
 fn check_data(len: usize, points: u64, stride: u32) -> Result<(), CloudError> {
@@ -325,26 +290,8 @@ fn check_data(len: usize, points: u64, stride: u32) -> Result<(), CloudError> {
 /// Encodes a sweep as ROS 2 PointCloud2 CDR (x, y, z, intensity as f32). Used by tests and
 /// by anyone who wants to feed the reader ROS-shaped data.
 pub fn encode_pointcloud2(sweep: &Sweep, frame_id: &str) -> Vec<u8> {
-    struct W(Vec<u8>);
-    impl W {
-        fn align(&mut self, n: usize) {
-            while !(self.0.len() - 4).is_multiple_of(n) {
-                self.0.push(0);
-            }
-        }
-        fn u32(&mut self, v: u32) {
-            self.align(4);
-            self.0.extend_from_slice(&v.to_le_bytes());
-        }
-        fn string(&mut self, s: &str) {
-            self.u32(s.len() as u32 + 1);
-            self.0.extend_from_slice(s.as_bytes());
-            self.0.push(0);
-        }
-    }
-    let mut w = W(vec![0, 1, 0, 0]);
-    w.u32((sweep.time / 1_000_000_000) as u32);
-    w.u32((sweep.time % 1_000_000_000) as u32);
+    let mut w = CdrWriter::default();
+    w.time(sweep.time);
     w.string(frame_id);
     w.u32(1);
     w.u32(sweep.points.len() as u32);
@@ -352,22 +299,22 @@ pub fn encode_pointcloud2(sweep: &Sweep, frame_id: &str) -> Vec<u8> {
     for (i, name) in ["x", "y", "z", "intensity"].iter().enumerate() {
         w.string(name);
         w.u32(4 * i as u32);
-        w.0.push(7);
+        w.u8(7);
         w.u32(1);
     }
-    w.0.push(0); // little endian
+    w.u8(0); // little endian
     w.u32(16);
     w.u32(16 * sweep.points.len() as u32);
     w.u32(16 * sweep.points.len() as u32);
     for (i, p) in sweep.points.iter().enumerate() {
         for v in p {
-            w.0.extend_from_slice(&v.to_le_bytes());
+            w.bytes(&v.to_le_bytes());
         }
         let inten = sweep.intensity.as_ref().map_or(0.0, |v| v[i]);
-        w.0.extend_from_slice(&inten.to_le_bytes());
+        w.bytes(&inten.to_le_bytes());
     }
-    w.0.push(1); // is_dense
-    w.0
+    w.u8(1); // is_dense
+    w.finish()
 }
 
 #[cfg(test)]
@@ -386,8 +333,8 @@ mod tests {
     fn pointcloud2_round_trip() {
         let s = sweep();
         let bytes = encode_pointcloud2(&s, "lidar");
-        let back = decode_pointcloud2(&bytes, s.time).unwrap();
-        assert_eq!(back, s);
+        let back = decode_pointcloud2_within(&bytes, 0, &unlimited).unwrap();
+        assert_eq!(back, FramedSweep { sweep: s, frame_id: "lidar".into() });
     }
 
     #[test]

@@ -29,9 +29,12 @@ use mcap::records::Record;
 use mcap::sans_io::linear_reader::{LinearReadEvent, LinearReader, LinearReaderOptions};
 use prost::Message as _;
 
-use super::pointcloud2::{decode_foxglove_pointcloud_within, decode_pointcloud2_within};
+use super::pointcloud2::{decode_foxglove_pointcloud_within, decode_pointcloud2_within, FramedSweep};
+pub use super::poses::FrameOptions;
+use super::ros2::{decode_odometry, decode_tf_message, StampedTransform};
 use super::schema::*;
-use super::{ActorClass, ActorFrame, ActorState, EgoPose, HdMap, Log, Nanos, Sweep, TagFrame};
+use super::tf::FrameTree;
+use super::{ActorClass, ActorFrame, ActorState, HdMap, Log, Nanos, TagFrame};
 use crate::geom::Pose3;
 
 /// Point clouds copied out and waiting for (or in) decoding, at most: bounds the memory the
@@ -54,6 +57,8 @@ pub struct ReadOptions {
     pub lidar_windows: Option<Vec<(Nanos, Nanos)>>,
     /// How far the log may expand in memory against its file size.
     pub expansion: ExpansionLimits,
+    /// Which frames are the map, the SDV and the LiDAR ([`super::poses`]).
+    pub frames: FrameOptions,
 }
 
 impl Default for ReadOptions {
@@ -64,6 +69,7 @@ impl Default for ReadOptions {
             record_length_limit: DEFAULT_RECORD_LENGTH_LIMIT,
             lidar_windows: None,
             expansion: ExpansionLimits::default(),
+            frames: FrameOptions::default(),
         }
     }
 }
@@ -122,6 +128,10 @@ pub struct ReadLog {
     pub topics: Vec<TopicStats>,
     pub file_size: u64,
     pub lidar_topic: Option<String>,
+    /// The map, SDV and LiDAR frames the poses were resolved in, where found.
+    pub frames: (Option<String>, Option<String>, Option<String>),
+    /// Sweeps left out: their frame has no transform to the LiDAR's at their time.
+    pub dropped_sweeps: usize,
 }
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -129,6 +139,8 @@ enum Kind {
     FoxglovePointCloud,
     Ros2PointCloud2,
     FrameTransforms,
+    Ros2Tf,
+    Ros2Odometry,
     SceneUpdate,
     Tags,
     Other,
@@ -147,6 +159,11 @@ struct State<'a> {
     lidar_channel: Option<u16>,
     log: Log,
     saw_meta: bool,
+    /// Every transform met (`/tf`, `/tf_static`, FrameTransforms).
+    tree: FrameTree,
+    /// Odometry poses, which join the tree where no transform gives their frame a pose.
+    odometry: Vec<StampedTransform>,
+    odometry_children: std::collections::BTreeSet<String>,
     /// Point clouds met in the last record, to decode (`read_log_detailed` takes them).
     clouds: Vec<Cloud>,
     /// Point clouds met so far: the next one's index in file order.
@@ -168,7 +185,7 @@ struct Cloud {
 
 impl Cloud {
     /// Decodes the cloud, spending its decoded size from `budget` first.
-    fn decode(&self, budget: &Budget) -> Result<Sweep, String> {
+    fn decode(&self, budget: &Budget) -> Result<FramedSweep, String> {
         let room = |bytes: u64| {
             if budget.spend(bytes) {
                 Ok(())
@@ -190,7 +207,7 @@ impl Cloud {
 }
 
 /// A decoded point cloud: its index, the reader's position after its record, the sweep.
-type Decoded = (usize, u64, Result<Sweep, String>);
+type Decoded = (usize, u64, Result<FramedSweep, String>);
 
 /// What one log may expand to in memory, against the file's size, so that a small hostile
 /// file (chunks of compressed zeros, point clouds that declare more points than they carry)
@@ -304,6 +321,9 @@ pub fn read_log_detailed(path: &Path, options: &ReadOptions) -> Result<ReadLog, 
         lidar_channel: None,
         log: Log::default(),
         saw_meta: false,
+        tree: FrameTree::default(),
+        odometry: Vec::new(),
+        odometry_children: Default::default(),
         clouds: Vec::new(),
         cloud_count: 0,
         cloud_bytes: Budget::new(options.expansion.cloud_budget(file_size), options.expansion.cloud_factor),
@@ -401,13 +421,14 @@ pub fn read_log_detailed(path: &Path, options: &ReadOptions) -> Result<ReadLog, 
         (Ok(()), Some((at, what))) => return Err(err(Some(at), what.clone())),
         (Ok(()), None) => {}
     }
-    state.log.sweeps = decoded.into_iter().filter_map(|(_, _, r)| r.ok()).collect();
-    state.finish().map_err(|what| err(None, what)).map(|(log, topics, lidar_topic)| ReadLog {
-        log,
-        topics,
-        file_size,
-        lidar_topic,
-    })
+    let clouds = decoded.into_iter().filter_map(|(_, _, r)| r.ok()).collect();
+    let mut read = state.finish(clouds).map_err(|what| err(None, what))?;
+    read.file_size = file_size;
+    if read.log.meta.log_id.is_empty() {
+        // Logs from other writers carry no id: name them after the file.
+        read.log.meta.log_id = path.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_default();
+    }
+    Ok(read)
 }
 
 /// Decompresses chunks after checking what they declare: the uncompressed size against
@@ -553,11 +574,18 @@ fn describe_mcap_error(e: &mcap::McapError, file_size: u64) -> String {
     }
 }
 
+/// Whether transforms on this topic hold at every time (ROS's `/tf_static`).
+fn is_static_topic(topic: &str) -> bool {
+    topic == "/tf_static" || topic.ends_with("/tf_static")
+}
+
 fn kind_of(schema_name: &str, schema_encoding: &str, message_encoding: &str) -> Kind {
     match (schema_name, message_encoding) {
         ("foxglove.PointCloud", "protobuf") => Kind::FoxglovePointCloud,
         ("sensor_msgs/msg/PointCloud2", "cdr") => Kind::Ros2PointCloud2,
         ("foxglove.FrameTransforms", "protobuf") => Kind::FrameTransforms,
+        ("tf2_msgs/msg/TFMessage", "cdr") => Kind::Ros2Tf,
+        ("nav_msgs/msg/Odometry", "cdr") => Kind::Ros2Odometry,
         ("foxglove.SceneUpdate", "protobuf") => Kind::SceneUpdate,
         (TAGS_SCHEMA_NAME, "json") if schema_encoding == "jsonschema" => Kind::Tags,
         _ => Kind::Other,
@@ -676,17 +704,26 @@ impl State<'_> {
             Kind::FrameTransforms => {
                 let msg =
                     fg::FrameTransforms::decode(data).map_err(|e| format!("bad FrameTransforms: {e}"))?;
+                let is_static = is_static_topic(&self.channels[&id].topic);
                 for t in msg.transforms {
-                    let pose = pose_of(t.translation, t.rotation);
-                    match (t.parent_frame_id.as_str(), t.child_frame_id.as_str()) {
-                        (MAP_FRAME, EGO_FRAME) => self
-                            .log
-                            .ego_poses
-                            .push(EgoPose { time: nanos(t.timestamp, log_time), map_from_ego: pose }),
-                        (EGO_FRAME, LIDAR_FRAME) => self.log.ego_from_lidar = pose,
-                        _ => {}
-                    }
+                    let edge = StampedTransform {
+                        time: nanos(t.timestamp, log_time),
+                        parent_from_child: pose_of(t.translation, t.rotation),
+                        parent: t.parent_frame_id,
+                        child: t.child_frame_id,
+                    };
+                    self.tree.insert(edge, is_static);
                 }
+            }
+            Kind::Ros2Tf => {
+                let is_static = is_static_topic(&self.channels[&id].topic);
+                for edge in decode_tf_message(data, log_time).map_err(|e| format!("bad TFMessage: {e}"))? {
+                    self.tree.insert(edge, is_static);
+                }
+            }
+            Kind::Ros2Odometry => {
+                self.odometry
+                    .push(decode_odometry(data, log_time).map_err(|e| format!("bad Odometry: {e}"))?);
             }
             Kind::SceneUpdate => {
                 let msg = fg::SceneUpdate::decode(data).map_err(|e| format!("bad SceneUpdate: {e}"))?;
@@ -702,7 +739,7 @@ impl State<'_> {
         Ok(())
     }
 
-    fn finish(mut self) -> Result<(Log, Vec<TopicStats>, Option<String>), String> {
+    fn finish(mut self, clouds: Vec<FramedSweep>) -> Result<ReadLog, String> {
         let has_cloud = |c: &ChannelInfo| matches!(c.kind, Kind::FoxglovePointCloud | Kind::Ros2PointCloud2);
         if self.lidar_channel.is_none() {
             // A point-cloud channel that carried no messages still names the LiDAR topic.
@@ -744,9 +781,22 @@ impl State<'_> {
                 }
             }
         }
+        // Odometry gives a frame its pose only where no transform does.
+        for edge in std::mem::take(&mut self.odometry) {
+            if !self.tree.has_parent(&edge.child) || self.odometry_children.contains(&edge.child) {
+                self.odometry_children.insert(edge.child.clone());
+                self.tree.insert(edge, false);
+            }
+        }
+        self.tree.finish();
+        let has = self.sources();
+        let resolved = super::poses::resolve(&self.tree, clouds, &self.options.frames, &has);
         let log = &mut self.log;
+        log.sweeps = resolved.sweeps;
         log.sweeps.sort_by_key(|s| s.time);
-        log.ego_poses.sort_by_key(|p| p.time);
+        log.ego_poses = resolved.ego_poses;
+        log.ego_from_lidar = resolved.ego_from_lidar;
+        log.pose_note = resolved.note;
         log.actors.sort_by_key(|a| a.time);
         log.tags.sort_by_key(|t| t.timestamp_ns);
         if !self.saw_meta {
@@ -758,7 +808,40 @@ impl State<'_> {
         }
         let lidar_topic = self.lidar_channel.map(|id| self.channels[&id].topic.clone());
         let topics = self.channels.into_values().map(|c| c.stats).collect();
-        Ok((self.log, topics, lidar_topic))
+        Ok(ReadLog {
+            log: self.log,
+            topics,
+            file_size: 0,
+            lidar_topic,
+            frames: resolved.frames,
+            dropped_sweeps: resolved.dropped_sweeps,
+        })
+    }
+
+    /// What the log holds that poses come from, for messages: "has /points (PointCloud2)
+    /// and /tf, /tf_static".
+    fn sources(&self) -> String {
+        let short = |schema: &str| schema.rsplit(['/', '.']).next().unwrap_or(schema).to_string();
+        let lidar = self
+            .lidar_channel
+            .map(|id| &self.channels[&id])
+            .map(|c| format!("{} ({})", c.topic, short(&c.stats.schema)));
+        let poses: Vec<&str> = self
+            .channels
+            .values()
+            .filter(|c| {
+                matches!(c.kind, Kind::FrameTransforms | Kind::Ros2Tf | Kind::Ros2Odometry)
+                    && c.stats.messages > 0
+            })
+            .map(|c| c.topic.as_str())
+            .collect();
+        let poses = (!poses.is_empty()).then(|| poses.join(", "));
+        match (lidar, poses) {
+            (Some(l), Some(p)) => format!("has {l} and {p}"),
+            (Some(l), None) => format!("has {l}"),
+            (None, Some(p)) => format!("has {p}"),
+            (None, None) => "has no point clouds or transforms".to_string(),
+        }
     }
 }
 

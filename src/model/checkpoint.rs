@@ -21,6 +21,10 @@ pub const META_FILE: &str = "model.json";
 /// The shipped default, trained by the command in `docs/RESULTS.md`.
 static DEFAULT_WEIGHTS: &[u8] = include_bytes!("../../assets/model/model.safetensors");
 static DEFAULT_META: &str = include_str!("../../assets/model/model.json");
+/// The shipped LiDAR-only model (the input ablation's, calibrated; docs/RESULTS.md), which
+/// the learned tagger runs on logs without an HD map.
+static LIDAR_ONLY_WEIGHTS: &[u8] = include_bytes!("../../assets/models/lidar-only/model.safetensors");
+static LIDAR_ONLY_META: &str = include_str!("../../assets/models/lidar-only/model.json");
 
 /// How a checkpoint was made (informational; stored in `model.json`).
 #[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
@@ -89,6 +93,11 @@ impl Checkpoint {
     /// The compiled-in default checkpoint.
     pub fn default_model() -> Result<Checkpoint, CheckpointError> {
         Checkpoint::from_bytes(DEFAULT_META, DEFAULT_WEIGHTS, Path::new("<default>"))
+    }
+
+    /// The compiled-in LiDAR-only checkpoint, for logs without an HD map.
+    pub fn lidar_only_model() -> Result<Checkpoint, CheckpointError> {
+        Checkpoint::from_bytes(LIDAR_ONLY_META, LIDAR_ONLY_WEIGHTS, Path::new("<lidar-only>"))
     }
 
     /// `--checkpoint` if given, else the default.

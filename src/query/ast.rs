@@ -156,6 +156,45 @@ impl Expr {
         Expr { kind, span }
     }
 
+    /// What the expression reads of the HD map, by name, in order of appearance: map tags
+    /// (`four_way`) and map regions (`intersection`). A log without a map has none of them.
+    pub fn map_needs(&self) -> Vec<String> {
+        fn walk(e: &Expr, out: &mut Vec<String>) {
+            let mut add = |s: String| {
+                if !out.contains(&s) {
+                    out.push(s);
+                }
+            };
+            let is_map = |r: Region| matches!(r, Region::Intersection | Region::Crosswalk);
+            match &e.kind {
+                ExprKind::Attr { attr, .. } if attr.group() == crate::labels::AttributeGroup::Map => {
+                    add(attr.name().to_string())
+                }
+                ExprKind::Attr { .. } => {}
+                ExprKind::RegionPresent(r) if is_map(*r) => add(r.name().to_string()),
+                ExprKind::RegionPresent(_) => {}
+                ExprKind::In(inner, r) => {
+                    if is_map(r.region) {
+                        add(format!("IN {}", r.region.name()));
+                    }
+                    walk(inner, out);
+                }
+                ExprKind::Not(a) | ExprKind::For(a, _) => walk(a, out),
+                ExprKind::And(a, b) | ExprKind::Or(a, b) | ExprKind::While(a, b) | ExprKind::During(a, b) => {
+                    walk(a, out);
+                    walk(b, out);
+                }
+                ExprKind::Seq { lhs, rhs, .. } => {
+                    walk(lhs, out);
+                    walk(rhs, out);
+                }
+            }
+        }
+        let mut out = Vec::new();
+        walk(self, &mut out);
+        out
+    }
+
     /// Number of nodes in the tree.
     pub fn node_count(&self) -> usize {
         1 + match &self.kind {

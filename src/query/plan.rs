@@ -20,6 +20,9 @@ pub struct Plan {
     /// The distinct attributes the plan reads at places; [`PlaceExpr::Test`] refers to
     /// them by position.
     pub place_attributes: Vec<Attribute>,
+    /// What the query reads of the HD map ([`crate::query::Expr::map_needs`]): logs without
+    /// a map are left out of its search.
+    pub map_needs: Vec<String>,
 }
 
 /// What a node computes per frame, as a score in `[0, 1]`.
@@ -211,7 +214,13 @@ impl Plan {
         let mut root = c.pooled_frame(compiled);
         mark_cuts(&mut root, true);
         prune_columns(&mut root, &mut c.columns);
-        Plan { query: query.to_string(), root, columns: c.columns, place_attributes: c.place_attributes }
+        Plan {
+            query: query.to_string(),
+            root,
+            columns: c.columns,
+            place_attributes: c.place_attributes,
+            map_needs: query.expr.map_needs(),
+        }
     }
 
     /// Where the root can be above 0.

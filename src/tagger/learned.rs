@@ -14,7 +14,7 @@
 use rayon::prelude::*;
 
 use super::stored::{FrameEmbeddings, LogEmbeddings};
-use super::{TagError, TaggedFrame, Tagger};
+use super::{Skipped, TagError, TaggedFrame, Tagger};
 use crate::labels::Region;
 use crate::labels::{Attribute, AttributeGrids, AttributeGroup, AttributeKind, BevGrid, Grid};
 use crate::log::{Log, Nanos};
@@ -47,14 +47,38 @@ pub const DEFAULT_BATCH: usize = 8;
 pub struct LearnedTagger {
     pub checkpoint: Checkpoint,
     pub batch: usize,
+    /// The model for logs without an HD map when `checkpoint` reads one (the shipped
+    /// LiDAR-only model): it tags what LiDAR shows, and the map tags are left out.
+    pub map_less: Option<Box<LearnedTagger>>,
 }
 
 impl LearnedTagger {
     pub fn new(checkpoint: Checkpoint) -> LearnedTagger {
-        LearnedTagger { checkpoint, batch: DEFAULT_BATCH }
+        LearnedTagger { checkpoint, batch: DEFAULT_BATCH, map_less: None }
     }
 
-    /// The timesteps tagged: actor frames, else sweeps.
+    /// This tagger, running `lidar_only` on logs without an HD map.
+    pub fn with_map_less(mut self, lidar_only: Checkpoint) -> LearnedTagger {
+        if self.checkpoint.net.config.use_map && !lidar_only.net.config.use_map {
+            self.map_less = Some(Box::new(LearnedTagger::new(lidar_only)));
+        }
+        self
+    }
+
+    /// The tagger for this log: the map-less one for a log without a map, where there is one.
+    pub fn for_log(&self, log: &Log) -> &LearnedTagger {
+        match (&self.map_less, log.map.is_none()) {
+            (Some(m), true) => m,
+            _ => self,
+        }
+    }
+
+    /// Whether this log is tagged without its map tags (by the map-less model).
+    fn drops_map_tags(&self, log: &Log) -> bool {
+        self.map_less.is_some() && log.map.is_none()
+    }
+
+    /// The timesteps the log has: actor frames, else sweeps.
     pub fn times(log: &Log) -> Vec<Nanos> {
         if log.actors.is_empty() {
             log.sweeps.iter().map(|s| s.time).collect()
@@ -63,20 +87,51 @@ impl LearnedTagger {
         }
     }
 
-    /// Tags the log and returns, beside the frames, the embeddings that pooling reads
-    /// ([`LogEmbeddings`]) when `keep` is set.
-    pub fn tag_all(
-        &self,
-        log: &Log,
-        keep: bool,
-    ) -> Result<(Vec<TaggedFrame>, Option<LogEmbeddings>), TagError> {
-        self.run(log, &LearnedTagger::times(log), keep)
+    /// Of `times`, those the network can tag as it was trained to: with an SDV pose and,
+    /// for a network that reads LiDAR, the whole sweep history
+    /// ([`crate::raster::sweep_history`]). The others are counted in [`Skipped`].
+    pub fn taggable(&self, log: &Log, times: &[Nanos]) -> (Vec<Nanos>, Skipped) {
+        let r = &self.checkpoint.net.raster;
+        let lidar = self.checkpoint.net.config.use_lidar;
+        let mut skipped = Skipped::default();
+        let history_from = log.sweeps.first().map(|s| s.time + r.history_ns() + r.sweep_tolerance_ns);
+        let start = log.time_range().map_or(0, |(first, _)| first);
+        let ok = times
+            .iter()
+            .copied()
+            .filter(|&t| {
+                let why = if lidar {
+                    crate::raster::sweep_history(log, t, r).err().map(|g| g.describe(start))
+                } else {
+                    log.ego_pose_at(t)
+                        .is_none()
+                        .then(|| crate::raster::HistoryGap::NoPose { at: t }.describe(start))
+                };
+                match why {
+                    None => true,
+                    Some(why) => {
+                        skipped.count += 1;
+                        if lidar && history_from.is_some_and(|h| t < h) {
+                            skipped.at_start += 1;
+                        } else {
+                            skipped.first.get_or_insert(why);
+                        }
+                        false
+                    }
+                }
+            })
+            .collect();
+        (ok, skipped)
     }
 
-    /// Tags only these timesteps (ns; each needs an ego pose), for jobs that look at some
-    /// moments (evaluation, pictures).
+    /// Tags these timesteps (ns), for jobs that look at some moments (evaluation,
+    /// pictures): one frame for each time [`LearnedTagger::taggable`] keeps, in order.
     pub fn tag_at(&self, log: &Log, times: &[Nanos]) -> Result<Vec<TaggedFrame>, TagError> {
-        Ok(self.run(log, times, false)?.0)
+        let mut frames = self.for_log(log).run(log, times, false)?.0;
+        if self.drops_map_tags(log) {
+            without_map_tags(&mut frames);
+        }
+        Ok(frames)
     }
 
     fn run(
@@ -99,8 +154,15 @@ impl LearnedTagger {
         sink: &mut dyn FnMut(Vec<TaggedFrame>),
     ) -> Result<Option<LogEmbeddings>, TagError> {
         let unusable = |what: String| TagError::Unusable { log_id: log.meta.log_id.clone(), what };
+        if let (Some(note), true) = (&log.pose_note, self.checkpoint.net.config.use_lidar) {
+            // Poses, or the LiDAR's mounting, that the sweeps need are missing.
+            return Err(unusable(note.clone()));
+        }
         if log.ego_poses.is_empty() {
-            return Err(unusable("the learned tagger needs ego poses (/tf) to compensate the sweeps".into()));
+            return Err(unusable(log.pose_note.clone().unwrap_or_else(|| {
+                "the learned tagger needs the SDV's poses (/tf) to compensate the sweeps, and the log has none"
+                    .into()
+            })));
         }
         if self.checkpoint.net.config.use_lidar && log.sweeps.is_empty() {
             return Err(unusable("the learned tagger needs LiDAR sweeps and the log has none".into()));
@@ -108,6 +170,8 @@ impl LearnedTagger {
         if self.checkpoint.net.config.use_map && log.map.is_none() {
             return Err(unusable("the learned tagger needs the HD map and the log has none".into()));
         }
+        let (times, _) = self.taggable(log, times);
+        let times = &times[..];
         let mut stored =
             keep.then(|| LogEmbeddings::new(&self.checkpoint, self.grid(), self.vehicle_threshold()));
         let network = |e: crate::model::Error| unusable(format!("network: {e}"));
@@ -137,6 +201,7 @@ impl LearnedTagger {
         let net = &self.checkpoint.net;
         let r = &net.raster;
         let map = log.map.as_ref();
+        // Every time here passed `taggable`, which checked its pose.
         let poses: Vec<crate::geom::Pose2> =
             times.iter().map(|&t| log.ego_pose_at(t).map(|p| p.to_pose2()).unwrap_or_default()).collect();
         let b = times.len();
@@ -293,13 +358,29 @@ impl Tagger for LearnedTagger {
         Some(self.checkpoint.meta.backbone_id.clone())
     }
 
+    fn model_for(&self, log: &Log) -> Option<String> {
+        Some(self.for_log(log).checkpoint.meta.backbone_id.clone())
+    }
+
+    fn vehicle_threshold_for(&self, log: &Log) -> f32 {
+        self.for_log(log).vehicle_threshold()
+    }
+
     fn tag(&self, log: &Log) -> Result<Vec<TaggedFrame>, TagError> {
-        Ok(self.tag_all(log, false)?.0)
+        let mut frames = Vec::new();
+        self.tag_batches(log, false, &mut |mut f| frames.append(&mut f))?;
+        Ok(frames)
     }
 
     fn tag_keeping_embeddings(&self, log: &Log) -> Result<(Vec<TaggedFrame>, Option<Vec<u8>>), TagError> {
-        let (frames, stored) = self.tag_all(log, true)?;
-        Ok((frames, stored.map(|s| s.to_bytes())))
+        let mut frames = Vec::new();
+        let stored = self.tag_batches(log, true, &mut |mut f| frames.append(&mut f))?;
+        Ok((frames, stored))
+    }
+
+    fn skipped(&self, log: &Log) -> Skipped {
+        let t = self.for_log(log);
+        t.taggable(log, &LearnedTagger::times(log)).1
     }
 
     fn tag_batches(
@@ -308,7 +389,30 @@ impl Tagger for LearnedTagger {
         keep_embeddings: bool,
         sink: &mut dyn FnMut(Vec<TaggedFrame>),
     ) -> Result<Option<Vec<u8>>, TagError> {
+        if self.drops_map_tags(log) {
+            // Another backbone's embeddings could not be retagged with this index's
+            // attribute embeddings: none are kept for such a log.
+            let t = self.for_log(log);
+            t.run_batches(log, &LearnedTagger::times(log), false, &mut |mut frames| {
+                without_map_tags(&mut frames);
+                sink(frames)
+            })?;
+            return Ok(None);
+        }
         let stored = self.run_batches(log, &LearnedTagger::times(log), keep_embeddings, sink)?;
         Ok(stored.map(|s| s.to_bytes()))
+    }
+}
+
+/// Leaves out the map tags (three-way, four-way) of frames tagged without a map: whatever
+/// the LiDAR-only network says of them, the map is what defines them.
+fn without_map_tags(frames: &mut [TaggedFrame]) {
+    for f in frames {
+        let g = &mut f.grids;
+        let keep: Vec<bool> = g.attributes.iter().map(|a| a.group() != AttributeGroup::Map).collect();
+        let mut k = keep.iter();
+        g.attributes.retain(|_| *k.next().expect("one flag per attribute"));
+        let mut k = keep.iter();
+        g.grids.retain(|_| *k.next().expect("one flag per grid"));
     }
 }

@@ -50,13 +50,27 @@ pub trait Tagger: Send + Sync {
     fn model_id(&self) -> Option<String> {
         None
     }
+    /// The model that tags this log, where a tagger picks one per log (the learned tagger
+    /// tags a log without an HD map with its LiDAR-only model): recorded per log.
+    fn model_for(&self, _log: &Log) -> Option<String> {
+        self.model_id()
+    }
+    /// [`Tagger::vehicle_threshold`] of the model that tags this log.
+    fn vehicle_threshold_for(&self, _log: &Log) -> f32 {
+        self.vehicle_threshold()
+    }
     /// The vehicle density on a cell at which pooling counts a vehicle as present there
     /// and reads the vehicle tags ([`crate::pool`]): [`crate::labels::vehicle_cell_threshold`]
     /// for a tagger that draws boxes; a learned tagger's calibration may choose another.
     fn vehicle_threshold(&self) -> f32 {
         crate::labels::vehicle_cell_threshold(&self.grid())
     }
-    /// One frame per timestep of the log, in time order.
+    /// The timesteps of the log [`Tagger::tag`] leaves out, and why the first was: the
+    /// learned tagger skips frames without their whole sweep history. None by default.
+    fn skipped(&self, _log: &Log) -> Skipped {
+        Skipped::default()
+    }
+    /// One frame per timestep of the log (but those [`Tagger::skipped`]), in time order.
     fn tag(&self, log: &Log) -> Result<Vec<TaggedFrame>, TagError>;
     /// [`Tagger::tag`], also returning the stored-embedding file of the log
     /// ([`stored::LogEmbeddings`]) for taggers that have embeddings.
@@ -78,6 +92,25 @@ pub trait Tagger: Send + Sync {
             if keep_embeddings { self.tag_keeping_embeddings(log)? } else { (self.tag(log)?, None) };
         sink(frames);
         Ok(stored)
+    }
+}
+
+/// Timesteps a tagger left out of a log.
+#[derive(Clone, Debug, Default, PartialEq, Eq)]
+pub struct Skipped {
+    /// Every timestep left out ...
+    pub count: usize,
+    /// ... of which these at the start of the log, before the first whole sweep history
+    /// (expected: the first 1.8 s of any log) ...
+    pub at_start: usize,
+    /// ... and why the first of the others was (a dropped sweep, a missing pose).
+    pub first: Option<String>,
+}
+
+impl Skipped {
+    /// The timesteps left out after the log's start: what a gap in the log costs.
+    pub fn in_gaps(&self) -> usize {
+        self.count - self.at_start
     }
 }
 

@@ -96,12 +96,15 @@ fn has_positive(
     }
 }
 
-/// The times of a log worth training on: actor frames with a full sweep history behind
-/// them, every `stride`-th.
+/// The times of a log worth training on: actor frames with their whole sweep history
+/// ([`crate::raster::sweep_history`]), every `stride`-th.
 pub fn training_times(log: &Log, raster: &RasterConfig, stride: usize) -> Vec<Nanos> {
-    let Some(first_sweep) = log.sweeps.first().map(|s| s.time) else { return Vec::new() };
-    let history = (raster.sweeps.saturating_sub(1) * raster.sweep_stride) as u64 * 100_000_000;
-    log.actors.iter().map(|f| f.time).filter(|&t| t >= first_sweep + history).step_by(stride.max(1)).collect()
+    log.actors
+        .iter()
+        .map(|f| f.time)
+        .filter(|&t| crate::raster::sweep_history(log, t, raster).is_ok())
+        .step_by(stride.max(1))
+        .collect()
 }
 
 /// Rasterizes the frames of one log at `times`, the targets from the actors with at least
@@ -178,6 +181,7 @@ impl Dataset {
     /// returns on them. Unreadable or unlabelled logs are skipped and reported.
     pub fn build(
         paths: &[PathBuf],
+        read: &ReadOptions,
         raster: &RasterConfig,
         stride: usize,
         min_lidar_points: usize,
@@ -188,7 +192,7 @@ impl Dataset {
             .enumerate()
             .map(|(i, p)| {
                 let r = (|| {
-                    let log = read_log(p, &ReadOptions::default())?;
+                    let log = read_log(p, read)?;
                     let times = training_times(&log, raster, stride);
                     if times.is_empty() {
                         anyhow::bail!("no frame with {} sweeps of history and ground truth", raster.sweeps);

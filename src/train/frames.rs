@@ -39,7 +39,8 @@ const MAGIC: &[u8] = b"sdvsearch-frames\n";
 const END: u32 = u32::MAX;
 /// The largest record accepted: a paper-preset frame is under 1 MB even uncompressed.
 const MAX_RECORD: u32 = 64 << 20;
-pub const FORMAT_VERSION: u32 = 1;
+/// 2: the raster settings choose history sweeps by time (`sweep_spacing_ns`).
+pub const FORMAT_VERSION: u32 = 2;
 pub const EXTENSION: &str = "frames";
 
 /// What a frames file says about its frames.
