@@ -30,7 +30,8 @@ use std::collections::BTreeMap;
 
 use candle_core::{Result, Tensor};
 
-use super::{attribute_param, ops, EmbeddingNet};
+use super::net::attribute_param;
+use super::{ops, EmbeddingNet};
 use crate::labels::Attribute;
 
 /// A forward pass's activations, for [`Trace::backward`].

@@ -9,7 +9,8 @@ use std::path::Path;
 use candle_core::{Device, Result, Tensor, Var};
 
 use super::loss::{loss_and_grad, LossConfig, LossParts};
-use super::{attribute_param, EmbeddingNet};
+use super::net::attribute_param;
+use super::EmbeddingNet;
 use crate::labels::Attribute;
 
 /// One input of the network for a batch of frames, as plain values: `(C, B, H, W)`,
