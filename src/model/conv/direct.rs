@@ -28,7 +28,7 @@
 //! count. It differs from the GEMM path (and the two instruction sets from each other) by
 //! rounding only.
 
-use super::Geo;
+use super::geometry::Geo;
 
 /// Floats per vector of the widest instruction set: rows in the task buffer are padded to
 /// whole vectors of it, which are whole vectors of the narrower one too.
@@ -213,8 +213,9 @@ mod x86 {
     use rayon::prelude::*;
 
     use super::{tasks, Buffer, Geo, Isa, MAX_TAPS, PAD_LANES, ROWS, WG, WG_ROWS};
+    use crate::model::conv::backward::sum_partials;
+    use crate::model::conv::geometry::SyncPtr;
     use crate::model::conv::simd::{store_tile, tile_step, Avx2, Avx512, Simd};
-    use crate::model::conv::{sum_partials, SyncPtr};
 
     impl Isa {
         /// Output channels per forward tile.
@@ -507,8 +508,11 @@ mod x86 {
 
 #[cfg(test)]
 mod tests {
+    use super::super::backward::gemm_weight_grad;
+    use super::super::forward::forward as conv_forward;
+    use super::super::geometry::Geo;
     use super::super::test_support::{close, values};
-    use super::super::{forward as conv_forward, gemm_weight_grad, Geo, Path};
+    use super::super::Path;
     use super::{forward_on, weight_grad_on, Isa};
 
     /// Each instruction set this CPU has, against the banded GEMM, forward and 3x3 weight

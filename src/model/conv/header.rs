@@ -129,8 +129,8 @@ mod x86 {
     use rayon::prelude::*;
 
     use super::{pack, Header, Isa, Outputs};
+    use crate::model::conv::geometry::SyncPtr;
     use crate::model::conv::simd::{store_tile, tile_step, Avx2, Avx512, Simd};
-    use crate::model::conv::SyncPtr;
 
     pub(super) fn forward(isa: Isa, hd: &Header, round_f16: bool) -> Outputs {
         let (nc, nv, lanes) = (isa.channels(), isa.vectors(), isa.lanes());

@@ -21,7 +21,8 @@
 
 use rayon::prelude::*;
 
-use super::{sum_partials, Geo};
+use super::backward::sum_partials;
+use super::geometry::Geo;
 
 /// Which pass a sparse kernel would run: their costs differ, and so do their break-evens.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -29,7 +30,7 @@ pub(super) enum Pass {
     Forward,
     WeightGrad,
     /// The input gradient of a strided layer from its sparse output gradient (a stride-1
-    /// layer's is a forward pass: [`super::transposed`]).
+    /// layer's is a forward pass: [`super::backward::transposed`]).
     InputGrad,
 }
 
@@ -473,8 +474,11 @@ pub(super) fn weight_grad(g: &Geo, x: &[f32], gz: &[f32]) -> Vec<f32> {
 
 #[cfg(test)]
 mod tests {
+    use super::super::backward::{dense_input_grad, gemm_weight_grad};
+    use super::super::forward::forward as conv_forward;
+    use super::super::geometry::Geo;
     use super::super::test_support::{close, values as sparse_values};
-    use super::super::{dense_input_grad, forward as conv_forward, gemm_weight_grad, Geo, Path};
+    use super::super::Path;
     use super::{forward, input_grad, max_density, pays, weight_grad, Pass};
 
     /// The sparse kernels against the banded GEMM, forward, weight gradient and input
