@@ -24,13 +24,13 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, Poisson};
 use sdvsearch::index::{index_stats, write_scored, IndexedLog, ScoredLog, SearchOptions, Searcher};
-use sdvsearch::labels::Attribute;
+use sdvsearch::labels::{Attribute, Region};
 use sdvsearch::places::{region_bit, Place, PlaceKind};
 use sdvsearch::pool::{Column, FrameScores};
 use sdvsearch::query::eval::{
     score_frames_brute_force, spans, HitSpan, LogSeries, PlaceRows, PlaceSource, SpanOptions,
 };
-use sdvsearch::query::{Plan, Region};
+use sdvsearch::query::Plan;
 
 const LOGS: usize = 4_000;
 const STEPS: usize = 250;

@@ -12,15 +12,10 @@
 //!   puts on one cell it covers; a learned tagger's calibration may set it lower, since a
 //!   network's density is smoother than a box's. Pure: no IO.
 
-use crate::labels::{Attribute, AttributeGrids, BevGrid, Region, TaggedFrame};
+use crate::labels::{rule, Attribute, AttributeGrids, BevGrid, Region, Rule, TaggedFrame};
 use crate::places::{Place, PlaceKind};
 use crate::regions::Mask;
 use rayon::prelude::*;
-
-/// The pooling rule of an attribute and the vehicle-presence threshold τ are the
-/// catalogue's ([`crate::labels`]); kept here too for the callers that name them as
-/// pooling's.
-pub use crate::labels::{rule, Rule};
 
 /// Scores of one timestep: `scores[a][r]` for attribute `attributes[a]` and region `regions[r]`.
 #[derive(Clone, Debug, PartialEq)]

@@ -16,11 +16,12 @@ use rayon::prelude::*;
 use crate::index::search::IndexedLog;
 use crate::index::{Hit, Searcher};
 use crate::labels::Attribute;
+use crate::labels::TaggedFrame;
 use crate::log::read::{read_log, ReadOptions};
 use crate::query::eval::HitSpan;
 use crate::query::Plan;
 use crate::render::{moment_at, render_png, Highlight, HEAT_COLOURS};
-use crate::tagger::{LearnedTagger, TaggedFrame, Tagger, TrackTagger};
+use crate::tagger::{LearnedTagger, Tagger, TrackTagger};
 
 /// The tag values of the tagger that built an index (`tagger`, with backbone `model` for
 /// the learned one) at the frames of `log` nearest `times`, for pictures that show what
@@ -56,7 +57,7 @@ pub fn index_tagger_at(
                     continue;
                 };
                 for (a, g) in f.grids.attributes.iter().zip(f.grids.grids.iter_mut()) {
-                    if crate::pool::rule(*a) == crate::pool::Rule::MaxWhereVehicle {
+                    if crate::labels::rule(*a) == crate::labels::Rule::MaxWhereVehicle {
                         for (v, d) in g.data.iter_mut().zip(&density.data) {
                             if *d < tau {
                                 *v = 0.0;
@@ -154,7 +155,7 @@ pub fn write_report(dir: &Path, input: &ReportInput, on_thumb: &(dyn Fn() + Sync
     let results: Vec<Vec<(usize, Result<()>)>> = by_log
         .into_par_iter()
         .map(|(path, hits)| {
-            let made = (|| -> Result<(crate::log::Log, Vec<crate::tagger::TaggedFrame>)> {
+            let made = (|| -> Result<(crate::log::Log, Vec<TaggedFrame>)> {
                 // Decode only the sweeps near the moments to draw (and the learned tagger's
                 // history of sweeps before them).
                 let before = if input.tagger == "learned" { 2_500_000_000 } else { 200_000_000 };

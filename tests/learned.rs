@@ -10,10 +10,9 @@ use std::sync::OnceLock;
 
 use crate::util::{run, s};
 use sdvsearch::index::Searcher;
-use sdvsearch::labels::Attribute;
+use sdvsearch::labels::{Attribute, Region};
 use sdvsearch::model::Checkpoint;
 use sdvsearch::pool::Column;
-use sdvsearch::query::Region;
 
 fn ok(args: &[&str]) -> String {
     let o = run(args);

@@ -3,11 +3,10 @@
 //! and a 4-way intersection lies ahead.
 
 use sdvsearch::geom::Point;
-use sdvsearch::labels::Attribute;
+use sdvsearch::labels::{Attribute, Region};
 use sdvsearch::log::map::Intersection;
 use sdvsearch::log::{ActorClass, ActorFrame, ActorState, HdMap, Log};
 use sdvsearch::pool::pool_tagged_frame;
-use sdvsearch::query::Region;
 use sdvsearch::tagger::{Tagger, TrackTagger};
 
 fn vehicle(id: &str, x: f64, y: f64, vx: f64, is_sdv: bool) -> ActorState {

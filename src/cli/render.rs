@@ -12,11 +12,12 @@ use crate::export::{export, ExportOptions, GridSource};
 use crate::index::search::LogRef;
 use crate::index::Searcher;
 use crate::labels::Attribute;
+use crate::labels::TaggedFrame;
 use crate::log::read::{read_log, ReadOptions};
 use crate::log::Log;
 use crate::query::{parse, Plan};
 use crate::render::{moment_at, render_png, Highlight};
-use crate::tagger::{TaggedFrame, Tagger, TrackTagger};
+use crate::tagger::{Tagger, TrackTagger};
 
 #[derive(Args, Debug)]
 pub struct RenderArgs {

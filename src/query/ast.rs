@@ -2,8 +2,8 @@
 
 use std::fmt;
 
-use super::Region;
 use crate::labels::Attribute;
+use crate::labels::Region;
 
 /// A half-open byte range `start..end` in the query text.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Default)]

@@ -16,9 +16,8 @@ pub mod plan;
 
 use std::fmt;
 
-/// The region names are the catalogue's ([`crate::labels::Region`]); the query
-/// language's callers find them here too.
-pub use crate::labels::Region;
+use crate::labels::Region;
+
 pub use ast::{CmpOp, Comparison, Duration, Expr, ExprKind, RegionRef, SeqOp, Span};
 pub use error::{column, ErrorKind, QueryError};
 pub use parser::parse_syntax;

@@ -5,7 +5,8 @@
 
 use std::fmt;
 
-use super::{CmpOp, Expr, ExprKind, Query, Region, SeqOp};
+use super::{CmpOp, Expr, ExprKind, Query, SeqOp};
+use crate::labels::Region;
 use crate::labels::{Attribute, AttributeKind};
 use crate::pool::{Column, MAP_REGIONS};
 

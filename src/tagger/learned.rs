@@ -14,8 +14,9 @@
 use rayon::prelude::*;
 
 use super::stored::{FrameEmbeddings, LogEmbeddings};
-use super::{TagError, TaggedFrame, Tagger};
+use super::{TagError, Tagger};
 use crate::labels::Region;
+use crate::labels::TaggedFrame;
 use crate::labels::{Attribute, AttributeGrids, AttributeGroup, AttributeKind, BevGrid, Grid};
 use crate::log::{Log, Nanos};
 use crate::model::{Checkpoint, Input};

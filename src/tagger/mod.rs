@@ -12,9 +12,7 @@ mod track;
 pub use learned::{sigmoid, LearnedTagger};
 pub use track::TrackTagger;
 
-/// What a tagger makes of a timestep; the type lives beside the grids it holds.
-pub use crate::labels::TaggedFrame;
-use crate::labels::{Attribute, BevGrid};
+use crate::labels::{Attribute, BevGrid, TaggedFrame};
 use crate::log::read::ReadOptions;
 use crate::log::Log;
 

@@ -1,6 +1,7 @@
 //! The track tagger: V from actor tracks and the map, by the ground-truth rules.
 
-use super::{TagError, TaggedFrame, Tagger};
+use super::{TagError, Tagger};
+use crate::labels::TaggedFrame;
 use crate::labels::{label_log, observed_frame, rasterize_frame, sdv_pose, Attribute, BevGrid, LabelConfig};
 use std::collections::HashMap;
 

@@ -16,12 +16,12 @@ use rand::seq::SliceRandom;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use sdvsearch::geom::{Point, Pose3};
-use sdvsearch::labels::Attribute;
+use sdvsearch::labels::{Attribute, Region};
 use sdvsearch::log::map::{Intersection, LaneSegment, LaneType, MarkType, TurnDirection};
 use sdvsearch::log::read::{read_log, ReadOptions};
 use sdvsearch::log::write::{write_log, Compression, WriteOptions};
 use sdvsearch::log::*;
-use sdvsearch::query::{parse, Plan, Region};
+use sdvsearch::query::{parse, Plan};
 use sdvsearch::tagger::{Tagger, TrackTagger};
 
 /// A query from the language's own words, mostly well-formed, then mutated.
