@@ -423,7 +423,9 @@ pub fn supervision(a: Attribute) -> Supervision {
 
 /// Targets and masks of one tagged frame on the output grid: `(targets, mask)`, both
 /// attributes x rows x cols in [`Attribute::ALL`] order. `frame` must be tagged on
-/// `cfg.output` (e.g. by a `TrackTagger` with that grid).
+/// `cfg.output` (e.g. by a `TrackTagger` with that grid). A tag supervised where vehicles
+/// are has no target elsewhere: the SDV's own tags and a cyclist's speed, which its grid
+/// also holds, are not the network's to learn.
 pub fn targets(frame: &TaggedFrame, map: Option<&HdMap>, cfg: &RasterConfig) -> (Array3<f32>, Array3<f32>) {
     let g = cfg.output;
     let n = Attribute::ALL.len();
@@ -445,13 +447,18 @@ pub fn targets(frame: &TaggedFrame, map: Option<&HdMap>, cfg: &RasterConfig) -> 
         let rule = supervision(a);
         for r in 0..g.rows {
             for c in 0..g.cols {
-                t[[k, r, c]] = values.get(r, c);
                 let on = match rule {
                     Supervision::Everywhere => true,
                     Supervision::Vehicles => vehicles.is_some_and(|v| v.get(r, c) >= tau),
                     Supervision::Intersections => intersection[r * g.cols + c],
                 };
                 m[[k, r, c]] = f32::from(u8::from(on));
+                // A vehicle tag's grid also holds the values of actors that are no vehicle
+                // of the density (the SDV's own tags, a cyclist's speed): they mean nothing
+                // there (docs/ATTRIBUTES.md, "BEV grids"), so they are no target.
+                if on || rule != Supervision::Vehicles {
+                    t[[k, r, c]] = values.get(r, c);
+                }
             }
         }
     }
@@ -629,6 +636,73 @@ mod tests {
         assert!((m[[MapChannel::SpeedLimit.index(), r, c]] - 0.5).abs() < 1e-6);
         let (r2, c2) = g.cell_at(Point::new(10.0, 0.0)).unwrap(); // 10 m ahead = map y 10: off the lane
         assert_eq!(m[[MapChannel::Lanes.index(), r2, c2]], 0.0);
+    }
+
+    /// The SDV carries the vehicle tags (for its interactions) but no vehicle density, and a
+    /// cyclist has a speed: the track tagger paints both into the grids, where no vehicle is
+    /// counted. Neither may become a target, which would be a positive the mask never
+    /// supervises (a stopped SDV was one, beside a stopped car that is a real target).
+    #[test]
+    fn targets_hold_no_vehicle_tag_where_no_vehicle_is() {
+        use crate::log::{ActorClass, ActorState, ActorTags, TagFrame};
+        let cfg = RasterConfig::small();
+        let sdv = Pose2 { x: 50.0, y: 20.0, yaw: 0.3 };
+        let at = |id: &str, class, local: Point, size: [f64; 3]| {
+            let p = sdv.apply(local);
+            let (x, y, yaw, velocity) = (p.x, p.y, sdv.yaw, [0.0, 0.0]);
+            ActorState { track_id: id.into(), class, x, y, z: 0.0, yaw, size, velocity, is_sdv: id == "sdv" }
+        };
+        let car = [4.5, 1.8, 1.5];
+        let actors = vec![
+            at("sdv", ActorClass::Vehicle, Point::new(0.0, 0.0), car),
+            at("car", ActorClass::Vehicle, Point::new(13.0, 1.0), car),
+            at("bike", ActorClass::Cyclist, Point::new(-7.0, 7.0), [1.8, 0.65, 1.7]),
+        ];
+        let tags = |id: &str, values: &[(&str, f32)]| ActorTags {
+            track_id: id.into(),
+            tags: values.iter().map(|&(k, v)| (k.to_string(), v)).collect(),
+        };
+        let tags = TagFrame {
+            timestamp_ns: 0,
+            actors: vec![
+                tags("sdv", &[("stopped", 1.0), ("speed", 0.0)]),
+                tags("car", &[("stopped", 1.0), ("speed", 0.0), ("vehicle_density", 1.0)]),
+                tags("bike", &[("speed", 5.0)]),
+            ],
+        };
+        let grids = crate::labels::rasterize_frame(&cfg.output, sdv, &actors, &tags, None, Attribute::ALL);
+        let frame = TaggedFrame { time: 0, sdv, grids, footprints: None };
+        let (t, m) = targets(&frame, None, &cfg);
+        let g = cfg.output;
+        let cell = |p: Point| g.cell_at(p).unwrap();
+        let (stopped, speed, density) =
+            (Attribute::Stopped.index(), Attribute::Speed.index(), Attribute::VehicleDensity.index());
+        // The grids hold the SDV's stop (where no vehicle is counted) and the cyclist's
+        // speed ...
+        let tau = crate::labels::vehicle_cell_threshold(&g);
+        let vehicles = frame.grids.get(Attribute::VehicleDensity).unwrap();
+        let sdv_stop = (0..g.rows).flat_map(|r| (0..g.cols).map(move |c| (r, c))).find(|&(r, c)| {
+            frame.grids.get(Attribute::Stopped).unwrap().get(r, c) == 1.0 && vehicles.get(r, c) < tau
+        });
+        let (sr, sc) = sdv_stop.expect("the SDV's stop is painted");
+        let (br, bc) = cell(Point::new(-7.0, 7.0));
+        assert_eq!(frame.grids.get(Attribute::Speed).unwrap().get(br, bc), 5.0);
+        // ... which are no targets: every positive of a vehicle tag is supervised.
+        assert_eq!(t[[stopped, sr, sc]], 0.0);
+        assert_eq!(t[[speed, br, bc]], 0.0);
+        for a in Attribute::ALL.iter().filter(|&&a| supervision(a) == Supervision::Vehicles) {
+            for ((r, c), v) in t.index_axis(ndarray::Axis(0), a.index()).indexed_iter() {
+                assert!(*v == 0.0 || m[[a.index(), r, c]] == 1.0, "{a}: {v} unsupervised at {r},{c}");
+            }
+        }
+        // The car is a target where it stands, and the densities are the grid's everywhere.
+        let (cr, cc) = cell(Point::new(13.0, 1.0));
+        assert_eq!((t[[stopped, cr, cc]], m[[stopped, cr, cc]]), (1.0, 1.0));
+        let grid = frame.grids.get(Attribute::VehicleDensity).unwrap();
+        assert!(t
+            .index_axis(ndarray::Axis(0), density)
+            .indexed_iter()
+            .all(|((r, c), v)| *v == grid.get(r, c)));
     }
 
     #[test]

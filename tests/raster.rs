@@ -1,8 +1,6 @@
-//! The learned tagger's inputs and targets on a real simulated log (a real SUMO run): the
-//! LiDAR tensor sees the actors, the map tensor the roads, the targets line up with masks.
-
-use std::path::Path;
-use std::process::Command;
+//! The learned tagger's inputs and targets on a real simulated log (the first of the shared
+//! fleet, `util::fleet`): the LiDAR tensor sees the actors, the map tensor the roads, the
+//! targets line up with masks.
 
 use sdvsearch::geom::Point;
 use sdvsearch::labels::Attribute;
@@ -12,27 +10,7 @@ use sdvsearch::tagger::{Tagger, TrackTagger};
 
 #[test]
 fn a_simulated_log_rasterizes_at_the_paper_preset() {
-    let dir = tempfile::tempdir().unwrap();
-    let out = dir.path().join("fleet");
-    let o = Command::new(env!("CARGO_BIN_EXE_sdvsearch"))
-        .args([
-            "sim",
-            "--network",
-            "grid",
-            "--logs",
-            "1",
-            "--networks",
-            "1",
-            "--seconds",
-            "4",
-            "--sensor",
-            "test",
-        ])
-        .args(["--seed", "2", "--out", out.to_str().unwrap()])
-        .output()
-        .unwrap();
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-    let path = sdvsearch::inspect::find_logs(Path::new(&out)).unwrap().remove(0);
+    let path = sdvsearch::inspect::find_logs(crate::util::fleet()).unwrap().remove(0);
     let log = read_log(&path, &ReadOptions::default()).unwrap();
     let cfg = RasterConfig::paper();
     let frame = log.actors.len() - 1;
