@@ -3,51 +3,21 @@
 
 use std::path::{Path, PathBuf};
 use std::process::Output;
-use std::sync::OnceLock;
 
-use crate::util::{bin, run, text};
+use crate::util::{bin, run, text, SPLIT_FLEET};
 use sdvsearch::labels::Attribute;
 use sdvsearch::log::read::{read_log, ReadOptions};
 
-/// `sdvsearch sim` for the test fleet: 5 logs of 6 s on 5 grid networks, test sensor.
+/// `sdvsearch sim` with the split fleet's arguments ([`crate::util::SPLIT_FLEET`]) into
+/// `out`, with `extra` (which splits, how many jobs).
 fn run_sim(out: &Path, extra: &[&str]) -> Output {
-    let mut args = vec![
-        "sim",
-        "--network",
-        "grid",
-        "--logs",
-        "5",
-        "--networks",
-        "5",
-        "--seconds",
-        "6",
-        "--warmup",
-        "60",
-        "--sensor",
-        "test",
-        "--seed",
-        "3",
-        "--out",
-    ];
-    let out = out.to_str().unwrap();
-    args.push(out);
-    args.extend_from_slice(extra);
-    run(&args)
+    let out = ["--out", out.to_str().unwrap()];
+    run(&SPLIT_FLEET.iter().chain(&out).chain(extra).copied().collect::<Vec<_>>())
 }
 
-/// One small fleet shared by the tests of this file: 5 logs of 6 s on 5 grid networks
-/// (3 train, 1 val, 1 test), with the quick test sensor.
+/// The split fleet: 6 logs of 6 s on 5 grid networks (4 train, 1 val, 1 test).
 fn fleet() -> &'static Path {
-    static FLEET: OnceLock<PathBuf> = OnceLock::new();
-    FLEET.get_or_init(|| {
-        let dir = crate::util::scratch("cli-fleet");
-        let out = dir.join("fleet");
-        let o = run_sim(&out, &[]);
-        let (stdout, stderr) = text(&o);
-        assert!(o.status.success(), "sim failed:\n{stdout}\n{stderr}");
-        assert!(stdout.contains("5 logs written"), "{stdout}");
-        out
-    })
+    crate::util::split_fleet()
 }
 
 fn logs_in(dir: &Path) -> Vec<PathBuf> {
@@ -90,13 +60,14 @@ fn sim_writes_logs_split_by_network() {
     }
 }
 
+/// The test split's log simulated again, by another run on one job: the same log.
 #[test]
 fn sim_is_deterministic_for_a_seed() {
     let out = fleet();
     let first = logs_in(&out.join("test")).remove(0);
     let dir = tempfile::tempdir().unwrap();
     let again = dir.path().join("again");
-    let o = run_sim(&again, &["--jobs", "1"]);
+    let o = run_sim(&again, &["--only-splits", "test", "--jobs", "1"]);
     assert!(o.status.success(), "{:?}", text(&o));
     assert_same_log(&first, &again.join("test").join(first.file_name().unwrap()));
 }
@@ -164,7 +135,7 @@ fn stats_reports_positive_rates_per_split_and_skips_bad_logs() {
     let (stdout, stderr) = text(&o);
     assert_eq!(o.status.code(), Some(2), "a bad log makes the batch exit 2");
     assert!(stderr.contains(victim.to_str().unwrap()) && stderr.contains("truncated"), "{stderr}");
-    assert!(stdout.contains("4 logs"), "{stdout}");
+    assert!(stdout.contains("5 logs"), "{stdout}");
     for a in Attribute::ALL {
         assert!(stdout.contains(a.name()), "{stdout}");
     }
@@ -173,7 +144,7 @@ fn stats_reports_positive_rates_per_split_and_skips_bad_logs() {
     assert!(o.status.success());
     let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
     let train = &v["train"];
-    assert_eq!(train["logs"], 3);
+    assert_eq!(train["logs"], 4);
     // The common attributes occur even in a small fleet.
     for name in ["vehicle_density", "pedestrian_density", "speed", "stopped", "keeping_lane"] {
         assert!(train["positive_frames"][name].as_u64().unwrap() > 0, "{name}: {train}");

@@ -21,16 +21,25 @@ fn ok(args: &[&str]) -> String {
     format!("{out}{err}")
 }
 
-/// Six logs of 6 s on five grid networks (train 4, val 1, test 1), the quick sensor.
+/// The split fleet (train 4, val 1, test 1).
 fn fleet() -> &'static Path {
-    static FLEET: OnceLock<PathBuf> = OnceLock::new();
-    FLEET.get_or_init(|| {
-        let out = crate::util::scratch("learned-fleet").join("fleet");
-        ok(&["sim", "--network", "grid", "--logs", "6", "--networks", "5", "--seconds", "6"]
-            .into_iter()
-            .chain(["--sensor", "test", "--seed", "5", "--out", s(&out)])
-            .collect::<Vec<_>>());
-        out
+    crate::util::split_fleet()
+}
+
+/// The val and test logs: the logs the default checkpoint's index is built on.
+fn held_out() -> [PathBuf; 2] {
+    [fleet().join("val"), fleet().join("test")]
+}
+
+/// The default checkpoint's index of [`held_out`], built once per run for the tests that
+/// search it or start from a copy of it.
+fn default_index() -> &'static Path {
+    static INDEX: OnceLock<PathBuf> = OnceLock::new();
+    INDEX.get_or_init(|| {
+        let index = crate::util::scratch("learned-index").join("index");
+        let [val, test] = held_out();
+        ok(&["index", "build", "--logs", s(&val), s(&test), "--index", s(&index)]);
+        index
     })
 }
 
@@ -423,36 +432,35 @@ fn learned_index_keeps_embeddings_and_retag_matches_full_tagging() {
 fn keep_embeddings_on_unchanged_logs_says_what_it_kept() {
     let dir = tempfile::tempdir().unwrap();
     let index = dir.path().join("index");
-    let logs = fleet().join("train");
-    ok(&["index", "build", "--logs", s(&logs), "--index", s(&index)]);
-    let out = ok(&["index", "build", "--logs", s(&logs), "--index", s(&index), "--keep-embeddings"]);
-    assert!(out.contains("4 unchanged"), "{out}");
+    let copied = std::process::Command::new("cp").args(["-a", s(default_index()), s(&index)]).status();
+    assert!(copied.unwrap().success());
+    let [val, test] = held_out();
+    let out = ok(&["index", "build", "--logs", s(&val), s(&test), "--index", s(&index), "--keep-embeddings"]);
+    assert!(out.contains("2 unchanged"), "{out}");
     assert!(
-        out.contains("note: 4 unchanged logs were not tagged, so their embeddings were not kept"),
+        out.contains("note: 2 unchanged logs were not tagged, so their embeddings were not kept"),
         "{out}"
     );
     assert!(out.contains("index rebuild --keep-embeddings"), "{out}");
     let o = run(&["index", "retag", "--index", s(&index), "--attr", "causes_blocked"]);
     let stderr = String::from_utf8_lossy(&o.stderr);
     assert_eq!(o.status.code(), Some(2), "{stderr}");
-    assert_eq!(stderr.matches("no stored embeddings for this log").count(), 4, "{stderr}");
+    assert_eq!(stderr.matches("no stored embeddings for this log").count(), 2, "{stderr}");
     assert!(!stderr.contains("was the index built with"), "{stderr}");
     // The rebuild keeps every log's, and the retag then works.
     let out = ok(&["index", "rebuild", "--index", s(&index), "--keep-embeddings"]);
     assert!(!out.contains("note:"), "{out}");
     let out = ok(&["index", "retag", "--index", s(&index), "--attr", "causes_blocked"]);
-    assert!(out.contains("in 4 logs") && out.contains("0 failed"), "{out}");
+    assert!(out.contains("in 2 logs") && out.contains("0 failed"), "{out}");
 }
 
 /// A search without hits on a learned index (fractional scores) says how close the nearest
 /// miss came: a minimum score just below it finds hits, one just above it none.
 #[test]
 fn zero_hits_report_the_nearest_miss() {
-    let dir = tempfile::tempdir().unwrap();
-    let index = dir.path().join("index");
-    ok(&["index", "build", "--logs", s(&fleet().join("train")), "--index", s(&index)]);
+    let index = default_index();
     let query = "(stopped AND NOT parked) IN front";
-    let o = run(&[query, "--index", s(&index), "--min-score", "1"]);
+    let o = run(&[query, "--index", s(index), "--min-score", "1"]);
     let stderr = String::from_utf8_lossy(&o.stderr).into_owned();
     assert_eq!(o.status.code(), Some(1), "{stderr}");
     let miss: f32 = stderr
@@ -469,9 +477,9 @@ fn zero_hits_report_the_nearest_miss() {
         "{stderr}"
     );
     let below = format!("{:.3}", miss - 0.0015);
-    let o = run(&[query, "--index", s(&index), "--min-score", &below, "--json"]);
+    let o = run(&[query, "--index", s(index), "--min-score", &below, "--json"]);
     assert_eq!(o.status.code(), Some(0), "a hit at {below}: {}", String::from_utf8_lossy(&o.stderr));
     let above = format!("{:.3}", miss + 0.0015);
-    let o = run(&[query, "--index", s(&index), "--min-score", &above]);
+    let o = run(&[query, "--index", s(index), "--min-score", &above]);
     assert_eq!(o.status.code(), Some(1), "nothing at {above}: {}", String::from_utf8_lossy(&o.stderr));
 }

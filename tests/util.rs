@@ -96,8 +96,9 @@ pub fn fleet_index() -> &'static Path {
     })
 }
 
-/// Six logs of 12 s on three grid networks (two SDVs per network), the quick test sensor:
-/// the fleet of the search and hardening tests, simulated once per run.
+/// Six logs of 12 s on three grid networks (two SDVs per network, all in the train split),
+/// the quick test sensor: the fleet of the search, hardening, viewing and raster tests,
+/// simulated once per run.
 pub fn fleet() -> &'static Path {
     static FLEET: OnceLock<PathBuf> = OnceLock::new();
     FLEET.get_or_init(|| {
@@ -121,6 +122,37 @@ pub fn fleet() -> &'static Path {
         ]);
         let (stdout, stderr) = text(&o);
         assert!(o.status.success(), "sim failed:\n{stdout}\n{stderr}");
+        out
+    })
+}
+
+/// The `sim` arguments of [`split_fleet`] (without `--out`), for the tests that simulate
+/// part of it again: six logs of 6 s on five grid networks (train 4, val 1, test 1), the
+/// quick test sensor.
+pub const SPLIT_FLEET: [&str; 13] = [
+    "sim",
+    "--network",
+    "grid",
+    "--logs",
+    "6",
+    "--networks",
+    "5",
+    "--seconds",
+    "6",
+    "--sensor",
+    "test",
+    "--seed",
+    "5",
+];
+
+/// A fleet with every split, for the tests of splits (`sim`, `stats`) and of training and
+/// evaluating the learned tagger, simulated once per run.
+pub fn split_fleet() -> &'static Path {
+    static FLEET: OnceLock<PathBuf> = OnceLock::new();
+    FLEET.get_or_init(|| {
+        let out = scratch("split-fleet").join("logs");
+        let stdout = ok(&SPLIT_FLEET.iter().copied().chain(["--out", s(&out)]).collect::<Vec<_>>());
+        assert!(stdout.contains("6 logs written"), "{stdout}");
         out
     })
 }
