@@ -142,7 +142,8 @@ fn compositions_hold_at_one_vehicle_by_an_independent_check() {
             r#"{"tags": ["keeping_lane"], "in_intersection": true, "region": "behind"}"#,
         ),
     ];
-    let (mut hit_frames, mut clear) = (0, 0);
+    // Every query's hits, and its spec, in files; then each log is checked once for all.
+    let mut pairs = Vec::new();
     for (i, (query, spec)) in specs.iter().enumerate() {
         let o = run(&[query, "--index", s(index), "--json", "--gap", "0", "--limit", "100000"]);
         let (stdout, stderr) = text(&o);
@@ -151,12 +152,27 @@ fn compositions_hold_at_one_vehicle_by_an_independent_check() {
         let spec_path = work.path().join(format!("spec{i}.json"));
         fs::write(&hits, &stdout).unwrap();
         fs::write(&spec_path, spec).unwrap();
-        for log in logs_of(fleet()) {
-            let o =
-                Command::new("python3").arg(&script).arg(&log).arg(&hits).arg(&spec_path).output().unwrap();
-            let (out, err) = text(&o);
-            assert!(o.status.success(), "{out}\n{err}");
-            let r: serde_json::Value = serde_json::from_str(&out).unwrap();
+        pairs.extend([hits, spec_path]);
+        // Every hit names its place: a vehicle with a track, in front where asked.
+        for line in stdout.lines() {
+            let h: serde_json::Value = serde_json::from_str(line).unwrap();
+            let place = &h["place"];
+            assert_eq!(place["kind"], "vehicle", "{query}: {h}");
+            assert!(place["track_id"].is_string(), "{query}: {h}");
+            assert!(place["score"].as_f64().unwrap() >= 0.5, "{query}: {h}");
+            if query.contains("IN front") {
+                assert!(place["regions"].as_array().unwrap().iter().any(|r| r == "front"), "{query}: {h}");
+            }
+        }
+    }
+    let (mut hit_frames, mut clear) = (0, 0);
+    for log in logs_of(fleet()) {
+        let o = Command::new("python3").arg(&script).arg(&log).args(&pairs).output().unwrap();
+        let (out, err) = text(&o);
+        assert!(o.status.success(), "{out}\n{err}");
+        let results: Vec<serde_json::Value> = out.lines().map(|l| serde_json::from_str(l).unwrap()).collect();
+        assert_eq!(results.len(), specs.len(), "{out}");
+        for ((query, _), r) in specs.iter().zip(&results) {
             assert_eq!(
                 r["unsupported"].as_array().unwrap().len(),
                 0,
@@ -171,17 +187,6 @@ fn compositions_hold_at_one_vehicle_by_an_independent_check() {
             );
             hit_frames += r["hit_frames"].as_u64().unwrap();
             clear += r["clear"].as_u64().unwrap();
-        }
-        // Every hit names its place: a vehicle with a track, in front where asked.
-        for line in stdout.lines() {
-            let h: serde_json::Value = serde_json::from_str(line).unwrap();
-            let place = &h["place"];
-            assert_eq!(place["kind"], "vehicle", "{query}: {h}");
-            assert!(place["track_id"].is_string(), "{query}: {h}");
-            assert!(place["score"].as_f64().unwrap() >= 0.5, "{query}: {h}");
-            if query.contains("IN front") {
-                assert!(place["regions"].as_array().unwrap().iter().any(|r| r == "front"), "{query}: {h}");
-            }
         }
     }
     // The check means something only if the fleet has such moments.

@@ -4,12 +4,13 @@ search's hits, and finds, for every hit frame, whether one vehicle satisfies eve
 conjunct of a composition; and, for every frame where one clearly does, whether it is a
 hit. Used by tests/search.rs.
 
-usage: check_places.py LOG.mcap HITS.jsonl SPEC.json
+usage: check_places.py LOG.mcap HITS.jsonl SPEC.json [HITS.jsonl SPEC.json ...]
+(the log is read once for every pair of hits and spec)
 
 SPEC: {"tags": [attribute, ...], "not_tags": [...], "map": "four_way" | "three_way" | null,
        "in_intersection": bool, "region": "front" | "behind" | "around" | "full"}
 
-Prints JSON: {"frames": N, "hit_frames": H, "unsupported": [t_s, ...],
+Prints a line of JSON per pair: {"frames": N, "hit_frames": H, "unsupported": [t_s, ...],
               "clear": C, "missed": [t_s, ...]}. A hit frame is unsupported when no
 vehicle, with a tolerance of 1.5 m (a grid cell and a half), satisfies the spec; a frame is clear when
 a vehicle satisfies it with a margin of 1.5 m, and missed when such a frame is no hit.
@@ -22,8 +23,9 @@ import sys
 from mcap.reader import make_reader
 from mcap_protobuf.decoder import DecoderFactory
 
-log_path, hits_path, spec_path = sys.argv[1], sys.argv[2], sys.argv[3]
-spec = json.load(open(spec_path))
+log_path, pairs = sys.argv[1], sys.argv[2:]
+if not pairs or len(pairs) % 2:
+    sys.exit("usage: check_places.py LOG.mcap HITS.jsonl SPEC.json [HITS.jsonl SPEC.json ...]")
 
 actors_by_t, tags_by_t, hd_map, start = {}, {}, None, None
 with open(log_path, "rb") as f:
@@ -107,7 +109,7 @@ def in_region(p, region, margin):
 ARMS = {"four_way": 4, "three_way": 3}
 
 
-def satisfied(t, tolerant):
+def satisfied(spec, t, tolerant):
     """Whether one vehicle at log time t satisfies the spec (tolerant: 1.5 m slack; else a
     1.5 m margin)."""
     frame, tags = actors_by_t[t], tags_by_t.get(t, {})
@@ -150,22 +152,25 @@ def satisfied(t, tolerant):
     return False
 
 
-hit = set()
-log_id = None
-for line in open(hits_path):
-    line = line.strip()
-    if not line:
-        continue
-    h = json.loads(line)
-    if os.path.basename(h["path"]) != os.path.basename(log_path):
-        continue
-    for t in times:
-        ms = (t - start) / 1e6
-        if h["start_ms"] - 1e-3 <= ms < h["end_ms"] - 1e-3:
-            hit.add(t)
+def check(hits_path, spec):
+    hit = set()
+    for line in open(hits_path):
+        line = line.strip()
+        if not line:
+            continue
+        h = json.loads(line)
+        if os.path.basename(h["path"]) != os.path.basename(log_path):
+            continue
+        for t in times:
+            ms = (t - start) / 1e6
+            if h["start_ms"] - 1e-3 <= ms < h["end_ms"] - 1e-3:
+                hit.add(t)
+    unsupported = [round((t - start) / 1e9, 3) for t in sorted(hit) if not satisfied(spec, t, True)]
+    clear = [t for t in times if satisfied(spec, t, False)]
+    missed = [round((t - start) / 1e9, 3) for t in clear if t not in hit]
+    return {"frames": len(times), "hit_frames": len(hit), "unsupported": unsupported,
+            "clear": len(clear), "missed": missed}
 
-unsupported = [round((t - start) / 1e9, 3) for t in sorted(hit) if not satisfied(t, True)]
-clear = [t for t in times if satisfied(t, False)]
-missed = [round((t - start) / 1e9, 3) for t in clear if t not in hit]
-print(json.dumps({"frames": len(times), "hit_frames": len(hit), "unsupported": unsupported,
-                  "clear": len(clear), "missed": missed}))
+
+for hits_path, spec_path in zip(pairs[0::2], pairs[1::2]):
+    print(json.dumps(check(hits_path, json.load(open(spec_path)))))
