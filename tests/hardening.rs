@@ -9,7 +9,7 @@ use std::path::{Path, PathBuf};
 use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
-use crate::util::{bin, fleet, python, run, s, script, text};
+use crate::util::{bin, fleet, fleet_index, python, run, s, script, text};
 use rand::{Rng, SeedableRng};
 
 fn fleet_logs() -> Vec<PathBuf> {
@@ -225,10 +225,10 @@ fn outputs_never_replace_their_input() {
     assert!(sha(&log) == before, "the log is unchanged");
 }
 
+/// A copy of the fleet's track index ([`fleet_index`]) in `dir`, for a test that changes it.
 fn track_index(dir: &Path) -> PathBuf {
     let index = dir.join("index");
-    let o = run(&["index", "build", "--logs", s(fleet()), "--index", s(&index), "--tagger", "track"]);
-    assert!(o.status.success(), "{:?}", text(&o));
+    copy_dir(fleet_index(), &index);
     index
 }
 
@@ -294,7 +294,7 @@ fn a_read_only_index_is_searched_without_a_lock() {
 #[test]
 fn damaged_index_files_are_errors_that_name_them() {
     let dir = tempfile::tempdir().unwrap();
-    let good = track_index(dir.path());
+    let good = fleet_index();
     let gen = good.join("gen-000001");
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(32);
     let files: Vec<PathBuf> = std::fs::read_dir(&gen)
@@ -310,7 +310,7 @@ fn damaged_index_files_are_errors_that_name_them() {
     let copy = dir.path().join("damaged");
     for (i, file) in files.iter().flat_map(|f| [f; 3]).enumerate() {
         let _ = std::fs::remove_dir_all(&copy);
-        copy_dir(&good, &copy);
+        copy_dir(good, &copy);
         let target = copy.join("gen-000001").join(file.file_name().unwrap());
         let mut bytes = std::fs::read(&target).unwrap();
         let at = rng.gen_range(0..bytes.len());
@@ -334,7 +334,7 @@ fn damaged_index_files_are_errors_that_name_them() {
     }
     // A segment's document count edited in meta.json.
     let _ = std::fs::remove_dir_all(&copy);
-    copy_dir(&good, &copy);
+    copy_dir(good, &copy);
     let meta_path = copy.join("gen-000001/meta.json");
     let mut meta: serde_json::Value = serde_json::from_slice(&std::fs::read(&meta_path).unwrap()).unwrap();
     meta["segments"][0]["max_doc"] = serde_json::json!(3);
@@ -350,7 +350,7 @@ fn damaged_index_files_are_errors_that_name_them() {
     }
     // A manifest that names a generation outside the index.
     let other = dir.path().join("other");
-    copy_dir(&good, &other);
+    copy_dir(good, &other);
     let before = sha(&other.join("gen-000001/meta.json"));
     let manifest = copy.join("sdvsearch-index.json");
     let mut m: serde_json::Value = serde_json::from_slice(&std::fs::read(&manifest).unwrap()).unwrap();
@@ -406,11 +406,11 @@ fn builds_and_rebuilds_killed_at_any_moment_lose_no_commit() {
     let dir = tempfile::tempdir().unwrap();
     let logs = s(fleet());
     let n_logs = fleet_logs().len() as u64;
-    let reference = track_index(dir.path());
-    let full = committed(&reference).unwrap();
+    let reference = fleet_index();
+    let full = committed(reference).unwrap();
     assert_eq!(full.0, n_logs);
     let query = "stopped IN front";
-    let expected = hits(&reference, query);
+    let expected = hits(reference, query);
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(50);
     let index = dir.path().join("killed");
     let build = [
