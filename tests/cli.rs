@@ -8,11 +8,11 @@ use crate::util::{bin, run, text, SPLIT_FLEET};
 use sdvsearch::labels::Attribute;
 use sdvsearch::log::read::{read_log, ReadOptions};
 
-/// `sdvsearch sim` with the split fleet's arguments ([`crate::util::SPLIT_FLEET`]) into
-/// `out`, with `extra` (which splits, how many jobs).
+/// `sdvsearch sim` with the split fleet's arguments ([`SPLIT_FLEET`]) into `out`, with
+/// `extra` (which splits, how many jobs).
 fn run_sim(out: &Path, extra: &[&str]) -> Output {
     let out = ["--out", out.to_str().unwrap()];
-    run(&SPLIT_FLEET.iter().chain(&out).chain(extra).copied().collect::<Vec<_>>())
+    run(&SPLIT_FLEET.args().iter().chain(&out).chain(extra).copied().collect::<Vec<_>>())
 }
 
 /// The split fleet: 6 logs of 6 s on 5 grid networks (4 train, 1 val, 1 test).

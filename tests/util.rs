@@ -96,63 +96,48 @@ pub fn fleet_index() -> &'static Path {
     })
 }
 
-/// Six logs of 12 s on three grid networks (two SDVs per network, all in the train split),
-/// the quick test sensor: the fleet of the search, hardening, viewing and raster tests,
-/// simulated once per run.
-pub fn fleet() -> &'static Path {
-    static FLEET: OnceLock<PathBuf> = OnceLock::new();
-    FLEET.get_or_init(|| {
-        let out = scratch("fleet").join("logs");
-        let o = run(&[
-            "sim",
-            "--network",
-            "grid",
-            "--logs",
-            "6",
-            "--networks",
-            "3",
-            "--seconds",
-            "12",
-            "--sensor",
-            "test",
-            "--seed",
-            "11",
-            "--out",
-            s(&out),
-        ]);
-        let (stdout, stderr) = text(&o);
-        assert!(o.status.success(), "sim failed:\n{stdout}\n{stderr}");
-        out
-    })
+/// A simulated fleet of six logs on grid networks, with the quick test sensor.
+pub struct Fleet {
+    pub networks: &'static str,
+    pub seconds: &'static str,
+    pub seed: &'static str,
 }
 
-/// The `sim` arguments of [`split_fleet`] (without `--out`), for the tests that simulate
-/// part of it again: six logs of 6 s on five grid networks (train 4, val 1, test 1), the
-/// quick test sensor.
-pub const SPLIT_FLEET: [&str; 13] = [
-    "sim",
-    "--network",
-    "grid",
-    "--logs",
-    "6",
-    "--networks",
-    "5",
-    "--seconds",
-    "6",
-    "--sensor",
-    "test",
-    "--seed",
-    "5",
-];
+impl Fleet {
+    /// Its `sim` arguments, without `--out`.
+    pub fn args(&self) -> Vec<&'static str> {
+        let Fleet { networks, seconds, seed } = *self;
+        vec!["sim", "--network", "grid", "--logs", "6", "--networks", networks, "--seconds", seconds]
+            .into_iter()
+            .chain(["--sensor", "test", "--seed", seed])
+            .collect()
+    }
 
-/// A fleet with every split, for the tests of splits (`sim`, `stats`) and of training and
-/// evaluating the learned tagger, simulated once per run.
-pub fn split_fleet() -> &'static Path {
-    static FLEET: OnceLock<PathBuf> = OnceLock::new();
-    FLEET.get_or_init(|| {
-        let out = scratch("split-fleet").join("logs");
-        let stdout = ok(&SPLIT_FLEET.iter().copied().chain(["--out", s(&out)]).collect::<Vec<_>>());
+    /// Simulates it into `scratch(name)`.
+    fn simulate(&self, name: &str) -> PathBuf {
+        let out = scratch(name).join("logs");
+        let stdout = ok(&self.args().into_iter().chain(["--out", s(&out)]).collect::<Vec<_>>());
         assert!(stdout.contains("6 logs written"), "{stdout}");
         out
-    })
+    }
+}
+
+/// [`fleet`]: 12 s logs on three networks (two SDVs per network, all in the train split).
+pub const FLEET: Fleet = Fleet { networks: "3", seconds: "12", seed: "11" };
+
+/// [`split_fleet`]: 6 s logs on five networks (train 4, val 1, test 1).
+pub const SPLIT_FLEET: Fleet = Fleet { networks: "5", seconds: "6", seed: "5" };
+
+/// The fleet of the search, hardening, viewing and raster tests ([`FLEET`]), simulated
+/// once per run.
+pub fn fleet() -> &'static Path {
+    static LOGS: OnceLock<PathBuf> = OnceLock::new();
+    LOGS.get_or_init(|| FLEET.simulate("fleet"))
+}
+
+/// A fleet with every split ([`SPLIT_FLEET`]), for the tests of splits (`sim`, `stats`) and
+/// of training and evaluating the learned tagger, simulated once per run.
+pub fn split_fleet() -> &'static Path {
+    static LOGS: OnceLock<PathBuf> = OnceLock::new();
+    LOGS.get_or_init(|| SPLIT_FLEET.simulate("split-fleet"))
 }
