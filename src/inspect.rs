@@ -35,6 +35,8 @@ pub struct MapSummary {
     pub stop_lines: usize,
     pub buildings: usize,
     pub drivable_areas: usize,
+    /// The layers the map's source does not have (`speed_limits`, `sidewalks`, ...).
+    pub absent_layers: Vec<String>,
 }
 
 #[derive(Clone, Debug, Default, Serialize)]
@@ -81,6 +83,7 @@ pub fn summarize_map(map: &crate::log::HdMap) -> MapSummary {
         stop_lines: map.stop_lines.len(),
         buildings: map.buildings.len(),
         drivable_areas: map.drivable_areas.len(),
+        absent_layers: map.absent_layers.iter().map(|l| l.name().to_string()).collect(),
     }
 }
 

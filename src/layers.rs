@@ -13,6 +13,7 @@ pub(crate) const LAYERS: &[&str] = &[
     "cursor",
     "log",
     "labels",
+    "import",
     "sim",
     "inspect",
     "regions",
@@ -41,6 +42,10 @@ pub(crate) const ONLY: &[(&str, &str)] = &[
     ("tantivy", "index"),
     ("mcap", "log"),
     ("foxglove", "log"),
+    ("arrow_ipc", "import"),
+    ("arrow_array", "import"),
+    ("arrow_buffer", "import"),
+    ("arrow_schema", "import"),
 ];
 
 /// The files outside the layers: the crate root, the binary and this test.

@@ -11,6 +11,7 @@ mod cursor;
 pub mod eval;
 pub mod export;
 pub mod geom;
+pub mod import;
 pub mod index;
 pub mod inspect;
 pub mod labels;

@@ -5,6 +5,7 @@
 
 mod util;
 
+mod av2;
 mod cli;
 mod fuzz;
 mod fuzz_targets;

@@ -92,14 +92,26 @@ fn print_summary(s: &LogSummary) -> std::io::Result<()> {
                 if arms.is_empty() { "none".to_string() } else { arms.join(", ") },
                 map.traffic_light_intersections
             )?;
+            // A layer the map's source lacks is "absent", never a count of 0.
+            let count = |n: usize, layer: &str, what: &str| {
+                if map.absent_layers.iter().any(|l| l == layer) {
+                    format!("{what} absent")
+                } else {
+                    format!("{n} {what}")
+                }
+            };
             outln!(
-                "          {} crossings, {} sidewalks, {} traffic lights, {} stop lines, {} buildings",
+                "          {} crossings, {} drivable areas, {}, {}, {}, {}",
                 map.pedestrian_crossings,
-                map.sidewalks,
-                map.traffic_lights,
-                map.stop_lines,
-                map.buildings
+                map.drivable_areas,
+                count(map.sidewalks, "sidewalks", "sidewalks"),
+                count(map.traffic_lights, "traffic_lights", "traffic lights"),
+                count(map.stop_lines, "stop_lines", "stop lines"),
+                count(map.buildings, "buildings", "buildings")
             )?;
+            if !map.absent_layers.is_empty() {
+                outln!("          absent from the source: {}", map.absent_layers.join(", "))?;
+            }
         }
         None => outln!("map       none")?,
     }

@@ -23,6 +23,7 @@ macro_rules! out {
 mod calibrate;
 mod eval;
 mod eval_queries;
+mod import;
 mod index;
 mod inspect;
 mod panics;
@@ -65,6 +66,8 @@ struct Cli {
 enum Command {
     /// Simulate a fleet: SUMO traffic, simulated LiDAR, HD map and ground-truth tags.
     Sim(sim::SimArgs),
+    /// Convert logs of a public dataset (Argoverse 2) into sdvsearch logs.
+    Import(import::ImportArgs),
     /// Summarise one log: topics, rates, map, actors and tags.
     Inspect(inspect::InspectArgs),
     /// Summarise a directory of logs: per-split counts and per-attribute positive rates.
@@ -114,6 +117,7 @@ pub fn main() -> ExitCode {
     };
     let result = panics::catching(move || match cli.command {
         Some(Command::Sim(args)) => sim::run(args),
+        Some(Command::Import(args)) => import::run(args),
         Some(Command::Inspect(args)) => inspect::run_inspect(args),
         Some(Command::Stats(args)) => inspect::run_stats(args),
         Some(Command::Queries(args)) => queries::run(args),

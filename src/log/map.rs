@@ -5,7 +5,7 @@
 //! what tagging needs and Argoverse 2 leaves out: intersections with their arm count,
 //! sidewalks, traffic lights, stop lines and buildings. See `docs/LOG_FORMAT.md`.
 
-use std::collections::BTreeMap;
+use std::collections::{BTreeMap, BTreeSet};
 
 use serde::{Deserialize, Serialize};
 
@@ -40,6 +40,43 @@ pub struct HdMap {
     pub stop_lines: BTreeMap<Id, StopLine>,
     #[serde(default)]
     pub buildings: BTreeMap<Id, Building>,
+    /// The layers the map's source does not have: empty because unknown, not because there
+    /// is none (an Argoverse 2 map has no sidewalks, speed limits or buildings). Lanes carry
+    /// `speed_limit` 0 where `speed_limits` is absent.
+    #[serde(default, skip_serializing_if = "BTreeSet::is_empty")]
+    pub absent_layers: BTreeSet<MapLayer>,
+}
+
+/// A layer of the map that a source may lack ([`HdMap::absent_layers`]).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, PartialOrd, Ord, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum MapLayer {
+    Sidewalks,
+    TrafficLights,
+    StopLines,
+    Buildings,
+    SpeedLimits,
+}
+
+impl MapLayer {
+    pub const ALL: [MapLayer; 5] = [
+        MapLayer::Sidewalks,
+        MapLayer::TrafficLights,
+        MapLayer::StopLines,
+        MapLayer::Buildings,
+        MapLayer::SpeedLimits,
+    ];
+
+    /// The layer's name in the map JSON and in `inspect`.
+    pub fn name(self) -> &'static str {
+        match self {
+            MapLayer::Sidewalks => "sidewalks",
+            MapLayer::TrafficLights => "traffic_lights",
+            MapLayer::StopLines => "stop_lines",
+            MapLayer::Buildings => "buildings",
+            MapLayer::SpeedLimits => "speed_limits",
+        }
+    }
 }
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
@@ -238,7 +275,27 @@ impl HdMap {
                 return Err(MapError::Invalid(format!("intersection {key} has fewer than 3 polygon points")));
             }
         }
+        for layer in &self.absent_layers {
+            let present = match layer {
+                MapLayer::Sidewalks => !self.sidewalks.is_empty(),
+                MapLayer::TrafficLights => !self.traffic_lights.is_empty(),
+                MapLayer::StopLines => !self.stop_lines.is_empty(),
+                MapLayer::Buildings => !self.buildings.is_empty(),
+                MapLayer::SpeedLimits => self.lane_segments.values().any(|l| l.speed_limit != 0.0),
+            };
+            if present {
+                return Err(MapError::Invalid(format!(
+                    "layer {} is marked absent but has elements",
+                    layer.name()
+                )));
+            }
+        }
         Ok(())
+    }
+
+    /// Whether the map's source lacks `layer` (see [`HdMap::absent_layers`]).
+    pub fn is_absent(&self, layer: MapLayer) -> bool {
+        self.absent_layers.contains(&layer)
     }
 
     /// The intersection whose polygon contains `p`, if any.

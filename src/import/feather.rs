@@ -1,0 +1,273 @@
+//! Feather (Arrow IPC file) tables, read with arrow-rs's `arrow-ipc`, and typed column
+//! access that names the file and column in every error.
+//!
+//! A file is read into memory once and its record batches decoded from that buffer
+//! (`FileDecoder`, zero-copy where the file is uncompressed): every block the footer
+//! declares is checked against the file's length before it is sliced, so a truncated or
+//! damaged file is an error, never a panic or an allocation of what it declares.
+
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+
+use arrow_array::cast::AsArray;
+use arrow_array::types::*;
+use arrow_array::{Array, RecordBatch};
+use arrow_buffer::Buffer;
+use arrow_ipc::convert::try_fb_to_schema;
+use arrow_ipc::reader::{read_footer_length, FileDecoder};
+use arrow_schema::{DataType, SchemaRef};
+
+use super::ImportError;
+
+const ARROW_MAGIC: &[u8] = b"ARROW1";
+
+/// One feather file's columns, all record batches kept.
+pub struct Table {
+    path: PathBuf,
+    schema: SchemaRef,
+    batches: Vec<RecordBatch>,
+    /// Size of the file in bytes.
+    pub file_bytes: u64,
+}
+
+fn err(path: &Path, what: impl Into<String>) -> ImportError {
+    ImportError { path: path.to_path_buf(), what: what.into() }
+}
+
+impl Table {
+    /// Reads and decodes a whole feather (version 2, i.e. Arrow IPC file) file.
+    pub fn read(path: &Path) -> Result<Table, ImportError> {
+        let bytes = std::fs::read(path).map_err(|e| err(path, format!("cannot read: {e}")))?;
+        Table::from_bytes(path, bytes)
+    }
+
+    /// Decodes the bytes of a feather file; `path` is only for messages.
+    pub fn from_bytes(path: &Path, bytes: Vec<u8>) -> Result<Table, ImportError> {
+        let len = bytes.len();
+        if bytes.starts_with(b"FEA1") {
+            return Err(err(path, "feather version 1 is not supported (write it as feather version 2)"));
+        }
+        if !bytes.starts_with(ARROW_MAGIC) {
+            return Err(err(path, "not a feather file: it does not start with the Arrow IPC magic ARROW1"));
+        }
+        // ARROW1, 2 bytes padding, ..., footer, footer length (4 bytes), ARROW1.
+        if len < 8 + 10 || !bytes.ends_with(ARROW_MAGIC) {
+            return Err(err(
+                path,
+                format!("file is truncated: no Arrow IPC footer at its end ({len} bytes)"),
+            ));
+        }
+        let trailer_start = len - 10;
+        let mut trailer = [0u8; 10];
+        trailer.copy_from_slice(&bytes[trailer_start..]);
+        let footer_len =
+            read_footer_length(trailer).map_err(|e| err(path, format!("damaged footer: {e}")))?;
+        if footer_len > trailer_start - 8 {
+            return Err(err(
+                path,
+                format!("damaged footer: it declares {footer_len} bytes in a {len}-byte file"),
+            ));
+        }
+        let footer_bytes = &bytes[trailer_start - footer_len..trailer_start];
+        let footer =
+            arrow_ipc::root_as_footer(footer_bytes).map_err(|e| err(path, format!("damaged footer: {e}")))?;
+        let schema = footer.schema().ok_or_else(|| err(path, "damaged footer: it has no schema"))?;
+        let schema =
+            Arc::new(try_fb_to_schema(schema).map_err(|e| err(path, format!("damaged schema: {e}")))?);
+        let mut decoder = FileDecoder::new(schema.clone(), footer.version());
+        // Blocks must lie in the data between the leading magic and the footer.
+        let data_end = trailer_start - footer_len;
+        let block_range = |b: &arrow_ipc::Block, what: &str| -> Result<(usize, usize), ImportError> {
+            let (off, meta, body) = (b.offset(), b.metaDataLength(), b.bodyLength());
+            let bad = || err(path, format!("damaged file: a {what} block lies outside the file"));
+            let off = usize::try_from(off).map_err(|_| bad())?;
+            let meta_len = usize::try_from(meta).map_err(|_| bad())?;
+            let body_len = usize::try_from(body).map_err(|_| bad())?;
+            let total = meta_len.checked_add(body_len).ok_or_else(bad)?;
+            let end = off.checked_add(total).ok_or_else(bad)?;
+            if off < 8 || end > data_end || meta_len < 8 {
+                return Err(bad());
+            }
+            Ok((off, total))
+        };
+        let dictionaries: Vec<(usize, usize, arrow_ipc::Block)> = footer
+            .dictionaries()
+            .iter()
+            .flatten()
+            .map(|b| block_range(b, "dictionary").map(|(o, l)| (o, l, *b)))
+            .collect::<Result<_, _>>()?;
+        let records: Vec<(usize, usize, arrow_ipc::Block)> = footer
+            .recordBatches()
+            .iter()
+            .flatten()
+            .map(|b| block_range(b, "record batch").map(|(o, l)| (o, l, *b)))
+            .collect::<Result<_, _>>()?;
+        let buffer = Buffer::from_vec(bytes);
+        for (off, total, block) in &dictionaries {
+            decoder
+                .read_dictionary(block, &buffer.slice_with_length(*off, *total))
+                .map_err(|e| err(path, format!("damaged dictionary: {e}")))?;
+        }
+        let mut batches = Vec::with_capacity(records.len());
+        for (off, total, block) in &records {
+            let batch = decoder
+                .read_record_batch(block, &buffer.slice_with_length(*off, *total))
+                .map_err(|e| err(path, format!("damaged record batch: {e}")))?;
+            batches.extend(batch);
+        }
+        Ok(Table { path: path.to_path_buf(), schema, batches, file_bytes: len as u64 })
+    }
+
+    pub fn path(&self) -> &Path {
+        &self.path
+    }
+
+    pub fn rows(&self) -> usize {
+        self.batches.iter().map(|b| b.num_rows()).sum()
+    }
+
+    fn err(&self, what: impl Into<String>) -> ImportError {
+        err(&self.path, what)
+    }
+
+    /// The column's array in each batch, or an error listing the columns there are.
+    fn column(&self, name: &str) -> Result<(DataType, Vec<&dyn Array>), ImportError> {
+        let Ok(index) = self.schema.index_of(name) else {
+            let have: Vec<&str> = self.schema.fields().iter().map(|f| f.name().as_str()).collect();
+            return Err(self.err(format!("missing column `{name}` (it has {})", have.join(", "))));
+        };
+        let arrays: Vec<&dyn Array> = self.batches.iter().map(|b| b.column(index).as_ref()).collect();
+        if let Some(nulls) = arrays.iter().map(|a| a.null_count()).find(|&n| n > 0) {
+            return Err(self.err(format!("column `{name}` has {nulls} null values")));
+        }
+        Ok((self.schema.field(index).data_type().clone(), arrays))
+    }
+
+    /// Whether the table has a column `name`.
+    pub fn has_column(&self, name: &str) -> bool {
+        self.schema.index_of(name).is_ok()
+    }
+
+    /// A numeric column (any integer or floating-point type) as `f64`.
+    pub fn f64s(&self, name: &str) -> Result<Vec<f64>, ImportError> {
+        let (dt, arrays) = self.column(name)?;
+        let mut out = Vec::with_capacity(self.rows());
+        for a in arrays {
+            macro_rules! take {
+                ($t:ty) => {
+                    out.extend(a.as_primitive::<$t>().values().iter().map(|&v| v as f64))
+                };
+            }
+            match dt {
+                DataType::Float16 => {
+                    out.extend(a.as_primitive::<Float16Type>().values().iter().map(|v| v.to_f64()))
+                }
+                DataType::Float32 => take!(Float32Type),
+                DataType::Float64 => take!(Float64Type),
+                DataType::Int8 => take!(Int8Type),
+                DataType::Int16 => take!(Int16Type),
+                DataType::Int32 => take!(Int32Type),
+                DataType::Int64 => take!(Int64Type),
+                DataType::UInt8 => take!(UInt8Type),
+                DataType::UInt16 => take!(UInt16Type),
+                DataType::UInt32 => take!(UInt32Type),
+                DataType::UInt64 => take!(UInt64Type),
+                ref other => return Err(self.err(format!("column `{name}` is {other}, expected a number"))),
+            }
+        }
+        Ok(out)
+    }
+
+    /// A numeric column as `f32` (the points of a sweep: no detour through `f64`).
+    pub fn f32s(&self, name: &str) -> Result<Vec<f32>, ImportError> {
+        let (dt, arrays) = self.column(name)?;
+        let mut out = Vec::with_capacity(self.rows());
+        for a in arrays {
+            macro_rules! take {
+                ($t:ty) => {
+                    out.extend(a.as_primitive::<$t>().values().iter().map(|&v| v as f32))
+                };
+            }
+            match dt {
+                DataType::Float16 => {
+                    out.extend(a.as_primitive::<Float16Type>().values().iter().map(|v| v.to_f32()))
+                }
+                DataType::Float32 => out.extend_from_slice(a.as_primitive::<Float32Type>().values()),
+                DataType::Float64 => take!(Float64Type),
+                DataType::Int8 => take!(Int8Type),
+                DataType::Int16 => take!(Int16Type),
+                DataType::Int32 => take!(Int32Type),
+                DataType::Int64 => take!(Int64Type),
+                DataType::UInt8 => take!(UInt8Type),
+                DataType::UInt16 => take!(UInt16Type),
+                DataType::UInt32 => take!(UInt32Type),
+                DataType::UInt64 => take!(UInt64Type),
+                ref other => return Err(self.err(format!("column `{name}` is {other}, expected a number"))),
+            }
+        }
+        Ok(out)
+    }
+
+    /// An integer column (nanosecond timestamps) as `u64`; negative values are errors.
+    pub fn u64s(&self, name: &str) -> Result<Vec<u64>, ImportError> {
+        let (dt, arrays) = self.column(name)?;
+        let mut out: Vec<u64> = Vec::with_capacity(self.rows());
+        for a in arrays {
+            macro_rules! take {
+                ($t:ty) => {
+                    for &v in a.as_primitive::<$t>().values().iter() {
+                        let v = u64::try_from(v)
+                            .map_err(|_| self.err(format!("column `{name}` has a negative value {v}")))?;
+                        out.push(v);
+                    }
+                };
+            }
+            match dt {
+                DataType::Int8 => take!(Int8Type),
+                DataType::Int16 => take!(Int16Type),
+                DataType::Int32 => take!(Int32Type),
+                DataType::Int64 => take!(Int64Type),
+                DataType::UInt8 => take!(UInt8Type),
+                DataType::UInt16 => take!(UInt16Type),
+                DataType::UInt32 => take!(UInt32Type),
+                DataType::UInt64 => out.extend_from_slice(a.as_primitive::<UInt64Type>().values()),
+                ref other => return Err(self.err(format!("column `{name}` is {other}, expected an integer"))),
+            }
+        }
+        Ok(out)
+    }
+
+    /// A string column (plain, large, view or dictionary-encoded).
+    pub fn strings(&self, name: &str) -> Result<Vec<String>, ImportError> {
+        let (dt, arrays) = self.column(name)?;
+        let mut out = Vec::with_capacity(self.rows());
+        for a in arrays {
+            strings_of(a, &mut out)
+                .map_err(|()| self.err(format!("column `{name}` is {dt}, expected strings")))?;
+        }
+        Ok(out)
+    }
+}
+
+/// Appends the strings of `a` to `out`; `Err` when it is not a string array.
+fn strings_of(a: &dyn Array, out: &mut Vec<String>) -> Result<(), ()> {
+    match a.data_type() {
+        DataType::Utf8 => out.extend(a.as_string::<i32>().iter().map(|s| s.unwrap_or_default().to_string())),
+        DataType::LargeUtf8 => {
+            out.extend(a.as_string::<i64>().iter().map(|s| s.unwrap_or_default().to_string()))
+        }
+        DataType::Utf8View => {
+            out.extend(a.as_string_view().iter().map(|s| s.unwrap_or_default().to_string()))
+        }
+        DataType::Dictionary(_, _) => {
+            let dict = a.as_any_dictionary_opt().ok_or(())?;
+            let mut values = Vec::with_capacity(dict.values().len());
+            strings_of(dict.values().as_ref(), &mut values)?;
+            for k in dict.normalized_keys() {
+                out.push(values.get(k).cloned().ok_or(())?);
+            }
+        }
+        _ => return Err(()),
+    }
+    Ok(())
+}
