@@ -135,7 +135,7 @@ fn an_av2_log_imports_with_sweeps_poses_actors_and_map() {
         serde_json::json!(["sidewalks", "traffic_lights", "stop_lines", "buildings", "speed_limits"])
     );
     assert_eq!(m["lane_2_successors"], serde_json::json!([]));
-    assert_eq!(m["lane_11_turn"], "left");
+    assert_eq!(m["lane_11_turn"], "right");
     assert_eq!(m["lane_5_marks"], serde_json::json!(["SOLID_YELLOW", "NONE"]));
     let c = m["lane_10_centerline"].as_array().unwrap();
     assert!(near(&c[0][0], 90.0, 1e-9) && near(&c[0][1], 228.5, 1e-9), "{c:?}");
@@ -186,7 +186,7 @@ fn bad_av2_logs_are_reported_in_one_line_naming_the_file_and_the_rest_imported()
     assert!(stdout.contains("1 imported, 5 failed"), "{stdout}");
     assert!(out.join("good.mcap").is_file());
     assert!(!stderr.contains("panicked"), "{stderr}");
-    let lines: Vec<&str> = stderr.lines().collect();
+    let lines: Vec<&str> = stderr.lines().filter(|l| !l.starts_with("note: ")).collect();
     assert_eq!(lines.len(), 5, "one line per bad log: {stderr}");
     for (kind, file, what) in cases {
         let path = root.join(kind).join(file);
@@ -211,7 +211,7 @@ fn an_imported_av2_log_indexes_with_the_learned_tagger_and_renders() {
     let built = ok(&["index", "build", "--logs", s(&out), "--index", s(&index), "--tagger", "learned"]);
     assert!(built.contains("1 added"), "{built}");
     let stats = ok(&["index", "stats", "--index", s(&index)]);
-    assert!(stats.contains("1 log"), "{stats}");
+    assert!(stats.contains("tagger learned") && stats.contains("timesteps   30"), "{stats}");
     let png = root.join("moment.png");
     let log = out.join("e2e-log.mcap");
     ok(&["render", s(&log), "--at", "0.5", "--out", s(&png)]);

@@ -95,7 +95,12 @@ fn run_av2(args: Av2Args) -> Result<Outcome> {
             }
             Err(e) => {
                 failed += 1;
-                eprintln!("{}", super::skipped_line(dir, &e.to_string()));
+                // The error names a file inside the log directory, or the directory itself.
+                if e.path.starts_with(dir) {
+                    eprintln!("skipped: {e}");
+                } else {
+                    eprintln!("{}", super::skipped_line(dir, &e.to_string()));
+                }
             }
         }
     }

@@ -16,7 +16,7 @@ import json
 import math
 import os
 
-import numpy as np
+import random
 import pyarrow as pa
 import pyarrow.feather as feather
 
@@ -75,20 +75,22 @@ def main():
 
     # Sweeps: the first point of each is (5, 0, 0) in the ego frame (exact in float16), then
     # a ring of returns; LZ4-compressed as the real files are.
-    rng = np.random.default_rng(7)
+    rng = random.Random(7)
     for k, t in enumerate(times):
         n = a.points
-        ang = rng.uniform(0, 2 * np.pi, n)
-        r = rng.uniform(3, 60, n)
-        x, y, z = r * np.cos(ang), r * np.sin(ang), rng.uniform(-1.8, 2.0, n)
+        ang = [rng.uniform(0, 2 * math.pi) for _ in range(n)]
+        r = [rng.uniform(3, 60) for _ in range(n)]
+        x = [ri * math.cos(ai) for ri, ai in zip(r, ang)]
+        y = [ri * math.sin(ai) for ri, ai in zip(r, ang)]
+        z = [rng.uniform(-1.8, 2.0) for _ in range(n)]
         x[0], y[0], z[0] = 5.0, 0.0, 0.0
         cols = {
-            "x": pa.array(x.astype(np.float16)),
-            "y": pa.array(y.astype(np.float16)),
-            "z": pa.array(z.astype(np.float16)),
-            "intensity": pa.array(np.full(n, 51, np.uint8)),
-            "laser_number": pa.array((np.arange(n) % 64).astype(np.uint8)),
-            "offset_ns": pa.array(np.linspace(0, 99_000_000, n).astype(np.uint32)),
+            "x": pa.array(x, pa.float16()),
+            "y": pa.array(y, pa.float16()),
+            "z": pa.array(z, pa.float16()),
+            "intensity": pa.array([51] * n, pa.uint8()),
+            "laser_number": pa.array([i % 64 for i in range(n)], pa.uint8()),
+            "offset_ns": pa.array([i * 99_000_000 // max(n - 1, 1) for i in range(n)], pa.uint32()),
         }
         if a.bad == "missing-column" and k == 1:
             del cols["y"]
