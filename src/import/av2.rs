@@ -90,7 +90,7 @@ pub fn actor_class(category: &str) -> Option<ActorClass> {
 pub fn av2_pose(q_wxyz: [f64; 4], t: [f64; 3]) -> Option<Pose3> {
     let [w, x, y, z] = q_wxyz;
     let n = (w * w + x * x + y * y + z * z).sqrt();
-    if !(n.is_finite() && n > 1e-9) || !t.iter().all(|v| v.is_finite()) {
+    if !(n.is_finite() && n > 1e-9 && t.iter().all(|v| v.is_finite())) {
         return None;
     }
     Some(Pose3 { translation: t, rotation: [x / n, y / n, z / n, w / n] })
@@ -393,9 +393,9 @@ pub fn derive_intersections(lanes: &BTreeMap<u64, LaneSegment>) -> Vec<Intersect
         }
     }
     let mut components: BTreeMap<usize, Vec<u64>> = BTreeMap::new();
-    for i in 0..ids.len() {
+    for (i, &id) in ids.iter().enumerate() {
         let root = find(&mut parent, i);
-        components.entry(root).or_default().push(ids[i]);
+        components.entry(root).or_default().push(id);
     }
     let mut out = Vec::new();
     for (k, members) in components.into_values().enumerate() {

@@ -271,3 +271,39 @@ fn strings_of(a: &dyn Array, out: &mut Vec<String>) -> Result<(), ()> {
     }
     Ok(())
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn error(bytes: &[u8]) -> String {
+        match Table::from_bytes(Path::new("t.feather"), bytes.to_vec()) {
+            Ok(_) => panic!("{bytes:?} decoded"),
+            Err(e) => e.to_string(),
+        }
+    }
+
+    #[test]
+    fn damaged_files_are_errors_naming_the_file() {
+        let mut huge_footer = b"ARROW1\0\0".to_vec();
+        huge_footer.extend([0u8; 16]);
+        huge_footer.extend(1000i32.to_le_bytes());
+        huge_footer.extend(b"ARROW1");
+        let mut garbage_footer = b"ARROW1\0\0".to_vec();
+        garbage_footer.extend([0xAB; 32]);
+        garbage_footer.extend(16i32.to_le_bytes());
+        garbage_footer.extend(b"ARROW1");
+        let cases: [(&[u8], &str); 6] = [
+            (b"", "does not start with the Arrow IPC magic"),
+            (b"FEA1 an old feather file", "feather version 1 is not supported"),
+            (b"PAR1 a parquet file", "not a feather file"),
+            (b"ARROW1\0\0some record batches, then the file ends", "file is truncated"),
+            (&huge_footer, "damaged footer: it declares 1000 bytes"),
+            (&garbage_footer, "damaged footer"),
+        ];
+        for (bytes, want) in cases {
+            let e = error(bytes);
+            assert!(e.starts_with("t.feather: ") && e.contains(want), "{e}");
+        }
+    }
+}
