@@ -11,7 +11,8 @@
 
 use std::path::{Path, PathBuf};
 use std::process::Command;
-use std::time::Instant;
+
+mod common;
 
 use criterion::{criterion_group, criterion_main, Criterion, Throughput};
 use sdvsearch::import::av2::{import_log, ImportOptions};
@@ -80,17 +81,7 @@ fn bench(c: &mut Criterion) {
     group.finish();
 
     // Medians of 5, side by side.
-    let median = |f: &dyn Fn() -> usize| {
-        let mut t: Vec<f64> = (0..5)
-            .map(|_| {
-                let s = Instant::now();
-                std::hint::black_box(f());
-                s.elapsed().as_secs_f64()
-            })
-            .collect();
-        t.sort_by(f64::total_cmp);
-        t[2]
-    };
+    let median = common::median_of_5;
     let (raw, dec, imp) = (median(&raw_read), median(&decode), median(&import));
     let mbs = |s: f64| bytes as f64 / 1e6 / s;
     let out_bytes = std::fs::metadata(out.join("0b1e2c3d-bench-av2-log.mcap")).unwrap().len();

@@ -9,6 +9,8 @@
 use std::path::Path;
 use std::time::Instant;
 
+mod common;
+
 use criterion::{criterion_group, criterion_main, Criterion, Throughput};
 use sdvsearch::log::read::{read_log, read_log_detailed, ReadOptions};
 use sdvsearch::log::write::{write_log, Compression, WriteOptions};
@@ -86,17 +88,7 @@ fn bench(c: &mut Criterion) {
     group.finish();
 
     // Sweeps/s and payload MB/s from a median of 5 reads, beside the raw read.
-    let median = |f: &dyn Fn() -> usize| {
-        let mut t: Vec<f64> = (0..5)
-            .map(|_| {
-                let s = Instant::now();
-                std::hint::black_box(f());
-                s.elapsed().as_secs_f64()
-            })
-            .collect();
-        t.sort_by(f64::total_cmp);
-        t[2]
-    };
+    let median = common::median_of_5;
     let raw = median(&|| std::fs::read(&source).unwrap().len());
     let full = median(&|| read_log(&source, &ReadOptions::default()).unwrap().sweeps.len());
     let lidar = read_log_detailed(&source, &ReadOptions::default()).unwrap();

@@ -150,88 +150,53 @@ impl Table {
 
     /// A numeric column (any integer or floating-point type) as `f64`.
     pub fn f64s(&self, name: &str) -> Result<Vec<f64>, ImportError> {
-        let (dt, arrays) = self.column(name)?;
-        let mut out = Vec::with_capacity(self.rows());
-        for a in arrays {
-            macro_rules! take {
-                ($t:ty) => {
-                    out.extend(a.as_primitive::<$t>().values().iter().map(|&v| v as f64))
-                };
-            }
-            match dt {
-                DataType::Float16 => {
-                    out.extend(a.as_primitive::<Float16Type>().values().iter().map(|v| v.to_f64()))
-                }
-                DataType::Float32 => take!(Float32Type),
-                DataType::Float64 => take!(Float64Type),
-                DataType::Int8 => take!(Int8Type),
-                DataType::Int16 => take!(Int16Type),
-                DataType::Int32 => take!(Int32Type),
-                DataType::Int64 => take!(Int64Type),
-                DataType::UInt8 => take!(UInt8Type),
-                DataType::UInt16 => take!(UInt16Type),
-                DataType::UInt32 => take!(UInt32Type),
-                DataType::UInt64 => take!(UInt64Type),
-                ref other => return Err(self.err(format!("column `{name}` is {other}, expected a number"))),
-            }
-        }
-        Ok(out)
+        self.numeric(name)
     }
 
     /// A numeric column as `f32` (the points of a sweep: no detour through `f64`).
     pub fn f32s(&self, name: &str) -> Result<Vec<f32>, ImportError> {
-        let (dt, arrays) = self.column(name)?;
-        let mut out = Vec::with_capacity(self.rows());
-        for a in arrays {
-            macro_rules! take {
-                ($t:ty) => {
-                    out.extend(a.as_primitive::<$t>().values().iter().map(|&v| v as f32))
-                };
-            }
-            match dt {
-                DataType::Float16 => {
-                    out.extend(a.as_primitive::<Float16Type>().values().iter().map(|v| v.to_f32()))
-                }
-                DataType::Float32 => out.extend_from_slice(a.as_primitive::<Float32Type>().values()),
-                DataType::Float64 => take!(Float64Type),
-                DataType::Int8 => take!(Int8Type),
-                DataType::Int16 => take!(Int16Type),
-                DataType::Int32 => take!(Int32Type),
-                DataType::Int64 => take!(Int64Type),
-                DataType::UInt8 => take!(UInt8Type),
-                DataType::UInt16 => take!(UInt16Type),
-                DataType::UInt32 => take!(UInt32Type),
-                DataType::UInt64 => take!(UInt64Type),
-                ref other => return Err(self.err(format!("column `{name}` is {other}, expected a number"))),
-            }
-        }
-        Ok(out)
+        self.numeric(name)
     }
 
     /// An integer column (nanosecond timestamps) as `u64`; negative values are errors.
     pub fn u64s(&self, name: &str) -> Result<Vec<u64>, ImportError> {
+        self.numeric(name)
+    }
+
+    /// A numeric column converted to `T`, whatever primitive type it is stored as.
+    fn numeric<T: Element>(&self, name: &str) -> Result<Vec<T>, ImportError> {
         let (dt, arrays) = self.column(name)?;
-        let mut out: Vec<u64> = Vec::with_capacity(self.rows());
+        let wrong = || self.err(format!("column `{name}` is {dt}, expected {}", T::WHAT));
+        if dt.is_floating() && T::float(0.0).is_none() {
+            return Err(wrong());
+        }
+        let negative = || self.err(format!("column `{name}` has a negative value"));
+        let mut out = Vec::with_capacity(self.rows());
         for a in arrays {
             macro_rules! take {
-                ($t:ty) => {
+                ($t:ty, $conv:ident, $as:ty) => {
                     for &v in a.as_primitive::<$t>().values().iter() {
-                        let v = u64::try_from(v)
-                            .map_err(|_| self.err(format!("column `{name}` has a negative value {v}")))?;
-                        out.push(v);
+                        out.push(T::$conv(v as $as).ok_or_else(negative)?);
                     }
                 };
             }
             match dt {
-                DataType::Int8 => take!(Int8Type),
-                DataType::Int16 => take!(Int16Type),
-                DataType::Int32 => take!(Int32Type),
-                DataType::Int64 => take!(Int64Type),
-                DataType::UInt8 => take!(UInt8Type),
-                DataType::UInt16 => take!(UInt16Type),
-                DataType::UInt32 => take!(UInt32Type),
-                DataType::UInt64 => out.extend_from_slice(a.as_primitive::<UInt64Type>().values()),
-                ref other => return Err(self.err(format!("column `{name}` is {other}, expected an integer"))),
+                DataType::Float16 => {
+                    for v in a.as_primitive::<Float16Type>().values().iter() {
+                        out.push(T::single(v.to_f32()).ok_or_else(wrong)?);
+                    }
+                }
+                DataType::Float32 => take!(Float32Type, single, f32),
+                DataType::Float64 => take!(Float64Type, float, f64),
+                DataType::Int8 => take!(Int8Type, int, i64),
+                DataType::Int16 => take!(Int16Type, int, i64),
+                DataType::Int32 => take!(Int32Type, int, i64),
+                DataType::Int64 => take!(Int64Type, int, i64),
+                DataType::UInt8 => take!(UInt8Type, uint, u64),
+                DataType::UInt16 => take!(UInt16Type, uint, u64),
+                DataType::UInt32 => take!(UInt32Type, uint, u64),
+                DataType::UInt64 => take!(UInt64Type, uint, u64),
+                _ => return Err(wrong()),
             }
         }
         Ok(out)
@@ -246,6 +211,65 @@ impl Table {
                 .map_err(|()| self.err(format!("column `{name}` is {dt}, expected strings")))?;
         }
         Ok(out)
+    }
+}
+
+/// What a numeric column can be read as: `None` for a value that does not fit (a float
+/// as an integer, a negative integer as `u64`).
+trait Element: Sized {
+    /// What the column was expected to hold, for messages.
+    const WHAT: &'static str;
+    fn float(v: f64) -> Option<Self>;
+    fn single(v: f32) -> Option<Self>;
+    fn int(v: i64) -> Option<Self>;
+    fn uint(v: u64) -> Option<Self>;
+}
+
+impl Element for f64 {
+    const WHAT: &'static str = "a number";
+    fn float(v: f64) -> Option<f64> {
+        Some(v)
+    }
+    fn single(v: f32) -> Option<f64> {
+        Some(v as f64)
+    }
+    fn int(v: i64) -> Option<f64> {
+        Some(v as f64)
+    }
+    fn uint(v: u64) -> Option<f64> {
+        Some(v as f64)
+    }
+}
+
+impl Element for f32 {
+    const WHAT: &'static str = "a number";
+    fn float(v: f64) -> Option<f32> {
+        Some(v as f32)
+    }
+    fn single(v: f32) -> Option<f32> {
+        Some(v)
+    }
+    fn int(v: i64) -> Option<f32> {
+        Some(v as f32)
+    }
+    fn uint(v: u64) -> Option<f32> {
+        Some(v as f32)
+    }
+}
+
+impl Element for u64 {
+    const WHAT: &'static str = "an integer";
+    fn float(_: f64) -> Option<u64> {
+        None
+    }
+    fn single(_: f32) -> Option<u64> {
+        None
+    }
+    fn int(v: i64) -> Option<u64> {
+        u64::try_from(v).ok()
+    }
+    fn uint(v: u64) -> Option<u64> {
+        Some(v)
     }
 }
 
