@@ -16,27 +16,18 @@ use std::time::Instant;
 use sdvsearch::index::{build::Quiet, BuildOptions};
 use sdvsearch::log::read::{read_log, ReadOptions};
 use sdvsearch::model::Checkpoint;
-use sdvsearch::sim::fleet::{simulate_fleet, FleetConfig};
 use sdvsearch::tagger::LearnedTagger;
 
 #[global_allocator]
 static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
 
-fn median(mut v: Vec<f64>) -> f64 {
-    v.sort_by(f64::total_cmp);
-    v[v.len() / 2]
-}
+mod common;
+use common::median;
 
 fn main() {
     sdvsearch::keep_freed_memory();
     let dir = tempfile::tempdir().unwrap();
-    let logs = dir.path().join("logs");
-    let mut cfg = FleetConfig::new("grid", 1, &logs);
-    cfg.networks = Some(1);
-    cfg.seconds = 25.0;
-    let outcomes = simulate_fleet(&cfg, &|_| {}).expect("SUMO is needed: run scripts/install-deps.sh");
-    assert!(outcomes.iter().all(|o| o.result.is_ok()), "simulation failed");
-    let original = sdvsearch::inspect::find_logs(&logs).unwrap().remove(0);
+    let original = common::grid_logs(dir.path(), 1, 25.0).remove(0);
     let ros2_dir = dir.path().join("ros2");
     std::fs::create_dir_all(&ros2_dir).unwrap();
     let ros2 = ros2_dir.join("recording.mcap");

@@ -29,28 +29,19 @@ use sdvsearch::labels::Attribute;
 use sdvsearch::log::read::{read_log, ReadOptions};
 use sdvsearch::model::Checkpoint;
 use sdvsearch::raster::{rasterize_lidar, rasterize_map};
-use sdvsearch::sim::fleet::{simulate_fleet, FleetConfig};
 use sdvsearch::tagger::{LearnedTagger, Tagger};
 use sdvsearch::train::Dataset;
 
 #[global_allocator]
 static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
 
-fn median(mut v: Vec<f64>) -> f64 {
-    v.sort_by(f64::total_cmp);
-    v[v.len() / 2]
-}
+mod common;
+use common::median;
 
 fn main() {
     sdvsearch::keep_freed_memory();
     let dir = tempfile::tempdir().unwrap();
-    let logs = dir.path().join("logs");
-    let mut cfg = FleetConfig::new("grid", 3, &logs);
-    cfg.networks = Some(1);
-    cfg.seconds = 25.0;
-    let outcomes = simulate_fleet(&cfg, &|_| {}).expect("SUMO is needed: run scripts/install-deps.sh");
-    assert!(outcomes.iter().all(|o| o.result.is_ok()), "simulation failed");
-    let paths = sdvsearch::inspect::find_logs(&logs).unwrap();
+    let paths = common::grid_logs(dir.path(), 3, 25.0);
     let one = &paths[0];
 
     let ckpt = Checkpoint::default_model().expect("the built-in checkpoint");

@@ -210,8 +210,10 @@ fn an_imported_av2_log_indexes_with_the_learned_tagger_and_renders() {
     let index = root.join("index");
     let built = ok(&["index", "build", "--logs", s(&out), "--index", s(&index), "--tagger", "learned"]);
     assert!(built.contains("1 added"), "{built}");
+    // 30 sweeps at 10 Hz: the first 18 frames have no whole 10-sweep history (1.8 s).
+    assert!(built.contains("is not tagged (18 timesteps in 1 logs)"), "{built}");
     let stats = ok(&["index", "stats", "--index", s(&index)]);
-    assert!(stats.contains("tagger learned") && stats.contains("timesteps   30"), "{stats}");
+    assert!(stats.contains("tagger learned") && stats.contains("timesteps   12"), "{stats}");
     let png = root.join("moment.png");
     let log = out.join("e2e-log.mcap");
     ok(&["render", s(&log), "--at", "0.5", "--out", s(&png)]);

@@ -54,21 +54,24 @@ uint32 offset
 uint8 datatype
 uint32 count"""
 
-TRANSFORM = """================================================================================
-MSG: geometry_msgs/Transform
-Vector3 translation
-Quaternion rotation
-================================================================================
-MSG: geometry_msgs/Vector3
-float64 x
-float64 y
-float64 z
-================================================================================
+QUATERNION = """================================================================================
 MSG: geometry_msgs/Quaternion
 float64 x 0
 float64 y 0
 float64 z 0
 float64 w 1"""
+
+VECTOR3 = """================================================================================
+MSG: geometry_msgs/Vector3
+float64 x
+float64 y
+float64 z"""
+
+TRANSFORM = """================================================================================
+MSG: geometry_msgs/Transform
+Vector3 translation
+Quaternion rotation
+""" + VECTOR3 + "\n" + QUATERNION
 
 TFMESSAGE = """geometry_msgs/TransformStamped[] transforms
 ================================================================================
@@ -96,12 +99,7 @@ MSG: geometry_msgs/Point
 float64 x
 float64 y
 float64 z
-================================================================================
-MSG: geometry_msgs/Quaternion
-float64 x 0
-float64 y 0
-float64 z 0
-float64 w 1
+""" + QUATERNION + """
 ================================================================================
 MSG: geometry_msgs/TwistWithCovariance
 Twist twist
@@ -110,11 +108,7 @@ float64[36] covariance
 MSG: geometry_msgs/Twist
 Vector3 linear
 Vector3 angular
-================================================================================
-MSG: geometry_msgs/Vector3
-float64 x
-float64 y
-float64 z"""
+""" + VECTOR3
 
 args = sys.argv[1:]
 src, out = args[0], args[1]
