@@ -150,15 +150,16 @@ fn a_map_vertex_a_million_kilometres_away_costs_nothing() {
     let far = dir.path().join("logs/far.mcap");
     std::fs::create_dir_all(far.parent().unwrap()).unwrap();
     python(&[s(&script("hostile_logs.py")), "far-vertex", s(&fleet_logs()[0]), s(&far)]);
-    let index = dir.path().join("index");
-    // The learned tagger rasterizes the map around the SDV at every frame.
+    let frames = dir.path().join("far.frames");
+    // Rasterizing draws the map around the SDV at every frame, with the code the learned
+    // tagger draws it with (without the network's cost).
     let f = run_bounded(
-        &["index", "build", "--logs", s(&far), "--index", s(&index), "--tagger", "learned"],
+        &["rasterize", "--logs", s(&far), "--out", s(&frames), "--frame-stride", "1"],
         8 * GIB,
         Duration::from_secs(300),
     );
     assert_eq!(f.code, Some(0), "{}{}", f.stdout, f.stderr);
-    assert!(f.stdout.contains("1 added"), "{}", f.stdout);
+    assert!(f.stdout.contains("frames from 1 logs"), "{}", f.stdout);
 }
 
 /// Runs the binary with a deadline; panics when it is still running past it.
