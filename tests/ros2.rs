@@ -113,7 +113,7 @@ fn odometry_gives_the_same_poses_as_tf() {
 
 #[test]
 fn a_missing_lidar_mounting_is_an_error_that_says_what_to_record() {
-    let log = recording("no-static", &["--no-tf-static"]);
+    let log = recording("no-static", &["--no-tf-static", "--seconds", "3"]);
     let (built, out, _) = build(&log, &[]);
     assert!(!built, "{out}");
     assert!(out.contains(s(&log)), "the message names the file:\n{out}");
@@ -124,10 +124,17 @@ fn a_missing_lidar_mounting_is_an_error_that_says_what_to_record() {
         ),
         "{out}"
     );
-    // Told where the sweeps are, the frames resolve.
+    // Told where the sweeps are, the frames resolve and the log indexes; the index
+    // remembers the option, so a rebuild reads the log the same way.
     let inspect = ok(&["inspect", s(&log), "--lidar-frame", "base_link"]);
     assert!(inspect.contains("(base_link in map, LiDAR in base_link)"), "{inspect}");
     assert!(!inspect.contains("no transform"), "{inspect}");
+    let index = fresh("ros2-frames").join("index");
+    let built =
+        ok(&["index", "build", "--logs", s(&log), "--index", s(&index), "--lidar-frame", "base_link"]);
+    assert!(built.contains("1 added"), "{built}");
+    let rebuilt = ok(&["index", "rebuild", "--index", s(&index)]);
+    assert!(rebuilt.contains("1 added") && rebuilt.contains("0 failed"), "{rebuilt}");
 }
 
 #[test]

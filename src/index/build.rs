@@ -145,6 +145,7 @@ pub fn build(
         dir,
         &[manifest.generation.as_str()].into_iter().chain(rebuilding).collect::<Vec<_>>(),
     );
+    let opts = &read_as_recorded(opts, &mut manifest);
     let report = build_into(dir, &manifest, tagger, &roots, opts, progress)?;
     for r in roots {
         if !manifest.roots.contains(&r) {
@@ -182,6 +183,7 @@ pub fn rebuild(
         let mut manifest = new_manifest(tagger, 1);
         create_generation(dir, &manifest)?;
         manifest.roots = roots.clone();
+        let opts = &read_as_recorded(opts, &mut manifest);
         manifest.write(dir)?;
         return build_into(dir, &manifest, tagger, &roots, opts, progress);
     };
@@ -216,6 +218,9 @@ pub fn rebuild(
     });
     old.write(dir)?;
     let mut manifest = new_manifest(tagger, generation_number(&generation).expect("a generation name"));
+    manifest.lidar_topic = old.lidar_topic.clone();
+    manifest.frames = old.frames.clone();
+    let opts = &read_as_recorded(opts, &mut manifest);
     let report = build_into(dir, &manifest, tagger, &roots, opts, progress)?;
     manifest.roots = roots;
     manifest.write(dir)?;
@@ -242,7 +247,22 @@ fn new_manifest(tagger: &dyn Tagger, generation: u64) -> Manifest {
         model: tagger.model_id(),
         roots: Vec::new(),
         rebuilding: None,
+        lidar_topic: None,
+        frames: FrameOptions::default(),
     }
+}
+
+/// `opts` reading the logs as `manifest` records unless `opts` names a topic or frame;
+/// what it then reads them with is recorded in `manifest`.
+fn read_as_recorded(opts: &BuildOptions, manifest: &mut Manifest) -> BuildOptions {
+    let mut opts = opts.clone();
+    if opts.lidar_topic.is_none() && opts.frames.is_empty() {
+        opts.lidar_topic = manifest.lidar_topic.clone();
+        opts.frames = manifest.frames.clone();
+    }
+    manifest.lidar_topic = opts.lidar_topic.clone();
+    manifest.frames = opts.frames.clone();
+    opts
 }
 
 fn canonical_roots(logs: &[PathBuf]) -> Result<Vec<PathBuf>> {
@@ -627,6 +647,8 @@ pub fn write_scored(
         model: None,
         roots: Vec::new(),
         rebuilding: None,
+        lidar_topic: None,
+        frames: FrameOptions::default(),
     };
     create_generation(dir, &manifest)?;
     let (index, fields) = super::open_generation(dir, &manifest)?;

@@ -60,6 +60,12 @@ pub struct Manifest {
     /// and log directories goes on from its last commit instead of starting over.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub rebuilding: Option<Rebuilding>,
+    /// The point-cloud topic and frame names the logs were read with (`--lidar-topic`,
+    /// `--map-frame`, ...): later builds and rebuilds read them so unless given others.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub lidar_topic: Option<String>,
+    #[serde(default, skip_serializing_if = "crate::log::read::FrameOptions::is_empty")]
+    pub frames: crate::log::read::FrameOptions,
 }
 
 /// A generation being rebuilt (see [`Manifest::rebuilding`]).

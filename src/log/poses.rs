@@ -19,12 +19,22 @@ pub const MAP_FRAMES: &[&str] = &["map", "odom", "world"];
 pub const BASE_FRAMES: &[&str] = &["ego", "base_link", "base_footprint"];
 
 /// The frame names a user can set (`--map-frame`, `--base-frame`, `--lidar-frame`).
-#[derive(Clone, Debug, Default, PartialEq, Eq)]
+#[derive(Clone, Debug, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
 pub struct FrameOptions {
+    #[serde(default, skip_serializing_if = "Option::is_none")]
     pub map_frame: Option<String>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
     pub base_frame: Option<String>,
     /// The frame every sweep is in, whatever its `frame_id` says.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
     pub lidar_frame: Option<String>,
+}
+
+impl FrameOptions {
+    /// No frame named: every default applies.
+    pub fn is_empty(&self) -> bool {
+        *self == FrameOptions::default()
+    }
 }
 
 /// The frames a log was read in, and what came of them.

@@ -116,7 +116,8 @@ drop = range(0)
 if "--drop" in args:
     i = args.index("--drop")
     drop = range(int(args[i + 1]), int(args[i + 2]) + 1)
-seconds = float(args[args.index("--seconds") + 1]) if "--seconds" in args else None
+# The last --seconds given wins.
+seconds = float(args[len(args) - 1 - args[::-1].index("--seconds") + 1]) if "--seconds" in args else None
 with_static = "--no-tf-static" not in args
 odometry = "--odometry" in args
 
