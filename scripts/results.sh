@@ -116,7 +116,9 @@ relative_paths() {
     echo "ground truth alike. The last two columns run the same query with every operand pooled over its"
     echo "region before composing (how sdvsearch read queries before per-place composition, commit e04a34b) on the same"
     echo "index, and count its hit logs and hit timestamps that the per-place ground truth does not have."
-    echo "Produced by \`scripts/results.sh\`:"
+    echo "The learned tagger leaves out each log's first 1.8 s (18 of its 251 timestamps), which have no"
+    echo "whole sweep history (docs/LOG_FORMAT.md, \"What the learned tagger needs\"): its ground-truth"
+    echo "positives there count as misses. Produced by \`scripts/results.sh\`:"
     echo
     echo '```'
     echo "sdvsearch index build --logs ${TEST[*]} --index $learned"

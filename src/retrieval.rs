@@ -158,17 +158,24 @@ pub fn eval_queries(
 
     let mut out = Vec::new();
     for (name, plan, pooled_plan) in queries {
-        // Predicted frames per log.
-        let predict = |plan: &Plan| -> Result<BTreeMap<&str, Vec<(usize, usize)>>> {
+        // Predicted spans per log, in ms from the log's start: by time, not by frame
+        // position, since a tagger may leave frames out (the learned tagger skips those
+        // without their whole sweep history) and the ground truth has every frame.
+        let predict = |plan: &Plan| -> Result<BTreeMap<&str, Vec<(u64, u64)>>> {
             let result = searcher.search(plan, &SearchOptions { spans: opts })?;
-            let mut predicted: BTreeMap<&str, Vec<(usize, usize)>> = BTreeMap::new();
+            let mut predicted: BTreeMap<&str, Vec<(u64, u64)>> = BTreeMap::new();
             for hit in &result.hits {
                 let key = key_of.get(&hit.log).context("a hit in a log without a log document")?;
                 if let Some(k) = wanted.get(key.as_str()) {
-                    predicted.entry(k).or_default().push((hit.span.first, hit.span.end));
+                    predicted.entry(k).or_default().push((hit.span.start_ms, hit.span.end_ms));
                 }
             }
             Ok(predicted)
+        };
+        // The truth frames a predicted span covers.
+        let covered = |t: &TruthLog, spans: Option<&Vec<(u64, u64)>>| -> Vec<bool> {
+            let spans = spans.map_or(&[][..], |v| v.as_slice());
+            t.times_ms.iter().map(|&ms| spans.iter().any(|&(a, b)| a <= ms && ms < b)).collect()
         };
         let predicted = predict(plan)?;
         let old = predict(pooled_plan)?;
@@ -184,19 +191,13 @@ pub fn eval_queries(
             for s in &truth_spans {
                 truth[s.first..s.end].fill(true);
             }
-            let mut pred = vec![false; n];
             let pred_spans = predicted.get(t.key.as_str());
-            for &(a, b) in pred_spans.into_iter().flatten() {
-                pred[a.min(n)..b.min(n)].fill(true);
-            }
+            let pred = covered(t, pred_spans);
             logs.add(!truth_spans.is_empty(), pred_spans.is_some_and(|v| !v.is_empty()));
             for (x, y) in truth.iter().zip(&pred) {
                 stamps.add(*x, *y);
             }
-            let mut old_pred = vec![false; n];
-            for &(a, b) in old.get(t.key.as_str()).into_iter().flatten() {
-                old_pred[a.min(n)..b.min(n)].fill(true);
-            }
+            let old_pred = covered(t, old.get(t.key.as_str()));
             if old_pred.iter().any(|&x| x) {
                 pooled.hit_logs += 1;
                 pooled.false_logs += u64::from(truth_spans.is_empty());
