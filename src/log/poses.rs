@@ -58,33 +58,38 @@ pub fn resolve(tree: &FrameTree, clouds: Vec<FramedSweep>, opts: &FrameOptions, 
     let frames: Vec<&str> = tree.frames().into_iter().collect();
     let has =
         if frames.is_empty() { has.to_string() } else { format!("{has} with frames {}", frames.join(", ")) };
-    let note = |what: String| Resolved { note: Some(format!("{has}; {what}")), ..Default::default() };
+    // Nothing resolved: the sweeps as they are, and why.
+    let unresolved = |what: String, clouds: Vec<FramedSweep>| Resolved {
+        note: Some(format!("{has}; {what}")),
+        sweeps: clouds.into_iter().map(|c| c.sweep).collect(),
+        ..Default::default()
+    };
     let pick = |given: &Option<String>, names: &[&str]| {
         given.clone().or_else(|| names.iter().find(|n| tree.knows(n)).map(|n| n.to_string()))
     };
     let sweep_times: Vec<Nanos> = clouds.iter().map(|c| c.sweep.time).collect();
     if tree.is_empty() {
-        let mut r = note("no transforms (/tf, /tf_static or odometry): the SDV's pose is unknown".into());
-        r.sweeps = clouds.into_iter().map(|c| c.sweep).collect();
-        return r;
+        return unresolved(
+            "no transforms (/tf, /tf_static or odometry): the SDV's pose is unknown".into(),
+            clouds,
+        );
     }
     let Some(map) = pick(&opts.map_frame, MAP_FRAMES) else {
-        let mut r = note(format!("no frame is named {}: pass --map-frame", MAP_FRAMES.join(", ")));
-        r.sweeps = clouds.into_iter().map(|c| c.sweep).collect();
-        return r;
+        return unresolved(format!("no frame is named {}: pass --map-frame", MAP_FRAMES.join(", ")), clouds);
     };
     let Some(base) = pick(&opts.base_frame, BASE_FRAMES).filter(|b| *b != map) else {
-        let mut r = note(format!("no frame is named {}: pass --base-frame", BASE_FRAMES.join(", ")));
-        r.sweeps = clouds.into_iter().map(|c| c.sweep).collect();
-        return r;
+        return unresolved(
+            format!("no frame is named {}: pass --base-frame", BASE_FRAMES.join(", ")),
+            clouds,
+        );
     };
     out.frames = (Some(map.clone()), Some(base.clone()), None);
     match tree.sample_times(&map, &base) {
         Err(e) => {
-            let mut r = note(format!("{e}: pass --map-frame or --base-frame"));
-            r.frames = out.frames;
-            r.sweeps = clouds.into_iter().map(|c| c.sweep).collect();
-            return r;
+            return Resolved {
+                frames: out.frames,
+                ..unresolved(format!("{e}: pass --map-frame or --base-frame"), clouds)
+            };
         }
         Ok(mut times) => {
             if times.is_empty() {

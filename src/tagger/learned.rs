@@ -410,10 +410,10 @@ impl Tagger for LearnedTagger {
 fn without_map_tags(frames: &mut [TaggedFrame]) {
     for f in frames {
         let g = &mut f.grids;
-        let keep: Vec<bool> = g.attributes.iter().map(|a| a.group() != AttributeGroup::Map).collect();
-        let mut k = keep.iter();
-        g.attributes.retain(|_| *k.next().expect("one flag per attribute"));
-        let mut k = keep.iter();
-        g.grids.retain(|_| *k.next().expect("one flag per grid"));
+        (g.attributes, g.grids) = std::mem::take(&mut g.attributes)
+            .into_iter()
+            .zip(std::mem::take(&mut g.grids))
+            .filter(|(a, _)| a.group() != AttributeGroup::Map)
+            .unzip();
     }
 }
