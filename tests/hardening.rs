@@ -314,7 +314,12 @@ fn damaged_index_files_are_errors_that_name_them() {
         copy_dir(good, &copy);
         let target = copy.join("gen-000001").join(file.file_name().unwrap());
         let mut bytes = std::fs::read(&target).unwrap();
-        let at = rng.gen_range(0..bytes.len());
+        // A byte of the file's body, which its footer's checksum covers; the footer itself
+        // (JSON with tantivy's version and the checksum, its length, a magic number) has
+        // bytes a flip leaves meaning the same (`"patch":0` to `"patch":1`).
+        let n = bytes.len();
+        let footer = 8 + u32::from_le_bytes(bytes[n - 8..n - 4].try_into().unwrap()) as usize;
+        let at = rng.gen_range(0..n - footer);
         bytes[at] ^= 1 << (i % 8);
         std::fs::write(&target, bytes).unwrap();
         let o = run(&["index", "stats", "--index", s(&copy)]);
