@@ -152,7 +152,7 @@ fn main() {
 /// The training set of the simulated logs: memory per frame, and what drawing a batch costs
 /// next to the training step it feeds.
 fn training_set(paths: &[std::path::PathBuf], net: &sdvsearch::model::EmbeddingNet) {
-    let data = Dataset::build(paths, &Default::default(), &net.raster, 5, 1, &|_| {});
+    let data = Dataset::build(paths, &Default::default(), &net.raster, 5, 1, None, &|_| {});
     assert!(data.skipped.is_empty(), "{:?}", data.skipped);
     let n = data.samples.len();
     let attrs: Vec<Attribute> = Attribute::ALL.iter().copied().filter(|a| a.is_original()).collect();

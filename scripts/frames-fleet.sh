@@ -12,11 +12,16 @@
 # every batch is never simulated: for a generated KIND it is on the test networks (variant
 # v % 5 == 4), which a model must never train on. A named real network is one network, in
 # the split `--split` gives (SIM-ARGS `--split train` to train on it). `sdvsearch train
-# --logs OUT ...` then trains on every frames file in OUT.
+# --logs OUT ...` then trains on every frames file in OUT. KIND may be a network file
+# (scripts/real-networks.sh); its frames files are named by the file's stem.
+#
+# With NOISE_OUT set, each batch is also rasterized with sensor noise (NOISE_ARGS, default
+# `--noise-range 0.05 --noise-dropout 0.2 --noise-timing 5`, and `--noise-seed S`) into
+# NOISE_OUT/KIND-sS.frames: the same frames as a real sensor would give them.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 if [ $# -lt 5 ]; then
-    sed -n '2,17p' "$0" >&2
+    sed -n '2,20p' "$0" >&2
     exit 2
 fi
 OUT="$1" KIND="$2" NETWORKS="$3" LOGS="$4" SEED="$5" BATCHES="${6:-1}"
@@ -30,14 +35,23 @@ if [ -z "$BIN" ]; then
 fi
 export PATH="$(python3 -c 'import sysconfig; print(sysconfig.get_path("scripts"))'):$PATH"
 mkdir -p "$OUT"
+name="$(basename "$KIND")"
+name="${name%%.*}"
+NOISE_ARGS="${NOISE_ARGS:---noise-range 0.05 --noise-dropout 0.2 --noise-timing 5}"
+[ -n "${NOISE_OUT:-}" ] && mkdir -p "$NOISE_OUT"
 for ((b = 0; b < BATCHES; b++)); do
     s=$((SEED + b))
-    frames="$OUT/$KIND-s$s.frames"
-    [ -f "$frames" ] && continue
-    logs="$OUT/.logs-$KIND-s$s"
+    frames="$OUT/$name-s$s.frames"
+    noisy="${NOISE_OUT:+$NOISE_OUT/$name-s$s.frames}"
+    [ -f "$frames" ] && { [ -z "$noisy" ] || [ -f "$noisy" ]; } && continue
+    logs="$OUT/.logs-$name-s$s"
     rm -rf "$logs"
     "$BIN" sim --network "$KIND" --networks "$NETWORKS" --logs "$LOGS" --seed "$s" --out "$logs" \
         --only-splits train,val "$@"
-    "$BIN" rasterize --logs "$logs/train" "$logs/val" --out "$frames"
+    [ -f "$frames" ] || "$BIN" rasterize --logs "$logs/train" "$logs/val" --out "$frames"
+    if [ -n "$noisy" ] && [ ! -f "$noisy" ]; then
+        # shellcheck disable=SC2086
+        "$BIN" rasterize --logs "$logs/train" "$logs/val" --out "$noisy" $NOISE_ARGS --noise-seed "$s"
+    fi
     rm -rf "$logs"
 done

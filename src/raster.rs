@@ -314,6 +314,88 @@ impl ToCells {
     }
 }
 
+/// Sensor-level perturbations of a log's sweeps, for training frames
+/// (`sdvsearch rasterize --noise-*`): what a real LiDAR and its clock do that a simulated one
+/// does not. Applied to the points before they are rasterized, so they act where the
+/// sensor does (a range error moves a return along its ray; a late timestamp
+/// mis-compensates a whole sweep for the SDV's motion).
+#[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct SensorNoise {
+    /// Standard deviation of a return's range error, metres (along its ray).
+    pub range_sigma_m: f64,
+    /// Probability that a return is lost.
+    pub point_dropout: f64,
+    /// Standard deviation of a sweep's timestamp error, ms (the ego pose it is compensated
+    /// with is taken at the wrong time).
+    pub timing_sigma_ms: f64,
+    pub seed: u64,
+}
+
+impl SensorNoise {
+    pub fn is_none(&self) -> bool {
+        self.range_sigma_m <= 0.0 && self.point_dropout <= 0.0 && self.timing_sigma_ms <= 0.0
+    }
+
+    /// Checks the settings; an error names the one out of range.
+    pub fn validate(&self) -> anyhow::Result<()> {
+        if !(0.0..1.0).contains(&self.point_dropout) {
+            anyhow::bail!("--noise-dropout {} is not a probability in [0, 1)", self.point_dropout);
+        }
+        if !(self.range_sigma_m >= 0.0 && self.range_sigma_m.is_finite()) {
+            anyhow::bail!("--noise-range {} is not a non-negative number of metres", self.range_sigma_m);
+        }
+        // Past a quarter of the 50 ms tolerance, the history would start to pick neighbours.
+        if !(0.0..=12.5).contains(&self.timing_sigma_ms) {
+            anyhow::bail!("--noise-timing {} ms is not between 0 and 12.5 ms", self.timing_sigma_ms);
+        }
+        Ok(())
+    }
+
+    /// Perturbs every sweep of `log` (the `log_index`-th of a run: each log draws its own
+    /// noise, the same on every run with the same seed).
+    pub fn apply(&self, log: &mut Log, log_index: usize) {
+        use rand::{Rng, SeedableRng};
+        use rand_distr::{Distribution, Normal};
+        if self.is_none() {
+            return;
+        }
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(
+            self.seed ^ (log_index as u64 + 1).wrapping_mul(0x9e37_79b9_7f4a_7c15),
+        );
+        let range = Normal::new(0.0, self.range_sigma_m.max(0.0)).expect("a finite, non-negative sigma");
+        let timing =
+            Normal::new(0.0, self.timing_sigma_ms.max(0.0) * 1e6).expect("a finite, non-negative sigma");
+        let dropout = self.point_dropout.clamp(0.0, 1.0);
+        for sweep in &mut log.sweeps {
+            let keep: Vec<bool> =
+                sweep.points.iter().map(|_| !(dropout > 0.0 && rng.gen_bool(dropout))).collect();
+            if dropout > 0.0 {
+                let mut k = keep.iter();
+                sweep.points.retain(|_| *k.next().expect("one flag per point"));
+                if let Some(intensity) = &mut sweep.intensity {
+                    let mut k = keep.iter();
+                    intensity.retain(|_| *k.next().expect("one flag per point"));
+                }
+            }
+            if self.range_sigma_m > 0.0 {
+                for p in &mut sweep.points {
+                    let r = (p[0] * p[0] + p[1] * p[1] + p[2] * p[2]).sqrt();
+                    if r > 1e-3 {
+                        let scale = ((f64::from(r) + range.sample(&mut rng)).max(0.0) / f64::from(r)) as f32;
+                        p.iter_mut().for_each(|v| *v *= scale);
+                    }
+                }
+            }
+            if self.timing_sigma_ms > 0.0 {
+                let dt = timing.sample(&mut rng).round() as i64;
+                sweep.time = sweep.time.saturating_add_signed(dt);
+            }
+        }
+        // A sweep moved past its neighbour keeps the list in time order.
+        log.sweeps.sort_by_key(|s| s.time);
+    }
+}
+
 /// Occupancy of the frame's sweep history ([`sweep_history`]), in the SDV frame at `t`
 /// (`lidar_channels()` x rows x cols); all zeros for a frame without a whole history
 /// (callers that tag check [`sweep_history`] first and skip such frames).
@@ -605,6 +687,42 @@ mod tests {
         }
         log.ego_from_lidar = Pose3::from_xyz_yaw(0.0, 0.0, 0.0, 0.0);
         log
+    }
+
+    #[test]
+    fn sensor_noise_moves_returns_along_their_rays_drops_some_and_shifts_sweep_times() {
+        let mut log = Log::default();
+        for i in 0..20u64 {
+            let points = (0..500).map(|k| [10.0 + k as f32 * 0.1, 5.0, 1.0]).collect();
+            log.sweeps.push(Sweep { time: i * 100_000_000, points, intensity: None });
+        }
+        let clean = log.clone();
+        let noise = SensorNoise { range_sigma_m: 0.05, point_dropout: 0.2, timing_sigma_ms: 5.0, seed: 7 };
+        noise.validate().unwrap();
+        noise.apply(&mut log, 3);
+        let mut again = clean.clone();
+        noise.apply(&mut again, 3);
+        assert_eq!(log.sweeps, again.sweeps, "the same seed and log index draw the same noise");
+        let kept: usize = log.sweeps.iter().map(|s| s.points.len()).sum();
+        let all = 20 * 500;
+        assert!((all * 7 / 10..all * 9 / 10).contains(&kept), "{kept} of {all} returns kept");
+        for p in &log.sweeps[0].points {
+            // Along its ray: the direction is unchanged, the range a few cm off.
+            let r = (p[0] * p[0] + p[1] * p[1] + p[2] * p[2]).sqrt();
+            let (ux, uy) = (p[0] / r, p[1] / r);
+            let original = clean.sweeps[0]
+                .points
+                .iter()
+                .map(|q| (q, (q[0] * q[0] + q[1] * q[1] + q[2] * q[2]).sqrt()))
+                .find(|(q, rq)| (q[0] / rq - ux).abs() < 1e-5 && (q[1] / rq - uy).abs() < 1e-5)
+                .expect("a clean return on the same ray");
+            assert!((r - original.1).abs() < 0.3, "range moved by {}", r - original.1);
+        }
+        let moved = log.sweeps.iter().zip(&clean.sweeps).filter(|(a, b)| a.time != b.time).count();
+        assert!(moved > 10, "{moved} of 20 sweep times moved");
+        assert!(log.sweeps.windows(2).all(|w| w[0].time <= w[1].time));
+        assert!(SensorNoise { point_dropout: 1.0, ..noise }.validate().is_err());
+        assert!(SensorNoise { timing_sigma_ms: 40.0, ..noise }.validate().is_err());
     }
 
     /// The vectorized cell computation against the plain per-point test it replaced, on

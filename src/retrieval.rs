@@ -63,11 +63,20 @@ pub struct QueryEval {
     pub timestamps: Confusion,
     pub log_balanced_accuracy: Option<f64>,
     pub timestamp_balanced_accuracy: Option<f64>,
+    /// Of the first [`PRECISION_AT`] hits in the search's ranking (fewer when it has
+    /// fewer), how many overlap a span of the ground truth: what a user reading the top of
+    /// the list finds. None when the search has no hit.
+    pub precision_at_10: Option<f64>,
+    /// How many hits that precision is over.
+    pub ranked_hits: usize,
     /// The same query under the semantics of pooling every operand first
     /// ([`Plan::compile_pooled`]), on the index, scored against the per-place ground truth:
     /// how many of its hits are false.
     pub pooled: PooledHits,
 }
+
+/// The rank cut of [`QueryEval::precision_at_10`].
+pub const PRECISION_AT: usize = 10;
 
 /// Hits of the pooled semantics on the index, and those of them the per-place ground truth
 /// does not have.
@@ -161,24 +170,29 @@ pub fn eval_queries(
         // Predicted spans per log, in ms from the log's start: by time, not by frame
         // position, since a tagger may leave frames out (the learned tagger skips those
         // without their whole sweep history) and the ground truth has every frame.
-        let predict = |plan: &Plan| -> Result<BTreeMap<&str, Vec<(u64, u64)>>> {
+        // Also the hits in the search's ranking (of the logs evaluated).
+        type Predicted<'k> = (BTreeMap<&'k str, Vec<(u64, u64)>>, Vec<(&'k str, (u64, u64))>);
+        let predict = |plan: &Plan| -> Result<Predicted<'_>> {
             let result = searcher.search(plan, &SearchOptions { spans: opts })?;
             let mut predicted: BTreeMap<&str, Vec<(u64, u64)>> = BTreeMap::new();
+            let mut ranked = Vec::new();
             for hit in &result.hits {
                 let key = key_of.get(&hit.log).context("a hit in a log without a log document")?;
                 if let Some(k) = wanted.get(key.as_str()) {
                     predicted.entry(k).or_default().push((hit.span.start_ms, hit.span.end_ms));
+                    ranked.push((*k, (hit.span.start_ms, hit.span.end_ms)));
                 }
             }
-            Ok(predicted)
+            Ok((predicted, ranked))
         };
         // The truth frames a predicted span covers.
         let covered = |t: &TruthLog, spans: Option<&Vec<(u64, u64)>>| -> Vec<bool> {
             let spans = spans.map_or(&[][..], |v| v.as_slice());
             t.times_ms.iter().map(|&ms| spans.iter().any(|&(a, b)| a <= ms && ms < b)).collect()
         };
-        let predicted = predict(plan)?;
-        let old = predict(pooled_plan)?;
+        let (predicted, ranked) = predict(plan)?;
+        let (old, _) = predict(pooled_plan)?;
+        let mut truth_ms: BTreeMap<&str, Vec<u64>> = BTreeMap::new();
         let mut pooled = PooledHits::default();
         let mut logs = Confusion::default();
         let mut stamps = Confusion::default();
@@ -191,6 +205,10 @@ pub fn eval_queries(
             for s in &truth_spans {
                 truth[s.first..s.end].fill(true);
             }
+            truth_ms.insert(
+                t.key.as_str(),
+                t.times_ms.iter().zip(&truth).filter(|(_, &x)| x).map(|(&ms, _)| ms).collect(),
+            );
             let pred_spans = predicted.get(t.key.as_str());
             let pred = covered(t, pred_spans);
             logs.add(!truth_spans.is_empty(), pred_spans.is_some_and(|v| !v.is_empty()));
@@ -207,9 +225,16 @@ pub fn eval_queries(
                 pooled.false_timestamps += u64::from(*y && !*x);
             }
         }
+        let top = &ranked[..ranked.len().min(PRECISION_AT)];
+        let relevant = top
+            .iter()
+            .filter(|(k, (a, b))| truth_ms.get(k).is_some_and(|ms| ms.iter().any(|&m| *a <= m && m < *b)))
+            .count();
         out.push(QueryEval {
             name: name.clone(),
             query: plan.query.clone(),
+            precision_at_10: (!top.is_empty()).then(|| relevant as f64 / top.len() as f64),
+            ranked_hits: top.len(),
             log_balanced_accuracy: logs.balanced_accuracy(),
             timestamp_balanced_accuracy: stamps.balanced_accuracy(),
             logs,

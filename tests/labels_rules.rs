@@ -354,6 +354,31 @@ fn braking_uses_timestamps_not_frame_counts() {
 }
 
 #[test]
+fn braking_and_speed_are_causal() {
+    // The same braking car, its track cut at several times: a frame's braking and speed
+    // never change when what comes after it is left out, and braking never starts before
+    // the deceleration does.
+    let actors = vec![car("b", along_x(0.0, 0.0, 15.0, vec![(3.0, -3.0), (6.0, 0.0)]))];
+    let full = Tags::new(&actors, &times(10.0));
+    for cut in [2.9, 3.2, 3.6, 5.0, 6.1] {
+        let ts: Vec<f64> = times(10.0).into_iter().filter(|&t| t <= cut + 1e-9).collect();
+        let part = Tags::new(&actors, &ts);
+        for &t in &ts {
+            for a in [Attribute::Braking, Attribute::Speed, Attribute::Stopped] {
+                assert_eq!(
+                    part.get("b", t, a),
+                    full.get("b", t, a),
+                    "{a} at {t} with the track cut at {cut}"
+                );
+            }
+        }
+    }
+    let braking = full.span("b", Attribute::Braking);
+    assert!(braking.first().is_some_and(|&t| t > 3.0), "braking from {braking:?}");
+    assert!(braking.contains(&3.6) && braking.contains(&5.9), "braking at {braking:?}");
+}
+
+#[test]
 fn parked_at_kerb_stopped_in_lane() {
     let actors = vec![
         // At the kerb for the whole log.

@@ -483,3 +483,69 @@ fn zero_hits_report_the_nearest_miss() {
     let o = run(&[query, "--index", s(index), "--min-score", &above]);
     assert_eq!(o.status.code(), Some(1), "nothing at {above}: {}", String::from_utf8_lossy(&o.stderr));
 }
+
+#[test]
+fn map_tags_come_from_the_map_unless_asked_for_the_network() {
+    // The default index reads three_way / four_way off the map: the very columns the track
+    // tagger writes for the same logs, at every timestep the learned tagger tags.
+    let [val, test] = held_out();
+    let dir = tempfile::tempdir().unwrap();
+    let track = dir.path().join("track");
+    ok(&["index", "build", "--logs", s(&val), s(&test), "--index", s(&track), "--tagger", "track"]);
+    let (learned, truth) = (Searcher::open(default_index()).unwrap(), Searcher::open(&track).unwrap());
+    assert_eq!(learned.manifest().map_tags, Some(sdvsearch::tagger::MapTags::Rule));
+    assert_eq!(truth.manifest().map_tags, None);
+    let mut compared = 0;
+    let mut positive = 0;
+    for r in learned.log_refs().unwrap() {
+        let key = learned.log(r).unwrap().key;
+        let t = truth.find_log(&key).unwrap().expect("the same log in both indexes");
+        let (x, y) = (learned.all_columns(r).unwrap(), truth.all_columns(t).unwrap());
+        for attr in [Attribute::ThreeWay, Attribute::FourWay] {
+            for &region in Region::ALL {
+                let slot = Column::Score(attr, region).slot();
+                for (i, ms) in x.times_ms.iter().enumerate() {
+                    let j = y.times_ms.iter().position(|m| m == ms).expect("the track index has every frame");
+                    assert_eq!(x.values[slot][i], y.values[slot][j], "{key} {attr} {region} at {ms} ms");
+                    compared += 1;
+                    positive += usize::from(x.values[slot][i] > 0.5);
+                }
+            }
+        }
+    }
+    assert!(compared > 100 && positive > 0, "{positive} of {compared}");
+
+    // The network's own map tags on request, recorded in the manifest; an incremental
+    // build with the other source is refused, and so is retagging a map tag of an index
+    // that reads them off the map.
+    let net = dir.path().join("net");
+    ok(&["index", "build", "--logs", s(&test), "--index", s(&net), "--map-tags", "learned"]);
+    assert_eq!(Searcher::open(&net).unwrap().manifest().map_tags, Some(sdvsearch::tagger::MapTags::Learned));
+    let o = run(&["index", "build", "--logs", s(&val), "--index", s(&net), "--map-tags", "rule"]);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        !o.status.success() && err.contains("map tags by `learned`") && err.contains("--map-tags rule"),
+        "{err}"
+    );
+    // Without --map-tags, the incremental build keeps the index's source.
+    ok(&["index", "build", "--logs", s(&val), "--index", s(&net)]);
+    let o = run(&["index", "retag", "--index", s(default_index()), "--attr", "four_way"]);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        !o.status.success() && err.contains("off the map") && err.contains("--map-tags learned"),
+        "{err}"
+    );
+    let o = run(&[
+        "index",
+        "build",
+        "--logs",
+        s(&val),
+        "--index",
+        s(&track),
+        "--tagger",
+        "track",
+        "--map-tags",
+        "rule",
+    ]);
+    assert!(String::from_utf8_lossy(&o.stderr).contains("--map-tags is for the learned tagger"));
+}

@@ -17,7 +17,7 @@ use crate::index::build::find_logs;
 use crate::labels::Region;
 use crate::labels::{Attribute, AttributeKind};
 use crate::model::Checkpoint;
-use crate::tagger::LearnedTagger;
+use crate::tagger::{LearnedTagger, MapTags};
 
 #[derive(Args, Debug)]
 pub struct EvalArgs {
@@ -41,6 +41,10 @@ pub struct EvalArgs {
     /// A model trained from scratch on the continual-learning attributes alone.
     #[arg(long, value_name = "CKPT")]
     separate: Option<PathBuf>,
+    /// Where every model's `three_way` / `four_way` come from: `rule` (the log's HD map,
+    /// as `index build` takes them by default) or `learned` (the network's values).
+    #[arg(long, value_enum, default_value_t = MapTags::Rule, value_name = "FROM")]
+    map_tags: MapTags,
     /// Evaluate every N-th frame (with a full sweep history).
     #[arg(long, default_value_t = 5)]
     frame_stride: usize,
@@ -58,19 +62,20 @@ pub fn run(args: EvalArgs) -> Result<Outcome> {
         .chain(std::env::args().skip(1))
         .collect::<Vec<_>>()
         .join(" ");
-    let main = LearnedTagger::new(Checkpoint::load_or_default(args.checkpoint.as_deref())?);
+    let tagger = |c: Checkpoint| LearnedTagger::new(c).with_map_tags(args.map_tags);
+    let main = tagger(Checkpoint::load_or_default(args.checkpoint.as_deref())?);
     let mut models: Vec<(String, LearnedTagger)> = vec![("model".into(), main)];
     for spec in &args.ablation {
         let Some((label, path)) = spec.split_once('=') else {
             bail!("--ablation {spec}: expected LABEL=CKPT")
         };
-        models.push((label.to_string(), LearnedTagger::new(Checkpoint::load(path.as_ref())?)));
+        models.push((label.to_string(), tagger(Checkpoint::load(path.as_ref())?)));
     }
     if let Some(p) = &args.base {
-        models.push(("base".into(), LearnedTagger::new(Checkpoint::load(p)?)));
+        models.push(("base".into(), tagger(Checkpoint::load(p)?)));
     }
     if let Some(p) = &args.separate {
-        models.push(("separate".into(), LearnedTagger::new(Checkpoint::load(p)?)));
+        models.push(("separate".into(), tagger(Checkpoint::load(p)?)));
     }
     let raster = models[0].1.checkpoint.net.raster.clone();
     for (label, m) in &models {

@@ -74,7 +74,7 @@ pub fn run(args: EvalQueriesArgs) -> Result<Outcome> {
                 format!("{part}/{all} ({:.0} %)", 100.0 * part as f64 / all as f64)
             }
         };
-        let rows: Vec<[String; 7]> = report
+        let rows: Vec<[String; 8]> = report
             .queries
             .iter()
             .map(|q| {
@@ -82,6 +82,13 @@ pub fn run(args: EvalQueriesArgs) -> Result<Outcome> {
                     q.name.clone(),
                     fmt(q.log_balanced_accuracy),
                     fmt(q.timestamp_balanced_accuracy),
+                    match q.precision_at_10 {
+                        Some(p) if q.ranked_hits < crate::retrieval::PRECISION_AT => {
+                            format!("{p:.2} (of {})", q.ranked_hits)
+                        }
+                        Some(p) => format!("{p:.2}"),
+                        None => "n/a".to_string(),
+                    },
                     format!("{}/{}", q.logs.tp + q.logs.fn_, report.logs),
                     format!("{}/{}", q.timestamps.tp + q.timestamps.fn_, report.timestamps),
                     share(q.pooled.false_logs, q.pooled.hit_logs),
@@ -94,6 +101,7 @@ pub fn run(args: EvalQueriesArgs) -> Result<Outcome> {
                 "query",
                 "log BA",
                 "timestamp BA",
+                "P@10",
                 "positive logs",
                 "positive timestamps",
                 "pooled: false hit logs",

@@ -10,7 +10,7 @@ use super::Outcome;
 use crate::index::{self, BuildOptions, BuildProgress, BuildReport};
 use crate::labels::Attribute;
 use crate::model::Checkpoint;
-use crate::tagger::{LearnedTagger, Tagger, TrackTagger};
+use crate::tagger::{LearnedTagger, MapTags, Tagger, TrackTagger};
 
 #[derive(Args, Debug)]
 pub struct IndexArgs {
@@ -60,6 +60,11 @@ struct BuildArgs {
     /// The learned tagger's checkpoint directory (default: the built-in one).
     #[arg(long, value_name = "CKPT")]
     checkpoint: Option<PathBuf>,
+    /// Where the learned tagger's `three_way` / `four_way` come from: `rule` (the log's
+    /// HD map, the default) or `learned` (the network). Default: what the index was built
+    /// with, else `rule`.
+    #[arg(long, value_enum, value_name = "FROM")]
+    map_tags: Option<MapTags>,
     /// Keep each log's embeddings under INDEX/embeddings/ for `index retag`.
     #[arg(long)]
     keep_embeddings: bool,
@@ -111,15 +116,19 @@ impl BuildProgress for Bar {
     }
 }
 
-fn tagger(kind: TaggerKind, checkpoint: Option<&Path>) -> Result<Box<dyn Tagger>> {
+fn tagger(kind: TaggerKind, checkpoint: Option<&Path>, map_tags: Option<MapTags>) -> Result<Box<dyn Tagger>> {
     Ok(match kind {
         TaggerKind::Learned => Box::new(
             LearnedTagger::new(Checkpoint::load_or_default(checkpoint)?)
+                .with_map_tags(map_tags.unwrap_or_default())
                 .with_map_less(Checkpoint::lidar_only_model()?),
         ),
         TaggerKind::Track | TaggerKind::TrackObserved => {
             if checkpoint.is_some() {
                 bail!("--checkpoint is for the learned tagger");
+            }
+            if map_tags.is_some() {
+                bail!("--map-tags is for the learned tagger (the track tagger reads them off the map)");
             }
             let min_lidar_points =
                 if kind == TaggerKind::Track { 0 } else { crate::labels::observed::DEFAULT_MIN_POINTS };
@@ -200,7 +209,10 @@ fn run_build(args: BuildArgs, rebuild: bool) -> Result<Outcome> {
     opts.keep_embeddings = args.keep_embeddings;
     opts.lidar_topic = args.sources.lidar_topic.clone();
     opts.frames = args.sources.frames();
-    let tagger = tagger(args.tagger, args.checkpoint.as_deref())?;
+    // Unless given, the map tags come from where the index's did (a rebuild keeps them).
+    let recorded = index::Manifest::read(&args.index).ok().flatten().and_then(|m| m.map_tags);
+    let map_tags = args.map_tags.or(if args.tagger == TaggerKind::Learned { recorded } else { None });
+    let tagger = tagger(args.tagger, args.checkpoint.as_deref(), map_tags)?;
     let bar = ProgressBar::new(0);
     bar.set_style(
         ProgressStyle::with_template(

@@ -8,6 +8,7 @@ use clap::Args;
 
 use super::Outcome;
 use crate::model::ModelConfig;
+use crate::raster::SensorNoise;
 use crate::train::frames::{self, FramesHeader};
 
 #[derive(Args, Debug)]
@@ -28,6 +29,19 @@ pub struct RasterizeArgs {
     truth: super::GroundTruthArgs,
     #[command(flatten)]
     sources: super::sources::SourceArgs,
+    /// Sensor noise for training frames: the standard deviation of each return's range
+    /// error, metres (0: none).
+    #[arg(long, default_value_t = 0.0, value_name = "METRES")]
+    noise_range: f64,
+    /// Sensor noise: the probability that a return is lost (0: none).
+    #[arg(long, default_value_t = 0.0, value_name = "P")]
+    noise_dropout: f64,
+    /// Sensor noise: the standard deviation of each sweep's timestamp error, ms (0: none).
+    #[arg(long, default_value_t = 0.0, value_name = "MS")]
+    noise_timing: f64,
+    /// The seed of the sensor noise.
+    #[arg(long, default_value_t = 0)]
+    noise_seed: u64,
 }
 
 pub fn run(args: RasterizeArgs) -> Result<Outcome> {
@@ -40,12 +54,21 @@ pub fn run(args: RasterizeArgs) -> Result<Outcome> {
     if args.out.extension().is_none_or(|e| e != frames::EXTENSION) {
         bail!("--out {}: a frames file's name ends in .{}", args.out.display(), frames::EXTENSION);
     }
+    let noise = SensorNoise {
+        range_sigma_m: args.noise_range,
+        point_dropout: args.noise_dropout,
+        timing_sigma_ms: args.noise_timing,
+        seed: args.noise_seed,
+    };
+    noise.validate()?;
+    let noise = (!noise.is_none()).then_some(noise);
     let data = super::train::rasterize_logs(
         &paths,
         &args.sources.read_options(),
         &raster,
         args.frame_stride,
         args.truth.min_lidar_points,
+        noise.as_ref(),
     )?;
     for (p, why) in &data.skipped {
         eprintln!("{}", super::skipped_line(p, why));
@@ -53,7 +76,8 @@ pub fn run(args: RasterizeArgs) -> Result<Outcome> {
     if data.samples.is_empty() {
         bail!("no usable training frames in {} logs", paths.len());
     }
-    let header = FramesHeader::new(&args.preset, &data, args.frame_stride, args.truth.min_lidar_points);
+    let mut header = FramesHeader::new(&args.preset, &data, args.frame_stride, args.truth.min_lidar_points);
+    header.sensor_noise = noise;
     let bytes = frames::save(&data, &header, &args.out)?;
     outln!(
         "rasterized {} frames from {} logs into {} ({:.1} MB; {:.1} MB unpacked)",

@@ -12,7 +12,7 @@ use crate::index::build::find_logs;
 use crate::labels::Attribute;
 use crate::model::LossConfig;
 use crate::model::{Checkpoint, EmbeddingNet, ModelConfig, TrainingRecord};
-use crate::train::{train, Dataset, TrainConfig};
+use crate::train::{train, Augment, Dataset, TrainConfig};
 
 #[derive(Args, Debug)]
 pub struct TrainArgs {
@@ -128,6 +128,17 @@ pub struct TrainArgs {
     /// Stop (and save) after this many steps of this run; continue later with --resume.
     #[arg(long, value_name = "STEPS")]
     stop_after: Option<usize>,
+    /// Rotate each training frame's whole scene (inputs and targets) by an angle drawn
+    /// from ±this many degrees (0: never).
+    #[arg(long, default_value_t = 0.0, value_name = "DEGREES")]
+    augment_rotate: f64,
+    /// Mirror each training frame left to right with this probability, the left/right
+    /// attributes and turn-lane channels swapped (0: never).
+    #[arg(long, default_value_t = 0.0, value_name = "P")]
+    augment_flip: f64,
+    /// Empty each occupied LiDAR cell of a training frame with this probability (0: never).
+    #[arg(long, default_value_t = 0.0, value_name = "P")]
+    augment_lidar_dropout: f64,
 }
 
 pub fn run(args: TrainArgs) -> Result<Outcome> {
@@ -268,7 +279,13 @@ pub fn run(args: TrainArgs) -> Result<Outcome> {
             ..LossConfig::default()
         },
         save_every: args.save_every,
+        augment: Augment {
+            rotate_deg: args.augment_rotate,
+            flip: args.augment_flip,
+            lidar_dropout: args.augment_lidar_dropout,
+        },
     };
+    cfg.augment.validate()?;
     let record = TrainingRecord {
         command,
         seed: args.seed,
@@ -362,6 +379,7 @@ pub(crate) fn rasterize_logs(
     raster: &crate::raster::RasterConfig,
     frame_stride: usize,
     min_lidar_points: usize,
+    noise: Option<&crate::raster::SensorNoise>,
 ) -> Result<Dataset> {
     let bar = ProgressBar::new(logs.len() as u64);
     bar.set_style(
@@ -370,7 +388,7 @@ pub(crate) fn rasterize_logs(
         )?
         .progress_chars("=> "),
     );
-    let data = Dataset::build(logs, read, raster, frame_stride, min_lidar_points, &|_| bar.inc(1));
+    let data = Dataset::build(logs, read, raster, frame_stride, min_lidar_points, noise, &|_| bar.inc(1));
     bar.finish_and_clear();
     Ok(data)
 }
@@ -389,7 +407,7 @@ fn training_set(
     let mut data = if logs.is_empty() {
         Dataset { raster: raster.clone(), logs: Vec::new(), samples: Vec::new(), skipped: Vec::new() }
     } else {
-        rasterize_logs(logs, &args.sources.read_options(), raster, args.frame_stride, min_points)?
+        rasterize_logs(logs, &args.sources.read_options(), raster, args.frame_stride, min_points, None)?
     };
     let mut skipped = data.skipped.len();
     // A damaged frames file is skipped and reported, as a damaged log is; one made on

@@ -31,7 +31,8 @@ pub fn calibrate(
         .into_iter()
         .map(|mut c| {
             c.net.calibration = None;
-            LearnedTagger::new(c)
+            // The thresholds are of the network's own values, the map tags' included.
+            LearnedTagger::new(c).with_map_tags(crate::tagger::MapTags::Learned)
         })
         .collect();
     let raster = taggers.first().context("no checkpoint to calibrate")?.checkpoint.net.raster.clone();

@@ -112,6 +112,19 @@ pub fn build(
     let _lock = DirLock::acquire(dir)?;
     let mut manifest = match Manifest::read(dir)? {
         Some(m) => {
+            if let (Some(was), Some(now)) = (m.map_tags, tagger.map_tags()) {
+                if was != now && m.tagger == tagger.name() && m.model == tagger.model_id() {
+                    bail!(
+                        "{}: the index holds map tags by `{}`; to switch to `{}`, run `sdvsearch index rebuild \
+                         --index {} --map-tags {}`",
+                        dir.display(),
+                        was.name(),
+                        now.name(),
+                        dir.display(),
+                        now.name()
+                    );
+                }
+            }
             if m.tagger != tagger.name() || m.model != tagger.model_id() {
                 bail!(
                     "{}: the index holds scores of the `{}` tagger{}; to switch to `{}`{}, run `sdvsearch index \
@@ -190,6 +203,7 @@ pub fn rebuild(
     let resumable = |r: &&super::Rebuilding| {
         r.tagger == tagger.name()
             && r.model == tagger.model_id()
+            && r.map_tags == tagger.map_tags()
             && r.roots == roots
             && r.generation != old.generation
             && dir.join(&r.generation).join("meta.json").is_file()
@@ -214,6 +228,7 @@ pub fn rebuild(
         generation: generation.clone(),
         tagger: tagger.name().to_string(),
         model: tagger.model_id(),
+        map_tags: tagger.map_tags(),
         roots: roots.clone(),
     });
     old.write(dir)?;
@@ -245,6 +260,7 @@ fn new_manifest(tagger: &dyn Tagger, generation: u64) -> Manifest {
         tagger: tagger.name().to_string(),
         attributes: tagger.attributes().iter().map(|a| a.name().to_string()).collect(),
         model: tagger.model_id(),
+        map_tags: tagger.map_tags(),
         roots: Vec::new(),
         rebuilding: None,
         lidar_topic: None,
@@ -645,6 +661,7 @@ pub fn write_scored(
         tagger: tagger.to_string(),
         attributes: attributes.iter().map(|a| a.name().to_string()).collect(),
         model: None,
+        map_tags: None,
         roots: Vec::new(),
         rebuilding: None,
         lidar_topic: None,

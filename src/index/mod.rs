@@ -54,6 +54,10 @@ pub struct Manifest {
     /// hash): `index retag` checks stored embeddings and checkpoints against it.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub model: Option<String>,
+    /// Where the learned tagger's map tags came from (`rule`: the map; `learned`: the
+    /// network); absent for the track taggers.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub map_tags: Option<crate::tagger::MapTags>,
     /// The log directories the index was built from (what `index rebuild` rescans).
     pub roots: Vec<PathBuf>,
     /// An `index rebuild` that has not finished: the next one with the same tagger, model
@@ -75,6 +79,8 @@ pub struct Rebuilding {
     pub tagger: String,
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub model: Option<String>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub map_tags: Option<crate::tagger::MapTags>,
     pub roots: Vec<PathBuf>,
 }
 

@@ -63,6 +63,18 @@ pub fn retag(
     let _lock = DirLock::acquire(dir)?;
     let mut manifest = Manifest::read(dir)?
         .with_context(|| format!("{}: no index here (run `sdvsearch index build`)", dir.display()))?;
+    if manifest.map_tags == Some(crate::tagger::MapTags::Rule) {
+        if let Some(a) =
+            attributes.iter().map(|r| r.attribute).find(|a| a.group() == crate::labels::AttributeGroup::Map)
+        {
+            bail!(
+                "{}: the index reads `{a}` off the map (--map-tags rule), not from embeddings; to score it \
+                 with the network, run `sdvsearch index rebuild --index {} --map-tags learned`",
+                dir.display(),
+                dir.display()
+            );
+        }
+    }
     if manifest.model.as_deref() != Some(backbone_id) {
         bail!(
             "{}: the index was built by the `{}` tagger{}; the checkpoint's backbone is {backbone_id}. Retagging \

@@ -16,6 +16,12 @@ pub struct LabelConfig {
     pub track_max_gap_s: f64,
 
     // --- speed and acceleration ---
+    /// Causal kinematics: the speed and acceleration fits use the samples of the trailing
+    /// window `[t - width, t]` only, and a braking run is tagged from the sample where it
+    /// has lasted `braking_min_duration_s` on; what a tagger that sees past sweeps only can
+    /// know. Off: centred windows (`t ± width / 2`) and whole runs (the labels before
+    /// causal ones: speed 0.5 s, acceleration 1.0 s, braking at least 0.3 s).
+    pub causal: bool,
     /// Full width of the centred window of the local linear fit that smooths speed.
     pub speed_window_s: f64,
     /// Full width of the centred window of the local linear fit whose slope is the
@@ -112,15 +118,16 @@ impl Default for LabelConfig {
     fn default() -> LabelConfig {
         LabelConfig {
             track_max_gap_s: 1.0,
+            causal: true,
             speed_window_s: 0.5,
-            accel_window_s: 1.0,
+            accel_window_s: 0.6,
             velocity_fallback_min_travel_m: 1.0,
             stationary_max_speed: 0.5,
             parked_min_stationary_s: 10.0,
             parked_min_lane_offset_frac: 0.5,
             braking_decel: 1.5,
             braking_min_speed: 1.0,
-            braking_min_duration_s: 0.3,
+            braking_min_duration_s: 0.2,
             match_max_extra_offset_m: 1.0,
             match_max_heading_diff_deg: 60.0,
             match_offroad_cost: 4.0,

@@ -399,18 +399,26 @@ pub fn rasterize_frame(
     }
     if let Some(map) = map {
         for (gi, &a) in attributes.iter().enumerate() {
-            if !is_map_attr(a) {
-                continue;
-            }
-            for ix in map.intersections.values() {
-                if Attribute::for_arm_count(ix.arm_count) != Some(a) {
-                    continue;
-                }
-                paint_polygon(bev, sdv, &ix.polygon, &mut grids[gi]);
+            if is_map_attr(a) {
+                grids[gi] = map_tag_grid(bev, sdv, map, a);
             }
         }
     }
     AttributeGrids { attributes: attributes.to_vec(), grids }
+}
+
+/// A map tag (`three_way`, `four_way`) read off the map: 1 on the cells whose centre lies
+/// inside an intersection polygon of that arm count, 0 elsewhere (all 0 for any other
+/// attribute). What the ground truth paints, and what the learned tagger reports by
+/// default (`--map-tags rule`).
+pub fn map_tag_grid(bev: &BevGrid, sdv: Pose2, map: &HdMap, a: Attribute) -> Grid {
+    let mut grid = bev.zeros();
+    for ix in map.intersections.values() {
+        if Attribute::for_arm_count(ix.arm_count) == Some(a) {
+            paint_polygon(bev, sdv, &ix.polygon, &mut grid);
+        }
+    }
+    grid
 }
 
 /// Sets to 1 the cells whose centre lies inside a map-frame polygon.

@@ -22,8 +22,8 @@ mod tagged;
 pub use attribute::{rule, Attribute, AttributeGroup, AttributeKind, Pooling, Rule, UnknownAttribute};
 pub use config::LabelConfig;
 pub use grid::{
-    rasterize_frame, rasterize_sdv_frame, sdv_pose, vehicle_cell_threshold, AttributeGrids, BevGrid, Grid,
-    TYPICAL_CAR_AREA_M2,
+    map_tag_grid, rasterize_frame, rasterize_sdv_frame, sdv_pose, vehicle_cell_threshold, AttributeGrids,
+    BevGrid, Grid, TYPICAL_CAR_AREA_M2,
 };
 pub use observed::{observed_actors, observed_frame};
 pub use region::Region;

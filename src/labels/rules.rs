@@ -155,18 +155,18 @@ fn build_segments(frames: &[ActorFrame], cfg: &LabelConfig) -> Vec<Segment> {
 
 /// Local linear least-squares fit of `y` against `t` within `±half` of each sample:
 /// returns (value at t_i, slope). Unbiased for linear signals, also at the ends.
-fn local_linear(t: &[f64], y: &[f64], half: f64) -> Vec<(f64, f64)> {
+fn local_linear(t: &[f64], y: &[f64], before: f64, after: f64) -> Vec<(f64, f64)> {
     let n = t.len();
     let (mut lo, mut hi) = (0usize, 0usize);
     (0..n)
         .map(|i| {
-            while lo < i && t[i] - t[lo] > half {
+            while lo < i && t[i] - t[lo] > before {
                 lo += 1;
             }
             if hi < i + 1 {
                 hi = i + 1;
             }
-            while hi < n && t[hi] - t[i] <= half {
+            while hi < n && t[hi] - t[i] <= after {
                 hi += 1;
             }
             let m = (hi - lo) as f64;
@@ -208,10 +208,14 @@ fn prepare_track<'f>(
             })
             .collect();
     }
+    // A window of width `w` around each sample: trailing (`[t - w, t]`) when the labels are
+    // causal, centred otherwise.
+    let window = |w: f64| if cfg.causal { (w, 0.0) } else { (w / 2.0, w / 2.0) };
+    let (before, after) = window(cfg.speed_window_s);
     let speed: Vec<f64> =
-        local_linear(&seg.t, &raw, cfg.speed_window_s / 2.0).into_iter().map(|(v, _)| v.max(0.0)).collect();
-    let accel: Vec<f64> =
-        local_linear(&seg.t, &raw, cfg.accel_window_s / 2.0).into_iter().map(|(_, a)| a).collect();
+        local_linear(&seg.t, &raw, before, after).into_iter().map(|(v, _)| v.max(0.0)).collect();
+    let (before, after) = window(cfg.accel_window_s);
+    let accel: Vec<f64> = local_linear(&seg.t, &raw, before, after).into_iter().map(|(_, a)| a).collect();
     let lanes = if seg.class == ActorClass::Vehicle {
         let yaws: Vec<f64> = states.iter().map(|s| s.yaw).collect();
         index.match_track(&pos, &yaws, cfg)
@@ -289,7 +293,15 @@ fn label_track(tr: &mut Track, index: &LaneIndex, cfg: &LabelConfig) {
     let braking = |k: usize| tr.accel[k] < -cfg.braking_decel && tr.speed[k] > cfg.braking_min_speed;
     let braking_runs = runs(n, braking);
     for (a, b) in braking_runs {
-        if t[b] - t[a] >= cfg.braking_min_duration_s {
+        if cfg.causal {
+            // The run counts from the sample where it has lasted the minimum duration: a
+            // frame cannot know whether a run that began just now will last.
+            for k in a..=b {
+                if t[k] - t[a] >= cfg.braking_min_duration_s {
+                    tr.set(k, Attribute::Braking, true);
+                }
+            }
+        } else if t[b] - t[a] >= cfg.braking_min_duration_s {
             for k in a..=b {
                 tr.set(k, Attribute::Braking, true);
             }

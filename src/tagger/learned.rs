@@ -45,8 +45,34 @@ struct Batch<'t> {
 /// Frames per network call.
 pub const DEFAULT_BATCH: usize = 8;
 
+/// Where the learned tagger's map tags (`three_way`, `four_way`) come from.
+#[derive(
+    Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize, clap::ValueEnum,
+)]
+#[serde(rename_all = "kebab-case")]
+pub enum MapTags {
+    /// Read off the log's HD map: the cells inside an intersection of three or four arms
+    /// (the map defines the arm count; docs/RESULTS.md measures both on held-out real
+    /// cities). The network's values are used for logs without a map: none, there.
+    #[default]
+    Rule,
+    /// The network's values (V = E . a), as for every other tag.
+    Learned,
+}
+
+impl MapTags {
+    pub fn name(self) -> &'static str {
+        match self {
+            MapTags::Rule => "rule",
+            MapTags::Learned => "learned",
+        }
+    }
+}
+
 pub struct LearnedTagger {
     pub checkpoint: Checkpoint,
+    /// Where the map tags come from.
+    pub map_tags: MapTags,
     pub batch: usize,
     /// The model for logs without an HD map when `checkpoint` reads one (the shipped
     /// LiDAR-only model): it tags what LiDAR shows, and the map tags are left out.
@@ -55,7 +81,13 @@ pub struct LearnedTagger {
 
 impl LearnedTagger {
     pub fn new(checkpoint: Checkpoint) -> LearnedTagger {
-        LearnedTagger { checkpoint, batch: DEFAULT_BATCH, map_less: None }
+        LearnedTagger { checkpoint, map_tags: MapTags::default(), batch: DEFAULT_BATCH, map_less: None }
+    }
+
+    /// This tagger with its map tags from `map_tags`.
+    pub fn with_map_tags(mut self, map_tags: MapTags) -> LearnedTagger {
+        self.map_tags = map_tags;
+        self
     }
 
     /// This tagger, running `lidar_only` on logs without an HD map.
@@ -272,12 +304,19 @@ impl LearnedTagger {
                     let grids: Vec<Grid> = attrs
                         .iter()
                         .enumerate()
-                        .map(|(k, &a)| {
-                            let raw = &v_flat[(k * b + j) * pixels..][..pixels];
-                            Grid {
-                                rows: g.rows,
-                                cols: g.cols,
-                                data: post_process(a, raw, offsets[k], &intersections),
+                        .map(|(k, &a)| match map {
+                            Some(map)
+                                if self.map_tags == MapTags::Rule && a.group() == AttributeGroup::Map =>
+                            {
+                                crate::labels::map_tag_grid(&g, sdv, map, a)
+                            }
+                            _ => {
+                                let raw = &v_flat[(k * b + j) * pixels..][..pixels];
+                                Grid {
+                                    rows: g.rows,
+                                    cols: g.cols,
+                                    data: post_process(a, raw, offsets[k], &intersections),
+                                }
                             }
                         })
                         .collect();
@@ -357,6 +396,10 @@ impl Tagger for LearnedTagger {
 
     fn model_id(&self) -> Option<String> {
         Some(self.checkpoint.meta.backbone_id.clone())
+    }
+
+    fn map_tags(&self) -> Option<MapTags> {
+        Some(self.map_tags)
     }
 
     fn model_for(&self, log: &Log) -> Option<String> {

@@ -9,7 +9,7 @@ mod learned;
 pub mod stored;
 mod track;
 
-pub use learned::{sigmoid, LearnedTagger};
+pub use learned::{sigmoid, LearnedTagger, MapTags};
 pub use track::TrackTagger;
 
 use crate::labels::{Attribute, BevGrid, TaggedFrame};
@@ -46,6 +46,11 @@ pub trait Tagger: Send + Sync {
     /// What identifies the model behind the scores beyond the name (the learned tagger's
     /// backbone hash), recorded in the index manifest.
     fn model_id(&self) -> Option<String> {
+        None
+    }
+    /// Where a learned tagger's map tags (`three_way`, `four_way`) come from; None for a
+    /// tagger without that choice. Recorded in the index manifest.
+    fn map_tags(&self) -> Option<MapTags> {
         None
     }
     /// The model that tags this log, where a tagger picks one per log (the learned tagger

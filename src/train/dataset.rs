@@ -13,7 +13,9 @@ use crate::labels::{Attribute, AttributeKind};
 use crate::log::read::{read_log, ReadOptions};
 use crate::log::{Log, Nanos};
 use crate::model::Input;
-use crate::raster::{dequantize_map, quantize_map, rasterize_lidar, rasterize_map, targets, RasterConfig};
+use crate::raster::{
+    dequantize_map, quantize_map, rasterize_lidar, rasterize_map, targets, RasterConfig, SensorNoise,
+};
 use crate::tagger::TrackTagger;
 
 /// One rasterized training frame.
@@ -178,13 +180,17 @@ pub struct Dataset {
 impl Dataset {
     /// Reads and rasterizes every log (in parallel, one log per worker), keeping every
     /// `stride`-th usable frame, with targets from the actors with at least `min_lidar_points`
-    /// returns on them. Unreadable or unlabelled logs are skipped and reported.
+    /// returns on them, the sweeps perturbed by `noise` first when given (the targets come
+    /// from the tracks and are unchanged). Unreadable or unlabelled logs are skipped and
+    /// reported.
+    #[allow(clippy::too_many_arguments)]
     pub fn build(
         paths: &[PathBuf],
         read: &ReadOptions,
         raster: &RasterConfig,
         stride: usize,
         min_lidar_points: usize,
+        noise: Option<&SensorNoise>,
         on_log_done: &(dyn Fn(&Path) + Sync),
     ) -> Dataset {
         let results: Vec<(PathBuf, anyhow::Result<Vec<Sample>>)> = paths
@@ -192,7 +198,10 @@ impl Dataset {
             .enumerate()
             .map(|(i, p)| {
                 let r = (|| {
-                    let log = read_log(p, read)?;
+                    let mut log = read_log(p, read)?;
+                    if let Some(noise) = noise {
+                        noise.apply(&mut log, i);
+                    }
                     let times = training_times(&log, raster, stride);
                     if times.is_empty() {
                         anyhow::bail!("no frame with {} sweeps of history and ground truth", raster.sweeps);

@@ -60,6 +60,9 @@ pub struct FramesHeader {
     pub logs: Vec<String>,
     /// The logs that could not be used, with why.
     pub skipped: Vec<(String, String)>,
+    /// The sensor noise the sweeps were perturbed with, if any.
+    #[serde(default)]
+    pub sensor_noise: Option<crate::raster::SensorNoise>,
 }
 
 impl FramesHeader {
@@ -73,6 +76,7 @@ impl FramesHeader {
             attributes: catalogue(),
             logs: data.logs.iter().map(|p| p.display().to_string()).collect(),
             skipped: data.skipped.iter().map(|(p, why)| (p.display().to_string(), why.clone())).collect(),
+            sensor_noise: None,
         }
     }
 }

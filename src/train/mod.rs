@@ -15,6 +15,7 @@
 //! IO: reads the training logs (through [`dataset`]), reads and writes frames files
 //! ([`frames`]) and writes the output directory.
 
+pub mod augment;
 pub mod dataset;
 pub mod frames;
 
@@ -25,6 +26,7 @@ use rand::seq::SliceRandom;
 use rand::SeedableRng;
 use serde::{Deserialize, Serialize};
 
+pub use augment::Augment;
 pub use dataset::Dataset;
 
 use crate::labels::{Attribute, AttributeKind};
@@ -54,6 +56,9 @@ pub struct TrainConfig {
     pub freeze_backbone: bool,
     pub loss: LossConfig,
     pub save_every: usize,
+    /// Training-time augmentation ([`augment`]); none in runs from before it existed.
+    #[serde(default)]
+    pub augment: Augment,
 }
 
 impl TrainConfig {
@@ -222,8 +227,20 @@ pub fn train(
             return Ok(None);
         }
         let batch = sample_batch(cfg.seed, step, cfg.batch, frames);
-        let (lidar, map) = data.inputs(&batch)?;
-        let (targets, masks) = data.targets(&batch, &attrs)?;
+        let (mut lidar, mut map) = data.inputs(&batch)?;
+        let (mut targets, mut masks) = data.targets(&batch, &attrs)?;
+        let r = &data.raster;
+        cfg.augment.apply(
+            cfg.seed,
+            step,
+            &r.input,
+            &r.output,
+            &mut lidar,
+            &mut map,
+            &attrs,
+            &mut targets,
+            &mut masks,
+        );
         Ok(Some(StepBatch { attributes: attrs, lidar, map, targets, masks }))
     };
     // The batch of the step to come; an error drawing it surfaces at that step, after this
