@@ -313,12 +313,14 @@ fn braking_only_while_decelerating() {
     let actors = vec![car("b", along_x(0.0, 0.0, 15.0, vec![(3.0, -3.0), (6.0, 0.0)]))];
     let ts = times(10.0);
     let tags = Tags::new(&actors, &ts);
+    // Causal: from about 0.6 s after the deceleration starts (the trailing fit's slope
+    // passes -1.5 m/s², then the run lasts its 0.2 s) to about 0.3 s after it stops.
     for &t in &ts {
         let braking = tags.on("b", t, Attribute::Braking);
-        if (3.5..=5.5).contains(&t) {
+        if (3.7..=6.0).contains(&t) {
             assert!(braking, "braking at {t}");
         }
-        if !(2.5..=6.5).contains(&t) {
+        if !(3.0..=6.6).contains(&t) {
             assert!(!braking, "not braking at {t}");
         }
         assert!(!tags.on("b", t, Attribute::BrakingFor), "no lead to brake for at {t}");
@@ -344,10 +346,10 @@ fn braking_uses_timestamps_not_frame_counts() {
     let tags = Tags::new(&actors, &ts);
     for &t in &ts {
         let braking = tags.on("b", t, Attribute::Braking);
-        if (3.6..=5.4).contains(&t) {
+        if (3.8..=5.9).contains(&t) {
             assert!(braking, "braking at {t}");
         }
-        if !(2.4..=6.6).contains(&t) {
+        if !(3.0..=6.7).contains(&t) {
             assert!(!braking, "not braking at {t}");
         }
     }
@@ -572,7 +574,7 @@ fn braking_for_slower_lead() {
         Tags::new(&actors, &times(6.0))
     };
     let tags = run(false);
-    for t in [1.5, 2.5, 3.5] {
+    for t in [1.8, 2.5, 3.5] {
         assert!(tags.on("f", t, Attribute::Braking), "braking at {t}");
         assert!(tags.on("f", t, Attribute::BrakingFor), "braking for at {t}");
         assert!(tags.on("lead", t, Attribute::CausesBraking));
@@ -584,7 +586,7 @@ fn braking_for_slower_lead() {
         assert!(!tags.on("lead", t, Attribute::CausesBraking));
     }
     let tags = run(true);
-    for t in [1.5, 2.5, 3.5] {
+    for t in [1.8, 2.5, 3.5] {
         assert!(tags.on("lead", t, Attribute::CausesSdvBraking), "causes sdv braking at {t}");
     }
 }

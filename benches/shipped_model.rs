@@ -1,0 +1,73 @@
+//! The shipped checkpoint against the one it replaced, tagging the same real-city log.
+//!
+//! `cargo bench --bench shipped_model`. Simulates one 25 s log on SUMO's Berlin network
+//! (a real city's map: more intersection polygons to paint than a generated grid), then
+//! times `index build` of it end to end (read, rasterize, network, pool, write), round
+//! robin, 5 rounds, on the machine's default thread count, with:
+//! - the built-in checkpoint, map tags off the map (`--map-tags rule`, the default);
+//! - the built-in checkpoint, map tags from the network (`--map-tags learned`);
+//! - `assets/models/synthetic-only`, the checkpoint shipped before real cities were in
+//!   training (the same network size), map tags off the map.
+//!
+//! Reports each one's median wall time, log-seconds per wall-second, and its ratio to the
+//! first (the medians of each round's ratio).
+
+use std::path::PathBuf;
+use std::time::Instant;
+
+use sdvsearch::index::{build::Quiet, BuildOptions};
+use sdvsearch::model::Checkpoint;
+use sdvsearch::sim::fleet::{simulate_fleet, FleetConfig};
+use sdvsearch::tagger::{LearnedTagger, MapTags};
+
+#[global_allocator]
+static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
+
+mod common;
+use common::median;
+
+fn main() {
+    sdvsearch::keep_freed_memory();
+    let dir = tempfile::tempdir().unwrap();
+    let logs = dir.path().join("logs");
+    let mut cfg = FleetConfig::new("berlin", 1, &logs);
+    cfg.seconds = 25.0;
+    let outcomes = simulate_fleet(&cfg, &|_| {}).expect("SUMO is needed: run scripts/install-deps.sh");
+    assert!(outcomes.iter().all(|o| o.result.is_ok()), "simulation failed");
+    let log: PathBuf = sdvsearch::inspect::find_logs(&logs).unwrap().remove(0);
+    let single = dir.path().join("single");
+    std::fs::create_dir_all(&single).unwrap();
+    std::fs::copy(&log, single.join("log.mcap")).unwrap();
+    let previous = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("assets/models/synthetic-only");
+    let taggers = [
+        ("built-in, map tags by rule", LearnedTagger::new(Checkpoint::default_model().unwrap())),
+        (
+            "built-in, map tags learned",
+            LearnedTagger::new(Checkpoint::default_model().unwrap()).with_map_tags(MapTags::Learned),
+        ),
+        ("synthetic-only, map tags by rule", LearnedTagger::new(Checkpoint::load(&previous).unwrap())),
+    ];
+    for (name, t) in &taggers {
+        println!("{name}: {}", t.checkpoint.describe());
+    }
+    let mut times: Vec<Vec<f64>> = vec![Vec::new(); taggers.len()];
+    for round in 0..5 {
+        for (k, (_, tagger)) in taggers.iter().enumerate() {
+            let index = dir.path().join(format!("index-{round}-{k}"));
+            let opts = BuildOptions { logs: vec![single.clone()], ..Default::default() };
+            let t = Instant::now();
+            let report = sdvsearch::index::build(&index, tagger, &opts, &Quiet).unwrap();
+            times[k].push(t.elapsed().as_secs_f64());
+            assert_eq!(report.added, 1);
+            std::fs::remove_dir_all(&index).unwrap();
+        }
+    }
+    for (k, (name, _)) in taggers.iter().enumerate() {
+        let ratio = median(times[k].iter().zip(&times[0]).map(|(a, b)| a / b).collect());
+        let m = median(times[k].clone());
+        println!(
+            "index build, one 25 s Berlin log, {name}: median {m:.2} s ({:.1} log-s per wall-s), {ratio:.2}x the first",
+            25.0 / m
+        );
+    }
+}
