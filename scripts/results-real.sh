@@ -29,9 +29,9 @@ NETS=out/networks
 TEST=("$DATA/test/berlin" "$DATA/test/cologne8" "$DATA/test/cologne3")
 
 rule="$DATA/eval-rule.md"
-"$BIN" eval --logs "${TEST[@]}" --ablation "synthetic-only=assets/models/synthetic-only" --out "$rule"
+"$BIN" eval --logs "${TEST[@]}" --ablation "real-cities=assets/models/real-cities" --out "$rule"
 learned_map="$DATA/eval-learned-map-tags.md"
-"$BIN" eval --logs "${TEST[@]}" --map-tags learned --ablation "synthetic-only=assets/models/synthetic-only" \
+"$BIN" eval --logs "${TEST[@]}" --map-tags learned --ablation "real-cities=assets/models/real-cities" \
     --out "$learned_map"
 
 learned="$DATA/index-learned"
@@ -54,7 +54,7 @@ rm -rf "$learned" "$track"
     echo "the network's own values (\`--map-tags learned\`) on the same logs. Produced by:"
     echo
     echo '```'
-    echo "sdvsearch eval --logs ${TEST[*]} --map-tags learned --ablation synthetic-only=assets/models/synthetic-only --out $learned_map"
+    echo "sdvsearch eval --logs ${TEST[*]} --map-tags learned --ablation real-cities=assets/models/real-cities --out $learned_map"
     echo '```'
     echo
     awk '/^## Scene tagging, by region/{on=1; getline; next} /^## /{on=0} on' "$learned_map"
