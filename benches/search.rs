@@ -42,13 +42,16 @@ const REPS: usize = 100;
 /// Where the index goes when set (kept after the run).
 const DIR_ENV: &str = "SDVSEARCH_BENCH_DIR";
 
-const QUERIES: [(&str, &str); 6] = [
+const QUERIES: [(&str, &str); 7] = [
     ("per place: gridlock", "(blocked_by AND four_way) IN front"),
     ("per place: turn at a 3-way", "(right_turn AND three_way) IN front"),
     ("per place: AND NOT", "(stopped AND NOT parked) IN front"),
     ("one attribute", "braking_for IN front"),
     ("THEN WITHIN", "braking IN front THEN stopped IN front WITHIN 5s"),
     ("FOR", "blocked_by IN front FOR 2s"),
+    // A log-level support (THEN) one of whose parts matches no frame: answered without
+    // visiting the other part's logs.
+    ("THEN, no candidates", "causes_sdv_blocked IN behind THEN stopped WITHIN 5s"),
 ];
 
 /// Vehicles in view that carry no episode: a log's background traffic.
@@ -463,6 +466,7 @@ fn generate(i: usize) -> ScoredLog {
         model: None,
         has_map: true,
         tracks: Vec::new(),
+        content_id: String::new(),
     };
     ScoredLog { meta, frames }
 }

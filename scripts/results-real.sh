@@ -13,6 +13,8 @@
 # simulated here with the seeds below if missing (the networks from
 # scripts/real-networks.sh). Give DATA relative to the repository: the commands recorded
 # in docs/RESULTS.md name it as given. About 15 minutes on 2 cores with the logs simulated.
+# The built-in checkpoint's model.json records the trainer's absolute directories; they are
+# shown as docs/RESULTS-discussion.md names them (out/results/..., ckpt/...).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 DATA="${1:-out/real}"
@@ -59,7 +61,7 @@ rm -rf "$learned" "$track"
     echo
     awk '/^## Scene tagging, by region/{on=1; getline; next} /^## /{on=0} on' "$learned_map"
     awk '/^## Map tags by where the intersections lie/{on=1} /^## How often/{on=0} on' "$learned_map"
-    awk '/^## Input ablation/{on=1} /^## Continual/{on=0} on' "$learned_map" | sed 's/^## Input ablation/## The checkpoint it replaced, map tags from the network/'
+    awk '/^## Input ablation/{on=1} /^## Continual/{on=0} on' "$learned_map" | sed 's/^## Input ablation/## The real-cities checkpoint, map tags from the network/'
     echo "## Retrieval: the saved queries on the held-out real cities"
     echo
     echo "Balanced accuracy of each saved query's hits (log level and timestamp level) against the same"
@@ -86,7 +88,8 @@ rm -rf "$learned" "$track"
     echo '```'
     for t in "${TEST[@]}"; do "$BIN" eval-queries --logs "$t" --index "$track"; echo; done
     echo '```'
-} | sed -E -e "s#$PWD/##g" > docs/RESULTS.md
+} | sed -E -e "s#$PWD/##g" \
+    -e 's#(^|[ (=`])/[^ `]*/data/#\1out/results/#g' -e 's#(^|[ (=`])/[^ `]*/ckpt/#\1ckpt/#g' > docs/RESULTS.md
 if grep -nE '(^|[ (=`])/(home|root|tmp|work|mnt|data|Users)/' docs/RESULTS.md >&2; then
     echo "warning: docs/RESULTS.md names absolute paths (above); make them relative before committing" >&2
 fi

@@ -300,6 +300,48 @@ fn saved_queries_explain_and_the_environment_variable() {
     assert!(text(&o).1.contains("no saved query `no-such-query`"), "{:?}", text(&o));
 }
 
+/// A log moved within the indexed directory, and then the whole directory moved: the index
+/// recognises each log by its content and moves its documents, tagging nothing again; the
+/// columns under the new path are the ones indexed under the old.
+#[test]
+fn moved_logs_are_recognised_by_content_not_tagged_again() {
+    let logs = copy_fleet(1);
+    let index = logs.parent().unwrap().join("index");
+    let total = expected_timesteps(&logs);
+    let (stdout, _) = text(&build(&logs, &index, &[]));
+    assert!(stdout.contains("6 added"), "{stdout}");
+    let columns_of = |key: &str| {
+        let searcher = sdvsearch::index::Searcher::open(&index).unwrap();
+        let r = searcher.find_log(key).unwrap().unwrap_or_else(|| panic!("{key} not in the index"));
+        searcher.all_columns(r).unwrap().values
+    };
+    let a = fs::canonicalize(&logs_of(&logs)[0]).unwrap();
+    let before = columns_of(&a.to_string_lossy());
+
+    fs::create_dir_all(logs.join("moved")).unwrap();
+    let moved = logs.join("moved").join(a.file_name().unwrap());
+    fs::rename(&a, &moved).unwrap();
+    let (stdout, stderr) = text(&build(&logs, &index, &[]));
+    assert!(
+        stdout.contains("0 added, 0 replaced, 5 unchanged, 0 removed, 1 moved, 0 failed"),
+        "{stdout}\n{stderr}"
+    );
+    let st = stats(&index);
+    assert_eq!((st["logs"].as_u64(), st["timesteps"].as_u64()), (Some(6), Some(total)));
+    let moved = fs::canonicalize(&moved).unwrap();
+    assert_eq!(columns_of(&moved.to_string_lossy()), before);
+    let searcher = sdvsearch::index::Searcher::open(&index).unwrap();
+    assert!(searcher.find_log(&a.to_string_lossy()).unwrap().is_none(), "the old path is gone");
+
+    // The whole directory under a new name, indexed from there.
+    let elsewhere = logs.parent().unwrap().join("logs-elsewhere");
+    fs::rename(&logs, &elsewhere).unwrap();
+    let (stdout, stderr) = text(&build(&elsewhere, &index, &[]));
+    assert!(stdout.contains("0 added") && stdout.contains("6 moved, 0 failed"), "{stdout}\n{stderr}");
+    let st = stats(&index);
+    assert_eq!((st["logs"].as_u64(), st["timesteps"].as_u64()), (Some(6), Some(total)));
+}
+
 #[test]
 fn incremental_builds_skip_replace_and_remove() {
     let logs = copy_fleet(1);
@@ -489,6 +531,75 @@ fn run_into_closed_pipe(args: &[&str]) -> Output {
     bin().args(args).stdout(writer).stderr(Stdio::piped()).output().unwrap()
 }
 
+/// `index export --ndjson`: every document of the index, one JSON object per line, shaped as
+/// the Quickwit doc mapping says (arrays where it says `array<...>`, `meta` an object), with
+/// the stored values: the score columns read back from the export equal the index's.
+#[test]
+fn export_ndjson_writes_the_index_documents_in_the_doc_mapping() {
+    let index = fleet_index();
+    let tmp = tempfile::tempdir().unwrap();
+    let file = tmp.path().join("docs.ndjson");
+    let o = run(&["index", "export", "--ndjson", "--index", s(index), "--out", s(&file)]);
+    let (_, stderr) = text(&o);
+    assert!(o.status.success(), "{stderr}");
+    let mapping = sdvsearch::index::schema::quickwit_index_config();
+    let fields: std::collections::BTreeMap<String, String> = mapping["doc_mapping"]["field_mappings"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|f| (f["name"].as_str().unwrap().to_string(), f["type"].as_str().unwrap().to_string()))
+        .collect();
+    let searcher = sdvsearch::index::Searcher::open(index).unwrap();
+    let text = fs::read_to_string(&file).unwrap();
+    let docs: Vec<serde_json::Value> = text.lines().map(|l| serde_json::from_str(l).unwrap()).collect();
+    let logs = searcher.num_logs().unwrap();
+    assert_eq!(
+        docs.len() as u64,
+        logs + searcher.num_steps(),
+        "a log document and a step document per timestep"
+    );
+    assert!(stderr.contains(&format!("exported {logs} logs, {} documents", docs.len())), "{stderr}");
+    for d in &docs {
+        for (name, value) in d.as_object().unwrap() {
+            let ty = fields.get(name).unwrap_or_else(|| panic!("`{name}` is not in the doc mapping"));
+            match ty.as_str() {
+                t if t.starts_with("array<") => assert!(value.is_array(), "{name}: {value}"),
+                "u64" => assert!(value.is_u64(), "{name}: {value}"),
+                "i64" => assert!(value.is_i64(), "{name}: {value}"),
+                "text" => assert!(value.is_string(), "{name}: {value}"),
+                "json" => assert!(value.is_object(), "{name}: {value}"),
+                other => panic!("{name}: unexpected type {other}"),
+            }
+        }
+    }
+    // The stored values: one log's `stopped` in front, step by step, and its present terms.
+    let r = searcher.log_refs().unwrap()[0];
+    let key = searcher.log(r).unwrap().key;
+    let series = searcher.all_columns(r).unwrap();
+    let slot = sdvsearch::pool::Column::Score(
+        sdvsearch::labels::Attribute::Stopped,
+        sdvsearch::labels::Region::Front,
+    )
+    .slot();
+    let steps: Vec<&serde_json::Value> =
+        docs.iter().filter(|d| d["log_key"] == key.as_str() && d["row"].as_u64() != Some(0)).collect();
+    assert_eq!(steps.len(), series.times_ms.len());
+    let head = docs.iter().find(|d| d["log_key"] == key.as_str() && d["row"] == 0).unwrap();
+    assert_eq!(head["kind"], "log");
+    assert_eq!(head["meta"]["key"], key.as_str());
+    let mut on = 0;
+    for (k, d) in steps.iter().enumerate() {
+        assert_eq!(d["t_ms"].as_u64(), Some(series.times_ms[k]));
+        let stored = series.values[slot][k];
+        let exported = d["s_stopped_front"].as_u64().unwrap() as f32 * 0.01 / 2.0; // q * step / 2
+        assert!((stored - exported).abs() < 1e-4, "step {k}: {stored} vs {exported}");
+        let present = d["present"].as_array().is_some_and(|p| p.iter().any(|t| t == "stopped@front"));
+        assert_eq!(present, stored > 0.0, "step {k}");
+        on += usize::from(present);
+    }
+    assert!(on > 0, "the log has stopped vehicles in front");
+}
+
 /// `sdvsearch QUERY | head -1` and the like: a closed pipe ends the command quietly with
 /// exit code 0, as ripgrep does, never with a panic.
 #[test]
@@ -499,6 +610,7 @@ fn a_closed_stdout_pipe_is_a_quiet_exit() {
         vec!["pedestrian_density IN crosswalk", "--index", s(index), "--json"],
         vec!["pedestrian_density IN crosswalk", "--index", s(index), "--explain"],
         vec!["index", "doc-mapping"],
+        vec!["index", "export", "--ndjson", "--index", s(index)],
         vec!["index", "stats", "--index", s(index)],
         vec!["queries"],
     ];

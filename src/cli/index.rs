@@ -2,7 +2,7 @@
 
 use std::path::{Path, PathBuf};
 
-use anyhow::{bail, Result};
+use anyhow::{bail, Context, Result};
 use clap::{Args, Subcommand, ValueEnum};
 use indicatif::{ProgressBar, ProgressStyle};
 
@@ -30,6 +30,23 @@ enum IndexCommand {
     Stats(StatsArgs),
     /// Print the Quickwit index config of the index's documents (JSON).
     DocMapping,
+    /// Write the index's documents for another engine: `--ndjson`, one JSON document per
+    /// line, for Quickwit's ingest API with the `doc-mapping` config.
+    Export(ExportArgs),
+}
+
+#[derive(Args, Debug)]
+struct ExportArgs {
+    /// Newline-delimited JSON (the one format there is; required so that the command
+    /// says what it writes).
+    #[arg(long, required = true)]
+    ndjson: bool,
+    /// The index directory.
+    #[arg(long, env = "SDVSEARCH_INDEX", default_value = crate::index::DEFAULT_DIR)]
+    index: PathBuf,
+    /// Write here (written under a hidden name and renamed when complete); default stdout.
+    #[arg(long, value_name = "FILE")]
+    out: Option<PathBuf>,
 }
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
@@ -94,6 +111,7 @@ pub fn run(args: IndexArgs) -> Result<Outcome> {
         IndexCommand::Rebuild(a) => run_build(a, true),
         IndexCommand::Retag(a) => run_retag(a),
         IndexCommand::Stats(a) => run_stats(a),
+        IndexCommand::Export(a) => run_export(a),
         IndexCommand::DocMapping => {
             outln!("{}", serde_json::to_string_pretty(&index::schema::quickwit_index_config())?)?;
             Ok(Outcome::Success)
@@ -194,6 +212,55 @@ fn run_retag(args: RetagArgs) -> Result<Outcome> {
     Ok(if report.failed.is_empty() { Outcome::Success } else { Outcome::PartialFailure })
 }
 
+fn run_export(args: ExportArgs) -> Result<Outcome> {
+    debug_assert!(args.ndjson);
+    let searcher = index::Searcher::open(&args.index)?;
+    let report = match &args.out {
+        None => {
+            let stdout = std::io::stdout();
+            let mut out = std::io::BufWriter::new(stdout.lock());
+            match index::export::export_ndjson(&searcher, &mut out) {
+                // A closed pipe (`| head`) ends the export quietly, as every command's
+                // output does.
+                Err(e)
+                    if e.downcast_ref::<std::io::Error>()
+                        .is_some_and(|e| e.kind() == std::io::ErrorKind::BrokenPipe) =>
+                {
+                    return Ok(Outcome::Success)
+                }
+                r => r?,
+            }
+        }
+        Some(path) => {
+            let name = path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+            let tmp = path.with_file_name(format!(".{name}.partial"));
+            let file =
+                std::fs::File::create(&tmp).with_context(|| format!("{}: cannot create", tmp.display()))?;
+            let mut out = std::io::BufWriter::new(file);
+            let report = index::export::export_ndjson(&searcher, &mut out)
+                .with_context(|| format!("exporting into {}", path.display()));
+            drop(out);
+            let report = match report {
+                Ok(r) => r,
+                Err(e) => {
+                    let _ = std::fs::remove_file(&tmp);
+                    return Err(e);
+                }
+            };
+            std::fs::rename(&tmp, path).with_context(|| format!("{}: cannot write", path.display()))?;
+            report
+        }
+    };
+    eprintln!(
+        "exported {} logs, {} documents ({:.1} MB) of {}",
+        report.logs,
+        report.documents,
+        report.bytes as f64 / 1e6,
+        args.index.display()
+    );
+    Ok(Outcome::Success)
+}
+
 fn run_build(args: BuildArgs, rebuild: bool) -> Result<Outcome> {
     if !rebuild && args.logs.is_empty() {
         bail!("no logs given: `sdvsearch index build --logs DIR`");
@@ -275,14 +342,15 @@ fn print_report(dir: &Path, r: &BuildReport) -> std::io::Result<()> {
         );
     }
     outln!(
-        "{}: {} logs scanned: {} added, {} replaced, {} unchanged, {} removed, {} failed; {} timesteps \
-         written in {:.1} s ({} commits)",
+        "{}: {} logs scanned: {} added, {} replaced, {} unchanged, {} removed, {} moved, {} failed; {} \
+         timesteps written in {:.1} s ({} commits)",
         dir.display(),
         r.scanned,
         r.added,
         r.replaced,
         r.unchanged,
         r.removed,
+        r.moved,
         r.failed.len(),
         r.steps,
         r.elapsed_s,

@@ -86,6 +86,9 @@ pub struct BuildReport {
     pub added: usize,
     pub replaced: usize,
     pub removed: usize,
+    /// Logs found at a new path with the content of an indexed log gone from its old one:
+    /// their documents moved to the new path, not tagged again.
+    pub moved: usize,
     /// Logs that could not be indexed, with the reason (one line each).
     pub failed: Vec<(PathBuf, String)>,
     /// Step documents written.
@@ -383,14 +386,68 @@ fn build_into(
             }
         }
     }
-    // Logs that were under a scanned directory and are gone.
-    for key in existing.keys() {
+    // Logs that were under a scanned directory and are gone; and those gone from
+    // elsewhere, which are left alone unless they turn up under a new path.
+    let (mut gone, mut elsewhere): (Vec<&IndexedLog>, Vec<&IndexedLog>) = (Vec::new(), Vec::new());
+    for (key, old) in &existing {
         let path = Path::new(key);
-        if !seen.contains(key) && roots.iter().any(|r| path.starts_with(r)) && !path.exists() {
-            writer.delete_term(Term::from_field_text(fields.log_key, key));
-            let _ = fs::remove_file(embeddings_path(dir, key));
-            report.removed += 1;
+        if seen.contains(key) || path.exists() {
+            continue;
         }
+        if roots.iter().any(|r| path.starts_with(r)) {
+            writer.delete_term(Term::from_field_text(fields.log_key, key));
+            gone.push(old);
+        } else {
+            elsewhere.push(old);
+        }
+    }
+    // A new path with the content of a log that is gone: the log was moved (or its
+    // directory mounted elsewhere). Its documents are rewritten under the new path from
+    // the index's own columns, and its stored embeddings renamed; nothing is tagged.
+    let mut moves = Vec::new();
+    if gone.iter().chain(&elsewhere).any(|g| !g.content_id.is_empty()) {
+        jobs.retain(|job: &Job| {
+            if job.replaces {
+                return true;
+            }
+            let Ok(id) = crate::log::identity::content_id(&job.path) else { return true };
+            let same = |g: &&IndexedLog| g.content_id == id && g.file_size == job.size;
+            let old = match gone.iter().position(same) {
+                Some(i) => gone.swap_remove(i),
+                None => match elsewhere.iter().position(same) {
+                    Some(i) => {
+                        let old = elsewhere.swap_remove(i);
+                        writer.delete_term(Term::from_field_text(fields.log_key, &old.key));
+                        old
+                    }
+                    None => return true,
+                },
+            };
+            moves.push((old.clone(), job.path.clone(), job.key.clone(), job.mtime_ns));
+            false
+        });
+    }
+    if !moves.is_empty() {
+        let searcher = super::Searcher::open(dir)?;
+        for (old, path, key, mtime_ns) in moves {
+            let r = searcher
+                .find_log(&old.key)?
+                .with_context(|| format!("{}: its log document vanished during the build", old.key))?;
+            let frames = searcher.frame_scores(r)?;
+            let times = searcher.all_columns(r)?.times_ms;
+            let meta = IndexedLog { key: key.clone(), path, mtime_ns, ..old.clone() };
+            writer.run(log_operations(&fields, &meta, &times, &frames)?)?;
+            report.steps += frames.len() as u64;
+            let (from, to) = (embeddings_path(dir, &old.key), embeddings_path(dir, &key));
+            if from.exists() {
+                fs::rename(&from, &to).with_context(|| format!("{}: cannot rename", from.display()))?;
+            }
+            report.moved += 1;
+        }
+    }
+    for old in gone {
+        let _ = fs::remove_file(embeddings_path(dir, &old.key));
+        report.removed += 1;
     }
 
     progress.start(jobs.len());
@@ -547,6 +604,8 @@ fn tag_log(
         model: tagger.model_for(&log),
         has_map: log.map.is_some(),
         tracks: Vec::new(),
+        content_id: crate::log::identity::content_id(path)
+            .with_context(|| format!("{}: cannot read its content identity", path.display()))?,
     };
     Ok((log_operations(fields, &meta, &times_ms, &scores)?, scores.len() as u64, skipped))
 }

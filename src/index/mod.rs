@@ -12,6 +12,7 @@
 //! dies), so two jobs never write one index.
 
 pub mod build;
+pub mod export;
 pub mod retag;
 pub mod schema;
 pub mod search;

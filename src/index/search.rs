@@ -56,6 +56,11 @@ pub struct IndexedLog {
     /// `pl_track` is 1 + a position in this list).
     #[serde(default)]
     pub tracks: Vec<String>,
+    /// The file's content identity ([`crate::log::identity::content_id`]): the same log
+    /// moved or mounted elsewhere has the same one, so `index build` moves its documents
+    /// instead of tagging it again. Empty for logs indexed before it was recorded.
+    #[serde(default, skip_serializing_if = "String::is_empty")]
+    pub content_id: String,
 }
 
 /// Logs indexed before `has_map` was recorded had maps (every log then needed one).
@@ -697,6 +702,7 @@ impl Searcher {
     /// The logs with a frame in the support.
     fn logs_matching(&self, s: &Support) -> Result<BTreeSet<LogRef>> {
         match s {
+            Support::LogsAnd(parts) if parts.iter().all(Support::is_frame_level) => self.scan_all(parts),
             Support::LogsAnd(parts) => {
                 let mut sets = parts.iter().map(|p| self.logs_matching(p));
                 let mut acc = sets.next().expect("LogsAnd has parts")?;
@@ -715,6 +721,64 @@ impl Searcher {
             }
             frame => self.scan(&*self.frame_query(frame)),
         }
+    }
+
+    /// The logs with a frame matching each of `parts` (frame-level supports; not
+    /// necessarily the same frame), by leapfrogging over the parts' matches a log at a time:
+    /// every part's matches are sought from the furthest log any part has reached, so the
+    /// work follows the part with the fewest logs, not the index (a part without a match
+    /// ends the search at once), where building each part's logs and intersecting them
+    /// visited every log of every part.
+    fn scan_all(&self, parts: &[Support]) -> Result<BTreeSet<LogRef>> {
+        let queries: Vec<Box<dyn Query>> = parts.iter().map(|p| self.frame_query(p)).collect();
+        let weights = queries
+            .iter()
+            .map(|q| q.weight(EnableScoring::disabled_from_searcher(&self.searcher)))
+            .collect::<tantivy::Result<Vec<_>>>()?;
+        let mut out = BTreeSet::new();
+        for (ord, seg) in self.searcher.segment_readers().iter().enumerate() {
+            let row = seg.fast_fields().u64(schema::ROW)?;
+            let n_steps = seg.fast_fields().u64(schema::N_STEPS)?;
+            let alive = seg.alive_bitset();
+            let mut scorers =
+                weights.iter().map(|w| w.scorer(seg, 1.0)).collect::<tantivy::Result<Vec<_>>>()?;
+            let head_of = |doc: DocId| -> Result<DocId> {
+                doc.checked_sub(row.values.get_val(doc) as DocId)
+                    .context("index corrupt: a step document before its log document")
+            };
+            // Every log before `target` is decided.
+            let mut target: DocId = 0;
+            'segment: loop {
+                // The furthest log any part's next match is in...
+                let mut head = 0;
+                for sc in scorers.iter_mut() {
+                    if sc.doc() < target {
+                        sc.seek(target);
+                    }
+                    if sc.doc() == TERMINATED {
+                        break 'segment;
+                    }
+                    head = head.max(head_of(sc.doc())?);
+                }
+                // ...is in the answer when every part has a match inside it.
+                let end = head.saturating_add(n_steps.values.get_val(head) as DocId);
+                let mut every = true;
+                for sc in scorers.iter_mut() {
+                    if sc.doc() < head {
+                        sc.seek(head);
+                    }
+                    if sc.doc() == TERMINATED {
+                        break 'segment;
+                    }
+                    every &= sc.doc() <= end;
+                }
+                if every && alive.is_none_or(|a| a.is_alive(head)) {
+                    out.insert(LogRef { segment: ord as u32, doc: head });
+                }
+                target = end.saturating_add(1);
+            }
+        }
+        Ok(out)
     }
 
     /// Walks a query's matches, one log at a time.

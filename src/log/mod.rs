@@ -5,6 +5,7 @@
 //! those and what real fleets record (ROS 2 `sensor_msgs/msg/PointCloud2`).
 
 pub mod cdr;
+pub mod identity;
 pub mod map;
 pub mod pointcloud2;
 pub mod poses;
