@@ -311,7 +311,7 @@ impl Searcher {
         let mut sparse_frames = 0u64;
         let logs_evaluated =
             if runs_on_support_frames(plan) && support.is_frame_level() && support != Support::All {
-                self.scan_frames(&*self.frame_query(&support), plan, |log, series, places| {
+                self.scan_frames(&*self.frame_query(&support), plan, None, |log, series, places| {
                     add(log, series, places, &mut hits)
                 })?
             } else if let Some(frames) = sparse {
@@ -319,7 +319,14 @@ impl Searcher {
                 // of the terms alone say which logs have a hit (Plan::sparse_frames); only
                 // those logs are read whole, for their exact spans.
                 let mut with_hits = Vec::new();
-                self.scan_frames(&*self.frame_query(&frames), plan, |log, series, places| {
+                // A log-level support (`a THEN b`: logs with both) narrows the logs first,
+                // by leapfrogging its parts' postings: a part without a match leaves no
+                // log to scan, whatever the index's size.
+                let only = match &support {
+                    Support::LogsAnd(_) => Some(self.logs_matching(&support)?),
+                    _ => None,
+                };
+                self.scan_frames(&*self.frame_query(&frames), plan, only.as_ref(), |log, series, places| {
                     if without_map.contains(&log) {
                         return;
                     }
@@ -491,6 +498,7 @@ impl Searcher {
         &self,
         query: &dyn Query,
         plan: &Plan,
+        only: Option<&BTreeSet<LogRef>>,
         mut each: impl FnMut(LogRef, &LogSeries, &dyn PlaceSource),
     ) -> Result<u64> {
         let weight = query.weight(EnableScoring::disabled_from_searcher(&self.searcher))?;
@@ -527,6 +535,20 @@ impl Searcher {
                     }
                     docs.clear();
                     head = this_head;
+                    // Outside `only`: on to its next log in this segment, or done with it.
+                    if let (Some(only), Some(h)) = (only, this_head) {
+                        if !only.contains(&LogRef { segment: ord, doc: h }) {
+                            head = None;
+                            let next = only.range(LogRef { segment: ord, doc: h + 1 }..).next();
+                            match next.filter(|l| l.segment == ord) {
+                                Some(next) => {
+                                    doc = scorer.seek(next.doc);
+                                    continue;
+                                }
+                                None => break,
+                            }
+                        }
+                    }
                 }
                 if doc == TERMINATED {
                     break;
