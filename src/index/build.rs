@@ -433,11 +433,10 @@ fn build_into(
             let r = searcher
                 .find_log(&old.key)?
                 .with_context(|| format!("{}: its log document vanished during the build", old.key))?;
-            let frames = searcher.frame_scores(r)?;
-            let times = searcher.all_columns(r)?.times_ms;
             let meta = IndexedLog { key: key.clone(), path, mtime_ns, ..old.clone() };
-            writer.run(log_operations(&fields, &meta, &times, &frames)?)?;
-            report.steps += frames.len() as u64;
+            let (ops, steps) = stored_log_operations(&searcher, r, &meta)?;
+            writer.run(ops)?;
+            report.steps += steps;
             let (from, to) = (embeddings_path(dir, &old.key), embeddings_path(dir, &key));
             if from.exists() {
                 fs::rename(&from, &to).with_context(|| format!("{}: cannot rename", from.display()))?;
@@ -608,6 +607,21 @@ fn tag_log(
             .with_context(|| format!("{}: cannot read its content identity", path.display()))?,
     };
     Ok((log_operations(fields, &meta, &times_ms, &scores)?, scores.len() as u64, skipped))
+}
+
+/// [`log_operations`] for a log already in the index (`r` in `searcher`), its documents
+/// rebuilt from the stored columns, places and poses under `meta` (its own, or another path's
+/// for a moved log): the quantization is idempotent, so the values are the stored ones.
+/// Also the number of step documents.
+pub(crate) fn stored_log_operations(
+    searcher: &super::Searcher,
+    r: super::search::LogRef,
+    meta: &IndexedLog,
+) -> Result<(Vec<UserOperation>, u64)> {
+    let frames = searcher.frame_scores(r)?;
+    // `frame_scores` gives each frame its time as the log's start plus the stored offset.
+    let times: Vec<u64> = frames.iter().map(|f| f.time.saturating_sub(meta.start_ns) / 1_000_000).collect();
+    Ok((log_operations(searcher.fields(), meta, &times, &frames)?, frames.len() as u64))
 }
 
 /// The batch for one log: delete whatever the index has under its key, then its log

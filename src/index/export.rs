@@ -2,10 +2,9 @@
 //! per line, for Quickwit's ingest API with the doc mapping of `index doc-mapping`
 //! ([`super::schema::quickwit_index_config`]).
 //!
-//! The documents are the very ones `index build` writes: each log's columns, places and
-//! SDV poses are read back ([`Searcher::frame_scores`]) and turned into documents by the
-//! builder's own code ([`super::build::log_operations`]); the quantization is idempotent, so
-//! the values are the stored ones. A field the mapping declares `array<...>` is written as a
+//! The documents are the very ones `index build` writes, rebuilt from the stored columns,
+//! places and poses by the builder's own code ([`super::build::stored_log_operations`], which
+//! also moves a moved log's documents), so the values are the stored ones. A field the mapping declares `array<...>` is written as a
 //! JSON array, any other as its single value; `meta` as the JSON object it holds. Logs go in
 //! the order of their keys, each as its log document then its step documents.
 
@@ -16,7 +15,7 @@ use anyhow::{Context, Result};
 use tantivy::indexer::UserOperation;
 use tantivy::Document;
 
-use super::build::log_operations;
+use super::build::stored_log_operations;
 use super::schema;
 use super::Searcher;
 
@@ -39,15 +38,13 @@ pub fn export_ndjson(searcher: &Searcher, out: &mut dyn Write) -> Result<ExportR
         .filter_map(|f| f["name"].as_str().map(str::to_string))
         .collect();
     let tantivy_schema = searcher.tantivy().schema();
-    let mut logs: Vec<(String, super::search::LogRef)> =
-        searcher.log_refs()?.into_iter().map(|r| Ok((searcher.log(r)?.key, r))).collect::<Result<_>>()?;
-    logs.sort();
+    let mut logs: Vec<(super::IndexedLog, super::search::LogRef)> =
+        searcher.log_refs()?.into_iter().map(|r| Ok((searcher.log(r)?, r))).collect::<Result<_>>()?;
+    logs.sort_by(|a, b| a.0.key.cmp(&b.0.key));
     let mut report = ExportReport::default();
-    for (key, r) in logs {
-        let meta = searcher.log(r)?;
-        let frames = searcher.frame_scores(r)?;
-        let times = searcher.all_columns(r)?.times_ms;
-        for op in log_operations(searcher.fields(), &meta, &times, &frames)? {
+    for (meta, r) in logs {
+        let key = &meta.key;
+        for op in stored_log_operations(searcher, r, &meta)?.0 {
             let UserOperation::Add(doc) = op else { continue };
             let named = doc.to_named_doc(tantivy_schema);
             let mut object = serde_json::Map::new();
