@@ -629,7 +629,7 @@ fn main() {
             log
         });
         let t = Instant::now();
-        let steps = write_scored(&dir, "track", Attribute::ALL, logs, COMMIT_EVERY).unwrap();
+        let steps = write_scored(&dir, "track", Attribute::ALL, logs, COMMIT_EVERY, None).unwrap();
         let wall = t.elapsed().as_secs_f64();
         let write = wall - gen_s;
         assert_eq!(steps, (LOGS * STEPS) as u64);

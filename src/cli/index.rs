@@ -1,4 +1,4 @@
-//! `sdvsearch index build|rebuild|retag|stats|doc-mapping`.
+//! `sdvsearch index build|rebuild|publish|merge|retag|stats|doc-mapping|export`.
 
 use std::path::{Path, PathBuf};
 
@@ -24,6 +24,11 @@ enum IndexCommand {
     Build(BuildArgs),
     /// Re-index everything into a new index, swapped in only when complete.
     Rebuild(BuildArgs),
+    /// Put finished splits (`index build --shard I/N` directories) into an index: each
+    /// replaces the index's split of the same shard, all in one atomic step.
+    Publish(PublishArgs),
+    /// Compact the index's parts (its generation and published splits) into one.
+    Merge(MergeArgs),
     /// Score new or retrained attributes from stored embeddings (no network run).
     Retag(RetagArgs),
     /// What the index holds and its size per timestep.
@@ -91,8 +96,29 @@ struct BuildArgs {
     /// Commit after this many logs (a killed build loses at most these).
     #[arg(long, default_value_t = 16, value_parser = clap::value_parser!(u32).range(1..), value_name = "N")]
     commit_every: u32,
+    /// Index only shard I of N (0-based): the logs whose content identity hashes to it,
+    /// into an index of their own (a split, for `index publish`).
+    #[arg(long, value_name = "I/N")]
+    shard: Option<index::Shard>,
     #[command(flatten)]
     sources: super::sources::SourceArgs,
+}
+
+#[derive(Args, Debug)]
+struct PublishArgs {
+    /// Split directories: indexes built with `index build --shard I/N --index SPLIT`.
+    #[arg(required = true, num_args = 1.., value_name = "SPLIT")]
+    splits: Vec<PathBuf>,
+    /// The index directory to publish into (created if missing).
+    #[arg(long, env = "SDVSEARCH_INDEX", default_value = crate::index::DEFAULT_DIR)]
+    index: PathBuf,
+}
+
+#[derive(Args, Debug)]
+struct MergeArgs {
+    /// The index directory.
+    #[arg(long, env = "SDVSEARCH_INDEX", default_value = crate::index::DEFAULT_DIR)]
+    index: PathBuf,
 }
 
 #[derive(Args, Debug)]
@@ -109,6 +135,8 @@ pub fn run(args: IndexArgs) -> Result<Outcome> {
     match args.command {
         IndexCommand::Build(a) => run_build(a, false),
         IndexCommand::Rebuild(a) => run_build(a, true),
+        IndexCommand::Publish(a) => run_publish(a),
+        IndexCommand::Merge(a) => run_merge(a),
         IndexCommand::Retag(a) => run_retag(a),
         IndexCommand::Stats(a) => run_stats(a),
         IndexCommand::Export(a) => run_export(a),
@@ -274,6 +302,7 @@ fn run_build(args: BuildArgs, rebuild: bool) -> Result<Outcome> {
         opts.jobs = usize::from(j);
     }
     opts.keep_embeddings = args.keep_embeddings;
+    opts.shard = args.shard;
     opts.lidar_topic = args.sources.lidar_topic.clone();
     opts.frames = args.sources.frames();
     // Unless given, the map tags come from where the index's did (a rebuild keeps them).
@@ -320,6 +349,38 @@ fn run_build(args: BuildArgs, rebuild: bool) -> Result<Outcome> {
     Ok(if report.failed.is_empty() { Outcome::Success } else { Outcome::PartialFailure })
 }
 
+fn run_publish(args: PublishArgs) -> Result<Outcome> {
+    let r = index::publish(&args.index, &args.splits)?;
+    outln!(
+        "{}: published {} splits ({} replaced, {} already there); {} splits hold {} logs, {} timesteps",
+        args.index.display(),
+        r.added.len(),
+        r.replaced,
+        r.unchanged,
+        r.splits,
+        r.logs,
+        r.steps
+    )?;
+    Ok(Outcome::Success)
+}
+
+fn run_merge(args: MergeArgs) -> Result<Outcome> {
+    let r = index::merge(&args.index)?;
+    if r.parts == 1 {
+        outln!("{}: one part already ({}), nothing to merge", args.index.display(), r.generation)?;
+    } else {
+        outln!(
+            "{}: merged {} parts into {}: {} logs, {} timesteps",
+            args.index.display(),
+            r.parts,
+            r.generation,
+            r.logs,
+            r.steps
+        )?;
+    }
+    Ok(Outcome::Success)
+}
+
 fn print_report(dir: &Path, r: &BuildReport) -> std::io::Result<()> {
     for (path, why) in &r.failed {
         eprintln!("{}", super::skipped_line(path, why));
@@ -340,6 +401,9 @@ fn print_report(dir: &Path, r: &BuildReport) -> std::io::Result<()> {
             "note: the start of each log, before its first whole sweep history, is not tagged ({at_start} \
              timesteps in {logs} logs)"
         );
+    }
+    if r.other_shards > 0 {
+        eprintln!("note: {} of the logs scanned are other shards' (--shard), left to them", r.other_shards);
     }
     outln!(
         "{}: {} logs scanned: {} added, {} replaced, {} unchanged, {} removed, {} moved, {} failed; {} \
@@ -385,7 +449,17 @@ fn run_stats(args: StatsArgs) -> Result<Outcome> {
             s.logs_without_map
         )?;
     }
-    outln!("timesteps   {} in {} segments", s.timesteps, s.segments)?;
+    if s.published_splits > 0 {
+        outln!(
+            "timesteps   {} in {} segments of {} parts (the generation and {} published splits)",
+            s.timesteps,
+            s.segments,
+            s.published_splits + 1,
+            s.published_splits
+        )?;
+    } else {
+        outln!("timesteps   {} in {} segments", s.timesteps, s.segments)?;
+    }
     outln!(
         "size        {:.1} MB on disk, {:.1} B per timestep",
         s.disk_bytes as f64 / 1e6,

@@ -49,6 +49,9 @@ pub struct BuildOptions {
     /// ([`crate::log::read::ReadOptions`]).
     pub lidar_topic: Option<String>,
     pub frames: FrameOptions,
+    /// Index only this shard's logs (`--shard I/N`, by content identity) and, when the
+    /// build is complete, write the split manifest ([`super::split`]).
+    pub shard: Option<super::Shard>,
 }
 
 impl Default for BuildOptions {
@@ -62,6 +65,7 @@ impl Default for BuildOptions {
             keep_embeddings: false,
             lidar_topic: None,
             frames: FrameOptions::default(),
+            shard: None,
         }
     }
 }
@@ -89,6 +93,8 @@ pub struct BuildReport {
     /// Logs found at a new path with the content of an indexed log gone from its old one:
     /// their documents moved to the new path, not tagged again.
     pub moved: usize,
+    /// Logs found that belong to other shards (`--shard`), left to them.
+    pub other_shards: usize,
     /// Logs that could not be indexed, with the reason (one line each).
     pub failed: Vec<(PathBuf, String)>,
     /// Step documents written.
@@ -141,13 +147,26 @@ pub fn build(
                     tagger.name()
                 );
             }
+            if m.shard != opts.shard {
+                let what = |s: Option<super::Shard>| {
+                    s.map_or("the whole index".to_string(), |s| format!("shard {s}"))
+                };
+                bail!(
+                    "{}: holds {}, not {}; build each shard into its own directory",
+                    dir.display(),
+                    what(m.shard),
+                    what(opts.shard)
+                );
+            }
             // Writing into a damaged generation would bury the damage under new commits.
             super::verify_generation(dir, &m)?;
-            m
+            // Splits are immutable: new and changed logs go into one generation, so the
+            // parts are merged into it first.
+            super::split::merge_locked(dir, m)?
         }
         None => {
             remove_stale_generations(dir, &[]);
-            let mut m = new_manifest(tagger, 1);
+            let mut m = new_manifest(tagger, 1, opts.shard);
             create_generation(dir, &m)?;
             // Published before the first log: each commit of a killed first build is kept
             // (the next build skips what it holds).
@@ -162,6 +181,9 @@ pub fn build(
         &[manifest.generation.as_str()].into_iter().chain(rebuilding).collect::<Vec<_>>(),
     );
     let opts = &read_as_recorded(opts, &mut manifest);
+    if manifest.shard.is_some() {
+        super::split::retract_split_manifest(dir)?;
+    }
     let report = build_into(dir, &manifest, tagger, &roots, opts, progress)?;
     for r in roots {
         if !manifest.roots.contains(&r) {
@@ -169,6 +191,9 @@ pub fn build(
         }
     }
     manifest.write(dir)?;
+    if manifest.shard.is_some() {
+        super::split::write_split_manifest(dir, &manifest)?;
+    }
     Ok(report)
 }
 
@@ -196,13 +221,30 @@ pub fn rebuild(
     let Some(mut old) = old else {
         // Nothing to keep searchable meanwhile: a first build.
         remove_stale_generations(dir, &[]);
-        let mut manifest = new_manifest(tagger, 1);
+        let mut manifest = new_manifest(tagger, 1, opts.shard);
         create_generation(dir, &manifest)?;
         manifest.roots = roots.clone();
         let opts = &read_as_recorded(opts, &mut manifest);
         manifest.write(dir)?;
-        return build_into(dir, &manifest, tagger, &roots, opts, progress);
+        if manifest.shard.is_some() {
+            super::split::retract_split_manifest(dir)?;
+        }
+        let report = build_into(dir, &manifest, tagger, &roots, opts, progress)?;
+        if manifest.shard.is_some() {
+            super::split::write_split_manifest(dir, &manifest)?;
+        }
+        return Ok(report);
     };
+    if old.shard != opts.shard {
+        bail!(
+            "{}: holds {}; rebuild it with the same --shard, or into another directory",
+            dir.display(),
+            old.shard.map_or("the whole index".to_string(), |s| format!("shard {s}"))
+        );
+    }
+    if old.shard.is_some() {
+        super::split::retract_split_manifest(dir)?;
+    }
     let resumable = |r: &&super::Rebuilding| {
         r.tagger == tagger.name()
             && r.model == tagger.model_id()
@@ -222,7 +264,7 @@ pub fn rebuild(
                 .unwrap_or(0);
             remove_stale_generations(dir, &[old.generation.as_str()]);
             let generation = generation_name(newest + 1);
-            create_generation(dir, &new_manifest(tagger, newest + 1))?;
+            create_generation(dir, &new_manifest(tagger, newest + 1, opts.shard))?;
             generation
         }
     };
@@ -235,19 +277,25 @@ pub fn rebuild(
         roots: roots.clone(),
     });
     old.write(dir)?;
-    let mut manifest = new_manifest(tagger, generation_number(&generation).expect("a generation name"));
+    let mut manifest =
+        new_manifest(tagger, generation_number(&generation).expect("a generation name"), opts.shard);
     manifest.lidar_topic = old.lidar_topic.clone();
     manifest.frames = old.frames.clone();
     let opts = &read_as_recorded(opts, &mut manifest);
     let report = build_into(dir, &manifest, tagger, &roots, opts, progress)?;
     manifest.roots = roots;
+    // The new generation holds every log: published splits are dropped with the old one.
     manifest.write(dir)?;
     let _ = fs::remove_dir_all(dir.join(&old.generation));
+    let _ = fs::remove_dir_all(dir.join(super::SPLITS_DIR));
+    if manifest.shard.is_some() {
+        super::split::write_split_manifest(dir, &manifest)?;
+    }
     Ok(report)
 }
 
 /// Creates the empty tantivy index of a manifest's generation.
-fn create_generation(dir: &Path, manifest: &Manifest) -> Result<()> {
+pub(crate) fn create_generation(dir: &Path, manifest: &Manifest) -> Result<()> {
     let gen = dir.join(&manifest.generation);
     fs::create_dir_all(&gen).with_context(|| format!("{}: cannot create", gen.display()))?;
     tantivy::Index::create_in_dir(&gen, schema::build().0)
@@ -255,7 +303,7 @@ fn create_generation(dir: &Path, manifest: &Manifest) -> Result<()> {
     Ok(())
 }
 
-fn new_manifest(tagger: &dyn Tagger, generation: u64) -> Manifest {
+fn new_manifest(tagger: &dyn Tagger, generation: u64, shard: Option<super::Shard>) -> Manifest {
     Manifest {
         format: FORMAT.to_string(),
         schema_version: schema::SCHEMA_VERSION,
@@ -268,6 +316,8 @@ fn new_manifest(tagger: &dyn Tagger, generation: u64) -> Manifest {
         rebuilding: None,
         lidar_topic: None,
         frames: FrameOptions::default(),
+        splits: Vec::new(),
+        shard,
     }
 }
 
@@ -386,6 +436,31 @@ fn build_into(
             }
         }
     }
+    // A shard's logs: those whose content identity hashes to it. One whose identity
+    // cannot be read goes by its path, so exactly one shard reports it.
+    let mut content_ids: HashMap<PathBuf, String> = HashMap::new();
+    if let Some(shard) = opts.shard {
+        jobs.retain(|job: &Job| {
+            let mine = match crate::log::identity::content_id(&job.path) {
+                Ok(id) => {
+                    let mine = shard.holds(&id);
+                    content_ids.insert(job.path.clone(), id);
+                    mine
+                }
+                Err(_) => shard.holds(&job.key),
+            };
+            if !mine {
+                report.other_shards += 1;
+                if job.replaces {
+                    // Changed into another shard's log: that shard indexes it now.
+                    writer.delete_term(Term::from_field_text(fields.log_key, &job.key));
+                    let _ = fs::remove_file(embeddings_path(dir, &job.key));
+                    report.removed += 1;
+                }
+            }
+            mine
+        });
+    }
     // Logs that were under a scanned directory and are gone; and those gone from
     // elsewhere, which are left alone unless they turn up under a new path.
     let (mut gone, mut elsewhere): (Vec<&IndexedLog>, Vec<&IndexedLog>) = (Vec::new(), Vec::new());
@@ -410,7 +485,13 @@ fn build_into(
             if job.replaces {
                 return true;
             }
-            let Ok(id) = crate::log::identity::content_id(&job.path) else { return true };
+            let id = match content_ids.get(&job.path) {
+                Some(id) => id.clone(),
+                None => match crate::log::identity::content_id(&job.path) {
+                    Ok(id) => id,
+                    Err(_) => return true,
+                },
+            };
             let same = |g: &&IndexedLog| g.content_id == id && g.file_size == job.size;
             let old = match gone.iter().position(same) {
                 Some(i) => gone.swap_remove(i),
@@ -714,14 +795,16 @@ pub struct ScoredLog {
 }
 
 /// Writes already-pooled logs into a new index at `dir` (which must not hold one), with
-/// no tagging: the storage layer alone, for benchmarks and tests. Returns the number of
-/// step documents written.
+/// no tagging: the storage layer alone, for benchmarks and tests. With a shard, the index
+/// is a finished split of it (its split manifest written). Returns the number of step
+/// documents written.
 pub fn write_scored(
     dir: &Path,
     tagger: &str,
     attributes: &[crate::labels::Attribute],
     logs: impl IntoIterator<Item = ScoredLog>,
     commit_every: usize,
+    shard: Option<super::Shard>,
 ) -> Result<u64> {
     let _lock = DirLock::acquire(dir)?;
     if Manifest::read(dir)?.is_some() {
@@ -739,6 +822,8 @@ pub fn write_scored(
         rebuilding: None,
         lidar_topic: None,
         frames: FrameOptions::default(),
+        splits: Vec::new(),
+        shard,
     };
     create_generation(dir, &manifest)?;
     let (index, fields) = super::open_generation(dir, &manifest)?;
@@ -756,5 +841,8 @@ pub fn write_scored(
     writer.commit()?;
     writer.wait_merging_threads()?;
     manifest.write(dir)?;
+    if shard.is_some() {
+        super::split::write_split_manifest(dir, &manifest)?;
+    }
     Ok(steps)
 }

@@ -37,7 +37,7 @@ pub fn export_ndjson(searcher: &Searcher, out: &mut dyn Write) -> Result<ExportR
         .filter(|f| f["type"].as_str().is_some_and(|t| t.starts_with("array<")))
         .filter_map(|f| f["name"].as_str().map(str::to_string))
         .collect();
-    let tantivy_schema = searcher.tantivy().schema();
+    let tantivy_schema = searcher.parts()[0].tantivy().schema();
     let mut logs: Vec<(super::IndexedLog, super::search::LogRef)> =
         searcher.log_refs()?.into_iter().map(|r| Ok((searcher.log(r)?, r))).collect::<Result<_>>()?;
     logs.sort_by(|a, b| a.0.key.cmp(&b.0.key));

@@ -16,6 +16,7 @@ pub mod export;
 pub mod retag;
 pub mod schema;
 pub mod search;
+pub mod split;
 pub mod stats;
 
 use std::fs::{self, File};
@@ -27,6 +28,7 @@ use serde::{Deserialize, Serialize};
 
 pub use build::{build, rebuild, write_scored, BuildOptions, BuildProgress, BuildReport, ScoredLog};
 pub use search::{Hit, IndexedLog, SearchOptions, SearchResult, Searcher};
+pub use split::{merge, publish, PublishReport, Shard};
 pub use stats::{index_stats, IndexStats};
 
 /// Where `sdvsearch` looks for the index without `--index`.
@@ -39,6 +41,8 @@ const FORMAT: &str = "sdvsearch-index";
 const LOCK: &str = ".lock";
 /// Stored embeddings, one `.sdve` file per log (`index build --keep-embeddings`).
 pub const EMBEDDINGS_DIR: &str = "embeddings";
+/// Published splits, one tantivy index directory each (`index publish`).
+const SPLITS_DIR: &str = "splits";
 
 /// The index directory's manifest.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -71,6 +75,13 @@ pub struct Manifest {
     pub lidar_topic: Option<String>,
     #[serde(default, skip_serializing_if = "crate::log::read::FrameOptions::is_empty")]
     pub frames: crate::log::read::FrameOptions,
+    /// Splits published into this index (`index publish`): parts of the index beside the
+    /// current generation, each a tantivy index under `splits/`, no log in two parts.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub splits: Vec<split::SplitRef>,
+    /// On a split being built (`index build --shard I/N`): the shard it holds.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub shard: Option<Shard>,
 }
 
 /// A generation being rebuilt (see [`Manifest::rebuilding`]).
@@ -121,6 +132,17 @@ impl Manifest {
                     "{}: names generation `{generation}`, which is not a generation of this index \
                      (gen-NNNNNN); the manifest is corrupt: run `sdvsearch index rebuild --index {}`",
                     path.display(),
+                    dir.display()
+                );
+            }
+        }
+        for sp in &m.splits {
+            if !split::is_split_name(&sp.name) {
+                bail!(
+                    "{}: names split `{}`, which is not a split of this index; the manifest is corrupt: run \
+                     `sdvsearch index rebuild --index {}`",
+                    path.display(),
+                    sp.name,
                     dir.display()
                 );
             }
@@ -256,21 +278,47 @@ impl tantivy::Directory for ReadOnlyDirectory {
     }
 }
 
-/// Opens a generation for reading, at its last commit. Where the reader's lock file
-/// cannot be created (a read-only index), the generation is opened without it.
-fn open_reader(dir: &Path, manifest: &Manifest) -> Result<(tantivy::IndexReader, schema::Fields)> {
+/// The tantivy index directories of an index: the current generation, then each
+/// published split in manifest order.
+fn part_dirs(dir: &Path, manifest: &Manifest) -> Vec<PathBuf> {
+    std::iter::once(dir.join(&manifest.generation))
+        .chain(manifest.splits.iter().map(|s| dir.join(SPLITS_DIR).join(&s.name)))
+        .collect()
+}
+
+/// Opens every part of an index for reading, at its last commit. Where the reader's lock
+/// file cannot be created (a read-only index), a part is opened without it.
+fn open_parts(dir: &Path, manifest: &Manifest) -> Result<Vec<(tantivy::IndexReader, schema::Fields)>> {
+    let mut out = Vec::new();
+    for part in part_dirs(dir, manifest) {
+        let opened = open_reader(dir, &part)?;
+        if let Some((_, first)) = out.first() {
+            if opened.1 != *first {
+                bail!(
+                    "{}: its schema differs from the index's; run `sdvsearch index rebuild --index {}`",
+                    part.display(),
+                    dir.display()
+                );
+            }
+        }
+        out.push(opened);
+    }
+    Ok(out)
+}
+
+/// Opens one part (a tantivy index directory) of the index at `dir` for reading.
+fn open_reader(dir: &Path, part: &Path) -> Result<(tantivy::IndexReader, schema::Fields)> {
     let reader = |index: &tantivy::Index| {
         index.reader_builder().reload_policy(tantivy::ReloadPolicy::Manual).try_into()
     };
-    let (index, fields) = open_generation(dir, manifest)?;
+    let (index, fields) = open_tantivy(dir, part)?;
     match reader(&index) {
         Ok(r) => Ok((r, fields)),
         Err(tantivy::TantivyError::LockFailure(tantivy::directory::error::LockError::IoError(_), _)) => {
-            let gen = dir.join(&manifest.generation);
-            let mmap = tantivy::directory::MmapDirectory::open(&gen)
-                .with_context(|| format!("{}: cannot open the index generation", gen.display()))?;
+            let mmap = tantivy::directory::MmapDirectory::open(part)
+                .with_context(|| format!("{}: cannot open the index generation", part.display()))?;
             let index = tantivy::Index::open(ReadOnlyDirectory(mmap))
-                .with_context(|| format!("{}: cannot open the index generation", gen.display()))?;
+                .with_context(|| format!("{}: cannot open the index generation", part.display()))?;
             let r = reader(&index).with_context(|| format!("{}: cannot read the index", dir.display()))?;
             Ok((r, fields))
         }
@@ -293,9 +341,16 @@ pub fn verify(dir: &Path) -> Result<()> {
 }
 
 fn verify_generation(dir: &Path, manifest: &Manifest) -> Result<()> {
-    let gen = dir.join(&manifest.generation);
+    for part in part_dirs(dir, manifest) {
+        verify_part(dir, &part)?;
+    }
+    Ok(())
+}
+
+/// [`verify`] of one part (a tantivy index directory of the index at `dir`).
+fn verify_part(dir: &Path, gen: &Path) -> Result<()> {
     let fix = format!("the index is corrupt: run `sdvsearch index rebuild --index {}`", dir.display());
-    let (index, _) = open_generation(dir, manifest)?;
+    let (index, _) = open_tantivy(dir, gen)?;
     let damaged =
         index.validate_checksum().with_context(|| format!("{}: cannot check the index", gen.display()))?;
     if let Some(first) = damaged.iter().min() {
@@ -340,13 +395,17 @@ pub fn diagnose() -> Option<anyhow::Error> {
 
 /// Opens the tantivy index of a generation.
 fn open_generation(dir: &Path, manifest: &Manifest) -> Result<(tantivy::Index, schema::Fields)> {
+    open_tantivy(dir, &dir.join(&manifest.generation))
+}
+
+/// Opens one part (a tantivy index directory) of the index at `dir`.
+fn open_tantivy(dir: &Path, gen: &Path) -> Result<(tantivy::Index, schema::Fields)> {
     if let Ok(mut opened) = OPENED.lock() {
         if !opened.iter().any(|d| d == dir) {
             opened.push(dir.to_path_buf());
         }
     }
-    let gen = dir.join(&manifest.generation);
-    let index = tantivy::Index::open_in_dir(&gen)
+    let index = tantivy::Index::open_in_dir(gen)
         .with_context(|| format!("{}: cannot open the index generation", gen.display()))?;
     let fields = schema::fields(&index.schema()).map_err(|e| anyhow::anyhow!("{}: {e}", gen.display()))?;
     Ok((index, fields))

@@ -87,6 +87,9 @@ pub fn retag(
         );
     }
     super::verify_generation(dir, &manifest)?;
+    // Retagging rewrites logs in place; published splits are immutable, so they are
+    // merged into one generation first.
+    manifest = super::split::merge_locked(dir, manifest)?;
     let searcher = Searcher::open(dir)?;
     let (index, fields) = super::open_generation(dir, &manifest)?;
     let mut writer: IndexWriter = index

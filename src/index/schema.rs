@@ -60,7 +60,7 @@ pub const PLACE_TRACK: &str = "pl_track";
 pub const KIND_LOG: &str = "log";
 
 /// The fields of the schema, resolved.
-#[derive(Clone, Debug)]
+#[derive(Clone, Debug, PartialEq)]
 pub struct Fields {
     pub log_key: Field,
     pub kind: Field,

@@ -19,7 +19,7 @@ use tantivy::schema::{IndexRecordOption, Value};
 use tantivy::{DocAddress, DocId, DocSet, SegmentReader, TantivyDocument, Term, TERMINATED};
 
 use super::schema::{self, Fields};
-use super::{open_reader, Manifest};
+use super::{open_parts, Manifest};
 use crate::labels::Attribute;
 use crate::pool::Column;
 use crate::query::eval::{
@@ -68,9 +68,11 @@ fn yes() -> bool {
     true
 }
 
-/// A log in an opened index: its segment and its log document.
+/// A log in an opened index: its part (the current generation is 0, published splits
+/// follow in manifest order), its segment and its log document.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, PartialOrd, Ord, Hash)]
 pub struct LogRef {
+    pub split: u32,
     pub segment: u32,
     pub doc: DocId,
 }
@@ -159,20 +161,21 @@ fn keep_near(near: &mut Vec<(LogRef, f32)>, log: LogRef, scores: &[f32]) {
     near.truncate(NEAR_MISS_LOGS);
 }
 
-/// An opened index, at its last commit.
+/// An opened index, at its last commit: its current generation and every published split
+/// (its parts), searched in parallel and ranked together, so the hits are those one
+/// tantivy index of the same documents gives.
 pub struct Searcher {
     dir: PathBuf,
     manifest: Manifest,
-    fields: Fields,
-    searcher: tantivy::Searcher,
+    parts: Vec<Part>,
 }
 
 impl Searcher {
     /// Opens the index at `dir` as of its last commit (a build running meanwhile is not
     /// seen).
     pub fn open(dir: &Path) -> Result<Searcher> {
-        // A rebuild may swap generations between reading the manifest and opening it:
-        // retry once with the new manifest.
+        // A rebuild, publish or merge may swap generations between reading the manifest
+        // and opening it: retry once with the new manifest.
         let mut last_err = None;
         for _ in 0..2 {
             let Some(manifest) = Manifest::read(dir)? else {
@@ -182,14 +185,18 @@ impl Searcher {
                     dir.display()
                 );
             };
-            match open_reader(dir, &manifest) {
-                Ok((reader, fields)) => {
-                    return Ok(Searcher {
-                        dir: dir.to_path_buf(),
-                        manifest,
-                        fields,
-                        searcher: reader.searcher(),
-                    });
+            match open_parts(dir, &manifest) {
+                Ok(readers) => {
+                    let parts = readers
+                        .into_iter()
+                        .enumerate()
+                        .map(|(i, (reader, fields))| Part {
+                            split: i as u32,
+                            fields,
+                            searcher: reader.searcher(),
+                        })
+                        .collect();
+                    return Ok(Searcher { dir: dir.to_path_buf(), manifest, parts });
                 }
                 Err(e) => last_err = Some(e),
             }
@@ -205,12 +212,18 @@ impl Searcher {
         &self.manifest
     }
 
-    pub(crate) fn tantivy(&self) -> &tantivy::Searcher {
-        &self.searcher
+    /// The parts: the current generation first, then the published splits.
+    pub(crate) fn parts(&self) -> &[Part] {
+        &self.parts
     }
 
+    /// The schema's fields (the same in every part: `open_parts` checks).
     pub(crate) fn fields(&self) -> &Fields {
-        &self.fields
+        &self.parts[0].fields
+    }
+
+    fn part(&self, log: LogRef) -> &Part {
+        &self.parts[log.split as usize]
     }
 
     /// Fails when the plan reads an attribute the index's tagger does not produce.
@@ -225,6 +238,273 @@ impl Searcher {
             }
         }
         Ok(())
+    }
+
+    /// The log document of a log.
+    pub fn log(&self, log: LogRef) -> Result<IndexedLog> {
+        self.part(log).log(log)
+    }
+
+    /// The log indexed under `key` (its canonical path), if any.
+    pub fn find_log(&self, key: &str) -> Result<Option<LogRef>> {
+        for part in &self.parts {
+            if let Some(log) = part.find_log(key)? {
+                return Ok(Some(log));
+            }
+        }
+        Ok(None)
+    }
+
+    /// Where the plan holds at every frame of a log in `frames` (frame, place), for
+    /// pictures and exports of a hit.
+    pub fn locate_frames(
+        &self,
+        log: LogRef,
+        frames: std::ops::Range<usize>,
+        plan: &Plan,
+        min_score: f32,
+    ) -> Result<Vec<(usize, HitPlace)>> {
+        self.part(log).locate_frames(log, frames, plan, min_score)
+    }
+
+    /// Every log in the index, in (part, segment, document) order.
+    pub fn log_refs(&self) -> Result<Vec<LogRef>> {
+        let mut out = Vec::new();
+        for part in &self.parts {
+            out.extend(part.log_refs()?);
+        }
+        Ok(out)
+    }
+
+    /// Runs a plan over the whole index: over every part in parallel, the hits ranked
+    /// together ([`Searcher::rank`] depends on the documents, not on the parts).
+    ///
+    /// A plan whose support is a frame-level term query and that has no `THEN` is
+    /// evaluated on the support's frames only (see
+    /// [`crate::query::eval::runs_on_support_frames`]); any other plan on every frame of
+    /// each candidate log.
+    pub fn search(&self, plan: &Plan, opts: &SearchOptions) -> Result<SearchResult> {
+        use rayon::prelude::*;
+        self.check(plan)?;
+        if !plan.map_needs.is_empty() {
+            let mut without = 0;
+            for part in &self.parts {
+                without += part.logs_without_map(plan)?.len() as u64;
+            }
+            let all = self.num_logs()?;
+            if without > 0 && without == all {
+                bail!(
+                    "the query needs the HD map ({}), and none of the {all} logs in {} has one (they were tagged \
+                     from LiDAR alone); search them for what LiDAR shows, e.g. `vehicle_density >= 1 IN front`",
+                    plan.map_needs.join(", "),
+                    self.dir.display()
+                );
+            }
+        }
+        let results = if self.parts.len() == 1 {
+            vec![self.parts[0].search(plan, opts)?]
+        } else {
+            self.parts.par_iter().map(|p| p.search(plan, opts)).collect::<Result<Vec<_>>>()?
+        };
+        let mut merged = SearchResult {
+            hits: Vec::new(),
+            logs_in_index: 0,
+            logs_evaluated: 0,
+            frames_evaluated: 0,
+            support: plan.support(),
+            near: Vec::new(),
+            logs_without_map: 0,
+        };
+        for r in results {
+            merged.hits.extend(r.hits);
+            merged.logs_in_index += r.logs_in_index;
+            merged.logs_evaluated += r.logs_evaluated;
+            merged.frames_evaluated += r.frames_evaluated;
+            merged.near.extend(r.near);
+            merged.logs_without_map += r.logs_without_map;
+        }
+        merged.near.sort_by(|a, b| b.1.total_cmp(&a.1).then(a.0.cmp(&b.0)));
+        merged.near.truncate(NEAR_MISS_LOGS);
+        self.rank(&mut merged.hits)?;
+        Ok(merged)
+    }
+
+    /// The best frame of a search without hits: the logs of `result.near` are re-read and
+    /// scored exactly, best bound first, until no remaining log's bound can beat the best
+    /// exact score found. Bounded: at most [`NEAR_MISS_LOGS`] logs are read (a search
+    /// evaluates every candidate log anyway; this is a few more), and `exhaustive` says
+    /// whether the answer is the best of every evaluated log. None when no frame of any
+    /// evaluated log scores above 0.
+    pub fn nearest_miss(
+        &self,
+        result: &SearchResult,
+        plan: &Plan,
+        min_score: f32,
+    ) -> Result<Option<NearMiss>> {
+        let mut best: Option<NearMiss> = None;
+        let mut reader = ColumnReader::default();
+        let mut stopped_early = false;
+        for &(log, bound) in &result.near {
+            if best.as_ref().is_some_and(|b| b.score >= bound) {
+                stopped_early = true;
+                break;
+            }
+            let series = reader.read_plan(self.part(log), log, plan)?;
+            let places = reader.places(&series, log);
+            let scores = score_frames_exact(plan, &series, &places, min_score);
+            let Some((frame, &score)) =
+                scores.iter().enumerate().filter(|(_, &v)| v < min_score).max_by(|a, b| a.1.total_cmp(b.1))
+            else {
+                continue;
+            };
+            if score > 0.0 && best.as_ref().is_none_or(|b| score > b.score) {
+                best =
+                    Some(NearMiss { log, frame, time_ms: series.times_ms[frame], score, exhaustive: false });
+            }
+        }
+        let capped = result.near.len() == NEAR_MISS_LOGS && !stopped_early;
+        Ok(best.map(|b| NearMiss { exhaustive: !capped, ..b }))
+    }
+
+    /// Ranks hits by score, then duration (longer first), then a hash of the log's key and
+    /// start: the order does not depend on how the index was built (segments, `--jobs`).
+    fn rank(&self, hits: &mut [Hit]) -> Result<()> {
+        let primary = |a: &Hit, b: &Hit| {
+            b.span
+                .score
+                .total_cmp(&a.span.score)
+                .then((b.span.end_ms - b.span.start_ms).cmp(&(a.span.end_ms - a.span.start_ms)))
+        };
+        hits.sort_by(|a, b| {
+            primary(a, b).then(a.log.cmp(&b.log)).then(a.span.start_ms.cmp(&b.span.start_ms))
+        });
+        // The tie-break: a hash of each log's key (a fast field of its log document), then,
+        // for two logs whose hashes collide, the keys themselves.
+        let mut columns: std::collections::HashMap<(u32, u32), FastColumn<u64>> =
+            std::collections::HashMap::new();
+        let mut hashes: std::collections::HashMap<LogRef, u64> = std::collections::HashMap::new();
+        let mut i = 0;
+        while i < hits.len() {
+            let mut j = i + 1;
+            while j < hits.len() && primary(&hits[i], &hits[j]).is_eq() {
+                j += 1;
+            }
+            if j - i > 1 {
+                for h in &hits[i..j] {
+                    if hashes.contains_key(&h.log) {
+                        continue;
+                    }
+                    let col = match columns.entry((h.log.split, h.log.segment)) {
+                        std::collections::hash_map::Entry::Occupied(e) => e.into_mut(),
+                        std::collections::hash_map::Entry::Vacant(e) => {
+                            let seg = self.part(h.log).searcher.segment_reader(h.log.segment);
+                            e.insert(seg.fast_fields().u64(schema::KEY_HASH)?)
+                        }
+                    };
+                    hashes.insert(h.log, col.first(h.log.doc).unwrap_or(0));
+                }
+                let group = &mut hits[i..j];
+                group.sort_by(|a, b| {
+                    hashes[&a.log].cmp(&hashes[&b.log]).then(a.span.start_ms.cmp(&b.span.start_ms))
+                });
+                let collide =
+                    group.windows(2).any(|w| w[0].log != w[1].log && hashes[&w[0].log] == hashes[&w[1].log]);
+                if collide {
+                    let mut keys = std::collections::HashMap::new();
+                    for h in group.iter() {
+                        if let std::collections::hash_map::Entry::Vacant(e) = keys.entry(h.log) {
+                            e.insert(self.log(h.log)?.key);
+                        }
+                    }
+                    group.sort_by(|a, b| {
+                        hashes[&a.log]
+                            .cmp(&hashes[&b.log])
+                            .then_with(|| keys[&a.log].cmp(&keys[&b.log]))
+                            .then(a.span.start_ms.cmp(&b.span.start_ms))
+                    });
+                }
+            }
+            i = j;
+        }
+        Ok(())
+    }
+
+    /// The plan's columns over one log.
+    pub fn series(&self, log: LogRef, plan: &Plan) -> Result<LogSeries> {
+        self.part(log).series(log, plan)
+    }
+
+    /// The plan's columns over one log and its score at every frame.
+    pub fn scores(&self, log: LogRef, plan: &Plan, min_score: f32) -> Result<(LogSeries, Vec<f32>)> {
+        self.part(log).scores(log, plan, min_score)
+    }
+
+    /// Every node's scores over one log, for `--explain`.
+    pub fn trace(&self, log: LogRef, plan: &Plan, min_score: f32) -> Result<Vec<(String, usize, Vec<f32>)>> {
+        self.part(log).trace(log, plan, min_score)
+    }
+
+    /// Where the plan holds at one frame of a log: the place, read back whole, and the
+    /// composition's value there (None when no per-place part of the plan holds there).
+    pub fn locate(&self, log: LogRef, frame: usize, plan: &Plan, min_score: f32) -> Result<Option<HitPlace>> {
+        self.part(log).locate(log, frame, plan, min_score)
+    }
+
+    /// The plan's leaves (attribute tests, regions) and their scores at one frame of a log:
+    /// the short "why" of a hit.
+    pub fn why(&self, log: LogRef, frame: usize, plan: &Plan, min_score: f32) -> Result<Vec<(String, f32)>> {
+        self.part(log).why(log, frame, plan, min_score)
+    }
+
+    /// [`Searcher::why`] with the values behind the scores of densities and speed.
+    pub fn why_operands(
+        &self,
+        log: LogRef,
+        frame: usize,
+        plan: &Plan,
+        min_score: f32,
+    ) -> Result<Vec<WhyOperand>> {
+        self.part(log).why_operands(log, frame, plan, min_score)
+    }
+
+    /// Every column of one log (in [`Column::all`] order), dequantized, with the
+    /// timesteps' times: what `index retag` rewrites.
+    pub fn all_columns(&self, log: LogRef) -> Result<LogSeries> {
+        self.part(log).all_columns(log)
+    }
+
+    /// Every timestep of one log as the build wrote it: columns (dequantized), places and
+    /// the SDV's pose; what `index retag` rewrites.
+    pub fn frame_scores(&self, log: LogRef) -> Result<Vec<crate::pool::FrameScores>> {
+        self.part(log).frame_scores(log)
+    }
+
+    /// Logs in the index.
+    pub fn num_logs(&self) -> Result<u64> {
+        let mut n = 0;
+        for part in &self.parts {
+            n += part.num_logs()?;
+        }
+        Ok(n)
+    }
+
+    /// Step documents (timesteps) in the index.
+    pub fn num_steps(&self) -> u64 {
+        self.parts.iter().map(Part::num_steps).sum()
+    }
+}
+
+/// One tantivy index of an index directory, at its last commit: the current generation
+/// or a published split. Every [`LogRef`] it hands out carries its `split`.
+pub(crate) struct Part {
+    split: u32,
+    fields: Fields,
+    searcher: tantivy::Searcher,
+}
+
+impl Part {
+    pub(crate) fn tantivy(&self) -> &tantivy::Searcher {
+        &self.searcher
     }
 
     /// The log document of a log.
@@ -287,8 +567,7 @@ impl Searcher {
     /// evaluated on the support's frames only (see
     /// [`crate::query::eval::runs_on_support_frames`]); any other plan on every frame of
     /// each candidate log.
-    pub fn search(&self, plan: &Plan, opts: &SearchOptions) -> Result<SearchResult> {
-        self.check(plan)?;
+    fn search(&self, plan: &Plan, opts: &SearchOptions) -> Result<SearchResult> {
         let without_map = self.logs_without_map(plan)?;
         let support = plan.support();
         let mut hits = Vec::new();
@@ -356,7 +635,6 @@ impl Searcher {
                 }
                 candidates.len() as u64
             };
-        self.rank(&mut hits)?;
         let frames_evaluated = frames_evaluated + sparse_frames;
         let near = near.into_inner();
         Ok(SearchResult {
@@ -371,7 +649,7 @@ impl Searcher {
     }
 
     /// The logs without an HD map, where the plan reads the map (else none): they have
-    /// no map tags or map regions to search. An error when no log has a map.
+    /// no map tags or map regions to search.
     fn logs_without_map(&self, plan: &Plan) -> Result<BTreeSet<LogRef>> {
         if plan.map_needs.is_empty() {
             return Ok(BTreeSet::new());
@@ -380,116 +658,7 @@ impl Searcher {
             Term::from_field_text(self.fields.present, schema::NO_MAP_TERM),
             IndexRecordOption::Basic,
         );
-        let without = self.scan(&q)?;
-        let all = self.num_logs()?;
-        if !without.is_empty() && without.len() as u64 == all {
-            bail!(
-                "the query needs the HD map ({}), and none of the {all} logs in {} has one (they were tagged \
-                 from LiDAR alone); search them for what LiDAR shows, e.g. `vehicle_density >= 1 IN front`",
-                plan.map_needs.join(", "),
-                self.dir.display()
-            );
-        }
-        Ok(without)
-    }
-
-    /// The best frame of a search without hits: the logs of `result.near` are re-read and
-    /// scored exactly, best bound first, until no remaining log's bound can beat the best
-    /// exact score found. Bounded: at most [`NEAR_MISS_LOGS`] logs are read (a search
-    /// evaluates every candidate log anyway; this is a few more), and `exhaustive` says
-    /// whether the answer is the best of every evaluated log. None when no frame of any
-    /// evaluated log scores above 0.
-    pub fn nearest_miss(
-        &self,
-        result: &SearchResult,
-        plan: &Plan,
-        min_score: f32,
-    ) -> Result<Option<NearMiss>> {
-        let mut best: Option<NearMiss> = None;
-        let mut reader = ColumnReader::default();
-        let mut stopped_early = false;
-        for &(log, bound) in &result.near {
-            if best.as_ref().is_some_and(|b| b.score >= bound) {
-                stopped_early = true;
-                break;
-            }
-            let series = reader.read_plan(self, log, plan)?;
-            let places = reader.places(&series, log);
-            let scores = score_frames_exact(plan, &series, &places, min_score);
-            let Some((frame, &score)) =
-                scores.iter().enumerate().filter(|(_, &v)| v < min_score).max_by(|a, b| a.1.total_cmp(b.1))
-            else {
-                continue;
-            };
-            if score > 0.0 && best.as_ref().is_none_or(|b| score > b.score) {
-                best =
-                    Some(NearMiss { log, frame, time_ms: series.times_ms[frame], score, exhaustive: false });
-            }
-        }
-        let capped = result.near.len() == NEAR_MISS_LOGS && !stopped_early;
-        Ok(best.map(|b| NearMiss { exhaustive: !capped, ..b }))
-    }
-
-    /// Ranks hits by score, then duration (longer first), then a hash of the log's key and
-    /// start: the order does not depend on how the index was built (segments, `--jobs`).
-    fn rank(&self, hits: &mut [Hit]) -> Result<()> {
-        let primary = |a: &Hit, b: &Hit| {
-            b.span
-                .score
-                .total_cmp(&a.span.score)
-                .then((b.span.end_ms - b.span.start_ms).cmp(&(a.span.end_ms - a.span.start_ms)))
-        };
-        hits.sort_by(|a, b| {
-            primary(a, b).then(a.log.cmp(&b.log)).then(a.span.start_ms.cmp(&b.span.start_ms))
-        });
-        // The tie-break: a hash of each log's key (a fast field of its log document), then,
-        // for two logs whose hashes collide, the keys themselves.
-        let mut columns: std::collections::HashMap<u32, FastColumn<u64>> = std::collections::HashMap::new();
-        let mut hashes: std::collections::HashMap<LogRef, u64> = std::collections::HashMap::new();
-        let mut i = 0;
-        while i < hits.len() {
-            let mut j = i + 1;
-            while j < hits.len() && primary(&hits[i], &hits[j]).is_eq() {
-                j += 1;
-            }
-            if j - i > 1 {
-                for h in &hits[i..j] {
-                    if hashes.contains_key(&h.log) {
-                        continue;
-                    }
-                    let col = match columns.entry(h.log.segment) {
-                        std::collections::hash_map::Entry::Occupied(e) => e.into_mut(),
-                        std::collections::hash_map::Entry::Vacant(e) => {
-                            let seg = self.searcher.segment_reader(h.log.segment);
-                            e.insert(seg.fast_fields().u64(schema::KEY_HASH)?)
-                        }
-                    };
-                    hashes.insert(h.log, col.first(h.log.doc).unwrap_or(0));
-                }
-                let group = &mut hits[i..j];
-                group.sort_by(|a, b| {
-                    hashes[&a.log].cmp(&hashes[&b.log]).then(a.span.start_ms.cmp(&b.span.start_ms))
-                });
-                let collide =
-                    group.windows(2).any(|w| w[0].log != w[1].log && hashes[&w[0].log] == hashes[&w[1].log]);
-                if collide {
-                    let mut keys = std::collections::HashMap::new();
-                    for h in group.iter() {
-                        if let std::collections::hash_map::Entry::Vacant(e) = keys.entry(h.log) {
-                            e.insert(self.log(h.log)?.key);
-                        }
-                    }
-                    group.sort_by(|a, b| {
-                        hashes[&a.log]
-                            .cmp(&hashes[&b.log])
-                            .then_with(|| keys[&a.log].cmp(&keys[&b.log]))
-                            .then(a.span.start_ms.cmp(&b.span.start_ms))
-                    });
-                }
-            }
-            i = j;
-        }
-        Ok(())
+        self.scan(&q)
     }
 
     /// Walks every frame matching `query`, and hands each log's matching frames (as a
@@ -507,7 +676,7 @@ impl Searcher {
         let mut docs: Vec<DocId> = Vec::new();
         for (ord, seg) in self.searcher.segment_readers().iter().enumerate() {
             let ord = ord as u32;
-            reader.open(seg, ord, &plan.columns)?;
+            reader.open(seg, (self.split, ord), &plan.columns)?;
             reader.open_places(seg, &plan.place_attributes)?;
             let row = seg.fast_fields().u64(schema::ROW)?;
             let alive = seg.alive_bitset();
@@ -529,7 +698,7 @@ impl Searcher {
                         if alive.is_none_or(|a| a.is_alive(h)) {
                             let series = reader.read_frames(h, &docs, &row, plan);
                             let places = reader.frame_places(&docs);
-                            each(LogRef { segment: ord, doc: h }, &series, &places);
+                            each(LogRef { split: self.split, segment: ord, doc: h }, &series, &places);
                             logs += 1;
                         }
                     }
@@ -537,10 +706,11 @@ impl Searcher {
                     head = this_head;
                     // Outside `only`: on to its next log in this segment, or done with it.
                     if let (Some(only), Some(h)) = (only, this_head) {
-                        if !only.contains(&LogRef { segment: ord, doc: h }) {
+                        if !only.contains(&LogRef { split: self.split, segment: ord, doc: h }) {
                             head = None;
-                            let next = only.range(LogRef { segment: ord, doc: h + 1 }..).next();
-                            match next.filter(|l| l.segment == ord) {
+                            let next =
+                                only.range(LogRef { split: self.split, segment: ord, doc: h + 1 }..).next();
+                            match next.filter(|l| l.split == self.split && l.segment == ord) {
                                 Some(next) => {
                                     doc = scorer.seek(next.doc);
                                     continue;
@@ -795,7 +965,7 @@ impl Searcher {
                     every &= sc.doc() <= end;
                 }
                 if every && alive.is_none_or(|a| a.is_alive(head)) {
-                    out.insert(LogRef { segment: ord as u32, doc: head });
+                    out.insert(LogRef { split: self.split, segment: ord as u32, doc: head });
                 }
                 target = end.saturating_add(1);
             }
@@ -819,7 +989,7 @@ impl Searcher {
                 let head =
                     doc.checked_sub(r).context("index corrupt: a step document before its log document")?;
                 if alive.is_none_or(|a| a.is_alive(head)) {
-                    out.insert(LogRef { segment: ord as u32, doc: head });
+                    out.insert(LogRef { split: self.split, segment: ord as u32, doc: head });
                 }
                 let next =
                     head.saturating_add(n_steps.values.get_val(head) as DocId).saturating_add(1).max(doc + 1);
@@ -836,7 +1006,8 @@ impl Searcher {
 /// Fast-field columns of the segment last read from, kept across logs of one search.
 #[derive(Default)]
 struct ColumnReader {
-    segment: Option<u32>,
+    /// (split, segment) of the columns held.
+    segment: Option<(u32, u32)>,
     t_ms: Option<FastColumn<u64>>,
     n_steps: Option<FastColumn<u64>>,
     columns: Vec<FastColumn<u64>>,
@@ -902,7 +1073,7 @@ impl PlaceSource for IndexPlaces<'_> {
 }
 
 impl ColumnReader {
-    fn open(&mut self, seg: &SegmentReader, ord: u32, columns: &[Column]) -> Result<()> {
+    fn open(&mut self, seg: &SegmentReader, ord: (u32, u32), columns: &[Column]) -> Result<()> {
         if self.segment == Some(ord) {
             return Ok(());
         }
@@ -957,15 +1128,15 @@ impl ColumnReader {
 
     /// Reads the plan's columns over one log and opens its place columns: the series and
     /// what [`ColumnReader::places`] reads places from.
-    fn read_plan(&mut self, s: &Searcher, log: LogRef, plan: &Plan) -> Result<LogSeries> {
+    fn read_plan(&mut self, s: &Part, log: LogRef, plan: &Plan) -> Result<LogSeries> {
         let series = self.read(s, log, &plan.columns)?;
         self.open_places(s.searcher.segment_reader(log.segment), &plan.place_attributes)?;
         Ok(series)
     }
 
-    fn read(&mut self, s: &Searcher, log: LogRef, columns: &[Column]) -> Result<LogSeries> {
+    fn read(&mut self, s: &Part, log: LogRef, columns: &[Column]) -> Result<LogSeries> {
         let seg = s.searcher.segment_reader(log.segment);
-        self.open(seg, log.segment, columns)?;
+        self.open(seg, (log.split, log.segment), columns)?;
         let n = self.n_steps.as_ref().expect("opened").values.get_val(log.doc) as usize;
         let start = u64::from(log.doc) + 1;
         if start as usize + n > seg.max_doc() as usize {

@@ -20,6 +20,8 @@ pub struct IndexStats {
     pub timesteps: u64,
     pub hours: f64,
     pub segments: usize,
+    /// Published splits (`index publish`), beside the current generation.
+    pub published_splits: usize,
     /// Logs per split (`train`, `val`, `test`, or empty).
     pub splits: BTreeMap<String, u64>,
     /// Logs per model that tagged them (the learned tagger's backbone hash; `-` for a
@@ -28,7 +30,7 @@ pub struct IndexStats {
     /// Logs without an HD map: their map tags and map regions are absent.
     pub logs_without_map: u64,
     pub networks: usize,
-    /// Bytes of the generation directory on disk.
+    /// Bytes of the generation directory and the published splits on disk.
     pub disk_bytes: u64,
     /// Fast-field bytes of the attribute x region score columns (and presence columns).
     pub score_bytes: u64,
@@ -66,8 +68,10 @@ pub fn index_stats(dir: &Path) -> Result<IndexStats> {
     super::verify(dir)?;
     let s = Searcher::open(dir)?;
     let m = s.manifest().clone();
-    let searcher = s.tantivy();
-    let logs = indexed_logs(searcher, s.fields())?;
+    let mut logs = BTreeMap::new();
+    for part in s.parts() {
+        logs.extend(indexed_logs(part.tantivy(), s.fields())?);
+    }
     let mut st = IndexStats {
         generation: m.generation.clone(),
         schema_version: m.schema_version,
@@ -76,9 +80,10 @@ pub fn index_stats(dir: &Path) -> Result<IndexStats> {
         logs: logs.len() as u64,
         timesteps: logs.values().map(|l| l.n_steps).sum(),
         hours: logs.values().map(|l| l.duration_ms as f64).sum::<f64>() / 3.6e6,
-        segments: searcher.segment_readers().len(),
+        segments: s.parts().iter().map(|p| p.tantivy().segment_readers().len()).sum(),
+        published_splits: m.splits.len(),
         networks: logs.values().map(|l| &l.network).collect::<std::collections::BTreeSet<_>>().len(),
-        disk_bytes: dir_size(&dir.join(&m.generation)),
+        disk_bytes: dir_size(&dir.join(&m.generation)) + dir_size(&dir.join(super::SPLITS_DIR)),
         ..Default::default()
     };
     for l in logs.values() {
@@ -86,29 +91,32 @@ pub fn index_stats(dir: &Path) -> Result<IndexStats> {
         *st.models.entry(l.model.clone().unwrap_or_else(|| "-".into())).or_default() += 1;
         st.logs_without_map += u64::from(!l.has_map);
     }
-    let usage = searcher.space_usage()?;
-    for seg in usage.segments() {
-        for f in seg.fast_fields().fields() {
-            let bytes = f.total().get_bytes();
-            let name = f.field_name();
-            if name.starts_with("s_") || name.starts_with("p_") {
-                st.score_bytes += bytes;
-            } else if name.starts_with("pl_") || name.starts_with("sdv_") {
-                st.place_bytes += bytes;
-            } else {
-                st.other_fast_bytes += bytes;
+    for part in s.parts() {
+        let searcher = part.tantivy();
+        let usage = searcher.space_usage()?;
+        for seg in usage.segments() {
+            for f in seg.fast_fields().fields() {
+                let bytes = f.total().get_bytes();
+                let name = f.field_name();
+                if name.starts_with("s_") || name.starts_with("p_") {
+                    st.score_bytes += bytes;
+                } else if name.starts_with("pl_") || name.starts_with("sdv_") {
+                    st.place_bytes += bytes;
+                } else {
+                    st.other_fast_bytes += bytes;
+                }
             }
+            st.terms_bytes += seg.termdict().total().get_bytes() + seg.postings().total().get_bytes();
+            st.store_bytes += seg.store().total().get_bytes();
         }
-        st.terms_bytes += seg.termdict().total().get_bytes() + seg.postings().total().get_bytes();
-        st.store_bytes += seg.store().total().get_bytes();
-    }
-    for seg in searcher.segment_readers() {
-        let geom = seg.fast_fields().u64(super::schema::PLACE_WHERE)?;
-        let alive = seg.alive_bitset();
-        st.places += (0..seg.max_doc())
-            .filter(|&d| alive.is_none_or(|a| a.is_alive(d)))
-            .map(|d| u64::from(geom.index.value_row_ids(d).len() as u32))
-            .sum::<u64>();
+        for seg in searcher.segment_readers() {
+            let geom = seg.fast_fields().u64(super::schema::PLACE_WHERE)?;
+            let alive = seg.alive_bitset();
+            st.places += (0..seg.max_doc())
+                .filter(|&d| alive.is_none_or(|a| a.is_alive(d)))
+                .map(|d| u64::from(geom.index.value_row_ids(d).len() as u32))
+                .sum::<u64>();
+        }
     }
     let steps = st.timesteps.max(1) as f64;
     st.score_bytes_per_timestep = st.score_bytes as f64 / steps;
