@@ -21,6 +21,7 @@ mod ros2;
 mod saved_queries;
 mod search;
 mod see_hits;
+mod splits;
 mod sumo_locate;
 mod sumo_network;
 mod sumo_traffic;

@@ -92,7 +92,8 @@ pub struct SplitRef {
     pub shard: Shard,
     pub logs: u64,
     pub steps: u64,
-    /// XXH3-128 of its split manifest: two splits with the same id are the same split.
+    /// What the split holds, hashed ([`SplitManifest::id`]): two splits with the same id
+    /// hold the same logs tagged the same way.
     pub id: String,
 }
 
@@ -163,9 +164,17 @@ impl SplitManifest {
         Ok(serde_json::to_string_pretty(self)?)
     }
 
-    /// Its id: XXH3-128 of its JSON.
+    /// Its id: XXH3-128 of what it holds (shard, tagger, model, schema and the logs with
+    /// their content identities), not of its files, so a shard built again from the same
+    /// logs is the same split even where a no-op commit rewrote tantivy's `meta.json`.
     fn id(&self) -> Result<String> {
-        Ok(format!("{:032x}", twox_hash::XxHash3_128::oneshot(self.to_json()?.as_bytes())))
+        let mut what = serde_json::to_value(self)?;
+        if let Some(o) = what.as_object_mut() {
+            for volatile in ["files", "generation", "roots"] {
+                o.remove(volatile);
+            }
+        }
+        Ok(format!("{:032x}", twox_hash::XxHash3_128::oneshot(serde_json::to_string(&what)?.as_bytes())))
     }
 
     /// The split's directory name in an index that publishes it.
