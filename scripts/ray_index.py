@@ -72,6 +72,8 @@ def main():
     p.add_argument("--bin", default=shutil.which("sdvsearch") or "sdvsearch", help="the sdvsearch binary")
     p.add_argument("--retries", type=int, default=3, help="retries of a failed or killed shard")
     p.add_argument("--cpus-per-task", type=int, default=1, help="CPUs a shard takes (its --jobs)")
+    p.add_argument("--concurrency", type=int, default=0,
+                   help="at most this many shards at a time (default: as many as the cluster runs)")
     p.add_argument("extra", nargs=argparse.REMAINDER, help="after --: more `index build` arguments")
     a = p.parse_args()
     extra = a.extra[1:] if a.extra[:1] == ["--"] else a.extra
@@ -102,13 +104,19 @@ def main():
     task = ray.remote(num_cpus=a.cpus_per_task, max_retries=a.retries, retry_exceptions=True)(build_shard)
     submitted = {}
     pending = []
-    for i in range(a.shards):
-        ref = task.remote(i, a.shards, logs, work, binary, extra, a.cpus_per_task)
-        submitted[ref] = time.monotonic()
-        pending.append(ref)
+    queue = list(range(a.shards))
+
+    def submit():
+        while queue and (a.concurrency <= 0 or len(pending) < a.concurrency):
+            ref = task.remote(queue.pop(0), a.shards, logs, work, binary, extra, a.cpus_per_task)
+            submitted[ref] = time.monotonic()
+            pending.append(ref)
+
+    submit()
     landed, errors = [], []
     while pending:
         done, pending = ray.wait(pending, num_returns=1)
+        submit()
         ref = done[0]
         try:
             r = ray.get(ref)

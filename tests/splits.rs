@@ -117,7 +117,16 @@ fn shards_published_answer_every_saved_query_as_one_index() {
 
     // A shard of another index is not this one's; a half-built split is not published.
     let o = run(&[
-        "index", "build", "--tagger", "track", "--shard", "0/4", "--logs", s(fleet()), "--index", s(&shards[0]),
+        "index",
+        "build",
+        "--tagger",
+        "track",
+        "--shard",
+        "0/4",
+        "--logs",
+        s(fleet()),
+        "--index",
+        s(&shards[0]),
     ]);
     assert_eq!(o.status.code(), Some(2));
     assert!(text(&o).1.contains("holds shard 0/3, not shard 0/4"), "{:?}", text(&o));
@@ -130,7 +139,8 @@ fn shards_published_answer_every_saved_query_as_one_index() {
     // A damaged copy is refused before anything changes.
     let copy = root.join("copy");
     copy_dir(&shards[2], &copy);
-    let gen = fs::read_dir(&copy).unwrap().flatten().find(|e| e.file_name().to_string_lossy().starts_with("gen-"));
+    let gen =
+        fs::read_dir(&copy).unwrap().flatten().find(|e| e.file_name().to_string_lossy().starts_with("gen-"));
     let gen = gen.unwrap().path();
     let victim = fs::read_dir(&gen)
         .unwrap()
@@ -213,7 +223,11 @@ impl RayCluster {
 
 impl Drop for RayCluster {
     fn drop(&mut self) {
-        let _ = Command::new("ray").args(["stop", "--force"]).stdout(Stdio::null()).stderr(Stdio::null()).status();
+        let _ = Command::new("ray")
+            .args(["stop", "--force"])
+            .stdout(Stdio::null())
+            .stderr(Stdio::null())
+            .status();
         let _ = fs::remove_dir_all(&self.temp);
     }
 }
@@ -299,7 +313,11 @@ fn ray_builds_the_shards_and_a_killed_worker_loses_and_duplicates_nothing() {
     let summary: serde_json::Value = serde_json::from_str(stdout.lines().last().unwrap()).unwrap();
     assert!(summary["retried"].as_u64().unwrap() >= 1, "{stdout}");
     let st = stats(&index);
-    assert_eq!((&st["logs"], &st["timesteps"]), (&want["logs"], &want["timesteps"]), "nothing lost or doubled");
+    assert_eq!(
+        (&st["logs"], &st["timesteps"]),
+        (&want["logs"], &want["timesteps"]),
+        "nothing lost or doubled"
+    );
     assert_eq!(st["published_splits"], 4);
     assert_same_answers(&index, &reference);
 

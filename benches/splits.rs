@@ -1,0 +1,139 @@
+//! Search over an index of splits against one merged index of the same documents.
+//!
+//! `cargo bench --bench splits`: 8 splits of 4,000 synthetic logs x 250 timesteps each
+//! (8 x 1,000,000 timesteps; the fleet of `benches/search.rs`, logs numbered on across the
+//! splits), written as finished splits (`write_scored` with a shard), published into one
+//! index (`index publish`: 9 parts, the empty generation and the 8 splits), and published
+//! into a second index that is then merged (`index merge`: one part). Each query of the
+//! search bench runs on both, round robin, the two alternating which goes first; p50/p99
+//! of each and their ratio. The hits of the two must be identical (logs, spans, scores,
+//! order).
+//!
+//! `SDVSEARCH_SPLIT_LOGS=N` sets the logs per split (default 4,000);
+//! `SDVSEARCH_BENCH_DIR=DIR` keeps the indexes there and reuses them on the next run.
+
+#[path = "common/synthetic.rs"]
+mod synthetic;
+
+use std::hint::black_box;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use sdvsearch::index::{
+    index_stats, merge, publish, write_scored, SearchOptions, SearchResult, Searcher, Shard,
+};
+use sdvsearch::labels::Attribute;
+use sdvsearch::query::Plan;
+use synthetic::{generate, QUERIES, STEPS};
+
+const SPLITS: u32 = 8;
+const COMMIT_EVERY: usize = 200;
+const WARMUP: usize = 3;
+const REPS: usize = 30;
+
+fn percentile(mut v: Vec<f64>, q: f64) -> f64 {
+    v.sort_by(f64::total_cmp);
+    v[((v.len() - 1) as f64 * q).round() as usize]
+}
+
+/// The hits as (log key, first frame, end frame, score), in ranked order.
+fn hits(searcher: &Searcher, r: &SearchResult) -> Vec<(String, usize, usize, f32)> {
+    r.hits
+        .iter()
+        .map(|h| (searcher.log(h.log).unwrap().key, h.span.first, h.span.end, h.span.score))
+        .collect()
+}
+
+fn main() {
+    let per_split: usize =
+        std::env::var("SDVSEARCH_SPLIT_LOGS").ok().and_then(|v| v.parse().ok()).unwrap_or(4_000);
+    let temp;
+    let root: PathBuf = match std::env::var_os("SDVSEARCH_BENCH_DIR") {
+        Some(d) => PathBuf::from(d).join(format!("splits-{per_split}")),
+        None => {
+            temp = tempfile::tempdir().unwrap();
+            temp.path().to_path_buf()
+        }
+    };
+    let (parts, merged) = (root.join("parts"), root.join("merged"));
+    let splits: Vec<PathBuf> = (0..SPLITS).map(|s| root.join(format!("split-{s}"))).collect();
+    println!(
+        "{SPLITS} splits of {per_split} logs x {STEPS} timesteps = {} timesteps each, {} in all, at {}",
+        per_split * STEPS,
+        SPLITS as usize * per_split * STEPS,
+        root.display()
+    );
+    if sdvsearch::index::Manifest::read(&merged).unwrap().is_none() {
+        let _ = std::fs::remove_dir_all(&root);
+        let t = Instant::now();
+        for (s, dir) in splits.iter().enumerate() {
+            let logs = (s * per_split..(s + 1) * per_split).map(generate);
+            let shard = Shard { index: s as u32, count: SPLITS };
+            write_scored(dir, "track", Attribute::ALL, logs, COMMIT_EVERY, Some(shard)).unwrap();
+        }
+        println!("writing the splits: {:.1} s (generating the scores included)", t.elapsed().as_secs_f64());
+        let t = Instant::now();
+        publish(&parts, &splits).unwrap();
+        println!("publishing {SPLITS} splits: {:.2} s", t.elapsed().as_secs_f64());
+        publish(&merged, &splits).unwrap();
+        let t = Instant::now();
+        merge(&merged).unwrap();
+        println!("merging {} parts into one: {:.1} s", SPLITS + 1, t.elapsed().as_secs_f64());
+    } else {
+        println!("reusing the indexes there");
+    }
+    for dir in [&parts, &merged] {
+        let st = index_stats(dir).unwrap();
+        println!(
+            "{}: {} logs, {} timesteps, {} parts, {} segments, {:.1} MB = {:.2} B per timestep",
+            dir.file_name().unwrap().to_string_lossy(),
+            st.logs,
+            st.timesteps,
+            st.published_splits + 1,
+            st.segments,
+            st.disk_bytes as f64 / 1e6,
+            st.disk_bytes_per_timestep
+        );
+    }
+
+    let plans: Vec<Plan> =
+        QUERIES.iter().map(|(_, q)| Plan::compile(&sdvsearch::query::parse(q).unwrap())).collect();
+    let open = |d: &Path| Searcher::open(d).unwrap();
+    let (a, b) = (open(&parts), open(&merged));
+    let opts = SearchOptions::default();
+    let mut times = vec![(Vec::new(), Vec::new()); plans.len()];
+    for rep in 0..WARMUP + REPS {
+        for (q, plan) in plans.iter().enumerate() {
+            for which in [rep % 2, 1 - rep % 2] {
+                let t = Instant::now();
+                black_box(if which == 0 { &a } else { &b }.search(plan, &opts).unwrap());
+                let ms = t.elapsed().as_secs_f64() * 1e3;
+                if rep >= WARMUP {
+                    if which == 0 { &mut times[q].0 } else { &mut times[q].1 }.push(ms);
+                }
+            }
+        }
+    }
+    println!(
+        "\n{WARMUP} warm-up + {REPS} timed repetitions per query, round robin, the two indexes alternating; {} threads",
+        rayon::current_num_threads()
+    );
+    println!("| query | splits p50 | splits p99 | merged p50 | merged p99 | p50 ratio | hits | same hits |");
+    println!("|---|---:|---:|---:|---:|---:|---:|---|");
+    for (q, plan) in plans.iter().enumerate() {
+        let (ra, rb) = (a.search(plan, &opts).unwrap(), b.search(plan, &opts).unwrap());
+        let same = hits(&a, &ra) == hits(&b, &rb);
+        let (sa, sb) = (&times[q].0, &times[q].1);
+        let (a50, b50) = (percentile(sa.clone(), 0.5), percentile(sb.clone(), 0.5));
+        println!(
+            "| {} | {a50:.2} ms | {:.2} ms | {b50:.2} ms | {:.2} ms | {:.2}x | {} | {} |",
+            QUERIES[q].0,
+            percentile(sa.clone(), 0.99),
+            percentile(sb.clone(), 0.99),
+            a50 / b50,
+            ra.hits.len(),
+            if same { "yes" } else { "NO" }
+        );
+        assert!(same, "{}: the splits' hits differ from the merged index's", QUERIES[q].0);
+    }
+}
