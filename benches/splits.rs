@@ -7,7 +7,8 @@
 //! into a second index that is then merged (`index merge`: one part). Each query of the
 //! search bench runs on both, round robin, the two alternating which goes first; p50/p99
 //! of each and their ratio. The hits of the two must be identical (logs, spans, scores,
-//! order).
+//! order). The first split alone (an index of 1,000,000 timesteps) runs in the same
+//! round robin: how each query's time grows with the index.
 //!
 //! `SDVSEARCH_SPLIT_LOGS=N` sets the logs per split (default 4,000);
 //! `SDVSEARCH_BENCH_DIR=DIR` keeps the indexes there and reuses them on the next run.
@@ -99,38 +100,46 @@ fn main() {
     let plans: Vec<Plan> =
         QUERIES.iter().map(|(_, q)| Plan::compile(&sdvsearch::query::parse(q).unwrap())).collect();
     let open = |d: &Path| Searcher::open(d).unwrap();
-    let (a, b) = (open(&parts), open(&merged));
+    let indexes = [open(&parts), open(&merged), open(&splits[0])];
+    let (a, b) = (&indexes[0], &indexes[1]);
     let opts = SearchOptions::default();
-    let mut times = vec![(Vec::new(), Vec::new()); plans.len()];
+    // times[q][index]
+    let mut times = vec![vec![Vec::new(); indexes.len()]; plans.len()];
     for rep in 0..WARMUP + REPS {
         for (q, plan) in plans.iter().enumerate() {
-            for which in [rep % 2, 1 - rep % 2] {
+            for k in 0..indexes.len() {
+                // Rotate which goes first.
+                let which = (k + rep) % indexes.len();
                 let t = Instant::now();
-                black_box(if which == 0 { &a } else { &b }.search(plan, &opts).unwrap());
+                black_box(indexes[which].search(plan, &opts).unwrap());
                 let ms = t.elapsed().as_secs_f64() * 1e3;
                 if rep >= WARMUP {
-                    if which == 0 { &mut times[q].0 } else { &mut times[q].1 }.push(ms);
+                    times[q][which].push(ms);
                 }
             }
         }
     }
     println!(
-        "\n{WARMUP} warm-up + {REPS} timed repetitions per query, round robin, the two indexes alternating; {} threads",
+        "\n{WARMUP} warm-up + {REPS} timed repetitions per query, round robin, the three indexes rotating; {} threads",
         rayon::current_num_threads()
     );
-    println!("| query | splits p50 | splits p99 | merged p50 | merged p99 | p50 ratio | hits | same hits |");
+    println!(
+        "| query | {SPLITS} splits p50 / p99 | merged p50 / p99 | splits / merged (p50) | one split ({} timesteps) p50 | merged / one split (p50) | hits | same hits |",
+        per_split * STEPS
+    );
     println!("|---|---:|---:|---:|---:|---:|---:|---|");
     for (q, plan) in plans.iter().enumerate() {
         let (ra, rb) = (a.search(plan, &opts).unwrap(), b.search(plan, &opts).unwrap());
         let same = hits(&a, &ra) == hits(&b, &rb);
-        let (sa, sb) = (&times[q].0, &times[q].1);
-        let (a50, b50) = (percentile(sa.clone(), 0.5), percentile(sb.clone(), 0.5));
+        let p = |k: usize, q50: f64| percentile(times[q][k].clone(), q50);
+        let (a50, b50, c50) = (p(0, 0.5), p(1, 0.5), p(2, 0.5));
         println!(
-            "| {} | {a50:.2} ms | {:.2} ms | {b50:.2} ms | {:.2} ms | {:.2}x | {} | {} |",
+            "| {} | {a50:.2} / {:.2} ms | {b50:.2} / {:.2} ms | {:.2}x | {c50:.3} ms | {:.2}x | {} | {} |",
             QUERIES[q].0,
-            percentile(sa.clone(), 0.99),
-            percentile(sb.clone(), 0.99),
+            p(0, 0.99),
+            p(1, 0.99),
             a50 / b50,
+            b50 / c50,
             ra.hits.len(),
             if same { "yes" } else { "NO" }
         );

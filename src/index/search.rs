@@ -187,15 +187,13 @@ impl Searcher {
             };
             match open_parts(dir, &manifest) {
                 Ok(readers) => {
-                    let parts = readers
-                        .into_iter()
-                        .enumerate()
-                        .map(|(i, (reader, fields))| Part {
-                            split: i as u32,
-                            fields,
-                            searcher: reader.searcher(),
-                        })
-                        .collect();
+                    let mut parts = Vec::with_capacity(readers.len());
+                    for (i, (reader, fields)) in readers.into_iter().enumerate() {
+                        let mut part = Part { split: i as u32, fields, searcher: reader.searcher(), logs: 0 };
+                        // A snapshot's log count is fixed: counted once, not per search.
+                        part.logs = part.kind_log_query().count(&part.searcher)? as u64;
+                        parts.push(part);
+                    }
                     return Ok(Searcher { dir: dir.to_path_buf(), manifest, parts });
                 }
                 Err(e) => last_err = Some(e),
@@ -301,10 +299,14 @@ impl Searcher {
                 );
             }
         }
-        let results = if self.parts.len() == 1 {
-            vec![self.parts[0].search(plan, opts)?]
-        } else {
-            self.parts.par_iter().map(|p| p.search(plan, opts)).collect::<Result<Vec<_>>>()?
+        // Parts without a segment (an empty generation beside published splits) hold
+        // nothing; the others are searched in parallel.
+        let busy: Vec<&Part> =
+            self.parts.iter().filter(|p| !p.searcher.segment_readers().is_empty()).collect();
+        let results = match busy.as_slice() {
+            [] => Vec::new(),
+            [one] => vec![one.search(plan, opts)?],
+            many => many.par_iter().map(|p| p.search(plan, opts)).collect::<Result<Vec<_>>>()?,
         };
         let mut merged = SearchResult {
             hits: Vec::new(),
@@ -500,6 +502,8 @@ pub(crate) struct Part {
     split: u32,
     fields: Fields,
     searcher: tantivy::Searcher,
+    /// Its log documents (counted when opened).
+    logs: u64,
 }
 
 impl Part {
@@ -605,18 +609,22 @@ impl Part {
                     Support::LogsAnd(_) => Some(self.logs_matching(&support)?),
                     _ => None,
                 };
-                self.scan_frames(&*self.frame_query(&frames), plan, only.as_ref(), |log, series, places| {
-                    if without_map.contains(&log) {
-                        return;
-                    }
-                    sparse_frames += series.len() as u64;
-                    let scores = score_frames(plan, series, places, opts.spans.min_score);
-                    if scores.iter().any(|&v| v >= opts.spans.min_score) {
-                        with_hits.push(log);
-                    } else {
-                        keep_near(&mut near.borrow_mut(), log, &scores);
-                    }
-                })?;
+                // No log with every part: nothing to scan.
+                if !only.as_ref().is_some_and(BTreeSet::is_empty) {
+                    let query = self.frame_query(&frames);
+                    self.scan_frames(&*query, plan, only.as_ref(), |log, series, places| {
+                        if without_map.contains(&log) {
+                            return;
+                        }
+                        sparse_frames += series.len() as u64;
+                        let scores = score_frames(plan, series, places, opts.spans.min_score);
+                        if scores.iter().any(|&v| v >= opts.spans.min_score) {
+                            with_hits.push(log);
+                        } else {
+                            keep_near(&mut near.borrow_mut(), log, &scores);
+                        }
+                    })?;
+                }
                 let mut reader = ColumnReader::default();
                 for &log in &with_hits {
                     let series = reader.read_plan(self, log, plan)?;
@@ -676,12 +684,17 @@ impl Part {
         let mut docs: Vec<DocId> = Vec::new();
         for (ord, seg) in self.searcher.segment_readers().iter().enumerate() {
             let ord = ord as u32;
+            let mut scorer = weight.scorer(seg, 1.0)?;
+            let mut doc = scorer.doc();
+            // Columns cost an open that grows with the segment (their codecs' block
+            // tables): only for a segment with a match.
+            if doc == TERMINATED {
+                continue;
+            }
             reader.open(seg, (self.split, ord), &plan.columns)?;
             reader.open_places(seg, &plan.place_attributes)?;
             let row = seg.fast_fields().u64(schema::ROW)?;
             let alive = seg.alive_bitset();
-            let mut scorer = weight.scorer(seg, 1.0)?;
-            let mut doc = scorer.doc();
             let mut head: Option<DocId> = None;
             loop {
                 let this_head = if doc == TERMINATED {
@@ -858,8 +871,7 @@ impl Part {
     }
 
     pub fn num_logs(&self) -> Result<u64> {
-        let q = self.kind_log_query();
-        Ok(q.count(&self.searcher)? as u64)
+        Ok(self.logs)
     }
 
     /// Step documents (timesteps) in the index.
@@ -929,11 +941,15 @@ impl Part {
             .collect::<tantivy::Result<Vec<_>>>()?;
         let mut out = BTreeSet::new();
         for (ord, seg) in self.searcher.segment_readers().iter().enumerate() {
+            let mut scorers =
+                weights.iter().map(|w| w.scorer(seg, 1.0)).collect::<tantivy::Result<Vec<_>>>()?;
+            // A part without a match in the segment decides it before any column is opened.
+            if scorers.iter().any(|sc| sc.doc() == TERMINATED) {
+                continue;
+            }
             let row = seg.fast_fields().u64(schema::ROW)?;
             let n_steps = seg.fast_fields().u64(schema::N_STEPS)?;
             let alive = seg.alive_bitset();
-            let mut scorers =
-                weights.iter().map(|w| w.scorer(seg, 1.0)).collect::<tantivy::Result<Vec<_>>>()?;
             let head_of = |doc: DocId| -> Result<DocId> {
                 doc.checked_sub(row.values.get_val(doc) as DocId)
                     .context("index corrupt: a step document before its log document")

@@ -229,6 +229,19 @@ fn index_files(gen: &Path) -> Result<Vec<String>> {
 pub(crate) fn write_split_manifest(dir: &Path, manifest: &Manifest) -> Result<()> {
     let shard = manifest.shard.context("not a shard index")?;
     let (index, fields) = open_tantivy(dir, &dir.join(&manifest.generation))?;
+    // A split is searched beside many others and never written again: its segments are
+    // merged into one first, so that each costs one segment's per-query overhead.
+    let segments = index.searchable_segment_ids()?;
+    if segments.len() > 1 {
+        let mut writer: tantivy::IndexWriter = index
+            .writer_with_num_threads(1, 32 << 20)
+            .with_context(|| format!("{}: cannot open the split for writing", dir.display()))?;
+        writer
+            .merge(&segments)
+            .wait()
+            .with_context(|| format!("{}: merging the split's segments failed", dir.display()))?;
+        writer.wait_merging_threads().with_context(|| format!("{}: merging failed", dir.display()))?;
+    }
     let reader = index.reader()?;
     let logs: Vec<SplitLog> = indexed_logs(&reader.searcher(), &fields)?
         .into_values()
