@@ -130,11 +130,11 @@ fn main() {
     println!("|---|---:|---:|---:|---:|---:|---:|---|");
     for (q, plan) in plans.iter().enumerate() {
         let (ra, rb) = (a.search(plan, &opts).unwrap(), b.search(plan, &opts).unwrap());
-        let same = hits(&a, &ra) == hits(&b, &rb);
+        let same = hits(a, &ra) == hits(b, &rb);
         let p = |k: usize, q50: f64| percentile(times[q][k].clone(), q50);
         let (a50, b50, c50) = (p(0, 0.5), p(1, 0.5), p(2, 0.5));
         println!(
-            "| {} | {a50:.2} / {:.2} ms | {b50:.2} / {:.2} ms | {:.2}x | {c50:.3} ms | {:.2}x | {} | {} |",
+            "| {} | {a50:.3} / {:.3} ms | {b50:.3} / {:.3} ms | {:.2}x | {c50:.3} ms | {:.2}x | {} | {} |",
             QUERIES[q].0,
             p(0, 0.99),
             p(1, 0.99),

@@ -299,10 +299,17 @@ impl Searcher {
                 );
             }
         }
-        // Parts without a segment (an empty generation beside published splits) hold
-        // nothing; the others are searched in parallel.
-        let busy: Vec<&Part> =
-            self.parts.iter().filter(|p| !p.searcher.segment_readers().is_empty()).collect();
+        // A part whose term dictionaries lack a term the support needs has no hit (nor an
+        // empty generation beside published splits): only the others are searched, in
+        // parallel. Searching a part costs a scorer per segment, and waking the thread
+        // pool more than a query without candidates.
+        let support = plan.support();
+        let mut busy: Vec<&Part> = Vec::with_capacity(self.parts.len());
+        for part in &self.parts {
+            if part.may_match(&support)? {
+                busy.push(part);
+            }
+        }
         let results = match busy.as_slice() {
             [] => Vec::new(),
             [one] => vec![one.search(plan, opts)?],
@@ -313,13 +320,13 @@ impl Searcher {
             logs_in_index: 0,
             logs_evaluated: 0,
             frames_evaluated: 0,
-            support: plan.support(),
+            support,
             near: Vec::new(),
             logs_without_map: 0,
         };
+        merged.logs_in_index = self.num_logs()?;
         for r in results {
             merged.hits.extend(r.hits);
-            merged.logs_in_index += r.logs_in_index;
             merged.logs_evaluated += r.logs_evaluated;
             merged.frames_evaluated += r.frames_evaluated;
             merged.near.extend(r.near);
@@ -872,6 +879,42 @@ impl Part {
 
     pub fn num_logs(&self) -> Result<u64> {
         Ok(self.logs)
+    }
+
+    /// Whether some frame of this part may be in the support: false when a term the
+    /// support needs is in no segment's term dictionary (then the part has no hit). Each
+    /// part of an `And` is checked alone, so true does not mean a frame matches.
+    fn may_match(&self, s: &Support) -> Result<bool> {
+        Ok(match s {
+            Support::All => self.logs > 0,
+            Support::Term(c) => {
+                let term = Term::from_field_text(self.fields.present, &schema::present_term(*c));
+                let mut any = false;
+                for seg in self.searcher.segment_readers() {
+                    if seg.inverted_index(self.fields.present)?.doc_freq(&term)? > 0 {
+                        any = true;
+                        break;
+                    }
+                }
+                any
+            }
+            Support::And(v) | Support::LogsAnd(v) => {
+                for p in v {
+                    if !self.may_match(p)? {
+                        return Ok(false);
+                    }
+                }
+                true
+            }
+            Support::Or(v) | Support::LogsOr(v) => {
+                for p in v {
+                    if self.may_match(p)? {
+                        return Ok(true);
+                    }
+                }
+                false
+            }
+        })
     }
 
     /// Step documents (timesteps) in the index.
