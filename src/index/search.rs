@@ -187,11 +187,31 @@ impl Searcher {
             };
             match open_parts(dir, &manifest) {
                 Ok(readers) => {
+                    let slots: std::collections::HashMap<String, usize> =
+                        Column::all().into_iter().map(|c| (schema::present_term(c), c.slot())).collect();
                     let mut parts = Vec::with_capacity(readers.len());
                     for (i, (reader, fields)) in readers.into_iter().enumerate() {
-                        let mut part = Part { split: i as u32, fields, searcher: reader.searcher(), logs: 0 };
-                        // A snapshot's log count is fixed: counted once, not per search.
+                        let mut part = Part {
+                            split: i as u32,
+                            fields,
+                            searcher: reader.searcher(),
+                            logs: 0,
+                            present: Default::default(),
+                        };
+                        // A snapshot's log count and terms are fixed: read once, not per search.
                         part.logs = part.kind_log_query().count(&part.searcher)? as u64;
+                        part.present = vec![false; Column::COUNT];
+                        for seg in part.searcher.segment_readers() {
+                            let inverted = seg.inverted_index(part.fields.present)?;
+                            let mut terms = inverted.terms().stream()?;
+                            while terms.advance() {
+                                if let Some(&slot) =
+                                    std::str::from_utf8(terms.key()).ok().and_then(|t| slots.get(t))
+                                {
+                                    part.present[slot] = true;
+                                }
+                            }
+                        }
                         parts.push(part);
                     }
                     return Ok(Searcher { dir: dir.to_path_buf(), manifest, parts });
@@ -511,6 +531,9 @@ pub(crate) struct Part {
     searcher: tantivy::Searcher,
     /// Its log documents (counted when opened).
     logs: u64,
+    /// Which columns have a `present` term in some segment, by [`Column::slot`] (read
+    /// when opened).
+    present: Vec<bool>,
 }
 
 impl Part {
@@ -882,22 +905,13 @@ impl Part {
     }
 
     /// Whether some frame of this part may be in the support: false when a term the
-    /// support needs is in no segment's term dictionary (then the part has no hit). Each
+    /// support needs is in none of its segments' term dictionaries (then the part has no
+    /// hit). Each
     /// part of an `And` is checked alone, so true does not mean a frame matches.
     fn may_match(&self, s: &Support) -> Result<bool> {
         Ok(match s {
             Support::All => self.logs > 0,
-            Support::Term(c) => {
-                let term = Term::from_field_text(self.fields.present, &schema::present_term(*c));
-                let mut any = false;
-                for seg in self.searcher.segment_readers() {
-                    if seg.inverted_index(self.fields.present)?.doc_freq(&term)? > 0 {
-                        any = true;
-                        break;
-                    }
-                }
-                any
-            }
+            Support::Term(c) => self.present.get(c.slot()).copied().unwrap_or(false),
             Support::And(v) | Support::LogsAnd(v) => {
                 for p in v {
                     if !self.may_match(p)? {
