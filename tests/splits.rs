@@ -151,9 +151,23 @@ fn shards_published_answer_every_saved_query_as_one_index() {
     let mut bytes = fs::read(&victim).unwrap();
     bytes[0] ^= 0x40;
     fs::write(&victim, bytes).unwrap();
-    let o = run(&["index", "publish", "--index", s(&index), s(&copy)]);
+    // Publishing an id already there reads nothing, so the damage shows where the split is
+    // new: an index holding the other two shards.
+    let (out, _) = text(&run(&["index", "publish", "--index", s(&index), s(&copy)]));
+    assert!(out.contains("published 0 splits (0 replaced, 1 already there)"), "{out}");
+    let partial = root.join("partial");
+    ok(&["index", "publish", "--index", s(&partial), s(&shards[0]), s(&shards[1])]);
+    let o = run(&["index", "publish", "--index", s(&partial), s(&copy)]);
     assert_eq!(o.status.code(), Some(2));
     assert!(text(&o).1.contains("does not match the split manifest"), "{:?}", text(&o));
+    assert_eq!(stats(&partial)["published_splits"], 2);
+    let leftovers: Vec<_> = fs::read_dir(partial.join("splits"))
+        .unwrap()
+        .flatten()
+        .map(|e| e.file_name().to_string_lossy().into_owned())
+        .filter(|n| n.starts_with('.'))
+        .collect();
+    assert!(leftovers.is_empty(), "{leftovers:?}");
     assert_same_answers(&index, &reference);
 
     // Merged into one generation: the same answers, and the splits gone.

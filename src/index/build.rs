@@ -394,6 +394,9 @@ struct Job {
     mtime_ns: u64,
     /// The index holds an older version of it.
     replaces: bool,
+    /// Its content identity, where the build has read it already (to pick its shard or to
+    /// match it against logs gone from their paths).
+    content_id: Option<String>,
 }
 
 /// What a worker hands the writer for one log.
@@ -432,23 +435,18 @@ fn build_into(
             };
             match existing.get(&key) {
                 Some(old) if old.file_size == size && old.mtime_ns == mtime_ns => report.unchanged += 1,
-                old => jobs.push(Job { path, key, size, mtime_ns, replaces: old.is_some() }),
+                old => {
+                    jobs.push(Job { path, key, size, mtime_ns, replaces: old.is_some(), content_id: None })
+                }
             }
         }
     }
     // A shard's logs: those whose content identity hashes to it. One whose identity
     // cannot be read goes by its path, so exactly one shard reports it.
-    let mut content_ids: HashMap<PathBuf, String> = HashMap::new();
     if let Some(shard) = opts.shard {
-        jobs.retain(|job: &Job| {
-            let mine = match crate::log::identity::content_id(&job.path) {
-                Ok(id) => {
-                    let mine = shard.holds(&id);
-                    content_ids.insert(job.path.clone(), id);
-                    mine
-                }
-                Err(_) => shard.holds(&job.key),
-            };
+        jobs.retain_mut(|job: &mut Job| {
+            job.content_id = crate::log::identity::content_id(&job.path).ok();
+            let mine = shard.holds(job.content_id.as_deref().unwrap_or(&job.key));
             if !mine {
                 report.other_shards += 1;
                 if job.replaces {
@@ -481,17 +479,14 @@ fn build_into(
     // the index's own columns, and its stored embeddings renamed; nothing is tagged.
     let mut moves = Vec::new();
     if gone.iter().chain(&elsewhere).any(|g| !g.content_id.is_empty()) {
-        jobs.retain(|job: &Job| {
+        jobs.retain_mut(|job: &mut Job| {
             if job.replaces {
                 return true;
             }
-            let id = match content_ids.get(&job.path) {
-                Some(id) => id.clone(),
-                None => match crate::log::identity::content_id(&job.path) {
-                    Ok(id) => id,
-                    Err(_) => return true,
-                },
-            };
+            if job.content_id.is_none() {
+                job.content_id = crate::log::identity::content_id(&job.path).ok();
+            }
+            let Some(id) = job.content_id.as_deref() else { return true };
             let same = |g: &&IndexedLog| g.content_id == id && g.file_size == job.size;
             let old = match gone.iter().position(same) {
                 Some(i) => gone.swap_remove(i),
@@ -543,15 +538,15 @@ fn build_into(
         scope.spawn(|| {
             pool.install(|| {
                 jobs.into_par_iter().for_each_with(tx, |tx, job| {
-                    let Job { path, key, size, mtime_ns, replaces } = job;
                     let t0 = Instant::now();
+                    let (path, replaces) = (job.path.clone(), job.replaces);
                     let keep = opts.keep_embeddings.then_some(dir);
                     let read = ReadOptions {
                         lidar_topic: opts.lidar_topic.clone(),
                         frames: opts.frames.clone(),
                         ..tagger.read_options()
                     };
-                    let out = tag_log(&path, key, size, mtime_ns, tagger, &tagger_name, &fields, keep, &read)
+                    let out = tag_log(job, tagger, &tagger_name, &fields, keep, &read)
                         .map(|(ops, steps, skipped)| (ops, steps, skipped, replaces));
                     let _ = tx.send((path, out, t0.elapsed().as_secs_f64()));
                 });
@@ -619,18 +614,16 @@ pub fn embeddings_path(dir: &Path, key: &str) -> PathBuf {
 /// Reads, tags and pools one log, and turns it into the batch that replaces it. With
 /// `keep` (the index directory), writes the log's stored embeddings there first
 /// (through a temporary file, so a killed build leaves the old file or none).
-#[allow(clippy::too_many_arguments)]
 fn tag_log(
-    path: &Path,
-    key: String,
-    size: u64,
-    mtime_ns: u64,
+    job: Job,
     tagger: &dyn Tagger,
     tagger_name: &str,
     fields: &Fields,
     keep: Option<&Path>,
     read: &ReadOptions,
 ) -> Result<(Vec<UserOperation>, u64, crate::tagger::Skipped)> {
+    let Job { path, key, size, mtime_ns, content_id, .. } = job;
+    let path = path.as_path();
     let log = read_log(path, read)?;
     let skipped = tagger.skipped(&log);
     // Each batch of frames is pooled as it comes: the grids of a whole log are never held.
@@ -684,8 +677,11 @@ fn tag_log(
         model: tagger.model_for(&log),
         has_map: log.map.is_some(),
         tracks: Vec::new(),
-        content_id: crate::log::identity::content_id(path)
-            .with_context(|| format!("{}: cannot read its content identity", path.display()))?,
+        content_id: match content_id {
+            Some(id) => id,
+            None => crate::log::identity::content_id(path)
+                .with_context(|| format!("{}: cannot read its content identity", path.display()))?,
+        },
     };
     Ok((log_operations(fields, &meta, &times_ms, &scores)?, scores.len() as u64, skipped))
 }

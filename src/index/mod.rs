@@ -152,17 +152,24 @@ impl Manifest {
 
     /// Replaces the manifest atomically (write a temporary file, sync, rename, sync dir).
     fn write(&self, dir: &Path) -> Result<()> {
-        let path = Manifest::path(dir);
-        let tmp = dir.join(format!(".{MANIFEST}.partial"));
-        let mut f = File::create(&tmp).with_context(|| format!("{}: cannot create", tmp.display()))?;
-        f.write_all(serde_json::to_string_pretty(self)?.as_bytes())?;
-        f.sync_all()?;
-        fs::rename(&tmp, &path).with_context(|| format!("{}: cannot replace", path.display()))?;
-        if let Ok(d) = File::open(dir) {
-            let _ = d.sync_all();
-        }
-        Ok(())
+        write_atomic(&Manifest::path(dir), serde_json::to_string_pretty(self)?.as_bytes())
     }
+}
+
+/// Replaces a file atomically: writes a hidden `.NAME.partial` beside it, syncs it, renames
+/// it into place and syncs the directory.
+fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
+    let dir = path.parent().context("a file in a directory")?;
+    let name = path.file_name().context("a file name")?.to_string_lossy();
+    let tmp = dir.join(format!(".{name}.partial"));
+    let mut f = File::create(&tmp).with_context(|| format!("{}: cannot create", tmp.display()))?;
+    f.write_all(bytes).with_context(|| format!("{}: cannot write", tmp.display()))?;
+    f.sync_all()?;
+    fs::rename(&tmp, path).with_context(|| format!("{}: cannot replace", path.display()))?;
+    if let Ok(d) = File::open(dir) {
+        let _ = d.sync_all();
+    }
+    Ok(())
 }
 
 /// The generation directory name for number `n`.

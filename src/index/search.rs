@@ -196,10 +196,13 @@ impl Searcher {
                             fields,
                             searcher: reader.searcher(),
                             logs: 0,
+                            mapless_logs: 0,
                             present: Default::default(),
                         };
-                        // A snapshot's log count and terms are fixed: read once, not per search.
+                        // A snapshot's log counts and terms are fixed: read once, not per
+                        // search.
                         part.logs = part.kind_log_query().count(&part.searcher)? as u64;
+                        part.mapless_logs = part.no_map_query().count(&part.searcher)? as u64;
                         part.present = vec![false; Column::COUNT];
                         for seg in part.searcher.segment_readers() {
                             let inverted = seg.inverted_index(part.fields.present)?;
@@ -305,10 +308,7 @@ impl Searcher {
         use rayon::prelude::*;
         self.check(plan)?;
         if !plan.map_needs.is_empty() {
-            let mut without = 0;
-            for part in &self.parts {
-                without += part.logs_without_map(plan)?.len() as u64;
-            }
+            let without: u64 = self.parts.iter().map(|p| p.mapless_logs).sum();
             let all = self.num_logs()?;
             if without > 0 && without == all {
                 bail!(
@@ -324,12 +324,7 @@ impl Searcher {
         // parallel. Searching a part costs a scorer per segment, and waking the thread
         // pool more than a query without candidates.
         let support = plan.support();
-        let mut busy: Vec<&Part> = Vec::with_capacity(self.parts.len());
-        for part in &self.parts {
-            if part.may_match(&support)? {
-                busy.push(part);
-            }
-        }
+        let busy: Vec<&Part> = self.parts.iter().filter(|p| p.may_match(&support)).collect();
         let results = match busy.as_slice() {
             [] => Vec::new(),
             [one] => vec![one.search(plan, opts)?],
@@ -529,8 +524,9 @@ pub(crate) struct Part {
     split: u32,
     fields: Fields,
     searcher: tantivy::Searcher,
-    /// Its log documents (counted when opened).
+    /// Its log documents, and those of logs without an HD map (counted when opened).
     logs: u64,
+    mapless_logs: u64,
     /// Which columns have a `present` term in some segment, by [`Column::slot`] (read
     /// when opened).
     present: Vec<bool>,
@@ -689,14 +685,18 @@ impl Part {
     /// The logs without an HD map, where the plan reads the map (else none): they have
     /// no map tags or map regions to search.
     fn logs_without_map(&self, plan: &Plan) -> Result<BTreeSet<LogRef>> {
-        if plan.map_needs.is_empty() {
+        if plan.map_needs.is_empty() || self.mapless_logs == 0 {
             return Ok(BTreeSet::new());
         }
-        let q = TermQuery::new(
+        self.scan(&self.no_map_query())
+    }
+
+    /// The log documents of logs without an HD map (the term is on log documents only).
+    fn no_map_query(&self) -> TermQuery {
+        TermQuery::new(
             Term::from_field_text(self.fields.present, schema::NO_MAP_TERM),
             IndexRecordOption::Basic,
-        );
-        self.scan(&q)
+        )
     }
 
     /// Walks every frame matching `query`, and hands each log's matching frames (as a
@@ -906,29 +906,14 @@ impl Part {
 
     /// Whether some frame of this part may be in the support: false when a term the
     /// support needs is in none of its segments' term dictionaries (then the part has no
-    /// hit). Each
-    /// part of an `And` is checked alone, so true does not mean a frame matches.
-    fn may_match(&self, s: &Support) -> Result<bool> {
-        Ok(match s {
+    /// hit). Each part of an `And` is checked alone, so true does not mean a frame matches.
+    fn may_match(&self, s: &Support) -> bool {
+        match s {
             Support::All => self.logs > 0,
             Support::Term(c) => self.present.get(c.slot()).copied().unwrap_or(false),
-            Support::And(v) | Support::LogsAnd(v) => {
-                for p in v {
-                    if !self.may_match(p)? {
-                        return Ok(false);
-                    }
-                }
-                true
-            }
-            Support::Or(v) | Support::LogsOr(v) => {
-                for p in v {
-                    if self.may_match(p)? {
-                        return Ok(true);
-                    }
-                }
-                false
-            }
-        })
+            Support::And(v) | Support::LogsAnd(v) => v.iter().all(|p| self.may_match(p)),
+            Support::Or(v) | Support::LogsOr(v) => v.iter().any(|p| self.may_match(p)),
+        }
     }
 
     /// Step documents (timesteps) in the index.

@@ -8,7 +8,8 @@
 //!   same split; a killed run leaves no split manifest, and the next run goes on from its
 //!   last commit.
 //! - `index publish` copies finished splits into an index (`splits/<name>/`, the split
-//!   manifest beside it as `<name>.json`) after checking every file's checksum, and lists
+//!   manifest beside it as `<name>.json`), checking every file's checksum as it copies
+//!   (a split already published, by id, is neither read nor copied again), and lists
 //!   them in the index manifest, replaced by one atomic rename: a split replaces the
 //!   index's split of the same shard, a published split is never written again, and no log
 //!   is in two parts of the index. A search opens the current generation and every split
@@ -28,8 +29,8 @@ use serde::{Deserialize, Serialize};
 
 use super::build::indexed_logs;
 use super::{
-    generation_name, generation_number, open_tantivy, schema, DirLock, Manifest, EMBEDDINGS_DIR, FORMAT,
-    SPLITS_DIR,
+    generation_name, generation_number, open_tantivy, schema, write_atomic, DirLock, Manifest,
+    EMBEDDINGS_DIR, FORMAT, SPLITS_DIR,
 };
 
 /// The split manifest's file name in a split's directory.
@@ -192,8 +193,8 @@ pub(crate) fn is_split_name(name: &str) -> bool {
             && id.bytes().all(|b| b.is_ascii_hexdigit()))
 }
 
-/// XXH3-128 of a file's bytes, and its length.
-fn file_checksum(path: &Path) -> Result<(u64, String)> {
+/// Reads a file through, writing its bytes to `copy` when given: its length and XXH3-128.
+fn checksum_copy(path: &Path, mut copy: Option<&mut File>) -> Result<(u64, String)> {
     let mut f = File::open(path).with_context(|| format!("{}: cannot open", path.display()))?;
     let mut hasher = twox_hash::XxHash3_128::new();
     let mut buf = vec![0u8; 1 << 20];
@@ -204,6 +205,9 @@ fn file_checksum(path: &Path) -> Result<(u64, String)> {
             break;
         }
         hasher.write(&buf[..n]);
+        if let Some(out) = copy.as_deref_mut() {
+            out.write_all(&buf[..n]).with_context(|| format!("copying {}", path.display()))?;
+        }
         bytes += n as u64;
     }
     Ok((bytes, format!("{:032x}", hasher.finish_128())))
@@ -251,7 +255,7 @@ pub(crate) fn write_split_manifest(dir: &Path, manifest: &Manifest) -> Result<()
     let files = index_files(&gen)?
         .into_iter()
         .map(|name| {
-            let (bytes, xxh3) = file_checksum(&gen.join(&name))?;
+            let (bytes, xxh3) = checksum_copy(&gen.join(&name), None)?;
             Ok(SplitFile { name, bytes, xxh3 })
         })
         .collect::<Result<_>>()?;
@@ -282,20 +286,6 @@ pub(crate) fn retract_split_manifest(dir: &Path) -> Result<()> {
         Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(()),
         Err(e) => Err(e).with_context(|| format!("{}: cannot remove", path.display())),
     }
-}
-
-/// Writes a file under a hidden name, syncs it and renames it into place.
-fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
-    let dir = path.parent().context("a file in a directory")?;
-    let tmp = dir.join(format!(".{}.partial", path.file_name().context("a file name")?.to_string_lossy()));
-    let mut f = File::create(&tmp).with_context(|| format!("{}: cannot create", tmp.display()))?;
-    f.write_all(bytes).with_context(|| format!("{}: cannot write", tmp.display()))?;
-    f.sync_all()?;
-    fs::rename(&tmp, path).with_context(|| format!("{}: cannot replace", path.display()))?;
-    if let Ok(d) = File::open(dir) {
-        let _ = d.sync_all();
-    }
-    Ok(())
 }
 
 /// What `index publish` did.
@@ -338,20 +328,6 @@ pub fn publish(dir: &Path, splits: &[PathBuf]) -> Result<PublishReport> {
             );
         }
         let manifest = SplitManifest::read(&path)?;
-        let gen = s.join(&manifest.generation);
-        for f in &manifest.files {
-            let (bytes, xxh3) = file_checksum(&gen.join(&f.name))?;
-            if bytes != f.bytes || xxh3 != f.xxh3 {
-                bail!(
-                    "{}: does not match the split manifest ({} bytes, expected {}; checksum {}): the split is \
-                     damaged or incompletely copied; build the shard again",
-                    gen.join(&f.name).display(),
-                    bytes,
-                    f.bytes,
-                    if xxh3 == f.xxh3 { "matches" } else { "differs" }
-                );
-            }
-        }
         if let Some(other) = incoming.iter().find(|i| i.manifest.shard == manifest.shard) {
             bail!("{} and {} are both shard {}", other.dir.display(), s.display(), manifest.shard);
         }
@@ -444,8 +420,8 @@ pub fn publish(dir: &Path, splits: &[PathBuf]) -> Result<PublishReport> {
     }
 
     let mut report = PublishReport::default();
-    let mut keep: Vec<super::split::SplitRef> = Vec::new();
-    let mut replaced: Vec<super::split::SplitRef> = Vec::new();
+    let mut keep: Vec<SplitRef> = Vec::new();
+    let mut replaced: Vec<SplitRef> = Vec::new();
     for old in &manifest.splits {
         match incoming.iter().find(|i| i.manifest.shard == old.shard) {
             Some(i) if i.id == old.id => {
@@ -494,23 +470,23 @@ pub fn publish(dir: &Path, splits: &[PathBuf]) -> Result<PublishReport> {
         }
     }
 
-    // Copy the new splits in under hidden names, then give them their names.
+    // Copy the new splits in under hidden names, each file checked against its split
+    // manifest as it is copied (a damaged or half-copied split is refused, and nothing of
+    // this publish stays); then give them their names.
     fs::create_dir_all(&splits_dir).with_context(|| format!("{}: cannot create", splits_dir.display()))?;
+    let staged = |i: &Incoming| splits_dir.join(format!(".{}.partial", i.name));
     for i in &new {
-        let from = i.dir.join(&i.manifest.generation);
-        let tmp = splits_dir.join(format!(".{}.partial", i.name));
-        let _ = fs::remove_dir_all(&tmp);
-        fs::create_dir_all(&tmp).with_context(|| format!("{}: cannot create", tmp.display()))?;
-        for f in &i.manifest.files {
-            let to = tmp.join(&f.name);
-            fs::copy(from.join(&f.name), &to).with_context(|| {
-                format!("{}: cannot copy to {}", from.join(&f.name).display(), to.display())
-            })?;
-            File::open(&to)?.sync_all()?;
+        if let Err(e) = stage(i, &staged(i)) {
+            for i in &new {
+                let _ = fs::remove_dir_all(staged(i));
+            }
+            return Err(e);
         }
+    }
+    for i in &new {
         let target = splits_dir.join(&i.name);
         let _ = fs::remove_dir_all(&target);
-        fs::rename(&tmp, &target).with_context(|| format!("{}: cannot rename", tmp.display()))?;
+        fs::rename(staged(i), &target).with_context(|| format!("{}: cannot rename", staged(i).display()))?;
         write_atomic(&splits_dir.join(format!("{}.json", i.name)), i.manifest.to_json()?.as_bytes())?;
         // Stored embeddings come along, for `index retag` after `index merge`.
         let emb = i.dir.join(EMBEDDINGS_DIR);
@@ -566,6 +542,31 @@ pub fn publish(dir: &Path, splits: &[PathBuf]) -> Result<PublishReport> {
     report.logs = manifest.splits.iter().map(|s| s.logs).sum();
     report.steps = manifest.splits.iter().map(|s| s.steps).sum();
     Ok(report)
+}
+
+/// Copies a split's tantivy files into `to` (created afresh), checking each against the
+/// split manifest's size and checksum as it is copied.
+fn stage(i: &Incoming, to: &Path) -> Result<()> {
+    let _ = fs::remove_dir_all(to);
+    fs::create_dir_all(to).with_context(|| format!("{}: cannot create", to.display()))?;
+    let from = i.dir.join(&i.manifest.generation);
+    for f in &i.manifest.files {
+        let (src, dst) = (from.join(&f.name), to.join(&f.name));
+        let mut out = File::create(&dst).with_context(|| format!("{}: cannot create", dst.display()))?;
+        let (bytes, xxh3) = checksum_copy(&src, Some(&mut out))?;
+        if bytes != f.bytes || xxh3 != f.xxh3 {
+            bail!(
+                "{}: does not match the split manifest ({} bytes, expected {}; checksum {}): the split is \
+                 damaged or incompletely copied; build the shard again",
+                src.display(),
+                bytes,
+                f.bytes,
+                if xxh3 == f.xxh3 { "matches" } else { "differs" }
+            );
+        }
+        out.sync_all().with_context(|| format!("{}: cannot sync", dst.display()))?;
+    }
+    Ok(())
 }
 
 /// Removes what `splits/` holds beside the manifest's splits (replaced splits, and what a
