@@ -46,8 +46,16 @@ for ((b = 0; b < BATCHES; b++)); do
     [ -f "$frames" ] && { [ -z "$noisy" ] || [ -f "$noisy" ]; } && continue
     logs="$OUT/.logs-$name-s$s"
     rm -rf "$logs"
+    # Exit status 2: some logs failed (each named above); the batch keeps the others.
+    rc=0
     "$BIN" sim --network "$KIND" --networks "$NETWORKS" --logs "$LOGS" --seed "$s" --out "$logs" \
-        --only-splits train,val "$@"
+        --only-splits train,val "$@" || rc=$?
+    [ "$rc" -eq 0 ] || [ "$rc" -eq 2 ] || exit "$rc"
+    if [ -z "$(find "$logs" -name '*.mcap' -print -quit)" ]; then
+        echo "batch $name-s$s: no log was simulated; skipped" >&2
+        rm -rf "$logs"
+        continue
+    fi
     [ -f "$frames" ] || "$BIN" rasterize --logs "$logs/train" "$logs/val" --out "$frames"
     if [ -n "$noisy" ] && [ ! -f "$noisy" ]; then
         # shellcheck disable=SC2086

@@ -170,6 +170,14 @@ fn bad_input_gets_one_line_errors_and_exit_code_2() {
         (vec!["sim".into(), "--seconds=-3".into()], "--seconds"),
         (vec!["sim".into(), "--only-splits".into(), "train,holdout".into()], "holdout"),
         (
+            vec!["sim".into(), "--vehicle-density".into(), "500".into()],
+            "--vehicle-density must be within [0, 140]",
+        ),
+        (
+            vec!["sim".into(), "--parked-fraction".into(), "NaN".into()],
+            "--parked-fraction must be within [0, 1]",
+        ),
+        (
             vec![
                 "sim".into(),
                 "--network".into(),

@@ -7,7 +7,7 @@ use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
-use crate::util::{fleet, fleet_index, fresh, ok, run, s, text};
+use crate::util::{bin, fleet, fleet_index, fresh, ok, run, s, text};
 
 /// The names of the repository's saved queries.
 fn saved_queries() -> Vec<String> {
@@ -25,10 +25,19 @@ fn saved_queries() -> Vec<String> {
 /// Every saved query's hits on an index, as `--json` prints them (hits, spans, scores,
 /// places, in ranked order).
 fn answers(index: &Path) -> Vec<(String, String)> {
+    answers_with(index, &[])
+}
+
+/// [`answers`], with environment variables set.
+fn answers_with(index: &Path, env: &[(&str, &str)]) -> Vec<(String, String)> {
     saved_queries()
         .into_iter()
         .map(|q| {
-            let o = run(&["--saved", &q, "--json", "--limit", "1000", "--index", s(index)]);
+            let o = bin()
+                .args(["--saved", &q, "--json", "--limit", "1000", "--index", s(index)])
+                .envs(env.iter().copied())
+                .output()
+                .unwrap();
             let (out, err) = text(&o);
             assert!(matches!(o.status.code(), Some(0 | 1)), "{q}: {err}");
             (q, out)
@@ -73,6 +82,21 @@ fn build_shard(dir: &Path, i: u32, n: u32) -> String {
 fn added(report: &str) -> u64 {
     let at = report.find(" added").unwrap_or_else(|| panic!("{report}"));
     report[..at].rsplit(' ').next().unwrap().parse().unwrap()
+}
+
+/// A part's search runs in chunks of whole logs in parallel; cut into a chunk per log (the
+/// fleet's index is one chunk by default), every saved query gives the same answer.
+#[test]
+fn a_search_in_chunks_answers_as_one_pass() {
+    let reference = answers(fleet_index());
+    assert!(reference.iter().any(|(_, a)| !a.trim().is_empty()), "the fleet has hits");
+    for threads in ["1", "3"] {
+        let got =
+            answers_with(fleet_index(), &[("SDVSEARCH_SEARCH_CHUNK", "1"), ("RAYON_NUM_THREADS", threads)]);
+        for ((q, want), (_, have)) in reference.iter().zip(&got) {
+            assert_eq!(have, want, "saved query {q} in chunks of a log on {threads} threads");
+        }
+    }
 }
 
 #[test]

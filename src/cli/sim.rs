@@ -55,6 +55,13 @@ pub struct SimArgs {
     /// Seconds of traffic simulated before each log starts.
     #[arg(long, default_value_t = 60.0)]
     warmup: f64,
+    /// Moving vehicles per km of vehicle lane when recording starts (12 is busy city
+    /// traffic; SUMO's junctions start to lock up above about 20 on some networks).
+    #[arg(long, default_value_t = 12.0, value_name = "PER_KM")]
+    vehicle_density: f64,
+    /// Share of kerb-side parking slots near the SDV's route that hold a parked vehicle.
+    #[arg(long, default_value_t = 0.45, value_name = "SHARE")]
+    parked_fraction: f64,
 }
 
 pub fn run(args: SimArgs) -> Result<Outcome> {
@@ -84,6 +91,17 @@ pub fn run(args: SimArgs) -> Result<Outcome> {
     cfg.single_network_split = args.split;
     cfg.write.compression = compression;
     cfg.warmup_s = args.warmup;
+    if !(args.vehicle_density.is_finite() && (0.0..=140.0).contains(&args.vehicle_density)) {
+        bail!(
+            "--vehicle-density must be within [0, 140] vehicles per km (jam density), got {}",
+            args.vehicle_density
+        );
+    }
+    if !(0.0..=1.0).contains(&args.parked_fraction) {
+        bail!("--parked-fraction must be within [0, 1], got {}", args.parked_fraction);
+    }
+    cfg.vehicle_density_per_km = args.vehicle_density;
+    cfg.parked_fraction = args.parked_fraction;
     if !(1..=16).contains(&args.sdvs_per_run) {
         bail!("--sdvs-per-run must be within [1, 16], got {}", args.sdvs_per_run);
     }

@@ -600,34 +600,38 @@ impl Part {
     fn search(&self, plan: &Plan, opts: &SearchOptions) -> Result<SearchResult> {
         let without_map = self.logs_without_map(plan)?;
         let support = plan.support();
-        let mut hits = Vec::new();
-        let mut frames_evaluated = 0u64;
-        // The logs that came closest, at no extra cost: their scores are at hand.
-        let near = std::cell::RefCell::new(Vec::new());
-        let mut add = |log: LogRef, series: &LogSeries, places: &dyn PlaceSource, hits: &mut Vec<Hit>| {
+        // Every candidate log is scored in one chunk of the part (whole logs, in parallel):
+        // `add` scores one and keeps its hits.
+        let add = |found: &mut Found, log: LogRef, series: &LogSeries, places: &dyn PlaceSource| {
             if without_map.contains(&log) {
                 return;
             }
             let (scores, held) = score_and_hold(plan, series, places, opts.spans.min_score);
-            keep_near(&mut near.borrow_mut(), log, &scores);
-            let found = spans_held(&scores, held.as_deref(), series, opts.spans);
-            let log_score = found.iter().map(|s| s.score).fold(0.0, f32::max);
-            let n = found.len();
-            hits.extend(found.into_iter().map(|span| Hit { log, span, log_score, log_spans: n }));
-            frames_evaluated += series.len() as u64;
+            // The logs that came closest, at no extra cost: their scores are at hand.
+            keep_near(&mut found.near, log, &scores);
+            let spans = spans_held(&scores, held.as_deref(), series, opts.spans);
+            let log_score = spans.iter().map(|s| s.score).fold(0.0, f32::max);
+            let n = spans.len();
+            found.hits.extend(spans.into_iter().map(|span| Hit { log, span, log_score, log_spans: n }));
+            found.frames += series.len() as u64;
         };
         let sparse = plan.sparse_frames().filter(|s| s.is_frame_level() && *s != Support::All);
-        let mut sparse_frames = 0u64;
-        let logs_evaluated =
+        let found: Vec<Found> =
             if runs_on_support_frames(plan) && support.is_frame_level() && support != Support::All {
-                self.scan_frames(&*self.frame_query(&support), plan, None, |log, series, places| {
-                    add(log, series, places, &mut hits)
+                let weight = self.weight(&*self.frame_query(&support))?;
+                let chunks = self.chunks(&*weight)?;
+                run_chunks(&chunks, |chunk| {
+                    let mut found = Found::default();
+                    found.logs = self.scan_frames(&*weight, chunk, plan, None, |log, series, places| {
+                        add(&mut found, log, series, places)
+                    })?;
+                    Ok(found)
                 })?
             } else if let Some(frames) = sparse {
                 // Temporal operators on operands that are 0 outside their terms: the frames
                 // of the terms alone say which logs have a hit (Plan::sparse_frames); only
                 // those logs are read whole, for their exact spans.
-                let mut with_hits = Vec::new();
+                //
                 // A log-level support (`a THEN b`: logs with both) narrows the logs first,
                 // by leapfrogging its parts' postings: a part without a match leaves no
                 // log to scan, whatever the index's size.
@@ -635,51 +639,106 @@ impl Part {
                     Support::LogsAnd(_) => Some(self.logs_matching(&support)?),
                     _ => None,
                 };
-                // No log with every part: nothing to scan.
-                if !only.as_ref().is_some_and(BTreeSet::is_empty) {
-                    let query = self.frame_query(&frames);
-                    self.scan_frames(&*query, plan, only.as_ref(), |log, series, places| {
-                        if without_map.contains(&log) {
-                            return;
+                if only.as_ref().is_some_and(BTreeSet::is_empty) {
+                    // No log with every part: nothing to scan.
+                    Vec::new()
+                } else {
+                    let weight = self.weight(&*self.frame_query(&frames))?;
+                    let chunks = self.chunks(&*weight)?;
+                    run_chunks(&chunks, |chunk| {
+                        let mut found = Found::default();
+                        let mut with_hits = Vec::new();
+                        let mut sparse_frames = 0u64;
+                        self.scan_frames(&*weight, chunk, plan, only.as_ref(), |log, series, places| {
+                            if without_map.contains(&log) {
+                                return;
+                            }
+                            sparse_frames += series.len() as u64;
+                            let scores = score_frames(plan, series, places, opts.spans.min_score);
+                            if scores.iter().any(|&v| v >= opts.spans.min_score) {
+                                with_hits.push(log);
+                            } else {
+                                keep_near(&mut found.near, log, &scores);
+                            }
+                        })?;
+                        let mut reader = ColumnReader::default();
+                        for &log in &with_hits {
+                            let series = reader.read_plan(self, log, plan)?;
+                            let places = reader.places(&series, log);
+                            add(&mut found, log, &series, &places);
                         }
-                        sparse_frames += series.len() as u64;
-                        let scores = score_frames(plan, series, places, opts.spans.min_score);
-                        if scores.iter().any(|&v| v >= opts.spans.min_score) {
-                            with_hits.push(log);
-                        } else {
-                            keep_near(&mut near.borrow_mut(), log, &scores);
-                        }
-                    })?;
+                        found.frames += sparse_frames;
+                        found.logs = with_hits.len() as u64;
+                        Ok(found)
+                    })?
                 }
-                let mut reader = ColumnReader::default();
-                for &log in &with_hits {
-                    let series = reader.read_plan(self, log, plan)?;
-                    let places = reader.places(&series, log);
-                    add(log, &series, &places, &mut hits);
-                }
-                with_hits.len() as u64
             } else {
-                let mut candidates = self.logs_matching(&support)?;
+                let mut candidates: Vec<LogRef> = self.logs_matching(&support)?.into_iter().collect();
                 candidates.retain(|l| !without_map.contains(l));
-                let mut reader = ColumnReader::default();
-                for &log in &candidates {
-                    let series = reader.read_plan(self, log, plan)?;
-                    let places = reader.places(&series, log);
-                    add(log, &series, &places, &mut hits);
-                }
-                candidates.len() as u64
+                let per_chunk = candidates.len().div_ceil(chunk_count(candidates.len() * 250)).max(1);
+                let chunks: Vec<&[LogRef]> = candidates.chunks(per_chunk).collect();
+                run_chunks(&chunks, |logs| {
+                    let mut found = Found { logs: logs.len() as u64, ..Found::default() };
+                    let mut reader = ColumnReader::default();
+                    for &log in *logs {
+                        let series = reader.read_plan(self, log, plan)?;
+                        let places = reader.places(&series, log);
+                        add(&mut found, log, &series, &places);
+                    }
+                    Ok(found)
+                })?
             };
-        let frames_evaluated = frames_evaluated + sparse_frames;
-        let near = near.into_inner();
-        Ok(SearchResult {
-            hits,
+        let mut result = SearchResult {
+            hits: Vec::new(),
             logs_in_index: self.num_logs()?,
-            logs_evaluated,
-            frames_evaluated,
+            logs_evaluated: 0,
+            frames_evaluated: 0,
             support,
-            near,
+            near: Vec::new(),
             logs_without_map: without_map.len() as u64,
-        })
+        };
+        for f in found {
+            result.hits.extend(f.hits);
+            result.logs_evaluated += f.logs;
+            result.frames_evaluated += f.frames;
+            for (log, top) in f.near {
+                keep_near(&mut result.near, log, &[top]);
+            }
+        }
+        Ok(result)
+    }
+
+    fn weight(&self, query: &dyn Query) -> Result<Box<dyn tantivy::query::Weight>> {
+        Ok(query.weight(EnableScoring::disabled_from_searcher(&self.searcher))?)
+    }
+
+    /// The part's documents cut into chunks of whole logs to search in parallel: for each
+    /// segment with a match of `weight` (a segment without one opens nothing, so a query
+    /// without candidates costs the same whatever the index's size), ranges of documents
+    /// that start at log documents.
+    fn chunks(&self, weight: &dyn tantivy::query::Weight) -> Result<Vec<Chunk>> {
+        let mut out = Vec::new();
+        for (ord, seg) in self.searcher.segment_readers().iter().enumerate() {
+            if weight.scorer(seg, 1.0)?.doc() == TERMINATED {
+                continue;
+            }
+            let max_doc = seg.max_doc();
+            let n = chunk_count(max_doc as usize) as u64;
+            let row = seg.fast_fields().u64(schema::ROW)?;
+            let mut starts: Vec<DocId> = (0..n)
+                .map(|k| {
+                    let b = (u64::from(max_doc) * k / n) as DocId;
+                    // The log document of the log holding document `b`.
+                    b.saturating_sub(row.values.get_val(b) as DocId)
+                })
+                .collect();
+            starts.dedup();
+            for (i, &start) in starts.iter().enumerate() {
+                let end = starts.get(i + 1).copied().unwrap_or(max_doc);
+                out.push(Chunk { segment: ord as u32, docs: start..end });
+            }
+        }
+        Ok(out)
     }
 
     /// The logs without an HD map, where the plan reads the map (else none): they have
@@ -703,23 +762,30 @@ impl Part {
     /// series of those frames only) to `each`. Returns the number of logs.
     fn scan_frames(
         &self,
-        query: &dyn Query,
+        weight: &dyn tantivy::query::Weight,
+        chunk: &Chunk,
         plan: &Plan,
         only: Option<&BTreeSet<LogRef>>,
         mut each: impl FnMut(LogRef, &LogSeries, &dyn PlaceSource),
     ) -> Result<u64> {
-        let weight = query.weight(EnableScoring::disabled_from_searcher(&self.searcher))?;
         let mut logs = 0u64;
         let mut reader = ColumnReader::default();
         let mut docs: Vec<DocId> = Vec::new();
-        for (ord, seg) in self.searcher.segment_readers().iter().enumerate() {
-            let ord = ord as u32;
+        let ord = chunk.segment;
+        let seg = self.searcher.segment_reader(ord);
+        let end = chunk.docs.end;
+        // The chunk's matches: TERMINATED past its end.
+        let within = |doc: DocId| if doc >= end { TERMINATED } else { doc };
+        {
             let mut scorer = weight.scorer(seg, 1.0)?;
-            let mut doc = scorer.doc();
+            if scorer.doc() < chunk.docs.start {
+                scorer.seek(chunk.docs.start);
+            }
+            let mut doc = within(scorer.doc());
             // Columns cost an open that grows with the segment (their codecs' block
-            // tables): only for a segment with a match.
+            // tables): only for a chunk with a match.
             if doc == TERMINATED {
-                continue;
+                return Ok(0);
             }
             reader.open(seg, (self.split, ord), &plan.columns)?;
             reader.open_places(seg, &plan.place_attributes)?;
@@ -753,9 +819,9 @@ impl Part {
                             head = None;
                             let next =
                                 only.range(LogRef { split: self.split, segment: ord, doc: h + 1 }..).next();
-                            match next.filter(|l| l.split == self.split && l.segment == ord) {
+                            match next.filter(|l| l.split == self.split && l.segment == ord && l.doc < end) {
                                 Some(next) => {
-                                    doc = scorer.seek(next.doc);
+                                    doc = within(scorer.seek(next.doc));
                                     continue;
                                 }
                                 None => break,
@@ -767,7 +833,7 @@ impl Part {
                     break;
                 }
                 docs.push(doc);
-                doc = scorer.advance();
+                doc = within(scorer.advance());
             }
         }
         Ok(logs)
@@ -1059,6 +1125,51 @@ impl Part {
         }
         Ok(out)
     }
+}
+
+/// A range of one segment's documents holding whole logs (it starts at a log document):
+/// the unit a part's search runs in parallel.
+struct Chunk {
+    segment: u32,
+    docs: std::ops::Range<DocId>,
+}
+
+/// Documents per chunk, at least: below it, waking the thread pool costs more than a
+/// chunk's search saves. `SDVSEARCH_SEARCH_CHUNK` sets another (the tests cut small
+/// indexes into chunks of a log each with 1).
+const CHUNK_DOCS: usize = 25_000;
+
+fn chunk_docs() -> usize {
+    static DOCS: std::sync::OnceLock<usize> = std::sync::OnceLock::new();
+    *DOCS.get_or_init(|| {
+        std::env::var("SDVSEARCH_SEARCH_CHUNK").ok().and_then(|v| v.parse().ok()).unwrap_or(CHUNK_DOCS).max(1)
+    })
+}
+
+/// Chunks for `docs` documents: enough for every thread to take several (the work per log
+/// varies), none smaller than [`chunk_docs`] (with a small grain, one per log at most).
+fn chunk_count(docs: usize) -> usize {
+    let most = if chunk_docs() < CHUNK_DOCS { docs } else { 4 * rayon::current_num_threads() };
+    (docs / chunk_docs()).clamp(1, most.max(1))
+}
+
+/// `f` on every chunk, in parallel when there are several.
+fn run_chunks<C: Sync, T: Send>(chunks: &[C], f: impl Fn(&C) -> Result<T> + Sync) -> Result<Vec<T>> {
+    use rayon::prelude::*;
+    match chunks {
+        [] => Ok(Vec::new()),
+        [one] => Ok(vec![f(one)?]),
+        many => many.par_iter().map(&f).collect(),
+    }
+}
+
+/// What one chunk of a part's search found.
+#[derive(Default)]
+struct Found {
+    hits: Vec<Hit>,
+    near: Vec<(LogRef, f32)>,
+    frames: u64,
+    logs: u64,
 }
 
 /// Fast-field columns of the segment last read from, kept across logs of one search.

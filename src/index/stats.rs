@@ -45,6 +45,9 @@ pub struct IndexStats {
     pub terms_bytes: u64,
     /// Stored log documents.
     pub store_bytes: u64,
+    /// Bytes of each fast field by name, and of `terms` (dictionaries), `postings` and
+    /// `store`: where the index's size is.
+    pub field_bytes: BTreeMap<String, u64>,
     pub score_bytes_per_timestep: f64,
     pub place_bytes_per_timestep: f64,
     pub places_per_timestep: f64,
@@ -98,6 +101,7 @@ pub fn index_stats(dir: &Path) -> Result<IndexStats> {
             for f in seg.fast_fields().fields() {
                 let bytes = f.total().get_bytes();
                 let name = f.field_name();
+                *st.field_bytes.entry(name.to_string()).or_default() += bytes;
                 if name.starts_with("s_") || name.starts_with("p_") {
                     st.score_bytes += bytes;
                 } else if name.starts_with("pl_") || name.starts_with("sdv_") {
@@ -106,8 +110,13 @@ pub fn index_stats(dir: &Path) -> Result<IndexStats> {
                     st.other_fast_bytes += bytes;
                 }
             }
-            st.terms_bytes += seg.termdict().total().get_bytes() + seg.postings().total().get_bytes();
-            st.store_bytes += seg.store().total().get_bytes();
+            let (terms, postings) = (seg.termdict().total().get_bytes(), seg.postings().total().get_bytes());
+            st.terms_bytes += terms + postings;
+            let store = seg.store().total().get_bytes();
+            st.store_bytes += store;
+            for (what, bytes) in [("terms", terms), ("postings", postings), ("store", store)] {
+                *st.field_bytes.entry(what.to_string()).or_default() += bytes;
+            }
         }
         for seg in searcher.segment_readers() {
             let geom = seg.fast_fields().u64(super::schema::PLACE_WHERE)?;

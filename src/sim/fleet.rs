@@ -51,6 +51,12 @@ pub struct FleetConfig {
     pub warmup_s: f64,
     /// Logs recorded from one SUMO run (one SDV each).
     pub sdvs_per_run: usize,
+    /// Moving vehicles per km of vehicle lane when recording starts
+    /// ([`TrafficConfig::vehicle_density_per_km`]).
+    pub vehicle_density_per_km: f64,
+    /// Share of kerb-side parking slots holding a parked vehicle
+    /// ([`TrafficConfig::parked_fraction`]).
+    pub parked_fraction: f64,
     /// The splits whose logs are simulated; the others' are planned (so the logs kept are
     /// the same ones a full run writes) but not simulated.
     pub only_splits: Vec<String>,
@@ -71,6 +77,8 @@ impl FleetConfig {
             write: WriteOptions::default(),
             warmup_s: 60.0,
             sdvs_per_run: 8,
+            vehicle_density_per_km: TrafficConfig::default().vehicle_density_per_km,
+            parked_fraction: TrafficConfig::default().parked_fraction,
             only_splits: SPLITS.iter().map(|s| s.to_string()).collect(),
         }
     }
@@ -296,6 +304,8 @@ pub fn simulate_batch(
                 warmup_s: cfg.warmup_s,
                 record_s: cfg.seconds,
                 sdv_count: wanted.min(32),
+                vehicle_density_per_km: cfg.vehicle_density_per_km,
+                parked_fraction: cfg.parked_fraction,
                 ..TrafficConfig::default()
             };
             Ok(sumo::run_traffic(tools, prepared, &traffic, work)?)
