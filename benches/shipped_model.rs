@@ -1,4 +1,4 @@
-//! The built-in checkpoint against the real-cities one, tagging the same real-city log.
+//! The built-in checkpoint against the one it replaced, tagging the same real-city log.
 //!
 //! `cargo bench --bench shipped_model`. Simulates one 25 s log on SUMO's Berlin network
 //! (a real city's map: more intersection polygons to paint than a generated grid), then
@@ -6,9 +6,10 @@
 //! robin, 5 rounds, on the machine's default thread count, with:
 //! - the built-in checkpoint, map tags off the map (`--map-tags rule`, the default);
 //! - the built-in checkpoint, map tags from the network (`--map-tags learned`);
-//! - `assets/models/real-cities`, the built-in network continued on real cities (the same
-//!   network size; not the default: docs/RESULTS-discussion.md, "Real cities"), map tags
-//!   off the map.
+//! - `assets/models/generated`, the checkpoint it replaced (trained on generated networks;
+//!   the built-in one is that network continued on real cities, the same layers and sizes),
+//!   map tags off the map;
+//! - `assets/models/real-cities`, the step between the two, map tags off the map.
 //!
 //! Reports each one's median wall time, log-seconds per wall-second, and its ratio to the
 //! first (the medians of each round's ratio).
@@ -39,14 +40,19 @@ fn main() {
     let single = dir.path().join("single");
     std::fs::create_dir_all(&single).unwrap();
     std::fs::copy(&log, single.join("log.mcap")).unwrap();
-    let previous = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("assets/models/real-cities");
+    let shipped =
+        |name: &str| std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("assets/models").join(name);
     let taggers = [
         ("built-in, map tags by rule", LearnedTagger::new(Checkpoint::default_model().unwrap())),
         (
             "built-in, map tags learned",
             LearnedTagger::new(Checkpoint::default_model().unwrap()).with_map_tags(MapTags::Learned),
         ),
-        ("real-cities, map tags by rule", LearnedTagger::new(Checkpoint::load(&previous).unwrap())),
+        ("generated, map tags by rule", LearnedTagger::new(Checkpoint::load(&shipped("generated")).unwrap())),
+        (
+            "real-cities, map tags by rule",
+            LearnedTagger::new(Checkpoint::load(&shipped("real-cities")).unwrap()),
+        ),
     ];
     for (name, t) in &taggers {
         println!("{name}: {}", t.checkpoint.describe());

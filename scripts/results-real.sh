@@ -31,9 +31,9 @@ NETS=out/networks
 TEST=("$DATA/test/berlin" "$DATA/test/cologne8" "$DATA/test/cologne3")
 
 rule="$DATA/eval-rule.md"
-"$BIN" eval --logs "${TEST[@]}" --ablation "real-cities=assets/models/real-cities" --out "$rule"
+"$BIN" eval --logs "${TEST[@]}" --ablation "generated=assets/models/generated" --ablation "real-cities=assets/models/real-cities" --out "$rule"
 learned_map="$DATA/eval-learned-map-tags.md"
-"$BIN" eval --logs "${TEST[@]}" --map-tags learned --ablation "real-cities=assets/models/real-cities" \
+"$BIN" eval --logs "${TEST[@]}" --map-tags learned --ablation "generated=assets/models/generated" --ablation "real-cities=assets/models/real-cities" \
     --out "$learned_map"
 
 learned="$DATA/index-learned"
@@ -56,12 +56,12 @@ rm -rf "$learned" "$track"
     echo "the network's own values (\`--map-tags learned\`) on the same logs. Produced by:"
     echo
     echo '```'
-    echo "sdvsearch eval --logs ${TEST[*]} --map-tags learned --ablation real-cities=assets/models/real-cities --out $learned_map"
+    echo "sdvsearch eval --logs ${TEST[*]} --map-tags learned --ablation generated=assets/models/generated --ablation real-cities=assets/models/real-cities --out $learned_map"
     echo '```'
     echo
     awk '/^## Scene tagging, by region/{on=1; getline; next} /^## /{on=0} on' "$learned_map"
     awk '/^## Map tags by where the intersections lie/{on=1} /^## How often/{on=0} on' "$learned_map"
-    awk '/^## Input ablation/{on=1} /^## Continual/{on=0} on' "$learned_map" | sed 's/^## Input ablation/## The real-cities checkpoint, map tags from the network/'
+    awk '/^## Input ablation/{on=1} /^## Continual/{on=0} on' "$learned_map" | sed 's/^## Input ablation/## The checkpoints before it, map tags from the network/'
     echo "## Retrieval: the saved queries on the held-out real cities"
     echo
     echo "Balanced accuracy of each saved query's hits (log level and timestamp level) against the same"

@@ -616,78 +616,88 @@ impl Part {
             found.frames += series.len() as u64;
         };
         let sparse = plan.sparse_frames().filter(|s| s.is_frame_level() && *s != Support::All);
-        let found: Vec<Found> =
-            if runs_on_support_frames(plan) && support.is_frame_level() && support != Support::All {
-                let weight = self.weight(&*self.frame_query(&support))?;
+        let found: Vec<Found> = if runs_on_support_frames(plan)
+            && support.is_frame_level()
+            && support != Support::All
+        {
+            let weight = self.weight(&*self.frame_query(&support))?;
+            let chunks = self.chunks(&*weight)?;
+            let readers = self.readers(chunks.iter().map(|c| c.segment), plan)?;
+            run_chunks(&chunks, |chunk| {
+                let mut found = Found::default();
+                let base = &readers[&chunk.segment];
+                found.logs = self.scan_frames(&*weight, chunk, base, plan, None, |log, series, places| {
+                    add(&mut found, log, series, places)
+                })?;
+                Ok(found)
+            })?
+        } else if let Some(frames) = sparse {
+            // Temporal operators on operands that are 0 outside their terms: the frames
+            // of the terms alone say which logs have a hit (Plan::sparse_frames); only
+            // those logs are read whole, for their exact spans.
+            //
+            // A log-level support (`a THEN b`: logs with both) narrows the logs first,
+            // by leapfrogging its parts' postings: a part without a match leaves no
+            // log to scan, whatever the index's size.
+            let only = match &support {
+                Support::LogsAnd(_) => Some(self.logs_matching(&support)?),
+                _ => None,
+            };
+            if only.as_ref().is_some_and(BTreeSet::is_empty) {
+                // No log with every part: nothing to scan.
+                Vec::new()
+            } else {
+                let weight = self.weight(&*self.frame_query(&frames))?;
                 let chunks = self.chunks(&*weight)?;
+                let readers = self.readers(chunks.iter().map(|c| c.segment), plan)?;
                 run_chunks(&chunks, |chunk| {
                     let mut found = Found::default();
-                    found.logs = self.scan_frames(&*weight, chunk, plan, None, |log, series, places| {
-                        add(&mut found, log, series, places)
-                    })?;
-                    Ok(found)
-                })?
-            } else if let Some(frames) = sparse {
-                // Temporal operators on operands that are 0 outside their terms: the frames
-                // of the terms alone say which logs have a hit (Plan::sparse_frames); only
-                // those logs are read whole, for their exact spans.
-                //
-                // A log-level support (`a THEN b`: logs with both) narrows the logs first,
-                // by leapfrogging its parts' postings: a part without a match leaves no
-                // log to scan, whatever the index's size.
-                let only = match &support {
-                    Support::LogsAnd(_) => Some(self.logs_matching(&support)?),
-                    _ => None,
-                };
-                if only.as_ref().is_some_and(BTreeSet::is_empty) {
-                    // No log with every part: nothing to scan.
-                    Vec::new()
-                } else {
-                    let weight = self.weight(&*self.frame_query(&frames))?;
-                    let chunks = self.chunks(&*weight)?;
-                    run_chunks(&chunks, |chunk| {
-                        let mut found = Found::default();
-                        let mut with_hits = Vec::new();
-                        let mut sparse_frames = 0u64;
-                        self.scan_frames(&*weight, chunk, plan, only.as_ref(), |log, series, places| {
-                            if without_map.contains(&log) {
-                                return;
-                            }
-                            sparse_frames += series.len() as u64;
-                            let scores = score_frames(plan, series, places, opts.spans.min_score);
-                            if scores.iter().any(|&v| v >= opts.spans.min_score) {
-                                with_hits.push(log);
-                            } else {
-                                keep_near(&mut found.near, log, &scores);
-                            }
-                        })?;
-                        let mut reader = ColumnReader::default();
-                        for &log in &with_hits {
-                            let series = reader.read_plan(self, log, plan)?;
-                            let places = reader.places(&series, log);
-                            add(&mut found, log, &series, &places);
+                    let mut with_hits = Vec::new();
+                    let mut sparse_frames = 0u64;
+                    let base = &readers[&chunk.segment];
+                    self.scan_frames(&*weight, chunk, base, plan, only.as_ref(), |log, series, places| {
+                        if without_map.contains(&log) {
+                            return;
                         }
-                        found.frames += sparse_frames;
-                        found.logs = with_hits.len() as u64;
-                        Ok(found)
-                    })?
-                }
-            } else {
-                let mut candidates: Vec<LogRef> = self.logs_matching(&support)?.into_iter().collect();
-                candidates.retain(|l| !without_map.contains(l));
-                let per_chunk = candidates.len().div_ceil(chunk_count(candidates.len() * 250)).max(1);
-                let chunks: Vec<&[LogRef]> = candidates.chunks(per_chunk).collect();
-                run_chunks(&chunks, |logs| {
-                    let mut found = Found { logs: logs.len() as u64, ..Found::default() };
-                    let mut reader = ColumnReader::default();
-                    for &log in *logs {
+                        sparse_frames += series.len() as u64;
+                        let scores = score_frames(plan, series, places, opts.spans.min_score);
+                        if scores.iter().any(|&v| v >= opts.spans.min_score) {
+                            with_hits.push(log);
+                        } else {
+                            keep_near(&mut found.near, log, &scores);
+                        }
+                    })?;
+                    let mut reader = base.clone();
+                    for &log in &with_hits {
                         let series = reader.read_plan(self, log, plan)?;
                         let places = reader.places(&series, log);
                         add(&mut found, log, &series, &places);
                     }
+                    found.frames += sparse_frames;
+                    found.logs = with_hits.len() as u64;
                     Ok(found)
                 })?
-            };
+            }
+        } else {
+            let mut candidates: Vec<LogRef> = self.logs_matching(&support)?.into_iter().collect();
+            candidates.retain(|l| !without_map.contains(l));
+            let per_chunk = candidates.len().div_ceil(chunk_count(candidates.len() * 250)).max(1);
+            let chunks: Vec<&[LogRef]> = candidates.chunks(per_chunk).collect();
+            let readers = self.readers(candidates.iter().map(|l| l.segment), plan)?;
+            run_chunks(&chunks, |logs| {
+                let mut found = Found { logs: logs.len() as u64, ..Found::default() };
+                let mut reader = ColumnReader::default();
+                for &log in *logs {
+                    if reader.segment != Some((self.split, log.segment)) {
+                        reader = readers[&log.segment].clone();
+                    }
+                    let series = reader.read_plan(self, log, plan)?;
+                    let places = reader.places(&series, log);
+                    add(&mut found, log, &series, &places);
+                }
+                Ok(found)
+            })?
+        };
         let mut result = SearchResult {
             hits: Vec::new(),
             logs_in_index: self.num_logs()?,
@@ -741,6 +751,25 @@ impl Part {
         Ok(out)
     }
 
+    /// The plan's columns and place columns, opened once for each of `segments`.
+    fn readers(
+        &self,
+        segments: impl IntoIterator<Item = u32>,
+        plan: &Plan,
+    ) -> Result<std::collections::HashMap<u32, ColumnReader>> {
+        let mut out = std::collections::HashMap::new();
+        for ord in segments {
+            if let std::collections::hash_map::Entry::Vacant(e) = out.entry(ord) {
+                let seg = self.searcher.segment_reader(ord);
+                let mut reader = ColumnReader::default();
+                reader.open(seg, (self.split, ord), &plan.columns)?;
+                reader.open_places(seg, &plan.place_attributes)?;
+                e.insert(reader);
+            }
+        }
+        Ok(out)
+    }
+
     /// The logs without an HD map, where the plan reads the map (else none): they have
     /// no map tags or map regions to search.
     fn logs_without_map(&self, plan: &Plan) -> Result<BTreeSet<LogRef>> {
@@ -764,12 +793,13 @@ impl Part {
         &self,
         weight: &dyn tantivy::query::Weight,
         chunk: &Chunk,
+        base: &ColumnReader,
         plan: &Plan,
         only: Option<&BTreeSet<LogRef>>,
         mut each: impl FnMut(LogRef, &LogSeries, &dyn PlaceSource),
     ) -> Result<u64> {
         let mut logs = 0u64;
-        let mut reader = ColumnReader::default();
+        let mut reader = base.clone();
         let mut docs: Vec<DocId> = Vec::new();
         let ord = chunk.segment;
         let seg = self.searcher.segment_reader(ord);
@@ -782,11 +812,10 @@ impl Part {
                 scorer.seek(chunk.docs.start);
             }
             let mut doc = within(scorer.doc());
-            // Columns cost an open that grows with the segment (their codecs' block
-            // tables): only for a chunk with a match.
             if doc == TERMINATED {
                 return Ok(0);
             }
+            // Opened by `base` already: these only check that.
             reader.open(seg, (self.split, ord), &plan.columns)?;
             reader.open_places(seg, &plan.place_attributes)?;
             let row = seg.fast_fields().u64(schema::ROW)?;
@@ -1172,8 +1201,11 @@ struct Found {
     logs: u64,
 }
 
-/// Fast-field columns of the segment last read from, kept across logs of one search.
-#[derive(Default)]
+/// Fast-field columns of the segment last read from, kept across logs of one search. A
+/// search opens one per segment it reads ([`Part::readers`]: a column's open reads its
+/// codec's block table, which grows with the segment) and each chunk clones it (the columns
+/// are shared).
+#[derive(Clone, Default)]
 struct ColumnReader {
     /// (split, segment) of the columns held.
     segment: Option<(u32, u32)>,
