@@ -43,6 +43,10 @@ use sdvsearch::query::eval::{DEFAULT_MAX_GAP_MS, DEFAULT_MIN_SCORE};
 use sdvsearch::query::Plan;
 use synthetic::{generate, FRAME_NS, QUERIES, STEPS};
 
+// The allocator of the `sdvsearch` binary, so that the index is timed as users run it.
+#[global_allocator]
+static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
+
 const COMMIT_EVERY: usize = 200;
 const BATCH_LOGS: usize = 200;
 const WARMUP: usize = 3;

@@ -32,6 +32,10 @@ use sdvsearch::query::eval::{
 use sdvsearch::query::Plan;
 use synthetic::{generate, FRAME_NS, QUERIES, SEED, STEPS};
 
+// The allocator of the `sdvsearch` binary, so that searches are timed as users run them.
+#[global_allocator]
+static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
+
 const LOGS: usize = 4_000;
 const COMMIT_EVERY: usize = 200;
 const WARMUP: usize = 5;

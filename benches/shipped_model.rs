@@ -3,7 +3,8 @@
 //! `cargo bench --bench shipped_model`. Simulates one 25 s log on SUMO's Berlin network
 //! (a real city's map: more intersection polygons to paint than a generated grid), then
 //! times `index build` of it end to end (read, rasterize, network, pool, write), round
-//! robin, 5 rounds, on the machine's default thread count, with:
+//! robin (each round starting with the next tagger), 5 rounds, on the machine's default
+//! thread count, with:
 //! - the built-in checkpoint, map tags off the map (`--map-tags rule`, the default);
 //! - the built-in checkpoint, map tags from the network (`--map-tags learned`);
 //! - `assets/models/generated`, the checkpoint it replaced (trained on generated networks;
@@ -59,7 +60,10 @@ fn main() {
     }
     let mut times: Vec<Vec<f64>> = vec![Vec::new(); taggers.len()];
     for round in 0..5 {
-        for (k, (_, tagger)) in taggers.iter().enumerate() {
+        // Each round starts with another tagger, so that none always runs first.
+        for j in 0..taggers.len() {
+            let k = (j + round) % taggers.len();
+            let tagger = &taggers[k].1;
             let index = dir.path().join(format!("index-{round}-{k}"));
             let opts = BuildOptions { logs: vec![single.clone()], ..Default::default() };
             let t = Instant::now();

@@ -27,6 +27,10 @@ use sdvsearch::labels::Attribute;
 use sdvsearch::query::Plan;
 use synthetic::{generate, QUERIES, STEPS};
 
+// The allocator of the `sdvsearch` binary, so that searches are timed as users run them.
+#[global_allocator]
+static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
+
 const SPLITS: u32 = 8;
 const COMMIT_EVERY: usize = 200;
 const WARMUP: usize = 3;

@@ -428,9 +428,7 @@ impl Searcher {
                     hashes.insert(h.log, col.first(h.log.doc).unwrap_or(0));
                 }
                 let group = &mut hits[i..j];
-                group.sort_by(|a, b| {
-                    hashes[&a.log].cmp(&hashes[&b.log]).then(a.span.start_ms.cmp(&b.span.start_ms))
-                });
+                group.sort_by_cached_key(|h| (hashes[&h.log], h.span.start_ms));
                 let collide =
                     group.windows(2).any(|w| w[0].log != w[1].log && hashes[&w[0].log] == hashes[&w[1].log]);
                 if collide {
