@@ -13,15 +13,17 @@
 //! - `assets/models/real-cities`, the step between the two, map tags off the map.
 //!
 //! Reports each one's median wall time, log-seconds per wall-second, and its ratio to the
-//! first (the medians of each round's ratio).
+//! first (the medians of each round's ratio); then, on the log read once, the same for the
+//! tagger alone (rasterize + network) and for pooling: where a difference is.
 
 use std::path::PathBuf;
 use std::time::Instant;
 
 use sdvsearch::index::{build::Quiet, BuildOptions};
+use sdvsearch::log::read::{read_log, ReadOptions};
 use sdvsearch::model::Checkpoint;
 use sdvsearch::sim::fleet::{simulate_fleet, FleetConfig};
-use sdvsearch::tagger::{LearnedTagger, MapTags};
+use sdvsearch::tagger::{LearnedTagger, MapTags, Tagger};
 
 #[global_allocator]
 static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
@@ -79,6 +81,37 @@ fn main() {
         println!(
             "index build, one 25 s Berlin log, {name}: median {m:.2} s ({:.1} log-s per wall-s), {ratio:.2}x the first",
             25.0 / m
+        );
+    }
+
+    // Where the time goes: the tagger alone (rasterize + network, in memory) and pooling,
+    // on the log read once, round robin as above.
+    let read = read_log(&log, &ReadOptions::default()).unwrap();
+    let mut tag_s: Vec<Vec<f64>> = vec![Vec::new(); taggers.len()];
+    let mut pool_s: Vec<Vec<f64>> = vec![Vec::new(); taggers.len()];
+    for round in 0..5 {
+        for j in 0..taggers.len() {
+            let k = (j + round) % taggers.len();
+            let tagger = &taggers[k].1;
+            let t = Instant::now();
+            let tagged = tagger.tag(&read).unwrap();
+            tag_s[k].push(t.elapsed().as_secs_f64());
+            let t = Instant::now();
+            std::hint::black_box(sdvsearch::pool::pool_log(
+                &tagger.grid(),
+                &tagged,
+                read.map.as_ref(),
+                tagger.vehicle_threshold(),
+            ));
+            pool_s[k].push(t.elapsed().as_secs_f64());
+        }
+    }
+    for (k, (name, _)) in taggers.iter().enumerate() {
+        let ratio = median(tag_s[k].iter().zip(&tag_s[0]).map(|(a, b)| a / b).collect());
+        println!(
+            "{name}: rasterize + network median {:.2} s ({ratio:.2}x the first), pooling {:.3} s",
+            median(tag_s[k].clone()),
+            median(pool_s[k].clone())
         );
     }
 }
