@@ -26,7 +26,7 @@
 mod synthetic;
 
 use std::io::{BufRead, BufReader, Write};
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::process::{Command, Stdio};
 use std::sync::Arc;
 use std::time::Instant;
@@ -41,7 +41,7 @@ use sdvsearch::places::{is_spatial, region_bit, PlaceKind};
 use sdvsearch::pool::Column;
 use sdvsearch::query::eval::{DEFAULT_MAX_GAP_MS, DEFAULT_MIN_SCORE};
 use sdvsearch::query::Plan;
-use synthetic::{generate, FRAME_NS, QUERIES, STEPS};
+use synthetic::{bench_root, env_count, generate, percentile, FRAME_NS, QUERIES, STEPS};
 
 // The allocator of the `sdvsearch` binary, so that the index is timed as users run it.
 #[global_allocator]
@@ -351,22 +351,9 @@ fn same_spans(a: &[Span], b: &[Span]) -> bool {
         && a.iter().zip(b).all(|(x, y)| x.0 == y.0 && x.1 == y.1 && x.2 == y.2 && (x.3 - y.3).abs() < 1e-5)
 }
 
-fn percentile(mut v: Vec<f64>, q: f64) -> f64 {
-    v.sort_by(f64::total_cmp);
-    v[((v.len() - 1) as f64 * q).round() as usize]
-}
-
 fn main() {
-    let logs: usize =
-        std::env::var("SDVSEARCH_DUCKDB_LOGS").ok().and_then(|v| v.parse().ok()).unwrap_or(4_000);
-    let temp;
-    let root: PathBuf = match std::env::var_os("SDVSEARCH_BENCH_DIR") {
-        Some(d) => PathBuf::from(d).join(format!("duckdb-{logs}")),
-        None => {
-            temp = tempfile::tempdir().unwrap();
-            temp.path().to_path_buf()
-        }
-    };
+    let logs = env_count("SDVSEARCH_DUCKDB_LOGS", 4_000);
+    let (_temp, root) = bench_root(&format!("duckdb-{logs}"));
     let split = root.join("split");
     let timesteps = logs * STEPS;
     println!("{logs} logs x {STEPS} timesteps = {timesteps} timesteps, at {}", root.display());

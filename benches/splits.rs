@@ -25,7 +25,7 @@ use sdvsearch::index::{
 };
 use sdvsearch::labels::Attribute;
 use sdvsearch::query::Plan;
-use synthetic::{generate, QUERIES, STEPS};
+use synthetic::{bench_root, env_count, generate, percentile, QUERIES, STEPS};
 
 // The allocator of the `sdvsearch` binary, so that searches are timed as users run them.
 #[global_allocator]
@@ -36,11 +36,6 @@ const COMMIT_EVERY: usize = 200;
 const WARMUP: usize = 3;
 const REPS: usize = 30;
 
-fn percentile(mut v: Vec<f64>, q: f64) -> f64 {
-    v.sort_by(f64::total_cmp);
-    v[((v.len() - 1) as f64 * q).round() as usize]
-}
-
 /// The hits as (log key, first frame, end frame, score), in ranked order.
 fn hits(searcher: &Searcher, r: &SearchResult) -> Vec<(String, usize, usize, f32)> {
     r.hits
@@ -50,16 +45,8 @@ fn hits(searcher: &Searcher, r: &SearchResult) -> Vec<(String, usize, usize, f32
 }
 
 fn main() {
-    let per_split: usize =
-        std::env::var("SDVSEARCH_SPLIT_LOGS").ok().and_then(|v| v.parse().ok()).unwrap_or(4_000);
-    let temp;
-    let root: PathBuf = match std::env::var_os("SDVSEARCH_BENCH_DIR") {
-        Some(d) => PathBuf::from(d).join(format!("splits-{per_split}")),
-        None => {
-            temp = tempfile::tempdir().unwrap();
-            temp.path().to_path_buf()
-        }
-    };
+    let per_split = env_count("SDVSEARCH_SPLIT_LOGS", 4_000);
+    let (_temp, root) = bench_root(&format!("splits-{per_split}"));
     let (parts, merged) = (root.join("parts"), root.join("merged"));
     let splits: Vec<PathBuf> = (0..SPLITS).map(|s| root.join(format!("split-{s}"))).collect();
     println!(

@@ -1,7 +1,10 @@
-//! The synthetic fleet of the index benches (`search`, `splits`): pooled scores of
+//! The synthetic fleet of the index benches (`search`, `splits`, `duckdb`): pooled scores of
 //! generated logs, deterministic from [`SEED`]: episodes of each discrete attribute (a
 //! Poisson number per log, 1-6 s, in a consistent set of regions), intersections as long
-//! episodes, densities as slowly varying counts, speed as a smooth value.
+//! episodes, densities as slowly varying counts, speed as a smooth value. Also the
+//! helpers those benches share (each uses some of them).
+
+#![allow(dead_code)]
 
 use std::path::PathBuf;
 
@@ -446,4 +449,28 @@ pub fn generate(i: usize) -> ScoredLog {
         content_id: String::new(),
     };
     ScoredLog { meta, frames }
+}
+
+/// Where an index bench keeps its data: `SDVSEARCH_BENCH_DIR/NAME` (kept and reused by the
+/// next run) when that is set, else a temporary directory (the guard removes it).
+pub fn bench_root(name: &str) -> (Option<tempfile::TempDir>, PathBuf) {
+    match std::env::var_os("SDVSEARCH_BENCH_DIR") {
+        Some(d) => (None, PathBuf::from(d).join(name)),
+        None => {
+            let temp = tempfile::tempdir().unwrap();
+            let root = temp.path().to_path_buf();
+            (Some(temp), root)
+        }
+    }
+}
+
+/// The `q` quantile of some timings (nearest rank).
+pub fn percentile(mut v: Vec<f64>, q: f64) -> f64 {
+    v.sort_by(f64::total_cmp);
+    v[((v.len() - 1) as f64 * q).round() as usize]
+}
+
+/// A count from the environment variable `var`, else `default`.
+pub fn env_count(var: &str, default: usize) -> usize {
+    std::env::var(var).ok().and_then(|v| v.parse().ok()).unwrap_or(default)
 }
