@@ -679,7 +679,8 @@ impl Part {
         } else {
             let mut candidates: Vec<LogRef> = self.logs_matching(&support)?.into_iter().collect();
             candidates.retain(|l| !without_map.contains(l));
-            let per_chunk = candidates.len().div_ceil(chunk_count(candidates.len() * 250)).max(1);
+            let per_chunk =
+                candidates.len().div_ceil(chunk_count(candidates.len() * TYPICAL_LOG_DOCS)).max(1);
             let chunks: Vec<&[LogRef]> = candidates.chunks(per_chunk).collect();
             let readers = self.readers(candidates.iter().map(|l| l.segment), plan)?;
             run_chunks(&chunks, |logs| {
@@ -1165,6 +1166,10 @@ struct Chunk {
 /// chunk's search saves. `SDVSEARCH_SEARCH_CHUNK` sets another (the tests cut small
 /// indexes into chunks of a log each with 1).
 const CHUNK_DOCS: usize = 25_000;
+
+/// Documents of a typical log (25 s at 10 Hz): how a list of candidate logs is cut into
+/// chunks, before their sizes are known.
+const TYPICAL_LOG_DOCS: usize = 250;
 
 fn chunk_docs() -> usize {
     static DOCS: std::sync::OnceLock<usize> = std::sync::OnceLock::new();
