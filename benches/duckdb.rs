@@ -82,6 +82,16 @@ struct Rows {
     p_values: Vec<Vec<u8>>,
 }
 
+impl Rows {
+    fn new(columns: usize, attributes: usize) -> Rows {
+        Rows {
+            s_cols: vec![Vec::new(); columns],
+            p_values: vec![Vec::new(); attributes],
+            ..Default::default()
+        }
+    }
+}
+
 struct Tables {
     columns: Vec<Column>,
     attributes: Vec<Attribute>,
@@ -131,11 +141,7 @@ impl Tables {
             let file = std::fs::File::create(dir.join(name)).unwrap();
             FileWriter::try_new_with_options(file, schema, opts.clone()).unwrap()
         };
-        let rows = Rows {
-            s_cols: vec![Vec::new(); columns.len()],
-            p_values: vec![Vec::new(); attributes.len()],
-            ..Default::default()
-        };
+        let rows = Rows::new(columns.len(), attributes.len());
         Tables {
             steps: open("steps.arrow", &steps_schema(&columns)),
             places: open("places.arrow", &places_schema(&attributes)),
@@ -219,11 +225,7 @@ impl Tables {
         places.extend(r.p_values.into_iter().map(u8s));
         let schema = Arc::new(places_schema(&self.attributes));
         self.places.write(&RecordBatch::try_new(schema, places).unwrap()).unwrap();
-        self.rows = Rows {
-            s_cols: vec![Vec::new(); self.columns.len()],
-            p_values: vec![Vec::new(); self.attributes.len()],
-            ..Default::default()
-        };
+        self.rows = Rows::new(self.columns.len(), self.attributes.len());
         self.logs_in_batch = 0;
     }
 

@@ -84,8 +84,9 @@ fn added(report: &str) -> u64 {
     report[..at].rsplit(' ').next().unwrap().parse().unwrap()
 }
 
-/// A part's search runs in chunks of whole logs in parallel; cut into a chunk per log (the
-/// fleet's index is one chunk by default), every saved query gives the same answer.
+/// A part's search runs in chunks of whole logs in parallel; cut into chunks of a log or two
+/// (4 per thread; the fleet's index is one chunk by default), every saved query gives the
+/// same answer.
 #[test]
 fn a_search_in_chunks_answers_as_one_pass() {
     let reference = answers(fleet_index());
@@ -94,7 +95,7 @@ fn a_search_in_chunks_answers_as_one_pass() {
         let got =
             answers_with(fleet_index(), &[("SDVSEARCH_SEARCH_CHUNK", "1"), ("RAYON_NUM_THREADS", threads)]);
         for ((q, want), (_, have)) in reference.iter().zip(&got) {
-            assert_eq!(have, want, "saved query {q} in chunks of a log on {threads} threads");
+            assert_eq!(have, want, "saved query {q} in small chunks on {threads} threads");
         }
     }
 }

@@ -1164,7 +1164,7 @@ struct Chunk {
 
 /// Documents per chunk, at least: below it, waking the thread pool costs more than a
 /// chunk's search saves. `SDVSEARCH_SEARCH_CHUNK` sets another (the tests cut small
-/// indexes into chunks of a log each with 1).
+/// indexes into chunks of a log or two with 1).
 const CHUNK_DOCS: usize = 25_000;
 
 /// Documents of a typical log (25 s at 10 Hz): how a list of candidate logs is cut into
@@ -1179,10 +1179,9 @@ fn chunk_docs() -> usize {
 }
 
 /// Chunks for `docs` documents: enough for every thread to take several (the work per log
-/// varies), none smaller than [`chunk_docs`] (with a small grain, one per log at most).
+/// varies), none smaller than [`chunk_docs`].
 fn chunk_count(docs: usize) -> usize {
-    let most = if chunk_docs() < CHUNK_DOCS { docs } else { 4 * rayon::current_num_threads() };
-    (docs / chunk_docs()).clamp(1, most.max(1))
+    (docs / chunk_docs()).clamp(1, 4 * rayon::current_num_threads())
 }
 
 /// `f` on every chunk, in parallel when there are several.
