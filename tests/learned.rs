@@ -8,7 +8,7 @@ use std::fs;
 use std::path::{Path, PathBuf};
 use std::sync::OnceLock;
 
-use crate::util::{run, s};
+use crate::util::{run, s, text};
 use sdvsearch::index::Searcher;
 use sdvsearch::labels::{Attribute, Region};
 use sdvsearch::model::Checkpoint;
@@ -134,6 +134,26 @@ fn training_is_deterministic_resumes_exactly_and_continual_learning_keeps_the_ol
     assert_eq!(cw.net.config.lidar_widths, vec![16, 16, 24, 24]);
     assert_eq!(cw.net.config.map_widths, ca.net.config.map_widths);
     assert!(cw.net.num_params() > ca.net.num_params());
+    // --init --drop-map: a LiDAR-only network from a trained one, trained on from there;
+    // it tags a log without reading its map. Dropping it twice is refused.
+    let l = dir.path().join("l");
+    let log = ok(&["train", "--logs", s(&fleet().join("train")), "--out", s(&l), "--init", s(&a)]
+        .into_iter()
+        .chain(["--batch", "2", "--stage1-steps", "0", "--stage2-steps", "2", "--warmup-steps", "1"])
+        .chain(["--frame-stride", "3", "--drop-map"])
+        .collect::<Vec<_>>());
+    assert!(log.contains("dropped the map backbone") && log.contains("trained 2 steps"), "{log}");
+    let cl = Checkpoint::load(&l).unwrap();
+    assert_eq!(cl.net.config.inputs_name(), "lidar");
+    assert!(cl.net.params().keys().all(|n| !n.starts_with("map.")));
+    assert_eq!(cl.net.config.lidar_widths, ca.net.config.lidar_widths);
+    assert_eq!(cl.net.attributes(), ca.net.attributes());
+    let o = run(&["train", "--logs", s(&fleet().join("train")), "--out", s(&dir.path().join("m"))]
+        .into_iter()
+        .chain(["--init", s(&l), "--drop-map", "--stage1-steps", "0", "--stage2-steps", "1"])
+        .collect::<Vec<_>>());
+    assert_eq!(o.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&o.stderr).contains("this one reads lidar"), "{}", text(&o).1);
     // Narrower than the checkpoint is refused, naming both.
     let o = run(&["train", "--logs", s(&fleet().join("train")), "--out", s(&dir.path().join("n"))]
         .into_iter()
@@ -408,6 +428,13 @@ fn learned_index_keeps_embeddings_and_retag_matches_full_tagging() {
         "| every decision positive | positive at the threshold | truly positive |",
     ] {
         assert!(text.contains(needle), "{needle} missing from:\n{text}");
+    }
+    // The counts in all: the bands' sums, and the model's share of the truth.
+    let all = text.lines().find(|l| l.starts_with("| all |")).expect("a row of all distances");
+    let cells: Vec<&str> = all.split('|').map(str::trim).collect();
+    let (t, m): (f64, f64) = (cells[2].parse().unwrap(), cells[3].parse().unwrap());
+    if t > 0.0 {
+        assert_eq!(cells[5], format!("{:.0} %", 100.0 * m / t), "{all}");
     }
     // Each tag's row counts the test logs where the ground truth has it: K of every log.
     let test_logs = fs::read_dir(fleet().join("test"))

@@ -87,7 +87,11 @@ fn a_ros2_recording_without_a_map_indexes_with_the_lidar_only_model_and_searches
 
     let stats = ok(&["index", "stats", "--index", s(index)]);
     assert!(stats.contains("no map      1 logs"), "{stats}");
-    let lidar_only = "f40ef6719625194b";
+    let meta =
+        std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/assets/models/lidar-only/model.json"))
+            .expect("the built-in LiDAR-only model's record");
+    let meta: serde_json::Value = serde_json::from_str(&meta).expect("JSON");
+    let lidar_only = meta["backbone_id"].as_str().expect("a backbone id");
     assert!(stats.contains(&format!("{lidar_only}: 1")), "the index records the LiDAR-only model:\n{stats}");
 
     // What LiDAR shows is searchable: the fleet's SDV drives in traffic.

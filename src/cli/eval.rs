@@ -247,7 +247,10 @@ pub fn run(args: EvalArgs) -> Result<Outcome> {
          cell's centre from the SDV): an L1 that is small over the scene can hide counts that are right in \
          total and wrong in place.\n"
     )?;
-    writeln!(md, "| distance | ground truth | model | model - truth |\n|---|---:|---:|---:|")?;
+    writeln!(
+        md,
+        "| distance | ground truth | model | model - truth | model / truth |\n|---|---:|---:|---:|---:|"
+    )?;
     let per_frame = |x: f64| x / ev.frames.max(1) as f64;
     let model_bands = ev.vehicles_by_range.get("model").copied().unwrap_or_default();
     for (b, w) in crate::eval::RANGE_BANDS_M.windows(2).enumerate() {
@@ -257,8 +260,10 @@ pub fn run(args: EvalArgs) -> Result<Outcome> {
             format!("{:.0} m and more", w[0])
         };
         let (t, m) = (per_frame(ev.truth_vehicles_by_range[b]), per_frame(model_bands[b]));
-        writeln!(md, "| {band} | {t:.2} | {m:.2} | {:+.2} |", m - t)?;
+        writeln!(md, "| {band} | {t:.2} | {m:.2} | {:+.2} | {} |", m - t, ratio(m, t))?;
     }
+    let (t, m) = (per_frame(ev.truth_vehicles_by_range.iter().sum()), per_frame(model_bands.iter().sum()));
+    writeln!(md, "| all | {t:.2} | {m:.2} | {:+.2} | {} |", m - t, ratio(m, t))?;
     writeln!(md)?;
     if let Some(bands) = ev.speed_by_truth.get("model") {
         writeln!(md, "## Speed by the true speed (region `full`)\n")?;
@@ -469,4 +474,13 @@ pub fn run(args: EvalArgs) -> Result<Outcome> {
     }
     // Like every batch command: exit code 2 when a log was skipped (reported above).
     Ok(if ev.skipped.is_empty() { Outcome::Success } else { Outcome::PartialFailure })
+}
+
+/// `model / truth` as a percentage of the truth, `-` where the truth is 0.
+fn ratio(model: f64, truth: f64) -> String {
+    if truth > 0.0 {
+        format!("{:.0} %", 100.0 * model / truth)
+    } else {
+        "-".into()
+    }
 }

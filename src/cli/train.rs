@@ -69,6 +69,12 @@ pub struct TrainArgs {
     /// weights that read them zero, so the network starts out computing what CKPT does.
     #[arg(long, requires = "init")]
     revive_dead: bool,
+    /// With --init: remove the map backbone, for a LiDAR-only network that tags logs
+    /// without an HD map. The map's mean contribution on 64 training frames is folded into
+    /// the LiDAR backbone's header biases, so training starts from CKPT's function on an
+    /// average map rather than from scratch.
+    #[arg(long, requires = "init")]
+    drop_map: bool,
     /// Attributes to add to --from's checkpoint, comma-separated.
     #[arg(long, value_delimiter = ',', value_parser = super::render::parse_attribute, requires = "from")]
     add: Vec<Attribute>,
@@ -152,6 +158,10 @@ pub fn run(args: TrainArgs) -> Result<Outcome> {
             let mut net = Checkpoint::load(init)?.net;
             // The weights will change: the old decision offsets no longer apply.
             net.calibration = None;
+            if args.drop_map {
+                // Refused before the training set is read.
+                net.check_drop_map()?;
+            }
             if args.add_stage {
                 let before = net.config.stages();
                 let added = net.add_stage(args.seed)?;
@@ -255,6 +265,9 @@ pub fn run(args: TrainArgs) -> Result<Outcome> {
         data.memory_bytes() as f64 / 1e6,
         data.unpacked_bytes() as f64 / 1e6
     );
+    if args.drop_map {
+        drop_map(&mut net, &data)?;
+    }
     if args.revive_dead {
         revive_dead(&mut net, &data, args.seed)?;
     }
@@ -460,6 +473,31 @@ fn training_set(
         data.append(more);
     }
     Ok((data, skipped))
+}
+
+/// `--drop-map`: the map backbone's mean header parts on 64 frames spread over the
+/// training set, folded into the LiDAR backbone's before the map backbone goes.
+fn drop_map(net: &mut EmbeddingNet, data: &Dataset) -> Result<()> {
+    let n = data.samples.len();
+    let frames: Vec<usize> = (0..64.min(n)).map(|i| i * n / 64.min(n)).collect();
+    let mut sums: Vec<Vec<f64>> = Vec::new();
+    for batch in frames.chunks(8) {
+        let (_, map) = data.inputs(batch)?;
+        let means = net.map_header_means(&map.into_tensor()?)?;
+        sums.resize_with(means.len(), Vec::new);
+        for (sum, m) in sums.iter_mut().zip(&means) {
+            sum.resize(m.len(), 0.0);
+            sum.iter_mut().zip(m).for_each(|(s, &m)| *s += m as f64 * batch.len() as f64);
+        }
+    }
+    let means: Vec<Vec<f32>> =
+        sums.iter().map(|s| s.iter().map(|&v| (v / frames.len().max(1) as f64) as f32).collect()).collect();
+    let removed = net.drop_map(&means)?;
+    eprintln!(
+        "dropped the map backbone ({removed} parameters; its mean on {} frames folded into the LiDAR header)",
+        frames.len()
+    );
+    Ok(())
 }
 
 /// `--revive-dead`: the dead channels on 64 frames spread over the training set.

@@ -579,6 +579,7 @@ pub fn convert_map(path: &Path, json: &[u8], source: &str) -> Result<(HdMap, Vec
         }
         map.drivable_areas.insert(a.id, DrivableArea { id: a.id, area_boundary });
     }
+    let completed = complete_links(&mut map.lane_segments);
     for ix in derive_intersections(&map.lane_segments) {
         for id in &ix.lane_segment_ids {
             if let Some(lane) = map.lane_segments.get_mut(id) {
@@ -595,7 +596,41 @@ pub fn convert_map(path: &Path, json: &[u8], source: &str) -> Result<(HdMap, Vec
             path.display()
         ));
     }
+    if completed > 0 {
+        notes.push(format!(
+            "{}: {completed} lane links listed by one lane only (a successor that does not list its predecessor, \
+             or the reverse) completed",
+            path.display()
+        ));
+    }
     Ok((map, notes))
+}
+
+/// Makes the lane graph's links two-way: a lane that lists another as its successor is
+/// that lane's predecessor, and the reverse. AV2's maps list many links on one side only
+/// (av2-api's own test map: approach lanes list the intersection lanes they lead into,
+/// whose predecessor lists are empty), and the intersections' arms are read from the lanes
+/// that enter them. Returns the number of links added.
+fn complete_links(lanes: &mut BTreeMap<u64, LaneSegment>) -> usize {
+    let mut missing: Vec<(u64, u64, bool)> = Vec::new();
+    for lane in lanes.values() {
+        for &s in &lane.successors {
+            if lanes.get(&s).is_some_and(|o| !o.predecessors.contains(&lane.id)) {
+                missing.push((s, lane.id, false));
+            }
+        }
+        for &p in &lane.predecessors {
+            if lanes.get(&p).is_some_and(|o| !o.successors.contains(&lane.id)) {
+                missing.push((p, lane.id, true));
+            }
+        }
+    }
+    for &(at, link, successor) in &missing {
+        let lane = lanes.get_mut(&at).expect("checked above");
+        let list = if successor { &mut lane.successors } else { &mut lane.predecessors };
+        list.push(link);
+    }
+    missing.len()
 }
 
 /// The city code in an AV2 map file name (`log_map_archive_<log>____<CITY>_city_<n>.json`).
@@ -1084,6 +1119,31 @@ mod tests {
         let ix = derive_intersections(&two);
         assert_eq!(ix.len(), 2);
         assert!(ix.iter().all(|i| i.arm_count == 3));
+    }
+
+    #[test]
+    fn links_listed_on_one_side_are_completed() {
+        let whole = t_junction();
+        // As in AV2's maps: the junction's lanes list no predecessors, the exits none either.
+        let mut one_sided = whole.clone();
+        for id in [10, 11, 12, 2, 5] {
+            one_sided.get_mut(&id).unwrap().predecessors.clear();
+        }
+        assert_eq!(complete_links(&mut one_sided), 6);
+        for (id, lane) in &whole {
+            let sorted = |v: &[u64]| {
+                let mut v = v.to_vec();
+                v.sort();
+                v
+            };
+            assert_eq!(sorted(&one_sided[id].predecessors), sorted(&lane.predecessors), "lane {id}");
+            assert_eq!(sorted(&one_sided[id].successors), sorted(&lane.successors), "lane {id}");
+        }
+        assert_eq!(complete_links(&mut one_sided), 0, "nothing left to complete");
+        let arms = |lanes: &BTreeMap<u64, LaneSegment>| {
+            derive_intersections(lanes).iter().map(|i| i.arm_count).collect::<Vec<_>>()
+        };
+        assert_eq!(arms(&one_sided), arms(&whole));
     }
 
     #[test]

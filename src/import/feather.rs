@@ -18,6 +18,7 @@ use arrow_ipc::reader::{read_footer_length, FileDecoder};
 use arrow_schema::{DataType, SchemaRef};
 
 use super::ImportError;
+use crate::log::read::{ExpansionLimits, EXPANSION_ENV, EXPANSION_FLOOR};
 
 const ARROW_MAGIC: &[u8] = b"ARROW1";
 
@@ -102,6 +103,22 @@ impl Table {
             .flatten()
             .map(|b| block_range(b, "record batch").map(|(o, l)| (o, l, *b)))
             .collect::<Result<_, _>>()?;
+        let declared: u64 = records
+            .iter()
+            .map(|&(off, total, block)| declared_bytes(path, &bytes[off..off + total], &block))
+            .sum::<Result<u64, ImportError>>()?;
+        let limits = ExpansionLimits::default();
+        let budget = (len as u64).saturating_mul(limits.chunk_ratio).saturating_add(EXPANSION_FLOOR);
+        if declared > budget {
+            return Err(err(
+                path,
+                format!(
+                    "damaged file: its record batches declare {declared} bytes uncompressed from a {len}-byte file, \
+                     over {}:1 (set {EXPANSION_ENV} to allow more)",
+                    limits.chunk_ratio
+                ),
+            ));
+        }
         let buffer = Buffer::from_vec(bytes);
         for (off, total, block) in &dictionaries {
             decoder
@@ -296,6 +313,48 @@ fn strings_of(a: &dyn Array, out: &mut Vec<String>) -> Result<(), ()> {
     Ok(())
 }
 
+/// The bytes a record batch's buffers decode to, as its message declares them: a compressed
+/// buffer's first 8 bytes are its uncompressed length (-1: stored as is), which the codec
+/// would allocate before decompressing. `block` is the batch's metadata and body.
+fn declared_bytes(path: &Path, block: &[u8], meta: &arrow_ipc::Block) -> Result<u64, ImportError> {
+    let bad = |what: &str| err(path, format!("damaged record batch: {what}"));
+    let meta_len = meta.metaDataLength() as usize;
+    // Encapsulated message: an optional continuation marker, the flatbuffer's length, it.
+    let start = if block[..4] == [0xff; 4] { 8 } else { 4 };
+    let message =
+        arrow_ipc::root_as_message(block.get(start..meta_len).ok_or_else(|| bad("short metadata"))?)
+            .map_err(|e| bad(&format!("{e}")))?;
+    let Some(batch) = message.header_as_record_batch() else {
+        return Ok(0);
+    };
+    let body = &block[meta_len..];
+    let mut total = 0u64;
+    for b in batch.buffers().iter().flatten() {
+        let (off, n) = (b.offset(), b.length());
+        let range = usize::try_from(off)
+            .ok()
+            .zip(usize::try_from(n).ok())
+            .and_then(|(o, n)| Some(o..o.checked_add(n)?))
+            .filter(|r| r.end <= body.len())
+            .ok_or_else(|| {
+                bad(&format!("a buffer at {off} of {n} bytes lies outside its {}-byte body", body.len()))
+            })?;
+        let data = &body[range];
+        total = total.saturating_add(match (batch.compression(), data.get(..8)) {
+            (Some(_), Some(prefix)) => {
+                let declared = i64::from_le_bytes(prefix.try_into().expect("8 bytes"));
+                if declared < 0 {
+                    data.len() as u64 - 8
+                } else {
+                    declared as u64
+                }
+            }
+            _ => data.len() as u64,
+        });
+    }
+    Ok(total)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -305,6 +364,43 @@ mod tests {
             Ok(_) => panic!("{bytes:?} decoded"),
             Err(e) => e.to_string(),
         }
+    }
+
+    /// A feather file of one LZ4-compressed `u16` column of `rows` values.
+    fn compressed(rows: usize) -> Vec<u8> {
+        use arrow_array::UInt16Array;
+        use arrow_ipc::writer::{FileWriter, IpcWriteOptions};
+        use arrow_schema::{Field, Schema};
+        let schema = Arc::new(Schema::new(vec![Field::new("v", DataType::UInt16, false)]));
+        let column = UInt16Array::from_iter_values((0..rows).map(|i| (i % 7) as u16));
+        let batch = RecordBatch::try_new(schema.clone(), vec![Arc::new(column)]).unwrap();
+        let options = IpcWriteOptions::default()
+            .try_with_compression(Some(arrow_ipc::CompressionType::LZ4_FRAME))
+            .unwrap();
+        let mut out = Vec::new();
+        let mut w = FileWriter::try_new_with_options(&mut out, &schema, options).unwrap();
+        w.write(&batch).unwrap();
+        w.finish().unwrap();
+        drop(w);
+        out
+    }
+
+    #[test]
+    fn a_buffer_declaring_more_than_its_file_can_hold_is_refused_before_decompressing() {
+        let bytes = compressed(1000);
+        let table = Table::from_bytes(Path::new("t.feather"), bytes.clone()).unwrap();
+        assert_eq!(table.u64s("v").unwrap()[..8], [0, 1, 2, 3, 4, 5, 6, 0]);
+        // The column's buffer is prefixed by its uncompressed length, 2,000 bytes: claim 1 TiB.
+        let prefix = 2000i64.to_le_bytes();
+        let at: Vec<usize> = (0..bytes.len() - 8).filter(|&i| bytes[i..i + 8] == prefix).collect();
+        assert_eq!(at.len(), 1, "one buffer declares 2,000 bytes");
+        let mut hostile = bytes;
+        hostile[at[0]..at[0] + 8].copy_from_slice(&(1i64 << 40).to_le_bytes());
+        let e = error(&hostile);
+        assert!(
+            e.starts_with("t.feather: damaged file: its record batches declare 1099511627776 bytes"),
+            "{e}"
+        );
     }
 
     #[test]

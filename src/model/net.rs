@@ -142,7 +142,7 @@ impl EmbeddingNet {
 
     /// One backbone: each stage's part of the header's first layer, at the stage's
     /// resolution (1/1, 1/2, 1/4, ... of the output grid).
-    fn backbone(&self, prefix: &str, x: &Tensor) -> Result<Vec<Tensor>> {
+    pub(super) fn backbone(&self, prefix: &str, x: &Tensor) -> Result<Vec<Tensor>> {
         let features = self.features(prefix, x)?;
         features
             .iter()

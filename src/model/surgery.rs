@@ -120,6 +120,62 @@ impl EmbeddingNet {
         Ok(changed)
     }
 
+    /// Per stage, the mean over a batch of each channel of the map backbone's part of the
+    /// header (`map.header{s}`): what [`EmbeddingNet::drop_map`] folds into the LiDAR
+    /// backbone's part. `map` is `(15, B, H_in, W_in)`.
+    pub fn map_header_means(&self, map: &Tensor) -> Result<Vec<Vec<f32>>> {
+        if !self.config.use_map {
+            return Err(candle_core::Error::Msg("this network has no map backbone".into()));
+        }
+        self.backbone("map", map)?
+            .iter()
+            .map(|part| {
+                let c = part.dim(0)?;
+                part.reshape((c, ()))?.mean(1)?.to_vec1::<f32>()
+            })
+            .collect()
+    }
+
+    /// Whether [`EmbeddingNet::drop_map`] can run: the network reads both inputs.
+    pub fn check_drop_map(&self) -> anyhow::Result<()> {
+        if !self.config.use_map || !self.config.use_lidar {
+            anyhow::bail!(
+                "--drop-map needs a network that reads both LiDAR and the map; this one reads {}",
+                self.config.inputs_name()
+            );
+        }
+        Ok(())
+    }
+
+    /// Removes the map backbone, leaving a LiDAR-only network for logs without an HD map
+    /// (`sdvsearch train --init CKPT --drop-map`). `means` (per stage, per header channel:
+    /// [`EmbeddingNet::map_header_means`] averaged over training frames) is added to the
+    /// LiDAR backbone's header biases, so the network starts out computing what it did
+    /// on a map that contributes its average everywhere; training adapts it from there.
+    /// Returns the number of parameters removed.
+    pub fn drop_map(&mut self, means: &[Vec<f32>]) -> anyhow::Result<usize> {
+        self.check_drop_map()?;
+        let config = ModelConfig { use_map: false, ..self.config.clone() };
+        let stages = self.config.stages();
+        if means.len() != stages || means.iter().any(|m| m.len() != self.config.header_width) {
+            anyhow::bail!(
+                "the map's mean header parts have the wrong shape ({} stages of {:?} channels; {stages} of {} expected)",
+                means.len(),
+                means.iter().map(Vec::len).collect::<Vec<_>>(),
+                self.config.header_width
+            );
+        }
+        let raster = config.validate()?;
+        for (s, m) in means.iter().enumerate() {
+            self.edit(&format!("lidar.header{s}.bias"), |b| b.iter_mut().zip(m).for_each(|(b, m)| *b += m))?;
+        }
+        let before = self.num_params();
+        self.params.retain(|name, _| !name.starts_with("map."));
+        self.layers = layers(&config, &raster);
+        self.config = config;
+        Ok(before - self.num_params())
+    }
+
     /// Per ReLU layer (the backbones' 3x3 convolutions), the largest output of each
     /// channel on this batch: a channel whose largest output is 0 is dead there (its ReLU
     /// never lets anything through, so nothing trains its weights).
@@ -232,6 +288,43 @@ mod tests {
     use super::*;
     use crate::labels::Attribute;
     use crate::model::ops::tests_support::random;
+
+    #[test]
+    fn a_dropped_map_leaves_what_a_map_of_constant_parts_gave() {
+        let config =
+            ModelConfig { lidar_widths: vec![8, 16, 16], map_widths: vec![4, 8, 8], ..ModelConfig::small() };
+        let mut net = EmbeddingNet::new(config, &[Attribute::Parked], 5).unwrap();
+        // The map backbone's 3x3 layers read nothing (zero weights) and output their
+        // biases, not zero, everywhere: its parts of the header are then constant whatever
+        // the map, and their means exact.
+        let map_layers: Vec<Layer> =
+            net.layers.iter().filter(|l| l.name.starts_with("map.")).cloned().collect();
+        for (i, l) in map_layers.iter().enumerate() {
+            let noise = random(&[l.c_out], 40 + i as u64).to_vec1::<f32>().unwrap();
+            net.edit(&format!("{}.bias", l.name), |b| b.copy_from_slice(&noise)).unwrap();
+            if l.name.contains(".stage") {
+                net.edit(&format!("{}.weight", l.name), |w| w.fill(0.0)).unwrap();
+            }
+        }
+        let r = net.raster.clone();
+        let lidar = random(&[r.lidar_channels(), 2, r.input.rows, r.input.cols], 1);
+        let map = random(&[15, 2, r.input.rows, r.input.cols], 2);
+        let before: Vec<f32> =
+            net.embed(Some(&lidar), Some(&map)).unwrap().flatten_all().unwrap().to_vec1().unwrap();
+        let means = net.map_header_means(&map).unwrap();
+        assert!(means.iter().flatten().any(|&m| m != 0.0), "the test's map contributes something");
+        let params = net.num_params();
+        let removed = net.drop_map(&means).unwrap();
+        assert_eq!(net.num_params(), params - removed);
+        assert!(net.params.keys().all(|n| !n.starts_with("map.")));
+        assert_eq!(net.config.inputs_name(), "lidar");
+        let after: Vec<f32> =
+            net.embed(Some(&lidar), None).unwrap().flatten_all().unwrap().to_vec1().unwrap();
+        let worst = before.iter().zip(&after).map(|(a, b)| (a - b).abs()).fold(0f32, f32::max);
+        assert!(worst < 1e-4, "largest difference {worst}");
+        assert!(net.drop_map(&means).is_err(), "no map backbone is left to drop");
+        assert!(net.map_header_means(&map).is_err());
+    }
 
     #[test]
     fn an_added_stage_starts_out_computing_what_the_network_did() {
