@@ -36,6 +36,10 @@ learned_map="$DATA/eval-learned-map-tags.md"
 "$BIN" eval --logs "${TEST[@]}" --map-tags learned --ablation "generated=assets/models/generated" --ablation "real-cities=assets/models/real-cities" \
     --out "$learned_map"
 
+lidar_only="$DATA/eval-lidar-only.md"
+"$BIN" eval --logs "${TEST[@]}" --checkpoint assets/models/lidar-only --ablation "the input ablation's=assets/models/ablation-lidar" \
+    --ablation "built-in, with the map=assets/model" --out "$lidar_only"
+
 learned="$DATA/index-learned"
 track="$DATA/index-track"
 rm -rf "$learned" "$track"
@@ -88,6 +92,21 @@ rm -rf "$learned" "$track"
     echo '```'
     for t in "${TEST[@]}"; do "$BIN" eval-queries --logs "$t" --index "$track"; echo; done
     echo '```'
+    echo
+    echo "## Logs without a map: the LiDAR-only model"
+    echo
+    echo "A log without an HD map (a ROS 2 recording, say) is tagged by the built-in LiDAR-only model"
+    echo "(\`assets/models/lidar-only\`, docs/LOG_FORMAT.md, \"Frames and poses\"). Here it tags the same held-out"
+    echo "logs, reading no map, against the input ablation's LiDAR-only model that it replaced and the"
+    echo "built-in model, which reads the map. \`three_way\` and \`four_way\` come off the logs' maps in this"
+    echo "eval, for every row; on a log without a map they are absent. Produced by:"
+    echo
+    echo '```'
+    echo "sdvsearch eval --logs ${TEST[*]} --checkpoint assets/models/lidar-only --ablation \"the input ablation's=assets/models/ablation-lidar\" --ablation \"built-in, with the map=assets/model\" --out $lidar_only"
+    echo '```'
+    echo
+    awk '/^## Input ablation/{on=1; getline; next} /^## Continual/{on=0} on' "$lidar_only"
+    awk '/^## Vehicles by distance/{on=1} /^## Speed/{on=0} on' "$lidar_only" | sed 's/^## Vehicles by distance from the SDV/### Vehicles by distance from the SDV, LiDAR-only/'
 } | sed -E -e "s#$PWD/##g" \
     -e 's#(^|[ (=`])/[^ `]*/data/#\1out/results/#g' -e 's#(^|[ (=`])/[^ `]*/ckpt/#\1ckpt/#g' > docs/RESULTS.md
 if grep -nE '(^|[ (=`])/(home|root|tmp|work|mnt|data|Users)/' docs/RESULTS.md >&2; then

@@ -11,7 +11,7 @@
 # with the seeds the shipped checkpoints were trained and calibrated on (they were also
 # trained on frames files made by scripts/frames-fleet.sh, whose logs are not kept; nothing
 # below reads them). CKPTS (default assets/models) holds the comparison checkpoints
-# (map-only, lidar-only, full-at-1500, full, separate); the main model is CKPTS/generated,
+# (map-only, ablation-lidar, full-at-1500, full, separate); the main model is CKPTS/generated,
 # the generated-networks checkpoint those were compared with, which the built-in one
 # (assets/model, continued on real cities) replaced; scripts/results-real.sh measures both
 # on real cities, into docs/RESULTS.md. All are shipped calibrated; docs/RESULTS-discussion.md, "How the shipped
@@ -59,7 +59,7 @@ TRAIN=("$DATA/grid/train" "$DATA/grid/val" "$DATA/random/train" "$DATA/random/va
 # included, in the page.
 part="$DATA/eval-test.md"
 "$BIN" eval --logs "${TEST[@]}" --train-logs "${TRAIN[@]}" --checkpoint "$CKPTS/generated" \
-    --ablation "map=$CKPTS/map-only" --ablation "lidar=$CKPTS/lidar-only" \
+    --ablation "map=$CKPTS/map-only" --ablation "lidar=$CKPTS/ablation-lidar" \
     --ablation "lidar+map, same 2500 steps=$CKPTS/full-at-1500" \
     --base "$CKPTS/full" --separate "$CKPTS/separate" --out "$part"
 

@@ -399,7 +399,8 @@ pub fn run(args: EvalArgs) -> Result<Outcome> {
             let label = spec.split_once('=').map_or(spec.as_str(), |(l, _)| l);
             rows.push((label, table(label)));
         }
-        rows.push(("lidar+map (the model)", table("model")));
+        let main_label = format!("{} (the model)", models[0].1.checkpoint.net.config.inputs_name());
+        rows.push((&main_label, table("model")));
         writeln!(md, "{}", rows_table(&rows, &TABLE_ATTRIBUTES, Region::Full, false))?;
         for spec in &args.ablation {
             let label = spec.split_once('=').map_or(spec.as_str(), |(l, _)| l);
