@@ -219,4 +219,12 @@ fn an_imported_av2_log_indexes_with_the_learned_tagger_and_renders() {
     ok(&["render", s(&log), "--at", "0.5", "--out", s(&png)]);
     let bytes = std::fs::read(&png).unwrap();
     assert!(bytes.starts_with(b"\x89PNG"), "a PNG");
+    // The learned tagger's counts against AV2's annotations of what the LiDAR saw (the
+    // fixture's points are not a real scene: only that the comparison is made is checked).
+    let md = root.join("eval.md");
+    ok(&["eval", "--logs", s(&out), "--frame-stride", "1", "--out", s(&md)]);
+    let text = std::fs::read_to_string(&md).unwrap();
+    assert!(text.contains("1 held-out logs (1 networks: PIT), 12 timesteps"), "{text}");
+    assert!(text.contains("Ground truth: the actors with a LiDAR return on them"), "{text}");
+    assert!(text.lines().any(|l| l.starts_with("| all | ")), "{text}");
 }
