@@ -20,12 +20,13 @@ fn main() {
     std::panic::set_hook(Box::new(|_| {}));
     let work = tempfile::tempdir().expect("a temporary directory");
     let mut failed = false;
-    for target in ["query", "mcap"] {
+    for target in ["query", "mcap", "feather"] {
         let started = Instant::now();
         let deadline = Some(started + Duration::from_secs(secs));
         let run = match target {
             "query" => fuzz::run_queries(seed, u64::MAX, deadline),
-            _ => fuzz::run_mcap(seed, u64::MAX, deadline, work.path()),
+            "mcap" => fuzz::run_mcap(seed, u64::MAX, deadline, work.path()),
+            _ => fuzz::run_feather(seed, u64::MAX, deadline),
         };
         let s = started.elapsed().as_secs_f64();
         println!(

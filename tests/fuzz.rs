@@ -22,3 +22,11 @@ fn damaged_mcap_files_are_one_line_errors_never_panics() {
     // refuses are both reached.
     assert!(run.accepted > 50 && run.accepted < 1_450, "{} of 1,500 read", run.accepted);
 }
+
+#[test]
+fn damaged_feather_files_are_one_line_errors_never_panics() {
+    let run = fuzz::run_feather(1, 3_000, None);
+    assert_eq!(run.cases, 3_000);
+    assert!(run.failures.is_empty(), "{} cases failed:\n{}", run.failures.len(), run.failures.join("\n"));
+    assert!(run.accepted > 30 && run.accepted < 2_970, "{} of 3,000 read", run.accepted);
+}

@@ -61,8 +61,8 @@ impl Table {
         let trailer_start = len - 10;
         let mut trailer = [0u8; 10];
         trailer.copy_from_slice(&bytes[trailer_start..]);
-        let footer_len =
-            read_footer_length(trailer).map_err(|e| err(path, format!("damaged footer: {e}")))?;
+        let footer_len = read_footer_length(trailer)
+            .map_err(|e| err(path, format!("damaged footer: {}", one_line(&e))))?;
         if footer_len > trailer_start - 8 {
             return Err(err(
                 path,
@@ -70,11 +70,12 @@ impl Table {
             ));
         }
         let footer_bytes = &bytes[trailer_start - footer_len..trailer_start];
-        let footer =
-            arrow_ipc::root_as_footer(footer_bytes).map_err(|e| err(path, format!("damaged footer: {e}")))?;
+        let footer = arrow_ipc::root_as_footer(footer_bytes)
+            .map_err(|e| err(path, format!("damaged footer: {}", one_line(&e))))?;
         let schema = footer.schema().ok_or_else(|| err(path, "damaged footer: it has no schema"))?;
-        let schema =
-            Arc::new(try_fb_to_schema(schema).map_err(|e| err(path, format!("damaged schema: {e}")))?);
+        let schema = Arc::new(
+            try_fb_to_schema(schema).map_err(|e| err(path, format!("damaged schema: {}", one_line(&e))))?,
+        );
         let mut decoder = FileDecoder::new(schema.clone(), footer.version());
         // Blocks must lie in the data between the leading magic and the footer.
         let data_end = trailer_start - footer_len;
@@ -103,10 +104,10 @@ impl Table {
             .flatten()
             .map(|b| block_range(b, "record batch").map(|(o, l)| (o, l, *b)))
             .collect::<Result<_, _>>()?;
-        let declared: u64 = records
-            .iter()
-            .map(|&(off, total, block)| declared_bytes(path, &bytes[off..off + total], &block))
-            .sum::<Result<u64, ImportError>>()?;
+        let mut declared = 0u64;
+        for &(off, total, block) in &records {
+            declared = declared.saturating_add(declared_bytes(path, &bytes[off..off + total], &block)?);
+        }
         let limits = ExpansionLimits::default();
         let budget = (len as u64).saturating_mul(limits.chunk_ratio).saturating_add(EXPANSION_FLOOR);
         if declared > budget {
@@ -123,13 +124,13 @@ impl Table {
         for (off, total, block) in &dictionaries {
             decoder
                 .read_dictionary(block, &buffer.slice_with_length(*off, *total))
-                .map_err(|e| err(path, format!("damaged dictionary: {e}")))?;
+                .map_err(|e| err(path, format!("damaged dictionary: {}", one_line(&e))))?;
         }
         let mut batches = Vec::with_capacity(records.len());
         for (off, total, block) in &records {
             let batch = decoder
                 .read_record_batch(block, &buffer.slice_with_length(*off, *total))
-                .map_err(|e| err(path, format!("damaged record batch: {e}")))?;
+                .map_err(|e| err(path, format!("damaged record batch: {}", one_line(&e))))?;
             batches.extend(batch);
         }
         Ok(Table { path: path.to_path_buf(), schema, batches, file_bytes: len as u64 })
@@ -313,6 +314,12 @@ fn strings_of(a: &dyn Array, out: &mut Vec<String>) -> Result<(), ()> {
     Ok(())
 }
 
+/// An outside error's message on one line: flatbuffers' verifier, for one, appends the
+/// path to the bad field on lines of their own.
+fn one_line(e: &dyn std::fmt::Display) -> String {
+    e.to_string().split_whitespace().collect::<Vec<_>>().join(" ")
+}
+
 /// The bytes a record batch's buffers decode to, as its message declares them: a compressed
 /// buffer's first 8 bytes are its uncompressed length (-1: stored as is), which the codec
 /// would allocate before decompressing. `block` is the batch's metadata and body.
@@ -323,7 +330,7 @@ fn declared_bytes(path: &Path, block: &[u8], meta: &arrow_ipc::Block) -> Result<
     let start = if block[..4] == [0xff; 4] { 8 } else { 4 };
     let message =
         arrow_ipc::root_as_message(block.get(start..meta_len).ok_or_else(|| bad("short metadata"))?)
-            .map_err(|e| bad(&format!("{e}")))?;
+            .map_err(|e| bad(&one_line(&e)))?;
     let Some(batch) = message.header_as_record_batch() else {
         return Ok(0);
     };

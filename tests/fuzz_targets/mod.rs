@@ -1,5 +1,5 @@
-//! Fuzz targets (`tests/fuzz_targets/mod.rs`) for the two front doors that take user input: the query language and MCAP
-//! ingest. Shared by `tests/fuzz.rs` (a fixed number of cases in CI) and `benches/fuzz.rs`
+//! Fuzz targets (`tests/fuzz_targets/mod.rs`) for the front doors that take user input: the query language, MCAP
+//! ingest and the feather tables of `import av2`. Shared by `tests/fuzz.rs` (a fixed number of cases in CI) and `benches/fuzz.rs`
 //! (as long as asked, for the long runs).
 //!
 //! Each case is generated from a seeded RNG, so a failure names the seed that replays it.
@@ -211,7 +211,7 @@ fn small_log(frames: usize) -> Log {
 }
 
 /// A seed file damaged the ways files get damaged (and the ways attackers damage them).
-pub fn mcap_case(rng: &mut ChaCha8Rng, seed: &[u8]) -> Vec<u8> {
+pub fn damaged(rng: &mut ChaCha8Rng, seed: &[u8]) -> Vec<u8> {
     let mut b = seed.to_vec();
     for _ in 0..rng.gen_range(1..4) {
         if b.is_empty() {
@@ -321,10 +321,104 @@ pub fn run_mcap(seed: u64, cases: u64, deadline: Option<std::time::Instant>, wor
         let case = case_seed(seed, n);
         let mut rng = ChaCha8Rng::seed_from_u64(case);
         let from = seeds.choose(&mut rng).unwrap();
-        let bytes = mcap_case(&mut rng, from);
+        let bytes = damaged(&mut rng, from);
         match check_mcap(&bytes, &target) {
             Ok(ok) => accepted += u64::from(ok),
             Err(e) => failures.push(format!("mcap case {case}: {e}")),
+        }
+        n += 1;
+    }
+    Run { cases: n, accepted, failures }
+}
+
+/// Feather files in the shapes AV2's have, written by arrow-ipc: a sweep's float columns and
+/// small integers, timestamps, and strings plain and dictionary-encoded, in two record batches,
+/// uncompressed, LZ4 and ZSTD.
+pub fn feather_seeds() -> Vec<Vec<u8>> {
+    use arrow_array::types::Int32Type;
+    use arrow_array::{
+        ArrayRef, DictionaryArray, Float32Array, Int64Array, RecordBatch, StringArray, UInt8Array,
+    };
+    use arrow_ipc::writer::{FileWriter, IpcWriteOptions};
+    use arrow_schema::{DataType, Field, Schema};
+    use std::sync::Arc;
+    let schema = Arc::new(Schema::new(vec![
+        Field::new("x", DataType::Float32, false),
+        Field::new("intensity", DataType::UInt8, false),
+        Field::new("timestamp_ns", DataType::Int64, false),
+        Field::new("category", DataType::Utf8, false),
+        Field::new(
+            "track_uuid",
+            DataType::Dictionary(Box::new(DataType::Int32), Box::new(DataType::Utf8)),
+            false,
+        ),
+    ]));
+    let batch = |offset: usize, n: usize| {
+        let columns: Vec<ArrayRef> = vec![
+            Arc::new(Float32Array::from_iter_values((0..n).map(|i| (offset + i) as f32 * 0.25))),
+            Arc::new(UInt8Array::from_iter_values((0..n).map(|i| (i % 255) as u8))),
+            Arc::new(Int64Array::from_iter_values((0..n).map(|i| 315_973_157_959_879_000 + i as i64))),
+            Arc::new(StringArray::from_iter_values((0..n).map(|i| ["REGULAR_VEHICLE", "PEDESTRIAN"][i % 2]))),
+            Arc::new(DictionaryArray::<Int32Type>::from_iter((0..n).map(|i| ["a", "b", "c"][i % 3]))),
+        ];
+        RecordBatch::try_new(schema.clone(), columns).unwrap()
+    };
+    [None, Some(arrow_ipc::CompressionType::LZ4_FRAME), Some(arrow_ipc::CompressionType::ZSTD)]
+        .into_iter()
+        .map(|compression| {
+            let options = IpcWriteOptions::default().try_with_compression(compression).unwrap();
+            let mut out = Vec::new();
+            let mut w = FileWriter::try_new_with_options(&mut out, &schema, options).unwrap();
+            w.write(&batch(0, 300)).unwrap();
+            w.write(&batch(300, 200)).unwrap();
+            w.finish().unwrap();
+            drop(w);
+            out
+        })
+        .collect()
+}
+
+/// Reads a damaged feather file as `import av2` does (the table, then every column as the
+/// importer asks for it): whether it read, or what panicked or broke the promise of one
+/// error line naming the file.
+pub fn check_feather(bytes: &[u8]) -> Result<bool, String> {
+    use sdvsearch::import::feather::Table;
+    let path = Path::new("case.feather");
+    let outcome = catch_unwind(AssertUnwindSafe(|| -> Result<bool, String> {
+        let read = Table::from_bytes(path, bytes.to_vec()).and_then(|t| {
+            t.f64s("x")?;
+            t.f32s("intensity")?;
+            t.u64s("timestamp_ns")?;
+            t.strings("track_uuid")?;
+            t.strings("category").map(|_| ())
+        });
+        match read {
+            Ok(()) => Ok(true),
+            Err(e) => {
+                let line = e.to_string();
+                if line.contains('\n') || !line.starts_with("case.feather: ") {
+                    return Err(format!("error is not one line naming the file: {line:?}"));
+                }
+                Ok(false)
+            }
+        }
+    }));
+    outcome.unwrap_or_else(|_| Err("panicked".to_string()))
+}
+
+/// Runs the feather target likewise.
+pub fn run_feather(seed: u64, cases: u64, deadline: Option<std::time::Instant>) -> Run {
+    let seeds = feather_seeds();
+    let mut failures = Vec::new();
+    let (mut n, mut accepted) = (0, 0);
+    while n < cases && deadline.is_none_or(|d| std::time::Instant::now() < d) {
+        let case = case_seed(seed, n);
+        let mut rng = ChaCha8Rng::seed_from_u64(case);
+        let from = seeds.choose(&mut rng).unwrap();
+        let bytes = damaged(&mut rng, from);
+        match check_feather(&bytes) {
+            Ok(ok) => accepted += u64::from(ok),
+            Err(e) => failures.push(format!("feather case {case}: {e}")),
         }
         n += 1;
     }
