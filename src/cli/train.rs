@@ -475,11 +475,18 @@ fn training_set(
     Ok((data, skipped))
 }
 
+/// `count` frames (at most every frame) spread evenly over the training set, for what a
+/// surgery measures of the network before training.
+fn spread_frames(data: &Dataset, count: usize) -> Vec<usize> {
+    let n = data.samples.len();
+    let count = count.min(n);
+    (0..count).map(|i| i * n / count).collect()
+}
+
 /// `--drop-map`: the map backbone's mean header parts on 64 frames spread over the
 /// training set, folded into the LiDAR backbone's before the map backbone goes.
 fn drop_map(net: &mut EmbeddingNet, data: &Dataset) -> Result<()> {
-    let n = data.samples.len();
-    let frames: Vec<usize> = (0..64.min(n)).map(|i| i * n / 64.min(n)).collect();
+    let frames = spread_frames(data, 64);
     let mut sums: Vec<Vec<f64>> = Vec::new();
     for batch in frames.chunks(8) {
         let (_, map) = data.inputs(batch)?;
@@ -502,8 +509,7 @@ fn drop_map(net: &mut EmbeddingNet, data: &Dataset) -> Result<()> {
 
 /// `--revive-dead`: the dead channels on 64 frames spread over the training set.
 fn revive_dead(net: &mut EmbeddingNet, data: &Dataset, seed: u64) -> Result<()> {
-    let n = data.samples.len();
-    let frames: Vec<usize> = (0..64.min(n)).map(|i| i * n / 64.min(n)).collect();
+    let frames = spread_frames(data, 64);
     let mut maxima: std::collections::BTreeMap<String, Vec<f32>> = Default::default();
     for batch in frames.chunks(8) {
         let (lidar, map) = data.inputs(batch)?;

@@ -18,7 +18,7 @@ use arrow_ipc::reader::{read_footer_length, FileDecoder};
 use arrow_schema::{DataType, SchemaRef};
 
 use super::ImportError;
-use crate::log::read::{ExpansionLimits, EXPANSION_ENV, EXPANSION_FLOOR};
+use crate::log::read::{ExpansionLimits, EXPANSION_ENV};
 
 const ARROW_MAGIC: &[u8] = b"ARROW1";
 
@@ -105,16 +105,15 @@ impl Table {
             .map(|b| block_range(b, "record batch").map(|(o, l)| (o, l, *b)))
             .collect::<Result<_, _>>()?;
         let mut declared = 0u64;
-        for &(off, total, block) in &records {
+        for &(off, total, block) in dictionaries.iter().chain(&records) {
             declared = declared.saturating_add(declared_bytes(path, &bytes[off..off + total], &block)?);
         }
         let limits = ExpansionLimits::default();
-        let budget = (len as u64).saturating_mul(limits.chunk_ratio).saturating_add(EXPANSION_FLOOR);
-        if declared > budget {
+        if declared > limits.chunk_budget(len as u64) {
             return Err(err(
                 path,
                 format!(
-                    "damaged file: its record batches declare {declared} bytes uncompressed from a {len}-byte file, \
+                    "damaged file: its batches declare {declared} bytes uncompressed from a {len}-byte file, \
                      over {}:1 (set {EXPANSION_ENV} to allow more)",
                     limits.chunk_ratio
                 ),
@@ -320,9 +319,10 @@ fn one_line(e: &dyn std::fmt::Display) -> String {
     e.to_string().split_whitespace().collect::<Vec<_>>().join(" ")
 }
 
-/// The bytes a record batch's buffers decode to, as its message declares them: a compressed
-/// buffer's first 8 bytes are its uncompressed length (-1: stored as is), which the codec
-/// would allocate before decompressing. `block` is the batch's metadata and body.
+/// The bytes a record or dictionary batch's buffers decode to, as its message declares
+/// them: a compressed buffer's first 8 bytes are its uncompressed length (-1: stored as
+/// is), which the codec would allocate before decompressing. `block` is the batch's
+/// metadata and body.
 fn declared_bytes(path: &Path, block: &[u8], meta: &arrow_ipc::Block) -> Result<u64, ImportError> {
     let bad = |what: &str| err(path, format!("damaged record batch: {what}"));
     let meta_len = meta.metaDataLength() as usize;
@@ -331,9 +331,13 @@ fn declared_bytes(path: &Path, block: &[u8], meta: &arrow_ipc::Block) -> Result<
     let message =
         arrow_ipc::root_as_message(block.get(start..meta_len).ok_or_else(|| bad("short metadata"))?)
             .map_err(|e| bad(&one_line(&e)))?;
-    let Some(batch) = message.header_as_record_batch() else {
+    let batch = message
+        .header_as_record_batch()
+        .or_else(|| message.header_as_dictionary_batch().and_then(|d| d.data()));
+    let Some(batch) = batch else {
         return Ok(0);
     };
+    let compressed = batch.compression().is_some();
     let body = &block[meta_len..];
     let mut total = 0u64;
     for b in batch.buffers().iter().flatten() {
@@ -347,8 +351,8 @@ fn declared_bytes(path: &Path, block: &[u8], meta: &arrow_ipc::Block) -> Result<
                 bad(&format!("a buffer at {off} of {n} bytes lies outside its {}-byte body", body.len()))
             })?;
         let data = &body[range];
-        total = total.saturating_add(match (batch.compression(), data.get(..8)) {
-            (Some(_), Some(prefix)) => {
+        total = total.saturating_add(match data.get(..8).filter(|_| compressed) {
+            Some(prefix) => {
                 let declared = i64::from_le_bytes(prefix.try_into().expect("8 bytes"));
                 if declared < 0 {
                     data.len() as u64 - 8
@@ -356,7 +360,7 @@ fn declared_bytes(path: &Path, block: &[u8], meta: &arrow_ipc::Block) -> Result<
                     declared as u64
                 }
             }
-            _ => data.len() as u64,
+            None => data.len() as u64,
         });
     }
     Ok(total)
@@ -404,10 +408,7 @@ mod tests {
         let mut hostile = bytes;
         hostile[at[0]..at[0] + 8].copy_from_slice(&(1i64 << 40).to_le_bytes());
         let e = error(&hostile);
-        assert!(
-            e.starts_with("t.feather: damaged file: its record batches declare 1099511627776 bytes"),
-            "{e}"
-        );
+        assert!(e.starts_with("t.feather: damaged file: its batches declare 1099511627776 bytes"), "{e}");
     }
 
     #[test]

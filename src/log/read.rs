@@ -242,7 +242,9 @@ impl ExpansionLimits {
         file_size.saturating_mul(self.cloud_factor).saturating_add(EXPANSION_FLOOR)
     }
 
-    fn chunk_budget(&self, file_size: u64) -> u64 {
+    /// The decompressed bytes a file of `file_size` bytes may declare in all (also what
+    /// `import::feather` allows a feather file's compressed buffers).
+    pub fn chunk_budget(&self, file_size: u64) -> u64 {
         file_size.saturating_mul(self.chunk_ratio).saturating_add(EXPANSION_FLOOR)
     }
 }

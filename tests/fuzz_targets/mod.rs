@@ -297,14 +297,26 @@ pub struct Run {
 
 /// Runs the query target for `cases` cases (or until `deadline`) from `seed`.
 pub fn run_queries(seed: u64, cases: u64, deadline: Option<std::time::Instant>) -> Run {
+    run_cases("query", seed, cases, deadline, |rng| check_query(&query_case(rng)))
+}
+
+/// Runs `case` on the RNG of each case seed from `seed`, `cases` times or until `deadline`:
+/// `Ok(true)` for an accepted input, `Ok(false)` for one refused as it should be, `Err` for
+/// a failure (named `{target} case {seed}`).
+fn run_cases(
+    target: &str,
+    seed: u64,
+    cases: u64,
+    deadline: Option<std::time::Instant>,
+    mut case: impl FnMut(&mut ChaCha8Rng) -> Result<bool, String>,
+) -> Run {
     let mut failures = Vec::new();
     let (mut n, mut accepted) = (0, 0);
     while n < cases && deadline.is_none_or(|d| std::time::Instant::now() < d) {
-        let case = case_seed(seed, n);
-        let q = query_case(&mut ChaCha8Rng::seed_from_u64(case));
-        match check_query(&q) {
+        let id = case_seed(seed, n);
+        match case(&mut ChaCha8Rng::seed_from_u64(id)) {
             Ok(ok) => accepted += u64::from(ok),
-            Err(e) => failures.push(format!("query case {case}: {e}")),
+            Err(e) => failures.push(format!("{target} case {id}: {e}")),
         }
         n += 1;
     }
@@ -315,20 +327,10 @@ pub fn run_queries(seed: u64, cases: u64, deadline: Option<std::time::Instant>) 
 pub fn run_mcap(seed: u64, cases: u64, deadline: Option<std::time::Instant>, work: &Path) -> Run {
     let seeds: Vec<Vec<u8>> = seed_logs(work).iter().map(|p| std::fs::read(p).unwrap()).collect();
     let target = work.join("case.mcap");
-    let mut failures = Vec::new();
-    let (mut n, mut accepted) = (0, 0);
-    while n < cases && deadline.is_none_or(|d| std::time::Instant::now() < d) {
-        let case = case_seed(seed, n);
-        let mut rng = ChaCha8Rng::seed_from_u64(case);
-        let from = seeds.choose(&mut rng).unwrap();
-        let bytes = damaged(&mut rng, from);
-        match check_mcap(&bytes, &target) {
-            Ok(ok) => accepted += u64::from(ok),
-            Err(e) => failures.push(format!("mcap case {case}: {e}")),
-        }
-        n += 1;
-    }
-    Run { cases: n, accepted, failures }
+    run_cases("mcap", seed, cases, deadline, |rng| {
+        let from = seeds.choose(rng).unwrap();
+        check_mcap(&damaged(rng, from), &target)
+    })
 }
 
 /// Feather files in the shapes AV2's have, written by arrow-ipc: a sweep's float columns and
@@ -409,18 +411,8 @@ pub fn check_feather(bytes: &[u8]) -> Result<bool, String> {
 /// Runs the feather target likewise.
 pub fn run_feather(seed: u64, cases: u64, deadline: Option<std::time::Instant>) -> Run {
     let seeds = feather_seeds();
-    let mut failures = Vec::new();
-    let (mut n, mut accepted) = (0, 0);
-    while n < cases && deadline.is_none_or(|d| std::time::Instant::now() < d) {
-        let case = case_seed(seed, n);
-        let mut rng = ChaCha8Rng::seed_from_u64(case);
-        let from = seeds.choose(&mut rng).unwrap();
-        let bytes = damaged(&mut rng, from);
-        match check_feather(&bytes) {
-            Ok(ok) => accepted += u64::from(ok),
-            Err(e) => failures.push(format!("feather case {case}: {e}")),
-        }
-        n += 1;
-    }
-    Run { cases: n, accepted, failures }
+    run_cases("feather", seed, cases, deadline, |rng| {
+        let from = seeds.choose(rng).unwrap();
+        check_feather(&damaged(rng, from))
+    })
 }
